@@ -1,0 +1,117 @@
+//! Async Rust client for placedb.
+//!
+//! ```no_run
+//! # async fn demo() -> Result<(), placedb_client::Error> {
+//! use placedb_client::{pb, Client};
+//! let client = Client::connect("127.0.0.1:50051").await?;
+//! let schema = pb::MapSchema {
+//!     channels: vec![placedb_client::channel("umf", 256, pb::Metric::Cosine)],
+//!     ..Default::default()
+//! };
+//! client.create_map("etna", schema).await?;
+//! # Ok(()) }
+//! ```
+//!
+//! Every method maps one RPC; errors are the server's `tonic::Status` (code + message
+//! naming the offending field), so callers can branch on `status.code()`.
+
+use pb::place_db_client::PlaceDbClient;
+pub use placedb_proto::v1 as pb;
+use tonic::transport::{Channel, Endpoint};
+
+/// Largest message the client accepts from the server (a place with many local
+/// features can exceed tonic's 4 MiB default).
+pub const MAX_MESSAGE_BYTES: usize = 256 * 1024 * 1024;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("cannot connect to placedb at {addr}: {source}")]
+    Connect { addr: String, source: tonic::transport::Error },
+    #[error("invalid server address {0:?}; expected HOST:PORT or http://HOST:PORT")]
+    Address(String),
+    #[error("{}: {}", .0.code(), .0.message())]
+    Status(#[from] tonic::Status),
+}
+
+/// A cheap-to-clone handle on one server connection.
+#[derive(Clone)]
+pub struct Client {
+    inner: PlaceDbClient<Channel>,
+}
+
+/// A descriptor channel for a schema.
+pub fn channel(name: &str, dim: u32, metric: pb::Metric) -> pb::DescriptorChannel {
+    pb::DescriptorChannel { name: name.to_string(), dim, metric: metric as i32 }
+}
+
+impl Client {
+    /// Connects to `addr` (`HOST:PORT` or `http://HOST:PORT`).
+    pub async fn connect(addr: &str) -> Result<Client, Error> {
+        let url = if addr.contains("://") { addr.to_string() } else { format!("http://{addr}") };
+        let endpoint = Endpoint::from_shared(url).map_err(|_| Error::Address(addr.to_string()))?;
+        let channel = endpoint.connect().await.map_err(|source| Error::Connect { addr: addr.to_string(), source })?;
+        Ok(Client::from_channel(channel))
+    }
+
+    /// Wraps an existing channel (for custom TLS, timeouts or interceptors).
+    pub fn from_channel(channel: Channel) -> Client {
+        Client {
+            inner: PlaceDbClient::new(channel)
+                .max_decoding_message_size(MAX_MESSAGE_BYTES)
+                .max_encoding_message_size(MAX_MESSAGE_BYTES),
+        }
+    }
+
+    /// The generated stub, for RPCs this wrapper does not cover (streams).
+    pub fn raw(&self) -> PlaceDbClient<Channel> {
+        self.inner.clone()
+    }
+
+    pub async fn create_map(&self, name: &str, schema: pb::MapSchema) -> Result<pb::MapInfo, Error> {
+        let req = pb::CreateMapRequest { name: name.to_string(), schema: Some(schema) };
+        Ok(self.raw().create_map(req).await?.into_inner())
+    }
+
+    pub async fn get_map(&self, name: &str) -> Result<pb::MapInfo, Error> {
+        Ok(self.raw().get_map(pb::GetMapRequest { name: name.to_string() }).await?.into_inner())
+    }
+
+    pub async fn list_maps(&self) -> Result<Vec<pb::MapInfo>, Error> {
+        Ok(self.raw().list_maps(pb::ListMapsRequest {}).await?.into_inner().maps)
+    }
+
+    pub async fn delete_map(&self, name: &str) -> Result<(), Error> {
+        self.raw().delete_map(pb::DeleteMapRequest { name: name.to_string() }).await?;
+        Ok(())
+    }
+
+    /// Adds a batch atomically; returns the assigned ids in request order.
+    pub async fn add_places(&self, map: &str, places: Vec<pb::Place>) -> Result<pb::AddPlacesResponse, Error> {
+        let req = pb::AddPlacesRequest { map: map.to_string(), places };
+        Ok(self.raw().add_places(req).await?.into_inner())
+    }
+
+    pub async fn get_place(&self, map: &str, id: u64) -> Result<pb::Place, Error> {
+        Ok(self.raw().get_place(pb::GetPlaceRequest { map: map.to_string(), id }).await?.into_inner())
+    }
+
+    /// Deletes the given ids (unknown ids are ignored); returns how many were deleted.
+    pub async fn delete_places(&self, map: &str, ids: Vec<u64>) -> Result<u64, Error> {
+        let req = pb::DeletePlacesRequest { map: map.to_string(), ids };
+        Ok(self.raw().delete_places(req).await?.into_inner().deleted)
+    }
+
+    pub async fn query(&self, req: pb::QueryRequest) -> Result<pb::QueryResponse, Error> {
+        Ok(self.raw().query(req).await?.into_inner())
+    }
+}
+
+impl Error {
+    /// The gRPC status code, when the server answered.
+    pub fn code(&self) -> Option<tonic::Code> {
+        match self {
+            Error::Status(s) => Some(s.code()),
+            _ => None,
+        }
+    }
+}

@@ -1,1 +1,375 @@
-fn main() {}
+//! `placedb-cli`: manage maps, add and query places, and benchmark a running server.
+
+mod bench;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use placedb_client::{pb, Client};
+use std::io::BufRead;
+use std::path::PathBuf;
+
+/// Command-line client for placedb.
+///
+/// Talks gRPC to a running `placedb serve`. JSON in and out follows proto3's JSON
+/// mapping with the proto field names (see README.md for worked examples).
+#[derive(Parser)]
+#[command(name = "placedb-cli", version)]
+struct Cli {
+    /// gRPC address of the server.
+    #[arg(long, global = true, env = "PLACEDB_SERVER", default_value = "127.0.0.1:50051")]
+    server: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Create, list, show and delete maps.
+    #[command(subcommand)]
+    Map(MapCmd),
+    /// Add, fetch and delete places.
+    #[command(subcommand)]
+    Place(PlaceCmd),
+    /// Query a map with a global descriptor (and local features for re-ranking).
+    Query(QueryArgs),
+    /// Measure ingest and query speed against a running server with synthetic places.
+    Bench(bench::BenchArgs),
+}
+
+#[derive(Subcommand)]
+enum MapCmd {
+    /// Create a map. Give its schema as flags, or as a JSON file with --schema.
+    ///
+    /// Example: placedb-cli map create etna --channel umf:256:cosine
+    ///            --vision-dim 128 --lidar-dim 32 --vision-superfeatures 64x128
+    Create {
+        name: String,
+        /// A global-descriptor channel as NAME:DIM:METRIC (metric: l2, cosine, ip). Repeatable.
+        #[arg(long = "channel", value_name = "NAME:DIM:METRIC")]
+        channels: Vec<String>,
+        /// Vision local descriptor dim (2-D keypoints); 0 for none.
+        #[arg(long, default_value_t = 0)]
+        vision_dim: u32,
+        /// LiDAR local descriptor dim (3-D keypoints); 0 for none.
+        #[arg(long, default_value_t = 0)]
+        lidar_dim: u32,
+        /// Vision Super-features as COUNTxDIM, e.g. 64x128.
+        #[arg(long, value_name = "COUNTxDIM")]
+        vision_superfeatures: Option<String>,
+        /// LiDAR Super-features as COUNTxDIM, e.g. 128x32.
+        #[arg(long, value_name = "COUNTxDIM")]
+        lidar_superfeatures: Option<String>,
+        /// Default same-place threshold θ for this map's queries.
+        #[arg(long)]
+        threshold: Option<f32>,
+        /// A MapSchema as JSON (replaces all the schema flags).
+        #[arg(long, conflicts_with_all = ["channels", "vision_dim", "lidar_dim"])]
+        schema: Option<PathBuf>,
+    },
+    /// List maps with their place counts.
+    List,
+    /// Show one map's schema and counters as JSON.
+    Show { name: String },
+    /// Delete a map and everything in it.
+    Delete { name: String },
+}
+
+#[derive(Subcommand)]
+enum PlaceCmd {
+    /// Add places from a JSON Lines file (one Place per line; "-" reads stdin).
+    ///
+    /// Each batch is all-or-nothing and durable when acknowledged; on an error the
+    /// command stops and says which line (and field) the server refused.
+    Add {
+        map: String,
+        file: PathBuf,
+        /// Places per AddPlaces request.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+    },
+    /// Print one place (with its descriptors) as JSON.
+    Get { map: String, id: u64 },
+    /// Delete places by id.
+    Delete {
+        map: String,
+        #[arg(required = true)]
+        ids: Vec<u64>,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum RerankArg {
+    None,
+    Ransac,
+    Superfeatures,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ModalityArg {
+    Both,
+    Vision,
+    Lidar,
+}
+
+#[derive(clap::Args)]
+struct QueryArgs {
+    map: String,
+    /// A QueryRequest as JSON (flags below override its fields).
+    #[arg(long)]
+    file: Option<PathBuf>,
+    /// The global descriptor as comma-separated numbers.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    vector: Option<Vec<f32>>,
+    /// Channel to search (default: the map's first).
+    #[arg(long)]
+    channel: Option<String>,
+    /// Results to return [server default: 5].
+    #[arg(long)]
+    k: Option<u32>,
+    /// Global-stage candidates to re-rank [server default: 25].
+    #[arg(long)]
+    candidates: Option<u32>,
+    #[arg(long, value_enum)]
+    rerank: Option<RerankArg>,
+    #[arg(long, value_enum)]
+    modality: Option<ModalityArg>,
+    /// Same-place threshold θ (overrides the map's).
+    #[arg(long, allow_hyphen_values = true)]
+    threshold: Option<f32>,
+    /// Only places of these robots (repeatable).
+    #[arg(long = "robot")]
+    robots: Vec<String>,
+}
+
+fn parse_channel(s: &str) -> Result<pb::DescriptorChannel> {
+    let parts: Vec<&str> = s.split(':').collect();
+    let [name, dim, metric] = parts[..] else {
+        bail!("--channel {s:?}: expected NAME:DIM:METRIC, e.g. umf:256:cosine")
+    };
+    let dim: u32 = dim.parse().with_context(|| format!("--channel {s:?}: DIM must be a positive integer"))?;
+    let metric = match metric.to_ascii_lowercase().as_str() {
+        "l2" => pb::Metric::L2,
+        "cosine" | "cos" => pb::Metric::Cosine,
+        "ip" | "inner_product" | "dot" => pb::Metric::InnerProduct,
+        other => bail!("--channel {s:?}: unknown metric {other:?} (use l2, cosine or ip)"),
+    };
+    Ok(placedb_client::channel(name, dim, metric))
+}
+
+fn parse_superfeatures(flag: &str, s: &Option<String>) -> Result<(u32, u32)> {
+    let Some(s) = s else { return Ok((0, 0)) };
+    let (c, d) = s.split_once('x').with_context(|| format!("{flag} {s:?}: expected COUNTxDIM, e.g. 64x128"))?;
+    Ok((
+        c.parse().with_context(|| format!("{flag}: bad COUNT"))?,
+        d.parse().with_context(|| format!("{flag}: bad DIM"))?,
+    ))
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &PathBuf) -> Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON for this command", path.display()))
+}
+
+fn print_json<T: serde::Serialize>(v: &T) -> Result<()> {
+    println!("{}", serde_json::to_string_pretty(v)?);
+    Ok(())
+}
+
+#[tokio::main]
+async fn main() -> Result<()> {
+    let cli = Cli::parse();
+    if let Command::Bench(args) = cli.command {
+        return bench::run(&cli.server, args).await;
+    }
+    let client = Client::connect(&cli.server).await?;
+    match cli.command {
+        Command::Map(cmd) => map_cmd(&client, cmd).await,
+        Command::Place(cmd) => place_cmd(&client, cmd).await,
+        Command::Query(args) => query_cmd(&client, args).await,
+        Command::Bench(_) => unreachable!("handled above"),
+    }
+}
+
+async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
+    match cmd {
+        MapCmd::Create {
+            name,
+            channels,
+            vision_dim,
+            lidar_dim,
+            vision_superfeatures,
+            lidar_superfeatures,
+            threshold,
+            schema,
+        } => {
+            let schema = match schema {
+                Some(path) => read_json::<pb::MapSchema>(&path)?,
+                None => {
+                    if channels.is_empty() {
+                        bail!("give at least one --channel NAME:DIM:METRIC (or --schema FILE)");
+                    }
+                    let (vc, vd) = parse_superfeatures("--vision-superfeatures", &vision_superfeatures)?;
+                    let (lc, ld) = parse_superfeatures("--lidar-superfeatures", &lidar_superfeatures)?;
+                    pb::MapSchema {
+                        channels: channels.iter().map(|c| parse_channel(c)).collect::<Result<_>>()?,
+                        vision: Some(pb::LocalSchema {
+                            descriptor_dim: vision_dim,
+                            keypoint_dim: 0,
+                            superfeature_dim: vd,
+                            superfeature_count: vc,
+                        }),
+                        lidar: Some(pb::LocalSchema {
+                            descriptor_dim: lidar_dim,
+                            keypoint_dim: 0,
+                            superfeature_dim: ld,
+                            superfeature_count: lc,
+                        }),
+                        defaults: Some(pb::RerankDefaults { threshold, ..Default::default() }),
+                    }
+                }
+            };
+            print_json(&client.create_map(&name, schema).await?)
+        }
+        MapCmd::List => {
+            let maps = client.list_maps().await?;
+            if maps.is_empty() {
+                println!("no maps (create one with: placedb-cli map create NAME --channel umf:256:cosine)");
+            }
+            for m in maps {
+                let channels: Vec<String> =
+                    m.schema.unwrap_or_default().channels.iter().map(|c| format!("{}:{}", c.name, c.dim)).collect();
+                println!(
+                    "{}\t{} places\tlast_seq {}\tchannels {}",
+                    m.name,
+                    m.place_count,
+                    m.last_seq,
+                    channels.join(",")
+                );
+            }
+            Ok(())
+        }
+        MapCmd::Show { name } => print_json(&client.get_map(&name).await?),
+        MapCmd::Delete { name } => {
+            client.delete_map(&name).await?;
+            println!("deleted map {name}");
+            Ok(())
+        }
+    }
+}
+
+async fn place_cmd(client: &Client, cmd: PlaceCmd) -> Result<()> {
+    match cmd {
+        PlaceCmd::Add { map, file, batch } => add_file(client, &map, &file, batch.max(1)).await,
+        PlaceCmd::Get { map, id } => print_json(&client.get_place(&map, id).await?),
+        PlaceCmd::Delete { map, ids } => {
+            let n = client.delete_places(&map, ids).await?;
+            println!("deleted {n} places");
+            Ok(())
+        }
+    }
+}
+
+async fn add_file(client: &Client, map: &str, file: &PathBuf, batch: usize) -> Result<()> {
+    let reader: Box<dyn BufRead> = if file.as_os_str() == "-" {
+        Box::new(std::io::stdin().lock())
+    } else {
+        let f = std::fs::File::open(file).with_context(|| format!("cannot open {}", file.display()))?;
+        Box::new(std::io::BufReader::new(f))
+    };
+    let total = if file.as_os_str() == "-" {
+        0
+    } else {
+        std::fs::read(file).map(|b| b.iter().filter(|c| **c == b'\n').count()).unwrap_or(0)
+    };
+    let bar = if total > 0 { ProgressBar::new(total as u64) } else { ProgressBar::new_spinner() };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} places ({per_sec}, eta {eta})",
+        )
+        .expect("valid template"),
+    );
+    let mut pending: Vec<pb::Place> = Vec::with_capacity(batch);
+    let mut first_line = 1usize;
+    let mut added = 0usize;
+    for (i, line) in reader.lines().enumerate() {
+        let line = line.context("cannot read input")?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        if pending.is_empty() {
+            first_line = i + 1;
+        }
+        let place: pb::Place =
+            serde_json::from_str(&line).with_context(|| format!("line {}: not a Place in JSON", i + 1))?;
+        pending.push(place);
+        if pending.len() == batch {
+            added += send_batch(client, map, &mut pending, first_line, &bar).await?;
+        }
+    }
+    if !pending.is_empty() {
+        added += send_batch(client, map, &mut pending, first_line, &bar).await?;
+    }
+    bar.finish_and_clear();
+    println!("added {added} places to {map}");
+    Ok(())
+}
+
+async fn send_batch(
+    client: &Client,
+    map: &str,
+    pending: &mut Vec<pb::Place>,
+    first_line: usize,
+    bar: &ProgressBar,
+) -> Result<usize> {
+    let n = pending.len();
+    client.add_places(map, std::mem::take(pending)).await.with_context(|| {
+        format!("the batch starting at line {first_line} was refused (places[i] counts from that line); nothing of it was stored")
+    })?;
+    bar.inc(n as u64);
+    Ok(n)
+}
+
+async fn query_cmd(client: &Client, a: QueryArgs) -> Result<()> {
+    let mut req: pb::QueryRequest = match &a.file {
+        Some(path) => read_json(path)?,
+        None => pb::QueryRequest::default(),
+    };
+    req.map = a.map;
+    if let Some(v) = a.vector {
+        req.global_descriptor = v;
+    }
+    if req.global_descriptor.is_empty() {
+        bail!("give the global descriptor with --vector 0.1,0.2,... or in --file");
+    }
+    if let Some(c) = a.channel {
+        req.channel = c;
+    }
+    if let Some(k) = a.k {
+        req.k = k;
+    }
+    if let Some(c) = a.candidates {
+        req.candidates = c;
+    }
+    if let Some(r) = a.rerank {
+        req.rerank = match r {
+            RerankArg::None => pb::Rerank::None,
+            RerankArg::Ransac => pb::Rerank::Ransac,
+            RerankArg::Superfeatures => pb::Rerank::Superfeatures,
+        } as i32;
+    }
+    if let Some(m) = a.modality {
+        req.modality = match m {
+            ModalityArg::Both => pb::Modality::Both,
+            ModalityArg::Vision => pb::Modality::Vision,
+            ModalityArg::Lidar => pb::Modality::Lidar,
+        } as i32;
+    }
+    if a.threshold.is_some() {
+        req.threshold = a.threshold;
+    }
+    if !a.robots.is_empty() {
+        req.filter.get_or_insert_with(Default::default).robots = a.robots;
+    }
+    print_json(&client.query(req).await?)
+}

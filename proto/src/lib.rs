@@ -9,6 +9,5 @@ pub mod v1 {
     include!(concat!(env!("OUT_DIR"), "/placedb.v1.serde.rs"));
 
     /// Encoded `FileDescriptorSet` of the contract, for reflection or tooling.
-    pub const FILE_DESCRIPTOR_SET: &[u8] =
-        include_bytes!(concat!(env!("OUT_DIR"), "/placedb_descriptor.bin"));
+    pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/placedb_descriptor.bin"));
 }

@@ -1,0 +1,90 @@
+//! placedb: a place-recognition database service. See ARCHITECTURE.md at the repo root
+//! for the map of modules and their invariants.
+
+pub mod api;
+pub mod config;
+pub mod engine;
+pub mod index;
+pub mod metrics;
+pub mod model;
+pub mod store;
+pub mod verify;
+
+use config::Config;
+use engine::{Engine, EngineConfig};
+use std::net::SocketAddr;
+use std::sync::Arc;
+use tokio::net::TcpListener;
+
+/// Why the server could not start or stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("cannot open data directory {dir}: {source}")]
+    Open { dir: String, source: engine::Error },
+    #[error("cannot listen on {addr}: {source}")]
+    Bind { addr: SocketAddr, source: std::io::Error },
+    #[error("{0}")]
+    Runtime(String),
+}
+
+/// Opens the data directory, binds both listeners and serves until `shutdown` resolves,
+/// then stops accepting, lets in-flight requests finish and returns. `on_bound` is
+/// called with the bound gRPC and HTTP addresses before serving starts.
+pub async fn serve(
+    config: Config,
+    on_bound: impl FnOnce(SocketAddr, SocketAddr),
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    let dir = config.data_dir.display().to_string();
+    let engine = tokio::task::spawn_blocking({
+        let config = config.clone();
+        move || -> Result<Engine, engine::Error> {
+            std::fs::create_dir_all(&config.data_dir)
+                .map_err(|e| store::StoreError::Backend(format!("cannot create directory: {e}")))?;
+            let store = store::SledStore::open(&config.data_dir)?;
+            Engine::open(
+                Arc::new(store),
+                EngineConfig { limits: config.limits.clone(), query_threads: config.query_threads },
+            )
+        }
+    })
+    .await
+    .map_err(|e| ServeError::Runtime(e.to_string()))?
+    .map_err(|source| ServeError::Open { dir, source })?;
+
+    let shared = api::Shared { engine: Arc::new(engine), metrics: Arc::new(metrics::Metrics::default()) };
+    let grpc_listener = TcpListener::bind(config.grpc_addr)
+        .await
+        .map_err(|source| ServeError::Bind { addr: config.grpc_addr, source })?;
+    let http_listener = TcpListener::bind(config.http_addr)
+        .await
+        .map_err(|source| ServeError::Bind { addr: config.http_addr, source })?;
+    let grpc_addr = grpc_listener.local_addr().map_err(|e| ServeError::Runtime(e.to_string()))?;
+    let http_addr = http_listener.local_addr().map_err(|e| ServeError::Runtime(e.to_string()))?;
+    on_bound(grpc_addr, http_addr);
+
+    // One shutdown signal, fanned out to both servers.
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    tokio::spawn(async move {
+        shutdown.await;
+        let _ = stop_tx.send(true);
+    });
+    let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|v| *v).await;
+    };
+
+    let grpc = tonic::transport::Server::builder()
+        .layer(tower::util::MapResponseLayer::new(api::grpc::oversize_to_resource_exhausted))
+        .add_service(api::grpc::service(shared.clone(), config.max_request_bytes))
+        .serve_with_incoming_shutdown(
+            tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
+            stopped(stop_rx.clone()),
+        );
+    let http = axum::serve(http_listener, api::http::router(shared.clone(), config.max_request_bytes))
+        .with_graceful_shutdown(stopped(stop_rx));
+    let (g, h) = tokio::join!(grpc, http);
+    g.map_err(|e| ServeError::Runtime(format!("gRPC server: {e}")))?;
+    h.map_err(|e| ServeError::Runtime(format!("HTTP server: {e}")))?;
+    tracing::info!("stopped");
+    Ok(())
+}

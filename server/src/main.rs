@@ -1,1 +1,98 @@
-fn main() {}
+//! `placedb`: the server binary.
+
+use clap::{Parser, Subcommand};
+use placedb_server::config::{Config, Overrides};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// placedb — a place-recognition database for robot fleets.
+///
+/// Stores keyframe descriptors (global vectors, vision and LiDAR local features,
+/// Super-features) in persistent maps shared by many robots, and answers "have I, or
+/// another robot, been here before?" over gRPC (SLAM frontends) and REST (operators).
+#[derive(Parser)]
+#[command(name = "placedb", version, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the server (gRPC + REST admin) on an embedded database directory.
+    ///
+    /// Settings come from built-in defaults, then the TOML file given with --config,
+    /// then PLACEDB_* environment variables, then these flags. With port 0 the server
+    /// picks free ports and prints the bound addresses on stdout, one line each:
+    /// "grpc listening on ADDR" and "http listening on ADDR". SIGTERM or Ctrl-C stops
+    /// it gracefully (in-flight requests finish; every acknowledged write is on disk).
+    Serve {
+        /// TOML configuration file (see deploy/placedb.toml).
+        #[arg(long, env = "PLACEDB_CONFIG")]
+        config: Option<PathBuf>,
+        #[command(flatten)]
+        overrides: Overrides,
+    },
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
+    tracing::info!("shutdown requested; finishing in-flight requests");
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("PLACEDB_LOG").unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Serve { config, overrides } => {
+            let config = match Config::load(config.as_deref(), &overrides) {
+                Ok(c) => c,
+                Err(e) => {
+                    eprintln!("placedb: {e}");
+                    return ExitCode::from(2);
+                }
+            };
+            let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+                Ok(rt) => rt,
+                Err(e) => {
+                    eprintln!("placedb: cannot start the async runtime: {e}");
+                    return ExitCode::FAILURE;
+                }
+            };
+            tracing::info!(data_dir = %config.data_dir.display(), "starting placedb {}", env!("CARGO_PKG_VERSION"));
+            let result = rt.block_on(placedb_server::serve(
+                config,
+                |grpc, http| {
+                    tracing::info!(%grpc, %http, "serving");
+                    println!("grpc listening on {grpc}");
+                    println!("http listening on {http}");
+                },
+                shutdown_signal(),
+            ));
+            match result {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("placedb: {e}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,179 @@
+//! `placedb-cli bench`: ingest and global-query figures against a running server, with
+//! seeded synthetic places of realistic size. It prints figures; it asserts nothing.
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use placedb_client::{pb, Client};
+use rand::{rngs::StdRng, Rng, SeedableRng};
+use std::time::{Duration, Instant};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    /// Map to create for the run (refused if it exists, unless --reuse).
+    #[arg(long, default_value = "bench")]
+    map: String,
+    /// Add to an existing map of the same schema instead of creating it.
+    #[arg(long)]
+    reuse: bool,
+    /// Place counts at which to stop ingesting and measure queries, ascending.
+    #[arg(long, value_delimiter = ',', default_value = "10000")]
+    checkpoints: Vec<usize>,
+    /// Queries per checkpoint.
+    #[arg(long, default_value_t = 500)]
+    queries: usize,
+    /// Places per AddPlaces request.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    #[arg(long, default_value_t = 256)]
+    global_dim: usize,
+    #[arg(long, default_value_t = 200)]
+    vision_keypoints: usize,
+    #[arg(long, default_value_t = 128)]
+    vision_dim: usize,
+    #[arg(long, default_value_t = 100)]
+    lidar_keypoints: usize,
+    #[arg(long, default_value_t = 32)]
+    lidar_dim: usize,
+    #[arg(long, default_value_t = 5)]
+    k: u32,
+    /// Seed of the synthetic data.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// REST address of the same server, to read its resident memory from /metrics.
+    #[arg(long)]
+    http: Option<String>,
+}
+
+fn values(rng: &mut StdRng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
+}
+
+fn place(a: &BenchArgs, rng: &mut StdRng, i: usize) -> pb::Place {
+    let mut vision = pb::LocalFeatures::default();
+    if a.vision_dim > 0 {
+        vision.keypoints = (0..a.vision_keypoints * 2).map(|_| rng.random_range(0.0f32..224.0)).collect();
+        vision.descriptors = values(rng, a.vision_keypoints * a.vision_dim);
+    }
+    let mut lidar = pb::LocalFeatures::default();
+    if a.lidar_dim > 0 {
+        lidar.keypoints = (0..a.lidar_keypoints * 3).map(|_| rng.random_range(-30.0f32..30.0)).collect();
+        lidar.descriptors = values(rng, a.lidar_keypoints * a.lidar_dim);
+    }
+    pb::Place {
+        robot_id: format!("rover-{}", i % 4),
+        session_id: format!("s{}", i / 5000),
+        stamp_ns: i as i64 * 100_000_000,
+        pose: Some(pb::Pose { x: i as f64 * 0.5, qw: 1.0, ..Default::default() }),
+        global_descriptors: [("umf".to_string(), pb::Vector { values: values(rng, a.global_dim) })].into(),
+        vision: Some(vision),
+        lidar: Some(lidar),
+        ..Default::default()
+    }
+}
+
+fn percentile(sorted: &[Duration], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    sorted[i].as_secs_f64() * 1e3
+}
+
+/// Reads `placedb_process_resident_bytes` from the server's /metrics.
+async fn server_rss(http: &str) -> Result<f64> {
+    let mut s = tokio::net::TcpStream::connect(http).await.with_context(|| format!("cannot reach {http}"))?;
+    s.write_all(format!("GET /metrics HTTP/1.1\r\nHost: {http}\r\nConnection: close\r\n\r\n").as_bytes()).await?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).await?;
+    text.lines()
+        .find_map(|l| l.strip_prefix("placedb_process_resident_bytes "))
+        .and_then(|v| v.trim().parse().ok())
+        .context("the server's /metrics has no placedb_process_resident_bytes")
+}
+
+pub async fn run(server: &str, a: BenchArgs) -> Result<()> {
+    if a.checkpoints.is_empty() || a.checkpoints.windows(2).any(|w| w[0] >= w[1]) {
+        bail!("--checkpoints must be ascending place counts, e.g. 10000,100000");
+    }
+    let client = Client::connect(server).await?;
+    let schema = pb::MapSchema {
+        channels: vec![placedb_client::channel("umf", a.global_dim as u32, pb::Metric::Cosine)],
+        vision: Some(pb::LocalSchema { descriptor_dim: a.vision_dim as u32, ..Default::default() }),
+        lidar: Some(pb::LocalSchema { descriptor_dim: a.lidar_dim as u32, ..Default::default() }),
+        defaults: None,
+    };
+    let mut have = 0usize;
+    if a.reuse {
+        have = client.get_map(&a.map).await?.place_count as usize;
+    } else {
+        client
+            .create_map(&a.map, schema)
+            .await
+            .with_context(|| format!("cannot create map {:?} (use --reuse or another --map)", a.map))?;
+    }
+    println!(
+        "bench: map {:?}, {}-d COSINE global, vision {}×{}, lidar {}×{}, batches of {}",
+        a.map, a.global_dim, a.vision_keypoints, a.vision_dim, a.lidar_keypoints, a.lidar_dim, a.batch
+    );
+    let mut rng = StdRng::seed_from_u64(a.seed);
+    let mut query_rng = StdRng::seed_from_u64(a.seed ^ 0x9e37_79b9_7f4a_7c15);
+    // Queries are noisy copies of stored globals, so they resemble real revisits.
+    let mut sample: Vec<Vec<f32>> = Vec::new();
+    for &target in &a.checkpoints {
+        if target > have {
+            let bar = ProgressBar::new((target - have) as u64);
+            bar.set_style(
+                ProgressStyle::with_template("ingest {wide_bar} {pos}/{len} ({per_sec}, eta {eta})")
+                    .expect("valid template"),
+            );
+            let started = Instant::now();
+            let n = target - have;
+            while have < target {
+                let m = a.batch.min(target - have);
+                let batch: Vec<pb::Place> = (have..have + m).map(|i| place(&a, &mut rng, i)).collect();
+                if sample.len() < 4096 {
+                    sample.extend(batch.iter().map(|p| p.global_descriptors["umf"].values.clone()));
+                }
+                client.add_places(&a.map, batch).await?;
+                have += m;
+                bar.inc(m as u64);
+            }
+            bar.finish_and_clear();
+            let secs = started.elapsed().as_secs_f64();
+            println!(
+                "ingest: {n} places in {secs:.1} s = {:.0} places/s (durable, data generation included)",
+                n as f64 / secs
+            );
+        }
+        if sample.is_empty() {
+            bail!("the map holds no places from this run to query with; drop --reuse or raise --checkpoints");
+        }
+        let mut wall = Vec::with_capacity(a.queries);
+        let mut server = Vec::with_capacity(a.queries);
+        for _ in 0..a.queries {
+            let base = &sample[query_rng.random_range(0..sample.len())];
+            let v: Vec<f32> = base.iter().map(|x| x + query_rng.random_range(-0.05f32..0.05)).collect();
+            let req = pb::QueryRequest { map: a.map.clone(), global_descriptor: v, k: a.k, ..Default::default() };
+            let t = Instant::now();
+            let resp = client.query(req).await?;
+            wall.push(t.elapsed());
+            server.push(Duration::from_secs_f64(resp.timing.map_or(0.0, |t| t.total_ms) / 1e3));
+        }
+        wall.sort();
+        server.sort();
+        println!(
+            "query @ {have} places (global only, k={}): p50 {:.2} ms, p99 {:.2} ms end to end; server p50 {:.2} ms, p99 {:.2} ms ({} queries)",
+            a.k,
+            percentile(&wall, 0.5),
+            percentile(&wall, 0.99),
+            percentile(&server, 0.5),
+            percentile(&server, 0.99),
+            a.queries
+        );
+        if let Some(http) = &a.http {
+            println!("server RSS @ {have} places: {:.0} MiB", server_rss(http).await? / (1024.0 * 1024.0));
+        }
+    }
+    Ok(())
+}

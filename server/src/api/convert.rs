@@ -1,0 +1,269 @@
+//! Wire messages ⇄ domain types. The only place that knows both; shapes and values are
+//! checked in `model`, here we only refuse what has no domain meaning (unknown enums).
+
+use crate::model::{self as m, Invalid};
+use placedb_proto::v1 as pb;
+
+pub fn metric(field: &str, v: i32) -> Result<m::Metric, Invalid> {
+    match pb::Metric::try_from(v) {
+        Ok(pb::Metric::L2) => Ok(m::Metric::L2),
+        Ok(pb::Metric::Cosine) => Ok(m::Metric::Cosine),
+        Ok(pb::Metric::InnerProduct) => Ok(m::Metric::InnerProduct),
+        _ => Err(Invalid::new(field, "metric must be METRIC_L2, METRIC_COSINE or METRIC_INNER_PRODUCT")),
+    }
+}
+
+fn metric_out(v: m::Metric) -> pb::Metric {
+    match v {
+        m::Metric::L2 => pb::Metric::L2,
+        m::Metric::Cosine => pb::Metric::Cosine,
+        m::Metric::InnerProduct => pb::Metric::InnerProduct,
+    }
+}
+
+fn local_schema(s: Option<pb::LocalSchema>) -> m::LocalSchema {
+    let s = s.unwrap_or_default();
+    m::LocalSchema {
+        descriptor_dim: s.descriptor_dim as usize,
+        keypoint_dim: s.keypoint_dim as usize,
+        superfeature_dim: s.superfeature_dim as usize,
+        superfeature_count: s.superfeature_count as usize,
+    }
+}
+
+fn local_schema_out(s: &m::LocalSchema) -> pb::LocalSchema {
+    pb::LocalSchema {
+        descriptor_dim: s.descriptor_dim as u32,
+        keypoint_dim: s.keypoint_dim as u32,
+        superfeature_dim: s.superfeature_dim as u32,
+        superfeature_count: s.superfeature_count as u32,
+    }
+}
+
+fn params(d: Option<pb::RerankDefaults>) -> m::RerankParams {
+    let d = d.unwrap_or_default();
+    m::RerankParams {
+        threshold: d.threshold,
+        min_matches_vision: d.min_matches_vision,
+        min_matches_lidar: d.min_matches_lidar,
+        inlier_threshold_vision: d.inlier_threshold_vision,
+        inlier_threshold_lidar: d.inlier_threshold_lidar,
+        ratio_test: d.ratio_test,
+        superfeature_ratio: d.superfeature_ratio,
+    }
+}
+
+pub fn schema(s: Option<pb::MapSchema>) -> Result<m::MapSchema, Invalid> {
+    let s = s.ok_or_else(|| Invalid::new("schema", "is required"))?;
+    let channels = s
+        .channels
+        .into_iter()
+        .enumerate()
+        .map(|(i, c)| {
+            Ok(m::Channel {
+                metric: metric(&format!("schema.channels[{i}].metric"), c.metric)?,
+                name: c.name,
+                dim: c.dim as usize,
+            })
+        })
+        .collect::<Result<Vec<_>, Invalid>>()?;
+    Ok(m::MapSchema {
+        channels,
+        vision: local_schema(s.vision),
+        lidar: local_schema(s.lidar),
+        defaults: params(s.defaults),
+    })
+}
+
+pub fn schema_out(s: &m::MapSchema) -> pb::MapSchema {
+    let d = &s.defaults;
+    pb::MapSchema {
+        channels: s
+            .channels
+            .iter()
+            .map(|c| pb::DescriptorChannel {
+                name: c.name.clone(),
+                dim: c.dim as u32,
+                metric: metric_out(c.metric) as i32,
+            })
+            .collect(),
+        vision: Some(local_schema_out(&s.vision)),
+        lidar: Some(local_schema_out(&s.lidar)),
+        defaults: Some(pb::RerankDefaults {
+            threshold: d.threshold,
+            min_matches_vision: d.min_matches_vision,
+            min_matches_lidar: d.min_matches_lidar,
+            inlier_threshold_vision: d.inlier_threshold_vision,
+            inlier_threshold_lidar: d.inlier_threshold_lidar,
+            ratio_test: d.ratio_test,
+            superfeature_ratio: d.superfeature_ratio,
+        }),
+    }
+}
+
+pub fn map_info_out(i: m::MapInfo) -> pb::MapInfo {
+    pb::MapInfo {
+        schema: Some(schema_out(&i.schema)),
+        name: i.name,
+        place_count: i.place_count,
+        last_seq: i.last_seq,
+        created_ns: i.created_ns,
+    }
+}
+
+fn pose(p: pb::Pose) -> m::Pose {
+    m::Pose { x: p.x, y: p.y, z: p.z, qw: p.qw, qx: p.qx, qy: p.qy, qz: p.qz, frame: p.frame }
+}
+
+fn pose_out(p: m::Pose) -> pb::Pose {
+    pb::Pose { x: p.x, y: p.y, z: p.z, qw: p.qw, qx: p.qx, qy: p.qy, qz: p.qz, frame: p.frame }
+}
+
+fn features(f: Option<pb::LocalFeatures>) -> m::LocalFeatures {
+    let f = f.unwrap_or_default();
+    m::LocalFeatures {
+        keypoints: f.keypoints,
+        descriptors: f.descriptors,
+        scores: f.scores,
+        superfeatures: f.superfeatures,
+    }
+}
+
+fn features_out(f: m::LocalFeatures) -> Option<pb::LocalFeatures> {
+    if f.is_empty() {
+        return None;
+    }
+    Some(pb::LocalFeatures {
+        keypoints: f.keypoints,
+        descriptors: f.descriptors,
+        scores: f.scores,
+        superfeatures: f.superfeatures,
+    })
+}
+
+pub fn place(p: pb::Place) -> m::Place {
+    m::Place {
+        id: p.id,
+        robot_id: p.robot_id,
+        session_id: p.session_id,
+        stamp_ns: p.stamp_ns,
+        pose: p.pose.map(pose),
+        globals: p.global_descriptors.into_iter().map(|(k, v)| (k, v.values)).collect(),
+        vision: features(p.vision),
+        lidar: features(p.lidar),
+        labels: p.labels.into_iter().collect(),
+        // The server assigns seqs; whatever a client sent is ignored.
+        seq: 0,
+    }
+}
+
+pub fn place_out(p: m::Place) -> pb::Place {
+    pb::Place {
+        id: p.id,
+        robot_id: p.robot_id,
+        session_id: p.session_id,
+        stamp_ns: p.stamp_ns,
+        pose: p.pose.map(pose_out),
+        global_descriptors: p.globals.into_iter().map(|(k, values)| (k, pb::Vector { values })).collect(),
+        vision: features_out(p.vision),
+        lidar: features_out(p.lidar),
+        labels: p.labels.into_iter().collect(),
+        seq: p.seq,
+    }
+}
+
+pub fn summary_out(p: m::PlaceSummary) -> pb::Place {
+    pb::Place {
+        id: p.id,
+        robot_id: p.robot_id,
+        session_id: p.session_id,
+        stamp_ns: p.stamp_ns,
+        pose: p.pose.map(pose_out),
+        labels: p.labels.into_iter().collect(),
+        seq: p.seq,
+        ..pb::Place::default()
+    }
+}
+
+fn filter(f: Option<pb::Filter>) -> m::Filter {
+    let f = f.unwrap_or_default();
+    m::Filter {
+        robots: f.robots,
+        exclude_robots: f.exclude_robots,
+        sessions: f.sessions,
+        stamp_min_ns: f.stamp_min_ns,
+        stamp_max_ns: f.stamp_max_ns,
+        exclude_recent: f.exclude_recent.map(|e| m::ExcludeRecent { robot_id: e.robot_id, window_ns: e.window_ns }),
+        near: f.near.map(|n| {
+            let c = n.center.unwrap_or_default();
+            m::Near { center: [c.x, c.y, c.z], radius_m: n.radius_m }
+        }),
+    }
+}
+
+pub fn query(q: pb::QueryRequest) -> Result<m::Query, Invalid> {
+    let rerank = match pb::Rerank::try_from(q.rerank) {
+        Ok(pb::Rerank::None) => m::Rerank::None,
+        Ok(pb::Rerank::Ransac) => m::Rerank::Ransac,
+        Ok(pb::Rerank::Superfeatures) => m::Rerank::Superfeatures,
+        Err(_) => return Err(Invalid::new("rerank", format!("unknown value {}", q.rerank))),
+    };
+    let modality = match pb::Modality::try_from(q.modality) {
+        Ok(pb::Modality::Both) => m::Modality::Both,
+        Ok(pb::Modality::Vision) => m::Modality::Vision,
+        Ok(pb::Modality::Lidar) => m::Modality::Lidar,
+        Err(_) => return Err(Invalid::new("modality", format!("unknown value {}", q.modality))),
+    };
+    Ok(m::Query {
+        channel: q.channel,
+        vector: q.global_descriptor,
+        vision: features(q.vision),
+        lidar: features(q.lidar),
+        k: q.k as usize,
+        candidates: q.candidates as usize,
+        rerank,
+        modality,
+        filter: filter(q.filter),
+        params: m::RerankParams {
+            threshold: q.threshold,
+            min_matches_vision: q.min_matches_vision,
+            min_matches_lidar: q.min_matches_lidar,
+            inlier_threshold_vision: q.inlier_threshold_vision,
+            inlier_threshold_lidar: q.inlier_threshold_lidar,
+            ratio_test: q.ratio_test,
+            superfeature_ratio: q.superfeature_ratio,
+        },
+        stamp_ns: q.stamp_ns,
+        seed: q.seed.unwrap_or(0),
+    })
+}
+
+pub fn query_result_out(r: m::QueryResult) -> pb::QueryResponse {
+    pb::QueryResponse {
+        hits: r
+            .hits
+            .into_iter()
+            .map(|h| pb::Hit {
+                place_id: h.place_id,
+                robot_id: h.robot_id,
+                session_id: h.session_id,
+                stamp_ns: h.stamp_ns,
+                pose: h.pose.map(pose_out),
+                global_distance: h.global_distance,
+                score: h.score,
+                inliers_vision: h.inliers_vision,
+                inliers_lidar: h.inliers_lidar,
+                superfeature_matches: h.superfeature_matches,
+                homography: h.homography.map(|a| a.to_vec()).unwrap_or_default(),
+                rigid_transform: h.rigid_transform.map(|a| a.to_vec()).unwrap_or_default(),
+                is_match: h.is_match,
+                note: h.note,
+            })
+            .collect(),
+        timing: Some(pb::Timing {
+            retrieve_ms: r.timing.retrieve_ms,
+            rerank_ms: r.timing.rerank_ms,
+            total_ms: r.timing.total_ms,
+        }),
+    }
+}

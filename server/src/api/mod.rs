@@ -1,0 +1,124 @@
+//! The two faces of one engine: gRPC for SLAM frontends, REST for operators. Only this
+//! module knows tonic, axum or JSON; it converts, maps errors to status codes, records
+//! metrics, and moves every engine call off the async workers.
+
+pub mod convert;
+pub mod grpc;
+pub mod http;
+
+use crate::engine::{self, Engine};
+use crate::metrics::Metrics;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// What both adapters share.
+#[derive(Clone)]
+pub struct Shared {
+    pub engine: Arc<Engine>,
+    pub metrics: Arc<Metrics>,
+}
+
+/// A status code the two surfaces agree on (gRPC names; HTTP numbers follow CONTRACT.md).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Code {
+    Ok,
+    InvalidArgument,
+    NotFound,
+    AlreadyExists,
+    FailedPrecondition,
+    ResourceExhausted,
+    Unimplemented,
+    Internal,
+}
+
+impl Code {
+    pub fn name(self) -> &'static str {
+        match self {
+            Code::Ok => "OK",
+            Code::InvalidArgument => "INVALID_ARGUMENT",
+            Code::NotFound => "NOT_FOUND",
+            Code::AlreadyExists => "ALREADY_EXISTS",
+            Code::FailedPrecondition => "FAILED_PRECONDITION",
+            Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+            Code::Unimplemented => "UNIMPLEMENTED",
+            Code::Internal => "INTERNAL",
+        }
+    }
+}
+
+/// An error ready for either surface.
+#[derive(Debug)]
+pub struct ApiError {
+    pub code: Code,
+    pub message: String,
+}
+
+impl ApiError {
+    pub fn new(code: Code, message: impl Into<String>) -> Self {
+        ApiError { code, message: message.into() }
+    }
+}
+
+impl From<engine::Error> for ApiError {
+    fn from(e: engine::Error) -> Self {
+        use engine::Error as E;
+        let code = match &e {
+            E::Invalid(_) => Code::InvalidArgument,
+            E::NotFound(_) => Code::NotFound,
+            E::AlreadyExists(_) => Code::AlreadyExists,
+            E::FailedPrecondition(_) => Code::FailedPrecondition,
+            E::Unimplemented(_) => Code::Unimplemented,
+            E::Store(_) => Code::Internal,
+        };
+        if code == Code::Internal {
+            tracing::error!(error = %e, "internal error");
+        }
+        ApiError::new(code, e.to_string())
+    }
+}
+
+impl From<crate::model::Invalid> for ApiError {
+    fn from(e: crate::model::Invalid) -> Self {
+        ApiError::new(Code::InvalidArgument, e.to_string())
+    }
+}
+
+impl Shared {
+    /// Runs `f` on the blocking pool and records the outcome under `surface`/`method`.
+    pub async fn call<T, F>(&self, surface: &'static str, method: &str, f: F) -> Result<T, ApiError>
+    where
+        T: Send + 'static,
+        F: FnOnce(&Engine) -> Result<T, ApiError> + Send + 'static,
+    {
+        let started = Instant::now();
+        let engine = self.engine.clone();
+        let result = match tokio::task::spawn_blocking(move || f(&engine)).await {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::error!(error = %e, method, "request handler panicked");
+                Err(ApiError::new(Code::Internal, "the request failed inside the server; see its log"))
+            }
+        };
+        let code = result.as_ref().map_or_else(|e| e.code, |_| Code::Ok);
+        self.metrics.observe(surface, method, code.name(), started.elapsed());
+        result
+    }
+
+    /// Gauges appended to `/metrics`.
+    pub fn render_metrics(&self) -> String {
+        let (places, bytes) = self.engine.memory_summary();
+        self.metrics.render(&[
+            ("placedb_places", "Places held across all maps.", places as f64),
+            ("placedb_vector_bytes", "Bytes of global descriptors held in memory.", bytes as f64),
+            ("placedb_process_resident_bytes", "Resident memory of the server process.", resident_bytes()),
+        ])
+    }
+}
+
+/// Resident set size from /proc (Linux); 0 where unavailable.
+fn resident_bytes() -> f64 {
+    let pages = std::fs::read_to_string("/proc/self/statm")
+        .ok()
+        .and_then(|s| s.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()));
+    pages.map_or(0.0, |p| p * 4096.0)
+}

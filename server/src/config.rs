@@ -1,0 +1,154 @@
+//! Server configuration: built-in defaults, overridden by a TOML file (`--config`), then
+//! by `PLACEDB_*` environment variables, then by command-line flags.
+
+use crate::model::Limits;
+use serde::Deserialize;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+/// Settings of one `placedb serve` process.
+#[derive(Clone, Debug)]
+pub struct Config {
+    pub data_dir: PathBuf,
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    /// Largest accepted request, gRPC message or HTTP body.
+    pub max_request_bytes: usize,
+    /// Threads for scans and re-ranking, shared by all queries.
+    pub query_threads: usize,
+    pub limits: Limits,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            data_dir: PathBuf::from("./placedb-data"),
+            grpc_addr: "127.0.0.1:50051".parse().expect("valid literal"),
+            http_addr: "127.0.0.1:8080".parse().expect("valid literal"),
+            max_request_bytes: 64 * 1024 * 1024,
+            query_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            limits: Limits::default(),
+        }
+    }
+}
+
+/// The TOML file's shape; every key is optional. See `deploy/placedb.toml`.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileConfig {
+    pub data_dir: Option<PathBuf>,
+    pub grpc_addr: Option<SocketAddr>,
+    pub http_addr: Option<SocketAddr>,
+    pub max_request_bytes: Option<usize>,
+    pub query_threads: Option<usize>,
+    pub limits: Option<FileLimits>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileLimits {
+    pub max_dim: Option<usize>,
+    pub max_k: Option<usize>,
+    pub max_candidates: Option<usize>,
+    pub max_local_rows: Option<usize>,
+}
+
+/// Flag and environment overrides (clap fills these; `None` = not given).
+#[derive(Debug, Default, Clone, clap::Args)]
+pub struct Overrides {
+    /// Directory of the embedded database (created if missing).
+    #[arg(long, env = "PLACEDB_DATA_DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// gRPC listen address; port 0 picks a free port (the bound address is printed).
+    #[arg(long, env = "PLACEDB_GRPC_ADDR")]
+    pub grpc_addr: Option<SocketAddr>,
+    /// REST admin listen address; port 0 picks a free port (the bound address is printed).
+    #[arg(long, env = "PLACEDB_HTTP_ADDR")]
+    pub http_addr: Option<SocketAddr>,
+    /// Largest accepted request in bytes (gRPC message or HTTP body) [default: 67108864].
+    #[arg(long, env = "PLACEDB_MAX_REQUEST_BYTES")]
+    pub max_request_bytes: Option<usize>,
+    /// Threads shared by all queries for scans and re-ranking [default: CPU count].
+    #[arg(long, env = "PLACEDB_QUERY_THREADS")]
+    pub query_threads: Option<usize>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("config file {path}: {source}")]
+    Parse { path: PathBuf, source: toml::de::Error },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl Config {
+    /// Defaults ← file (if any) ← overrides.
+    pub fn load(file: Option<&Path>, over: &Overrides) -> Result<Config, ConfigError> {
+        let fc = match file {
+            Some(path) => {
+                let text =
+                    std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
+                toml::from_str::<FileConfig>(&text)
+                    .map_err(|source| ConfigError::Parse { path: path.into(), source })?
+            }
+            None => FileConfig::default(),
+        };
+        let d = Config::default();
+        let fl = fc.limits.unwrap_or_default();
+        let dl = Limits::default();
+        let c = Config {
+            data_dir: over.data_dir.clone().or(fc.data_dir).unwrap_or(d.data_dir),
+            grpc_addr: over.grpc_addr.or(fc.grpc_addr).unwrap_or(d.grpc_addr),
+            http_addr: over.http_addr.or(fc.http_addr).unwrap_or(d.http_addr),
+            max_request_bytes: over.max_request_bytes.or(fc.max_request_bytes).unwrap_or(d.max_request_bytes),
+            query_threads: over.query_threads.or(fc.query_threads).unwrap_or(d.query_threads),
+            limits: Limits {
+                max_dim: fl.max_dim.unwrap_or(dl.max_dim),
+                max_k: fl.max_k.unwrap_or(dl.max_k),
+                max_candidates: fl.max_candidates.unwrap_or(dl.max_candidates),
+                max_local_rows: fl.max_local_rows.unwrap_or(dl.max_local_rows),
+                ..dl
+            },
+        };
+        if c.max_request_bytes < 1024 {
+            return Err(ConfigError::Invalid(format!(
+                "max_request_bytes is {}; it must be at least 1024",
+                c.max_request_bytes
+            )));
+        }
+        if c.query_threads == 0 {
+            return Err(ConfigError::Invalid("query_threads must be at least 1".into()));
+        }
+        Ok(c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_beat_file_and_file_beats_defaults() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("placedb.toml");
+        std::fs::write(&path, "data_dir = \"/srv/placedb\"\nhttp_addr = \"0.0.0.0:9000\"\n[limits]\nmax_k = 50\n")
+            .unwrap();
+        let over = Overrides { http_addr: Some("127.0.0.1:0".parse().unwrap()), ..Overrides::default() };
+        let c = Config::load(Some(&path), &over).unwrap();
+        assert_eq!(c.data_dir, PathBuf::from("/srv/placedb"));
+        assert_eq!(c.http_addr, "127.0.0.1:0".parse().unwrap());
+        assert_eq!(c.grpc_addr, Config::default().grpc_addr);
+        assert_eq!(c.limits.max_k, 50);
+    }
+
+    #[test]
+    fn unknown_keys_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("placedb.toml");
+        std::fs::write(&path, "data_dri = \"x\"\n").unwrap();
+        let e = Config::load(Some(&path), &Overrides::default()).unwrap_err();
+        assert!(e.to_string().contains("data_dri"), "{e}");
+    }
+}

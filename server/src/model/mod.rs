@@ -1,0 +1,391 @@
+//! Domain types and their validation. Nothing here knows about transport or storage:
+//! the adapters in `api/` convert wire messages into these types, and `store/` has its
+//! own on-disk records.
+
+mod validate;
+
+pub use validate::{validate_map_name, Invalid, Limits};
+
+use std::collections::BTreeMap;
+
+/// How a global-descriptor channel compares vectors. Every metric is turned into a
+/// distance where smaller is closer, so one top-k routine serves all three.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Metric {
+    /// Euclidean distance.
+    L2,
+    /// `1 − cos(a, b)`; vectors are L2-normalised on the way in.
+    Cosine,
+    /// `−⟨a, b⟩`, so a larger inner product ranks first.
+    InnerProduct,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Channel {
+    pub name: String,
+    pub dim: usize,
+    pub metric: Metric,
+}
+
+/// Shape of one modality's local part; a zero dim means the map keeps no such part.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LocalSchema {
+    pub descriptor_dim: usize,
+    pub keypoint_dim: usize,
+    pub superfeature_dim: usize,
+    pub superfeature_count: usize,
+}
+
+impl LocalSchema {
+    pub fn has_keypoints(&self) -> bool {
+        self.descriptor_dim > 0
+    }
+    pub fn has_superfeatures(&self) -> bool {
+        self.superfeature_dim > 0
+    }
+}
+
+/// Re-ranking parameters. A map carries defaults; a query may override each field.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RerankParams {
+    pub threshold: Option<f32>,
+    pub min_matches_vision: Option<u32>,
+    pub min_matches_lidar: Option<u32>,
+    pub inlier_threshold_vision: Option<f32>,
+    pub inlier_threshold_lidar: Option<f32>,
+    pub ratio_test: Option<f32>,
+    pub superfeature_ratio: Option<f32>,
+}
+
+impl RerankParams {
+    /// Fields set in `over` win; the rest come from `self`.
+    pub fn overridden_by(&self, over: &RerankParams) -> RerankParams {
+        RerankParams {
+            threshold: over.threshold.or(self.threshold),
+            min_matches_vision: over.min_matches_vision.or(self.min_matches_vision),
+            min_matches_lidar: over.min_matches_lidar.or(self.min_matches_lidar),
+            inlier_threshold_vision: over.inlier_threshold_vision.or(self.inlier_threshold_vision),
+            inlier_threshold_lidar: over.inlier_threshold_lidar.or(self.inlier_threshold_lidar),
+            ratio_test: over.ratio_test.or(self.ratio_test),
+            superfeature_ratio: over.superfeature_ratio.or(self.superfeature_ratio),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapSchema {
+    pub channels: Vec<Channel>,
+    pub vision: LocalSchema,
+    pub lidar: LocalSchema,
+    pub defaults: RerankParams,
+}
+
+impl MapSchema {
+    pub fn channel(&self, name: &str) -> Option<(usize, &Channel)> {
+        self.channels.iter().enumerate().find(|(_, c)| c.name == name)
+    }
+    pub fn local(&self, modality: LocalModality) -> &LocalSchema {
+        match modality {
+            LocalModality::Vision => &self.vision,
+            LocalModality::Lidar => &self.lidar,
+        }
+    }
+}
+
+/// The two local-feature modalities.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LocalModality {
+    Vision,
+    Lidar,
+}
+
+impl LocalModality {
+    pub const ALL: [LocalModality; 2] = [LocalModality::Vision, LocalModality::Lidar];
+    pub fn name(self) -> &'static str {
+        match self {
+            LocalModality::Vision => "vision",
+            LocalModality::Lidar => "lidar",
+        }
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Pose {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub qw: f64,
+    pub qx: f64,
+    pub qy: f64,
+    pub qz: f64,
+    pub frame: String,
+}
+
+impl Pose {
+    pub fn position(&self) -> [f64; 3] {
+        [self.x, self.y, self.z]
+    }
+}
+
+/// Row-major local features of one modality (see `LocalSchema` for the row widths).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct LocalFeatures {
+    pub keypoints: Vec<f32>,
+    pub descriptors: Vec<f32>,
+    pub scores: Vec<f32>,
+    pub superfeatures: Vec<f32>,
+}
+
+impl LocalFeatures {
+    pub fn is_empty(&self) -> bool {
+        self.keypoints.is_empty()
+            && self.descriptors.is_empty()
+            && self.scores.is_empty()
+            && self.superfeatures.is_empty()
+    }
+}
+
+/// One keyframe of one robot.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Place {
+    /// 0 on input means "assign one".
+    pub id: u64,
+    pub robot_id: String,
+    pub session_id: String,
+    pub stamp_ns: i64,
+    pub pose: Option<Pose>,
+    pub globals: BTreeMap<String, Vec<f32>>,
+    pub vision: LocalFeatures,
+    pub lidar: LocalFeatures,
+    pub labels: BTreeMap<String, String>,
+    /// The map sequence number of the change that added this place (set by the engine).
+    pub seq: u64,
+}
+
+impl Place {
+    pub fn local(&self, modality: LocalModality) -> &LocalFeatures {
+        match modality {
+            LocalModality::Vision => &self.vision,
+            LocalModality::Lidar => &self.lidar,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Rerank {
+    #[default]
+    None,
+    Ransac,
+    Superfeatures,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Modality {
+    #[default]
+    Both,
+    Vision,
+    Lidar,
+}
+
+impl Modality {
+    pub fn includes(self, m: LocalModality) -> bool {
+        matches!(
+            (self, m),
+            (Modality::Both, _) | (Modality::Vision, LocalModality::Vision) | (Modality::Lidar, LocalModality::Lidar)
+        )
+    }
+}
+
+/// Skip `robot_id`'s places newer than the query stamp minus `window_ns`: the usual
+/// guard against "closing a loop" with the frames a robot has just recorded.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ExcludeRecent {
+    pub robot_id: String,
+    pub window_ns: i64,
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Near {
+    pub center: [f64; 3],
+    pub radius_m: f64,
+}
+
+/// Conditions a place must meet to be retrieved; all set parts must hold.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Filter {
+    pub robots: Vec<String>,
+    pub exclude_robots: Vec<String>,
+    pub sessions: Vec<String>,
+    /// 0 means unbounded.
+    pub stamp_min_ns: i64,
+    /// 0 means unbounded.
+    pub stamp_max_ns: i64,
+    pub exclude_recent: Option<ExcludeRecent>,
+    pub near: Option<Near>,
+}
+
+impl Filter {
+    pub fn is_empty(&self) -> bool {
+        *self == Filter::default()
+    }
+}
+
+/// What the filter needs to know of a place.
+pub struct PlaceKey<'a> {
+    pub robot_id: &'a str,
+    pub session_id: &'a str,
+    pub stamp_ns: i64,
+    pub position: Option<[f64; 3]>,
+}
+
+impl Filter {
+    /// Whether a place passes; `query_stamp_ns` anchors `exclude_recent`.
+    pub fn accepts(&self, p: &PlaceKey<'_>, query_stamp_ns: i64) -> bool {
+        if !self.robots.is_empty() && !self.robots.iter().any(|r| r == p.robot_id) {
+            return false;
+        }
+        if self.exclude_robots.iter().any(|r| r == p.robot_id) {
+            return false;
+        }
+        if !self.sessions.is_empty() && !self.sessions.iter().any(|s| s == p.session_id) {
+            return false;
+        }
+        if self.stamp_min_ns != 0 && p.stamp_ns < self.stamp_min_ns {
+            return false;
+        }
+        if self.stamp_max_ns != 0 && p.stamp_ns > self.stamp_max_ns {
+            return false;
+        }
+        if let Some(ex) = &self.exclude_recent {
+            if ex.robot_id == p.robot_id && p.stamp_ns > query_stamp_ns.saturating_sub(ex.window_ns) {
+                return false;
+            }
+        }
+        if let Some(near) = &self.near {
+            let Some(pos) = p.position else { return false };
+            let d2: f64 = pos.iter().zip(near.center.iter()).map(|(a, b)| (a - b) * (a - b)).sum();
+            if d2 > near.radius_m * near.radius_m {
+                return false;
+            }
+        }
+        true
+    }
+}
+
+/// A validated query (defaults already applied).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Query {
+    pub channel: String,
+    pub vector: Vec<f32>,
+    pub vision: LocalFeatures,
+    pub lidar: LocalFeatures,
+    pub k: usize,
+    pub candidates: usize,
+    pub rerank: Rerank,
+    pub modality: Modality,
+    pub filter: Filter,
+    pub params: RerankParams,
+    pub stamp_ns: i64,
+    pub seed: u64,
+}
+
+impl Query {
+    pub fn local(&self, modality: LocalModality) -> &LocalFeatures {
+        match modality {
+            LocalModality::Vision => &self.vision,
+            LocalModality::Lidar => &self.lidar,
+        }
+    }
+}
+
+/// One result of a query.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Hit {
+    pub place_id: u64,
+    pub robot_id: String,
+    pub session_id: String,
+    pub stamp_ns: i64,
+    pub pose: Option<Pose>,
+    pub global_distance: f32,
+    pub score: f32,
+    pub inliers_vision: u32,
+    pub inliers_lidar: u32,
+    pub superfeature_matches: u32,
+    /// Row-major 3×3, query pixels → place pixels.
+    pub homography: Option<[f64; 9]>,
+    /// Row-major 4×4, query frame → place frame.
+    pub rigid_transform: Option<[f64; 16]>,
+    pub is_match: bool,
+    pub note: String,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Timing {
+    pub retrieve_ms: f64,
+    pub rerank_ms: f64,
+    pub total_ms: f64,
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct QueryResult {
+    pub hits: Vec<Hit>,
+    pub timing: Timing,
+}
+
+/// A map's identity and counters, as reported to clients.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapInfo {
+    pub name: String,
+    pub schema: MapSchema,
+    pub place_count: u64,
+    pub last_seq: u64,
+    pub created_ns: i64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EventKind {
+    Added,
+    Deleted,
+}
+
+/// Place metadata without descriptors, for listings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlaceSummary {
+    pub id: u64,
+    pub robot_id: String,
+    pub session_id: String,
+    pub stamp_ns: i64,
+    pub pose: Option<Pose>,
+    pub labels: BTreeMap<String, String>,
+    pub seq: u64,
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MapStats {
+    pub place_count: u64,
+    pub per_robot: BTreeMap<String, u64>,
+    pub per_session: BTreeMap<String, u64>,
+    pub bytes_on_disk: u64,
+    pub last_seq: u64,
+}
+
+/// Which places a bulk delete removes; at least one condition must be set.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PlaceSelector {
+    pub robot: Option<String>,
+    pub session: Option<String>,
+    pub stamp_min_ns: Option<i64>,
+    pub stamp_max_ns: Option<i64>,
+}
+
+impl PlaceSelector {
+    pub fn is_empty(&self) -> bool {
+        *self == PlaceSelector::default()
+    }
+    pub fn matches(&self, robot: &str, session: &str, stamp_ns: i64) -> bool {
+        self.robot.as_deref().is_none_or(|r| r == robot)
+            && self.session.as_deref().is_none_or(|s| s == session)
+            && self.stamp_min_ns.is_none_or(|m| stamp_ns >= m)
+            && self.stamp_max_ns.is_none_or(|m| stamp_ns <= m)
+    }
+}

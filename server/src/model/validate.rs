@@ -1,0 +1,464 @@
+//! Shape and value checks. Every error names the offending field the way a client wrote
+//! it (`places[3].vision.descriptors`), so a person can find it in their own payload.
+
+use super::*;
+
+/// A refused input: which field, and why.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("{field}: {reason}")]
+pub struct Invalid {
+    pub field: String,
+    pub reason: String,
+}
+
+impl Invalid {
+    pub fn new(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Invalid { field: field.into(), reason: reason.into() }
+    }
+}
+
+/// Caps on sizes, so a typo or a hostile client cannot make the server allocate without bound.
+#[derive(Clone, Debug)]
+pub struct Limits {
+    pub max_dim: usize,
+    pub max_channels: usize,
+    pub max_name_len: usize,
+    pub max_k: usize,
+    pub max_candidates: usize,
+    pub max_local_rows: usize,
+    pub max_superfeatures: usize,
+    pub max_labels: usize,
+    pub max_string_len: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_dim: 4096,
+            max_channels: 16,
+            max_name_len: 128,
+            max_k: 1000,
+            max_candidates: 1000,
+            max_local_rows: 100_000,
+            max_superfeatures: 4096,
+            max_labels: 64,
+            max_string_len: 256,
+        }
+    }
+}
+
+pub const DEFAULT_K: usize = 5;
+pub const DEFAULT_CANDIDATES: usize = 25;
+
+fn check_name(field: &str, name: &str, max_len: usize) -> Result<(), Invalid> {
+    if name.is_empty() {
+        return Err(Invalid::new(field, "must not be empty"));
+    }
+    if name.len() > max_len {
+        return Err(Invalid::new(field, format!("is {} bytes long, the limit is {max_len}", name.len())));
+    }
+    if let Some(c) = name.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-'))) {
+        return Err(Invalid::new(field, format!("contains {c:?}; only A-Z a-z 0-9 _ . - are allowed")));
+    }
+    Ok(())
+}
+
+pub fn validate_map_name(name: &str, limits: &Limits) -> Result<(), Invalid> {
+    check_name("name", name, limits.max_name_len)
+}
+
+fn check_finite(field: &str, values: &[f32]) -> Result<(), Invalid> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(i) => Err(Invalid::new(format!("{field}[{i}]"), format!("is {}; values must be finite", values[i]))),
+        None => Ok(()),
+    }
+}
+
+fn check_dim(field: &str, dim: usize, limits: &Limits) -> Result<(), Invalid> {
+    if dim > limits.max_dim {
+        return Err(Invalid::new(field, format!("is {dim}, the limit is {}", limits.max_dim)));
+    }
+    Ok(())
+}
+
+impl MapSchema {
+    /// Checks the schema and fills what has one sensible value: a modality with local
+    /// descriptors but `keypoint_dim` 0 gets its natural keypoint dim (2 vision, 3 LiDAR).
+    pub fn validate(&mut self, limits: &Limits) -> Result<(), Invalid> {
+        if self.channels.is_empty() {
+            return Err(Invalid::new("schema.channels", "a map needs at least one global-descriptor channel"));
+        }
+        if self.channels.len() > limits.max_channels {
+            return Err(Invalid::new(
+                "schema.channels",
+                format!("has {} channels, the limit is {}", self.channels.len(), limits.max_channels),
+            ));
+        }
+        for (i, c) in self.channels.iter().enumerate() {
+            let f = format!("schema.channels[{i}]");
+            check_name(&format!("{f}.name"), &c.name, limits.max_name_len)?;
+            if c.dim == 0 {
+                return Err(Invalid::new(format!("{f}.dim"), "must be at least 1"));
+            }
+            check_dim(&format!("{f}.dim"), c.dim, limits)?;
+            if self.channels[..i].iter().any(|o| o.name == c.name) {
+                return Err(Invalid::new(format!("{f}.name"), format!("channel {:?} is declared twice", c.name)));
+            }
+        }
+        for (m, natural) in [(LocalModality::Vision, 2), (LocalModality::Lidar, 3)] {
+            let f = format!("schema.{}", m.name());
+            let s = match m {
+                LocalModality::Vision => &mut self.vision,
+                LocalModality::Lidar => &mut self.lidar,
+            };
+            check_dim(&format!("{f}.descriptor_dim"), s.descriptor_dim, limits)?;
+            check_dim(&format!("{f}.superfeature_dim"), s.superfeature_dim, limits)?;
+            if s.descriptor_dim > 0 && s.keypoint_dim == 0 {
+                s.keypoint_dim = natural;
+            }
+            if s.keypoint_dim != 0 && s.keypoint_dim != natural {
+                return Err(Invalid::new(
+                    format!("{f}.keypoint_dim"),
+                    format!("is {}; {} keypoints are {natural}-D (or 0 for none)", s.keypoint_dim, m.name()),
+                ));
+            }
+            if s.keypoint_dim != 0 && s.descriptor_dim == 0 {
+                return Err(Invalid::new(
+                    format!("{f}.descriptor_dim"),
+                    "must be set when keypoint_dim is (keypoints need descriptors to be matched)",
+                ));
+            }
+            if (s.superfeature_dim == 0) != (s.superfeature_count == 0) {
+                return Err(Invalid::new(
+                    format!("{f}.superfeature_count"),
+                    "superfeature_count and superfeature_dim must both be set or both be 0",
+                ));
+            }
+            if s.superfeature_count > limits.max_superfeatures {
+                return Err(Invalid::new(
+                    format!("{f}.superfeature_count"),
+                    format!("is {}, the limit is {}", s.superfeature_count, limits.max_superfeatures),
+                ));
+            }
+        }
+        self.defaults.validate("schema.defaults")
+    }
+
+    /// Checks one place against the schema; `field` is the place's path in the request.
+    pub fn validate_place(&self, field: &str, p: &Place, limits: &Limits) -> Result<(), Invalid> {
+        for (name, value) in [("robot_id", &p.robot_id), ("session_id", &p.session_id)] {
+            if value.len() > limits.max_string_len {
+                return Err(Invalid::new(
+                    format!("{field}.{name}"),
+                    format!("is {} bytes long, the limit is {}", value.len(), limits.max_string_len),
+                ));
+            }
+        }
+        if p.globals.is_empty() {
+            return Err(Invalid::new(
+                format!("{field}.global_descriptors"),
+                format!("a place needs at least one global descriptor (channels: {})", self.channel_names()),
+            ));
+        }
+        for (name, v) in &p.globals {
+            let f = format!("{field}.global_descriptors[{name:?}]");
+            let Some((_, c)) = self.channel(name) else {
+                return Err(Invalid::new(
+                    f,
+                    format!("the map has no such channel (channels: {})", self.channel_names()),
+                ));
+            };
+            check_vector(&f, v, c)?;
+        }
+        if let Some(pose) = &p.pose {
+            let vals = [pose.x, pose.y, pose.z, pose.qw, pose.qx, pose.qy, pose.qz];
+            if vals.iter().any(|v| !v.is_finite()) {
+                return Err(Invalid::new(format!("{field}.pose"), "values must be finite"));
+            }
+        }
+        if p.labels.len() > limits.max_labels {
+            return Err(Invalid::new(
+                format!("{field}.labels"),
+                format!("has {} labels, the limit is {}", p.labels.len(), limits.max_labels),
+            ));
+        }
+        for (k, v) in &p.labels {
+            if k.is_empty() || k.len() > limits.max_string_len || v.len() > limits.max_string_len {
+                return Err(Invalid::new(
+                    format!("{field}.labels[{k:?}]"),
+                    format!("keys must be 1 to {0} bytes and values at most {0} bytes", limits.max_string_len),
+                ));
+            }
+        }
+        for m in LocalModality::ALL {
+            self.validate_local(&format!("{field}.{}", m.name()), m, p.local(m), limits)?;
+        }
+        Ok(())
+    }
+
+    /// Checks one modality's local features against the schema. Every part is optional
+    /// (an empty list means absent), but a present part must have the declared shape.
+    pub fn validate_local(
+        &self,
+        field: &str,
+        m: LocalModality,
+        f: &LocalFeatures,
+        limits: &Limits,
+    ) -> Result<(), Invalid> {
+        let s = self.local(m);
+        let has_rows = !(f.keypoints.is_empty() && f.descriptors.is_empty() && f.scores.is_empty());
+        if !s.has_keypoints() && has_rows {
+            return Err(Invalid::new(
+                field,
+                format!("the map keeps no {} keypoints (schema.{0}.descriptor_dim is 0)", m.name()),
+            ));
+        }
+        if s.has_keypoints() {
+            if !f.keypoints.len().is_multiple_of(s.keypoint_dim) {
+                return Err(Invalid::new(
+                    format!("{field}.keypoints"),
+                    format!("has {} values, not a multiple of keypoint_dim {}", f.keypoints.len(), s.keypoint_dim),
+                ));
+            }
+            let n = f.keypoints.len() / s.keypoint_dim;
+            if n > limits.max_local_rows {
+                return Err(Invalid::new(
+                    format!("{field}.keypoints"),
+                    format!("has {n} keypoints, the limit is {}", limits.max_local_rows),
+                ));
+            }
+            if f.descriptors.len() != n * s.descriptor_dim {
+                return Err(Invalid::new(
+                    format!("{field}.descriptors"),
+                    format!(
+                        "has {} values; {n} keypoints × descriptor_dim {} needs {}",
+                        f.descriptors.len(),
+                        s.descriptor_dim,
+                        n * s.descriptor_dim
+                    ),
+                ));
+            }
+            if !f.scores.is_empty() && f.scores.len() != n {
+                return Err(Invalid::new(
+                    format!("{field}.scores"),
+                    format!("has {} values; expected one per keypoint ({n}) or none", f.scores.len()),
+                ));
+            }
+        }
+        if !f.superfeatures.is_empty() {
+            let want = s.superfeature_count * s.superfeature_dim;
+            if want == 0 {
+                return Err(Invalid::new(
+                    format!("{field}.superfeatures"),
+                    format!("the map keeps no {} Super-features", m.name()),
+                ));
+            }
+            if f.superfeatures.len() != want {
+                return Err(Invalid::new(
+                    format!("{field}.superfeatures"),
+                    format!(
+                        "has {} values; superfeature_count {} × superfeature_dim {} needs {want}",
+                        f.superfeatures.len(),
+                        s.superfeature_count,
+                        s.superfeature_dim
+                    ),
+                ));
+            }
+        }
+        check_finite(&format!("{field}.keypoints"), &f.keypoints)?;
+        check_finite(&format!("{field}.descriptors"), &f.descriptors)?;
+        check_finite(&format!("{field}.scores"), &f.scores)?;
+        check_finite(&format!("{field}.superfeatures"), &f.superfeatures)
+    }
+
+    fn channel_names(&self) -> String {
+        self.channels.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", ")
+    }
+}
+
+fn check_vector(field: &str, v: &[f32], c: &Channel) -> Result<(), Invalid> {
+    if v.len() != c.dim {
+        return Err(Invalid::new(field, format!("has {} values, channel {:?} has dim {}", v.len(), c.name, c.dim)));
+    }
+    check_finite(field, v)?;
+    if c.metric == Metric::Cosine && v.iter().all(|x| *x == 0.0) {
+        return Err(Invalid::new(field, "is the zero vector, which has no direction on a COSINE channel"));
+    }
+    Ok(())
+}
+
+impl RerankParams {
+    fn validate(&self, field: &str) -> Result<(), Invalid> {
+        let positive = [
+            ("inlier_threshold_vision", self.inlier_threshold_vision),
+            ("inlier_threshold_lidar", self.inlier_threshold_lidar),
+        ];
+        for (name, v) in positive {
+            if let Some(v) = v {
+                if !(v.is_finite() && v > 0.0) {
+                    return Err(Invalid::new(format!("{field}.{name}"), format!("is {v}; must be > 0")));
+                }
+            }
+        }
+        for (name, v) in [("ratio_test", self.ratio_test), ("superfeature_ratio", self.superfeature_ratio)] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v > 0.0 && v <= 1.0) {
+                    return Err(Invalid::new(format!("{field}.{name}"), format!("is {v}; must be in (0, 1]")));
+                }
+            }
+        }
+        if let Some(t) = self.threshold {
+            if !t.is_finite() {
+                return Err(Invalid::new(format!("{field}.threshold"), "must be finite"));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Query {
+    /// Applies defaults (`k` 0 → 5, `candidates` 0 → 25, empty `channel` → the map's first,
+    /// re-ranking parameters from the map) and checks the query against the schema.
+    pub fn resolve(mut self, schema: &MapSchema, limits: &Limits) -> Result<Query, Invalid> {
+        if self.channel.is_empty() {
+            self.channel = schema.channels[0].name.clone();
+        }
+        let Some((_, c)) = schema.channel(&self.channel) else {
+            return Err(Invalid::new(
+                "channel",
+                format!("the map has no channel {:?} (channels: {})", self.channel, schema.channel_names()),
+            ));
+        };
+        check_vector("global_descriptor", &self.vector, c)?;
+        if self.k == 0 {
+            self.k = DEFAULT_K;
+        }
+        if self.k > limits.max_k {
+            return Err(Invalid::new("k", format!("is {}, the limit is {}", self.k, limits.max_k)));
+        }
+        if self.candidates == 0 {
+            self.candidates = DEFAULT_CANDIDATES;
+        }
+        if self.candidates > limits.max_candidates {
+            return Err(Invalid::new(
+                "candidates",
+                format!("is {}, the limit is {}", self.candidates, limits.max_candidates),
+            ));
+        }
+        for m in LocalModality::ALL {
+            schema.validate_local(m.name(), m, self.local(m), limits)?;
+        }
+        if let Some(near) = &self.filter.near {
+            if !(near.radius_m.is_finite() && near.radius_m >= 0.0) || near.center.iter().any(|v| !v.is_finite()) {
+                return Err(Invalid::new("filter.near", "center must be finite and radius_m finite and ≥ 0"));
+            }
+        }
+        if let Some(ex) = &self.filter.exclude_recent {
+            if ex.window_ns < 0 {
+                return Err(Invalid::new("filter.exclude_recent.window_ns", "must be ≥ 0"));
+            }
+        }
+        self.params.validate("query")?;
+        self.params = schema.defaults.overridden_by(&self.params);
+        Ok(self)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn schema() -> MapSchema {
+        MapSchema {
+            channels: vec![Channel { name: "umf".into(), dim: 4, metric: Metric::Cosine }],
+            vision: LocalSchema { descriptor_dim: 3, keypoint_dim: 0, superfeature_dim: 2, superfeature_count: 2 },
+            lidar: LocalSchema::default(),
+            defaults: RerankParams::default(),
+        }
+    }
+
+    fn place() -> Place {
+        Place { globals: [("umf".to_string(), vec![1.0, 0.0, 0.0, 0.0])].into(), ..Place::default() }
+    }
+
+    #[test]
+    fn schema_fills_natural_keypoint_dim_and_rejects_others() {
+        let mut s = schema();
+        s.validate(&Limits::default()).unwrap();
+        assert_eq!(s.vision.keypoint_dim, 2);
+        let mut bad = schema();
+        bad.vision.keypoint_dim = 3;
+        let e = bad.validate(&Limits::default()).unwrap_err();
+        assert_eq!(e.field, "schema.vision.keypoint_dim");
+    }
+
+    #[test]
+    fn schema_rejects_absurd_dims_and_duplicate_channels() {
+        let mut s = schema();
+        s.channels[0].dim = 5000;
+        assert_eq!(s.validate(&Limits::default()).unwrap_err().field, "schema.channels[0].dim");
+        let mut s = schema();
+        s.channels.push(s.channels[0].clone());
+        assert_eq!(s.validate(&Limits::default()).unwrap_err().field, "schema.channels[1].name");
+    }
+
+    #[test]
+    fn map_names_are_checked() {
+        let l = Limits::default();
+        assert!(validate_map_name("etna-2026_a.b", &l).is_ok());
+        assert!(validate_map_name("", &l).is_err());
+        assert!(validate_map_name("a/b", &l).is_err());
+        assert!(validate_map_name(&"x".repeat(129), &l).is_err());
+    }
+
+    #[test]
+    fn place_checks_name_the_field() {
+        let mut s = schema();
+        s.validate(&Limits::default()).unwrap();
+        let l = Limits::default();
+        assert!(s.validate_place("places[0]", &place(), &l).is_ok());
+
+        let mut p = place();
+        p.globals.insert("umf".into(), vec![1.0, f32::NAN, 0.0, 0.0]);
+        let e = s.validate_place("places[2]", &p, &l).unwrap_err();
+        assert_eq!(e.field, "places[2].global_descriptors[\"umf\"][1]");
+
+        let mut p = place();
+        p.globals.insert("umf".into(), vec![0.0; 4]);
+        assert!(s.validate_place("p", &p, &l).unwrap_err().reason.contains("zero vector"));
+
+        let mut p = place();
+        p.vision.keypoints = vec![1.0, 2.0, 3.0, 4.0];
+        p.vision.descriptors = vec![0.0; 5];
+        assert_eq!(s.validate_place("p", &p, &l).unwrap_err().field, "p.vision.descriptors");
+
+        let mut p = place();
+        p.lidar.keypoints = vec![1.0, 2.0, 3.0];
+        assert_eq!(s.validate_place("p", &p, &l).unwrap_err().field, "p.lidar");
+
+        let mut p = place();
+        p.vision.superfeatures = vec![0.0; 3];
+        assert_eq!(s.validate_place("p", &p, &l).unwrap_err().field, "p.vision.superfeatures");
+    }
+
+    #[test]
+    fn filter_composes_conditions() {
+        let f = Filter {
+            robots: vec!["a".into(), "b".into()],
+            exclude_recent: Some(ExcludeRecent { robot_id: "a".into(), window_ns: 10 }),
+            near: Some(Near { center: [0.0, 0.0, 0.0], radius_m: 5.0 }),
+            ..Filter::default()
+        };
+        let key = |robot, stamp, x| PlaceKey {
+            robot_id: robot,
+            session_id: "",
+            stamp_ns: stamp,
+            position: Some([x, 0.0, 0.0]),
+        };
+        assert!(f.accepts(&key("a", 80, 1.0), 100));
+        assert!(!f.accepts(&key("a", 95, 1.0), 100), "recent own place");
+        assert!(f.accepts(&key("b", 95, 1.0), 100), "recent place of another robot");
+        assert!(!f.accepts(&key("c", 10, 1.0), 100), "robot not listed");
+        assert!(!f.accepts(&key("b", 10, 6.0), 100), "too far");
+    }
+}

@@ -1,0 +1,337 @@
+//! On-disk records, prost-encoded. These tags are the storage format: add fields, never
+//! renumber. They mirror the model types but are kept apart from both the model (which
+//! is not serializable) and the wire contract (which may evolve on its own).
+
+use crate::model::{self, EventKind, LocalFeatures, MapSchema, Metric, Place, Pose};
+use std::collections::BTreeMap;
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct ChannelRecord {
+    #[prost(string, tag = "1")]
+    pub name: String,
+    #[prost(uint32, tag = "2")]
+    pub dim: u32,
+    /// 1 L2, 2 COSINE, 3 INNER_PRODUCT.
+    #[prost(uint32, tag = "3")]
+    pub metric: u32,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct LocalSchemaRecord {
+    #[prost(uint32, tag = "1")]
+    pub descriptor_dim: u32,
+    #[prost(uint32, tag = "2")]
+    pub keypoint_dim: u32,
+    #[prost(uint32, tag = "3")]
+    pub superfeature_dim: u32,
+    #[prost(uint32, tag = "4")]
+    pub superfeature_count: u32,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct DefaultsRecord {
+    #[prost(float, optional, tag = "1")]
+    pub threshold: Option<f32>,
+    #[prost(uint32, optional, tag = "2")]
+    pub min_matches_vision: Option<u32>,
+    #[prost(uint32, optional, tag = "3")]
+    pub min_matches_lidar: Option<u32>,
+    #[prost(float, optional, tag = "4")]
+    pub inlier_threshold_vision: Option<f32>,
+    #[prost(float, optional, tag = "5")]
+    pub inlier_threshold_lidar: Option<f32>,
+    #[prost(float, optional, tag = "6")]
+    pub ratio_test: Option<f32>,
+    #[prost(float, optional, tag = "7")]
+    pub superfeature_ratio: Option<f32>,
+}
+
+/// A map's catalog entry: what never changes after creation.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct MapRecord {
+    #[prost(string, tag = "1")]
+    pub name: String,
+    #[prost(message, repeated, tag = "2")]
+    pub channels: Vec<ChannelRecord>,
+    #[prost(message, optional, tag = "3")]
+    pub vision: Option<LocalSchemaRecord>,
+    #[prost(message, optional, tag = "4")]
+    pub lidar: Option<LocalSchemaRecord>,
+    #[prost(message, optional, tag = "5")]
+    pub defaults: Option<DefaultsRecord>,
+    #[prost(int64, tag = "6")]
+    pub created_ns: i64,
+}
+
+/// A map's counters, rewritten atomically with every change.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct HeaderRecord {
+    #[prost(uint64, tag = "1")]
+    pub next_id: u64,
+    #[prost(uint64, tag = "2")]
+    pub last_seq: u64,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct PoseRecord {
+    #[prost(double, tag = "1")]
+    pub x: f64,
+    #[prost(double, tag = "2")]
+    pub y: f64,
+    #[prost(double, tag = "3")]
+    pub z: f64,
+    #[prost(double, tag = "4")]
+    pub qw: f64,
+    #[prost(double, tag = "5")]
+    pub qx: f64,
+    #[prost(double, tag = "6")]
+    pub qy: f64,
+    #[prost(double, tag = "7")]
+    pub qz: f64,
+    #[prost(string, tag = "8")]
+    pub frame: String,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct VectorRecord {
+    #[prost(float, repeated, tag = "1")]
+    pub values: Vec<f32>,
+}
+
+/// Everything about a place except its local features (kept under a separate key, so
+/// start-up and filters never read them).
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct PlaceRecord {
+    #[prost(uint64, tag = "1")]
+    pub id: u64,
+    #[prost(string, tag = "2")]
+    pub robot_id: String,
+    #[prost(string, tag = "3")]
+    pub session_id: String,
+    #[prost(int64, tag = "4")]
+    pub stamp_ns: i64,
+    #[prost(message, optional, tag = "5")]
+    pub pose: Option<PoseRecord>,
+    #[prost(btree_map = "string, message", tag = "6")]
+    pub globals: BTreeMap<String, VectorRecord>,
+    #[prost(btree_map = "string, string", tag = "7")]
+    pub labels: BTreeMap<String, String>,
+    #[prost(uint64, tag = "8")]
+    pub seq: u64,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct FeaturesRecord {
+    #[prost(float, repeated, tag = "1")]
+    pub keypoints: Vec<f32>,
+    #[prost(float, repeated, tag = "2")]
+    pub descriptors: Vec<f32>,
+    #[prost(float, repeated, tag = "3")]
+    pub scores: Vec<f32>,
+    #[prost(float, repeated, tag = "4")]
+    pub superfeatures: Vec<f32>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct LocalRecord {
+    #[prost(message, optional, tag = "1")]
+    pub vision: Option<FeaturesRecord>,
+    #[prost(message, optional, tag = "2")]
+    pub lidar: Option<FeaturesRecord>,
+}
+
+/// One entry of the per-map change log.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct EventRecord {
+    /// 1 added, 2 deleted.
+    #[prost(uint32, tag = "1")]
+    pub kind: u32,
+    #[prost(uint64, tag = "2")]
+    pub place_id: u64,
+    #[prost(string, tag = "3")]
+    pub robot_id: String,
+}
+
+fn metric_code(m: Metric) -> u32 {
+    match m {
+        Metric::L2 => 1,
+        Metric::Cosine => 2,
+        Metric::InnerProduct => 3,
+    }
+}
+
+fn metric_from(code: u32) -> Option<Metric> {
+    match code {
+        1 => Some(Metric::L2),
+        2 => Some(Metric::Cosine),
+        3 => Some(Metric::InnerProduct),
+        _ => None,
+    }
+}
+
+fn local_schema_record(s: &model::LocalSchema) -> LocalSchemaRecord {
+    LocalSchemaRecord {
+        descriptor_dim: s.descriptor_dim as u32,
+        keypoint_dim: s.keypoint_dim as u32,
+        superfeature_dim: s.superfeature_dim as u32,
+        superfeature_count: s.superfeature_count as u32,
+    }
+}
+
+fn local_schema(r: Option<LocalSchemaRecord>) -> model::LocalSchema {
+    let r = r.unwrap_or_default();
+    model::LocalSchema {
+        descriptor_dim: r.descriptor_dim as usize,
+        keypoint_dim: r.keypoint_dim as usize,
+        superfeature_dim: r.superfeature_dim as usize,
+        superfeature_count: r.superfeature_count as usize,
+    }
+}
+
+impl MapRecord {
+    pub fn new(name: &str, s: &MapSchema, created_ns: i64) -> Self {
+        let d = &s.defaults;
+        MapRecord {
+            name: name.to_string(),
+            channels: s
+                .channels
+                .iter()
+                .map(|c| ChannelRecord { name: c.name.clone(), dim: c.dim as u32, metric: metric_code(c.metric) })
+                .collect(),
+            vision: Some(local_schema_record(&s.vision)),
+            lidar: Some(local_schema_record(&s.lidar)),
+            defaults: Some(DefaultsRecord {
+                threshold: d.threshold,
+                min_matches_vision: d.min_matches_vision,
+                min_matches_lidar: d.min_matches_lidar,
+                inlier_threshold_vision: d.inlier_threshold_vision,
+                inlier_threshold_lidar: d.inlier_threshold_lidar,
+                ratio_test: d.ratio_test,
+                superfeature_ratio: d.superfeature_ratio,
+            }),
+            created_ns,
+        }
+    }
+
+    /// `None` when the record names a metric this build does not know (a newer format).
+    pub fn schema(&self) -> Option<MapSchema> {
+        let channels = self
+            .channels
+            .iter()
+            .map(|c| Some(model::Channel { name: c.name.clone(), dim: c.dim as usize, metric: metric_from(c.metric)? }))
+            .collect::<Option<Vec<_>>>()?;
+        let d = self.defaults.clone().unwrap_or_default();
+        Some(MapSchema {
+            channels,
+            vision: local_schema(self.vision.clone()),
+            lidar: local_schema(self.lidar.clone()),
+            defaults: model::RerankParams {
+                threshold: d.threshold,
+                min_matches_vision: d.min_matches_vision,
+                min_matches_lidar: d.min_matches_lidar,
+                inlier_threshold_vision: d.inlier_threshold_vision,
+                inlier_threshold_lidar: d.inlier_threshold_lidar,
+                ratio_test: d.ratio_test,
+                superfeature_ratio: d.superfeature_ratio,
+            },
+        })
+    }
+}
+
+fn features_record(f: &LocalFeatures) -> Option<FeaturesRecord> {
+    (!f.is_empty()).then(|| FeaturesRecord {
+        keypoints: f.keypoints.clone(),
+        descriptors: f.descriptors.clone(),
+        scores: f.scores.clone(),
+        superfeatures: f.superfeatures.clone(),
+    })
+}
+
+fn features(r: Option<FeaturesRecord>) -> LocalFeatures {
+    let r = r.unwrap_or_default();
+    LocalFeatures {
+        keypoints: r.keypoints,
+        descriptors: r.descriptors,
+        scores: r.scores,
+        superfeatures: r.superfeatures,
+    }
+}
+
+impl PlaceRecord {
+    pub fn from_place(p: &Place) -> Self {
+        PlaceRecord {
+            id: p.id,
+            robot_id: p.robot_id.clone(),
+            session_id: p.session_id.clone(),
+            stamp_ns: p.stamp_ns,
+            pose: p.pose.as_ref().map(|q| PoseRecord {
+                x: q.x,
+                y: q.y,
+                z: q.z,
+                qw: q.qw,
+                qx: q.qx,
+                qy: q.qy,
+                qz: q.qz,
+                frame: q.frame.clone(),
+            }),
+            globals: p.globals.iter().map(|(k, v)| (k.clone(), VectorRecord { values: v.clone() })).collect(),
+            labels: p.labels.clone(),
+            seq: p.seq,
+        }
+    }
+
+    /// The place without local features (see `LocalRecord::fill`).
+    pub fn into_place(self) -> Place {
+        Place {
+            id: self.id,
+            robot_id: self.robot_id,
+            session_id: self.session_id,
+            stamp_ns: self.stamp_ns,
+            pose: self.pose.map(|q| Pose {
+                x: q.x,
+                y: q.y,
+                z: q.z,
+                qw: q.qw,
+                qx: q.qx,
+                qy: q.qy,
+                qz: q.qz,
+                frame: q.frame,
+            }),
+            globals: self.globals.into_iter().map(|(k, v)| (k, v.values)).collect(),
+            vision: LocalFeatures::default(),
+            lidar: LocalFeatures::default(),
+            labels: self.labels,
+            seq: self.seq,
+        }
+    }
+}
+
+impl LocalRecord {
+    /// `None` when the place has no local features at all (nothing is written then).
+    pub fn from_place(p: &Place) -> Option<Self> {
+        let r = LocalRecord { vision: features_record(&p.vision), lidar: features_record(&p.lidar) };
+        (r.vision.is_some() || r.lidar.is_some()).then_some(r)
+    }
+
+    pub fn fill(self, p: &mut Place) {
+        p.vision = features(self.vision);
+        p.lidar = features(self.lidar);
+    }
+}
+
+impl EventRecord {
+    pub fn kind(&self) -> Option<EventKind> {
+        match self.kind {
+            1 => Some(EventKind::Added),
+            2 => Some(EventKind::Deleted),
+            _ => None,
+        }
+    }
+    pub fn new(kind: EventKind, place_id: u64, robot_id: &str) -> Self {
+        let kind = match kind {
+            EventKind::Added => 1,
+            EventKind::Deleted => 2,
+        };
+        EventRecord { kind, place_id, robot_id: robot_id.to_string() }
+    }
+}

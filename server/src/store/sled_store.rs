@@ -1,0 +1,266 @@
+//! The sled backend.
+//!
+//! Layout: tree `catalog` maps a map name to its `MapRecord`. Each map has its own tree
+//! `map/<name>` holding, under one-byte prefixes, `h` → `HeaderRecord` (counters),
+//! `p<id>` → `PlaceRecord`, `l<id>` → `LocalRecord`, `e<seq>` → `EventRecord`, with
+//! big-endian integers so keys sort numerically. A commit touches only the map's own
+//! tree, so one `apply_batch` makes it atomic.
+
+use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRecord};
+use super::{Commit, Event, Result, Store, StoreError, StoredMap};
+use crate::model::Place;
+use prost::Message;
+use std::path::Path;
+
+const CATALOG: &str = "catalog";
+const HEADER: &[u8] = b"h";
+const PLACE: u8 = b'p';
+const LOCAL: u8 = b'l';
+const EVENT: u8 = b'e';
+
+pub struct SledStore {
+    db: sled::Db,
+    catalog: sled::Tree,
+}
+
+fn backend(e: sled::Error) -> StoreError {
+    StoreError::Backend(e.to_string())
+}
+
+fn key(prefix: u8, n: u64) -> [u8; 9] {
+    let mut k = [0u8; 9];
+    k[0] = prefix;
+    k[1..].copy_from_slice(&n.to_be_bytes());
+    k
+}
+
+fn tree_name(map: &str) -> String {
+    format!("map/{map}")
+}
+
+fn decode<M: Message + Default>(map: &str, key: &[u8], bytes: &[u8]) -> Result<M> {
+    M::decode(bytes).map_err(|e| StoreError::Corrupt {
+        map: map.to_string(),
+        key: String::from_utf8_lossy(key).into_owned(),
+        reason: e.to_string(),
+    })
+}
+
+impl SledStore {
+    /// Opens (or creates) the store in `dir`, dropping trees of maps whose deletion was
+    /// interrupted after the catalog entry was already gone.
+    pub fn open(dir: &Path) -> Result<Self> {
+        let db = sled::Config::new().path(dir).open().map_err(backend)?;
+        let catalog = db.open_tree(CATALOG).map_err(backend)?;
+        let store = SledStore { db, catalog };
+        for name in store.db.tree_names() {
+            if let Some(map) = name.strip_prefix(b"map/") {
+                if !store.catalog.contains_key(map).map_err(backend)? {
+                    store.db.drop_tree(&name).map_err(backend)?;
+                }
+            }
+        }
+        Ok(store)
+    }
+
+    fn tree(&self, map: &str) -> Result<sled::Tree> {
+        self.db.open_tree(tree_name(map)).map_err(backend)
+    }
+
+    fn flush(&self) -> Result<()> {
+        self.db.flush().map(|_| ()).map_err(backend)
+    }
+}
+
+impl Store for SledStore {
+    fn maps(&self) -> Result<Vec<StoredMap>> {
+        let mut out = Vec::new();
+        for kv in self.catalog.iter() {
+            let (k, v) = kv.map_err(backend)?;
+            let name = String::from_utf8_lossy(&k).into_owned();
+            let rec: MapRecord = decode(&name, &k, &v)?;
+            let schema = rec.schema().ok_or_else(|| StoreError::Corrupt {
+                map: name.clone(),
+                key: "catalog".into(),
+                reason: "unknown metric in schema".into(),
+            })?;
+            // A missing header means the process stopped between creating the catalog
+            // entry and the header: the map is simply empty.
+            let header = match self.tree(&name)?.get(HEADER).map_err(backend)? {
+                Some(h) => decode(&name, HEADER, &h)?,
+                None => HeaderRecord { next_id: 1, last_seq: 0 },
+            };
+            out.push(StoredMap {
+                name: rec.name,
+                schema,
+                created_ns: rec.created_ns,
+                next_id: header.next_id,
+                last_seq: header.last_seq,
+            });
+        }
+        Ok(out)
+    }
+
+    fn create_map(&self, map: &StoredMap) -> Result<bool> {
+        let rec = MapRecord::new(&map.name, &map.schema, map.created_ns);
+        // A leftover tree from an interrupted delete must not leak into the new map.
+        self.db.drop_tree(tree_name(&map.name)).map_err(backend)?;
+        let swapped = self
+            .catalog
+            .compare_and_swap(map.name.as_bytes(), None as Option<&[u8]>, Some(rec.encode_to_vec()))
+            .map_err(backend)?;
+        if swapped.is_err() {
+            return Ok(false);
+        }
+        let header = HeaderRecord { next_id: map.next_id, last_seq: map.last_seq };
+        self.tree(&map.name)?.insert(HEADER, header.encode_to_vec()).map_err(backend)?;
+        self.flush()?;
+        Ok(true)
+    }
+
+    fn delete_map(&self, name: &str) -> Result<bool> {
+        let existed = self.catalog.remove(name.as_bytes()).map_err(backend)?.is_some();
+        // The catalog entry goes first and durably: once it is gone the map is gone, and
+        // `open` removes the tree if we stop before `drop_tree` finishes.
+        self.flush()?;
+        if existed {
+            self.db.drop_tree(tree_name(name)).map_err(backend)?;
+            self.flush()?;
+        }
+        Ok(existed)
+    }
+
+    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()> {
+        for kv in self.tree(map)?.scan_prefix([PLACE]) {
+            let (k, v) = kv.map_err(backend)?;
+            let rec: PlaceRecord = decode(map, &k, &v)?;
+            f(rec.into_place());
+        }
+        Ok(())
+    }
+
+    fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+        let tree = self.tree(map)?;
+        let pk = key(PLACE, id);
+        let Some(v) = tree.get(pk).map_err(backend)? else { return Ok(None) };
+        let mut place = decode::<PlaceRecord>(map, &pk, &v)?.into_place();
+        if with_local {
+            let lk = key(LOCAL, id);
+            if let Some(l) = tree.get(lk).map_err(backend)? {
+                decode::<LocalRecord>(map, &lk, &l)?.fill(&mut place);
+            }
+        }
+        Ok(Some(place))
+    }
+
+    fn commit(&self, map: &str, c: &Commit<'_>) -> Result<()> {
+        let mut batch = sled::Batch::default();
+        for p in c.adds {
+            batch.insert(&key(PLACE, p.id), PlaceRecord::from_place(p).encode_to_vec());
+            if let Some(local) = LocalRecord::from_place(p) {
+                batch.insert(&key(LOCAL, p.id), local.encode_to_vec());
+            }
+        }
+        for id in c.deletes {
+            batch.remove(&key(PLACE, *id));
+            batch.remove(&key(LOCAL, *id));
+        }
+        for e in c.events {
+            batch.insert(&key(EVENT, e.seq), EventRecord::new(e.kind, e.place_id, &e.robot_id).encode_to_vec());
+        }
+        let header = HeaderRecord { next_id: c.next_id, last_seq: c.last_seq };
+        batch.insert(HEADER, header.encode_to_vec());
+        self.tree(map)?.apply_batch(batch).map_err(backend)?;
+        self.flush()
+    }
+
+    fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+        let tree = self.tree(map)?;
+        let mut out = Vec::new();
+        for kv in tree.range(key(EVENT, after_seq.saturating_add(1))..=key(EVENT, u64::MAX)).take(limit) {
+            let (k, v) = kv.map_err(backend)?;
+            let rec: EventRecord = decode(map, &k, &v)?;
+            let kind = rec.kind().ok_or_else(|| StoreError::Corrupt {
+                map: map.to_string(),
+                key: "event".into(),
+                reason: format!("unknown event kind {}", rec.kind),
+            })?;
+            let seq = u64::from_be_bytes(k[1..9].try_into().expect("event keys are 9 bytes"));
+            out.push(Event { seq, kind, place_id: rec.place_id, robot_id: rec.robot_id });
+        }
+        Ok(out)
+    }
+
+    fn bytes_on_disk(&self, map: &str) -> Result<u64> {
+        let mut total = 0u64;
+        for kv in self.tree(map)?.iter() {
+            let (k, v) = kv.map_err(backend)?;
+            total += (k.len() + v.len()) as u64;
+        }
+        Ok(total)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{Channel, EventKind, LocalSchema, MapSchema, Metric, RerankParams};
+
+    fn stored(name: &str) -> StoredMap {
+        StoredMap {
+            name: name.into(),
+            schema: MapSchema {
+                channels: vec![Channel { name: "g".into(), dim: 2, metric: Metric::L2 }],
+                vision: LocalSchema { descriptor_dim: 2, keypoint_dim: 2, ..Default::default() },
+                lidar: LocalSchema::default(),
+                defaults: RerankParams { threshold: Some(3.5), ..Default::default() },
+            },
+            created_ns: 42,
+            next_id: 1,
+            last_seq: 0,
+        }
+    }
+
+    #[test]
+    fn commit_round_trips_and_survives_reopen() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = Place { id: 7, robot_id: "r1".into(), seq: 1, ..Place::default() };
+        p.globals.insert("g".into(), vec![1.5, -2.0]);
+        p.vision.keypoints = vec![1.0, 2.0];
+        p.vision.descriptors = vec![0.25, 0.5];
+        {
+            let s = SledStore::open(dir.path()).unwrap();
+            assert!(s.create_map(&stored("m")).unwrap());
+            assert!(!s.create_map(&stored("m")).unwrap());
+            let ev = [Event { seq: 1, kind: EventKind::Added, place_id: 7, robot_id: "r1".into() }];
+            s.commit(
+                "m",
+                &Commit { adds: std::slice::from_ref(&p), deletes: &[], events: &ev, next_id: 8, last_seq: 1 },
+            )
+            .unwrap();
+        }
+        let s = SledStore::open(dir.path()).unwrap();
+        let maps = s.maps().unwrap();
+        assert_eq!(maps.len(), 1);
+        assert_eq!((maps[0].next_id, maps[0].last_seq), (8, 1));
+        assert_eq!(maps[0].schema, stored("m").schema);
+        assert_eq!(s.get_place("m", 7, true).unwrap().unwrap(), p);
+        let meta = s.get_place("m", 7, false).unwrap().unwrap();
+        assert!(meta.vision.is_empty());
+        assert_eq!(s.events("m", 0, 10).unwrap().len(), 1);
+        assert!(s.events("m", 1, 10).unwrap().is_empty());
+    }
+
+    #[test]
+    fn deleted_map_leaves_nothing_behind_for_a_new_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = SledStore::open(dir.path()).unwrap();
+        s.create_map(&stored("m")).unwrap();
+        let p = Place { id: 1, ..Place::default() };
+        s.commit("m", &Commit { adds: &[p], deletes: &[], events: &[], next_id: 2, last_seq: 1 }).unwrap();
+        assert!(s.delete_map("m").unwrap());
+        assert!(!s.delete_map("m").unwrap());
+        s.create_map(&stored("m")).unwrap();
+        assert!(s.get_place("m", 1, false).unwrap().is_none());
+    }
+}
