@@ -40,9 +40,15 @@ fn local_schema_out(s: &m::LocalSchema) -> pb::LocalSchema {
     }
 }
 
-fn params(d: Option<pb::RerankDefaults>) -> m::RerankParams {
+fn params(field: &str, d: Option<pb::RerankDefaults>) -> Result<m::RerankParams, Invalid> {
     let d = d.unwrap_or_default();
-    m::RerankParams {
+    let scoring = match pb::Scoring::try_from(d.scoring) {
+        Ok(pb::Scoring::Default) => None,
+        Ok(pb::Scoring::Fused) => Some(m::Scoring::Fused),
+        Ok(pb::Scoring::Normalized) => Some(m::Scoring::Normalized),
+        Err(_) => return Err(Invalid::new(field, format!("unknown value {}", d.scoring))),
+    };
+    Ok(m::RerankParams {
         threshold: d.threshold,
         min_matches_vision: d.min_matches_vision,
         min_matches_lidar: d.min_matches_lidar,
@@ -50,7 +56,8 @@ fn params(d: Option<pb::RerankDefaults>) -> m::RerankParams {
         inlier_threshold_lidar: d.inlier_threshold_lidar,
         ratio_test: d.ratio_test,
         superfeature_ratio: d.superfeature_ratio,
-    }
+        scoring,
+    })
 }
 
 pub fn schema(s: Option<pb::MapSchema>) -> Result<m::MapSchema, Invalid> {
@@ -71,7 +78,7 @@ pub fn schema(s: Option<pb::MapSchema>) -> Result<m::MapSchema, Invalid> {
         channels,
         vision: local_schema(s.vision),
         lidar: local_schema(s.lidar),
-        defaults: params(s.defaults),
+        defaults: params("schema.defaults.scoring", s.defaults)?,
     })
 }
 
@@ -97,6 +104,11 @@ pub fn schema_out(s: &m::MapSchema) -> pb::MapSchema {
             inlier_threshold_lidar: d.inlier_threshold_lidar,
             ratio_test: d.ratio_test,
             superfeature_ratio: d.superfeature_ratio,
+            scoring: match d.scoring {
+                None | Some(m::Scoring::Count) => pb::Scoring::Default,
+                Some(m::Scoring::Fused) => pb::Scoring::Fused,
+                Some(m::Scoring::Normalized) => pb::Scoring::Normalized,
+            } as i32,
         }),
     }
 }
@@ -224,15 +236,19 @@ pub fn query(q: pb::QueryRequest) -> Result<m::Query, Invalid> {
         rerank,
         modality,
         filter: filter(q.filter),
-        params: m::RerankParams {
-            threshold: q.threshold,
-            min_matches_vision: q.min_matches_vision,
-            min_matches_lidar: q.min_matches_lidar,
-            inlier_threshold_vision: q.inlier_threshold_vision,
-            inlier_threshold_lidar: q.inlier_threshold_lidar,
-            ratio_test: q.ratio_test,
-            superfeature_ratio: q.superfeature_ratio,
-        },
+        params: params(
+            "scoring",
+            Some(pb::RerankDefaults {
+                threshold: q.threshold,
+                min_matches_vision: q.min_matches_vision,
+                min_matches_lidar: q.min_matches_lidar,
+                inlier_threshold_vision: q.inlier_threshold_vision,
+                inlier_threshold_lidar: q.inlier_threshold_lidar,
+                ratio_test: q.ratio_test,
+                superfeature_ratio: q.superfeature_ratio,
+                scoring: q.scoring,
+            }),
+        )?,
         stamp_ns: q.stamp_ns,
         seed: q.seed.unwrap_or(0),
     })

@@ -1,7 +1,20 @@
-//! Re-ranking of the global stage's candidates by local features.
+//! Re-ranking of the global stage's candidates by local features: RANSAC geometric
+//! verification (vision homography, LiDAR rigid transform) or Super-feature matching.
+//! The algorithms live in `verify`; this file picks the parts, fetches the candidates'
+//! local features from the store, runs candidates in parallel on the engine's bounded
+//! pool, scores, re-orders and decides.
 
 use super::{Engine, Error, Result};
-use crate::model::{Hit, MapSchema, Query};
+use crate::model::{Hit, Invalid, LocalFeatures, LocalModality, MapSchema, Modality, Place, Query, Rerank, Scoring};
+use crate::verify::{homography, matching, rigid, superfeatures, RansacParams};
+use rayon::prelude::*;
+
+/// Built-in defaults where neither the query nor the map sets a value.
+pub const DEFAULT_MIN_MATCHES_VISION: u32 = 10;
+pub const DEFAULT_MIN_MATCHES_LIDAR: u32 = 40;
+pub const DEFAULT_INLIER_THRESHOLD_VISION: f32 = 4.0;
+pub const DEFAULT_INLIER_THRESHOLD_LIDAR: f32 = 0.3;
+pub const DEFAULT_SUPERFEATURE_RATIO: f32 = 0.8;
 
 /// Global-only decision: `score = −global_distance`, a match when `score > θ`.
 pub(super) fn decide_global(mut hits: Vec<Hit>, q: &Query) -> Vec<Hit> {
@@ -11,12 +24,203 @@ pub(super) fn decide_global(mut hits: Vec<Hit>, q: &Query) -> Vec<Hit> {
     hits
 }
 
-pub(super) fn rerank(
-    _engine: &Engine,
-    _map: &str,
-    _schema: &MapSchema,
-    q: &Query,
-    _hits: Vec<Hit>,
-) -> Result<Vec<Hit>> {
-    Err(Error::Unimplemented(format!("rerank {:?} is not implemented yet", q.rerank)))
+/// A per-candidate seed: same query seed and place → same RANSAC samples, whatever the
+/// order in which the pool runs candidates (splitmix64 finaliser).
+fn seed_for(seed: u64, place_id: u64, m: LocalModality) -> u64 {
+    let mut z = seed ^ place_id.rotate_left(21) ^ (m as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The modalities a query re-ranks with, each checked to exist in the map and the query.
+fn modalities(schema: &MapSchema, q: &Query) -> Result<Vec<LocalModality>> {
+    let needed = |m: LocalModality| match q.rerank {
+        Rerank::Superfeatures => schema.local(m).has_superfeatures(),
+        _ => schema.local(m).has_keypoints(),
+    };
+    let part = if q.rerank == Rerank::Superfeatures { "superfeatures" } else { "keypoints" };
+    let wanted: Vec<LocalModality> = LocalModality::ALL.into_iter().filter(|m| q.modality.includes(*m)).collect();
+    let usable: Vec<LocalModality> = wanted.iter().copied().filter(|m| needed(*m)).collect();
+    if usable.is_empty() {
+        return Err(Invalid::new(
+            "modality",
+            format!("the map keeps no {part} for {:?} re-ranking with modality {:?}", q.rerank, q.modality),
+        )
+        .into());
+    }
+    if q.modality != Modality::Both && usable.len() < wanted.len() {
+        return Err(Invalid::new("modality", format!("the map keeps no {} {part}", wanted[0].name())).into());
+    }
+    for m in &usable {
+        let f = q.local(*m);
+        let missing = match q.rerank {
+            Rerank::Superfeatures => f.superfeatures.is_empty(),
+            _ => f.descriptors.is_empty(),
+        };
+        if missing {
+            return Err(Invalid::new(
+                format!(
+                    "{}.{}",
+                    m.name(),
+                    if q.rerank == Rerank::Superfeatures { "superfeatures" } else { "descriptors" }
+                ),
+                format!(
+                    "the query has no {} {part}, needed for {:?} re-ranking (or choose another modality)",
+                    m.name(),
+                    q.rerank
+                ),
+            )
+            .into());
+        }
+    }
+    let scoring = q.params.scoring.unwrap_or(Scoring::Count);
+    match (q.rerank, scoring) {
+        (Rerank::Ransac, Scoring::Normalized) => {
+            Err(Invalid::new("scoring", "SCORING_NORMALIZED applies to RERANK_SUPERFEATURES").into())
+        }
+        (Rerank::Superfeatures, Scoring::Fused) => {
+            Err(Invalid::new("scoring", "SCORING_FUSED applies to RERANK_RANSAC").into())
+        }
+        _ => Ok(usable),
+    }
+}
+
+fn points<const D: usize>(kp: &[f32], rows: impl Iterator<Item = usize>) -> Vec<[f64; D]> {
+    rows.map(|r| std::array::from_fn(|k| kp[r * D + k] as f64)).collect()
+}
+
+fn add_note(h: &mut Hit, note: String) {
+    if !h.note.is_empty() {
+        h.note.push_str("; ");
+    }
+    h.note.push_str(&note);
+}
+
+/// Verifies one modality geometrically; returns (inliers, matches) and fills the model.
+fn ransac_one(schema: &MapSchema, q: &Query, m: LocalModality, cand: &LocalFeatures, h: &mut Hit) -> (u32, usize) {
+    let s = schema.local(m);
+    if cand.descriptors.is_empty() {
+        add_note(h, format!("candidate has no {} keypoints", m.name()));
+        return (0, 0);
+    }
+    let qf = q.local(m);
+    let matches =
+        matching::match_descriptors(&qf.descriptors, &cand.descriptors, s.descriptor_dim, q.params.ratio_test);
+    let (min, threshold) = match m {
+        LocalModality::Vision => (
+            q.params.min_matches_vision.unwrap_or(DEFAULT_MIN_MATCHES_VISION),
+            q.params.inlier_threshold_vision.unwrap_or(DEFAULT_INLIER_THRESHOLD_VISION),
+        ),
+        LocalModality::Lidar => (
+            q.params.min_matches_lidar.unwrap_or(DEFAULT_MIN_MATCHES_LIDAR),
+            q.params.inlier_threshold_lidar.unwrap_or(DEFAULT_INLIER_THRESHOLD_LIDAR),
+        ),
+    };
+    if matches.len() < min as usize {
+        add_note(h, format!("{}: {} matches, fewer than the minimum {min}", m.name(), matches.len()));
+        return (0, matches.len());
+    }
+    let params = RansacParams::new(threshold as f64, seed_for(q.seed, h.place_id, m));
+    let inliers = match m {
+        LocalModality::Vision => {
+            let src = points::<2>(&qf.keypoints, matches.iter().map(|c| c.query));
+            let dst = points::<2>(&cand.keypoints, matches.iter().map(|c| c.candidate));
+            homography::ransac(&src, &dst, &params).map(|fit| {
+                h.homography = Some(fit.model);
+                fit.inliers.len()
+            })
+        }
+        LocalModality::Lidar => {
+            let src = points::<3>(&qf.keypoints, matches.iter().map(|c| c.query));
+            let dst = points::<3>(&cand.keypoints, matches.iter().map(|c| c.candidate));
+            rigid::ransac(&src, &dst, &params).map(|fit| {
+                h.rigid_transform = Some(fit.model.matrix());
+                fit.inliers.len()
+            })
+        }
+    };
+    match inliers {
+        Some(n) => (n as u32, matches.len()),
+        None => {
+            add_note(h, format!("{}: no geometric model with enough support", m.name()));
+            (0, matches.len())
+        }
+    }
+}
+
+fn score_ransac(schema: &MapSchema, q: &Query, mods: &[LocalModality], place: &Place, h: &mut Hit) {
+    let mut fused = -(h.global_distance as f64);
+    for &m in mods {
+        let (inliers, matches) = ransac_one(schema, q, m, place.local(m), h);
+        match m {
+            LocalModality::Vision => {
+                h.inliers_vision = inliers;
+                let n = q.vision.keypoints.len() / schema.vision.keypoint_dim.max(1);
+                fused += if n > 0 { inliers as f64 / n as f64 } else { 0.0 };
+            }
+            LocalModality::Lidar => {
+                h.inliers_lidar = inliers;
+                fused += if matches > 0 { inliers as f64 / matches as f64 } else { 0.0 };
+            }
+        }
+    }
+    h.score = match q.params.scoring.unwrap_or(Scoring::Count) {
+        Scoring::Fused => fused as f32,
+        _ => (h.inliers_vision + h.inliers_lidar) as f32,
+    };
+}
+
+fn score_superfeatures(schema: &MapSchema, q: &Query, mods: &[LocalModality], place: &Place, h: &mut Hit) {
+    let tau = q.params.superfeature_ratio.unwrap_or(DEFAULT_SUPERFEATURE_RATIO);
+    let normalized = q.params.scoring == Some(Scoring::Normalized);
+    let mut score = 0.0f64;
+    for &m in mods {
+        let s = schema.local(m);
+        let cand = &place.local(m).superfeatures;
+        if cand.is_empty() {
+            add_note(h, format!("candidate has no {} superfeatures", m.name()));
+            continue;
+        }
+        let n = superfeatures::count_matches(&q.local(m).superfeatures, cand, s.superfeature_dim, tau);
+        h.superfeature_matches += n as u32;
+        score += if normalized { n as f64 / s.superfeature_count as f64 } else { n as f64 };
+    }
+    h.score = score as f32;
+}
+
+/// Re-scores the candidates by local features, re-orders them (score, then global
+/// distance, then id) and decides `is_match = score > θ` where θ is set.
+pub(super) fn rerank(engine: &Engine, map: &str, schema: &MapSchema, q: &Query, hits: Vec<Hit>) -> Result<Vec<Hit>> {
+    let mods = modalities(schema, q)?;
+    let scored: Vec<Result<Option<Hit>>> = engine.pool.install(|| {
+        hits.into_par_iter()
+            .map(|mut h| {
+                // A candidate deleted since the global stage simply drops out.
+                let Some(place) = engine.store.get_place(map, h.place_id, true)? else { return Ok(None) };
+                h.score = 0.0;
+                match q.rerank {
+                    Rerank::Superfeatures => score_superfeatures(schema, q, &mods, &place, &mut h),
+                    _ => score_ransac(schema, q, &mods, &place, &mut h),
+                }
+                Ok(Some(h))
+            })
+            .collect()
+    });
+    let mut out = Vec::with_capacity(scored.len());
+    for r in scored {
+        if let Some(h) = r.map_err(|e: Error| e)? {
+            out.push(h);
+        }
+    }
+    out.sort_by(|a, b| {
+        b.score
+            .total_cmp(&a.score)
+            .then(a.global_distance.total_cmp(&b.global_distance))
+            .then(a.place_id.cmp(&b.place_id))
+    });
+    if let Some(t) = q.params.threshold {
+        out.iter_mut().for_each(|h| h.is_match = h.score > t);
+    }
+    Ok(out)
 }

@@ -55,6 +55,19 @@ pub struct RerankParams {
     pub inlier_threshold_lidar: Option<f32>,
     pub ratio_test: Option<f32>,
     pub superfeature_ratio: Option<f32>,
+    pub scoring: Option<Scoring>,
+}
+
+/// How re-ranked candidates are scored; higher is better in every mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Scoring {
+    /// RANSAC: `inliers_vision + inliers_lidar`; Super-features: matches summed.
+    Count,
+    /// RANSAC only: the UMF reference code's fused score, negated so higher is better:
+    /// `inliers_vision / query_vision_keypoints + inliers_lidar / lidar_matches − global_distance`.
+    Fused,
+    /// Super-features only: `matches / superfeature_count` per modality, summed.
+    Normalized,
 }
 
 impl RerankParams {
@@ -68,6 +81,7 @@ impl RerankParams {
             inlier_threshold_lidar: over.inlier_threshold_lidar.or(self.inlier_threshold_lidar),
             ratio_test: over.ratio_test.or(self.ratio_test),
             superfeature_ratio: over.superfeature_ratio.or(self.superfeature_ratio),
+            scoring: over.scoring.or(self.scoring),
         }
     }
 }

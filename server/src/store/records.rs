@@ -44,6 +44,9 @@ pub struct DefaultsRecord {
     pub ratio_test: Option<f32>,
     #[prost(float, optional, tag = "7")]
     pub superfeature_ratio: Option<f32>,
+    /// 1 count, 2 fused, 3 normalised.
+    #[prost(uint32, optional, tag = "8")]
+    pub scoring: Option<u32>,
 }
 
 /// A map's catalog entry: what never changes after creation.
@@ -208,6 +211,11 @@ impl MapRecord {
                 inlier_threshold_lidar: d.inlier_threshold_lidar,
                 ratio_test: d.ratio_test,
                 superfeature_ratio: d.superfeature_ratio,
+                scoring: d.scoring.map(|s| match s {
+                    model::Scoring::Count => 1,
+                    model::Scoring::Fused => 2,
+                    model::Scoring::Normalized => 3,
+                }),
             }),
             created_ns,
         }
@@ -233,6 +241,12 @@ impl MapRecord {
                 inlier_threshold_lidar: d.inlier_threshold_lidar,
                 ratio_test: d.ratio_test,
                 superfeature_ratio: d.superfeature_ratio,
+                scoring: match d.scoring {
+                    Some(1) => Some(model::Scoring::Count),
+                    Some(2) => Some(model::Scoring::Fused),
+                    Some(3) => Some(model::Scoring::Normalized),
+                    _ => None,
+                },
             },
         })
     }

@@ -1,0 +1,226 @@
+//! Rigid SE(3) transform between matched 3-D points, robustly (RANSAC).
+//!
+//! Fits are Kabsch/Umeyama without scale: centre both sets, SVD of the 3×3 covariance
+//! H = Σ (p − p̄)(q − q̄)ᵀ = U S Vᵀ, R = V diag(1, 1, sign det(V Uᵀ)) Uᵀ (the sign fix
+//! keeps R a rotation, never a reflection), t = q̄ − R p̄.
+//!
+//! A rigid motion preserves distances, so a 3-point sample whose pairwise distances
+//! differ between the two sets by more than twice the inlier threshold cannot be all
+//! inliers; checking that first skips almost every solve on a wrong candidate.
+
+use super::ransac::{self, Estimator, Fit, RansacParams};
+use faer::Mat;
+
+/// Rotation (row-major 3×3) and translation: `q = R p + t`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Rigid {
+    pub r: [f64; 9],
+    pub t: [f64; 3],
+}
+
+/// Fewest inliers for a rigid transform to count as verified (beyond a 3-point sample).
+pub const MIN_INLIERS: usize = 6;
+
+impl Rigid {
+    pub fn apply(&self, p: [f64; 3]) -> [f64; 3] {
+        let r = &self.r;
+        std::array::from_fn(|i| r[i * 3] * p[0] + r[i * 3 + 1] * p[1] + r[i * 3 + 2] * p[2] + self.t[i])
+    }
+
+    /// Row-major homogeneous 4×4.
+    pub fn matrix(&self) -> [f64; 16] {
+        let (r, t) = (&self.r, &self.t);
+        [r[0], r[1], r[2], t[0], r[3], r[4], r[5], t[1], r[6], r[7], r[8], t[2], 0.0, 0.0, 0.0, 1.0]
+    }
+}
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn norm2(a: [f64; 3]) -> f64 {
+    a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
+}
+
+fn collinear(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> bool {
+    let (u, v) = (sub(b, a), sub(c, a));
+    let x = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+    let scale = norm2(u) * norm2(v);
+    scale == 0.0 || norm2(x) <= 1e-6 * scale
+}
+
+/// Least-squares rigid transform on the correspondences `idx` (at least 3).
+pub fn fit_kabsch(src: &[[f64; 3]], dst: &[[f64; 3]], idx: &[usize]) -> Option<Rigid> {
+    if idx.len() < 3 {
+        return None;
+    }
+    let n = idx.len() as f64;
+    let mean = |p: &[[f64; 3]]| -> [f64; 3] {
+        let s = idx.iter().fold([0.0; 3], |a, &i| [a[0] + p[i][0], a[1] + p[i][1], a[2] + p[i][2]]);
+        [s[0] / n, s[1] / n, s[2] / n]
+    };
+    let (ps, qs) = (mean(src), mean(dst));
+    let mut h = [0.0f64; 9];
+    for &i in idx {
+        let (p, q) = (sub(src[i], ps), sub(dst[i], qs));
+        for a in 0..3 {
+            for b in 0..3 {
+                h[a * 3 + b] += p[a] * q[b];
+            }
+        }
+    }
+    let svd = Mat::<f64>::from_fn(3, 3, |i, j| h[i * 3 + j]).svd().ok()?;
+    let (u, v) = (svd.U(), svd.V());
+    // d = sign det(V Uᵀ) = sign(det V · det U).
+    let det3 = |m: faer::MatRef<'_, f64>| {
+        m[(0, 0)] * (m[(1, 1)] * m[(2, 2)] - m[(1, 2)] * m[(2, 1)])
+            - m[(0, 1)] * (m[(1, 0)] * m[(2, 2)] - m[(1, 2)] * m[(2, 0)])
+            + m[(0, 2)] * (m[(1, 0)] * m[(2, 1)] - m[(1, 1)] * m[(2, 0)])
+    };
+    let d = if det3(u) * det3(v) < 0.0 { -1.0 } else { 1.0 };
+    let r: [f64; 9] = std::array::from_fn(|k| {
+        let (i, j) = (k / 3, k % 3);
+        v[(i, 0)] * u[(j, 0)] + v[(i, 1)] * u[(j, 1)] + d * v[(i, 2)] * u[(j, 2)]
+    });
+    let rp = [
+        r[0] * ps[0] + r[1] * ps[1] + r[2] * ps[2],
+        r[3] * ps[0] + r[4] * ps[1] + r[5] * ps[2],
+        r[6] * ps[0] + r[7] * ps[1] + r[8] * ps[2],
+    ];
+    let rigid = Rigid { r, t: sub(qs, rp) };
+    (rigid.r.iter().chain(rigid.t.iter()).all(|x| x.is_finite())).then_some(rigid)
+}
+
+struct Problem<'a> {
+    src: &'a [[f64; 3]],
+    dst: &'a [[f64; 3]],
+    threshold: f64,
+}
+
+impl Estimator for Problem<'_> {
+    type Model = Rigid;
+    const SAMPLE: usize = 3;
+
+    fn sample_ok(&self, s: &[usize]) -> bool {
+        let (p, q) = (self.src, self.dst);
+        let slack = 2.0 * self.threshold;
+        let consistent = [(0, 1), (0, 2), (1, 2)].iter().all(|&(a, b)| {
+            let dp = norm2(sub(p[s[a]], p[s[b]])).sqrt();
+            let dq = norm2(sub(q[s[a]], q[s[b]])).sqrt();
+            (dp - dq).abs() <= slack
+        });
+        consistent && !collinear(p[s[0]], p[s[1]], p[s[2]]) && !collinear(q[s[0]], q[s[1]], q[s[2]])
+    }
+
+    fn fit(&self, idx: &[usize]) -> Option<Rigid> {
+        fit_kabsch(self.src, self.dst, idx)
+    }
+
+    fn residual2(&self, m: &Rigid, i: usize) -> f64 {
+        norm2(sub(m.apply(self.src[i]), self.dst[i]))
+    }
+
+    fn len(&self) -> usize {
+        self.src.len()
+    }
+}
+
+/// Robust rigid transform `src → dst` with its inliers, or `None` when no model has at
+/// least [`MIN_INLIERS`] support.
+pub fn ransac(src: &[[f64; 3]], dst: &[[f64; 3]], params: &RansacParams) -> Option<Fit<Rigid>> {
+    let n = src.len().min(dst.len());
+    let problem = Problem { src: &src[..n], dst: &dst[..n], threshold: params.threshold };
+    let fit = ransac::run(&problem, params)?;
+    (fit.inliers.len() >= MIN_INLIERS).then_some(fit)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use rand::{rngs::StdRng, Rng, SeedableRng};
+
+    fn random_rotation(rng: &mut StdRng) -> [f64; 9] {
+        let q: [f64; 4] = std::array::from_fn(|_| rng.random_range(-1.0..1.0));
+        let n = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let [w, x, y, z] = q.map(|v| v / n);
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - w * z),
+            2.0 * (x * z + w * y),
+            2.0 * (x * y + w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - w * x),
+            2.0 * (x * z - w * y),
+            2.0 * (y * z + w * x),
+            1.0 - 2.0 * (x * x + y * y),
+        ]
+    }
+
+    fn rotation_angle_deg(a: &[f64; 9], b: &[f64; 9]) -> f64 {
+        // trace(Aᵀ B) = 1 + 2 cos θ
+        let tr: f64 = (0..3).map(|i| (0..3).map(|k| a[k * 3 + i] * b[k * 3 + i]).sum::<f64>()).sum();
+        ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
+    }
+
+    fn scene(seed: u64, n: usize, share: f64, noise: f64) -> (Rigid, Vec<[f64; 3]>, Vec<[f64; 3]>, usize) {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let truth = Rigid { r: random_rotation(&mut rng), t: std::array::from_fn(|_| rng.random_range(-10.0..10.0)) };
+        let outliers = (n as f64 * share).round() as usize;
+        let (mut src, mut dst) = (Vec::new(), Vec::new());
+        for k in 0..n {
+            let p: [f64; 3] = std::array::from_fn(|_| rng.random_range(-30.0..30.0));
+            src.push(p);
+            if k < n - outliers {
+                let q = truth.apply(p);
+                dst.push(std::array::from_fn(|i| q[i] + rng.random_range(-1.0..1.0) * noise));
+            } else {
+                dst.push(std::array::from_fn(|_| rng.random_range(-40.0..40.0)));
+            }
+        }
+        (truth, src, dst, n - outliers)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+
+        #[test]
+        fn recovers_random_rigid_transforms_among_outliers(seed in 0u64..10_000, share in 0.3f64..0.7) {
+            let (truth, src, dst, true_n) = scene(seed, 150, share, 0.03);
+            let fit = ransac(&src, &dst, &RansacParams::new(0.3, seed)).expect("a model");
+            let found = fit.inliers.iter().filter(|&&i| i < true_n).count();
+            prop_assert!(found as f64 >= 0.95 * true_n as f64, "found {found} of {true_n}");
+            prop_assert!(rotation_angle_deg(&truth.r, &fit.model.r) < 0.5);
+            let dt = norm2(sub(truth.t, fit.model.t)).sqrt();
+            prop_assert!(dt < 0.1, "translation off by {dt:.3} m");
+            let det = fit.model.r[0] * (fit.model.r[4] * fit.model.r[8] - fit.model.r[5] * fit.model.r[7])
+                - fit.model.r[1] * (fit.model.r[3] * fit.model.r[8] - fit.model.r[5] * fit.model.r[6])
+                + fit.model.r[2] * (fit.model.r[3] * fit.model.r[7] - fit.model.r[4] * fit.model.r[6]);
+            prop_assert!((det - 1.0).abs() < 1e-9, "a rotation, not a reflection");
+        }
+    }
+
+    #[test]
+    fn kabsch_is_exact_without_noise_even_for_a_mirror_configuration() {
+        let (truth, src, dst, _) = scene(5, 20, 0.0, 0.0);
+        let idx: Vec<usize> = (0..20).collect();
+        let got = fit_kabsch(&src, &dst, &idx).unwrap();
+        assert!(rotation_angle_deg(&truth.r, &got.r) < 1e-4);
+        // Planar points: the covariance is rank 2 and the reflection fix must pick R.
+        let planar: Vec<[f64; 3]> = src.iter().map(|p| [p[0], p[1], 0.0]).collect();
+        let moved: Vec<[f64; 3]> = planar.iter().map(|p| truth.apply(*p)).collect();
+        let got = fit_kabsch(&planar, &moved, &idx).unwrap();
+        assert!(rotation_angle_deg(&truth.r, &got.r) < 1e-4);
+    }
+
+    #[test]
+    fn degenerate_inputs_give_no_model() {
+        let p = RansacParams::new(0.3, 1);
+        assert!(ransac(&[[0.0; 3]; 2], &[[0.0; 3]; 2], &p).is_none());
+        let line: Vec<[f64; 3]> = (0..40).map(|i| [i as f64, 0.0, 0.0]).collect();
+        assert!(ransac(&line, &line, &p).is_none());
+        assert!(ransac(&[[1.0, 2.0, 3.0]; 40], &[[1.0, 2.0, 3.0]; 40], &p).is_none());
+        let (_, src, dst, _) = scene(3, 100, 1.0, 0.0);
+        assert!(ransac(&src, &dst, &p).is_none());
+    }
+}

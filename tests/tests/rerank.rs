@@ -1,0 +1,264 @@
+//! Re-ranking through the real server: a look-alike place wins the global stage, and
+//! RANSAC or Super-feature matching puts the true revisit on top.
+
+use placedb_client::{channel, pb, Client};
+use placedb_tests::{random_vec, Server};
+use rand::{rngs::StdRng, Rng, SeedableRng};
+use tonic::Code;
+
+const VD: usize = 16; // vision descriptor dim
+const LD: usize = 8; // LiDAR descriptor dim
+const SF: usize = 12; // Super-features per modality
+const SD: usize = 6; // Super-feature dim
+
+fn map_schema() -> pb::MapSchema {
+    pb::MapSchema {
+        channels: vec![channel("g", 8, pb::Metric::L2)],
+        vision: Some(pb::LocalSchema {
+            descriptor_dim: VD as u32,
+            keypoint_dim: 2,
+            superfeature_dim: SD as u32,
+            superfeature_count: SF as u32,
+        }),
+        lidar: Some(pb::LocalSchema {
+            descriptor_dim: LD as u32,
+            keypoint_dim: 3,
+            superfeature_dim: SD as u32,
+            superfeature_count: SF as u32,
+        }),
+        defaults: Some(pb::RerankDefaults { threshold: Some(20.0), ..Default::default() }),
+    }
+}
+
+fn random_local(rng: &mut StdRng, nv: usize, nl: usize) -> (pb::LocalFeatures, pb::LocalFeatures) {
+    let vision = pb::LocalFeatures {
+        keypoints: (0..nv * 2).map(|_| rng.random_range(0.0..224.0)).collect(),
+        descriptors: random_vec(rng, nv * VD),
+        superfeatures: random_vec(rng, SF * SD),
+        ..Default::default()
+    };
+    let lidar = pb::LocalFeatures {
+        keypoints: (0..nl * 3).map(|_| rng.random_range(-30.0..30.0)).collect(),
+        descriptors: random_vec(rng, nl * LD),
+        superfeatures: random_vec(rng, SF * SD),
+        ..Default::default()
+    };
+    (vision, lidar)
+}
+
+fn place(global: Vec<f32>, local: (pb::LocalFeatures, pb::LocalFeatures)) -> pb::Place {
+    pb::Place {
+        robot_id: "rover".into(),
+        global_descriptors: [("g".to_string(), pb::Vector { values: global })].into(),
+        vision: Some(local.0),
+        lidar: Some(local.1),
+        pose: Some(pb::Pose { qw: 1.0, ..Default::default() }),
+        ..Default::default()
+    }
+}
+
+// Ground truth of the revisit: candidate pixels = H · query pixels, candidate points = R q + t.
+const H: [f64; 9] = [0.95, -0.12, 12.0, 0.10, 0.97, -8.0, 1e-4, -5e-5, 1.0];
+const ANGLE: f64 = 0.4; // rad about z
+const T: [f64; 3] = [1.5, -2.0, 0.3];
+
+/// A query that revisits `truth` (70 % of its keypoints re-observed, the rest new).
+fn revisit(rng: &mut StdRng, truth: &pb::Place, global: Vec<f32>) -> pb::QueryRequest {
+    let tv = truth.vision.as_ref().unwrap();
+    let tl = truth.lidar.as_ref().unwrap();
+    let mut vision = pb::LocalFeatures::default();
+    let hinv = invert3(&H);
+    for i in 0..tv.keypoints.len() / 2 {
+        let (u, v, d) = if i % 10 < 7 {
+            let p = apply_h(&hinv, [tv.keypoints[2 * i] as f64, tv.keypoints[2 * i + 1] as f64]);
+            let d: Vec<f32> =
+                tv.descriptors[i * VD..(i + 1) * VD].iter().map(|x| x + rng.random_range(-0.02..0.02)).collect();
+            (p[0] + rng.random_range(-0.5..0.5), p[1] + rng.random_range(-0.5..0.5), d)
+        } else {
+            (rng.random_range(0.0..224.0), rng.random_range(0.0..224.0), random_vec(rng, VD))
+        };
+        vision.keypoints.extend([u as f32, v as f32]);
+        vision.descriptors.extend(d);
+    }
+    let (c, s) = (ANGLE.cos(), ANGLE.sin());
+    let mut lidar = pb::LocalFeatures::default();
+    for i in 0..tl.keypoints.len() / 3 {
+        let p: [f64; 3] = std::array::from_fn(|k| tl.keypoints[3 * i + k] as f64);
+        if i % 10 < 7 {
+            // q = Rᵀ (p − t)
+            let d = [p[0] - T[0], p[1] - T[1], p[2] - T[2]];
+            let q = [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]];
+            lidar.keypoints.extend(q.iter().map(|x| (*x + rng.random_range(-0.02..0.02)) as f32));
+            lidar
+                .descriptors
+                .extend(tl.descriptors[i * LD..(i + 1) * LD].iter().map(|x| x + rng.random_range(-0.02..0.02)));
+        } else {
+            lidar.keypoints.extend((0..3).map(|_| rng.random_range(-30.0f32..30.0)));
+            lidar.descriptors.extend(random_vec(rng, LD));
+        }
+    }
+    vision.superfeatures = tv.superfeatures.iter().map(|x| x + rng.random_range(-0.01..0.01)).collect();
+    lidar.superfeatures = tl.superfeatures.iter().map(|x| x + rng.random_range(-0.01..0.01)).collect();
+    pb::QueryRequest {
+        map: "m".into(),
+        global_descriptor: global,
+        vision: Some(vision),
+        lidar: Some(lidar),
+        k: 3,
+        ..Default::default()
+    }
+}
+
+fn apply_h(h: &[f64; 9], x: [f64; 2]) -> [f64; 2] {
+    let w = h[6] * x[0] + h[7] * x[1] + h[8];
+    [(h[0] * x[0] + h[1] * x[1] + h[2]) / w, (h[3] * x[0] + h[4] * x[1] + h[5]) / w]
+}
+
+fn invert3(m: &[f64; 9]) -> [f64; 9] {
+    let det =
+        m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) + m[2] * (m[3] * m[7] - m[4] * m[6]);
+    let adj = [
+        m[4] * m[8] - m[5] * m[7],
+        m[2] * m[7] - m[1] * m[8],
+        m[1] * m[5] - m[2] * m[4],
+        m[5] * m[6] - m[3] * m[8],
+        m[0] * m[8] - m[2] * m[6],
+        m[2] * m[3] - m[0] * m[5],
+        m[3] * m[7] - m[4] * m[6],
+        m[1] * m[6] - m[0] * m[7],
+        m[0] * m[4] - m[1] * m[3],
+    ];
+    adj.map(|v| v / det)
+}
+
+/// A map where the look-alike (id 2) has the query's exact global descriptor and the
+/// true place (id 1) is only fifth by global distance.
+async fn aliased_map(c: &Client, rng: &mut StdRng) -> pb::QueryRequest {
+    c.create_map("m", map_schema()).await.unwrap();
+    let q_global = random_vec(rng, 8);
+    let near =
+        |rng: &mut StdRng, r: f32| -> Vec<f32> { q_global.iter().map(|x| x + rng.random_range(-r..r)).collect() };
+    let truth = place(near(rng, 0.4), random_local(rng, 150, 120));
+    let mut batch = vec![truth.clone(), place(q_global.clone(), random_local(rng, 150, 120))];
+    batch.extend((0..3).map(|_| place(near(rng, 0.1), random_local(rng, 150, 120))));
+    batch.extend((0..20).map(|_| place(random_vec(rng, 8), random_local(rng, 150, 120))));
+    c.add_places("m", batch).await.unwrap();
+    revisit(rng, &truth, q_global)
+}
+
+#[tokio::test]
+async fn ransac_puts_the_true_place_first_with_its_transform() {
+    let s = Server::start().await;
+    let c = s.client().await;
+    let mut rng = StdRng::seed_from_u64(21);
+    let q = aliased_map(&c, &mut rng).await;
+
+    let global = c.query(q.clone()).await.unwrap();
+    assert_eq!(global.hits[0].place_id, 2, "the look-alike wins globally");
+    assert!(global.hits.iter().all(|h| h.place_id != 1), "the true place is outside the global top-3");
+
+    let resp = c.query(pb::QueryRequest { rerank: pb::Rerank::Ransac as i32, ..q.clone() }).await.unwrap();
+    let top = &resp.hits[0];
+    assert_eq!(top.place_id, 1, "{:?}", resp.hits);
+    assert!(top.is_match && !resp.hits[1].is_match, "map default θ = 20 separates them");
+    assert!(top.inliers_vision >= 95 && top.inliers_lidar >= 75, "{top:?}");
+    assert_eq!(top.score, (top.inliers_vision + top.inliers_lidar) as f32);
+    for x in [[0.0, 0.0], [224.0, 224.0], [100.0, 50.0]] {
+        let (a, b) = (apply_h(&H, x), apply_h(top.homography.as_slice().try_into().unwrap(), x));
+        assert!(((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() < 2.0, "homography at {x:?}");
+    }
+    let t = &top.rigid_transform;
+    assert_eq!(t.len(), 16);
+    assert!((t[0] - ANGLE.cos()).abs() < 0.01 && (t[4] - ANGLE.sin()).abs() < 0.01, "{t:?}");
+    assert!((t[3] - T[0]).abs() < 0.05 && (t[7] - T[1]).abs() < 0.05 && (t[11] - T[2]).abs() < 0.05, "{t:?}");
+    assert!(resp.timing.unwrap().rerank_ms > 0.0);
+
+    // Reproducible: same inputs and seed, same answer.
+    let again = c.query(pb::QueryRequest { rerank: pb::Rerank::Ransac as i32, ..q.clone() }).await.unwrap();
+    assert_eq!(again.hits, resp.hits);
+
+    // One modality at a time, and the fused score of the reference code.
+    let lidar = c
+        .query(pb::QueryRequest {
+            rerank: pb::Rerank::Ransac as i32,
+            modality: pb::Modality::Lidar as i32,
+            ..q.clone()
+        })
+        .await
+        .unwrap();
+    assert_eq!((lidar.hits[0].place_id, lidar.hits[0].inliers_vision), (1, 0));
+    let fused = c
+        .query(pb::QueryRequest {
+            rerank: pb::Rerank::Ransac as i32,
+            scoring: pb::Scoring::Fused as i32,
+            threshold: Some(0.5),
+            ..q.clone()
+        })
+        .await
+        .unwrap();
+    assert_eq!(fused.hits[0].place_id, 1);
+    assert!(fused.hits[0].score > 0.5 && fused.hits[0].score < 2.0, "{:?}", fused.hits[0]);
+
+    // A gate above what any candidate reaches scores everything 0, with a reason.
+    let gated = c
+        .query(pb::QueryRequest {
+            rerank: pb::Rerank::Ransac as i32,
+            min_matches_vision: Some(500),
+            min_matches_lidar: Some(500),
+            ..q.clone()
+        })
+        .await
+        .unwrap();
+    assert!(gated.hits.iter().all(|h| h.score == 0.0 && h.note.contains("fewer than the minimum")));
+}
+
+#[tokio::test]
+async fn superfeatures_put_the_true_place_first() {
+    let s = Server::start().await;
+    let c = s.client().await;
+    let mut rng = StdRng::seed_from_u64(22);
+    let q = aliased_map(&c, &mut rng).await;
+    let resp = c.query(pb::QueryRequest { rerank: pb::Rerank::Superfeatures as i32, ..q.clone() }).await.unwrap();
+    assert_eq!(resp.hits[0].place_id, 1);
+    assert_eq!(resp.hits[0].superfeature_matches, 2 * SF as u32, "every Super-feature of both modalities pairs up");
+    assert!(resp.hits[1].superfeature_matches < SF as u32 / 2, "{:?}", resp.hits[1]);
+    let norm = c
+        .query(pb::QueryRequest {
+            rerank: pb::Rerank::Superfeatures as i32,
+            scoring: pb::Scoring::Normalized as i32,
+            ..q.clone()
+        })
+        .await
+        .unwrap();
+    assert_eq!(norm.hits[0].score, 2.0, "1.0 per modality");
+    // Over REST too, enums by name.
+    let mut body = serde_json::to_value(pb::QueryRequest { rerank: pb::Rerank::Superfeatures as i32, ..q }).unwrap();
+    body["rerank"] = "RERANK_SUPERFEATURES".into();
+    let (status, v) = s.http_json("POST", "/v1/maps/m/query", Some(&body.to_string())).await;
+    assert_eq!(status, 200, "{v}");
+    assert_eq!(v["hits"][0]["place_id"], "1");
+}
+
+#[tokio::test]
+async fn missing_local_parts_are_explained() {
+    let s = Server::start().await;
+    let c = s.client().await;
+    let mut rng = StdRng::seed_from_u64(23);
+    let q = aliased_map(&c, &mut rng).await;
+    let no_lidar = pb::QueryRequest { lidar: None, rerank: pb::Rerank::Ransac as i32, ..q.clone() };
+    let e = c.query(no_lidar.clone()).await.unwrap_err();
+    assert_eq!(e.code(), Some(Code::InvalidArgument));
+    assert!(e.to_string().contains("lidar.descriptors"), "{e}");
+    // Choosing the modality the query has is fine.
+    let ok = c.query(pb::QueryRequest { modality: pb::Modality::Vision as i32, ..no_lidar }).await.unwrap();
+    assert_eq!(ok.hits[0].place_id, 1);
+
+    // A candidate without LiDAR features scores 0 for it and says so.
+    let (vision, _) = random_local(&mut rng, 10, 0);
+    let bare = pb::Place { lidar: None, ..place(q.global_descriptor.clone(), (vision, pb::LocalFeatures::default())) };
+    let id = c.add_places("m", vec![bare]).await.unwrap().ids[0];
+    let resp = c.query(pb::QueryRequest { rerank: pb::Rerank::Ransac as i32, k: 10, ..q }).await.unwrap();
+    let hit = resp.hits.iter().find(|h| h.place_id == id).unwrap();
+    assert_eq!(hit.inliers_lidar, 0);
+    assert!(hit.note.contains("candidate has no lidar keypoints"), "{}", hit.note);
+}
