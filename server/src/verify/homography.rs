@@ -73,12 +73,11 @@ fn null_vector_8x9(mut a: [[f64; 9]; 8]) -> Option<[f64; 9]> {
             a.iter_mut().for_each(|row| row.swap(k, pc));
             cols.swap(k, pc);
         }
-        for r in k + 1..8 {
-            let f = a[r][k] / a[k][k];
+        let pivot = a[k];
+        for row in a.iter_mut().skip(k + 1) {
+            let f = row[k] / pivot[k];
             if f != 0.0 {
-                for c in k..9 {
-                    a[r][c] -= f * a[k][c];
-                }
+                row[k..].iter_mut().zip(&pivot[k..]).for_each(|(x, p)| *x -= f * p);
             }
         }
     }
@@ -184,7 +183,7 @@ impl Estimator for Problem<'_> {
         }
     }
 
-    fn len(&self) -> usize {
+    fn correspondences(&self) -> usize {
         self.src.len()
     }
 }

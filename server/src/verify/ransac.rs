@@ -42,7 +42,8 @@ pub trait Estimator {
     fn fit(&self, idx: &[usize]) -> Option<Self::Model>;
     /// Squared residual of correspondence `i` under `m` (∞ when undefined).
     fn residual2(&self, m: &Self::Model, i: usize) -> f64;
-    fn len(&self) -> usize;
+    /// Number of correspondences.
+    fn correspondences(&self) -> usize;
 }
 
 /// Samples needed so that, with inlier ratio `w`, an all-inlier sample of size `s` has
@@ -64,7 +65,7 @@ pub fn needed_iterations(w: f64, s: usize, confidence: f64, cap: usize) -> usize
 }
 
 fn inliers_of<E: Estimator>(e: &E, m: &E::Model, t2: f64) -> Vec<usize> {
-    (0..e.len()).filter(|&i| e.residual2(m, i) <= t2).collect()
+    (0..e.correspondences()).filter(|&i| e.residual2(m, i) <= t2).collect()
 }
 
 /// Re-fits on the inliers while that does not lose support (at most a few rounds): the
@@ -88,7 +89,7 @@ fn local_optimise<E: Estimator>(e: &E, mut best: Fit<E::Model>, t2: f64) -> Fit<
 /// Runs RANSAC; `None` when there are fewer correspondences than a minimal sample or
 /// no sample gave a model.
 pub fn run<E: Estimator>(e: &E, p: &RansacParams) -> Option<Fit<E::Model>> {
-    let n = e.len();
+    let n = e.correspondences();
     if n < E::SAMPLE {
         return None;
     }

@@ -120,7 +120,7 @@ impl Estimator for Problem<'_> {
         norm2(sub(m.apply(self.src[i]), self.dst[i]))
     }
 
-    fn len(&self) -> usize {
+    fn correspondences(&self) -> usize {
         self.src.len()
     }
 }
