@@ -2,6 +2,7 @@
 //! mutual nearest neighbours with an optional Lowe ratio test. Shared by RANSAC
 //! verification and Super-feature matching.
 
+use crate::index::dot;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
@@ -15,47 +16,78 @@ pub struct Match {
 }
 
 /// Squared L2 distances between the rows of `a` and of `b` (both row-major, `dim`
-/// wide), as a row-major `|a| × |b|` matrix: `‖x‖² + ‖y‖² − 2⟨x, y⟩`, with the inner
-/// products from one GEMM.
+/// wide), as a row-major `|a| × |b|` matrix: `‖x‖² + ‖y‖² − 2⟨x, y⟩`, the norms written
+/// first and the inner products accumulated onto them by one GEMM. Rounding can leave
+/// entries a hair below zero; consumers clamp where it matters.
 pub fn squared_distances(a: &[f32], b: &[f32], dim: usize) -> Vec<f32> {
     if dim == 0 {
         return Vec::new();
     }
     let (na, nb) = (a.len() / dim, b.len() / dim);
-    let mut d = vec![0.0f32; na * nb];
     if na == 0 || nb == 0 {
-        return d;
+        return vec![0.0; na * nb];
+    }
+    let norms = |m: &[f32], n: usize| -> Vec<f32> {
+        (0..n).map(|i| dot(&m[i * dim..(i + 1) * dim], &m[i * dim..(i + 1) * dim])).collect()
+    };
+    let (sa, sb) = (norms(a, na), norms(b, nb));
+    let mut d = Vec::with_capacity(na * nb);
+    for x in &sa {
+        d.extend(sb.iter().map(|y| x + y));
     }
     let am = MatRef::from_row_major_slice(&a[..na * dim], na, dim);
     let bm = MatRef::from_row_major_slice(&b[..nb * dim], nb, dim);
     let dm = MatMut::from_row_major_slice_mut(&mut d, na, nb);
-    matmul(dm, Accum::Replace, am, bm.transpose(), -2.0f32, Par::Seq);
-    let norms = |m: &[f32], n: usize| -> Vec<f32> {
-        (0..n).map(|i| m[i * dim..(i + 1) * dim].iter().map(|x| x * x).sum()).collect()
-    };
-    let (sa, sb) = (norms(a, na), norms(b, nb));
-    for i in 0..na {
-        let row = &mut d[i * nb..(i + 1) * nb];
-        for (j, v) in row.iter_mut().enumerate() {
-            *v = (*v + sa[i] + sb[j]).max(0.0);
-        }
-    }
+    matmul(dm, Accum::Add, am, bm.transpose(), -2.0f32, Par::Seq);
     d
 }
 
-/// Index and squared distance of the nearest and second-nearest entries of `row`.
-fn two_smallest(row: impl Iterator<Item = f32>) -> (usize, f32, f32) {
-    let (mut best, mut d1, mut d2) = (usize::MAX, f32::INFINITY, f32::INFINITY);
-    for (j, d) in row.enumerate() {
-        if d < d1 {
-            d2 = d1;
-            d1 = d;
-            best = j;
-        } else if d < d2 {
-            d2 = d;
+/// `min` as a plain select: unlike `f32::min` (IEEE minNum, NaN-aware) this lowers to a
+/// single vector instruction. Inputs here are finite.
+#[inline(always)]
+fn lesser(a: f32, b: f32) -> f32 {
+    if b < a {
+        b
+    } else {
+        a
+    }
+}
+
+#[inline(always)]
+fn greater(a: f32, b: f32) -> f32 {
+    if b > a {
+        b
+    } else {
+        a
+    }
+}
+
+/// Index of the smallest value of `row`, that value, and the second-smallest value;
+/// branch-free over 8 lanes so the compiler vectorises it (this pass, not the GEMM,
+/// used to dominate matching). On ties the lowest index wins.
+fn two_smallest(row: &[f32]) -> (usize, f32, f32) {
+    let (mut m1, mut m2, mut i1) = ([f32::INFINITY; 8], [f32::INFINITY; 8], [u32::MAX; 8]);
+    let chunks = row.chunks_exact(8);
+    let rest = chunks.remainder();
+    for (k, c) in chunks.enumerate() {
+        for l in 0..8 {
+            let better = c[l] < m1[l];
+            m2[l] = lesser(m2[l], greater(m1[l], c[l]));
+            i1[l] = if better { (k * 8 + l) as u32 } else { i1[l] };
+            m1[l] = lesser(m1[l], c[l]);
         }
     }
-    (best, d1, d2)
+    let base = row.len() - rest.len();
+    for (k, &x) in rest.iter().enumerate() {
+        m2[0] = lesser(m2[0], greater(m1[0], x));
+        if x < m1[0] {
+            i1[0] = (base + k) as u32;
+        }
+        m1[0] = lesser(m1[0], x);
+    }
+    let best = (0..8).fold(0, |b, l| if m1[l] < m1[b] || (m1[l] == m1[b] && i1[l] < i1[b]) { l } else { b });
+    let d2 = (0..8).filter(|&l| l != best).fold(m2[best], |acc, l| acc.min(m1[l]));
+    (i1[best] as usize, m1[best], d2)
 }
 
 /// Mutual nearest neighbours in a row-major `na × nb` squared-distance matrix.
@@ -63,31 +95,31 @@ fn two_smallest(row: impl Iterator<Item = f32>) -> (usize, f32, f32) {
 /// With `ratio = Some(τ)`, a pair also needs `d1 / d2 ≤ τ` (Lowe), where `d1` and `d2`
 /// are the *distances* from the query row to its nearest and second-nearest candidate
 /// rows; a query row with a single candidate has no second neighbour and passes.
+/// Each candidate row is matched at most once (on exact ties the first query row wins).
 pub fn mutual_matches(d: &[f32], na: usize, nb: usize, ratio: Option<f32>) -> Vec<Match> {
     if na == 0 || nb == 0 {
         return Vec::new();
     }
-    // Nearest query row of every candidate column, in one pass over the matrix.
-    let mut col_best = vec![(usize::MAX, f32::INFINITY); nb];
-    for i in 0..na {
-        for (j, &v) in d[i * nb..(i + 1) * nb].iter().enumerate() {
-            if v < col_best[j].1 {
-                col_best[j] = (i, v);
-            }
-        }
+    // Column minima in one streaming pass; row i is column j's nearest iff it attains it.
+    let mut col_min = vec![f32::INFINITY; nb];
+    for row in d.chunks_exact(nb).take(na) {
+        col_min.iter_mut().zip(row).for_each(|(c, &v)| *c = lesser(*c, v));
     }
+    let mut taken = vec![false; nb];
     let mut out = Vec::new();
-    for i in 0..na {
-        let (j, d1, d2) = two_smallest(d[i * nb..(i + 1) * nb].iter().copied());
-        if j == usize::MAX || col_best[j].0 != i {
+    for (i, row) in d.chunks_exact(nb).take(na).enumerate() {
+        let (j, d1, d2) = two_smallest(row);
+        if j >= nb || d1 > col_min[j] || taken[j] {
             continue;
         }
+        let (d1, d2) = (d1.max(0.0).sqrt(), d2.max(0.0).sqrt());
         if let Some(tau) = ratio {
-            if d2.is_finite() && d1.sqrt() > tau * d2.sqrt() {
+            if d2.is_finite() && d1 > tau * d2 {
                 continue;
             }
         }
-        out.push(Match { query: i, candidate: j, distance: d1.sqrt() });
+        taken[j] = true;
+        out.push(Match { query: i, candidate: j, distance: d1 });
     }
     out
 }
