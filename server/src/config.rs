@@ -16,6 +16,8 @@ pub struct Config {
     pub max_request_bytes: usize,
     /// Threads for scans and re-ranking, shared by all queries.
     pub query_threads: usize,
+    /// Page cache of the embedded store, MiB.
+    pub store_cache_mb: u64,
     pub limits: Limits,
 }
 
@@ -27,6 +29,7 @@ impl Default for Config {
             http_addr: "127.0.0.1:8080".parse().expect("valid literal"),
             max_request_bytes: 64 * 1024 * 1024,
             query_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            store_cache_mb: 256,
             limits: Limits::default(),
         }
     }
@@ -41,6 +44,7 @@ pub struct FileConfig {
     pub http_addr: Option<SocketAddr>,
     pub max_request_bytes: Option<usize>,
     pub query_threads: Option<usize>,
+    pub store_cache_mb: Option<u64>,
     pub limits: Option<FileLimits>,
 }
 
@@ -71,6 +75,9 @@ pub struct Overrides {
     /// Threads shared by all queries for scans and re-ranking [default: CPU count].
     #[arg(long, env = "PLACEDB_QUERY_THREADS")]
     pub query_threads: Option<usize>,
+    /// Page cache of the embedded store in MiB (memory vs. re-ranking reads) [default: 256].
+    #[arg(long, env = "PLACEDB_STORE_CACHE_MB")]
+    pub store_cache_mb: Option<u64>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -104,6 +111,7 @@ impl Config {
             http_addr: over.http_addr.or(fc.http_addr).unwrap_or(d.http_addr),
             max_request_bytes: over.max_request_bytes.or(fc.max_request_bytes).unwrap_or(d.max_request_bytes),
             query_threads: over.query_threads.or(fc.query_threads).unwrap_or(d.query_threads),
+            store_cache_mb: over.store_cache_mb.or(fc.store_cache_mb).unwrap_or(d.store_cache_mb),
             limits: Limits {
                 max_dim: fl.max_dim.unwrap_or(dl.max_dim),
                 max_k: fl.max_k.unwrap_or(dl.max_k),

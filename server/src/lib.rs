@@ -41,7 +41,7 @@ pub async fn serve(
         move || -> Result<Engine, engine::Error> {
             std::fs::create_dir_all(&config.data_dir)
                 .map_err(|e| store::StoreError::Backend(format!("cannot create directory: {e}")))?;
-            let store = store::SledStore::open(&config.data_dir)?;
+            let store = store::SledStore::open(&config.data_dir, config.store_cache_mb << 20)?;
             Engine::open(
                 Arc::new(store),
                 EngineConfig { limits: config.limits.clone(), query_threads: config.query_threads },
@@ -76,8 +76,10 @@ pub async fn serve(
     let grpc = tonic::transport::Server::builder()
         .layer(tower::util::MapResponseLayer::new(api::grpc::oversize_to_resource_exhausted))
         .add_service(api::grpc::service(shared.clone(), config.max_request_bytes))
+        // Small request/response exchanges: without TCP_NODELAY, Nagle plus delayed ACKs
+        // add ~40 ms to every query.
         .serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(grpc_listener),
+            tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
             stopped(stop_rx.clone()),
         );
     let http = axum::serve(http_listener, api::http::router(shared.clone(), config.max_request_bytes))

@@ -49,8 +49,10 @@ fn decode<M: Message + Default>(map: &str, key: &[u8], bytes: &[u8]) -> Result<M
 impl SledStore {
     /// Opens (or creates) the store in `dir`, dropping trees of maps whose deletion was
     /// interrupted after the catalog entry was already gone.
-    pub fn open(dir: &Path) -> Result<Self> {
-        let db = sled::Config::new().path(dir).open().map_err(backend)?;
+    /// `cache_bytes` bounds sled's page cache, the bulk of the server's memory beyond
+    /// the global descriptors.
+    pub fn open(dir: &Path, cache_bytes: u64) -> Result<Self> {
+        let db = sled::Config::new().path(dir).cache_capacity(cache_bytes).open().map_err(backend)?;
         let catalog = db.open_tree(CATALOG).map_err(backend)?;
         let store = SledStore { db, catalog };
         for name in store.db.tree_names() {
@@ -229,7 +231,7 @@ mod tests {
         p.vision.keypoints = vec![1.0, 2.0];
         p.vision.descriptors = vec![0.25, 0.5];
         {
-            let s = SledStore::open(dir.path()).unwrap();
+            let s = SledStore::open(dir.path(), 64 << 20).unwrap();
             assert!(s.create_map(&stored("m")).unwrap());
             assert!(!s.create_map(&stored("m")).unwrap());
             let ev = [Event { seq: 1, kind: EventKind::Added, place_id: 7, robot_id: "r1".into() }];
@@ -239,7 +241,7 @@ mod tests {
             )
             .unwrap();
         }
-        let s = SledStore::open(dir.path()).unwrap();
+        let s = SledStore::open(dir.path(), 64 << 20).unwrap();
         let maps = s.maps().unwrap();
         assert_eq!(maps.len(), 1);
         assert_eq!((maps[0].next_id, maps[0].last_seq), (8, 1));
@@ -254,7 +256,7 @@ mod tests {
     #[test]
     fn deleted_map_leaves_nothing_behind_for_a_new_one() {
         let dir = tempfile::tempdir().unwrap();
-        let s = SledStore::open(dir.path()).unwrap();
+        let s = SledStore::open(dir.path(), 64 << 20).unwrap();
         s.create_map(&stored("m")).unwrap();
         let p = Place { id: 1, ..Place::default() };
         s.commit("m", &Commit { adds: &[p], deletes: &[], events: &[], next_id: 2, last_seq: 1 }).unwrap();

@@ -68,11 +68,23 @@ fn inliers_of<E: Estimator>(e: &E, m: &E::Model, t2: f64) -> Vec<usize> {
     (0..e.correspondences()).filter(|&i| e.residual2(m, i) <= t2).collect()
 }
 
-/// Re-fits on the inliers while that does not lose support (at most a few rounds): the
-/// least-squares model on the inlier set beats the minimal sample's even at equal count.
-fn local_optimise<E: Estimator>(e: &E, mut best: Fit<E::Model>, t2: f64) -> Fit<E::Model> {
+/// Most correspondences a local-optimisation re-fit uses: an evenly spread subset, as in
+/// LO-RANSAC' (Lebeda et al. 2012), keeps each inner fit cheap; the final re-fit after
+/// the loop uses every inlier.
+const LO_MAX_POINTS: usize = 64;
+
+fn spread(idx: &[usize], max: usize) -> Vec<usize> {
+    if idx.len() <= max {
+        return idx.to_vec();
+    }
+    (0..max).map(|k| idx[k * idx.len() / max]).collect()
+}
+
+/// Re-fits on (a subset of) the inliers while that does not lose support, for a few
+/// rounds: a least-squares model beats the minimal sample's even at equal count.
+fn local_optimise<E: Estimator>(e: &E, mut best: Fit<E::Model>, t2: f64, max_points: usize) -> Fit<E::Model> {
     for _ in 0..4 {
-        let Some(m) = e.fit(&best.inliers) else { break };
+        let Some(m) = e.fit(&spread(&best.inliers, max_points)) else { break };
         let inl = inliers_of(e, &m, t2);
         if inl.len() < best.inliers.len() {
             break;
@@ -127,11 +139,11 @@ pub fn run<E: Estimator>(e: &E, p: &RansacParams) -> Option<Fit<E::Model>> {
         if count <= best_len {
             continue;
         }
-        let fit = local_optimise(e, Fit { model: m, inliers: inliers_of(e, &m, t2) }, t2);
+        let fit = local_optimise(e, Fit { model: m, inliers: inliers_of(e, &m, t2) }, t2, LO_MAX_POINTS);
         needed = needed_iterations(fit.inliers.len() as f64 / n as f64, E::SAMPLE, p.confidence, p.max_iterations);
         best = Some(fit);
     }
-    best
+    best.map(|b| local_optimise(e, b, t2, usize::MAX))
 }
 
 #[cfg(test)]
