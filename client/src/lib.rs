@@ -29,6 +29,8 @@ pub enum Error {
     Connect { addr: String, source: tonic::transport::Error },
     #[error("invalid server address {0:?}; expected HOST:PORT or http://HOST:PORT")]
     Address(String),
+    #[error("a token must be printable ASCII")]
+    Token,
     #[error("{}: {}", .0.code(), .0.message())]
     Status(#[from] tonic::Status),
 }
@@ -37,6 +39,8 @@ pub enum Error {
 #[derive(Clone)]
 pub struct Client {
     inner: PlaceDbClient<Channel>,
+    /// `authorization` metadata sent with every call, when auth is on.
+    auth: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
 }
 
 /// A descriptor channel for a schema.
@@ -59,7 +63,36 @@ impl Client {
             inner: PlaceDbClient::new(channel)
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES),
+            auth: None,
         }
+    }
+
+    /// The same connection, authenticating every call with `token` (admin or robot).
+    pub fn with_token(&self, token: &str) -> Result<Client, Error> {
+        let value = format!("Bearer {token}").parse().map_err(|_| Error::Token)?;
+        Ok(Client { inner: self.inner.clone(), auth: Some(value) })
+    }
+
+    /// A request carrying this client's credentials.
+    pub fn request<T>(&self, msg: T) -> tonic::Request<T> {
+        let mut req = tonic::Request::new(msg);
+        if let Some(v) = &self.auth {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        req
+    }
+
+    /// Every change after `after_seq`, then live changes (see `WatchRequest`).
+    pub async fn watch(&self, req: pb::WatchRequest) -> Result<tonic::Streaming<pb::MapEvent>, Error> {
+        Ok(self.raw().watch(self.request(req)).await?.into_inner())
+    }
+
+    /// Opens a `Localize` session: send keyframes on `requests`, read answers in order.
+    pub async fn localize<S>(&self, requests: S) -> Result<tonic::Streaming<pb::LocalizeResponse>, Error>
+    where
+        S: tokio_stream::Stream<Item = pb::LocalizeRequest> + Send + 'static,
+    {
+        Ok(self.raw().localize(self.request(requests)).await?.into_inner())
     }
 
     /// The generated stub, for RPCs this wrapper does not cover (streams).
@@ -69,40 +102,40 @@ impl Client {
 
     pub async fn create_map(&self, name: &str, schema: pb::MapSchema) -> Result<pb::MapInfo, Error> {
         let req = pb::CreateMapRequest { name: name.to_string(), schema: Some(schema) };
-        Ok(self.raw().create_map(req).await?.into_inner())
+        Ok(self.raw().create_map(self.request(req)).await?.into_inner())
     }
 
     pub async fn get_map(&self, name: &str) -> Result<pb::MapInfo, Error> {
-        Ok(self.raw().get_map(pb::GetMapRequest { name: name.to_string() }).await?.into_inner())
+        Ok(self.raw().get_map(self.request(pb::GetMapRequest { name: name.to_string() })).await?.into_inner())
     }
 
     pub async fn list_maps(&self) -> Result<Vec<pb::MapInfo>, Error> {
-        Ok(self.raw().list_maps(pb::ListMapsRequest {}).await?.into_inner().maps)
+        Ok(self.raw().list_maps(self.request(pb::ListMapsRequest {})).await?.into_inner().maps)
     }
 
     pub async fn delete_map(&self, name: &str) -> Result<(), Error> {
-        self.raw().delete_map(pb::DeleteMapRequest { name: name.to_string() }).await?;
+        self.raw().delete_map(self.request(pb::DeleteMapRequest { name: name.to_string() })).await?;
         Ok(())
     }
 
     /// Adds a batch atomically; returns the assigned ids in request order.
     pub async fn add_places(&self, map: &str, places: Vec<pb::Place>) -> Result<pb::AddPlacesResponse, Error> {
         let req = pb::AddPlacesRequest { map: map.to_string(), places };
-        Ok(self.raw().add_places(req).await?.into_inner())
+        Ok(self.raw().add_places(self.request(req)).await?.into_inner())
     }
 
     pub async fn get_place(&self, map: &str, id: u64) -> Result<pb::Place, Error> {
-        Ok(self.raw().get_place(pb::GetPlaceRequest { map: map.to_string(), id }).await?.into_inner())
+        Ok(self.raw().get_place(self.request(pb::GetPlaceRequest { map: map.to_string(), id })).await?.into_inner())
     }
 
     /// Deletes the given ids (unknown ids are ignored); returns how many were deleted.
     pub async fn delete_places(&self, map: &str, ids: Vec<u64>) -> Result<u64, Error> {
         let req = pb::DeletePlacesRequest { map: map.to_string(), ids };
-        Ok(self.raw().delete_places(req).await?.into_inner().deleted)
+        Ok(self.raw().delete_places(self.request(req)).await?.into_inner().deleted)
     }
 
     pub async fn query(&self, req: pb::QueryRequest) -> Result<pb::QueryResponse, Error> {
-        Ok(self.raw().query(req).await?.into_inner())
+        Ok(self.raw().query(self.request(req)).await?.into_inner())
     }
 }
 

@@ -18,6 +18,10 @@ pub struct Config {
     pub query_threads: usize,
     /// Page cache of the embedded store, MiB.
     pub store_cache_mb: u64,
+    /// `Localize` skips the robot's own places this many seconds old or newer by default.
+    pub exclude_recent_s: f64,
+    /// With a token set, every request must authenticate (see README, "Access").
+    pub admin_token: Option<String>,
     pub limits: Limits,
 }
 
@@ -30,6 +34,8 @@ impl Default for Config {
             max_request_bytes: 64 * 1024 * 1024,
             query_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
             store_cache_mb: 256,
+            exclude_recent_s: 30.0,
+            admin_token: None,
             limits: Limits::default(),
         }
     }
@@ -45,7 +51,15 @@ pub struct FileConfig {
     pub max_request_bytes: Option<usize>,
     pub query_threads: Option<usize>,
     pub store_cache_mb: Option<u64>,
+    pub exclude_recent_s: Option<f64>,
+    pub auth: Option<FileAuth>,
     pub limits: Option<FileLimits>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileAuth {
+    pub admin_token: Option<String>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -78,6 +92,13 @@ pub struct Overrides {
     /// Page cache of the embedded store in MiB (memory vs. re-ranking reads) [default: 256].
     #[arg(long, env = "PLACEDB_STORE_CACHE_MB")]
     pub store_cache_mb: Option<u64>,
+    /// Seconds of a robot's own recent places that Localize skips by default [default: 30].
+    #[arg(long, env = "PLACEDB_EXCLUDE_RECENT_S")]
+    pub exclude_recent_s: Option<f64>,
+    /// Admin token; when set, every request must carry `authorization: Bearer <token>`
+    /// (admin or a robot token). Prefer the env var over the flag (flags show in `ps`).
+    #[arg(long, env = "PLACEDB_ADMIN_TOKEN", hide_env_values = true)]
+    pub admin_token: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -112,6 +133,8 @@ impl Config {
             max_request_bytes: over.max_request_bytes.or(fc.max_request_bytes).unwrap_or(d.max_request_bytes),
             query_threads: over.query_threads.or(fc.query_threads).unwrap_or(d.query_threads),
             store_cache_mb: over.store_cache_mb.or(fc.store_cache_mb).unwrap_or(d.store_cache_mb),
+            exclude_recent_s: over.exclude_recent_s.or(fc.exclude_recent_s).unwrap_or(d.exclude_recent_s),
+            admin_token: over.admin_token.clone().or(fc.auth.and_then(|a| a.admin_token)).filter(|t| !t.is_empty()),
             limits: Limits {
                 max_dim: fl.max_dim.unwrap_or(dl.max_dim),
                 max_k: fl.max_k.unwrap_or(dl.max_k),
@@ -125,6 +148,12 @@ impl Config {
                 "max_request_bytes is {}; it must be at least 1024",
                 c.max_request_bytes
             )));
+        }
+        if !(c.exclude_recent_s.is_finite() && c.exclude_recent_s >= 0.0) {
+            return Err(ConfigError::Invalid("exclude_recent_s must be a number of seconds ≥ 0".into()));
+        }
+        if c.admin_token.as_ref().is_some_and(|t| t.len() < 16) {
+            return Err(ConfigError::Invalid("auth.admin_token must be at least 16 characters".into()));
         }
         if c.query_threads == 0 {
             return Err(ConfigError::Invalid("query_threads must be at least 1".into()));

@@ -2,6 +2,7 @@
 //! for the map of modules and their invariants.
 
 pub mod api;
+pub mod auth;
 pub mod config;
 pub mod engine;
 pub mod index;
@@ -44,7 +45,11 @@ pub async fn serve(
             let store = store::SledStore::open(&config.data_dir, config.store_cache_mb << 20)?;
             Engine::open(
                 Arc::new(store),
-                EngineConfig { limits: config.limits.clone(), query_threads: config.query_threads },
+                EngineConfig {
+                    limits: config.limits.clone(),
+                    query_threads: config.query_threads,
+                    exclude_recent_window_ns: (config.exclude_recent_s * 1e9) as i64,
+                },
             )
         }
     })
@@ -52,7 +57,16 @@ pub async fn serve(
     .map_err(|e| ServeError::Runtime(e.to_string()))?
     .map_err(|source| ServeError::Open { dir, source })?;
 
-    let shared = api::Shared { engine: Arc::new(engine), metrics: Arc::new(metrics::Metrics::default()) };
+    if config.admin_token.is_none() {
+        tracing::warn!(
+            "auth is OFF: any client may read and write every map. Set auth.admin_token (or PLACEDB_ADMIN_TOKEN) before exposing this server"
+        );
+    }
+    let shared = api::Shared {
+        engine: Arc::new(engine),
+        metrics: Arc::new(metrics::Metrics::default()),
+        admin_hash: config.admin_token.as_deref().map(|t| auth::hash(t.as_bytes())),
+    };
     let grpc_listener = TcpListener::bind(config.grpc_addr)
         .await
         .map_err(|source| ServeError::Bind { addr: config.grpc_addr, source })?;

@@ -109,7 +109,13 @@ impl Server {
 
     /// One HTTP request to the REST face: (status, body).
     pub async fn http(&self, method: &str, path: &str, body: Option<&str>) -> (u16, String) {
-        http_request(&self.http, method, path, body.map(str::as_bytes)).await
+        http_request(&self.http, method, path, body.map(str::as_bytes), None).await
+    }
+
+    /// Like [`Server::http_json`], with `authorization: Bearer <token>`.
+    pub async fn http_as(&self, token: &str, method: &str, path: &str, body: Option<&str>) -> (u16, serde_json::Value) {
+        let (status, text) = http_request(&self.http, method, path, body.map(str::as_bytes), Some(token)).await;
+        (status, serde_json::from_str(&text).unwrap_or_else(|e| panic!("{method} {path}: not JSON ({e}): {text}")))
     }
 
     /// Like [`Server::http`], parsing the body as JSON.
@@ -122,11 +128,18 @@ impl Server {
 }
 
 /// A minimal HTTP/1.1 client (one request per connection), enough for the admin API.
-pub async fn http_request(addr: &str, method: &str, path: &str, body: Option<&[u8]>) -> (u16, String) {
+pub async fn http_request(
+    addr: &str,
+    method: &str,
+    path: &str,
+    body: Option<&[u8]>,
+    token: Option<&str>,
+) -> (u16, String) {
     let mut s = tokio::net::TcpStream::connect(addr).await.expect("connect http");
     let body = body.unwrap_or(b"");
+    let auth = token.map(|t| format!("Authorization: Bearer {t}\r\n")).unwrap_or_default();
     let head = format!(
-        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n",
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n{auth}Content-Type: application/json\r\nContent-Length: {}\r\n\r\n",
         body.len()
     );
     s.write_all(head.as_bytes()).await.expect("send head");

@@ -1,6 +1,7 @@
 //! The gRPC face (`placedb.v1.PlaceDb`), for SLAM frontends and fleet tools.
 
 use super::{convert, ApiError, Code, Shared};
+use crate::auth::Identity;
 use placedb_proto::v1 as pb;
 use placedb_proto::v1::place_db_server::{PlaceDb, PlaceDbServer};
 use std::pin::Pin;
@@ -26,6 +27,8 @@ impl From<ApiError> for Status {
             Code::NotFound => tonic::Code::NotFound,
             Code::AlreadyExists => tonic::Code::AlreadyExists,
             Code::FailedPrecondition => tonic::Code::FailedPrecondition,
+            Code::PermissionDenied => tonic::Code::PermissionDenied,
+            Code::Unauthenticated => tonic::Code::Unauthenticated,
             Code::ResourceExhausted => tonic::Code::ResourceExhausted,
             Code::Unimplemented => tonic::Code::Unimplemented,
             Code::Internal => tonic::Code::Internal,
@@ -53,6 +56,12 @@ type EventStream = Pin<Box<dyn Stream<Item = Result<pb::MapEvent, Status>> + Sen
 type LocalizeStream = Pin<Box<dyn Stream<Item = Result<pb::LocalizeResponse, Status>> + Send>>;
 
 impl GrpcApi {
+    /// The caller's identity from the `authorization` metadata.
+    async fn who<T>(&self, req: &Request<T>) -> Result<Identity, Status> {
+        let header = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+        Ok(self.shared.identify(header).await?)
+    }
+
     async fn call<T, F>(&self, method: &str, f: F) -> Result<Response<T>, Status>
     where
         T: Send + 'static,
@@ -65,6 +74,7 @@ impl GrpcApi {
 #[tonic::async_trait]
 impl PlaceDb for GrpcApi {
     async fn create_map(&self, req: Request<pb::CreateMapRequest>) -> Result<Response<pb::MapInfo>, Status> {
+        self.who(&req).await?.require_admin().map_err(ApiError::from)?;
         let req = req.into_inner();
         self.call("CreateMap", move |e| {
             let schema = convert::schema(req.schema)?;
@@ -74,11 +84,14 @@ impl PlaceDb for GrpcApi {
     }
 
     async fn get_map(&self, req: Request<pb::GetMapRequest>) -> Result<Response<pb::MapInfo>, Status> {
+        let who = self.who(&req).await?;
         let name = req.into_inner().name;
+        who.require_map(&name).map_err(ApiError::from)?;
         self.call("GetMap", move |e| Ok(convert::map_info_out(e.get_map(&name)?))).await
     }
 
-    async fn list_maps(&self, _req: Request<pb::ListMapsRequest>) -> Result<Response<pb::ListMapsResponse>, Status> {
+    async fn list_maps(&self, req: Request<pb::ListMapsRequest>) -> Result<Response<pb::ListMapsResponse>, Status> {
+        self.who(&req).await?.require_admin().map_err(ApiError::from)?;
         self.call("ListMaps", move |e| {
             Ok(pb::ListMapsResponse { maps: e.list_maps().into_iter().map(convert::map_info_out).collect() })
         })
@@ -86,6 +99,7 @@ impl PlaceDb for GrpcApi {
     }
 
     async fn delete_map(&self, req: Request<pb::DeleteMapRequest>) -> Result<Response<pb::DeleteMapResponse>, Status> {
+        self.who(&req).await?.require_admin().map_err(ApiError::from)?;
         let name = req.into_inner().name;
         self.call("DeleteMap", move |e| {
             e.delete_map(&name)?;
@@ -95,7 +109,12 @@ impl PlaceDb for GrpcApi {
     }
 
     async fn add_places(&self, req: Request<pb::AddPlacesRequest>) -> Result<Response<pb::AddPlacesResponse>, Status> {
+        let who = self.who(&req).await?;
         let req = req.into_inner();
+        who.require_map(&req.map).map_err(ApiError::from)?;
+        for (i, p) in req.places.iter().enumerate() {
+            who.require_writer(&req.map, &p.robot_id, &format!("places[{i}].robot_id")).map_err(ApiError::from)?;
+        }
         self.call("AddPlaces", move |e| {
             let places = req.places.into_iter().map(convert::place).collect();
             let (ids, last_seq) = e.add_places(&req.map, places)?;
@@ -105,7 +124,9 @@ impl PlaceDb for GrpcApi {
     }
 
     async fn get_place(&self, req: Request<pb::GetPlaceRequest>) -> Result<Response<pb::Place>, Status> {
+        let who = self.who(&req).await?;
         let req = req.into_inner();
+        who.require_map(&req.map).map_err(ApiError::from)?;
         self.call("GetPlace", move |e| Ok(convert::place_out(e.get_place(&req.map, req.id)?))).await
     }
 
@@ -113,16 +134,20 @@ impl PlaceDb for GrpcApi {
         &self,
         req: Request<pb::DeletePlacesRequest>,
     ) -> Result<Response<pb::DeletePlacesResponse>, Status> {
+        let who = self.who(&req).await?;
         let req = req.into_inner();
+        who.require_map(&req.map).map_err(ApiError::from)?;
         self.call("DeletePlaces", move |e| {
-            let (deleted, last_seq) = e.delete_places(&req.map, &req.ids)?;
+            let (deleted, last_seq) = e.delete_places(&req.map, &req.ids, who.owner())?;
             Ok(pb::DeletePlacesResponse { deleted, last_seq })
         })
         .await
     }
 
     async fn query(&self, req: Request<pb::QueryRequest>) -> Result<Response<pb::QueryResponse>, Status> {
+        let who = self.who(&req).await?;
         let req = req.into_inner();
+        who.require_map(&req.map).map_err(ApiError::from)?;
         self.call("Query", move |e| {
             let map = req.map.clone();
             let q = convert::query(req)?;
@@ -133,16 +158,180 @@ impl PlaceDb for GrpcApi {
 
     type WatchStream = EventStream;
 
-    async fn watch(&self, _req: Request<pb::WatchRequest>) -> Result<Response<Self::WatchStream>, Status> {
-        Err(Status::unimplemented("Watch is not implemented yet"))
+    async fn watch(&self, req: Request<pb::WatchRequest>) -> Result<Response<Self::WatchStream>, Status> {
+        let who = self.who(&req).await?;
+        let req = req.into_inner();
+        who.require_map(&req.map).map_err(ApiError::from)?;
+        let map = req.map.clone();
+        let (rx, head) = self.shared.call("grpc", "Watch", move |e| Ok(e.subscribe(&map)?)).await?;
+        let (tx, out) = tokio::sync::mpsc::channel(64);
+        tokio::spawn(watch_loop(self.shared.clone(), req, rx, head, tx));
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(out))))
     }
 
     type LocalizeStream = LocalizeStream;
 
     async fn localize(
         &self,
-        _req: Request<Streaming<pb::LocalizeRequest>>,
+        req: Request<Streaming<pb::LocalizeRequest>>,
     ) -> Result<Response<Self::LocalizeStream>, Status> {
-        Err(Status::unimplemented("Localize is not implemented yet"))
+        let who = self.who(&req).await?;
+        let mut input = req.into_inner();
+        let (tx, out) = tokio::sync::mpsc::channel(16);
+        let shared = self.shared.clone();
+        tokio::spawn(async move {
+            loop {
+                let msg = match input.message().await {
+                    Ok(Some(m)) => m,
+                    Ok(None) => break,
+                    Err(status) => {
+                        let _ = tx.send(Err(status)).await;
+                        break;
+                    }
+                };
+                let who = who.clone();
+                let answer =
+                    shared.call("grpc", "Localize", move |e| localize_one(e, &who, msg)).await.map_err(Status::from);
+                let failed = answer.is_err();
+                if tx.send(answer).await.is_err() || failed {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(out))))
     }
+}
+
+/// Events after `req.after_seq`: the log up to `head` first, then live ones; any gap in
+/// the live stream (a lagging subscriber) is filled from the log, so the client sees
+/// every seq once, in order.
+async fn watch_loop(
+    shared: Shared,
+    req: pb::WatchRequest,
+    mut rx: tokio::sync::broadcast::Receiver<crate::engine::Event>,
+    head: u64,
+    tx: tokio::sync::mpsc::Sender<Result<pb::MapEvent, Status>>,
+) {
+    use tokio::sync::broadcast::error::RecvError;
+    let mut next = req.after_seq;
+    let mut target = head;
+    loop {
+        // Catch up from the log to `target`.
+        while next < target {
+            let map = req.map.clone();
+            let batch = match shared.call("grpc", "Watch.replay", move |e| Ok(e.replay(&map, next, 256)?)).await {
+                Ok(b) => b,
+                Err(err) => {
+                    let _ = tx.send(Err(err.into())).await;
+                    return;
+                }
+            };
+            if batch.is_empty() {
+                break;
+            }
+            for ev in batch {
+                next = ev.seq;
+                if !send_event(&shared, &req, ev, &tx).await {
+                    return;
+                }
+            }
+        }
+        match rx.recv().await {
+            Ok(ev) if ev.seq <= next => {}
+            Ok(ev) if ev.seq == next + 1 => {
+                next = ev.seq;
+                if !send_event(&shared, &req, ev, &tx).await {
+                    return;
+                }
+            }
+            Ok(ev) => target = ev.seq,
+            Err(RecvError::Lagged(_)) => {
+                let map = req.map.clone();
+                match shared.call("grpc", "Watch.head", move |e| Ok(e.get_map(&map)?.last_seq)).await {
+                    Ok(seq) => target = seq,
+                    Err(err) => {
+                        let _ = tx.send(Err(err.into())).await;
+                        return;
+                    }
+                }
+            }
+            Err(RecvError::Closed) => {
+                let _ = tx.send(Err(Status::not_found(format!("map {:?} was deleted", req.map)))).await;
+                return;
+            }
+        }
+    }
+}
+
+/// Sends one event if it passes the robot filter; `false` when the client has gone.
+async fn send_event(
+    shared: &Shared,
+    req: &pb::WatchRequest,
+    ev: crate::engine::Event,
+    tx: &tokio::sync::mpsc::Sender<Result<pb::MapEvent, Status>>,
+) -> bool {
+    if !req.robots.is_empty() && !req.robots.contains(&ev.robot_id) {
+        return true;
+    }
+    let (map, with_local) = (req.map.clone(), !req.omit_local_features);
+    let seq = ev.seq;
+    let kind = match ev.kind {
+        crate::model::EventKind::Added => pb::EventKind::EventAdded,
+        crate::model::EventKind::Deleted => pb::EventKind::EventDeleted,
+    };
+    let place = shared.call("grpc", "Watch.event", move |e| Ok(e.event_place(&map, &ev, with_local)?)).await;
+    let msg = place
+        .map(|p| pb::MapEvent { seq, kind: kind as i32, place: Some(convert::place_out(p)) })
+        .map_err(Status::from);
+    let failed = msg.is_err();
+    tx.send(msg).await.is_ok() && !failed
+}
+
+/// One keyframe of a `Localize` session: query (own recent places excluded by
+/// default), then add it if asked.
+fn localize_one(
+    e: &crate::engine::Engine,
+    who: &Identity,
+    msg: pb::LocalizeRequest,
+) -> Result<pb::LocalizeResponse, ApiError> {
+    let keyframe = msg.keyframe.ok_or_else(|| ApiError::new(Code::InvalidArgument, "keyframe: is required"))?;
+    let mut q = msg.query.unwrap_or_default();
+    if q.map.is_empty() {
+        return Err(ApiError::new(Code::InvalidArgument, "query.map: names the map of the session"));
+    }
+    let map = q.map.clone();
+    who.require_map(&map)?;
+    if msg.add {
+        who.require_writer(&map, &keyframe.robot_id, "keyframe.robot_id")?;
+    }
+    if q.global_descriptor.is_empty() {
+        let info = e.get_map(&map)?;
+        let channel = if q.channel.is_empty() { info.schema.channels[0].name.clone() } else { q.channel.clone() };
+        q.global_descriptor = keyframe.global_descriptors.get(&channel).map(|v| v.values.clone()).ok_or_else(|| {
+            ApiError::new(
+                Code::InvalidArgument,
+                format!("keyframe.global_descriptors: has no {channel:?} channel to query with"),
+            )
+        })?;
+    }
+    if q.vision.is_none() {
+        q.vision = keyframe.vision.clone();
+    }
+    if q.lidar.is_none() {
+        q.lidar = keyframe.lidar.clone();
+    }
+    if q.stamp_ns == 0 {
+        q.stamp_ns = keyframe.stamp_ns;
+    }
+    let filter = q.filter.get_or_insert_with(Default::default);
+    if filter.exclude_recent.is_none() {
+        filter.exclude_recent = Some(pb::ExcludeRecent {
+            robot_id: keyframe.robot_id.clone(),
+            window_ns: e.config().exclude_recent_window_ns,
+        });
+    }
+    let result = e.query(&map, convert::query(q)?)?;
+    let place_id = if msg.add { e.add_places(&map, vec![convert::place(keyframe)])?.0[0] } else { 0 };
+    let resp = convert::query_result_out(result);
+    Ok(pb::LocalizeResponse { hits: resp.hits, place_id, timing: resp.timing })
 }

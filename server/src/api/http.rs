@@ -18,15 +18,21 @@ const MAX_PAGE: usize = 10_000;
 const DEFAULT_PAGE: usize = 100;
 
 pub fn router(shared: Shared, max_request_bytes: usize) -> Router {
-    Router::new()
-        .route("/healthz", get(|| async { "ok\n" }))
-        .route("/metrics", get(metrics))
+    // Everything under /v1 is administration: it needs the admin token when auth is on.
+    let admin = Router::new()
         .route("/v1/maps", get(list_maps).post(create_map))
         .route("/v1/maps/{map}", get(get_map).delete(delete_map))
         .route("/v1/maps/{map}/stats", get(stats))
         .route("/v1/maps/{map}/places", get(list_places).delete(delete_where))
         .route("/v1/maps/{map}/places/{id}", get(get_place).delete(delete_place))
         .route("/v1/maps/{map}/query", axum::routing::post(query))
+        .route("/v1/maps/{map}/robots", get(list_robots).post(register_robot))
+        .route("/v1/maps/{map}/robots/{robot}", axum::routing::delete(revoke_robot))
+        .route_layer(axum::middleware::from_fn_with_state(shared.clone(), admin_only));
+    Router::new()
+        .route("/healthz", get(|| async { "ok\n" }))
+        .route("/metrics", get(metrics))
+        .merge(admin)
         .fallback(|| async { ApiError::new(Code::NotFound, "no such route; see the REST table in README.md") })
         .layer(DefaultBodyLimit::max(max_request_bytes))
         .with_state(shared)
@@ -40,6 +46,8 @@ impl IntoResponse for ApiError {
             Code::NotFound => StatusCode::NOT_FOUND,
             Code::AlreadyExists => StatusCode::CONFLICT,
             Code::FailedPrecondition => StatusCode::PRECONDITION_FAILED,
+            Code::PermissionDenied => StatusCode::FORBIDDEN,
+            Code::Unauthenticated => StatusCode::UNAUTHORIZED,
             Code::ResourceExhausted => StatusCode::PAYLOAD_TOO_LARGE,
             Code::Unimplemented => StatusCode::NOT_IMPLEMENTED,
             Code::Internal => StatusCode::INTERNAL_SERVER_ERROR,
@@ -77,6 +85,45 @@ where
     F: FnOnce(&crate::engine::Engine) -> Result<T, ApiError> + Send + 'static,
 {
     s.call("http", route, f).await
+}
+
+async fn admin_only(State(s): State<Shared>, req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let header = req.headers().get(axum::http::header::AUTHORIZATION).and_then(|v| v.to_str().ok());
+    match s.identify(header).await.and_then(|who| who.require_admin().map_err(ApiError::from)) {
+        Ok(()) => next.run(req).await,
+        Err(e) => e.into_response(),
+    }
+}
+
+#[derive(Deserialize)]
+struct RegisterRobot {
+    robot_id: String,
+}
+
+async fn register_robot(
+    State(s): State<Shared>,
+    Path(map): Path<String>,
+    raw: Result<Bytes, BytesRejection>,
+) -> Result<(StatusCode, Json<Value>), ApiError> {
+    let req = body::<RegisterRobot>(raw)?;
+    let robot_id = req.robot_id.clone();
+    let (token, secret_hash) = crate::auth::new_robot_token(&map, &robot_id);
+    let created_ns =
+        call(&s, "POST /v1/maps/{map}/robots", move |e| Ok(e.register_robot(&map, &req.robot_id, secret_hash)?))
+            .await?;
+    // The token is shown once: only a hash of its secret is stored.
+    Ok((StatusCode::CREATED, Json(json!({ "robot_id": robot_id, "token": token, "created_ns": created_ns }))))
+}
+
+async fn list_robots(State(s): State<Shared>, Path(map): Path<String>) -> ApiResult {
+    let robots = call(&s, "GET /v1/maps/{map}/robots", move |e| Ok(e.robots(&map)?)).await?;
+    let robots: Vec<Value> = robots.into_iter().map(|(r, t)| json!({ "robot_id": r, "created_ns": t })).collect();
+    Ok(Json(json!({ "robots": robots })))
+}
+
+async fn revoke_robot(State(s): State<Shared>, Path((map, robot)): Path<(String, String)>) -> ApiResult {
+    call(&s, "DELETE /v1/maps/{map}/robots/{robot}", move |e| Ok(e.revoke_robot(&map, &robot)?)).await?;
+    Ok(Json(json!({ "revoked": true })))
 }
 
 async fn metrics(State(s): State<Shared>) -> impl IntoResponse {
@@ -191,7 +238,7 @@ async fn get_place(State(s): State<Shared>, Path((map, id)): Path<(String, Strin
 async fn delete_place(State(s): State<Shared>, Path((map, id)): Path<(String, String)>) -> ApiResult {
     let id = parse_id(&id)?;
     let (deleted, last_seq) = call(&s, "DELETE /v1/maps/{map}/places/{id}", move |e| {
-        let (n, seq) = e.delete_places(&map, &[id])?;
+        let (n, seq) = e.delete_places(&map, &[id], None)?;
         if n == 0 {
             return Err(ApiError::new(Code::NotFound, format!("place {id} does not exist in map {map:?}")));
         }

@@ -6,6 +6,7 @@ pub mod convert;
 pub mod grpc;
 pub mod http;
 
+use crate::auth::{self, AuthError, Identity};
 use crate::engine::{self, Engine};
 use crate::metrics::Metrics;
 use std::sync::Arc;
@@ -16,6 +17,8 @@ use std::time::Instant;
 pub struct Shared {
     pub engine: Arc<Engine>,
     pub metrics: Arc<Metrics>,
+    /// SHA-256 of the admin token; `None` means auth is off.
+    pub admin_hash: Option<[u8; 32]>,
 }
 
 /// A status code the two surfaces agree on (gRPC names; HTTP numbers follow CONTRACT.md).
@@ -26,6 +29,8 @@ pub enum Code {
     NotFound,
     AlreadyExists,
     FailedPrecondition,
+    PermissionDenied,
+    Unauthenticated,
     ResourceExhausted,
     Unimplemented,
     Internal,
@@ -39,6 +44,8 @@ impl Code {
             Code::NotFound => "NOT_FOUND",
             Code::AlreadyExists => "ALREADY_EXISTS",
             Code::FailedPrecondition => "FAILED_PRECONDITION",
+            Code::PermissionDenied => "PERMISSION_DENIED",
+            Code::Unauthenticated => "UNAUTHENTICATED",
             Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
             Code::Unimplemented => "UNIMPLEMENTED",
             Code::Internal => "INTERNAL",
@@ -67,6 +74,7 @@ impl From<engine::Error> for ApiError {
             E::NotFound(_) => Code::NotFound,
             E::AlreadyExists(_) => Code::AlreadyExists,
             E::FailedPrecondition(_) => Code::FailedPrecondition,
+            E::PermissionDenied(_) => Code::PermissionDenied,
             E::Unimplemented(_) => Code::Unimplemented,
             E::Store(_) => Code::Internal,
         };
@@ -74,6 +82,15 @@ impl From<engine::Error> for ApiError {
             tracing::error!(error = %e, "internal error");
         }
         ApiError::new(code, e.to_string())
+    }
+}
+
+impl From<AuthError> for ApiError {
+    fn from(e: AuthError) -> Self {
+        match e {
+            AuthError::Unauthenticated(m) => ApiError::new(Code::Unauthenticated, m),
+            AuthError::PermissionDenied(m) => ApiError::new(Code::PermissionDenied, m),
+        }
     }
 }
 
@@ -102,6 +119,28 @@ impl Shared {
         let code = result.as_ref().map_or_else(|e| e.code, |_| Code::Ok);
         self.metrics.observe(surface, method, code.name(), started.elapsed());
         result
+    }
+
+    /// Who holds this `authorization` header value. Robot tokens are checked against the
+    /// stored hash of their secret (a store read, so it runs on the blocking pool).
+    pub async fn identify(&self, header: Option<&str>) -> Result<Identity, ApiError> {
+        let Some(admin) = self.admin_hash else { return Ok(Identity::Open) };
+        let token = auth::bearer(header)?;
+        if auth::constant_time_eq(&auth::hash(token.as_bytes()), &admin) {
+            return Ok(Identity::Admin);
+        }
+        let bad = || ApiError::new(Code::Unauthenticated, "unknown or revoked token");
+        let (map, robot_id, secret) = auth::parse_robot_token(token).ok_or_else(bad)?;
+        let engine = self.engine.clone();
+        let (m, r) = (map.clone(), robot_id.clone());
+        let stored = tokio::task::spawn_blocking(move || engine.robot_secret_hash(&m, &r))
+            .await
+            .map_err(|_| ApiError::new(Code::Internal, "token check failed"))?;
+        match stored {
+            Ok(Some(h)) if auth::constant_time_eq(&auth::hash(&secret), &h) => Ok(Identity::Robot { map, robot_id }),
+            Ok(_) | Err(engine::Error::NotFound(_)) => Err(bad()),
+            Err(e) => Err(e.into()),
+        }
     }
 
     /// Gauges appended to `/metrics`.

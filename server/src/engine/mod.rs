@@ -14,10 +14,15 @@ use crate::model::{
     validate_map_name, EventKind, Hit, Invalid, Limits, MapInfo, MapSchema, MapStats, Place, PlaceKey, PlaceSelector,
     PlaceSummary, Pose, Query, QueryResult, Rerank, Timing,
 };
-use crate::store::{Commit, Event, Store, StoreError, StoredMap};
+pub use crate::store::Event;
+use crate::store::{Commit, Store, StoreError, StoredMap};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::Instant;
+use tokio::sync::broadcast;
+
+/// Live events buffered per map before a slow subscriber has to catch up from the log.
+const EVENT_CHANNEL: usize = 1024;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -29,6 +34,8 @@ pub enum Error {
     AlreadyExists(String),
     #[error("{0}")]
     FailedPrecondition(String),
+    #[error("{0}")]
+    PermissionDenied(String),
     #[error("{0}")]
     Unimplemented(String),
     #[error(transparent)]
@@ -78,6 +85,9 @@ struct LiveMap {
     name: String,
     schema: MapSchema,
     created_ns: i64,
+    /// Every committed change, in seq order, for `Watch` subscribers. A subscriber that
+    /// falls behind the channel's capacity is served from the store's log instead.
+    events: broadcast::Sender<Event>,
     /// Serialises writers; held across persist + index so seqs are assigned in order.
     writer: Mutex<()>,
     state: RwLock<MapState>,
@@ -90,6 +100,7 @@ impl LiveMap {
             name: stored.name,
             schema: stored.schema,
             created_ns: stored.created_ns,
+            events: broadcast::channel(EVENT_CHANNEL).0,
             writer: Mutex::new(()),
             state: RwLock::new(MapState {
                 next_id: stored.next_id,
@@ -159,6 +170,8 @@ pub struct EngineConfig {
     pub limits: Limits,
     /// Threads for scans and re-ranking; bounds how much CPU queries take together.
     pub query_threads: usize,
+    /// `Localize` skips the robot's own places this recent unless the query says otherwise.
+    pub exclude_recent_window_ns: i64,
 }
 
 impl Default for EngineConfig {
@@ -166,13 +179,14 @@ impl Default for EngineConfig {
         EngineConfig {
             limits: Limits::default(),
             query_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            exclude_recent_window_ns: 30_000_000_000,
         }
     }
 }
 
 pub struct Engine {
     store: Arc<dyn Store>,
-    limits: Limits,
+    config: EngineConfig,
     maps: RwLock<HashMap<String, Arc<LiveMap>>>,
     pool: rayon::ThreadPool,
 }
@@ -207,11 +221,11 @@ impl Engine {
             .thread_name(|i| format!("placedb-query-{i}"))
             .build()
             .map_err(|e| StoreError::Backend(format!("cannot start query threads: {e}")))?;
-        Ok(Engine { store, limits: config.limits, maps: RwLock::new(maps), pool })
+        Ok(Engine { store, config, maps: RwLock::new(maps), pool })
     }
 
-    pub fn limits(&self) -> &Limits {
-        &self.limits
+    pub fn config(&self) -> &EngineConfig {
+        &self.config
     }
 
     fn map(&self, name: &str) -> Result<Arc<LiveMap>> {
@@ -224,8 +238,8 @@ impl Engine {
     }
 
     pub fn create_map(&self, name: &str, mut schema: MapSchema) -> Result<MapInfo> {
-        validate_map_name(name, &self.limits)?;
-        schema.validate(&self.limits)?;
+        validate_map_name(name, &self.config.limits)?;
+        schema.validate(&self.config.limits)?;
         let mut maps = self.maps.write().unwrap_or_else(|e| e.into_inner());
         if maps.contains_key(name) {
             return Err(Error::AlreadyExists(format!("map {name:?} already exists")));
@@ -268,7 +282,7 @@ impl Engine {
             return Err(Invalid::new("places", "the batch is empty").into());
         }
         for (i, p) in places.iter().enumerate() {
-            live.schema.validate_place(&format!("places[{i}]"), p, &self.limits)?;
+            live.schema.validate_place(&format!("places[{i}]"), p, &self.config.limits)?;
         }
         let mut seen = HashSet::new();
         for (i, p) in places.iter().enumerate() {
@@ -314,12 +328,16 @@ impl Engine {
         }
         self.store.commit(map, &Commit { adds: &places, deletes: &[], events: &events, next_id, last_seq: seq })?;
 
-        let mut st = live.write();
-        for p in &places {
-            st.index_place(&live.schema, p);
+        {
+            let mut st = live.write();
+            for p in &places {
+                st.index_place(&live.schema, p);
+            }
+            st.next_id = next_id;
+            st.last_seq = seq;
         }
-        st.next_id = next_id;
-        st.last_seq = seq;
+        // Still under the writer lock, so subscribers see events in seq order.
+        events.into_iter().for_each(|e| drop(live.events.send(e)));
         Ok((places.iter().map(|p| p.id).collect(), seq))
     }
 
@@ -331,8 +349,9 @@ impl Engine {
     }
 
     /// Deletes the ids that exist (unknown ids are ignored: deleting is idempotent).
+    /// With `owner`, every existing id must belong to that robot, or nothing is deleted.
     /// Returns how many were deleted and the map's last seq.
-    pub fn delete_places(&self, map: &str, ids: &[u64]) -> Result<(u64, u64)> {
+    pub fn delete_places(&self, map: &str, ids: &[u64], owner: Option<&str>) -> Result<(u64, u64)> {
         let live = self.map(map)?;
         let _writer = live.writer.lock().unwrap_or_else(|e| e.into_inner());
         let (existing, seq) = {
@@ -345,6 +364,13 @@ impl Engine {
                 .collect();
             (existing, st.last_seq)
         };
+        if let Some(owner) = owner {
+            if let Some((id, robot)) = existing.iter().find(|(_, r)| r != owner) {
+                return Err(Error::PermissionDenied(format!(
+                    "ids: place {id} belongs to robot {robot:?}; robot {owner:?} may delete only its own places"
+                )));
+            }
+        }
         self.delete_locked(&live, existing, seq)
     }
 
@@ -391,9 +417,12 @@ impl Engine {
         let ids: Vec<u64> = existing.iter().map(|(id, _)| *id).collect();
         let next_id = live.read().next_id;
         self.store.commit(&live.name, &Commit { adds: &[], deletes: &ids, events: &events, next_id, last_seq: seq })?;
-        let mut st = live.write();
-        ids.iter().for_each(|id| st.unindex_place(*id));
-        st.last_seq = seq;
+        {
+            let mut st = live.write();
+            ids.iter().for_each(|id| st.unindex_place(*id));
+            st.last_seq = seq;
+        }
+        events.into_iter().for_each(|e| drop(live.events.send(e)));
         Ok((ids.len() as u64, seq))
     }
 
@@ -445,7 +474,7 @@ impl Engine {
     pub fn query(&self, map: &str, query: Query) -> Result<QueryResult> {
         let started = Instant::now();
         let live = self.map(map)?;
-        let q = query.resolve(&live.schema, &self.limits)?;
+        let q = query.resolve(&live.schema, &self.config.limits)?;
         let (channel, _) = live.schema.channel(&q.channel).expect("resolve checked the channel");
         let wanted = if q.rerank == Rerank::None { q.k } else { q.candidates.max(q.k) };
 
@@ -490,6 +519,70 @@ impl Engine {
                 total_ms: (done - started).as_secs_f64() * 1e3,
             },
         })
+    }
+
+    /// Registers a robot on a map with the hash of its token's secret.
+    pub fn register_robot(&self, map: &str, robot_id: &str, secret_hash: [u8; 32]) -> Result<i64> {
+        let live = self.map(map)?;
+        if robot_id.is_empty() || robot_id.len() > self.config.limits.max_string_len {
+            return Err(
+                Invalid::new("robot_id", format!("must be 1 to {} bytes", self.config.limits.max_string_len)).into()
+            );
+        }
+        let robot = crate::store::StoredRobot { robot_id: robot_id.to_string(), secret_hash, created_ns: now_ns() };
+        if !self.store.put_robot(&live.name, &robot)? {
+            return Err(Error::AlreadyExists(format!(
+                "robot {robot_id:?} is already registered on map {map:?}; revoke it first to issue a new token"
+            )));
+        }
+        Ok(robot.created_ns)
+    }
+
+    /// Registered robots of a map: (robot id, registration time).
+    pub fn robots(&self, map: &str) -> Result<Vec<(String, i64)>> {
+        let live = self.map(map)?;
+        Ok(self.store.robots(&live.name)?.into_iter().map(|r| (r.robot_id, r.created_ns)).collect())
+    }
+
+    pub fn revoke_robot(&self, map: &str, robot_id: &str) -> Result<()> {
+        let live = self.map(map)?;
+        if !self.store.delete_robot(&live.name, robot_id)? {
+            return Err(Error::NotFound(format!("robot {robot_id:?} is not registered on map {map:?}")));
+        }
+        Ok(())
+    }
+
+    /// The stored secret hash of a registered robot.
+    pub fn robot_secret_hash(&self, map: &str, robot_id: &str) -> Result<Option<[u8; 32]>> {
+        let live = self.map(map)?;
+        Ok(self.store.get_robot(&live.name, robot_id)?.map(|r| r.secret_hash))
+    }
+
+    /// A live-event receiver and the map's seq at the moment of subscribing: every change
+    /// after that seq reaches the receiver (or, if it lags, is in the log).
+    pub fn subscribe(&self, map: &str) -> Result<(broadcast::Receiver<Event>, u64)> {
+        let live = self.map(map)?;
+        let _writer = live.writer.lock().unwrap_or_else(|e| e.into_inner());
+        let rx = live.events.subscribe();
+        let seq = live.read().last_seq;
+        Ok((rx, seq))
+    }
+
+    /// Logged changes with `seq > after_seq`, oldest first, at most `limit`.
+    pub fn replay(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+        let live = self.map(map)?;
+        Ok(self.store.events(&live.name, after_seq, limit)?)
+    }
+
+    /// The place an event is about: the stored place for an addition (if it still
+    /// exists), otherwise just its id and robot.
+    pub fn event_place(&self, map: &str, e: &Event, with_local: bool) -> Result<Place> {
+        if e.kind == EventKind::Added {
+            if let Some(p) = self.store.get_place(map, e.place_id, with_local)? {
+                return Ok(p);
+            }
+        }
+        Ok(Place { id: e.place_id, robot_id: e.robot_id.clone(), ..Place::default() })
     }
 
     /// Total places across maps and bytes of in-memory vectors, for metrics.

@@ -32,6 +32,14 @@ pub struct StoredMap {
     pub last_seq: u64,
 }
 
+/// A robot registered on a map.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StoredRobot {
+    pub robot_id: String,
+    pub secret_hash: [u8; 32],
+    pub created_ns: i64,
+}
+
 /// One entry of a map's change log.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Event {
@@ -69,4 +77,10 @@ pub trait Store: Send + Sync {
     fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>>;
     /// Approximate bytes the map occupies on disk (keys plus values).
     fn bytes_on_disk(&self, map: &str) -> Result<u64>;
+    /// Registers a robot durably; `false` if it is already registered.
+    fn put_robot(&self, map: &str, robot: &StoredRobot) -> Result<bool>;
+    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>>;
+    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>>;
+    /// Revokes a robot durably; `false` if there was none.
+    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool>;
 }

@@ -349,3 +349,14 @@ impl EventRecord {
         EventRecord { kind, place_id, robot_id: robot_id.to_string() }
     }
 }
+
+/// A registered robot of a map: the hash of its token's secret, never the token.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct RobotRecord {
+    #[prost(string, tag = "1")]
+    pub robot_id: String,
+    #[prost(bytes = "vec", tag = "2")]
+    pub secret_hash: Vec<u8>,
+    #[prost(int64, tag = "3")]
+    pub created_ns: i64,
+}

@@ -2,12 +2,13 @@
 //!
 //! Layout: tree `catalog` maps a map name to its `MapRecord`. Each map has its own tree
 //! `map/<name>` holding, under one-byte prefixes, `h` → `HeaderRecord` (counters),
-//! `p<id>` → `PlaceRecord`, `l<id>` → `LocalRecord`, `e<seq>` → `EventRecord`, with
+//! `p<id>` → `PlaceRecord`, `l<id>` → `LocalRecord`, `e<seq>` → `EventRecord`,
+//! `r<robot id bytes>` → `RobotRecord`, with
 //! big-endian integers so keys sort numerically. A commit touches only the map's own
 //! tree, so one `apply_batch` makes it atomic.
 
-use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRecord};
-use super::{Commit, Event, Result, Store, StoreError, StoredMap};
+use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
+use super::{Commit, Event, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use prost::Message;
 use std::path::Path;
@@ -17,6 +18,7 @@ const HEADER: &[u8] = b"h";
 const PLACE: u8 = b'p';
 const LOCAL: u8 = b'l';
 const EVENT: u8 = b'e';
+const ROBOT: u8 = b'r';
 
 pub struct SledStore {
     db: sled::Db,
@@ -67,6 +69,22 @@ impl SledStore {
 
     fn tree(&self, map: &str) -> Result<sled::Tree> {
         self.db.open_tree(tree_name(map)).map_err(backend)
+    }
+
+    fn robot_key(robot_id: &str) -> Vec<u8> {
+        let mut k = vec![ROBOT];
+        k.extend_from_slice(robot_id.as_bytes());
+        k
+    }
+
+    fn robot(map: &str, k: &[u8], v: &[u8]) -> Result<StoredRobot> {
+        let rec: RobotRecord = decode(map, k, v)?;
+        let secret_hash = rec.secret_hash.as_slice().try_into().map_err(|_| StoreError::Corrupt {
+            map: map.to_string(),
+            key: String::from_utf8_lossy(k).into_owned(),
+            reason: "robot secret hash is not 32 bytes".into(),
+        })?;
+        Ok(StoredRobot { robot_id: rec.robot_id, secret_hash, created_ns: rec.created_ns })
     }
 
     fn flush(&self) -> Result<()> {
@@ -193,6 +211,42 @@ impl Store for SledStore {
         Ok(out)
     }
 
+    fn put_robot(&self, map: &str, robot: &StoredRobot) -> Result<bool> {
+        let k = Self::robot_key(&robot.robot_id);
+        let swapped = self
+            .tree(map)?
+            .compare_and_swap(k, None as Option<&[u8]>, Some(Self::robot_record(robot)))
+            .map_err(backend)?;
+        if swapped.is_err() {
+            return Ok(false);
+        }
+        self.flush()?;
+        Ok(true)
+    }
+
+    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>> {
+        let k = Self::robot_key(robot_id);
+        match self.tree(map)?.get(&k).map_err(backend)? {
+            Some(v) => Ok(Some(Self::robot(map, &k, &v)?)),
+            None => Ok(None),
+        }
+    }
+
+    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>> {
+        let mut out = Vec::new();
+        for kv in self.tree(map)?.scan_prefix([ROBOT]) {
+            let (k, v) = kv.map_err(backend)?;
+            out.push(Self::robot(map, &k, &v)?);
+        }
+        Ok(out)
+    }
+
+    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
+        let existed = self.tree(map)?.remove(Self::robot_key(robot_id)).map_err(backend)?.is_some();
+        self.flush()?;
+        Ok(existed)
+    }
+
     fn bytes_on_disk(&self, map: &str) -> Result<u64> {
         let mut total = 0u64;
         for kv in self.tree(map)?.iter() {
@@ -200,6 +254,13 @@ impl Store for SledStore {
             total += (k.len() + v.len()) as u64;
         }
         Ok(total)
+    }
+}
+
+impl SledStore {
+    fn robot_record(r: &StoredRobot) -> Vec<u8> {
+        RobotRecord { robot_id: r.robot_id.clone(), secret_hash: r.secret_hash.to_vec(), created_ns: r.created_ns }
+            .encode_to_vec()
     }
 }
 
