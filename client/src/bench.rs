@@ -43,6 +43,16 @@ pub struct BenchArgs {
     /// REST address of the same server, to read its resident memory from /metrics.
     #[arg(long)]
     http: Option<String>,
+    /// After ingesting, run this many concurrent robots, each a Localize session that
+    /// queries and adds one keyframe per tick (0: skip this phase).
+    #[arg(long, default_value_t = 0)]
+    localize_robots: usize,
+    /// Keyframes per second per robot in the Localize phase.
+    #[arg(long, default_value_t = 10.0)]
+    rate_hz: f64,
+    /// Length of the Localize phase, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    duration_s: f64,
 }
 
 fn values(rng: &mut StdRng, n: usize) -> Vec<f32> {
@@ -92,11 +102,10 @@ async fn server_rss(http: &str) -> Result<f64> {
         .context("the server's /metrics has no placedb_process_resident_bytes")
 }
 
-pub async fn run(server: &str, a: BenchArgs) -> Result<()> {
+pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
     if a.checkpoints.is_empty() || a.checkpoints.windows(2).any(|w| w[0] >= w[1]) {
         bail!("--checkpoints must be ascending place counts, e.g. 10000,100000");
     }
-    let client = Client::connect(server).await?;
     let schema = pb::MapSchema {
         channels: vec![placedb_client::channel("umf", a.global_dim as u32, pb::Metric::Cosine)],
         vision: Some(pb::LocalSchema { descriptor_dim: a.vision_dim as u32, ..Default::default() }),
@@ -175,5 +184,78 @@ pub async fn run(server: &str, a: BenchArgs) -> Result<()> {
             println!("server RSS @ {have} places: {:.0} MiB", server_rss(http).await? / (1024.0 * 1024.0));
         }
     }
+    if a.localize_robots > 0 {
+        localize_phase(&client, &a, have).await?;
+    }
+    Ok(())
+}
+
+/// `localize_robots` sessions at `rate_hz` for `duration_s`: each tick sends a keyframe
+/// (query + add) and waits for its answer. Reports latency percentiles and errors.
+async fn localize_phase(client: &Client, a: &BenchArgs, base: usize) -> Result<()> {
+    let period = Duration::from_secs_f64(1.0 / a.rate_hz);
+    let ticks = (a.duration_s * a.rate_hz).round() as usize;
+    let mut tasks = Vec::new();
+    for r in 0..a.localize_robots {
+        let client = client.clone();
+        let map = a.map.clone();
+        let mut rng = StdRng::seed_from_u64(a.seed.wrapping_add(1000 + r as u64));
+        let frames: Vec<pb::Place> = (0..ticks)
+            .map(|k| {
+                let mut p = place(a, &mut rng, base + k);
+                p.robot_id = format!("fleet-{r}");
+                p.stamp_ns = (k as i64) * period.as_nanos() as i64;
+                p
+            })
+            .collect();
+        tasks.push(tokio::spawn(async move {
+            let (tx, rx) = tokio::sync::mpsc::channel(4);
+            let mut answers = client.localize(tokio_stream::wrappers::ReceiverStream::new(rx)).await?;
+            let mut lat = Vec::with_capacity(frames.len());
+            let mut errors = 0usize;
+            let mut tick = tokio::time::interval(period);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            for f in frames {
+                tick.tick().await;
+                let req = pb::LocalizeRequest {
+                    keyframe: Some(f),
+                    query: Some(pb::QueryRequest { map: map.clone(), k: 5, ..Default::default() }),
+                    add: true,
+                };
+                let t = Instant::now();
+                if tx.send(req).await.is_err() {
+                    errors += 1;
+                    break;
+                }
+                match tokio_stream::StreamExt::next(&mut answers).await {
+                    Some(Ok(_)) => lat.push(t.elapsed()),
+                    _ => {
+                        errors += 1;
+                        break;
+                    }
+                }
+            }
+            anyhow::Ok((lat, errors))
+        }));
+    }
+    let started = Instant::now();
+    let (mut lat, mut errors) = (Vec::new(), 0);
+    for t in tasks {
+        let (l, e) = t.await??;
+        lat.extend(l);
+        errors += e;
+    }
+    let secs = started.elapsed().as_secs_f64();
+    lat.sort();
+    println!(
+        "localize: {} robots × {} Hz for {secs:.0} s on a {base}-place map: {} keyframes (query + durable add), p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms, {errors} errors, {:.1} keyframes/s",
+        a.localize_robots,
+        a.rate_hz,
+        lat.len(),
+        percentile(&lat, 0.5),
+        percentile(&lat, 0.99),
+        lat.last().map_or(f64::NAN, |d| d.as_secs_f64() * 1e3),
+        lat.len() as f64 / secs
+    );
     Ok(())
 }

@@ -19,6 +19,9 @@ struct Cli {
     /// gRPC address of the server.
     #[arg(long, global = true, env = "PLACEDB_SERVER", default_value = "127.0.0.1:50051")]
     server: String,
+    /// Token (admin or robot) when the server has auth on.
+    #[arg(long, global = true, env = "PLACEDB_TOKEN", hide_env_values = true)]
+    token: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -179,10 +182,13 @@ fn print_json<T: serde::Serialize>(v: &T) -> Result<()> {
 #[tokio::main]
 async fn main() -> Result<()> {
     let cli = Cli::parse();
-    if let Command::Bench(args) = cli.command {
-        return bench::run(&cli.server, args).await;
+    let mut client = Client::connect(&cli.server).await?;
+    if let Some(t) = &cli.token {
+        client = client.with_token(t)?;
     }
-    let client = Client::connect(&cli.server).await?;
+    if let Command::Bench(args) = cli.command {
+        return bench::run(client, args).await;
+    }
     match cli.command {
         Command::Map(cmd) => map_cmd(&client, cmd).await,
         Command::Place(cmd) => place_cmd(&client, cmd).await,
