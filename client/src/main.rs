@@ -1,6 +1,9 @@
 //! `placedb-cli`: manage maps, add and query places, and benchmark a running server.
 
 mod bench;
+mod eval;
+mod recall;
+mod synth;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -38,6 +41,10 @@ enum Command {
     Query(QueryArgs),
     /// Measure ingest and query speed against a running server with synthetic places.
     Bench(bench::BenchArgs),
+    /// Write a seeded synthetic multi-robot dataset with aliasing (no server needed).
+    Synth(synth::SynthArgs),
+    /// Recall@N, top-1 % recall and precision-recall of the server on a dataset.
+    Eval(eval::EvalArgs),
 }
 
 #[derive(Subcommand)]
@@ -182,6 +189,9 @@ fn print_json<T: serde::Serialize>(v: &T) -> Result<()> {
 #[tokio::main]
 async fn main() -> Result<()> {
     let cli = Cli::parse();
+    if let Command::Synth(args) = cli.command {
+        return synth::run(args);
+    }
     let mut client = Client::connect(&cli.server).await?;
     if let Some(t) = &cli.token {
         client = client.with_token(t)?;
@@ -193,7 +203,8 @@ async fn main() -> Result<()> {
         Command::Map(cmd) => map_cmd(&client, cmd).await,
         Command::Place(cmd) => place_cmd(&client, cmd).await,
         Command::Query(args) => query_cmd(&client, args).await,
-        Command::Bench(_) => unreachable!("handled above"),
+        Command::Eval(args) => eval::run(&client, args).await,
+        Command::Bench(_) | Command::Synth(_) => unreachable!("handled above"),
     }
 }
 
