@@ -298,7 +298,7 @@ impl Engine {
             }
         }
 
-        let _writer = live.writer.lock().unwrap_or_else(|e| e.into_inner());
+        let writer = live.writer.lock().unwrap_or_else(|e| e.into_inner());
         let (mut next_id, mut seq) = {
             let st = live.read();
             if st.deleted {
@@ -326,17 +326,23 @@ impl Engine {
             p.seq = seq;
             events.push(Event { seq, kind: EventKind::Added, place_id: p.id, robot_id: p.robot_id.clone() });
         }
-        self.store.commit(map, &Commit { adds: &places, deletes: &[], events: &events, next_id, last_seq: seq })?;
-
+        self.store.stage(map, &Commit { adds: &places, deletes: &[], events: &events, next_id, last_seq: seq })?;
+        {
+            let mut st = live.write();
+            st.next_id = next_id;
+            st.last_seq = seq;
+        }
+        drop(writer);
+        // Durable outside the writer lock, so concurrent writers share syncs (group
+        // commit); only then is the batch indexed, published and acknowledged. Events
+        // may reach the channel out of seq order here; `Watch` fills gaps from the log.
+        self.store.sync()?;
         {
             let mut st = live.write();
             for p in &places {
                 st.index_place(&live.schema, p);
             }
-            st.next_id = next_id;
-            st.last_seq = seq;
         }
-        // Still under the writer lock, so subscribers see events in seq order.
         events.into_iter().for_each(|e| drop(live.events.send(e)));
         Ok((places.iter().map(|p| p.id).collect(), seq))
     }

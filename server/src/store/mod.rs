@@ -2,8 +2,8 @@
 //! [`Store`] trait, so the engine never sees the backend (sled 0.34 has open reports of
 //! databases that fail to reopen after an abrupt stop; the seam lets us swap it).
 //!
-//! Every write is one atomic batch, flushed to disk before the call returns: the engine
-//! acknowledges a client only after `commit` has come back.
+//! Every write is one atomic batch (`stage`) made durable by `sync`; the engine
+//! acknowledges a client only after both have come back.
 
 mod records;
 mod sled_store;
@@ -71,8 +71,16 @@ pub trait Store: Send + Sync {
     fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()>;
     /// One place; local features are read only when asked for.
     fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>>;
+    /// Applies a change atomically (all of it or none), not yet durably.
+    fn stage(&self, map: &str, commit: &Commit<'_>) -> Result<()>;
+    /// Makes every staged change durable. Concurrent writers stage under their map's
+    /// lock and sync outside it, so one sync can cover several writers' changes.
+    fn sync(&self) -> Result<()>;
     /// Applies a change atomically and durably.
-    fn commit(&self, map: &str, commit: &Commit<'_>) -> Result<()>;
+    fn commit(&self, map: &str, commit: &Commit<'_>) -> Result<()> {
+        self.stage(map, commit)?;
+        self.sync()
+    }
     /// Log entries with `seq > after_seq`, in seq order, at most `limit`.
     fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>>;
     /// Approximate bytes the map occupies on disk (keys plus values).

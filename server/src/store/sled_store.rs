@@ -173,7 +173,7 @@ impl Store for SledStore {
         Ok(Some(place))
     }
 
-    fn commit(&self, map: &str, c: &Commit<'_>) -> Result<()> {
+    fn stage(&self, map: &str, c: &Commit<'_>) -> Result<()> {
         let mut batch = sled::Batch::default();
         for p in c.adds {
             batch.insert(&key(PLACE, p.id), PlaceRecord::from_place(p).encode_to_vec());
@@ -190,7 +190,10 @@ impl Store for SledStore {
         }
         let header = HeaderRecord { next_id: c.next_id, last_seq: c.last_seq };
         batch.insert(HEADER, header.encode_to_vec());
-        self.tree(map)?.apply_batch(batch).map_err(backend)?;
+        self.tree(map)?.apply_batch(batch).map_err(backend)
+    }
+
+    fn sync(&self) -> Result<()> {
         self.flush()
     }
 
