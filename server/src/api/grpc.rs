@@ -202,9 +202,11 @@ impl PlaceDb for GrpcApi {
     }
 }
 
-/// Events after `req.after_seq`: the log up to `head` first, then live ones; any gap in
-/// the live stream (a lagging subscriber) is filled from the log, so the client sees
-/// every seq once, in order.
+/// Events after `req.after_seq`: the log up to `head` (durable at subscription) first,
+/// then live ones; any gap in the live stream (a lagging subscriber, or writers whose
+/// syncs finished out of order) is filled from the log up to the durable seq, so the
+/// client sees every durable seq once, in order, and never a change that could still
+/// be lost.
 async fn watch_loop(
     shared: Shared,
     req: pb::WatchRequest,
@@ -226,10 +228,14 @@ async fn watch_loop(
                     return;
                 }
             };
-            if batch.is_empty() {
+            if batch.first().is_none_or(|ev| ev.seq > target) {
                 break;
             }
             for ev in batch {
+                // Logged but not yet durable: it will come live once its writer has synced.
+                if ev.seq > target {
+                    break;
+                }
                 next = ev.seq;
                 if !send_event(&shared, &req, ev, &tx).await {
                     return;
@@ -247,7 +253,7 @@ async fn watch_loop(
             Ok(ev) => target = ev.seq,
             Err(RecvError::Lagged(_)) => {
                 let map = req.map.clone();
-                match shared.call("grpc", "Watch.head", move |e| Ok(e.get_map(&map)?.last_seq)).await {
+                match shared.call("grpc", "Watch.head", move |e| Ok(e.durable_seq(&map)?)).await {
                     Ok(seq) => target = seq,
                     Err(err) => {
                         let _ = tx.send(Err(err.into())).await;

@@ -71,7 +71,10 @@ impl PlaceMeta {
 
 struct MapState {
     next_id: u64,
+    /// Highest seq assigned (staged; possibly not yet durable).
     last_seq: u64,
+    /// Highest seq known to be on disk: `Watch` never shows a change beyond it.
+    durable_seq: u64,
     places: HashMap<u64, PlaceMeta>,
     /// Place ids by the seq that added them, for paged listings.
     by_seq: BTreeMap<u64, u64>,
@@ -105,6 +108,7 @@ impl LiveMap {
             state: RwLock::new(MapState {
                 next_id: stored.next_id,
                 last_seq: stored.last_seq,
+                durable_seq: stored.last_seq,
                 places: HashMap::new(),
                 by_seq: BTreeMap::new(),
                 indices,
@@ -342,6 +346,8 @@ impl Engine {
             for p in &places {
                 st.index_place(&live.schema, p);
             }
+            // A sync covers everything staged before it, so every seq up to ours is durable.
+            st.durable_seq = st.durable_seq.max(seq);
         }
         events.into_iter().for_each(|e| drop(live.events.send(e)));
         Ok((places.iter().map(|p| p.id).collect(), seq))
@@ -427,6 +433,7 @@ impl Engine {
             let mut st = live.write();
             ids.iter().for_each(|id| st.unindex_place(*id));
             st.last_seq = seq;
+            st.durable_seq = seq;
         }
         events.into_iter().for_each(|e| drop(live.events.send(e)));
         Ok((ids.len() as u64, seq))
@@ -564,14 +571,18 @@ impl Engine {
         Ok(self.store.get_robot(&live.name, robot_id)?.map(|r| r.secret_hash))
     }
 
-    /// A live-event receiver and the map's seq at the moment of subscribing: every change
-    /// after that seq reaches the receiver (or, if it lags, is in the log).
+    /// A live-event receiver and the map's durable seq at the moment of subscribing:
+    /// every later change reaches the receiver once durable (or, if it lags, is in the log).
     pub fn subscribe(&self, map: &str) -> Result<(broadcast::Receiver<Event>, u64)> {
         let live = self.map(map)?;
-        let _writer = live.writer.lock().unwrap_or_else(|e| e.into_inner());
         let rx = live.events.subscribe();
-        let seq = live.read().last_seq;
+        let seq = live.read().durable_seq;
         Ok((rx, seq))
+    }
+
+    /// The highest seq of the map known to be on disk.
+    pub fn durable_seq(&self, map: &str) -> Result<u64> {
+        Ok(self.map(map)?.read().durable_seq)
     }
 
     /// Logged changes with `seq > after_seq`, oldest first, at most `limit`.
