@@ -23,6 +23,9 @@ const ROBOT: u8 = b'r';
 pub struct SledStore {
     db: sled::Db,
     catalog: sled::Tree,
+    /// Bytes (keys + values) per map, counted by one scan on first use and kept up to
+    /// date by every change after it, so stats never re-read a map's blobs.
+    sizes: std::sync::Mutex<std::collections::HashMap<String, u64>>,
 }
 
 fn backend(e: sled::Error) -> StoreError {
@@ -56,7 +59,7 @@ impl SledStore {
     pub fn open(dir: &Path, cache_bytes: u64) -> Result<Self> {
         let db = sled::Config::new().path(dir).cache_capacity(cache_bytes).open().map_err(backend)?;
         let catalog = db.open_tree(CATALOG).map_err(backend)?;
-        let store = SledStore { db, catalog };
+        let store = SledStore { db, catalog, sizes: Default::default() };
         for name in store.db.tree_names() {
             if let Some(map) = name.strip_prefix(b"map/") {
                 if !store.catalog.contains_key(map).map_err(backend)? {
@@ -85,6 +88,18 @@ impl SledStore {
             reason: "robot secret hash is not 32 bytes".into(),
         })?;
         Ok(StoredRobot { robot_id: rec.robot_id, secret_hash, created_ns: rec.created_ns })
+    }
+
+    /// Adds `delta` bytes to a map's counted size, if it is being counted.
+    fn count(&self, map: &str, delta: i64) {
+        let mut sizes = self.sizes.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(n) = sizes.get_mut(map) {
+            *n = n.saturating_add_signed(delta);
+        }
+    }
+
+    fn counted(&self, map: &str) -> bool {
+        self.sizes.lock().unwrap_or_else(|e| e.into_inner()).contains_key(map)
     }
 
     fn flush(&self) -> Result<()> {
@@ -139,6 +154,7 @@ impl Store for SledStore {
     }
 
     fn delete_map(&self, name: &str) -> Result<bool> {
+        self.sizes.lock().unwrap_or_else(|e| e.into_inner()).remove(name);
         let existed = self.catalog.remove(name.as_bytes()).map_err(backend)?.is_some();
         // The catalog entry goes first and durably: once it is gone the map is gone, and
         // `open` removes the tree if we stop before `drop_tree` finishes.
@@ -174,23 +190,39 @@ impl Store for SledStore {
     }
 
     fn stage(&self, map: &str, c: &Commit<'_>) -> Result<()> {
+        let tree = self.tree(map)?;
+        let counted = self.counted(map);
+        let mut delta: i64 = 0;
         let mut batch = sled::Batch::default();
+        let mut put = |batch: &mut sled::Batch, k: &[u8], v: Vec<u8>| {
+            delta += (k.len() + v.len()) as i64;
+            batch.insert(k, v);
+        };
         for p in c.adds {
-            batch.insert(&key(PLACE, p.id), PlaceRecord::from_place(p).encode_to_vec());
+            put(&mut batch, &key(PLACE, p.id), PlaceRecord::from_place(p).encode_to_vec());
             if let Some(local) = LocalRecord::from_place(p) {
-                batch.insert(&key(LOCAL, p.id), local.encode_to_vec());
+                put(&mut batch, &key(LOCAL, p.id), local.encode_to_vec());
             }
         }
-        for id in c.deletes {
-            batch.remove(&key(PLACE, *id));
-            batch.remove(&key(LOCAL, *id));
-        }
         for e in c.events {
-            batch.insert(&key(EVENT, e.seq), EventRecord::new(e.kind, e.place_id, &e.robot_id).encode_to_vec());
+            put(&mut batch, &key(EVENT, e.seq), EventRecord::new(e.kind, e.place_id, &e.robot_id).encode_to_vec());
+        }
+        for id in c.deletes {
+            for k in [key(PLACE, *id), key(LOCAL, *id)] {
+                if counted {
+                    // Only a counted map pays for reading what it removes.
+                    if let Some(v) = tree.get(k).map_err(backend)? {
+                        delta -= (k.len() + v.len()) as i64;
+                    }
+                }
+                batch.remove(&k);
+            }
         }
         let header = HeaderRecord { next_id: c.next_id, last_seq: c.last_seq };
         batch.insert(HEADER, header.encode_to_vec());
-        self.tree(map)?.apply_batch(batch).map_err(backend)
+        tree.apply_batch(batch).map_err(backend)?;
+        self.count(map, delta);
+        Ok(())
     }
 
     fn sync(&self) -> Result<()> {
@@ -251,11 +283,16 @@ impl Store for SledStore {
     }
 
     fn bytes_on_disk(&self, map: &str) -> Result<u64> {
+        if let Some(n) = self.sizes.lock().unwrap_or_else(|e| e.into_inner()).get(map) {
+            return Ok(*n);
+        }
+        // First use: one full scan (it reads every value, blobs included), then counted.
         let mut total = 0u64;
         for kv in self.tree(map)?.iter() {
             let (k, v) = kv.map_err(backend)?;
             total += (k.len() + v.len()) as u64;
         }
+        self.sizes.lock().unwrap_or_else(|e| e.into_inner()).entry(map.to_string()).or_insert(total);
         Ok(total)
     }
 }
@@ -315,6 +352,30 @@ mod tests {
         assert!(meta.vision.is_empty());
         assert_eq!(s.events("m", 0, 10).unwrap().len(), 1);
         assert!(s.events("m", 1, 10).unwrap().is_empty());
+    }
+
+    #[test]
+    fn counted_size_follows_adds_and_deletes_like_a_fresh_scan() {
+        let dir = tempfile::tempdir().unwrap();
+        let place = |id: u64| {
+            let mut p = Place { id, robot_id: "r".into(), seq: id, ..Place::default() };
+            p.globals.insert("g".into(), vec![id as f32, 1.0]);
+            p.vision.keypoints = vec![1.0; 2 * id as usize];
+            p.vision.descriptors = vec![0.5; 2 * id as usize];
+            p
+        };
+        let s = SledStore::open(dir.path(), 64 << 20).unwrap();
+        s.create_map(&stored("m")).unwrap();
+        s.commit("m", &Commit { adds: &[place(1), place(2)], deletes: &[], events: &[], next_id: 3, last_seq: 2 })
+            .unwrap();
+        let before = s.bytes_on_disk("m").unwrap();
+        s.commit("m", &Commit { adds: &[place(3), place(4)], deletes: &[1], events: &[], next_id: 5, last_seq: 5 })
+            .unwrap();
+        let counted = s.bytes_on_disk("m").unwrap();
+        assert!(counted > before);
+        drop(s);
+        let fresh = SledStore::open(dir.path(), 64 << 20).unwrap().bytes_on_disk("m").unwrap();
+        assert_eq!(counted, fresh);
     }
 
     #[test]

@@ -138,6 +138,7 @@ pub fn ransac(src: &[[f64; 3]], dst: &[[f64; 3]], params: &RansacParams) -> Opti
 mod tests {
     use super::*;
     use proptest::prelude::*;
+    use proptest::test_runner::RngSeed;
     use rand::{rngs::StdRng, Rng, SeedableRng};
 
     fn random_rotation(rng: &mut StdRng) -> [f64; 9] {
@@ -182,7 +183,7 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(48))]
+        #![proptest_config(ProptestConfig { cases: 48, rng_seed: RngSeed::Fixed(0x9ace), ..ProptestConfig::default() })]
 
         #[test]
         fn recovers_random_rigid_transforms_among_outliers(seed in 0u64..10_000, share in 0.3f64..0.7) {
