@@ -62,32 +62,37 @@ fn greater(a: f32, b: f32) -> f32 {
     }
 }
 
-/// Index of the smallest value of `row`, that value, and the second-smallest value;
-/// branch-free over 8 lanes so the compiler vectorises it (this pass, not the GEMM,
-/// used to dominate matching). On ties the lowest index wins.
+/// Index of the smallest value of `row`, that value, and the second-smallest value.
+/// The minima come from a branch-free pass over 8 lanes (vectorised by the compiler);
+/// the index is then found among the elements of the winning lane only. Ties: the
+/// lowest index of the winning lane.
 fn two_smallest(row: &[f32]) -> (usize, f32, f32) {
-    let (mut m1, mut m2, mut i1) = ([f32::INFINITY; 8], [f32::INFINITY; 8], [u32::MAX; 8]);
+    let (mut m1, mut m2) = ([f32::INFINITY; 8], [f32::INFINITY; 8]);
     let chunks = row.chunks_exact(8);
     let rest = chunks.remainder();
-    for (k, c) in chunks.enumerate() {
+    for c in chunks {
         for l in 0..8 {
-            let better = c[l] < m1[l];
             m2[l] = lesser(m2[l], greater(m1[l], c[l]));
-            i1[l] = if better { (k * 8 + l) as u32 } else { i1[l] };
             m1[l] = lesser(m1[l], c[l]);
         }
     }
     let base = row.len() - rest.len();
+    let (mut r1, mut r2, mut ri) = (f32::INFINITY, f32::INFINITY, usize::MAX);
     for (k, &x) in rest.iter().enumerate() {
-        m2[0] = lesser(m2[0], greater(m1[0], x));
-        if x < m1[0] {
-            i1[0] = (base + k) as u32;
+        if x < r1 {
+            (r2, r1, ri) = (r1, x, base + k);
+        } else if x < r2 {
+            r2 = x;
         }
-        m1[0] = lesser(m1[0], x);
     }
-    let best = (0..8).fold(0, |b, l| if m1[l] < m1[b] || (m1[l] == m1[b] && i1[l] < i1[b]) { l } else { b });
-    let d2 = (0..8).filter(|&l| l != best).fold(m2[best], |acc, l| acc.min(m1[l]));
-    (i1[best] as usize, m1[best], d2)
+    let best = (0..8).fold(0, |b, l| if m1[l] < m1[b] { l } else { b });
+    let lane_d2 = (0..8).filter(|&l| l != best).fold(m2[best], |acc, l| lesser(acc, m1[l]));
+    let d1 = m1[best];
+    if r1 < d1 {
+        return (ri, r1, lesser(r2, d1));
+    }
+    let j = (best..base).step_by(8).find(|&j| row[j] == d1).unwrap_or(usize::MAX);
+    (j, d1, lesser(lane_d2, r1))
 }
 
 /// Mutual nearest neighbours in a row-major `na × nb` squared-distance matrix.
@@ -174,6 +179,19 @@ mod tests {
         let c = [1.0f32, 0.0, -1.0, 0.0];
         assert_eq!(match_descriptors(&q, &c, 2, None).len(), 1);
         assert!(match_descriptors(&q, &c, 2, Some(0.8)).is_empty());
+    }
+
+    #[test]
+    fn two_smallest_agrees_with_a_sort_for_every_length() {
+        let mut rng = StdRng::seed_from_u64(5);
+        for n in 1..40 {
+            let row: Vec<f32> = (0..n).map(|_| rng.random_range(0.0..10.0)).collect();
+            let (j, d1, d2) = two_smallest(&row);
+            let mut sorted = row.clone();
+            sorted.sort_by(f32::total_cmp);
+            assert_eq!((row[j], d1), (sorted[0], sorted[0]), "n = {n}");
+            assert_eq!(d2, if n > 1 { sorted[1] } else { f32::INFINITY }, "n = {n}");
+        }
     }
 
     #[test]
