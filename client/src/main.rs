@@ -294,23 +294,20 @@ async fn add_file(client: &Client, map: &str, file: &PathBuf, batch: usize) -> R
         let f = std::fs::File::open(file).with_context(|| format!("cannot open {}", file.display()))?;
         Box::new(std::io::BufReader::new(f))
     };
-    let total = if file.as_os_str() == "-" {
-        0
-    } else {
-        std::fs::read(file).map(|b| b.iter().filter(|c| **c == b'\n').count()).unwrap_or(0)
-    };
-    let bar = if total > 0 { ProgressBar::new(total as u64) } else { ProgressBar::new_spinner() };
+    // Progress in bytes of the input, so the file is read once (no line count up front).
+    let total = if file.as_os_str() == "-" { 0 } else { std::fs::metadata(file).map_or(0, |m| m.len()) };
+    let bar = if total > 0 { ProgressBar::new(total) } else { ProgressBar::new_spinner() };
     bar.set_style(
         ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} places ({per_sec}, eta {eta})",
+            "{spinner} [{elapsed_precise}] {wide_bar} {bytes}/{total_bytes} ({bytes_per_sec}, eta {eta})",
         )
         .expect("valid template"),
     );
     let mut pending: Vec<pb::Place> = Vec::with_capacity(batch);
-    let mut first_line = 1usize;
-    let mut added = 0usize;
+    let (mut first_line, mut pending_bytes, mut added) = (1usize, 0u64, 0usize);
     for (i, line) in reader.lines().enumerate() {
         let line = line.context("cannot read input")?;
+        pending_bytes += line.len() as u64 + 1;
         if line.trim().is_empty() {
             continue;
         }
@@ -321,29 +318,23 @@ async fn add_file(client: &Client, map: &str, file: &PathBuf, batch: usize) -> R
             serde_json::from_str(&line).with_context(|| format!("line {}: not a Place in JSON", i + 1))?;
         pending.push(place);
         if pending.len() == batch {
-            added += send_batch(client, map, &mut pending, first_line, &bar).await?;
+            added += send_batch(client, map, &mut pending, first_line).await?;
+            bar.inc(std::mem::take(&mut pending_bytes));
         }
     }
     if !pending.is_empty() {
-        added += send_batch(client, map, &mut pending, first_line, &bar).await?;
+        added += send_batch(client, map, &mut pending, first_line).await?;
     }
     bar.finish_and_clear();
     println!("added {added} places to {map}");
     Ok(())
 }
 
-async fn send_batch(
-    client: &Client,
-    map: &str,
-    pending: &mut Vec<pb::Place>,
-    first_line: usize,
-    bar: &ProgressBar,
-) -> Result<usize> {
+async fn send_batch(client: &Client, map: &str, pending: &mut Vec<pb::Place>, first_line: usize) -> Result<usize> {
     let n = pending.len();
     client.add_places(map, std::mem::take(pending)).await.with_context(|| {
         format!("the batch starting at line {first_line} was refused (places[i] counts from that line); nothing of it was stored")
     })?;
-    bar.inc(n as u64);
     Ok(n)
 }
 

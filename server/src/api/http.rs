@@ -74,6 +74,11 @@ fn body<T: DeserializeOwned>(body: Result<Bytes, BytesRejection>) -> Result<T, A
         .map_err(|e| ApiError::new(Code::InvalidArgument, format!("malformed JSON body: {e}")))
 }
 
+/// Query-string parameters; a malformed one is a 400 in our JSON error shape.
+fn query_params<T>(params: Result<Query<T>, axum::extract::rejection::QueryRejection>) -> Result<T, ApiError> {
+    params.map(|Query(p)| p).map_err(|r| ApiError::new(Code::InvalidArgument, r.body_text()))
+}
+
 fn to_json<T: serde::Serialize>(v: &T) -> Value {
     serde_json::to_value(v).expect("proto messages always serialize")
 }
@@ -183,7 +188,7 @@ async fn list_places(
     Path(map): Path<String>,
     params: Result<Query<ListParams>, axum::extract::rejection::QueryRejection>,
 ) -> ApiResult {
-    let Query(p) = params.map_err(|r| ApiError::new(Code::InvalidArgument, r.body_text()))?;
+    let p = query_params(params)?;
     let limit = p.limit.unwrap_or(DEFAULT_PAGE);
     if limit == 0 || limit > MAX_PAGE {
         return Err(ApiError::new(Code::InvalidArgument, format!("limit: is {limit}; must be 1 to {MAX_PAGE}")));
@@ -211,7 +216,7 @@ async fn delete_where(
     Path(map): Path<String>,
     params: Result<Query<DeleteParams>, axum::extract::rejection::QueryRejection>,
 ) -> ApiResult {
-    let Query(p) = params.map_err(|r| ApiError::new(Code::InvalidArgument, r.body_text()))?;
+    let p = query_params(params)?;
     let sel = crate::model::PlaceSelector {
         robot: p.robot,
         session: p.session,

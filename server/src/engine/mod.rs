@@ -340,15 +340,21 @@ impl Engine {
         // Durable outside the writer lock, so concurrent writers share syncs (group
         // commit); only then is the batch indexed, published and acknowledged. Events
         // may reach the channel out of seq order here; `Watch` fills gaps from the log.
-        self.store.sync()?;
+        let synced = self.store.sync();
         {
+            // Index even when the sync failed: the batch is staged whole in the store (a
+            // later sync or a restart keeps it), so memory must show what the store holds.
+            // The client gets the error and a retry with the same ids gets ALREADY_EXISTS.
             let mut st = live.write();
             for p in &places {
                 st.index_place(&live.schema, p);
             }
-            // A sync covers everything staged before it, so every seq up to ours is durable.
-            st.durable_seq = st.durable_seq.max(seq);
+            if synced.is_ok() {
+                // A sync covers everything staged before it, so every seq up to ours is durable.
+                st.durable_seq = st.durable_seq.max(seq);
+            }
         }
+        synced?;
         events.into_iter().for_each(|e| drop(live.events.send(e)));
         Ok((places.iter().map(|p| p.id).collect(), seq))
     }

@@ -4,7 +4,7 @@
 //! local features from the store, runs candidates in parallel on the engine's bounded
 //! pool, scores, re-orders and decides.
 
-use super::{Engine, Error, Result};
+use super::{Engine, Result};
 use crate::model::{Hit, Invalid, LocalFeatures, LocalModality, MapSchema, Modality, Place, Query, Rerank, Scoring};
 use crate::verify::{homography, matching, rigid, superfeatures, RansacParams};
 use rayon::prelude::*;
@@ -209,7 +209,7 @@ pub(super) fn rerank(engine: &Engine, map: &str, schema: &MapSchema, q: &Query, 
     });
     let mut out = Vec::with_capacity(scored.len());
     for r in scored {
-        if let Some(h) = r.map_err(|e: Error| e)? {
+        if let Some(h) = r? {
             out.push(h);
         }
     }
