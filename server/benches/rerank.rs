@@ -69,10 +69,13 @@ fn pts<const D: usize>(kp: &[f32], rows: impl Iterator<Item = usize>) -> Vec<[f6
 /// (matching, fitting, inliers of the best candidate) for one query.
 fn ransac_query(q: &Candidate, cands: &[Candidate]) -> (Duration, Duration, usize) {
     let (mut t_match, mut t_fit, mut best) = (Duration::ZERO, Duration::ZERO, 0);
+    let t = Instant::now();
+    let (qv, ql) = (matching::QuerySet::new(&q.vision.desc, 128), matching::QuerySet::new(&q.lidar.desc, 32));
+    t_match += t.elapsed();
     for (ci, c) in cands.iter().enumerate() {
         let t0 = Instant::now();
-        let mv = matching::match_descriptors(&q.vision.desc, &c.vision.desc, 128, None);
-        let ml = matching::match_descriptors(&q.lidar.desc, &c.lidar.desc, 32, None);
+        let mv = qv.matches(&c.vision.desc, None);
+        let ml = ql.matches(&c.lidar.desc, None);
         let t1 = Instant::now();
         let mut inliers = 0;
         if mv.len() >= 10 {
@@ -125,6 +128,33 @@ fn main() {
         lidar: Side { kp: (0..600).map(|_| rng.random_range(-30.0f32..30.0)).collect(), desc: rand_vec(rng, 200 * 32) },
     };
     println!("re-ranking, one core, 25 candidates, vision 300×128-d, LiDAR 200×32-d");
+    {
+        // Descriptor matching alone, as a rate: how close the distance products run to
+        // the core's multiply-add peak.
+        let q = make_query(&mut rng);
+        let cands: Vec<Candidate> = (0..25).map(|_| candidate(&mut rng, &q, 0.4)).collect();
+        for (label, dim, query, side) in [
+            ("vision", 128, &q.vision.desc, (|c: &Candidate| &c.vision.desc) as fn(&Candidate) -> &Vec<f32>),
+            ("LiDAR", 32, &q.lidar.desc, |c: &Candidate| &c.lidar.desc),
+        ] {
+            let mut best = Duration::MAX;
+            for _ in 0..20 {
+                let t = Instant::now();
+                let qs = matching::QuerySet::new(query, dim);
+                for c in &cands {
+                    black_box(qs.matches(side(c), None));
+                }
+                best = best.min(t.elapsed());
+            }
+            let rows = (query.len() / dim) as f64;
+            let macs = 25.0 * rows * rows * dim as f64;
+            println!(
+                "{label} matching alone, 25 candidates: best {:.2} ms ({:.1} GMAC/s)",
+                ms(best),
+                macs / best.as_secs_f64() / 1e9
+            );
+        }
+    }
     for (label, true_candidates) in
         [("RANSAC, all 25 candidates 40 % true matches", 25), ("RANSAC, 1 true candidate + 24 unrelated", 1)]
     {

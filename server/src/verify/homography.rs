@@ -3,14 +3,17 @@
 //! Fits use the Hartley-normalised DLT: points are moved to zero mean and mean
 //! distance √2, the 2n×9 system A·h = 0 is solved for its null vector, and H is
 //! de-normalised. Over-determined fits (local optimisation, the final re-fit) take the
-//! right singular vector of A for the smallest singular value (SVD of A itself, not of
-//! AᵀA, which squares the condition number). A minimal 4-point sample has an exact
-//! one-dimensional null space, found by Gaussian elimination with full pivoting on the
-//! same normalised 8×9 A — the same solution at a fraction of an SVD's cost, which
-//! matters because a wrong candidate runs the full 2000 samples.
+//! right singular vector of A for the smallest singular value — SVD of A itself, not of
+//! AᵀA, which squares the condition number: A is reduced to its triangular factor R
+//! (Householder, same right singular vectors) and R goes through Jacobi SVD
+//! (`svd.rs`). A minimal 4-point sample has an exactly one-dimensional null space, the
+//! unique homography through the four points; it is computed in closed form from the
+//! two projective bases (H = B_dst · B_src⁻¹, Hartley & Zisserman §A5.1 / Heckbert's
+//! square-to-quad), on the same normalised points — the same solution at a fraction of
+//! the cost, which matters because a wrong candidate runs the full 2000 samples.
 
 use super::ransac::{self, Estimator, Fit, RansacParams};
-use faer::Mat;
+use super::svd;
 
 /// Row-major 3×3, mapping query pixels to candidate pixels.
 pub type Homography = [f64; 9];
@@ -22,6 +25,8 @@ pub const MIN_INLIERS: usize = 8;
 struct Problem<'a> {
     src: &'a [[f64; 2]],
     dst: &'a [[f64; 2]],
+    /// The same points as f32 columns, for the vectorised residual pass.
+    cols: [Vec<f32>; 4],
 }
 
 fn cross(o: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -35,15 +40,19 @@ fn oriented(o: [f64; 2], a: [f64; 2], b: [f64; 2]) -> Option<f64> {
     (c.abs() > 1e-6 * scale && scale > 0.0).then_some(c)
 }
 
-/// Hartley normalisation of the selected points: (T, normalised points).
-fn normalise(p: &[[f64; 2]], idx: &[usize]) -> ([f64; 9], Vec<[f64; 2]>) {
+/// Hartley normalisation `[s 0 −s·cx; 0 s −s·cy; 0 0 1]` of the selected points, as
+/// `(s, cx, cy)`.
+fn normaliser(p: &[[f64; 2]], idx: &[usize]) -> (f64, f64, f64) {
     let n = idx.len() as f64;
     let (cx, cy) = idx.iter().fold((0.0, 0.0), |(x, y), &i| (x + p[i][0], y + p[i][1]));
     let (cx, cy) = (cx / n, cy / n);
     let mean = idx.iter().map(|&i| ((p[i][0] - cx).powi(2) + (p[i][1] - cy).powi(2)).sqrt()).sum::<f64>() / n;
     let s = if mean > 0.0 { std::f64::consts::SQRT_2 / mean } else { 1.0 };
-    let t = [s, 0.0, -s * cx, 0.0, s, -s * cy, 0.0, 0.0, 1.0];
-    (t, idx.iter().map(|&i| [s * (p[i][0] - cx), s * (p[i][1] - cy)]).collect())
+    (s, cx, cy)
+}
+
+fn normalised((s, cx, cy): (f64, f64, f64), x: [f64; 2]) -> [f64; 2] {
+    [s * (x[0] - cx), s * (x[1] - cy)]
 }
 
 fn dlt_rows(x: [f64; 2], u: [f64; 2]) -> [[f64; 9]; 2] {
@@ -53,56 +62,41 @@ fn dlt_rows(x: [f64; 2], u: [f64; 2]) -> [[f64; 9]; 2] {
     ]
 }
 
-/// Null vector of an 8×9 matrix of rank 8 (Gaussian elimination, full pivoting).
-fn null_vector_8x9(mut a: [[f64; 9]; 8]) -> Option<[f64; 9]> {
-    let mut cols: [usize; 9] = [0, 1, 2, 3, 4, 5, 6, 7, 8];
-    for k in 0..8 {
-        let (mut pr, mut pc, mut pv) = (k, k, 0.0);
-        for (r, row) in a.iter().enumerate().skip(k) {
-            for (c, v) in row.iter().enumerate().skip(k) {
-                if v.abs() > pv {
-                    (pr, pc, pv) = (r, c, v.abs());
-                }
-            }
-        }
-        if pv < 1e-10 {
-            return None;
-        }
-        a.swap(k, pr);
-        if pc != k {
-            a.iter_mut().for_each(|row| row.swap(k, pc));
-            cols.swap(k, pc);
-        }
-        let pivot = a[k];
-        for row in a.iter_mut().skip(k + 1) {
-            let f = row[k] / pivot[k];
-            if f != 0.0 {
-                row[k..].iter_mut().zip(&pivot[k..]).for_each(|(x, p)| *x -= f * p);
-            }
-        }
-    }
-    // The last (permuted) column is the free variable: set it to 1 and back-substitute.
-    let mut y = [0.0; 9];
-    y[8] = 1.0;
-    for k in (0..8).rev() {
-        let s: f64 = (k + 1..9).map(|c| a[k][c] * y[c]).sum();
-        y[k] = -s / a[k][k];
-    }
-    let mut h = [0.0; 9];
-    for (k, &c) in cols.iter().enumerate() {
-        h[c] = y[k];
-    }
-    Some(h)
+/// Adjugate of a row-major 3×3 (the inverse times the determinant).
+fn adjugate(m: &[f64; 9]) -> [f64; 9] {
+    [
+        m[4] * m[8] - m[5] * m[7],
+        m[2] * m[7] - m[1] * m[8],
+        m[1] * m[5] - m[2] * m[4],
+        m[5] * m[6] - m[3] * m[8],
+        m[0] * m[8] - m[2] * m[6],
+        m[2] * m[3] - m[0] * m[5],
+        m[3] * m[7] - m[4] * m[6],
+        m[1] * m[6] - m[0] * m[7],
+        m[0] * m[4] - m[1] * m[3],
+    ]
 }
 
-/// Null vector of the stacked DLT rows by SVD (smallest right singular vector).
-fn null_vector_svd(rows: &[[f64; 9]]) -> Option<[f64; 9]> {
-    // Pad to at least 9 rows so the SVD returns all nine right singular vectors.
-    let m = rows.len().max(9);
-    let a = Mat::<f64>::from_fn(m, 9, |i, j| rows.get(i).map_or(0.0, |r| r[j]));
-    let svd = a.svd().ok()?;
-    let v = svd.V();
-    let h: [f64; 9] = std::array::from_fn(|i| v[(i, 8)]);
+/// The projective basis of four points: the matrix taking e₁, e₂, e₃ and (1, 1, 1) to
+/// them (each up to scale). Columns are λᵢ·pᵢ with λ = adj([p₀ p₁ p₂]) · p₃.
+fn basis(p: [[f64; 2]; 4]) -> [f64; 9] {
+    let m = [p[0][0], p[1][0], p[2][0], p[0][1], p[1][1], p[2][1], 1.0, 1.0, 1.0];
+    let a = adjugate(&m);
+    let l: [f64; 3] = std::array::from_fn(|i| a[3 * i] * p[3][0] + a[3 * i + 1] * p[3][1] + a[3 * i + 2]);
+    std::array::from_fn(|k| m[k] * l[k % 3])
+}
+
+/// The homography through exactly four normalised correspondences.
+fn four_point(x: [[f64; 2]; 4], u: [[f64; 2]; 4]) -> [f64; 9] {
+    mul3(&basis(u), &adjugate(&basis(x)))
+}
+
+/// Null vector of the stacked DLT rows: the right singular vector of the smallest
+/// singular value, from the SVD of A's triangular factor.
+fn null_vector(rows: &mut [[f64; 9]]) -> Option<[f64; 9]> {
+    let (w, v) = svd::jacobi(svd::triangular_factor(rows));
+    let j = svd::smallest_column(&w);
+    let h: [f64; 9] = std::array::from_fn(|i| v[i][j]);
     h.iter().all(|x| x.is_finite()).then_some(h)
 }
 
@@ -113,32 +107,26 @@ fn mul3(a: &[f64; 9], b: &[f64; 9]) -> [f64; 9] {
     })
 }
 
-/// Inverse of a Hartley normalisation `[s 0 tx; 0 s ty; 0 0 1]`.
-fn inverse_similarity(t: &[f64; 9]) -> [f64; 9] {
-    let s = t[0];
-    [1.0 / s, 0.0, -t[2] / s, 0.0, 1.0 / s, -t[5] / s, 0.0, 0.0, 1.0]
-}
-
 /// Normalised DLT on the correspondences `idx` (at least 4).
 pub fn fit_dlt(src: &[[f64; 2]], dst: &[[f64; 2]], idx: &[usize]) -> Option<Homography> {
     if idx.len() < 4 {
         return None;
     }
-    let (ts, ns) = normalise(src, idx);
-    let (td, nd) = normalise(dst, idx);
+    let (ts, td) = (normaliser(src, idx), normaliser(dst, idx));
     let hn = if idx.len() == 4 {
-        let mut a = [[0.0; 9]; 8];
-        for k in 0..4 {
-            let [r1, r2] = dlt_rows(ns[k], nd[k]);
-            a[2 * k] = r1;
-            a[2 * k + 1] = r2;
-        }
-        null_vector_8x9(a)?
+        four_point(
+            std::array::from_fn(|k| normalised(ts, src[idx[k]])),
+            std::array::from_fn(|k| normalised(td, dst[idx[k]])),
+        )
     } else {
-        let rows: Vec<[f64; 9]> = ns.iter().zip(&nd).flat_map(|(x, u)| dlt_rows(*x, *u)).collect();
-        null_vector_svd(&rows)?
+        let mut rows: Vec<[f64; 9]> =
+            idx.iter().flat_map(|&i| dlt_rows(normalised(ts, src[i]), normalised(td, dst[i]))).collect();
+        null_vector(&mut rows)?
     };
-    let h = mul3(&inverse_similarity(&td), &mul3(&hn, &ts));
+    // H = T_dst⁻¹ · Hn · T_src.
+    let t_src = [ts.0, 0.0, -ts.0 * ts.1, 0.0, ts.0, -ts.0 * ts.2, 0.0, 0.0, 1.0];
+    let t_dst_inv = [1.0 / td.0, 0.0, td.1, 0.0, 1.0 / td.0, td.2, 0.0, 0.0, 1.0];
+    let h = mul3(&t_dst_inv, &mul3(&hn, &t_src));
     let scale = if h[8].abs() > 1e-12 { h[8] } else { h.iter().map(|v| v * v).sum::<f64>().sqrt() };
     if !(scale.is_finite() && scale != 0.0) {
         return None;
@@ -176,10 +164,18 @@ impl Estimator for Problem<'_> {
         fit_dlt(self.src, self.dst, idx)
     }
 
-    fn residual2(&self, h: &Homography, i: usize) -> f64 {
-        match apply(h, self.src[i]) {
-            Some(p) => (p[0] - self.dst[i][0]).powi(2) + (p[1] - self.dst[i][1]).powi(2),
-            None => f64::INFINITY,
+    /// Reprojection errors in f32 (well below a pixel's precision for any image size),
+    /// written as one branch-free pass the compiler vectorises; +∞ where a point maps
+    /// to infinity.
+    fn residuals2(&self, h: &Homography, out: &mut [f32]) {
+        let h = h.map(|v| v as f32);
+        let [sx, sy, dx, dy] = &self.cols;
+        for ((((o, &x), &y), &u), &v) in out.iter_mut().zip(sx).zip(sy).zip(dx).zip(dy) {
+            let w = h[6] * x + h[7] * y + h[8];
+            let ex = (h[0] * x + h[1] * y + h[2]) / w - u;
+            let ey = (h[3] * x + h[4] * y + h[5]) / w - v;
+            let r = ex * ex + ey * ey;
+            *o = if w.abs() > 1e-12 && r == r { r } else { f32::INFINITY };
         }
     }
 
@@ -192,7 +188,9 @@ impl Estimator for Problem<'_> {
 /// with at least [`MIN_INLIERS`] support (too few points, degenerate, or no agreement).
 pub fn ransac(src: &[[f64; 2]], dst: &[[f64; 2]], params: &RansacParams) -> Option<Fit<Homography>> {
     let n = src.len().min(dst.len());
-    let problem = Problem { src: &src[..n], dst: &dst[..n] };
+    let (src, dst) = (&src[..n], &dst[..n]);
+    let col = |p: &[[f64; 2]], k: usize| p.iter().map(|x| x[k] as f32).collect::<Vec<f32>>();
+    let problem = Problem { src, dst, cols: [col(src, 0), col(src, 1), col(dst, 0), col(dst, 1)] };
     let fit = ransac::run(&problem, params)?;
     (fit.inliers.len() >= MIN_INLIERS).then_some(fit)
 }
@@ -288,6 +286,35 @@ mod tests {
             for (a, b) in got.iter().zip(h.iter()) {
                 assert!((a - b).abs() < 1e-6 * b.abs().max(1.0), "{got:?} vs {h:?}");
             }
+        }
+    }
+
+    #[test]
+    fn closed_form_four_point_equals_the_svd_solution() {
+        let mut rng = StdRng::seed_from_u64(4);
+        let well_spread = |p: &[[f64; 2]; 4]| {
+            [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]].iter().all(|t| cross(p[t[0]], p[t[1]], p[t[2]]).abs() > 0.1)
+        };
+        let mut checked = 0;
+        while checked < 200 {
+            let x: [[f64; 2]; 4] = std::array::from_fn(|_| [rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5)]);
+            let u: [[f64; 2]; 4] = std::array::from_fn(|_| [rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5)]);
+            if !(well_spread(&x) && well_spread(&u)) {
+                continue;
+            }
+            checked += 1;
+            let closed = four_point(x, u);
+            let mut rows: Vec<[f64; 9]> = (0..4).flat_map(|k| dlt_rows(x[k], u[k])).collect();
+            let svd = null_vector(&mut rows).unwrap();
+            // The same null vector up to scale and sign.
+            let unit = |h: [f64; 9]| {
+                let n = h.iter().map(|v| v * v).sum::<f64>().sqrt();
+                h.map(|v| v / n)
+            };
+            let (a, b) = (unit(closed), unit(svd));
+            let sign = if a.iter().zip(&b).map(|(p, q)| p * q).sum::<f64>() < 0.0 { -1.0 } else { 1.0 };
+            let off = a.iter().zip(&b).map(|(p, q)| (p - sign * q).abs()).fold(0.0, f64::max);
+            assert!(off < 1e-9, "{closed:?} vs {svd:?}");
         }
     }
 

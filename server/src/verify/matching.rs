@@ -1,6 +1,13 @@
-//! Descriptor correspondences: all pairwise distances as one matrix product, then
-//! mutual nearest neighbours with an optional Lowe ratio test. Shared by RANSAC
-//! verification and Super-feature matching.
+//! Descriptor correspondences: all pairwise squared L2 distances in matrix-product form
+//! (`‖x‖² + ‖y‖² − 2⟨x, y⟩`), then mutual nearest neighbours with an optional Lowe ratio
+//! test. Shared by RANSAC verification and Super-feature matching.
+//!
+//! Two backends compute the same thing. On CPUs with AVX-512 a fused kernel computes the
+//! products tile by tile in registers and folds each tile straight into the per-row
+//! nearest/second-nearest and the per-column minimum, so the `|a| × |b|` matrix is never
+//! written or re-read (this is what brings one query's 25 candidates under the re-ranking
+//! budget). Elsewhere faer's GEMM writes the matrix and two passes reduce it. Both
+//! break ties towards the lowest column index, so they agree up to float rounding.
 
 use crate::index::dot;
 use faer::linalg::matmul::matmul;
@@ -15,10 +22,20 @@ pub struct Match {
     pub distance: f32,
 }
 
+/// Per query row: nearest candidate row and the two smallest squared distances; per
+/// candidate row: the smallest squared distance to any query row.
+#[derive(Debug, Default, PartialEq)]
+struct Nearest {
+    best: Vec<usize>,
+    d1: Vec<f32>,
+    d2: Vec<f32>,
+    col_min: Vec<f32>,
+}
+
 /// Squared L2 distances between the rows of `a` and of `b` (both row-major, `dim`
-/// wide), as a row-major `|a| × |b|` matrix: `‖x‖² + ‖y‖² − 2⟨x, y⟩`, the norms written
-/// first and the inner products accumulated onto them by one GEMM. Rounding can leave
-/// entries a hair below zero; consumers clamp where it matters.
+/// wide), as a row-major `|a| × |b|` matrix: the norms written first and the inner
+/// products accumulated onto them by one faer GEMM. Rounding can leave entries a hair
+/// below zero; consumers clamp where it matters.
 pub fn squared_distances(a: &[f32], b: &[f32], dim: usize) -> Vec<f32> {
     if dim == 0 {
         return Vec::new();
@@ -27,10 +44,7 @@ pub fn squared_distances(a: &[f32], b: &[f32], dim: usize) -> Vec<f32> {
     if na == 0 || nb == 0 {
         return vec![0.0; na * nb];
     }
-    let norms = |m: &[f32], n: usize| -> Vec<f32> {
-        (0..n).map(|i| dot(&m[i * dim..(i + 1) * dim], &m[i * dim..(i + 1) * dim])).collect()
-    };
-    let (sa, sb) = (norms(a, na), norms(b, nb));
+    let (sa, sb) = (norms(a, dim, na), norms(b, dim, nb));
     let mut d = Vec::with_capacity(na * nb);
     for x in &sa {
         d.extend(sb.iter().map(|y| x + y));
@@ -42,8 +56,12 @@ pub fn squared_distances(a: &[f32], b: &[f32], dim: usize) -> Vec<f32> {
     d
 }
 
+fn norms(m: &[f32], dim: usize, n: usize) -> Vec<f32> {
+    m.chunks_exact(dim).take(n).map(|r| dot(r, r)).collect()
+}
+
 /// `min` as a plain select: unlike `f32::min` (IEEE minNum, NaN-aware) this lowers to a
-/// single vector instruction. Inputs here are finite.
+/// single vector instruction. Inputs here are finite or +∞.
 #[inline(always)]
 fn lesser(a: f32, b: f32) -> f32 {
     if b < a {
@@ -53,68 +71,85 @@ fn lesser(a: f32, b: f32) -> f32 {
     }
 }
 
-#[inline(always)]
-fn greater(a: f32, b: f32) -> f32 {
-    if b > a {
-        b
-    } else {
-        a
-    }
-}
-
-/// Index of the smallest value of `row`, that value, and the second-smallest value.
-/// The minima come from a branch-free pass over 8 lanes (vectorised by the compiler);
-/// the index is then found among the elements of the winning lane only. Ties: the
-/// lowest index of the winning lane.
+/// Lowest index of the smallest value of `row`, that value, and the second-smallest
+/// value (∞ for a single element).
 fn two_smallest(row: &[f32]) -> (usize, f32, f32) {
-    let (mut m1, mut m2) = ([f32::INFINITY; 8], [f32::INFINITY; 8]);
-    let chunks = row.chunks_exact(8);
-    let rest = chunks.remainder();
-    for c in chunks {
-        for l in 0..8 {
-            m2[l] = lesser(m2[l], greater(m1[l], c[l]));
-            m1[l] = lesser(m1[l], c[l]);
-        }
+    let (mut m1, mut m2) = (f32::INFINITY, f32::INFINITY);
+    for &x in row {
+        m2 = lesser(m2, if x > m1 { x } else { m1 });
+        m1 = lesser(m1, x);
     }
-    let base = row.len() - rest.len();
-    let (mut r1, mut r2, mut ri) = (f32::INFINITY, f32::INFINITY, usize::MAX);
-    for (k, &x) in rest.iter().enumerate() {
-        if x < r1 {
-            (r2, r1, ri) = (r1, x, base + k);
-        } else if x < r2 {
-            r2 = x;
-        }
-    }
-    let best = (0..8).fold(0, |b, l| if m1[l] < m1[b] { l } else { b });
-    let lane_d2 = (0..8).filter(|&l| l != best).fold(m2[best], |acc, l| lesser(acc, m1[l]));
-    let d1 = m1[best];
-    if r1 < d1 {
-        return (ri, r1, lesser(r2, d1));
-    }
-    let j = (best..base).step_by(8).find(|&j| row[j] == d1).unwrap_or(usize::MAX);
-    (j, d1, lesser(lane_d2, r1))
+    (row.iter().position(|&x| x == m1).unwrap_or(usize::MAX), m1, m2)
 }
 
-/// Mutual nearest neighbours in a row-major `na × nb` squared-distance matrix.
+/// The portable backend: faer GEMM, then a row pass and a column pass.
+fn nearest_generic(a: &[f32], b: &[f32], dim: usize) -> Nearest {
+    let (na, nb) = (a.len() / dim, b.len() / dim);
+    let d = squared_distances(a, b, dim);
+    let mut out = Nearest { col_min: vec![f32::INFINITY; nb], ..Nearest::default() };
+    for row in d.chunks_exact(nb).take(na) {
+        out.col_min.iter_mut().zip(row).for_each(|(c, &v)| *c = lesser(*c, v));
+        let (j, d1, d2) = two_smallest(row);
+        out.best.push(j);
+        out.d1.push(d1);
+        out.d2.push(d2);
+    }
+    out
+}
+
+/// A query's descriptor set, prepared once and matched against many candidates (the
+/// fused backend keeps it transposed into 32-row tiles; the portable one as given).
+pub struct QuerySet<'a> {
+    rows: &'a [f32],
+    dim: usize,
+    #[cfg(target_arch = "x86_64")]
+    fused: Option<fused::Packed>,
+}
+
+impl<'a> QuerySet<'a> {
+    /// `rows` row-major, `dim` wide (a trailing partial row is ignored).
+    pub fn new(rows: &'a [f32], dim: usize) -> Self {
+        let n = if dim == 0 { 0 } else { rows.len() / dim };
+        let rows = &rows[..n * dim];
+        QuerySet {
+            rows,
+            dim,
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: only called when the CPU has AVX-512F.
+            fused: (n > 0 && fused::available()).then(|| unsafe { fused::Packed::new(rows, dim) }),
+        }
+    }
+
+    fn nearest(&self, b: &[f32]) -> Nearest {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(p) = &self.fused {
+            // SAFETY: `fused` is only built when the CPU has AVX-512F.
+            return unsafe { p.nearest(b) };
+        }
+        nearest_generic(self.rows, b, self.dim)
+    }
+
+    /// Correspondences with a candidate set (row-major, same `dim`): mutual nearest
+    /// neighbours, optionally filtered by Lowe's ratio test (see [`mutual`]).
+    pub fn matches(&self, candidate: &[f32], ratio: Option<f32>) -> Vec<Match> {
+        if self.rows.is_empty() || candidate.len() < self.dim {
+            return Vec::new();
+        }
+        mutual(&self.nearest(candidate), ratio)
+    }
+}
+
+/// Mutual nearest neighbours from the per-row / per-column reductions.
 ///
 /// With `ratio = Some(τ)`, a pair also needs `d1 / d2 ≤ τ` (Lowe), where `d1` and `d2`
 /// are the *distances* from the query row to its nearest and second-nearest candidate
 /// rows; a query row with a single candidate has no second neighbour and passes.
 /// Each candidate row is matched at most once (on exact ties the first query row wins).
-pub fn mutual_matches(d: &[f32], na: usize, nb: usize, ratio: Option<f32>) -> Vec<Match> {
-    if na == 0 || nb == 0 {
-        return Vec::new();
-    }
-    // Column minima in one streaming pass; row i is column j's nearest iff it attains it.
-    let mut col_min = vec![f32::INFINITY; nb];
-    for row in d.chunks_exact(nb).take(na) {
-        col_min.iter_mut().zip(row).for_each(|(c, &v)| *c = lesser(*c, v));
-    }
-    let mut taken = vec![false; nb];
+fn mutual(n: &Nearest, ratio: Option<f32>) -> Vec<Match> {
+    let mut taken = vec![false; n.col_min.len()];
     let mut out = Vec::new();
-    for (i, row) in d.chunks_exact(nb).take(na).enumerate() {
-        let (j, d1, d2) = two_smallest(row);
-        if j >= nb || d1 > col_min[j] || taken[j] {
+    for (i, (&j, (&d1, &d2))) in n.best.iter().zip(n.d1.iter().zip(&n.d2)).enumerate() {
+        if j >= taken.len() || d1 > n.col_min[j] || taken[j] {
             continue;
         }
         let (d1, d2) = (d1.max(0.0).sqrt(), d2.max(0.0).sqrt());
@@ -129,13 +164,130 @@ pub fn mutual_matches(d: &[f32], na: usize, nb: usize, ratio: Option<f32>) -> Ve
     out
 }
 
-/// Correspondences between two descriptor sets (row-major, `dim` wide).
+/// Correspondences between two descriptor sets (row-major, `dim` wide); for one query
+/// against many candidates prepare a [`QuerySet`] once instead.
 pub fn match_descriptors(a: &[f32], b: &[f32], dim: usize, ratio: Option<f32>) -> Vec<Match> {
-    if dim == 0 {
-        return Vec::new();
+    QuerySet::new(a, dim).matches(b, ratio)
+}
+
+/// The fused AVX-512 backend. Query rows run along the vector lanes (32 per block, two
+/// registers), candidate rows are broadcast 8 at a time, so each k step is 2 loads, 8
+/// broadcasts and 16 FMAs, and a query row's nearest / second-nearest / argmin stay in
+/// registers for the whole candidate sweep.
+#[cfg(target_arch = "x86_64")]
+mod fused {
+    use super::{norms, Nearest};
+    use std::arch::x86_64::*;
+
+    /// Query rows per block (two 16-lane registers).
+    const BLOCK: usize = 32;
+    /// Candidate rows per step.
+    const NR: usize = 8;
+
+    pub fn available() -> bool {
+        std::is_x86_feature_detected!("avx512f")
     }
-    let d = squared_distances(a, b, dim);
-    mutual_matches(&d, a.len() / dim, b.len() / dim, ratio)
+
+    /// The query transposed: block `t`, component `k` holds that component of the
+    /// block's 32 rows contiguously. Padding rows are zero with an infinite norm, so
+    /// their distances are +∞: they never lower a column minimum and are not reported.
+    pub struct Packed {
+        data: Vec<f32>,
+        /// Where the 64-byte-aligned start lies in `data`.
+        start: usize,
+        norms: Vec<f32>,
+        rows: usize,
+        dim: usize,
+    }
+
+    impl Packed {
+        /// # Safety
+        /// The CPU must support AVX-512F.
+        pub unsafe fn new(a: &[f32], dim: usize) -> Packed {
+            let rows = a.len() / dim;
+            let blocks = rows.div_ceil(BLOCK);
+            let mut data = vec![0.0f32; blocks * BLOCK * dim + 16];
+            let start = data.as_ptr().align_offset(64).min(16);
+            for (i, row) in a.chunks_exact(dim).enumerate() {
+                let (t, lane) = (i / BLOCK, i % BLOCK);
+                for (k, &x) in row.iter().enumerate() {
+                    data[start + (t * dim + k) * BLOCK + lane] = x;
+                }
+            }
+            let mut n = norms(a, dim, rows);
+            n.resize(blocks * BLOCK, f32::INFINITY);
+            Packed { data, start, norms: n, rows, dim }
+        }
+
+        /// # Safety
+        /// The CPU must support AVX-512F.
+        #[target_feature(enable = "avx512f")]
+        pub unsafe fn nearest(&self, b: &[f32]) -> Nearest {
+            let dim = self.dim;
+            let nb = b.len() / dim;
+            let bn = norms(b, dim, nb);
+            let mut out = Nearest {
+                best: Vec::with_capacity(self.rows),
+                d1: Vec::with_capacity(self.rows),
+                d2: Vec::with_capacity(self.rows),
+                col_min: vec![f32::INFINITY; nb],
+            };
+            let minus2 = _mm512_set1_ps(-2.0);
+            let (mut v1, mut v2, mut ix) = ([0.0f32; BLOCK], [0.0f32; BLOCK], [0i32; BLOCK]);
+            for t in 0..self.rows.div_ceil(BLOCK) {
+                let qp = self.data.as_ptr().add(self.start + t * dim * BLOCK);
+                let qn = [_mm512_loadu_ps(self.norms.as_ptr().add(t * BLOCK)), _mm512_loadu_ps(self.norms.as_ptr().add(t * BLOCK + 16))];
+                let mut m1 = [_mm512_set1_ps(f32::INFINITY); 2];
+                let mut m2 = m1;
+                let mut arg = [_mm512_setzero_si512(); 2];
+                for j0 in (0..nb).step_by(NR) {
+                    // A short last step repeats the last candidate row in the products
+                    // (keeping the loop shape fixed) and skips the copies afterwards.
+                    let cols: [usize; NR] = std::array::from_fn(|c| (j0 + c).min(nb - 1));
+                    let ptrs: [*const f32; NR] = std::array::from_fn(|c| b.as_ptr().add(cols[c] * dim));
+                    let mut acc = [[_mm512_setzero_ps(); 2]; NR];
+                    for k in 0..dim {
+                        let q0 = _mm512_load_ps(qp.add(k * BLOCK));
+                        let q1 = _mm512_load_ps(qp.add(k * BLOCK + 16));
+                        for c in 0..NR {
+                            let y = _mm512_set1_ps(*ptrs[c].add(k));
+                            acc[c][0] = _mm512_fmadd_ps(q0, y, acc[c][0]);
+                            acc[c][1] = _mm512_fmadd_ps(q1, y, acc[c][1]);
+                        }
+                    }
+                    for c in 0..NR {
+                        if j0 + c >= nb {
+                            break;
+                        }
+                        let j = cols[c];
+                        let jv = _mm512_set1_epi32(j as i32);
+                        let mut col = _mm512_set1_ps(f32::INFINITY);
+                        for h in 0..2 {
+                            let d = _mm512_fmadd_ps(acc[c][h], minus2, _mm512_add_ps(qn[h], _mm512_set1_ps(bn[j])));
+                            col = _mm512_min_ps(col, d);
+                            // Strictly less: a query row keeps its lowest nearest column.
+                            let lt = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(d, m1[h]);
+                            m2[h] = _mm512_min_ps(m2[h], _mm512_max_ps(m1[h], d));
+                            m1[h] = _mm512_min_ps(m1[h], d);
+                            arg[h] = _mm512_mask_mov_epi32(arg[h], lt, jv);
+                        }
+                        let cm = &mut out.col_min[j];
+                        *cm = cm.min(_mm512_reduce_min_ps(col));
+                    }
+                }
+                for h in 0..2 {
+                    _mm512_storeu_ps(v1.as_mut_ptr().add(16 * h), m1[h]);
+                    _mm512_storeu_ps(v2.as_mut_ptr().add(16 * h), m2[h]);
+                    _mm512_storeu_si512(ix.as_mut_ptr().add(16 * h).cast(), arg[h]);
+                }
+                let live = BLOCK.min(self.rows - t * BLOCK);
+                out.best.extend(ix[..live].iter().map(|&j| j as usize));
+                out.d1.extend_from_slice(&v1[..live]);
+                out.d2.extend_from_slice(&v2[..live]);
+            }
+            out
+        }
+    }
 }
 
 #[cfg(test)]
@@ -143,12 +295,15 @@ mod tests {
     use super::*;
     use rand::{rngs::StdRng, Rng, SeedableRng};
 
+    fn rand_set(rng: &mut StdRng, n: usize, dim: usize) -> Vec<f32> {
+        (0..n * dim).map(|_| rng.random_range(-1.0..1.0)).collect()
+    }
+
     #[test]
     fn gemm_distances_equal_direct_ones() {
         let mut rng = StdRng::seed_from_u64(1);
         let (na, nb, dim) = (17, 23, 33);
-        let a: Vec<f32> = (0..na * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let b: Vec<f32> = (0..nb * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let (a, b) = (rand_set(&mut rng, na, dim), rand_set(&mut rng, nb, dim));
         let d = squared_distances(&a, &b, dim);
         for i in 0..na {
             for j in 0..nb {
@@ -158,11 +313,46 @@ mod tests {
         }
     }
 
+    /// The backend this CPU runs against the portable one, on sizes that leave partial
+    /// row blocks and column tiles; on a CPU without AVX-512 both are the portable one.
+    #[test]
+    fn both_backends_agree() {
+        let mut rng = StdRng::seed_from_u64(3);
+        for (na, nb, dim) in [(1, 1, 1), (7, 33, 5), (64, 64, 128), (300, 300, 128), (200, 190, 32), (9, 2, 3)] {
+            let (a, mut b) = (rand_set(&mut rng, na, dim), rand_set(&mut rng, nb, dim));
+            // Some exact twins, so that there are mutual pairs and exact ties to break.
+            for j in (0..nb.min(na)).step_by(3) {
+                b[j * dim..(j + 1) * dim].copy_from_slice(&a[j * dim..(j + 1) * dim]);
+            }
+            let (f, g) = (QuerySet::new(&a, dim).nearest(&b), nearest_generic(&a, &b, dim));
+            assert_eq!(f.best, g.best, "{na}×{nb}×{dim}");
+            let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(p, q)| (p - q).abs() <= 1e-4 * (1.0 + q.abs()));
+            assert!(close(&f.d1, &g.d1) && close(&f.col_min, &g.col_min), "{na}×{nb}×{dim}");
+            let finite_d2 = |v: &[f32]| v.iter().map(|x| if x.is_finite() { *x } else { -1.0 }).collect::<Vec<_>>();
+            assert!(close(&finite_d2(&f.d2), &finite_d2(&g.d2)), "{na}×{nb}×{dim}");
+            assert_eq!(mutual(&f, Some(0.8)), mutual(&g, Some(0.8)).into_iter().map(|m| Match { distance: f.d1[m.query].max(0.0).sqrt(), ..m }).collect::<Vec<_>>());
+        }
+    }
+
+    #[test]
+    fn ties_go_to_the_lowest_column() {
+        // Candidate rows 3 and 20 and 37 are all exact copies of the only query row.
+        let dim = 4;
+        let q = [0.5f32, -0.25, 1.0, 2.0];
+        let mut c: Vec<f32> = (0..40 * dim).map(|i| 10.0 + i as f32).collect();
+        for j in [37, 20, 3] {
+            c[j * dim..(j + 1) * dim].copy_from_slice(&q);
+        }
+        let n = QuerySet::new(&q, dim).nearest(&c);
+        assert_eq!((n.best[0], n.d1[0], n.d2[0]), (3, 0.0, 0.0));
+        assert_eq!(match_descriptors(&q, &c, dim, None).len(), 1);
+    }
+
     #[test]
     fn mutual_nn_recovers_a_permutation_and_ratio_rejects_near_ties() {
         let mut rng = StdRng::seed_from_u64(2);
         let dim = 16;
-        let a: Vec<f32> = (0..50 * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let a = rand_set(&mut rng, 50, dim);
         let perm: Vec<usize> = (0..50).map(|i| (i * 7) % 50).collect();
         let mut b = vec![0.0; 50 * dim];
         for (i, &p) in perm.iter().enumerate() {

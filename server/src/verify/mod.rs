@@ -7,5 +7,6 @@ pub mod matching;
 pub mod ransac;
 pub mod rigid;
 pub mod superfeatures;
+pub mod svd;
 
 pub use ransac::{Fit, RansacParams};

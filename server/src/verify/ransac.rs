@@ -3,8 +3,6 @@
 //! inlier ratio, and local optimisation (re-fit on the inliers) whenever the best model
 //! improves (LO-RANSAC, Chum et al.).
 
-use rand::{rngs::StdRng, Rng, SeedableRng};
-
 /// Knobs of one robust fit.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RansacParams {
@@ -40,8 +38,9 @@ pub trait Estimator {
     fn sample_ok(&self, sample: &[usize]) -> bool;
     /// A model from the given correspondences (a minimal sample or a larger inlier set).
     fn fit(&self, idx: &[usize]) -> Option<Self::Model>;
-    /// Squared residual of correspondence `i` under `m` (∞ when undefined).
-    fn residual2(&self, m: &Self::Model, i: usize) -> f64;
+    /// Squared residual of every correspondence under `m` into `out` (∞ where
+    /// undefined). One pass over all points, so implementations can vectorise it.
+    fn residuals2(&self, m: &Self::Model, out: &mut [f32]);
     /// Number of correspondences.
     fn correspondences(&self) -> usize;
 }
@@ -64,8 +63,30 @@ pub fn needed_iterations(w: f64, s: usize, confidence: f64, cap: usize) -> usize
     }
 }
 
-fn inliers_of<E: Estimator>(e: &E, m: &E::Model, t2: f64) -> Vec<usize> {
-    (0..e.correspondences()).filter(|&i| e.residual2(m, i) <= t2).collect()
+/// SplitMix64 (Steele, Lea & Flood 2014): a seeded, tiny, fast generator for sample
+/// indices. A wrong candidate draws 8000 indices per modality; a cryptographic
+/// generator cost more than the rest of its sampling.
+struct SplitMix64(u64);
+
+impl SplitMix64 {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `0..n` by multiply-high (Lemire); the bias, below n / 2⁶⁴, is nil here.
+    fn below(&mut self, n: usize) -> usize {
+        ((self.next() as u128 * n as u128) >> 64) as usize
+    }
+}
+
+/// Residuals of every point under `m` into `res`, and the indices within `t2`.
+fn inliers_of<E: Estimator>(e: &E, m: &E::Model, t2: f32, res: &mut [f32]) -> Vec<usize> {
+    e.residuals2(m, res);
+    res.iter().enumerate().filter(|(_, &r)| r <= t2).map(|(i, _)| i).collect()
 }
 
 /// Most correspondences a local-optimisation re-fit uses: an evenly spread subset, as in
@@ -82,10 +103,16 @@ fn spread(idx: &[usize], max: usize) -> Vec<usize> {
 
 /// Re-fits on (a subset of) the inliers while that does not lose support, for a few
 /// rounds: a least-squares model beats the minimal sample's even at equal count.
-fn local_optimise<E: Estimator>(e: &E, mut best: Fit<E::Model>, t2: f64, max_points: usize) -> Fit<E::Model> {
+fn local_optimise<E: Estimator>(
+    e: &E,
+    mut best: Fit<E::Model>,
+    t2: f32,
+    max_points: usize,
+    res: &mut [f32],
+) -> Fit<E::Model> {
     for _ in 0..4 {
         let Some(m) = e.fit(&spread(&best.inliers, max_points)) else { break };
-        let inl = inliers_of(e, &m, t2);
+        let inl = inliers_of(e, &m, t2, res);
         if inl.len() < best.inliers.len() {
             break;
         }
@@ -105,8 +132,9 @@ pub fn run<E: Estimator>(e: &E, p: &RansacParams) -> Option<Fit<E::Model>> {
     if n < E::SAMPLE {
         return None;
     }
-    let t2 = p.threshold * p.threshold;
-    let mut rng = StdRng::seed_from_u64(p.seed);
+    let t2 = (p.threshold * p.threshold) as f32;
+    let mut rng = SplitMix64(p.seed);
+    let mut res = vec![0.0f32; n];
     let mut best: Option<Fit<E::Model>> = None;
     let mut needed = p.max_iterations;
     let mut sample = [0usize; 8];
@@ -116,7 +144,7 @@ pub fn run<E: Estimator>(e: &E, p: &RansacParams) -> Option<Fit<E::Model>> {
         it += 1;
         for k in 0..E::SAMPLE {
             sample[k] = loop {
-                let c = rng.random_range(0..n);
+                let c = rng.below(n);
                 if !sample[..k].contains(&c) {
                     break c;
                 }
@@ -126,24 +154,17 @@ pub fn run<E: Estimator>(e: &E, p: &RansacParams) -> Option<Fit<E::Model>> {
             continue;
         }
         let Some(m) = e.fit(sample) else { continue };
-        // Count with early exit: stop once this model cannot beat the best one.
-        let best_len = best.as_ref().map_or(0, |b| b.inliers.len());
-        let mut count = 0;
-        for i in 0..n {
-            if e.residual2(&m, i) <= t2 {
-                count += 1;
-            } else if count + (n - i - 1) <= best_len {
-                break;
-            }
-        }
-        if count <= best_len {
+        e.residuals2(&m, &mut res);
+        let count = res.iter().filter(|&&r| r <= t2).count();
+        if count <= best.as_ref().map_or(0, |b| b.inliers.len()) {
             continue;
         }
-        let fit = local_optimise(e, Fit { model: m, inliers: inliers_of(e, &m, t2) }, t2, LO_MAX_POINTS);
+        let inliers = res.iter().enumerate().filter(|(_, &r)| r <= t2).map(|(i, _)| i).collect();
+        let fit = local_optimise(e, Fit { model: m, inliers }, t2, LO_MAX_POINTS, &mut res);
         needed = needed_iterations(fit.inliers.len() as f64 / n as f64, E::SAMPLE, p.confidence, p.max_iterations);
         best = Some(fit);
     }
-    best.map(|b| local_optimise(e, b, t2, usize::MAX))
+    best.map(|b| local_optimise(e, b, t2, usize::MAX, &mut res))
 }
 
 #[cfg(test)]
@@ -157,5 +178,18 @@ mod tests {
         assert_eq!(needed_iterations(0.0, 4, 0.995, 2000), 2000);
         assert_eq!(needed_iterations(1.0, 3, 0.995, 2000), 1);
         assert_eq!(needed_iterations(0.01, 4, 0.995, 2000), 2000);
+    }
+
+    #[test]
+    fn sample_indices_are_uniform_and_seeded() {
+        let (mut a, mut b) = (SplitMix64(7), SplitMix64(7));
+        let mut counts = [0usize; 10];
+        for _ in 0..100_000 {
+            let x = a.below(10);
+            assert_eq!(x, b.below(10));
+            counts[x] += 1;
+        }
+        // Each bucket within 5 % of 10 000 (about five standard deviations).
+        assert!(counts.iter().all(|&c| (9_500..=10_500).contains(&c)), "{counts:?}");
     }
 }

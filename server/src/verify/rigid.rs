@@ -7,9 +7,14 @@
 //! A rigid motion preserves distances, so a 3-point sample whose pairwise distances
 //! differ between the two sets by more than twice the inlier threshold cannot be all
 //! inliers; checking that first skips almost every solve on a wrong candidate.
+//!
+//! The 3×3 SVD is one-sided Jacobi (`svd.rs`): H V = W with orthogonal columns
+//! σᵢ uᵢ. Three centred points span a plane, so H has rank 2 on every minimal sample;
+//! u₃ is then completed as u₁ × u₂ (and v₃'s sign chosen to keep H = U Σ Vᵀ where σ₃ is
+//! not zero), which the sign fix needs to be well defined.
 
 use super::ransac::{self, Estimator, Fit, RansacParams};
-use faer::Mat;
+use super::svd;
 
 /// Rotation (row-major 3×3) and translation: `q = R p + t`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -42,9 +47,40 @@ fn norm2(a: [f64; 3]) -> f64 {
     a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
 }
 
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn cross3(u: [f64; 3], v: [f64; 3]) -> [f64; 3] {
+    [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
+}
+
+/// `h = U Σ Vᵀ` with singular values in decreasing order, as `[Uᵀ, Vᵀ]` (the singular
+/// vectors as rows); `None` when the rank is below 2 (the rotation is not determined).
+fn svd3(h: [[f64; 3]; 3]) -> Option<[[[f64; 3]; 3]; 2]> {
+    let (w, v) = svd::jacobi(h);
+    let col = |m: &[[f64; 3]; 3], j: usize| [m[0][j], m[1][j], m[2][j]];
+    let mut order = [0, 1, 2];
+    order.sort_by(|&a, &b| norm2(col(&w, b)).total_cmp(&norm2(col(&w, a))));
+    let (w, mut vt) = (order.map(|j| col(&w, j)), order.map(|j| col(&v, j)));
+    let s: [f64; 3] = w.map(|c| norm2(c).sqrt());
+    if !(s[0] > 0.0 && s[1] > 1e-12 * s[0]) {
+        return None;
+    }
+    let u1 = w[0].map(|x| x / s[0]);
+    // Re-orthogonalise u₂ against u₁ (Jacobi leaves them orthogonal to rounding).
+    let u2 = sub(w[1], u1.map(|x| x * dot(u1, w[1])));
+    let u2 = u2.map(|x| x / norm2(u2).sqrt());
+    let u3 = cross3(u1, u2);
+    if dot(u3, w[2]) < 0.0 {
+        vt[2] = vt[2].map(|x| -x);
+    }
+    Some([[u1, u2, u3], vt])
+}
+
 fn collinear(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> bool {
     let (u, v) = (sub(b, a), sub(c, a));
-    let x = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]];
+    let x = cross3(u, v);
     let scale = norm2(u) * norm2(v);
     scale == 0.0 || norm2(x) <= 1e-6 * scale
 }
@@ -69,18 +105,14 @@ pub fn fit_kabsch(src: &[[f64; 3]], dst: &[[f64; 3]], idx: &[usize]) -> Option<R
             }
         }
     }
-    let svd = Mat::<f64>::from_fn(3, 3, |i, j| h[i * 3 + j]).svd().ok()?;
-    let (u, v) = (svd.U(), svd.V());
-    // d = sign det(V Uᵀ) = sign(det V · det U).
-    let det3 = |m: faer::MatRef<'_, f64>| {
-        m[(0, 0)] * (m[(1, 1)] * m[(2, 2)] - m[(1, 2)] * m[(2, 1)])
-            - m[(0, 1)] * (m[(1, 0)] * m[(2, 2)] - m[(1, 2)] * m[(2, 0)])
-            + m[(0, 2)] * (m[(1, 0)] * m[(2, 1)] - m[(1, 1)] * m[(2, 0)])
-    };
-    let d = if det3(u) * det3(v) < 0.0 { -1.0 } else { 1.0 };
+    let [u, v] = svd3([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [h[6], h[7], h[8]]])?;
+    // d = sign det(V Uᵀ) = det V · det U (both ±1).
+    let det3 = |m: &[[f64; 3]; 3]| dot(m[0], cross3(m[1], m[2]));
+    let d = if det3(&u) * det3(&v) < 0.0 { -1.0 } else { 1.0 };
+    // Columns of U and V are the arrays' rows here: R = Σᵢ dᵢ vᵢ uᵢᵀ.
     let r: [f64; 9] = std::array::from_fn(|k| {
         let (i, j) = (k / 3, k % 3);
-        v[(i, 0)] * u[(j, 0)] + v[(i, 1)] * u[(j, 1)] + d * v[(i, 2)] * u[(j, 2)]
+        v[0][i] * u[0][j] + v[1][i] * u[1][j] + d * v[2][i] * u[2][j]
     });
     let rp = [
         r[0] * ps[0] + r[1] * ps[1] + r[2] * ps[2],
@@ -95,6 +127,8 @@ struct Problem<'a> {
     src: &'a [[f64; 3]],
     dst: &'a [[f64; 3]],
     threshold: f64,
+    /// The same points as f32 columns (x, y, z of src, then of dst) for the residual pass.
+    cols: [Vec<f32>; 6],
 }
 
 impl Estimator for Problem<'_> {
@@ -116,8 +150,17 @@ impl Estimator for Problem<'_> {
         fit_kabsch(self.src, self.dst, idx)
     }
 
-    fn residual2(&self, m: &Rigid, i: usize) -> f64 {
-        norm2(sub(m.apply(self.src[i]), self.dst[i]))
+    /// Residuals in f32 (micrometres at 100 m), one branch-free vectorisable pass.
+    fn residuals2(&self, m: &Rigid, out: &mut [f32]) {
+        let (r, t) = (m.r.map(|v| v as f32), m.t.map(|v| v as f32));
+        let [px, py, pz, qx, qy, qz] = &self.cols;
+        let points = px.iter().zip(py).zip(pz).zip(qx.iter().zip(qy).zip(qz));
+        for (o, (((&x, &y), &z), ((&u, &v), &w))) in out.iter_mut().zip(points) {
+            let ex = r[0] * x + r[1] * y + r[2] * z + t[0] - u;
+            let ey = r[3] * x + r[4] * y + r[5] * z + t[1] - v;
+            let ez = r[6] * x + r[7] * y + r[8] * z + t[2] - w;
+            *o = ex * ex + ey * ey + ez * ez;
+        }
     }
 
     fn correspondences(&self) -> usize {
@@ -129,7 +172,10 @@ impl Estimator for Problem<'_> {
 /// least [`MIN_INLIERS`] support.
 pub fn ransac(src: &[[f64; 3]], dst: &[[f64; 3]], params: &RansacParams) -> Option<Fit<Rigid>> {
     let n = src.len().min(dst.len());
-    let problem = Problem { src: &src[..n], dst: &dst[..n], threshold: params.threshold };
+    let (src, dst) = (&src[..n], &dst[..n]);
+    let col = |p: &[[f64; 3]], k: usize| p.iter().map(|x| x[k] as f32).collect::<Vec<f32>>();
+    let cols = [col(src, 0), col(src, 1), col(src, 2), col(dst, 0), col(dst, 1), col(dst, 2)];
+    let problem = Problem { src, dst, threshold: params.threshold, cols };
     let fit = ransac::run(&problem, params)?;
     (fit.inliers.len() >= MIN_INLIERS).then_some(fit)
 }
