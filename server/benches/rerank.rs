@@ -182,11 +182,10 @@ fn main() {
             })
             .collect();
         let t = Instant::now();
+        let (sv, sl) = (matching::QuerySet::new(&qv, 128), matching::QuerySet::new(&ql, 32));
         let total: usize = cands
             .iter()
-            .map(|(v, l)| {
-                superfeatures::count_matches(&qv, v, 128, 0.8) + superfeatures::count_matches(&ql, l, 32, 0.8)
-            })
+            .map(|(v, l)| superfeatures::count_matches(&sv, v, 0.8) + superfeatures::count_matches(&sl, l, 0.8))
             .sum();
         times.push(t.elapsed());
         black_box(total);

@@ -6,7 +6,8 @@
 
 use super::{Engine, Result};
 use crate::model::{Hit, Invalid, LocalFeatures, LocalModality, MapSchema, Modality, Place, Query, Rerank, Scoring};
-use crate::verify::{homography, matching, rigid, superfeatures, RansacParams};
+use crate::verify::matching::QuerySet;
+use crate::verify::{homography, rigid, superfeatures, RansacParams};
 use rayon::prelude::*;
 
 /// Built-in defaults where neither the query nor the map sets a value.
@@ -98,15 +99,13 @@ fn add_note(h: &mut Hit, note: String) {
 }
 
 /// Verifies one modality geometrically; returns (inliers, matches) and fills the model.
-fn ransac_one(schema: &MapSchema, q: &Query, m: LocalModality, cand: &LocalFeatures, h: &mut Hit) -> (u32, usize) {
-    let s = schema.local(m);
+fn ransac_one(q: &Query, m: LocalModality, qs: &QuerySet, cand: &LocalFeatures, h: &mut Hit) -> (u32, usize) {
     if cand.descriptors.is_empty() {
         add_note(h, format!("candidate has no {} keypoints", m.name()));
         return (0, 0);
     }
     let qf = q.local(m);
-    let matches =
-        matching::match_descriptors(&qf.descriptors, &cand.descriptors, s.descriptor_dim, q.params.ratio_test);
+    let matches = qs.matches(&cand.descriptors, q.params.ratio_test);
     let (min, threshold) = match m {
         LocalModality::Vision => (
             q.params.min_matches_vision.unwrap_or(DEFAULT_MIN_MATCHES_VISION),
@@ -149,10 +148,11 @@ fn ransac_one(schema: &MapSchema, q: &Query, m: LocalModality, cand: &LocalFeatu
     }
 }
 
-fn score_ransac(schema: &MapSchema, q: &Query, mods: &[LocalModality], place: &Place, h: &mut Hit) {
+fn score_ransac(schema: &MapSchema, q: &Query, sets: &[(LocalModality, QuerySet)], place: &Place, h: &mut Hit) {
     let mut fused = -(h.global_distance as f64);
-    for &m in mods {
-        let (inliers, matches) = ransac_one(schema, q, m, place.local(m), h);
+    for (m, qs) in sets {
+        let m = *m;
+        let (inliers, matches) = ransac_one(q, m, qs, place.local(m), h);
         match m {
             LocalModality::Vision => {
                 h.inliers_vision = inliers;
@@ -171,20 +171,19 @@ fn score_ransac(schema: &MapSchema, q: &Query, mods: &[LocalModality], place: &P
     };
 }
 
-fn score_superfeatures(schema: &MapSchema, q: &Query, mods: &[LocalModality], place: &Place, h: &mut Hit) {
+fn score_superfeatures(schema: &MapSchema, q: &Query, sets: &[(LocalModality, QuerySet)], place: &Place, h: &mut Hit) {
     let tau = q.params.superfeature_ratio.unwrap_or(DEFAULT_SUPERFEATURE_RATIO);
     let normalized = q.params.scoring == Some(Scoring::Normalized);
     let mut score = 0.0f64;
-    for &m in mods {
-        let s = schema.local(m);
-        let cand = &place.local(m).superfeatures;
+    for (m, qs) in sets {
+        let cand = &place.local(*m).superfeatures;
         if cand.is_empty() {
             add_note(h, format!("candidate has no {} superfeatures", m.name()));
             continue;
         }
-        let n = superfeatures::count_matches(&q.local(m).superfeatures, cand, s.superfeature_dim, tau);
+        let n = superfeatures::count_matches(qs, cand, tau);
         h.superfeature_matches += n as u32;
-        score += if normalized { n as f64 / s.superfeature_count as f64 } else { n as f64 };
+        score += if normalized { n as f64 / schema.local(*m).superfeature_count as f64 } else { n as f64 };
     }
     h.score = score as f32;
 }
@@ -193,6 +192,18 @@ fn score_superfeatures(schema: &MapSchema, q: &Query, mods: &[LocalModality], pl
 /// distance, then id) and decides `is_match = score > θ` where θ is set.
 pub(super) fn rerank(engine: &Engine, map: &str, schema: &MapSchema, q: &Query, hits: Vec<Hit>) -> Result<Vec<Hit>> {
     let mods = modalities(schema, q)?;
+    // Each query descriptor set is prepared once and shared by all candidates.
+    let sets: Vec<(LocalModality, QuerySet)> = mods
+        .iter()
+        .map(|&m| {
+            let (f, s) = (q.local(m), schema.local(m));
+            let set = match q.rerank {
+                Rerank::Superfeatures => QuerySet::new(&f.superfeatures, s.superfeature_dim),
+                _ => QuerySet::new(&f.descriptors, s.descriptor_dim),
+            };
+            (m, set)
+        })
+        .collect();
     let scored: Vec<Result<Option<Hit>>> = engine.pool.install(|| {
         hits.into_par_iter()
             .map(|mut h| {
@@ -200,8 +211,8 @@ pub(super) fn rerank(engine: &Engine, map: &str, schema: &MapSchema, q: &Query, 
                 let Some(place) = engine.store.get_place(map, h.place_id, true)? else { return Ok(None) };
                 h.score = 0.0;
                 match q.rerank {
-                    Rerank::Superfeatures => score_superfeatures(schema, q, &mods, &place, &mut h),
-                    _ => score_ransac(schema, q, &mods, &place, &mut h),
+                    Rerank::Superfeatures => score_superfeatures(schema, q, &sets, &place, &mut h),
+                    _ => score_ransac(schema, q, &sets, &place, &mut h),
                 }
                 Ok(Some(h))
             })

@@ -144,39 +144,69 @@ pub fn apply(h: &Homography, x: [f64; 2]) -> Option<[f64; 2]> {
     Some([(h[0] * x[0] + h[1] * x[1] + h[2]) / w, (h[3] * x[0] + h[4] * x[1] + h[5]) / w])
 }
 
+/// Squared reprojection errors in f32 (far below a pixel's precision for any image
+/// size) as one branch-free pass, +∞ where a point maps to infinity; returns how many
+/// are within `t2`.
+#[inline(always)]
+fn reprojection(h: &[f32; 9], [sx, sy, dx, dy]: &[Vec<f32>; 4], t2: f32, out: &mut [f32]) -> usize {
+    // u32 keeps the counter as wide as the f32 lanes.
+    let mut count = 0u32;
+    for ((((o, &x), &y), &u), &v) in out.iter_mut().zip(sx).zip(sy).zip(dx).zip(dy) {
+        let w = h[6] * x + h[7] * y + h[8];
+        let iw = 1.0 / w;
+        let ex = (h[0] * x + h[1] * y + h[2]) * iw - u;
+        let ey = (h[3] * x + h[4] * y + h[5]) * iw - v;
+        let r = ex * ex + ey * ey;
+        let r = if w.abs() > 1e-12 && !r.is_nan() { r } else { f32::INFINITY };
+        *o = r;
+        count += (r <= t2) as u32;
+    }
+    count as usize
+}
+
+/// [`reprojection`] compiled for AVX-512.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn reprojection_avx512(h: &[f32; 9], cols: &[Vec<f32>; 4], t2: f32, out: &mut [f32]) -> usize {
+    reprojection(h, cols, t2, out)
+}
+
 impl Estimator for Problem<'_> {
     type Model = Homography;
     const SAMPLE: usize = 4;
+    const MIN_SUPPORT: usize = MIN_INLIERS;
 
     /// No three points collinear in either image, and the same orientation of every
     /// triangle in both images (a real view of a plane cannot mirror it; this "oriented
     /// constraint" rejects most bad samples before solving).
     fn sample_ok(&self, s: &[usize]) -> bool {
         const TRIANGLES: [[usize; 3]; 4] = [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]];
-        TRIANGLES.iter().all(|t| {
-            let a = oriented(self.src[s[t[0]]], self.src[s[t[1]]], self.src[s[t[2]]]);
-            let b = oriented(self.dst[s[t[0]]], self.dst[s[t[1]]], self.dst[s[t[2]]]);
-            matches!((a, b), (Some(a), Some(b)) if (a > 0.0) == (b > 0.0))
-        })
+        let p: [[f64; 2]; 4] = std::array::from_fn(|k| self.src[s[k]]);
+        let q: [[f64; 2]; 4] = std::array::from_fn(|k| self.dst[s[k]]);
+        // The orientation test alone rejects most random samples, so it runs first and
+        // without branches (its outcome is a coin flip the predictor cannot learn); the
+        // dearer degeneracy test runs only on samples that pass it.
+        let agree = TRIANGLES
+            .iter()
+            .fold(true, |ok, &[a, b, c]| ok & ((cross(p[a], p[b], p[c]) > 0.0) == (cross(q[a], q[b], q[c]) > 0.0)));
+        agree
+            && TRIANGLES
+                .iter()
+                .all(|&[a, b, c]| oriented(p[a], p[b], p[c]).is_some() && oriented(q[a], q[b], q[c]).is_some())
     }
 
     fn fit(&self, idx: &[usize]) -> Option<Homography> {
         fit_dlt(self.src, self.dst, idx)
     }
 
-    /// Reprojection errors in f32 (well below a pixel's precision for any image size),
-    /// written as one branch-free pass the compiler vectorises; +∞ where a point maps
-    /// to infinity.
-    fn residuals2(&self, h: &Homography, out: &mut [f32]) {
+    fn residuals2(&self, h: &Homography, t2: f32, out: &mut [f32]) -> usize {
         let h = h.map(|v| v as f32);
-        let [sx, sy, dx, dy] = &self.cols;
-        for ((((o, &x), &y), &u), &v) in out.iter_mut().zip(sx).zip(sy).zip(dx).zip(dy) {
-            let w = h[6] * x + h[7] * y + h[8];
-            let ex = (h[0] * x + h[1] * y + h[2]) / w - u;
-            let ey = (h[3] * x + h[4] * y + h[5]) / w - v;
-            let r = ex * ex + ey * ey;
-            *o = if w.abs() > 1e-12 && r == r { r } else { f32::INFINITY };
+        #[cfg(target_arch = "x86_64")]
+        if super::avx512() {
+            // SAFETY: the CPU has AVX-512F.
+            return unsafe { reprojection_avx512(&h, &self.cols, t2, out) };
         }
+        reprojection(&h, &self.cols, t2, out)
     }
 
     fn correspondences(&self) -> usize {

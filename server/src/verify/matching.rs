@@ -9,7 +9,6 @@
 //! budget). Elsewhere faer's GEMM writes the matrix and two passes reduce it. Both
 //! break ties towards the lowest column index, so they agree up to float rounding.
 
-use crate::index::dot;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
@@ -56,8 +55,22 @@ pub fn squared_distances(a: &[f32], b: &[f32], dim: usize) -> Vec<f32> {
     d
 }
 
+/// Squared norms of the first `n` rows. Inlined so that the fused backend's copy is
+/// compiled (and vectorised) for AVX-512 too.
+#[inline(always)]
 fn norms(m: &[f32], dim: usize, n: usize) -> Vec<f32> {
-    m.chunks_exact(dim).take(n).map(|r| dot(r, r)).collect()
+    m.chunks_exact(dim)
+        .take(n)
+        .map(|r| {
+            let mut acc = [0.0f32; 16];
+            let chunks = r.chunks_exact(16);
+            let tail: f32 = chunks.remainder().iter().map(|x| x * x).sum();
+            for c in chunks {
+                acc.iter_mut().zip(c).for_each(|(a, x)| *a += x * x);
+            }
+            acc.iter().sum::<f32>() + tail
+        })
+        .collect()
 }
 
 /// `min` as a plain select: unlike `f32::min` (IEEE minNum, NaN-aware) this lowers to a
@@ -109,14 +122,14 @@ pub struct QuerySet<'a> {
 impl<'a> QuerySet<'a> {
     /// `rows` row-major, `dim` wide (a trailing partial row is ignored).
     pub fn new(rows: &'a [f32], dim: usize) -> Self {
-        let n = if dim == 0 { 0 } else { rows.len() / dim };
+        let n = rows.len().checked_div(dim).unwrap_or(0);
         let rows = &rows[..n * dim];
         QuerySet {
             rows,
             dim,
             #[cfg(target_arch = "x86_64")]
             // SAFETY: only called when the CPU has AVX-512F.
-            fused: (n > 0 && fused::available()).then(|| unsafe { fused::Packed::new(rows, dim) }),
+            fused: (n > 0 && super::avx512()).then(|| unsafe { fused::Packed::new(rows, dim) }),
         }
     }
 
@@ -184,10 +197,6 @@ mod fused {
     /// Candidate rows per step.
     const NR: usize = 8;
 
-    pub fn available() -> bool {
-        std::is_x86_feature_detected!("avx512f")
-    }
-
     /// The query transposed: block `t`, component `k` holds that component of the
     /// block's 32 rows contiguously. Padding rows are zero with an infinite norm, so
     /// their distances are +∞: they never lower a column minimum and are not reported.
@@ -203,6 +212,7 @@ mod fused {
     impl Packed {
         /// # Safety
         /// The CPU must support AVX-512F.
+        #[target_feature(enable = "avx512f")]
         pub unsafe fn new(a: &[f32], dim: usize) -> Packed {
             let rows = a.len() / dim;
             let blocks = rows.div_ceil(BLOCK);
@@ -236,7 +246,10 @@ mod fused {
             let (mut v1, mut v2, mut ix) = ([0.0f32; BLOCK], [0.0f32; BLOCK], [0i32; BLOCK]);
             for t in 0..self.rows.div_ceil(BLOCK) {
                 let qp = self.data.as_ptr().add(self.start + t * dim * BLOCK);
-                let qn = [_mm512_loadu_ps(self.norms.as_ptr().add(t * BLOCK)), _mm512_loadu_ps(self.norms.as_ptr().add(t * BLOCK + 16))];
+                let qn = [
+                    _mm512_loadu_ps(self.norms.as_ptr().add(t * BLOCK)),
+                    _mm512_loadu_ps(self.norms.as_ptr().add(t * BLOCK + 16)),
+                ];
                 let mut m1 = [_mm512_set1_ps(f32::INFINITY); 2];
                 let mut m2 = m1;
                 let mut arg = [_mm512_setzero_si512(); 2];
@@ -272,7 +285,7 @@ mod fused {
                             arg[h] = _mm512_mask_mov_epi32(arg[h], lt, jv);
                         }
                         let cm = &mut out.col_min[j];
-                        *cm = cm.min(_mm512_reduce_min_ps(col));
+                        *cm = super::lesser(*cm, _mm512_reduce_min_ps(col));
                     }
                 }
                 for h in 0..2 {
@@ -330,7 +343,13 @@ mod tests {
             assert!(close(&f.d1, &g.d1) && close(&f.col_min, &g.col_min), "{na}×{nb}×{dim}");
             let finite_d2 = |v: &[f32]| v.iter().map(|x| if x.is_finite() { *x } else { -1.0 }).collect::<Vec<_>>();
             assert!(close(&finite_d2(&f.d2), &finite_d2(&g.d2)), "{na}×{nb}×{dim}");
-            assert_eq!(mutual(&f, Some(0.8)), mutual(&g, Some(0.8)).into_iter().map(|m| Match { distance: f.d1[m.query].max(0.0).sqrt(), ..m }).collect::<Vec<_>>());
+            assert_eq!(
+                mutual(&f, Some(0.8)),
+                mutual(&g, Some(0.8))
+                    .into_iter()
+                    .map(|m| Match { distance: f.d1[m.query].max(0.0).sqrt(), ..m })
+                    .collect::<Vec<_>>()
+            );
         }
     }
 

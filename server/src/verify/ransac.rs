@@ -38,9 +38,12 @@ pub trait Estimator {
     fn sample_ok(&self, sample: &[usize]) -> bool;
     /// A model from the given correspondences (a minimal sample or a larger inlier set).
     fn fit(&self, idx: &[usize]) -> Option<Self::Model>;
+    /// Fewest inliers for a model to be worth refining (and, in the wrappers, to count).
+    const MIN_SUPPORT: usize;
     /// Squared residual of every correspondence under `m` into `out` (∞ where
-    /// undefined). One pass over all points, so implementations can vectorise it.
-    fn residuals2(&self, m: &Self::Model, out: &mut [f32]);
+    /// undefined), and how many are within `t2`. One pass over all points, so
+    /// implementations can vectorise it.
+    fn residuals2(&self, m: &Self::Model, t2: f32, out: &mut [f32]) -> usize;
     /// Number of correspondences.
     fn correspondences(&self) -> usize;
 }
@@ -85,7 +88,7 @@ impl SplitMix64 {
 
 /// Residuals of every point under `m` into `res`, and the indices within `t2`.
 fn inliers_of<E: Estimator>(e: &E, m: &E::Model, t2: f32, res: &mut [f32]) -> Vec<usize> {
-    e.residuals2(m, res);
+    e.residuals2(m, t2, res);
     res.iter().enumerate().filter(|(_, &r)| r <= t2).map(|(i, _)| i).collect()
 }
 
@@ -154,17 +157,21 @@ pub fn run<E: Estimator>(e: &E, p: &RansacParams) -> Option<Fit<E::Model>> {
             continue;
         }
         let Some(m) = e.fit(sample) else { continue };
-        e.residuals2(&m, &mut res);
-        let count = res.iter().filter(|&&r| r <= t2).count();
+        let count = e.residuals2(&m, t2, &mut res);
         if count <= best.as_ref().map_or(0, |b| b.inliers.len()) {
             continue;
         }
         let inliers = res.iter().enumerate().filter(|(_, &r)| r <= t2).map(|(i, _)| i).collect();
-        let fit = local_optimise(e, Fit { model: m, inliers }, t2, LO_MAX_POINTS, &mut res);
+        let mut fit = Fit { model: m, inliers };
+        // Refine only models that could be accepted: on a wrong candidate the record
+        // supports are chance ones of a handful of points, and refining them is waste.
+        if count >= E::MIN_SUPPORT {
+            fit = local_optimise(e, fit, t2, LO_MAX_POINTS, &mut res);
+        }
         needed = needed_iterations(fit.inliers.len() as f64 / n as f64, E::SAMPLE, p.confidence, p.max_iterations);
         best = Some(fit);
     }
-    best.map(|b| local_optimise(e, b, t2, usize::MAX, &mut res))
+    best.map(|b| if b.inliers.len() >= E::MIN_SUPPORT { local_optimise(e, b, t2, usize::MAX, &mut res) } else { b })
 }
 
 #[cfg(test)]

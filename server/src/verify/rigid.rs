@@ -131,9 +131,35 @@ struct Problem<'a> {
     cols: [Vec<f32>; 6],
 }
 
+/// Squared residuals `‖R p + t − q‖²` in f32 (micrometres at 100 m) as one
+/// branch-free pass; returns how many are within `t2`.
+#[inline(always)]
+fn residuals(r: &[f32; 9], t: &[f32; 3], [px, py, pz, qx, qy, qz]: &[Vec<f32>; 6], t2: f32, out: &mut [f32]) -> usize {
+    // u32 keeps the counter as wide as the f32 lanes.
+    let mut count = 0u32;
+    let points = px.iter().zip(py).zip(pz).zip(qx.iter().zip(qy).zip(qz));
+    for (o, (((&x, &y), &z), ((&u, &v), &w))) in out.iter_mut().zip(points) {
+        let ex = r[0] * x + r[1] * y + r[2] * z + t[0] - u;
+        let ey = r[3] * x + r[4] * y + r[5] * z + t[1] - v;
+        let ez = r[6] * x + r[7] * y + r[8] * z + t[2] - w;
+        let d = ex * ex + ey * ey + ez * ez;
+        *o = d;
+        count += (d <= t2) as u32;
+    }
+    count as usize
+}
+
+/// [`residuals`] compiled for AVX-512.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn residuals_avx512(r: &[f32; 9], t: &[f32; 3], cols: &[Vec<f32>; 6], t2: f32, out: &mut [f32]) -> usize {
+    residuals(r, t, cols, t2, out)
+}
+
 impl Estimator for Problem<'_> {
     type Model = Rigid;
     const SAMPLE: usize = 3;
+    const MIN_SUPPORT: usize = MIN_INLIERS;
 
     fn sample_ok(&self, s: &[usize]) -> bool {
         let (p, q) = (self.src, self.dst);
@@ -150,17 +176,14 @@ impl Estimator for Problem<'_> {
         fit_kabsch(self.src, self.dst, idx)
     }
 
-    /// Residuals in f32 (micrometres at 100 m), one branch-free vectorisable pass.
-    fn residuals2(&self, m: &Rigid, out: &mut [f32]) {
+    fn residuals2(&self, m: &Rigid, t2: f32, out: &mut [f32]) -> usize {
         let (r, t) = (m.r.map(|v| v as f32), m.t.map(|v| v as f32));
-        let [px, py, pz, qx, qy, qz] = &self.cols;
-        let points = px.iter().zip(py).zip(pz).zip(qx.iter().zip(qy).zip(qz));
-        for (o, (((&x, &y), &z), ((&u, &v), &w))) in out.iter_mut().zip(points) {
-            let ex = r[0] * x + r[1] * y + r[2] * z + t[0] - u;
-            let ey = r[3] * x + r[4] * y + r[5] * z + t[1] - v;
-            let ez = r[6] * x + r[7] * y + r[8] * z + t[2] - w;
-            *o = ex * ex + ey * ey + ez * ez;
+        #[cfg(target_arch = "x86_64")]
+        if super::avx512() {
+            // SAFETY: the CPU has AVX-512F.
+            return unsafe { residuals_avx512(&r, &t, &self.cols, t2, out) };
         }
+        residuals(&r, &t, &self.cols, t2, out)
     }
 
     fn correspondences(&self) -> usize {

@@ -6,11 +6,12 @@
 //! compares the nearest *distance* with the *index* of the second-nearest neighbour.
 //! We use the classic form, with d2 the true distance to the second-nearest neighbour.
 
-use super::matching::match_descriptors;
+use super::matching::QuerySet;
 
-/// Number of Super-feature pairs passing all three criteria; both sets row-major, `dim` wide.
-pub fn count_matches(query: &[f32], candidate: &[f32], dim: usize, tau: f32) -> usize {
-    match_descriptors(query, candidate, dim, Some(tau)).iter().filter(|m| m.query == m.candidate).count()
+/// Number of Super-feature pairs passing all three criteria; the candidate set
+/// row-major, as wide as the query's.
+pub fn count_matches(query: &QuerySet, candidate: &[f32], tau: f32) -> usize {
+    query.matches(candidate, Some(tau)).iter().filter(|m| m.query == m.candidate).count()
 }
 
 #[cfg(test)]
@@ -26,7 +27,7 @@ mod tests {
     fn identical_sets_match_every_row() {
         let mut rng = StdRng::seed_from_u64(1);
         let a = set(&mut rng, 64, 16);
-        assert_eq!(count_matches(&a, &a, 16, 0.8), 64);
+        assert_eq!(count_matches(&QuerySet::new(&a, 16), &a, 0.8), 64);
     }
 
     #[test]
@@ -35,7 +36,7 @@ mod tests {
         let a = set(&mut rng, 32, 8);
         // Rotate rows by one: every vector still has its exact twin, under another ID.
         let b: Vec<f32> = (0..32).flat_map(|i| a[((i + 1) % 32) * 8..((i + 1) % 32) * 8 + 8].to_vec()).collect();
-        assert_eq!(count_matches(&a, &b, 8, 0.8), 0);
+        assert_eq!(count_matches(&QuerySet::new(&a, 8), &b, 0.8), 0);
     }
 
     #[test]
@@ -43,15 +44,15 @@ mod tests {
         // Query row 0 sits halfway between candidate rows 0 and 1 (d1/d2 ≈ 1).
         let q = [0.0f32, 0.0, 10.0, 10.0];
         let c = [1.0f32, 0.0, 10.0, 10.0, -1.0, 0.01];
-        assert_eq!(count_matches(&q, &c, 2, 1.0), 2, "without the ratio test both rows pass");
-        assert_eq!(count_matches(&q, &c, 2, 0.8), 1, "the ambiguous row is rejected");
+        assert_eq!(count_matches(&QuerySet::new(&q, 2), &c, 1.0), 2, "without the ratio test both rows pass");
+        assert_eq!(count_matches(&QuerySet::new(&q, 2), &c, 0.8), 1, "the ambiguous row is rejected");
     }
 
     #[test]
     fn sets_of_different_sizes_and_empty_sets() {
         let mut rng = StdRng::seed_from_u64(3);
         let a = set(&mut rng, 10, 4);
-        assert_eq!(count_matches(&a, &a[..6 * 4], 4, 0.8), 6);
-        assert_eq!(count_matches(&a, &[], 4, 0.8), 0);
+        assert_eq!(count_matches(&QuerySet::new(&a, 4), &a[..6 * 4], 0.8), 6);
+        assert_eq!(count_matches(&QuerySet::new(&a, 4), &[], 0.8), 0);
     }
 }
