@@ -183,22 +183,26 @@ pub fn match_descriptors(a: &[f32], b: &[f32], dim: usize, ratio: Option<f32>) -
     QuerySet::new(a, dim).matches(b, ratio)
 }
 
-/// The fused AVX-512 backend. Query rows run along the vector lanes (32 per block, two
-/// registers), candidate rows are broadcast 8 at a time, so each k step is 2 loads, 8
-/// broadcasts and 16 FMAs, and a query row's nearest / second-nearest / argmin stay in
-/// registers for the whole candidate sweep.
+/// The fused AVX-512 backend. Query rows run along the vector lanes (64 per block, four
+/// registers), candidate rows are broadcast 6 at a time, so each k step is 4 loads, 6
+/// broadcasts and 24 FMAs into 24 accumulators; a query row's nearest, second-nearest
+/// and argmin are carried across the whole candidate sweep. (Loads, not FMAs, bound
+/// the narrower shapes: 32 rows × 8 candidates ran at 48 GMAC/s, this one at 66, on a
+/// core whose FMA peak measured 70.)
 #[cfg(target_arch = "x86_64")]
 mod fused {
     use super::{norms, Nearest};
     use std::arch::x86_64::*;
 
-    /// Query rows per block (two 16-lane registers).
-    const BLOCK: usize = 32;
+    /// 16-lane registers per query block.
+    const V: usize = 4;
+    /// Query rows per block.
+    const BLOCK: usize = 16 * V;
     /// Candidate rows per step.
-    const NR: usize = 8;
+    const NR: usize = 6;
 
     /// The query transposed: block `t`, component `k` holds that component of the
-    /// block's 32 rows contiguously. Padding rows are zero with an infinite norm, so
+    /// block's rows contiguously. Padding rows are zero with an infinite norm, so
     /// their distances are +∞: they never lower a column minimum and are not reported.
     pub struct Packed {
         data: Vec<f32>,
@@ -246,26 +250,24 @@ mod fused {
             let (mut v1, mut v2, mut ix) = ([0.0f32; BLOCK], [0.0f32; BLOCK], [0i32; BLOCK]);
             for t in 0..self.rows.div_ceil(BLOCK) {
                 let qp = self.data.as_ptr().add(self.start + t * dim * BLOCK);
-                let qn = [
-                    _mm512_loadu_ps(self.norms.as_ptr().add(t * BLOCK)),
-                    _mm512_loadu_ps(self.norms.as_ptr().add(t * BLOCK + 16)),
-                ];
-                let mut m1 = [_mm512_set1_ps(f32::INFINITY); 2];
+                let qn: [__m512; V] =
+                    std::array::from_fn(|h| _mm512_loadu_ps(self.norms.as_ptr().add(t * BLOCK + 16 * h)));
+                let mut m1 = [_mm512_set1_ps(f32::INFINITY); V];
                 let mut m2 = m1;
-                let mut arg = [_mm512_setzero_si512(); 2];
+                let mut arg = [_mm512_setzero_si512(); V];
                 for j0 in (0..nb).step_by(NR) {
                     // A short last step repeats the last candidate row in the products
                     // (keeping the loop shape fixed) and skips the copies afterwards.
                     let cols: [usize; NR] = std::array::from_fn(|c| (j0 + c).min(nb - 1));
                     let ptrs: [*const f32; NR] = std::array::from_fn(|c| b.as_ptr().add(cols[c] * dim));
-                    let mut acc = [[_mm512_setzero_ps(); 2]; NR];
+                    let mut acc = [[_mm512_setzero_ps(); V]; NR];
                     for k in 0..dim {
-                        let q0 = _mm512_load_ps(qp.add(k * BLOCK));
-                        let q1 = _mm512_load_ps(qp.add(k * BLOCK + 16));
+                        let qk: [__m512; V] = std::array::from_fn(|h| _mm512_load_ps(qp.add(k * BLOCK + 16 * h)));
                         for c in 0..NR {
                             let y = _mm512_set1_ps(*ptrs[c].add(k));
-                            acc[c][0] = _mm512_fmadd_ps(q0, y, acc[c][0]);
-                            acc[c][1] = _mm512_fmadd_ps(q1, y, acc[c][1]);
+                            for h in 0..V {
+                                acc[c][h] = _mm512_fmadd_ps(qk[h], y, acc[c][h]);
+                            }
                         }
                     }
                     for c in 0..NR {
@@ -275,7 +277,7 @@ mod fused {
                         let j = cols[c];
                         let jv = _mm512_set1_epi32(j as i32);
                         let mut col = _mm512_set1_ps(f32::INFINITY);
-                        for h in 0..2 {
+                        for h in 0..V {
                             let d = _mm512_fmadd_ps(acc[c][h], minus2, _mm512_add_ps(qn[h], _mm512_set1_ps(bn[j])));
                             col = _mm512_min_ps(col, d);
                             // Strictly less: a query row keeps its lowest nearest column.
@@ -288,7 +290,7 @@ mod fused {
                         *cm = super::lesser(*cm, _mm512_reduce_min_ps(col));
                     }
                 }
-                for h in 0..2 {
+                for h in 0..V {
                     _mm512_storeu_ps(v1.as_mut_ptr().add(16 * h), m1[h]);
                     _mm512_storeu_ps(v2.as_mut_ptr().add(16 * h), m2[h]);
                     _mm512_storeu_si512(ix.as_mut_ptr().add(16 * h).cast(), arg[h]);
