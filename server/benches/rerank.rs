@@ -5,7 +5,7 @@
 //! split into descriptor matching and model fitting; then the same with only one true
 //! candidate and 24 unrelated ones (those run RANSAC to its 2000-sample cap).
 //! Super-features: 25 candidates, 64 × 128 vision and 128 × 32 LiDAR sets.
-//! Prints figures; asserts nothing.
+//! Prints figures; asserts nothing. `PLACEDB_PORTABLE=1` runs the portable backend.
 
 use placedb_server::verify::{homography, matching, rigid, superfeatures, RansacParams};
 use rand::{rngs::StdRng, Rng, SeedableRng};
@@ -127,7 +127,10 @@ fn main() {
         },
         lidar: Side { kp: (0..600).map(|_| rng.random_range(-30.0f32..30.0)).collect(), desc: rand_vec(rng, 200 * 32) },
     };
-    println!("re-ranking, one core, 25 candidates, vision 300×128-d, LiDAR 200×32-d");
+    println!(
+        "re-ranking, one core, 25 candidates, vision 300×128-d, LiDAR 200×32-d ({} backend; PLACEDB_PORTABLE=1 forces the portable one)",
+        if placedb_server::verify::avx512() { "AVX-512" } else { "portable" }
+    );
     {
         // Descriptor matching alone, as a rate: how close the distance products run to
         // the core's multiply-add peak.

@@ -349,6 +349,24 @@ mod tests {
     }
 
     #[test]
+    fn both_residual_passes_agree() {
+        let (h, src, dst, _) = scene(11, 77, 0.4, 0.5);
+        let col = |p: &[[f64; 2]], k: usize| p.iter().map(|x| x[k] as f32).collect::<Vec<f32>>();
+        let cols = [col(&src, 0), col(&src, 1), col(&dst, 0), col(&dst, 1)];
+        let h = h.map(|v| v as f32);
+        let mut a = vec![0.0; 77];
+        let n = reprojection(&h, &cols, 16.0, &mut a);
+        assert!(n > 40, "{n} inliers");
+        #[cfg(target_arch = "x86_64")]
+        if super::super::avx512() {
+            let mut b = vec![0.0; 77];
+            // SAFETY: checked just above.
+            assert_eq!(unsafe { reprojection_avx512(&h, &cols, 16.0, &mut b) }, n);
+            assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-4 * (1.0 + x.abs())));
+        }
+    }
+
+    #[test]
     fn degenerate_inputs_give_no_model() {
         let p = RansacParams::new(4.0, 1);
         // Fewer points than a sample.

@@ -84,15 +84,53 @@ fn lesser(a: f32, b: f32) -> f32 {
     }
 }
 
-/// Lowest index of the smallest value of `row`, that value, and the second-smallest
-/// value (∞ for a single element).
-fn two_smallest(row: &[f32]) -> (usize, f32, f32) {
-    let (mut m1, mut m2) = (f32::INFINITY, f32::INFINITY);
-    for &x in row {
-        m2 = lesser(m2, if x > m1 { x } else { m1 });
-        m1 = lesser(m1, x);
+#[inline(always)]
+fn greater(a: f32, b: f32) -> f32 {
+    if b > a {
+        b
+    } else {
+        a
     }
-    (row.iter().position(|&x| x == m1).unwrap_or(usize::MAX), m1, m2)
+}
+
+/// Lowest index of the smallest value of `row`, that value, and the second-smallest
+/// value (∞ for a single element). The minima come from a branch-free pass over 8
+/// lanes (vectorised by the compiler); the index is then searched only in the lanes
+/// that attain the minimum (almost always one).
+fn two_smallest(row: &[f32]) -> (usize, f32, f32) {
+    let (mut m1, mut m2) = ([f32::INFINITY; 8], [f32::INFINITY; 8]);
+    let chunks = row.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for l in 0..8 {
+            m2[l] = lesser(m2[l], greater(m1[l], c[l]));
+            m1[l] = lesser(m1[l], c[l]);
+        }
+    }
+    let base = row.len() - rest.len();
+    for &x in rest {
+        m2[0] = lesser(m2[0], greater(m1[0], x));
+        m1[0] = lesser(m1[0], x);
+    }
+    let d1 = m1.iter().fold(f32::INFINITY, |a, &b| lesser(a, b));
+    // Second smallest: the winning lane's runner-up or another lane's minimum; when
+    // two lanes share the minimum, that is the minimum itself.
+    let (mut d2, mut seen) = (f32::INFINITY, false);
+    for l in 0..8 {
+        if m1[l] == d1 && !seen {
+            seen = true;
+            d2 = lesser(d2, m2[l]);
+        } else {
+            d2 = lesser(d2, m1[l]);
+        }
+    }
+    let lane_first = |l: usize| {
+        let in_lane = (l..base).step_by(8).find(|&j| row[j] == d1);
+        // Lane 0 also carries the remainder.
+        in_lane.or_else(|| if l == 0 { rest.iter().position(|&x| x == d1).map(|k| base + k) } else { None })
+    };
+    let j = (0..8).filter(|&l| m1[l] == d1).filter_map(lane_first).min().unwrap_or(usize::MAX);
+    (j, d1, d2)
 }
 
 /// The portable backend: faer GEMM, then a row pass and a column pass.
@@ -402,6 +440,16 @@ mod tests {
             sorted.sort_by(f32::total_cmp);
             assert_eq!((row[j], d1), (sorted[0], sorted[0]), "n = {n}");
             assert_eq!(d2, if n > 1 { sorted[1] } else { f32::INFINITY }, "n = {n}");
+            // The minimum twice: the lower index wins and the runner-up is the minimum.
+            if n > 1 {
+                let mut tied = row.clone();
+                let (p, q) = (rng.random_range(0..n), rng.random_range(0..n));
+                if p != q {
+                    tied[p] = -1.0;
+                    tied[q] = -1.0;
+                    assert_eq!(two_smallest(&tied), (p.min(q), -1.0, -1.0), "n = {n}, at {p} and {q}");
+                }
+            }
         }
     }
 
