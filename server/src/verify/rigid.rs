@@ -281,6 +281,12 @@ mod tests {
         let moved: Vec<[f64; 3]> = planar.iter().map(|p| truth.apply(*p)).collect();
         let got = fit_kabsch(&planar, &moved, &idx).unwrap();
         assert!(rotation_angle_deg(&truth.r, &got.r) < 1e-4);
+        // A minimal sample (three points, always rank 2) is exact too.
+        for k in 0..17 {
+            let got = fit_kabsch(&src, &dst, &[k, k + 1, k + 2]).unwrap();
+            assert!(rotation_angle_deg(&truth.r, &got.r) < 1e-4, "sample {k}");
+            assert!(norm2(sub(truth.t, got.t)) < 1e-12, "sample {k}");
+        }
     }
 
     #[test]
