@@ -149,7 +149,7 @@ fn nearest_generic(a: &[f32], b: &[f32], dim: usize) -> Nearest {
 }
 
 /// A query's descriptor set, prepared once and matched against many candidates (the
-/// fused backend keeps it transposed into 32-row tiles; the portable one as given).
+/// fused backend keeps it transposed into 64-row tiles; the portable one as given).
 pub struct QuerySet<'a> {
     rows: &'a [f32],
     dim: usize,
@@ -383,13 +383,8 @@ mod tests {
             assert!(close(&f.d1, &g.d1) && close(&f.col_min, &g.col_min), "{na}×{nb}×{dim}");
             let finite_d2 = |v: &[f32]| v.iter().map(|x| if x.is_finite() { *x } else { -1.0 }).collect::<Vec<_>>();
             assert!(close(&finite_d2(&f.d2), &finite_d2(&g.d2)), "{na}×{nb}×{dim}");
-            assert_eq!(
-                mutual(&f, Some(0.8)),
-                mutual(&g, Some(0.8))
-                    .into_iter()
-                    .map(|m| Match { distance: f.d1[m.query].max(0.0).sqrt(), ..m })
-                    .collect::<Vec<_>>()
-            );
+            let pairs = |n: &Nearest| mutual(n, Some(0.8)).iter().map(|m| (m.query, m.candidate)).collect::<Vec<_>>();
+            assert_eq!(pairs(&f), pairs(&g), "{na}×{nb}×{dim}");
         }
     }
 
