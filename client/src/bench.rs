@@ -53,6 +53,11 @@ pub struct BenchArgs {
     /// Length of the Localize phase, seconds.
     #[arg(long, default_value_t = 60.0)]
     duration_s: f64,
+    /// RANSAC re-ranked queries per checkpoint (modality BOTH, 25 candidates): each is
+    /// a noisy re-observation of one stored place, so one candidate is true and the
+    /// rest are unrelated (0: skip).
+    #[arg(long, default_value_t = 0)]
+    rerank_queries: usize,
 }
 
 fn values(rng: &mut StdRng, n: usize) -> Vec<f32> {
@@ -129,6 +134,8 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
     let mut query_rng = StdRng::seed_from_u64(a.seed ^ 0x9e37_79b9_7f4a_7c15);
     // Queries are noisy copies of stored globals, so they resemble real revisits.
     let mut sample: Vec<Vec<f32>> = Vec::new();
+    // Whole places for the re-ranked queries (their local features too).
+    let mut revisit: Vec<pb::Place> = Vec::new();
     for &target in &a.checkpoints {
         if target > have {
             let bar = ProgressBar::new((target - have) as u64);
@@ -144,7 +151,10 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
                 if sample.len() < 4096 {
                     sample.extend(batch.iter().map(|p| p.global_descriptors["umf"].values.clone()));
                 }
-                client.add_places(&a.map, batch).await?;
+                let keep: Vec<pb::Place> =
+                    if revisit.len() < 256 && a.rerank_queries > 0 { batch[..m.min(4)].to_vec() } else { Vec::new() };
+                let ids = client.add_places(&a.map, batch).await?.ids;
+                revisit.extend(keep.into_iter().zip(ids).map(|(p, id)| pb::Place { id, ..p }));
                 have += m;
                 bar.inc(m as u64);
             }
@@ -180,6 +190,9 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
             percentile(&server, 0.99),
             a.queries
         );
+        if a.rerank_queries > 0 {
+            rerank_phase(&client, &a, &revisit, &mut query_rng, have).await?;
+        }
         if let Some(http) = &a.http {
             println!("server RSS @ {have} places: {:.0} MiB", server_rss(http).await? / (1024.0 * 1024.0));
         }
@@ -192,6 +205,70 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
 
 /// `localize_robots` sessions at `rate_hz` for `duration_s`: each tick sends a keyframe
 /// (query + add) and waits for its answer. Reports latency percentiles and errors.
+/// The same place seen again: every number jittered a little (keypoints by under a
+/// pixel / 3 cm, descriptors and the global by a few per cent).
+fn reobserve(p: &pb::Place, rng: &mut StdRng) -> (Vec<f32>, pb::LocalFeatures, pb::LocalFeatures) {
+    fn jitter(rng: &mut StdRng, v: &[f32], e: f32) -> Vec<f32> {
+        v.iter().map(|x| x + rng.random_range(-e..e)).collect()
+    }
+    let mut local = |f: &Option<pb::LocalFeatures>, kp: f32| {
+        let f = f.clone().unwrap_or_default();
+        pb::LocalFeatures {
+            keypoints: jitter(rng, &f.keypoints, kp),
+            descriptors: jitter(rng, &f.descriptors, 0.05),
+            ..f
+        }
+    };
+    let (vision, lidar) = (local(&p.vision, 0.5), local(&p.lidar, 0.03));
+    (jitter(rng, &p.global_descriptors["umf"].values, 0.05), vision, lidar)
+}
+
+async fn rerank_phase(
+    client: &Client,
+    a: &BenchArgs,
+    revisit: &[pb::Place],
+    rng: &mut StdRng,
+    have: usize,
+) -> Result<()> {
+    if revisit.is_empty() {
+        bail!("the map holds no places from this run to re-observe; drop --reuse or raise --checkpoints");
+    }
+    let (mut wall, mut rerank) = (Vec::with_capacity(a.rerank_queries), Vec::with_capacity(a.rerank_queries));
+    let mut found = 0;
+    for _ in 0..a.rerank_queries {
+        let p = &revisit[rng.random_range(0..revisit.len())];
+        let (global, vision, lidar) = reobserve(p, rng);
+        let req = pb::QueryRequest {
+            map: a.map.clone(),
+            global_descriptor: global,
+            vision: Some(vision),
+            lidar: Some(lidar),
+            k: a.k,
+            candidates: 25,
+            rerank: pb::Rerank::Ransac as i32,
+            modality: pb::Modality::Both as i32,
+            ..Default::default()
+        };
+        let t = Instant::now();
+        let resp = client.query(req).await?;
+        wall.push(t.elapsed());
+        rerank.push(Duration::from_secs_f64(resp.timing.map_or(0.0, |t| t.rerank_ms) / 1e3));
+        found += usize::from(resp.hits.first().is_some_and(|h| h.place_id == p.id));
+    }
+    wall.sort();
+    rerank.sort();
+    println!(
+        "query @ {have} places (RANSAC both, 25 candidates, k={}): p50 {:.2} ms, p99 {:.2} ms end to end; re-ranking p50 {:.2} ms, p99 {:.2} ms on the server; re-observed place first in {found}/{}",
+        a.k,
+        percentile(&wall, 0.5),
+        percentile(&wall, 0.99),
+        percentile(&rerank, 0.5),
+        percentile(&rerank, 0.99),
+        a.rerank_queries
+    );
+    Ok(())
+}
+
 async fn localize_phase(client: &Client, a: &BenchArgs, base: usize) -> Result<()> {
     let period = Duration::from_secs_f64(1.0 / a.rate_hz);
     let ticks = (a.duration_s * a.rate_hz).round() as usize;

@@ -123,16 +123,31 @@ pub struct PlaceRecord {
     pub seq: u64,
 }
 
+/// Each field is a packed little-endian f32 array. On the wire a packed `repeated
+/// float` and a `bytes` field are the same thing (tag, length, the raw floats), so
+/// these were `repeated float` until the re-ranking budget showed prost decoding them
+/// one element at a time; as bytes they are copied in bulk. Old data reads unchanged
+/// (test `features_read_the_same_as_the_old_repeated_float_layout`).
 #[derive(Clone, PartialEq, prost::Message)]
 pub struct FeaturesRecord {
-    #[prost(float, repeated, tag = "1")]
-    pub keypoints: Vec<f32>,
-    #[prost(float, repeated, tag = "2")]
-    pub descriptors: Vec<f32>,
-    #[prost(float, repeated, tag = "3")]
-    pub scores: Vec<f32>,
-    #[prost(float, repeated, tag = "4")]
-    pub superfeatures: Vec<f32>,
+    #[prost(bytes = "vec", tag = "1")]
+    pub keypoints: Vec<u8>,
+    #[prost(bytes = "vec", tag = "2")]
+    pub descriptors: Vec<u8>,
+    #[prost(bytes = "vec", tag = "3")]
+    pub scores: Vec<u8>,
+    #[prost(bytes = "vec", tag = "4")]
+    pub superfeatures: Vec<u8>,
+}
+
+fn to_le_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// A trailing partial float (a corrupt record) is dropped; validation on write means
+/// stored arrays always hold whole floats.
+fn from_le_bytes(b: &[u8]) -> Vec<f32> {
+    b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
@@ -254,20 +269,20 @@ impl MapRecord {
 
 fn features_record(f: &LocalFeatures) -> Option<FeaturesRecord> {
     (!f.is_empty()).then(|| FeaturesRecord {
-        keypoints: f.keypoints.clone(),
-        descriptors: f.descriptors.clone(),
-        scores: f.scores.clone(),
-        superfeatures: f.superfeatures.clone(),
+        keypoints: to_le_bytes(&f.keypoints),
+        descriptors: to_le_bytes(&f.descriptors),
+        scores: to_le_bytes(&f.scores),
+        superfeatures: to_le_bytes(&f.superfeatures),
     })
 }
 
 fn features(r: Option<FeaturesRecord>) -> LocalFeatures {
     let r = r.unwrap_or_default();
     LocalFeatures {
-        keypoints: r.keypoints,
-        descriptors: r.descriptors,
-        scores: r.scores,
-        superfeatures: r.superfeatures,
+        keypoints: from_le_bytes(&r.keypoints),
+        descriptors: from_le_bytes(&r.descriptors),
+        scores: from_le_bytes(&r.scores),
+        superfeatures: from_le_bytes(&r.superfeatures),
     }
 }
 
@@ -359,4 +374,52 @@ pub struct RobotRecord {
     pub secret_hash: Vec<u8>,
     #[prost(int64, tag = "3")]
     pub created_ns: i64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prost::Message;
+
+    /// The layout these records had before: `repeated float` fields.
+    #[derive(Clone, PartialEq, prost::Message)]
+    struct OldFeaturesRecord {
+        #[prost(float, repeated, tag = "1")]
+        keypoints: Vec<f32>,
+        #[prost(float, repeated, tag = "2")]
+        descriptors: Vec<f32>,
+        #[prost(float, repeated, tag = "3")]
+        scores: Vec<f32>,
+        #[prost(float, repeated, tag = "4")]
+        superfeatures: Vec<f32>,
+    }
+
+    #[test]
+    fn features_read_the_same_as_the_old_repeated_float_layout() {
+        let f = LocalFeatures {
+            keypoints: vec![1.5, -2.25, 224.0, f32::MIN_POSITIVE],
+            descriptors: (0..300).map(|i| (i as f32 * 0.37).sin()).collect(),
+            scores: vec![],
+            superfeatures: vec![0.0, -0.0, 1e30],
+        };
+        let old = OldFeaturesRecord {
+            keypoints: f.keypoints.clone(),
+            descriptors: f.descriptors.clone(),
+            scores: f.scores.clone(),
+            superfeatures: f.superfeatures.clone(),
+        };
+        let new = features_record(&f).unwrap();
+        // Same bytes on disk both ways, so old maps read unchanged and new ones stay
+        // readable by the old layout.
+        assert_eq!(old.encode_to_vec(), new.encode_to_vec());
+        let read = FeaturesRecord::decode(old.encode_to_vec().as_slice()).unwrap();
+        let back = features(Some(read));
+        assert_eq!(back.keypoints, f.keypoints);
+        assert_eq!(back.descriptors, f.descriptors);
+        assert!(back.scores.is_empty());
+        assert_eq!(
+            back.superfeatures.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            f.superfeatures.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
+    }
 }
