@@ -284,61 +284,87 @@ mod fused {
                 d2: Vec::with_capacity(self.rows),
                 col_min: vec![f32::INFINITY; nb],
             };
-            let minus2 = _mm512_set1_ps(-2.0);
             let (mut v1, mut v2, mut ix) = ([0.0f32; BLOCK], [0.0f32; BLOCK], [0i32; BLOCK]);
             for t in 0..self.rows.div_ceil(BLOCK) {
-                let qp = self.data.as_ptr().add(self.start + t * dim * BLOCK);
-                let qn: [__m512; V] =
-                    std::array::from_fn(|h| _mm512_loadu_ps(self.norms.as_ptr().add(t * BLOCK + 16 * h)));
-                let mut m1 = [_mm512_set1_ps(f32::INFINITY); V];
-                let mut m2 = m1;
-                let mut arg = [_mm512_setzero_si512(); V];
-                for j0 in (0..nb).step_by(NR) {
-                    // A short last step repeats the last candidate row in the products
-                    // (keeping the loop shape fixed) and skips the copies afterwards.
-                    let cols: [usize; NR] = std::array::from_fn(|c| (j0 + c).min(nb - 1));
-                    let ptrs: [*const f32; NR] = std::array::from_fn(|c| b.as_ptr().add(cols[c] * dim));
-                    let mut acc = [[_mm512_setzero_ps(); V]; NR];
-                    for k in 0..dim {
-                        let qk: [__m512; V] = std::array::from_fn(|h| _mm512_load_ps(qp.add(k * BLOCK + 16 * h)));
-                        for c in 0..NR {
-                            let y = _mm512_set1_ps(*ptrs[c].add(k));
-                            for h in 0..V {
-                                acc[c][h] = _mm512_fmadd_ps(qk[h], y, acc[c][h]);
-                            }
-                        }
-                    }
-                    for c in 0..NR {
-                        if j0 + c >= nb {
-                            break;
-                        }
-                        let j = cols[c];
-                        let jv = _mm512_set1_epi32(j as i32);
-                        let mut col = _mm512_set1_ps(f32::INFINITY);
-                        for h in 0..V {
-                            let d = _mm512_fmadd_ps(acc[c][h], minus2, _mm512_add_ps(qn[h], _mm512_set1_ps(bn[j])));
-                            col = _mm512_min_ps(col, d);
-                            // Strictly less: a query row keeps its lowest nearest column.
-                            let lt = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(d, m1[h]);
-                            m2[h] = _mm512_min_ps(m2[h], _mm512_max_ps(m1[h], d));
-                            m1[h] = _mm512_min_ps(m1[h], d);
-                            arg[h] = _mm512_mask_mov_epi32(arg[h], lt, jv);
-                        }
-                        let cm = &mut out.col_min[j];
-                        *cm = super::lesser(*cm, _mm512_reduce_min_ps(col));
-                    }
-                }
-                for h in 0..V {
-                    _mm512_storeu_ps(v1.as_mut_ptr().add(16 * h), m1[h]);
-                    _mm512_storeu_ps(v2.as_mut_ptr().add(16 * h), m2[h]);
-                    _mm512_storeu_si512(ix.as_mut_ptr().add(16 * h).cast(), arg[h]);
-                }
                 let live = BLOCK.min(self.rows - t * BLOCK);
+                // A short last block runs only as many registers as it has rows.
+                let state = (&mut v1, &mut v2, &mut ix);
+                match live.div_ceil(16) {
+                    1 => self.block::<1>(t, b, &bn, &mut out.col_min, state),
+                    2 => self.block::<2>(t, b, &bn, &mut out.col_min, state),
+                    3 => self.block::<3>(t, b, &bn, &mut out.col_min, state),
+                    _ => self.block::<V>(t, b, &bn, &mut out.col_min, state),
+                }
                 out.best.extend(ix[..live].iter().map(|&j| j as usize));
                 out.d1.extend_from_slice(&v1[..live]);
                 out.d2.extend_from_slice(&v2[..live]);
             }
             out
+        }
+
+        /// Query block `t` (its first `16 W` rows) against every candidate row: folds
+        /// the column minima into `col_min` and leaves each row's two smallest squared
+        /// distances and argmin in `v1`, `v2`, `ix`.
+        ///
+        /// # Safety
+        /// The CPU must support AVX-512F; `W ≤ V`.
+        #[target_feature(enable = "avx512f")]
+        #[inline]
+        unsafe fn block<const W: usize>(
+            &self,
+            t: usize,
+            b: &[f32],
+            bn: &[f32],
+            col_min: &mut [f32],
+            (v1, v2, ix): (&mut [f32; BLOCK], &mut [f32; BLOCK], &mut [i32; BLOCK]),
+        ) {
+            let dim = self.dim;
+            let nb = bn.len();
+            let minus2 = _mm512_set1_ps(-2.0);
+            let qp = self.data.as_ptr().add(self.start + t * dim * BLOCK);
+            let qn: [__m512; W] = std::array::from_fn(|h| _mm512_loadu_ps(self.norms.as_ptr().add(t * BLOCK + 16 * h)));
+            let mut m1 = [_mm512_set1_ps(f32::INFINITY); W];
+            let mut m2 = m1;
+            let mut arg = [_mm512_setzero_si512(); W];
+            for j0 in (0..nb).step_by(NR) {
+                // A short last step repeats the last candidate row in the products
+                // (keeping the loop shape fixed) and skips the copies afterwards.
+                let cols: [usize; NR] = std::array::from_fn(|c| (j0 + c).min(nb - 1));
+                let ptrs: [*const f32; NR] = std::array::from_fn(|c| b.as_ptr().add(cols[c] * dim));
+                let mut acc = [[_mm512_setzero_ps(); W]; NR];
+                for k in 0..dim {
+                    let qk: [__m512; W] = std::array::from_fn(|h| _mm512_load_ps(qp.add(k * BLOCK + 16 * h)));
+                    for c in 0..NR {
+                        let y = _mm512_set1_ps(*ptrs[c].add(k));
+                        for h in 0..W {
+                            acc[c][h] = _mm512_fmadd_ps(qk[h], y, acc[c][h]);
+                        }
+                    }
+                }
+                for c in 0..NR {
+                    if j0 + c >= nb {
+                        break;
+                    }
+                    let j = cols[c];
+                    let jv = _mm512_set1_epi32(j as i32);
+                    let mut col = _mm512_set1_ps(f32::INFINITY);
+                    for h in 0..W {
+                        let d = _mm512_fmadd_ps(acc[c][h], minus2, _mm512_add_ps(qn[h], _mm512_set1_ps(bn[j])));
+                        col = _mm512_min_ps(col, d);
+                        // Strictly less: a query row keeps its lowest nearest column.
+                        let lt = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(d, m1[h]);
+                        m2[h] = _mm512_min_ps(m2[h], _mm512_max_ps(m1[h], d));
+                        m1[h] = _mm512_min_ps(m1[h], d);
+                        arg[h] = _mm512_mask_mov_epi32(arg[h], lt, jv);
+                    }
+                    col_min[j] = super::lesser(col_min[j], _mm512_reduce_min_ps(col));
+                }
+            }
+            for h in 0..W {
+                _mm512_storeu_ps(v1.as_mut_ptr().add(16 * h), m1[h]);
+                _mm512_storeu_ps(v2.as_mut_ptr().add(16 * h), m2[h]);
+                _mm512_storeu_si512(ix.as_mut_ptr().add(16 * h).cast(), arg[h]);
+            }
         }
     }
 }
@@ -371,7 +397,9 @@ mod tests {
     #[test]
     fn both_backends_agree() {
         let mut rng = StdRng::seed_from_u64(3);
-        for (na, nb, dim) in [(1, 1, 1), (7, 33, 5), (64, 64, 128), (300, 300, 128), (200, 190, 32), (9, 2, 3)] {
+        for (na, nb, dim) in
+            [(1, 1, 1), (7, 33, 5), (64, 64, 128), (90, 50, 20), (300, 300, 128), (200, 190, 32), (9, 2, 3)]
+        {
             let (a, mut b) = (rand_set(&mut rng, na, dim), rand_set(&mut rng, nb, dim));
             // Some exact twins, so that there are mutual pairs and exact ties to break.
             for j in (0..nb.min(na)).step_by(3) {
