@@ -95,6 +95,12 @@ fn percentile(sorted: &[Duration], p: f64) -> f64 {
     sorted[i].as_secs_f64() * 1e3
 }
 
+/// "p50 … ms, p99 … ms" of a set of latencies (sorted here).
+fn p50_p99(v: &mut [Duration]) -> String {
+    v.sort();
+    format!("p50 {:.2} ms, p99 {:.2} ms", percentile(v, 0.5), percentile(v, 0.99))
+}
+
 /// Reads `placedb_process_resident_bytes` from the server's /metrics.
 async fn server_rss(http: &str) -> Result<f64> {
     let mut s = tokio::net::TcpStream::connect(http).await.with_context(|| format!("cannot reach {http}"))?;
@@ -179,15 +185,11 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
             wall.push(t.elapsed());
             server.push(Duration::from_secs_f64(resp.timing.map_or(0.0, |t| t.total_ms) / 1e3));
         }
-        wall.sort();
-        server.sort();
         println!(
-            "query @ {have} places (global only, k={}): p50 {:.2} ms, p99 {:.2} ms end to end; server p50 {:.2} ms, p99 {:.2} ms ({} queries)",
+            "query @ {have} places (global only, k={}): {} end to end; server {} ({} queries)",
             a.k,
-            percentile(&wall, 0.5),
-            percentile(&wall, 0.99),
-            percentile(&server, 0.5),
-            percentile(&server, 0.99),
+            p50_p99(&mut wall),
+            p50_p99(&mut server),
             a.queries
         );
         if a.rerank_queries > 0 {
@@ -255,15 +257,11 @@ async fn rerank_phase(
         rerank.push(Duration::from_secs_f64(resp.timing.map_or(0.0, |t| t.rerank_ms) / 1e3));
         found += usize::from(resp.hits.first().is_some_and(|h| h.place_id == p.id));
     }
-    wall.sort();
-    rerank.sort();
     println!(
-        "query @ {have} places (RANSAC both, 25 candidates, k={}): p50 {:.2} ms, p99 {:.2} ms end to end; re-ranking p50 {:.2} ms, p99 {:.2} ms on the server; re-observed place first in {found}/{}",
+        "query @ {have} places (RANSAC both, 25 candidates, k={}): {} end to end; re-ranking {} on the server; re-observed place first in {found}/{}",
         a.k,
-        percentile(&wall, 0.5),
-        percentile(&wall, 0.99),
-        percentile(&rerank, 0.5),
-        percentile(&rerank, 0.99),
+        p50_p99(&mut wall),
+        p50_p99(&mut rerank),
         a.rerank_queries
     );
     Ok(())
@@ -323,14 +321,12 @@ async fn localize_phase(client: &Client, a: &BenchArgs, base: usize) -> Result<(
         errors += e;
     }
     let secs = started.elapsed().as_secs_f64();
-    lat.sort();
     println!(
-        "localize: {} robots × {} Hz for {secs:.0} s on a {base}-place map: {} keyframes (query + durable add), p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms, {errors} errors, {:.1} keyframes/s",
+        "localize: {} robots × {} Hz for {secs:.0} s on a {base}-place map: {} keyframes (query + durable add), {}, max {:.2} ms, {errors} errors, {:.1} keyframes/s",
         a.localize_robots,
         a.rate_hz,
         lat.len(),
-        percentile(&lat, 0.5),
-        percentile(&lat, 0.99),
+        p50_p99(&mut lat),
         lat.last().map_or(f64::NAN, |d| d.as_secs_f64() * 1e3),
         lat.len() as f64 / secs
     );
