@@ -220,6 +220,10 @@ impl Engine {
             elapsed_ms = started.elapsed().as_secs_f64() * 1e3,
             "indices rebuilt from storage"
         );
+        tracing::info!(
+            backend = if crate::verify::avx512() { "avx512" } else { "portable" },
+            "re-ranking kernels (PLACEDB_PORTABLE=1 forces the portable ones)"
+        );
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(config.query_threads.max(1))
             .thread_name(|i| format!("placedb-query-{i}"))
