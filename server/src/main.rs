@@ -26,6 +26,8 @@ enum Command {
     /// picks free ports and prints the bound addresses on stdout, one line each:
     /// "grpc listening on ADDR" and "http listening on ADDR". SIGTERM or Ctrl-C stops
     /// it gracefully (in-flight requests finish; every acknowledged write is on disk).
+    /// PLACEDB_LOG sets the log filter (e.g. debug); PLACEDB_PORTABLE=1 turns off the
+    /// AVX-512 re-ranking kernels (the start-up log names the ones in use).
     Serve {
         /// TOML configuration file (see deploy/placedb.toml).
         #[arg(long, env = "PLACEDB_CONFIG")]
