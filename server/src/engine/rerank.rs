@@ -7,7 +7,7 @@
 use super::{Engine, Result};
 use crate::model::{Hit, Invalid, LocalFeatures, LocalModality, MapSchema, Modality, Place, Query, Rerank, Scoring};
 use crate::verify::matching::QuerySet;
-use crate::verify::{homography, rigid, superfeatures, RansacParams};
+use crate::verify::{homography, ransac, rigid, superfeatures, RansacParams};
 use rayon::prelude::*;
 
 /// Built-in defaults where neither the query nor the map sets a value.
@@ -28,10 +28,7 @@ pub(super) fn decide_global(mut hits: Vec<Hit>, q: &Query) -> Vec<Hit> {
 /// A per-candidate seed: same query seed and place → same RANSAC samples, whatever the
 /// order in which the pool runs candidates (splitmix64 finaliser).
 fn seed_for(seed: u64, place_id: u64, m: LocalModality) -> u64 {
-    let mut z = seed ^ place_id.rotate_left(21) ^ (m as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
+    ransac::mix64(seed ^ place_id.rotate_left(21) ^ (m as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15))
 }
 
 /// The modalities a query re-ranks with, each checked to exist in the map and the query.

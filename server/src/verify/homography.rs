@@ -219,10 +219,8 @@ impl Estimator for Problem<'_> {
 pub fn ransac(src: &[[f64; 2]], dst: &[[f64; 2]], params: &RansacParams) -> Option<Fit<Homography>> {
     let n = src.len().min(dst.len());
     let (src, dst) = (&src[..n], &dst[..n]);
-    let col = |p: &[[f64; 2]], k: usize| p.iter().map(|x| x[k] as f32).collect::<Vec<f32>>();
-    let problem = Problem { src, dst, cols: [col(src, 0), col(src, 1), col(dst, 0), col(dst, 1)] };
-    let fit = ransac::run(&problem, params)?;
-    (fit.inliers.len() >= MIN_INLIERS).then_some(fit)
+    let ([sx, sy], [dx, dy]) = (ransac::f32_columns(src), ransac::f32_columns(dst));
+    ransac::run(&Problem { src, dst, cols: [sx, sy, dx, dy] }, params)
 }
 
 #[cfg(test)]
@@ -351,8 +349,8 @@ mod tests {
     #[test]
     fn both_residual_passes_agree() {
         let (h, src, dst, _) = scene(11, 77, 0.4, 0.5);
-        let col = |p: &[[f64; 2]], k: usize| p.iter().map(|x| x[k] as f32).collect::<Vec<f32>>();
-        let cols = [col(&src, 0), col(&src, 1), col(&dst, 0), col(&dst, 1)];
+        let ([sx, sy], [dx, dy]) = (ransac::f32_columns(&src), ransac::f32_columns(&dst));
+        let cols = [sx, sy, dx, dy];
         let h = h.map(|v| v as f32);
         let mut a = vec![0.0; 77];
         let n = reprojection(&h, &cols, 16.0, &mut a);

@@ -38,7 +38,8 @@ pub trait Estimator {
     fn sample_ok(&self, sample: &[usize]) -> bool;
     /// A model from the given correspondences (a minimal sample or a larger inlier set).
     fn fit(&self, idx: &[usize]) -> Option<Self::Model>;
-    /// Fewest inliers for a model to be worth refining (and, in the wrappers, to count).
+    /// Fewest inliers for a model to count: smaller record supports are neither refined
+    /// nor reported (a minimal sample always fits itself).
     const MIN_SUPPORT: usize;
     /// Squared residual of every correspondence under `m` into `out` (∞ where
     /// undefined), and how many are within `t2`. One pass over all points, so
@@ -71,13 +72,17 @@ pub fn needed_iterations(w: f64, s: usize, confidence: f64, cap: usize) -> usize
 /// generator cost more than the rest of its sampling.
 struct SplitMix64(u64);
 
+/// SplitMix64's finaliser: a bijective 64-bit mix, also used to derive seeds.
+pub fn mix64(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
 impl SplitMix64 {
     fn next(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
+        mix64(self.0)
     }
 
     /// Uniform in `0..n` by multiply-high (Lemire); the bias, below n / 2⁶⁴, is nil here.
@@ -86,10 +91,20 @@ impl SplitMix64 {
     }
 }
 
+/// Indices of the residuals within `t2`.
+fn within(res: &[f32], t2: f32) -> Vec<usize> {
+    res.iter().enumerate().filter(|(_, &r)| r <= t2).map(|(i, _)| i).collect()
+}
+
 /// Residuals of every point under `m` into `res`, and the indices within `t2`.
 fn inliers_of<E: Estimator>(e: &E, m: &E::Model, t2: f32, res: &mut [f32]) -> Vec<usize> {
     e.residuals2(m, t2, res);
-    res.iter().enumerate().filter(|(_, &r)| r <= t2).map(|(i, _)| i).collect()
+    within(res, t2)
+}
+
+/// The points as f32 columns (all x, all y, …) for the vectorised residual passes.
+pub fn f32_columns<const D: usize>(p: &[[f64; D]]) -> [Vec<f32>; D] {
+    std::array::from_fn(|k| p.iter().map(|x| x[k] as f32).collect())
 }
 
 /// Most correspondences a local-optimisation re-fit uses: an evenly spread subset, as in
@@ -129,7 +144,7 @@ fn local_optimise<E: Estimator>(
 }
 
 /// Runs RANSAC; `None` when there are fewer correspondences than a minimal sample or
-/// no sample gave a model.
+/// no model reached [`Estimator::MIN_SUPPORT`].
 pub fn run<E: Estimator>(e: &E, p: &RansacParams) -> Option<Fit<E::Model>> {
     let n = e.correspondences();
     if n < E::SAMPLE {
@@ -161,8 +176,7 @@ pub fn run<E: Estimator>(e: &E, p: &RansacParams) -> Option<Fit<E::Model>> {
         if count <= best.as_ref().map_or(0, |b| b.inliers.len()) {
             continue;
         }
-        let inliers = res.iter().enumerate().filter(|(_, &r)| r <= t2).map(|(i, _)| i).collect();
-        let mut fit = Fit { model: m, inliers };
+        let mut fit = Fit { model: m, inliers: within(&res, t2) };
         // Refine only models that could be accepted: on a wrong candidate the record
         // supports are chance ones of a handful of points, and refining them is waste.
         if count >= E::MIN_SUPPORT {
@@ -171,7 +185,9 @@ pub fn run<E: Estimator>(e: &E, p: &RansacParams) -> Option<Fit<E::Model>> {
         needed = needed_iterations(fit.inliers.len() as f64 / n as f64, E::SAMPLE, p.confidence, p.max_iterations);
         best = Some(fit);
     }
-    best.map(|b| if b.inliers.len() >= E::MIN_SUPPORT { local_optimise(e, b, t2, usize::MAX, &mut res) } else { b })
+    // The final re-fit never loses support, so what it returns still counts.
+    let best = best.filter(|b| b.inliers.len() >= E::MIN_SUPPORT)?;
+    Some(local_optimise(e, best, t2, usize::MAX, &mut res))
 }
 
 #[cfg(test)]

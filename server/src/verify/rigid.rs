@@ -96,16 +96,16 @@ pub fn fit_kabsch(src: &[[f64; 3]], dst: &[[f64; 3]], idx: &[usize]) -> Option<R
         [s[0] / n, s[1] / n, s[2] / n]
     };
     let (ps, qs) = (mean(src), mean(dst));
-    let mut h = [0.0f64; 9];
+    let mut h = [[0.0f64; 3]; 3];
     for &i in idx {
         let (p, q) = (sub(src[i], ps), sub(dst[i], qs));
         for a in 0..3 {
             for b in 0..3 {
-                h[a * 3 + b] += p[a] * q[b];
+                h[a][b] += p[a] * q[b];
             }
         }
     }
-    let [u, v] = svd3([[h[0], h[1], h[2]], [h[3], h[4], h[5]], [h[6], h[7], h[8]]])?;
+    let [u, v] = svd3(h)?;
     // d = sign det(V Uᵀ) = det V · det U (both ±1).
     let det3 = |m: &[[f64; 3]; 3]| dot(m[0], cross3(m[1], m[2]));
     let d = if det3(&u) * det3(&v) < 0.0 { -1.0 } else { 1.0 };
@@ -114,12 +114,7 @@ pub fn fit_kabsch(src: &[[f64; 3]], dst: &[[f64; 3]], idx: &[usize]) -> Option<R
         let (i, j) = (k / 3, k % 3);
         v[0][i] * u[0][j] + v[1][i] * u[1][j] + d * v[2][i] * u[2][j]
     });
-    let rp = [
-        r[0] * ps[0] + r[1] * ps[1] + r[2] * ps[2],
-        r[3] * ps[0] + r[4] * ps[1] + r[5] * ps[2],
-        r[6] * ps[0] + r[7] * ps[1] + r[8] * ps[2],
-    ];
-    let rigid = Rigid { r, t: sub(qs, rp) };
+    let rigid = Rigid { r, t: sub(qs, Rigid { r, t: [0.0; 3] }.apply(ps)) };
     (rigid.r.iter().chain(rigid.t.iter()).all(|x| x.is_finite())).then_some(rigid)
 }
 
@@ -196,11 +191,8 @@ impl Estimator for Problem<'_> {
 pub fn ransac(src: &[[f64; 3]], dst: &[[f64; 3]], params: &RansacParams) -> Option<Fit<Rigid>> {
     let n = src.len().min(dst.len());
     let (src, dst) = (&src[..n], &dst[..n]);
-    let col = |p: &[[f64; 3]], k: usize| p.iter().map(|x| x[k] as f32).collect::<Vec<f32>>();
-    let cols = [col(src, 0), col(src, 1), col(src, 2), col(dst, 0), col(dst, 1), col(dst, 2)];
-    let problem = Problem { src, dst, threshold: params.threshold, cols };
-    let fit = ransac::run(&problem, params)?;
-    (fit.inliers.len() >= MIN_INLIERS).then_some(fit)
+    let ([px, py, pz], [qx, qy, qz]) = (ransac::f32_columns(src), ransac::f32_columns(dst));
+    ransac::run(&Problem { src, dst, threshold: params.threshold, cols: [px, py, pz, qx, qy, qz] }, params)
 }
 
 #[cfg(test)]
