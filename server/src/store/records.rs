@@ -144,10 +144,13 @@ fn to_le_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
-/// A trailing partial float (a corrupt record) is dropped; validation on write means
-/// stored arrays always hold whole floats.
-fn from_le_bytes(b: &[u8]) -> Vec<f32> {
-    b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+/// The floats of a stored array; a length that is not a whole number of floats means
+/// a corrupt record.
+fn from_le_bytes(b: &[u8]) -> Result<Vec<f32>, String> {
+    if !b.len().is_multiple_of(4) {
+        return Err(format!("a float array of {} bytes, not a multiple of 4", b.len()));
+    }
+    Ok(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
@@ -276,14 +279,14 @@ fn features_record(f: &LocalFeatures) -> Option<FeaturesRecord> {
     })
 }
 
-fn features(r: Option<FeaturesRecord>) -> LocalFeatures {
+fn features(r: Option<FeaturesRecord>) -> Result<LocalFeatures, String> {
     let r = r.unwrap_or_default();
-    LocalFeatures {
-        keypoints: from_le_bytes(&r.keypoints),
-        descriptors: from_le_bytes(&r.descriptors),
-        scores: from_le_bytes(&r.scores),
-        superfeatures: from_le_bytes(&r.superfeatures),
-    }
+    Ok(LocalFeatures {
+        keypoints: from_le_bytes(&r.keypoints)?,
+        descriptors: from_le_bytes(&r.descriptors)?,
+        scores: from_le_bytes(&r.scores)?,
+        superfeatures: from_le_bytes(&r.superfeatures)?,
+    })
 }
 
 impl PlaceRecord {
@@ -342,9 +345,11 @@ impl LocalRecord {
         (r.vision.is_some() || r.lidar.is_some()).then_some(r)
     }
 
-    pub fn fill(self, p: &mut Place) {
-        p.vision = features(self.vision);
-        p.lidar = features(self.lidar);
+    /// Puts the local features into `p`; `Err` names what is corrupt.
+    pub fn fill(self, p: &mut Place) -> Result<(), String> {
+        p.vision = features(self.vision)?;
+        p.lidar = features(self.lidar)?;
+        Ok(())
     }
 }
 
@@ -413,7 +418,7 @@ mod tests {
         // readable by the old layout.
         assert_eq!(old.encode_to_vec(), new.encode_to_vec());
         let read = FeaturesRecord::decode(old.encode_to_vec().as_slice()).unwrap();
-        let back = features(Some(read));
+        let back = features(Some(read)).unwrap();
         assert_eq!(back.keypoints, f.keypoints);
         assert_eq!(back.descriptors, f.descriptors);
         assert!(back.scores.is_empty());
@@ -421,5 +426,12 @@ mod tests {
             back.superfeatures.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
             f.superfeatures.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
         );
+    }
+
+    #[test]
+    fn a_truncated_float_array_is_reported_not_dropped() {
+        let r = FeaturesRecord { descriptors: vec![0; 10], ..Default::default() };
+        let err = features(Some(r)).unwrap_err();
+        assert!(err.contains("10 bytes"), "{err}");
     }
 }

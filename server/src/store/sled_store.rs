@@ -43,12 +43,12 @@ fn tree_name(map: &str) -> String {
     format!("map/{map}")
 }
 
+fn corrupt(map: &str, key: &[u8], reason: String) -> StoreError {
+    StoreError::Corrupt { map: map.to_string(), key: String::from_utf8_lossy(key).into_owned(), reason }
+}
+
 fn decode<M: Message + Default>(map: &str, key: &[u8], bytes: &[u8]) -> Result<M> {
-    M::decode(bytes).map_err(|e| StoreError::Corrupt {
-        map: map.to_string(),
-        key: String::from_utf8_lossy(key).into_owned(),
-        reason: e.to_string(),
-    })
+    M::decode(bytes).map_err(|e| corrupt(map, key, e.to_string()))
 }
 
 impl SledStore {
@@ -183,7 +183,7 @@ impl Store for SledStore {
         if with_local {
             let lk = key(LOCAL, id);
             if let Some(l) = tree.get(lk).map_err(backend)? {
-                decode::<LocalRecord>(map, &lk, &l)?.fill(&mut place);
+                decode::<LocalRecord>(map, &lk, &l)?.fill(&mut place).map_err(|r| corrupt(map, &lk, r))?;
             }
         }
         Ok(Some(place))
