@@ -16,8 +16,14 @@ pub struct Config {
     pub max_request_bytes: usize,
     /// Threads for scans and re-ranking, shared by all queries.
     pub query_threads: usize,
+    /// Which backend holds the data: redb (default) or sled.
+    pub store: crate::store::Backend,
     /// Page cache of the embedded store, MiB.
     pub store_cache_mb: u64,
+    /// Newest events kept in each map's log (0: no count limit).
+    pub retain_events: u64,
+    /// Days of events kept in each map's log (0: no age limit).
+    pub retain_days: f64,
     /// `Localize` skips the robot's own places this many seconds old or newer by default.
     pub exclude_recent_s: f64,
     /// With a token set, every request must authenticate (see README, "Access").
@@ -33,7 +39,10 @@ impl Default for Config {
             http_addr: "127.0.0.1:8080".parse().expect("valid literal"),
             max_request_bytes: 64 * 1024 * 1024,
             query_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            store: crate::store::Backend::Redb,
             store_cache_mb: 256,
+            retain_events: 1_000_000,
+            retain_days: 30.0,
             exclude_recent_s: 30.0,
             admin_token: None,
             limits: Limits::default(),
@@ -50,7 +59,10 @@ pub struct FileConfig {
     pub http_addr: Option<SocketAddr>,
     pub max_request_bytes: Option<usize>,
     pub query_threads: Option<usize>,
+    pub store: Option<String>,
     pub store_cache_mb: Option<u64>,
+    pub retain_events: Option<u64>,
+    pub retain_days: Option<f64>,
     pub exclude_recent_s: Option<f64>,
     pub auth: Option<FileAuth>,
     pub limits: Option<FileLimits>,
@@ -89,6 +101,17 @@ pub struct Overrides {
     /// Threads shared by all queries for scans and re-ranking [default: CPU count].
     #[arg(long, env = "PLACEDB_QUERY_THREADS")]
     pub query_threads: Option<usize>,
+    /// Storage backend: `redb` (default; bounded memory) or `sled` (for data directories
+    /// written by earlier versions; its memory grows with what is written, see README).
+    /// Move maps between backends with `placedb-cli map export` / `map import`.
+    #[arg(long, env = "PLACEDB_STORE")]
+    pub store: Option<String>,
+    /// Newest events kept in each map's change log (Watch resumes from within it) [default: 1000000; 0: no limit].
+    #[arg(long, env = "PLACEDB_RETAIN_EVENTS")]
+    pub retain_events: Option<u64>,
+    /// Days of events kept in each map's change log [default: 30; 0: no limit].
+    #[arg(long, env = "PLACEDB_RETAIN_DAYS")]
+    pub retain_days: Option<f64>,
     /// Page cache of the embedded store in MiB (memory vs. re-ranking reads) [default: 256].
     #[arg(long, env = "PLACEDB_STORE_CACHE_MB")]
     pub store_cache_mb: Option<u64>,
@@ -132,7 +155,13 @@ impl Config {
             http_addr: over.http_addr.or(fc.http_addr).unwrap_or(d.http_addr),
             max_request_bytes: over.max_request_bytes.or(fc.max_request_bytes).unwrap_or(d.max_request_bytes),
             query_threads: over.query_threads.or(fc.query_threads).unwrap_or(d.query_threads),
+            store: match over.store.clone().or(fc.store) {
+                Some(s) => s.parse().map_err(ConfigError::Invalid)?,
+                None => d.store,
+            },
             store_cache_mb: over.store_cache_mb.or(fc.store_cache_mb).unwrap_or(d.store_cache_mb),
+            retain_events: over.retain_events.or(fc.retain_events).unwrap_or(d.retain_events),
+            retain_days: over.retain_days.or(fc.retain_days).unwrap_or(d.retain_days),
             exclude_recent_s: over.exclude_recent_s.or(fc.exclude_recent_s).unwrap_or(d.exclude_recent_s),
             admin_token: over.admin_token.clone().or(fc.auth.and_then(|a| a.admin_token)).filter(|t| !t.is_empty()),
             limits: Limits {
@@ -154,6 +183,9 @@ impl Config {
         }
         if c.admin_token.as_ref().is_some_and(|t| t.len() < 16) {
             return Err(ConfigError::Invalid("auth.admin_token must be at least 16 characters".into()));
+        }
+        if !(c.retain_days.is_finite() && c.retain_days >= 0.0) {
+            return Err(ConfigError::Invalid("retain_days must be a number of days ≥ 0".into()));
         }
         if c.query_threads == 0 {
             return Err(ConfigError::Invalid("query_threads must be at least 1".into()));

@@ -42,13 +42,18 @@ pub async fn serve(
         move || -> Result<Engine, engine::Error> {
             std::fs::create_dir_all(&config.data_dir)
                 .map_err(|e| store::StoreError::Backend(format!("cannot create directory: {e}")))?;
-            let store = store::SledStore::open(&config.data_dir, config.store_cache_mb << 20)?;
+            let store = store::open(&config.store, &config.data_dir, config.store_cache_mb << 20)?;
+            tracing::info!(store = ?config.store, dir = %config.data_dir.display(), "store opened");
             Engine::open(
-                Arc::new(store),
+                Arc::from(store),
                 EngineConfig {
                     limits: config.limits.clone(),
                     query_threads: config.query_threads,
                     exclude_recent_window_ns: (config.exclude_recent_s * 1e9) as i64,
+                    retention: engine::Retention {
+                        events: config.retain_events,
+                        max_age_s: (config.retain_days * 86_400.0) as u64,
+                    },
                 },
             )
         }
@@ -62,8 +67,21 @@ pub async fn serve(
             "auth is OFF: any client may read and write every map. Set auth.admin_token (or PLACEDB_ADMIN_TOKEN) before exposing this server"
         );
     }
+    let engine = Arc::new(engine);
+    // Age-based log retention runs once a minute (count-based runs with the writes).
+    let trimmer = {
+        let engine = engine.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(std::time::Duration::from_secs(60));
+            loop {
+                tick.tick().await;
+                let engine = engine.clone();
+                let _ = tokio::task::spawn_blocking(move || engine.trim_logs()).await;
+            }
+        })
+    };
     let shared = api::Shared {
-        engine: Arc::new(engine),
+        engine: engine.clone(),
         metrics: Arc::new(metrics::Metrics::default()),
         admin_hash: config.admin_token.as_deref().map(|t| auth::hash(t.as_bytes())),
     };
@@ -99,6 +117,7 @@ pub async fn serve(
     let http = axum::serve(http_listener, api::http::router(shared.clone(), config.max_request_bytes))
         .with_graceful_shutdown(stopped(stop_rx));
     let (g, h) = tokio::join!(grpc, http);
+    trimmer.abort();
     g.map_err(|e| ServeError::Runtime(format!("gRPC server: {e}")))?;
     h.map_err(|e| ServeError::Runtime(format!("HTTP server: {e}")))?;
     tracing::info!("stopped");

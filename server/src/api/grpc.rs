@@ -31,6 +31,7 @@ impl From<ApiError> for Status {
             Code::Unauthenticated => tonic::Code::Unauthenticated,
             Code::ResourceExhausted => tonic::Code::ResourceExhausted,
             Code::Unimplemented => tonic::Code::Unimplemented,
+            Code::OutOfRange => tonic::Code::OutOfRange,
             Code::Internal => tonic::Code::Internal,
         };
         Status::new(code, e.message)
@@ -117,8 +118,8 @@ impl PlaceDb for GrpcApi {
         }
         self.call("AddPlaces", move |e| {
             let places = req.places.into_iter().map(convert::place).collect();
-            let (ids, last_seq) = e.add_places(&req.map, places)?;
-            Ok(pb::AddPlacesResponse { ids, last_seq })
+            let added = e.add_places(&req.map, places)?;
+            Ok(pb::AddPlacesResponse { ids: added.ids, last_seq: added.last_seq })
         })
         .await
     }
@@ -138,8 +139,8 @@ impl PlaceDb for GrpcApi {
         let req = req.into_inner();
         who.require_map(&req.map).map_err(ApiError::from)?;
         self.call("DeletePlaces", move |e| {
-            let (deleted, last_seq) = e.delete_places(&req.map, &req.ids, who.owner())?;
-            Ok(pb::DeletePlacesResponse { deleted, last_seq })
+            let d = e.delete_places(&req.map, &req.ids, who.owner())?;
+            Ok(pb::DeletePlacesResponse { deleted: d.deleted, last_seq: d.last_seq })
         })
         .await
     }
@@ -163,9 +164,18 @@ impl PlaceDb for GrpcApi {
         let req = req.into_inner();
         who.require_map(&req.map).map_err(ApiError::from)?;
         let map = req.map.clone();
-        let (rx, head) = self.shared.call("grpc", "Watch", move |e| Ok(e.subscribe(&map)?)).await?;
+        let after_seq = req.after_seq;
+        let sub = self
+            .shared
+            .call("grpc", "Watch", move |e| {
+                let sub = e.subscribe(&map)?;
+                // Refuses a resume from beyond the map or from before its retained log.
+                e.replay(&map, after_seq, 0)?;
+                Ok(sub)
+            })
+            .await?;
         let (tx, out) = tokio::sync::mpsc::channel(64);
-        tokio::spawn(watch_loop(self.shared.clone(), req, rx, head, tx));
+        tokio::spawn(watch_loop(self.shared.clone(), req, sub.events, sub.durable_seq, tx));
         Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(out))))
     }
 
@@ -337,7 +347,7 @@ fn localize_one(
         });
     }
     let result = e.query(&map, convert::query(q)?)?;
-    let place_id = if msg.add { e.add_places(&map, vec![convert::place(keyframe)])?.0[0] } else { 0 };
+    let place_id = if msg.add { e.add_places(&map, vec![convert::place(keyframe)])?.ids[0] } else { 0 };
     let resp = convert::query_result_out(result);
     Ok(pb::LocalizeResponse { hits: resp.hits, place_id, timing: resp.timing })
 }

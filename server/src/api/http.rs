@@ -50,6 +50,7 @@ impl IntoResponse for ApiError {
             Code::Unauthenticated => StatusCode::UNAUTHORIZED,
             Code::ResourceExhausted => StatusCode::PAYLOAD_TOO_LARGE,
             Code::Unimplemented => StatusCode::NOT_IMPLEMENTED,
+            Code::OutOfRange => StatusCode::BAD_REQUEST,
             Code::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         };
         (status, Json(json!({"error": {"code": self.code.name(), "message": self.message}}))).into_response()
@@ -223,7 +224,7 @@ async fn delete_where(
         stamp_min_ns: p.stamp_min_ns,
         stamp_max_ns: p.stamp_max_ns,
     };
-    let (deleted, last_seq) =
+    let crate::engine::Deleted { deleted, last_seq } =
         call(&s, "DELETE /v1/maps/{map}/places", move |e| Ok(e.delete_where(&map, &sel)?)).await?;
     Ok(Json(json!({ "deleted": deleted, "last_seq": last_seq })))
 }
@@ -243,7 +244,7 @@ async fn get_place(State(s): State<Shared>, Path((map, id)): Path<(String, Strin
 async fn delete_place(State(s): State<Shared>, Path((map, id)): Path<(String, String)>) -> ApiResult {
     let id = parse_id(&id)?;
     let (deleted, last_seq) = call(&s, "DELETE /v1/maps/{map}/places/{id}", move |e| {
-        let (n, seq) = e.delete_places(&map, &[id], None)?;
+        let crate::engine::Deleted { deleted: n, last_seq: seq } = e.delete_places(&map, &[id], None)?;
         if n == 0 {
             return Err(ApiError::new(Code::NotFound, format!("place {id} does not exist in map {map:?}")));
         }

@@ -33,6 +33,7 @@ pub enum Code {
     Unauthenticated,
     ResourceExhausted,
     Unimplemented,
+    OutOfRange,
     Internal,
 }
 
@@ -48,6 +49,7 @@ impl Code {
             Code::Unauthenticated => "UNAUTHENTICATED",
             Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
             Code::Unimplemented => "UNIMPLEMENTED",
+            Code::OutOfRange => "OUT_OF_RANGE",
             Code::Internal => "INTERNAL",
         }
     }
@@ -76,6 +78,7 @@ impl From<engine::Error> for ApiError {
             E::FailedPrecondition(_) => Code::FailedPrecondition,
             E::PermissionDenied(_) => Code::PermissionDenied,
             E::Unimplemented(_) => Code::Unimplemented,
+            E::OutOfRange(_) => Code::OutOfRange,
             E::Store(_) => Code::Internal,
         };
         if code == Code::Internal {
@@ -145,10 +148,10 @@ impl Shared {
 
     /// Gauges appended to `/metrics`.
     pub fn render_metrics(&self) -> String {
-        let (places, bytes) = self.engine.memory_summary();
+        let mem = self.engine.memory_summary();
         self.metrics.render(&[
-            ("placedb_places", "Places held across all maps.", places as f64),
-            ("placedb_vector_bytes", "Bytes of global descriptors held in memory.", bytes as f64),
+            ("placedb_places", "Places held across all maps.", mem.places as f64),
+            ("placedb_vector_bytes", "Bytes of global descriptors held in memory.", mem.vector_bytes as f64),
             ("placedb_process_resident_bytes", "Resident memory of the server process.", resident_bytes()),
         ])
     }

@@ -1,13 +1,23 @@
-//! Durable state. Everything sled-specific lives in `sled_store.rs` behind the small
-//! [`Store`] trait, so the engine never sees the backend (sled 0.34 has open reports of
-//! databases that fail to reopen after an abrupt stop; the seam lets us swap it).
+//! Durable state behind the small [`Store`] trait, so the engine never sees the backend:
+//! redb (the default: bounded memory, crash-safe copy-on-write B-trees), sled (kept for
+//! existing data directories; its memory grows with what was written since start-up),
+//! and an in-memory store for engine unit tests. `tests.rs` is one conformance suite
+//! that runs against all of them; `faulty.rs` fails calls on demand.
 //!
 //! Every write is one atomic batch (`stage`) made durable by `sync`; the engine
 //! acknowledges a client only after both have come back.
 
+#[cfg(test)]
+pub mod faulty;
+mod mem_store;
 mod records;
+mod redb_store;
 mod sled_store;
+#[cfg(test)]
+mod tests;
 
+pub use mem_store::MemStore;
+pub use redb_store::RedbStore;
 pub use sled_store::SledStore;
 
 use crate::model::{EventKind, MapSchema, Place};
@@ -30,6 +40,26 @@ pub struct StoredMap {
     pub created_ns: i64,
     pub next_id: u64,
     pub last_seq: u64,
+    /// Oldest seq still in the event log (`last_seq + 1` when the log is empty).
+    pub first_seq: u64,
+    /// Being imported from a snapshot: invisible until `finish_import`, and dropped at
+    /// start-up if the import never finished.
+    pub importing: bool,
+}
+
+impl StoredMap {
+    /// A new, empty map.
+    pub fn new(name: &str, schema: MapSchema, created_ns: i64) -> Self {
+        StoredMap {
+            name: name.to_string(),
+            schema,
+            created_ns,
+            next_id: 1,
+            last_seq: 0,
+            first_seq: 1,
+            importing: false,
+        }
+    }
 }
 
 /// A robot registered on a map.
@@ -47,6 +77,18 @@ pub struct Event {
     pub kind: EventKind,
     pub place_id: u64,
     pub robot_id: String,
+    /// Server time of the change, for age-based log retention (0: unknown, older data).
+    pub time_ns: i64,
+}
+
+/// A consistent read of one map, for snapshots: everything it returns is as of one
+/// moment, whatever writes happen meanwhile (where [`Store::consistent_views`] holds).
+pub trait MapView: Send {
+    fn map(&self) -> &StoredMap;
+    fn robots(&self) -> Result<Vec<StoredRobot>>;
+    /// Every place, in id order; local features only when asked for.
+    fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()>;
+    fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>>;
 }
 
 /// One atomic change to a map: places to add (ids and seqs already assigned), ids to
@@ -61,10 +103,12 @@ pub struct Commit<'a> {
 }
 
 pub trait Store: Send + Sync {
-    /// Every map with its counters.
+    /// Every map with its counters (maps still importing are not listed).
     fn maps(&self) -> Result<Vec<StoredMap>>;
-    /// Creates a map; `false` if the name is taken (nothing is changed then).
+    /// Creates a map durably; `false` if the name is taken (nothing is changed then).
     fn create_map(&self, map: &StoredMap) -> Result<bool>;
+    /// Makes a map created with `importing` visible, durably.
+    fn finish_import(&self, name: &str) -> Result<()>;
     /// Removes a map and all it holds; `false` if there was none.
     fn delete_map(&self, name: &str) -> Result<bool>;
     /// Calls `f` with every place of the map, without local features, in id order.
@@ -83,12 +127,63 @@ pub trait Store: Send + Sync {
     }
     /// Log entries with `seq > after_seq`, in seq order, at most `limit`.
     fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>>;
+    /// Drops the oldest events while `seq < below_seq` or (known) `time_ns < older_than_ns`,
+    /// durably; returns the oldest seq kept (`last_seq + 1` if none is).
+    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64>;
     /// Approximate bytes the map occupies on disk (keys plus values).
     fn bytes_on_disk(&self, map: &str) -> Result<u64>;
+    /// A read of the map as of now; `None` if there is no such map.
+    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>>;
+    /// Whether a [`MapView`] is isolated from later writes (otherwise the caller must
+    /// hold writers off while it reads).
+    fn consistent_views(&self) -> bool;
     /// Registers a robot durably; `false` if it is already registered.
     fn put_robot(&self, map: &str, robot: &StoredRobot) -> Result<bool>;
     fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>>;
     fn robots(&self, map: &str) -> Result<Vec<StoredRobot>>;
     /// Revokes a robot durably; `false` if there was none.
     fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool>;
+}
+
+/// Which embedded backend `--store` names.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Backend {
+    Redb,
+    Sled,
+}
+
+impl std::str::FromStr for Backend {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "redb" => Ok(Backend::Redb),
+            "sled" => Ok(Backend::Sled),
+            other if other.starts_with("postgres://") || other.starts_with("postgresql://") => {
+                Err("the PostgreSQL store is not built yet (issue #15); use redb or sled".into())
+            }
+            other => Err(format!("unknown store {other:?}: expected redb (default) or sled")),
+        }
+    }
+}
+
+/// The file redb keeps inside the data directory.
+pub const REDB_FILE: &str = "placedb.redb";
+
+/// Opens the chosen backend in `dir`. A directory that holds the other backend's data
+/// is refused with what to do, rather than silently starting an empty map set.
+pub fn open(backend: &Backend, dir: &std::path::Path, cache_bytes: u64) -> Result<Box<dyn Store>> {
+    let has_sled = dir.join("conf").is_file() && dir.join("db").is_file();
+    let has_redb = dir.join(REDB_FILE).is_file();
+    match backend {
+        Backend::Redb if has_sled && !has_redb => Err(StoreError::Backend(format!(
+            "{} holds a sled database: start with --store sled (PLACEDB_STORE=sled) to open it, and move maps to redb with `placedb-cli map export` / `map import`",
+            dir.display()
+        ))),
+        Backend::Sled if has_redb && !has_sled => Err(StoreError::Backend(format!(
+            "{} holds a redb database ({REDB_FILE}): start with --store redb (the default)",
+            dir.display()
+        ))),
+        Backend::Redb => Ok(Box::new(RedbStore::open(&dir.join(REDB_FILE), cache_bytes)?)),
+        Backend::Sled => Ok(Box::new(SledStore::open(dir, cache_bytes)?)),
+    }
 }

@@ -2,6 +2,7 @@
 //! renumber. They mirror the model types but are kept apart from both the model (which
 //! is not serializable) and the wire contract (which may evolve on its own).
 
+use super::Event;
 use crate::model::{self, EventKind, LocalFeatures, MapSchema, Metric, Place, Pose};
 use std::collections::BTreeMap;
 
@@ -64,6 +65,9 @@ pub struct MapRecord {
     pub defaults: Option<DefaultsRecord>,
     #[prost(int64, tag = "6")]
     pub created_ns: i64,
+    /// Set while a snapshot import is in progress; such a map is dropped at start-up.
+    #[prost(bool, tag = "7")]
+    pub importing: bool,
 }
 
 /// A map's counters, rewritten atomically with every change.
@@ -73,6 +77,9 @@ pub struct HeaderRecord {
     pub next_id: u64,
     #[prost(uint64, tag = "2")]
     pub last_seq: u64,
+    /// Bytes of the map's records (keys plus values), kept by the redb backend.
+    #[prost(uint64, tag = "3")]
+    pub bytes: u64,
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
@@ -171,6 +178,9 @@ pub struct EventRecord {
     pub place_id: u64,
     #[prost(string, tag = "3")]
     pub robot_id: String,
+    /// Server time of the change (0 in logs written before retention existed).
+    #[prost(int64, tag = "4")]
+    pub time_ns: i64,
 }
 
 fn metric_code(m: Metric) -> u32 {
@@ -236,6 +246,7 @@ impl MapRecord {
                 }),
             }),
             created_ns,
+            importing: false,
         }
     }
 
@@ -361,12 +372,18 @@ impl EventRecord {
             _ => None,
         }
     }
-    pub fn new(kind: EventKind, place_id: u64, robot_id: &str) -> Self {
-        let kind = match kind {
+    pub fn new(e: &Event) -> Self {
+        let kind = match e.kind {
             EventKind::Added => 1,
             EventKind::Deleted => 2,
         };
-        EventRecord { kind, place_id, robot_id: robot_id.to_string() }
+        EventRecord { kind, place_id: e.place_id, robot_id: e.robot_id.clone(), time_ns: e.time_ns }
+    }
+
+    /// The event at `seq`; `Err` says what is corrupt.
+    pub fn into_event(self, seq: u64) -> Result<Event, String> {
+        let kind = self.kind().ok_or_else(|| format!("unknown event kind {}", self.kind))?;
+        Ok(Event { seq, kind, place_id: self.place_id, robot_id: self.robot_id, time_ns: self.time_ns })
     }
 }
 

@@ -8,7 +8,7 @@
 //! tree, so one `apply_batch` makes it atomic.
 
 use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
-use super::{Commit, Event, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use prost::Message;
 use std::path::Path;
@@ -113,31 +113,20 @@ impl Store for SledStore {
         for kv in self.catalog.iter() {
             let (k, v) = kv.map_err(backend)?;
             let name = String::from_utf8_lossy(&k).into_owned();
-            let rec: MapRecord = decode(&name, &k, &v)?;
-            let schema = rec.schema().ok_or_else(|| StoreError::Corrupt {
-                map: name.clone(),
-                key: "catalog".into(),
-                reason: "unknown metric in schema".into(),
-            })?;
-            // A missing header means the process stopped between creating the catalog
-            // entry and the header: the map is simply empty.
-            let header = match self.tree(&name)?.get(HEADER).map_err(backend)? {
-                Some(h) => decode(&name, HEADER, &h)?,
-                None => HeaderRecord { next_id: 1, last_seq: 0 },
-            };
-            out.push(StoredMap {
-                name: rec.name,
-                schema,
-                created_ns: rec.created_ns,
-                next_id: header.next_id,
-                last_seq: header.last_seq,
-            });
+            let map = self.stored_map(&name, &v)?;
+            if map.importing {
+                // An import that never finished: it was never visible, so it goes.
+                tracing::warn!(map = name, "dropping a map whose snapshot import did not finish");
+                self.delete_map(&name)?;
+                continue;
+            }
+            out.push(map);
         }
         Ok(out)
     }
 
     fn create_map(&self, map: &StoredMap) -> Result<bool> {
-        let rec = MapRecord::new(&map.name, &map.schema, map.created_ns);
+        let rec = MapRecord { importing: map.importing, ..MapRecord::new(&map.name, &map.schema, map.created_ns) };
         // A leftover tree from an interrupted delete must not leak into the new map.
         self.db.drop_tree(tree_name(&map.name)).map_err(backend)?;
         let swapped = self
@@ -147,10 +136,22 @@ impl Store for SledStore {
         if swapped.is_err() {
             return Ok(false);
         }
-        let header = HeaderRecord { next_id: map.next_id, last_seq: map.last_seq };
+        let header = HeaderRecord { next_id: map.next_id, last_seq: map.last_seq, bytes: 0 };
         self.tree(&map.name)?.insert(HEADER, header.encode_to_vec()).map_err(backend)?;
         self.flush()?;
         Ok(true)
+    }
+
+    fn finish_import(&self, name: &str) -> Result<()> {
+        let v = self
+            .catalog
+            .get(name.as_bytes())
+            .map_err(backend)?
+            .ok_or_else(|| StoreError::Backend(format!("map {name:?} vanished during import")))?;
+        let mut rec: MapRecord = decode(name, name.as_bytes(), &v)?;
+        rec.importing = false;
+        self.catalog.insert(name.as_bytes(), rec.encode_to_vec()).map_err(backend)?;
+        self.flush()
     }
 
     fn delete_map(&self, name: &str) -> Result<bool> {
@@ -205,7 +206,7 @@ impl Store for SledStore {
             }
         }
         for e in c.events {
-            put(&mut batch, &key(EVENT, e.seq), EventRecord::new(e.kind, e.place_id, &e.robot_id).encode_to_vec());
+            put(&mut batch, &key(EVENT, e.seq), EventRecord::new(e).encode_to_vec());
         }
         for id in c.deletes {
             for k in [key(PLACE, *id), key(LOCAL, *id)] {
@@ -218,8 +219,12 @@ impl Store for SledStore {
                 batch.remove(&k);
             }
         }
-        let header = HeaderRecord { next_id: c.next_id, last_seq: c.last_seq };
-        batch.insert(HEADER, header.encode_to_vec());
+        let header = HeaderRecord { next_id: c.next_id, last_seq: c.last_seq, bytes: 0 }.encode_to_vec();
+        if counted {
+            let old = tree.get(HEADER).map_err(backend)?.map_or(0, |v| HEADER.len() + v.len());
+            delta += (HEADER.len() + header.len()) as i64 - old as i64;
+        }
+        batch.insert(HEADER, header);
         tree.apply_batch(batch).map_err(backend)?;
         self.count(map, delta);
         Ok(())
@@ -235,15 +240,46 @@ impl Store for SledStore {
         for kv in tree.range(key(EVENT, after_seq.saturating_add(1))..=key(EVENT, u64::MAX)).take(limit) {
             let (k, v) = kv.map_err(backend)?;
             let rec: EventRecord = decode(map, &k, &v)?;
-            let kind = rec.kind().ok_or_else(|| StoreError::Corrupt {
-                map: map.to_string(),
-                key: "event".into(),
-                reason: format!("unknown event kind {}", rec.kind),
-            })?;
             let seq = u64::from_be_bytes(k[1..9].try_into().expect("event keys are 9 bytes"));
-            out.push(Event { seq, kind, place_id: rec.place_id, robot_id: rec.robot_id });
+            out.push(rec.into_event(seq).map_err(|r| corrupt(map, &k, r))?);
         }
         Ok(out)
+    }
+
+    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+        let tree = self.tree(map)?;
+        let mut batch = sled::Batch::default();
+        let mut delta = 0i64;
+        let mut first = None;
+        for kv in tree.range(key(EVENT, 0)..=key(EVENT, u64::MAX)) {
+            let (k, v) = kv.map_err(backend)?;
+            let seq = u64::from_be_bytes(k[1..9].try_into().expect("event keys are 9 bytes"));
+            let rec: EventRecord = decode(map, &k, &v)?;
+            if seq < below_seq || (rec.time_ns != 0 && rec.time_ns < older_than_ns) {
+                delta -= (k.len() + v.len()) as i64;
+                batch.remove(k);
+            } else {
+                first = Some(seq);
+                break;
+            }
+        }
+        tree.apply_batch(batch).map_err(backend)?;
+        self.flush()?;
+        self.count(map, delta);
+        match first {
+            Some(seq) => Ok(seq),
+            None => Ok(self.header(map)?.last_seq + 1),
+        }
+    }
+
+    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>> {
+        let Some(v) = self.catalog.get(map.as_bytes()).map_err(backend)? else { return Ok(None) };
+        let stored = self.stored_map(map, &v)?;
+        Ok(Some(Box::new(SledView { store: self, map: stored })))
+    }
+
+    fn consistent_views(&self) -> bool {
+        false
     }
 
     fn put_robot(&self, map: &str, robot: &StoredRobot) -> Result<bool> {
@@ -297,97 +333,76 @@ impl Store for SledStore {
     }
 }
 
-impl SledStore {
-    fn robot_record(r: &StoredRobot) -> Vec<u8> {
-        RobotRecord { robot_id: r.robot_id.clone(), secret_hash: r.secret_hash.to_vec(), created_ns: r.created_ns }
-            .encode_to_vec()
+/// sled has no read snapshots: a view reads the live trees, so the engine keeps the
+/// map's writers off while one is in use.
+struct SledView<'a> {
+    store: &'a SledStore,
+    map: StoredMap,
+}
+
+impl MapView for SledView<'_> {
+    fn map(&self) -> &StoredMap {
+        &self.map
+    }
+    fn robots(&self) -> Result<Vec<StoredRobot>> {
+        self.store.robots(&self.map.name)
+    }
+    fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()> {
+        let name = &self.map.name;
+        let tree = self.store.tree(name)?;
+        for kv in tree.scan_prefix([PLACE]) {
+            let (k, v) = kv.map_err(backend)?;
+            let mut place = decode::<PlaceRecord>(name, &k, &v)?.into_place();
+            if with_local {
+                let lk = key(LOCAL, place.id);
+                if let Some(l) = tree.get(lk).map_err(backend)? {
+                    decode::<LocalRecord>(name, &lk, &l)?.fill(&mut place).map_err(|r| corrupt(name, &lk, r))?;
+                }
+            }
+            f(place)?;
+        }
+        Ok(())
+    }
+    fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
+        self.store.get_place(&self.map.name, id, with_local)
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::model::{Channel, EventKind, LocalSchema, MapSchema, Metric, RerankParams};
-
-    fn stored(name: &str) -> StoredMap {
-        StoredMap {
-            name: name.into(),
-            schema: MapSchema {
-                channels: vec![Channel { name: "g".into(), dim: 2, metric: Metric::L2 }],
-                vision: LocalSchema { descriptor_dim: 2, keypoint_dim: 2, ..Default::default() },
-                lidar: LocalSchema::default(),
-                defaults: RerankParams { threshold: Some(3.5), ..Default::default() },
-            },
-            created_ns: 42,
-            next_id: 1,
-            last_seq: 0,
+impl SledStore {
+    fn header(&self, map: &str) -> Result<HeaderRecord> {
+        // A missing header means the process stopped between creating the catalog
+        // entry and the header: the map is simply empty.
+        match self.tree(map)?.get(HEADER).map_err(backend)? {
+            Some(h) => decode(map, HEADER, &h),
+            None => Ok(HeaderRecord { next_id: 1, last_seq: 0, bytes: 0 }),
         }
     }
 
-    #[test]
-    fn commit_round_trips_and_survives_reopen() {
-        let dir = tempfile::tempdir().unwrap();
-        let mut p = Place { id: 7, robot_id: "r1".into(), seq: 1, ..Place::default() };
-        p.globals.insert("g".into(), vec![1.5, -2.0]);
-        p.vision.keypoints = vec![1.0, 2.0];
-        p.vision.descriptors = vec![0.25, 0.5];
-        {
-            let s = SledStore::open(dir.path(), 64 << 20).unwrap();
-            assert!(s.create_map(&stored("m")).unwrap());
-            assert!(!s.create_map(&stored("m")).unwrap());
-            let ev = [Event { seq: 1, kind: EventKind::Added, place_id: 7, robot_id: "r1".into() }];
-            s.commit(
-                "m",
-                &Commit { adds: std::slice::from_ref(&p), deletes: &[], events: &ev, next_id: 8, last_seq: 1 },
-            )
-            .unwrap();
-        }
-        let s = SledStore::open(dir.path(), 64 << 20).unwrap();
-        let maps = s.maps().unwrap();
-        assert_eq!(maps.len(), 1);
-        assert_eq!((maps[0].next_id, maps[0].last_seq), (8, 1));
-        assert_eq!(maps[0].schema, stored("m").schema);
-        assert_eq!(s.get_place("m", 7, true).unwrap().unwrap(), p);
-        let meta = s.get_place("m", 7, false).unwrap().unwrap();
-        assert!(meta.vision.is_empty());
-        assert_eq!(s.events("m", 0, 10).unwrap().len(), 1);
-        assert!(s.events("m", 1, 10).unwrap().is_empty());
-    }
-
-    #[test]
-    fn counted_size_follows_adds_and_deletes_like_a_fresh_scan() {
-        let dir = tempfile::tempdir().unwrap();
-        let place = |id: u64| {
-            let mut p = Place { id, robot_id: "r".into(), seq: id, ..Place::default() };
-            p.globals.insert("g".into(), vec![id as f32, 1.0]);
-            p.vision.keypoints = vec![1.0; 2 * id as usize];
-            p.vision.descriptors = vec![0.5; 2 * id as usize];
-            p
+    fn stored_map(&self, name: &str, v: &[u8]) -> Result<StoredMap> {
+        let rec: MapRecord = decode(name, name.as_bytes(), v)?;
+        let schema = rec.schema().ok_or_else(|| StoreError::Corrupt {
+            map: name.to_string(),
+            key: "catalog".into(),
+            reason: "unknown metric in schema".into(),
+        })?;
+        let header = self.header(name)?;
+        let first_seq = match self.tree(name)?.range(key(EVENT, 0)..=key(EVENT, u64::MAX)).next() {
+            Some(kv) => u64::from_be_bytes(kv.map_err(backend)?.0[1..9].try_into().expect("event keys are 9 bytes")),
+            None => header.last_seq + 1,
         };
-        let s = SledStore::open(dir.path(), 64 << 20).unwrap();
-        s.create_map(&stored("m")).unwrap();
-        s.commit("m", &Commit { adds: &[place(1), place(2)], deletes: &[], events: &[], next_id: 3, last_seq: 2 })
-            .unwrap();
-        let before = s.bytes_on_disk("m").unwrap();
-        s.commit("m", &Commit { adds: &[place(3), place(4)], deletes: &[1], events: &[], next_id: 5, last_seq: 5 })
-            .unwrap();
-        let counted = s.bytes_on_disk("m").unwrap();
-        assert!(counted > before);
-        drop(s);
-        let fresh = SledStore::open(dir.path(), 64 << 20).unwrap().bytes_on_disk("m").unwrap();
-        assert_eq!(counted, fresh);
+        Ok(StoredMap {
+            name: rec.name,
+            schema,
+            created_ns: rec.created_ns,
+            next_id: header.next_id,
+            last_seq: header.last_seq,
+            first_seq,
+            importing: rec.importing,
+        })
     }
 
-    #[test]
-    fn deleted_map_leaves_nothing_behind_for_a_new_one() {
-        let dir = tempfile::tempdir().unwrap();
-        let s = SledStore::open(dir.path(), 64 << 20).unwrap();
-        s.create_map(&stored("m")).unwrap();
-        let p = Place { id: 1, ..Place::default() };
-        s.commit("m", &Commit { adds: &[p], deletes: &[], events: &[], next_id: 2, last_seq: 1 }).unwrap();
-        assert!(s.delete_map("m").unwrap());
-        assert!(!s.delete_map("m").unwrap());
-        s.create_map(&stored("m")).unwrap();
-        assert!(s.get_place("m", 1, false).unwrap().is_none());
+    fn robot_record(r: &StoredRobot) -> Vec<u8> {
+        RobotRecord { robot_id: r.robot_id.clone(), secret_hash: r.secret_hash.to_vec(), created_ns: r.created_ns }
+            .encode_to_vec()
     }
 }

@@ -1,0 +1,112 @@
+//! The change log as `Watch` sees it (live channel + replay from the store) and its
+//! retention: a map keeps its newest `retain_events` events and none older than
+//! `retain_s`; a resume from before what is kept is refused, never silently skipped.
+
+use super::live::LiveMap;
+use super::{now_ns, Engine, Error, Result};
+use crate::model::{EventKind, Place};
+use crate::store::Event;
+use tokio::sync::broadcast;
+
+/// A live-event receiver and the map's durable seq at the moment of subscribing: every
+/// later change reaches the receiver once durable (or, if it lags, is in the log).
+pub struct Subscription {
+    pub events: broadcast::Receiver<Event>,
+    pub durable_seq: u64,
+}
+
+/// How much of each map's event log is kept.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Retention {
+    /// Newest events kept per map (0: no count limit).
+    pub events: u64,
+    /// Events older than this many seconds are dropped (0: no age limit).
+    pub max_age_s: u64,
+}
+
+impl Default for Retention {
+    fn default() -> Self {
+        Retention { events: 1_000_000, max_age_s: 30 * 24 * 3600 }
+    }
+}
+
+impl Engine {
+    pub fn subscribe(&self, map: &str) -> Result<Subscription> {
+        let live = self.map(map)?;
+        let events = live.events.subscribe();
+        let durable_seq = live.read().durable_seq;
+        Ok(Subscription { events, durable_seq })
+    }
+
+    /// The highest seq of the map known to be on disk.
+    pub fn durable_seq(&self, map: &str) -> Result<u64> {
+        Ok(self.map(map)?.read().durable_seq)
+    }
+
+    /// Logged changes with `seq > after_seq`, oldest first, at most `limit`. Refused
+    /// with OUT_OF_RANGE when `after_seq` is ahead of the map or behind its retained log.
+    pub fn replay(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+        let live = self.map(map)?;
+        let (first, last) = {
+            let st = live.read();
+            (st.first_seq, st.last_seq)
+        };
+        if after_seq > last {
+            return Err(Error::OutOfRange(format!(
+                "after_seq: {after_seq} is beyond the last seq {last} of map {map:?} (was the map deleted and created again?)"
+            )));
+        }
+        if after_seq + 1 < first {
+            return Err(Error::OutOfRange(format!(
+                "after_seq: events up to seq {} of map {map:?} were dropped by log retention; re-list the places (ListPlaces) or import a snapshot, then resume from its last seq",
+                first - 1
+            )));
+        }
+        Ok(self.store.events(&live.name, after_seq, limit)?)
+    }
+
+    /// The place an event is about: the stored place for an addition (if it still
+    /// exists), otherwise just its id and robot.
+    pub fn event_place(&self, map: &str, e: &Event, with_local: bool) -> Result<Place> {
+        if e.kind == EventKind::Added {
+            if let Some(p) = self.store.get_place(map, e.place_id, with_local)? {
+                return Ok(p);
+            }
+        }
+        Ok(Place { id: e.place_id, robot_id: e.robot_id.clone(), ..Place::default() })
+    }
+
+    /// Applies the age limit to every map; run periodically by the server.
+    pub fn trim_logs(&self) {
+        for live in self.live_maps() {
+            if let Err(e) = self.trim(&live) {
+                tracing::warn!(map = live.name, error = %e, "event log retention failed; will retry");
+            }
+        }
+    }
+
+    /// Applies the count limit once the log is 1 % past it, so trimming is amortised.
+    pub(super) fn trim_if_over(&self, live: &LiveMap) {
+        let n = self.config.retention.events;
+        let (first, last) = {
+            let st = live.read();
+            (st.first_seq, st.last_seq)
+        };
+        if n > 0 && last.saturating_sub(first) + 1 > n + n / 100 {
+            if let Err(e) = self.trim(live) {
+                tracing::warn!(map = live.name, error = %e, "event log retention failed; will retry");
+            }
+        }
+    }
+
+    fn trim(&self, live: &LiveMap) -> Result<()> {
+        let r = &self.config.retention;
+        let _writer = live.lock_writer();
+        let last = live.read().last_seq;
+        let keep_from_count = if r.events > 0 { (last + 1).saturating_sub(r.events) } else { 0 };
+        let older_than = if r.max_age_s > 0 { now_ns().saturating_sub(r.max_age_s as i64 * 1_000_000_000) } else { 0 };
+        let first = self.store.trim_events(&live.name, keep_from_count, older_than)?;
+        live.write().first_seq = first;
+        Ok(())
+    }
+}

@@ -1,0 +1,149 @@
+//! The in-memory half of a live map: place metadata for filters, the global indices,
+//! the counters, and the channel that feeds `Watch`.
+
+use crate::index::FlatIndex;
+use crate::model::{MapInfo, MapSchema, Place, PlaceKey, Pose};
+use crate::store::{Event, StoredMap};
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::sync::{Arc, Mutex, RwLock};
+use tokio::sync::broadcast;
+
+/// Live events buffered per map before a slow subscriber has to catch up from the log.
+const EVENT_CHANNEL: usize = 1024;
+
+/// What queries and filters need of a place, kept in memory (no descriptors).
+#[derive(Clone, Debug)]
+pub(super) struct PlaceMeta {
+    pub robot_id: Arc<str>,
+    pub session_id: Arc<str>,
+    pub stamp_ns: i64,
+    pub pose: Option<Pose>,
+    pub labels: BTreeMap<String, String>,
+    pub seq: u64,
+}
+
+impl PlaceMeta {
+    pub fn key(&self) -> PlaceKey<'_> {
+        PlaceKey {
+            robot_id: &self.robot_id,
+            session_id: &self.session_id,
+            stamp_ns: self.stamp_ns,
+            position: self.pose.as_ref().map(Pose::position),
+        }
+    }
+}
+
+pub(super) struct MapState {
+    pub next_id: u64,
+    /// Highest seq assigned (staged; possibly not yet durable).
+    pub last_seq: u64,
+    /// Highest seq known to be on disk: `Watch` never shows a change beyond it.
+    pub durable_seq: u64,
+    /// Oldest seq still in the event log (older ones were trimmed by retention).
+    pub first_seq: u64,
+    pub places: HashMap<u64, PlaceMeta>,
+    /// Ids staged by a writer that has not indexed them yet (its sync is in flight):
+    /// taken, so a concurrent batch naming one gets ALREADY_EXISTS.
+    pub reserved: HashSet<u64>,
+    /// Place ids by the seq that added them, for paged listings.
+    pub by_seq: BTreeMap<u64, u64>,
+    /// One index per schema channel, in schema order.
+    pub indices: Vec<FlatIndex>,
+    /// Set when the map is deleted, so a writer queued behind the delete gives up.
+    pub deleted: bool,
+}
+
+pub(super) struct LiveMap {
+    pub name: String,
+    pub schema: MapSchema,
+    pub created_ns: i64,
+    /// Every committed change, in seq order, for `Watch` subscribers. A subscriber that
+    /// falls behind the channel's capacity is served from the store's log instead.
+    pub events: broadcast::Sender<Event>,
+    /// Serialises writers; held across persist + index so seqs are assigned in order.
+    pub writer: Mutex<()>,
+    pub state: RwLock<MapState>,
+}
+
+impl LiveMap {
+    pub fn new(stored: StoredMap) -> Self {
+        let indices = stored.schema.channels.iter().map(|c| FlatIndex::new(c.dim, c.metric)).collect();
+        LiveMap {
+            name: stored.name,
+            schema: stored.schema,
+            created_ns: stored.created_ns,
+            events: broadcast::channel(EVENT_CHANNEL).0,
+            writer: Mutex::new(()),
+            state: RwLock::new(MapState {
+                next_id: stored.next_id,
+                last_seq: stored.last_seq,
+                durable_seq: stored.last_seq,
+                first_seq: stored.first_seq,
+                places: HashMap::new(),
+                reserved: HashSet::new(),
+                by_seq: BTreeMap::new(),
+                indices,
+                deleted: false,
+            }),
+        }
+    }
+
+    pub fn read(&self) -> std::sync::RwLockReadGuard<'_, MapState> {
+        self.state.read().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub fn write(&self) -> std::sync::RwLockWriteGuard<'_, MapState> {
+        self.state.write().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub fn lock_writer(&self) -> std::sync::MutexGuard<'_, ()> {
+        self.writer.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub fn info(&self) -> MapInfo {
+        let st = self.read();
+        MapInfo {
+            name: self.name.clone(),
+            schema: self.schema.clone(),
+            place_count: st.places.len() as u64,
+            last_seq: st.last_seq,
+            created_ns: self.created_ns,
+        }
+    }
+}
+
+impl MapState {
+    pub fn index_place(&mut self, schema: &MapSchema, p: &Place) {
+        for (name, v) in &p.globals {
+            if let Some((i, _)) = schema.channel(name) {
+                self.indices[i].insert(p.id, v);
+            }
+        }
+        self.places.insert(
+            p.id,
+            PlaceMeta {
+                robot_id: p.robot_id.as_str().into(),
+                session_id: p.session_id.as_str().into(),
+                stamp_ns: p.stamp_ns,
+                pose: p.pose.clone(),
+                labels: p.labels.clone(),
+                seq: p.seq,
+            },
+        );
+        self.by_seq.insert(p.seq, p.id);
+    }
+
+    pub fn unindex_place(&mut self, id: u64) {
+        if let Some(meta) = self.places.remove(&id) {
+            self.by_seq.remove(&meta.seq);
+        }
+        self.indices.iter_mut().for_each(|ix| {
+            ix.remove(id);
+        });
+    }
+
+    /// Taken by a stored place or by a batch still syncing.
+    pub fn id_taken(&self, id: u64) -> bool {
+        self.places.contains_key(&id) || self.reserved.contains(&id)
+    }
+}

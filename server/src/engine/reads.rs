@@ -1,0 +1,110 @@
+//! The read path: single places, listings, stats, and queries (retrieve with filters
+//! inside the scan → fetch local features → re-rank → decide).
+
+use super::{rerank, Engine, Error, Result};
+use crate::model::{Hit, MapStats, Place, PlaceSummary, Query, QueryResult, Rerank, Timing};
+use std::time::Instant;
+
+impl Engine {
+    pub fn get_place(&self, map: &str, id: u64) -> Result<Place> {
+        let live = self.map(map)?;
+        self.store
+            .get_place(&live.name, id, true)?
+            .ok_or_else(|| Error::NotFound(format!("place {id} does not exist in map {map:?}")))
+    }
+
+    /// Place metadata in seq order, after `after_seq`, at most `limit`.
+    pub fn list_places(
+        &self,
+        map: &str,
+        robot: Option<&str>,
+        session: Option<&str>,
+        after_seq: u64,
+        limit: usize,
+    ) -> Result<Vec<PlaceSummary>> {
+        let live = self.map(map)?;
+        let st = live.read();
+        Ok(st
+            .by_seq
+            .range(after_seq.saturating_add(1)..)
+            .filter_map(|(_, id)| st.places.get(id).map(|m| (*id, m)))
+            .filter(|(_, m)| robot.is_none_or(|r| *m.robot_id == *r) && session.is_none_or(|s| *m.session_id == *s))
+            .take(limit)
+            .map(|(id, m)| PlaceSummary {
+                id,
+                robot_id: m.robot_id.to_string(),
+                session_id: m.session_id.to_string(),
+                stamp_ns: m.stamp_ns,
+                pose: m.pose.clone(),
+                labels: m.labels.clone(),
+                seq: m.seq,
+            })
+            .collect())
+    }
+
+    pub fn stats(&self, map: &str) -> Result<MapStats> {
+        let live = self.map(map)?;
+        let mut stats = {
+            let st = live.read();
+            let mut s = MapStats { place_count: st.places.len() as u64, last_seq: st.last_seq, ..MapStats::default() };
+            for m in st.places.values() {
+                *s.per_robot.entry(m.robot_id.to_string()).or_default() += 1;
+                *s.per_session.entry(m.session_id.to_string()).or_default() += 1;
+            }
+            s
+        };
+        stats.bytes_on_disk = self.store.bytes_on_disk(&live.name)?;
+        Ok(stats)
+    }
+
+    /// Retrieval (exact, filters inside the scan) and optional re-ranking.
+    pub fn query(&self, map: &str, query: Query) -> Result<QueryResult> {
+        let started = Instant::now();
+        let live = self.map(map)?;
+        let q = query.resolve(&live.schema, &self.config.limits)?;
+        let (channel, _) = live.schema.channel(&q.channel).expect("resolve checked the channel");
+        let wanted = if q.rerank == Rerank::None { q.k } else { q.candidates.max(q.k) };
+
+        let hits: Vec<Hit> = {
+            let st = live.read();
+            let eligible = |id: u64| st.places.get(&id).is_some_and(|m| q.filter.accepts(&m.key(), q.stamp_ns));
+            let found = if q.filter.is_empty() {
+                self.pool.install(|| st.indices[channel].search(&q.vector, wanted, &|_| true))
+            } else {
+                self.pool.install(|| st.indices[channel].search(&q.vector, wanted, &eligible))
+            };
+            found
+                .into_iter()
+                .filter_map(|nb| {
+                    let m = st.places.get(&nb.id)?;
+                    Some(Hit {
+                        place_id: nb.id,
+                        robot_id: m.robot_id.to_string(),
+                        session_id: m.session_id.to_string(),
+                        stamp_ns: m.stamp_ns,
+                        pose: m.pose.clone(),
+                        global_distance: nb.distance,
+                        score: -nb.distance,
+                        ..Hit::default()
+                    })
+                })
+                .collect()
+        };
+        let retrieved = Instant::now();
+
+        let mut hits = match q.rerank {
+            Rerank::None => rerank::decide_global(hits, &q),
+            _ => rerank::rerank(self, &live.name, &live.schema, &q, hits)?,
+        };
+        hits.truncate(q.k);
+        let done = Instant::now();
+        Ok(QueryResult {
+            hits,
+            timing: Timing {
+                retrieve_ms: (retrieved - started).as_secs_f64() * 1e3,
+                rerank_ms: (done - retrieved).as_secs_f64() * 1e3,
+                total_ms: (done - started).as_secs_f64() * 1e3,
+            },
+        })
+    }
+}

@@ -1,0 +1,43 @@
+//! Robots registered on a map: their token hashes live in the store, read per request.
+
+use super::{now_ns, Engine, Error, Result};
+use crate::model::Invalid;
+
+impl Engine {
+    /// Registers a robot on a map with the hash of its token's secret.
+    pub fn register_robot(&self, map: &str, robot_id: &str, secret_hash: [u8; 32]) -> Result<i64> {
+        let live = self.map(map)?;
+        if robot_id.is_empty() || robot_id.len() > self.config.limits.max_string_len {
+            return Err(
+                Invalid::new("robot_id", format!("must be 1 to {} bytes", self.config.limits.max_string_len)).into()
+            );
+        }
+        let robot = crate::store::StoredRobot { robot_id: robot_id.to_string(), secret_hash, created_ns: now_ns() };
+        if !self.store.put_robot(&live.name, &robot)? {
+            return Err(Error::AlreadyExists(format!(
+                "robot {robot_id:?} is already registered on map {map:?}; revoke it first to issue a new token"
+            )));
+        }
+        Ok(robot.created_ns)
+    }
+
+    /// Registered robots of a map: (robot id, registration time).
+    pub fn robots(&self, map: &str) -> Result<Vec<(String, i64)>> {
+        let live = self.map(map)?;
+        Ok(self.store.robots(&live.name)?.into_iter().map(|r| (r.robot_id, r.created_ns)).collect())
+    }
+
+    pub fn revoke_robot(&self, map: &str, robot_id: &str) -> Result<()> {
+        let live = self.map(map)?;
+        if !self.store.delete_robot(&live.name, robot_id)? {
+            return Err(Error::NotFound(format!("robot {robot_id:?} is not registered on map {map:?}")));
+        }
+        Ok(())
+    }
+
+    /// The stored secret hash of a registered robot.
+    pub fn robot_secret_hash(&self, map: &str, robot_id: &str) -> Result<Option<[u8; 32]>> {
+        let live = self.map(map)?;
+        Ok(self.store.get_robot(&live.name, robot_id)?.map(|r| r.secret_hash))
+    }
+}

@@ -1,0 +1,182 @@
+//! Engine unit tests on the in-memory store, wrapped in `FaultyStore` where a test needs
+//! a call to fail or block: the paths no end-to-end test reaches.
+
+use super::{Engine, EngineConfig, Error, Retention};
+use crate::model::{Channel, EventKind, LocalSchema, MapSchema, Metric, Place};
+use crate::store::faulty::{FaultyStore, Gate};
+use crate::store::{MemStore, Store};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+
+fn schema() -> MapSchema {
+    MapSchema {
+        channels: vec![Channel { name: "g".into(), dim: 2, metric: Metric::L2 }],
+        vision: LocalSchema::default(),
+        lidar: LocalSchema::default(),
+        defaults: Default::default(),
+    }
+}
+
+fn place(id: u64) -> Place {
+    let mut p = Place { id, robot_id: "r".into(), session_id: "s".into(), ..Place::default() };
+    p.globals.insert("g".into(), vec![id as f32, 1.0]);
+    p
+}
+
+fn faulty() -> (Arc<FaultyStore>, Engine) {
+    faulty_with(EngineConfig { query_threads: 1, ..EngineConfig::default() })
+}
+
+fn faulty_with(config: EngineConfig) -> (Arc<FaultyStore>, Engine) {
+    let store = Arc::new(FaultyStore::new(Arc::new(MemStore::new())));
+    let engine = Engine::open(store.clone(), config).unwrap();
+    engine.create_map("m", schema()).unwrap();
+    (store, engine)
+}
+
+/// What a restart would load: the engine rebuilt from the same store.
+fn reopened(store: &Arc<FaultyStore>) -> Engine {
+    Engine::open(store.clone(), EngineConfig { query_threads: 1, ..EngineConfig::default() }).unwrap()
+}
+
+fn seqs(store: &dyn Store) -> Vec<(u64, EventKind, u64)> {
+    store.events("m", 0, 1000).unwrap().into_iter().map(|e| (e.seq, e.kind, e.place_id)).collect()
+}
+
+#[test]
+fn failed_sync_during_add_keeps_memory_and_store_agreeing() {
+    let (store, engine) = faulty();
+    store.faults.sync.store(1, Ordering::SeqCst);
+    assert!(matches!(engine.add_places("m", vec![place(5)]), Err(Error::Store(_))));
+    // The batch is staged whole: memory shows it, and a retry is refused, not doubled.
+    assert_eq!(engine.get_map("m").unwrap().place_count, 1);
+    assert!(matches!(engine.add_places("m", vec![place(5)]), Err(Error::AlreadyExists(_))));
+    let added = engine.add_places("m", vec![place(0)]).unwrap();
+    assert_eq!((added.ids.clone(), added.last_seq), (vec![6], 2), "seq 1 is not handed out twice");
+    assert_eq!(seqs(&*store), vec![(1, EventKind::Added, 5), (2, EventKind::Added, 6)]);
+    assert_eq!(reopened(&store).get_map("m").unwrap().place_count, 2);
+}
+
+#[test]
+fn failed_sync_during_delete_keeps_memory_and_store_agreeing() {
+    let (store, engine) = faulty();
+    engine.add_places("m", vec![place(1), place(2)]).unwrap();
+    store.faults.sync.store(1, Ordering::SeqCst);
+    assert!(matches!(engine.delete_places("m", &[1], None), Err(Error::Store(_))));
+    // The delete is staged: the place is gone from memory as from the store.
+    assert_eq!(engine.get_map("m").unwrap().place_count, 1);
+    assert!(matches!(engine.get_place("m", 1), Err(Error::NotFound(_))));
+    assert_eq!(engine.list_places("m", None, None, 0, 10).unwrap().len(), 1);
+    let added = engine.add_places("m", vec![place(3)]).unwrap();
+    assert_eq!(added.last_seq, 4, "the delete's seq 3 is not reused");
+    assert_eq!(
+        seqs(&*store),
+        vec![(1, EventKind::Added, 1), (2, EventKind::Added, 2), (3, EventKind::Deleted, 1), (4, EventKind::Added, 3)]
+    );
+    let again = reopened(&store);
+    assert_eq!(again.get_map("m").unwrap().place_count, 2);
+    assert_eq!(again.get_map("m").unwrap().last_seq, 4);
+}
+
+#[test]
+fn failed_stage_changes_nothing() {
+    let (store, engine) = faulty();
+    engine.add_places("m", vec![place(1)]).unwrap();
+    store.faults.stage.store(2, Ordering::SeqCst);
+    assert!(engine.add_places("m", vec![place(2)]).is_err());
+    assert!(engine.delete_places("m", &[1], None).is_err());
+    let info = engine.get_map("m").unwrap();
+    assert_eq!((info.place_count, info.last_seq), (1, 1));
+    assert_eq!(engine.add_places("m", vec![place(2)]).unwrap().last_seq, 2);
+}
+
+#[test]
+fn create_map_failing_half_way_leaves_the_name_free() {
+    let (store, engine) = faulty();
+    store.faults.create_after_apply.store(true, Ordering::SeqCst);
+    assert!(matches!(engine.create_map("new", schema()), Err(Error::Store(_))));
+    assert!(matches!(engine.get_map("new"), Err(Error::NotFound(_))));
+    assert!(store.maps().unwrap().iter().all(|m| m.name != "new"), "no half-created map for a restart to find");
+    store.faults.create_after_apply.store(false, Ordering::SeqCst);
+    engine.create_map("new", schema()).expect("the name is free, not ALREADY_EXISTS");
+}
+
+#[test]
+fn delete_map_failing_after_the_catalog_removal_takes_the_map_down() {
+    let (store, engine) = faulty();
+    engine.add_places("m", vec![place(1)]).unwrap();
+    store.faults.delete_after_apply.store(true, Ordering::SeqCst);
+    assert!(engine.delete_map("m").is_err());
+    // The store no longer has the map, so the engine must not acknowledge writes to it
+    // that the next restart would drop.
+    assert!(matches!(engine.add_places("m", vec![place(2)]), Err(Error::NotFound(_))));
+    assert!(matches!(engine.get_map("m"), Err(Error::NotFound(_))));
+    assert!(reopened(&store).list_maps().is_empty());
+}
+
+#[test]
+fn delete_map_failing_before_any_change_keeps_the_map_serving() {
+    let (store, engine) = faulty();
+    engine.add_places("m", vec![place(1)]).unwrap();
+    store.faults.delete_before_apply.store(true, Ordering::SeqCst);
+    assert!(engine.delete_map("m").is_err());
+    assert_eq!(engine.add_places("m", vec![place(2)]).unwrap().last_seq, 2);
+    assert_eq!(reopened(&store).get_map("m").unwrap().place_count, 2);
+}
+
+#[test]
+fn an_id_held_by_a_batch_still_syncing_is_refused() {
+    let (store, engine) = faulty();
+    let engine = Arc::new(engine);
+    let (entered_tx, entered) = std::sync::mpsc::channel();
+    let (release, release_rx) = std::sync::mpsc::channel();
+    *store.gate.lock().unwrap() = Some(Gate { entered: entered_tx, release: release_rx });
+    let first = std::thread::spawn({
+        let engine = engine.clone();
+        move || engine.add_places("m", vec![place(7)])
+    });
+    entered.recv().unwrap(); // the first batch is staged and waiting on its sync
+    let second = engine.add_places("m", vec![place(7)]);
+    assert!(matches!(second, Err(Error::AlreadyExists(_))), "got {second:?}");
+    release.send(()).unwrap();
+    assert_eq!(first.join().unwrap().unwrap().ids, vec![7]);
+    assert_eq!(engine.list_places("m", None, None, 0, 10).unwrap().len(), 1, "one place, listed once");
+}
+
+#[test]
+fn retention_refuses_a_resume_from_before_the_kept_log() {
+    let config =
+        EngineConfig { query_threads: 1, retention: Retention { events: 10, max_age_s: 0 }, ..Default::default() };
+    let (store, engine) = faulty_with(config);
+    for id in 1..=40 {
+        engine.add_places("m", vec![place(id)]).unwrap();
+    }
+    let kept = store.events("m", 0, 1000).unwrap();
+    assert!(kept.len() <= 11, "log trimmed to about 10 (1 % slack), kept {}", kept.len());
+    let first = kept[0].seq;
+    assert!(matches!(engine.replay("m", 0, 10), Err(Error::OutOfRange(m)) if m.contains("snapshot")));
+    assert!(matches!(engine.replay("m", first - 2, 10), Err(Error::OutOfRange(_))));
+    assert_eq!(engine.replay("m", first - 1, 100).unwrap().len(), kept.len(), "from the oldest kept on, all of it");
+    assert!(matches!(engine.replay("m", 41, 10), Err(Error::OutOfRange(m)) if m.contains("beyond")));
+    assert!(engine.replay("m", 40, 10).unwrap().is_empty());
+    assert_eq!(engine.get_map("m").unwrap().place_count, 40, "retention never drops places");
+    assert!(matches!(reopened(&store).replay("m", 0, 10), Err(Error::OutOfRange(_))), "the same after a restart");
+}
+
+#[test]
+fn retention_by_age_drops_old_events() {
+    let store = Arc::new(FaultyStore::new(Arc::new(MemStore::new())));
+    store.create_map(&crate::store::StoredMap::new("m", schema(), 1)).unwrap();
+    // A place logged at time 1 ns (long ago), written as an earlier run would have.
+    let old = crate::store::Event { seq: 1, kind: EventKind::Added, place_id: 1, robot_id: "r".into(), time_ns: 1 };
+    let commit = crate::store::Commit { adds: &[place(1)], deletes: &[], events: &[old], next_id: 2, last_seq: 1 };
+    store.commit("m", &commit).unwrap();
+    let config =
+        EngineConfig { query_threads: 1, retention: Retention { events: 0, max_age_s: 3600 }, ..Default::default() };
+    let engine = Engine::open(store.clone(), config).unwrap();
+    engine.add_places("m", vec![place(2)]).unwrap();
+    engine.trim_logs();
+    assert_eq!(seqs(&*store), vec![(2, EventKind::Added, 2)], "the old event goes, the fresh one stays");
+    assert!(matches!(engine.replay("m", 0, 10), Err(Error::OutOfRange(_))));
+    assert_eq!(engine.replay("m", 1, 10).unwrap().len(), 1);
+}

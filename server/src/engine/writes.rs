@@ -1,0 +1,255 @@
+//! The write path: validate → stage (one atomic batch) → sync (group commit) → index
+//! → acknowledge. Memory always shows what the store holds: once a batch is staged it
+//! is indexed even if its sync fails (a later sync or a restart keeps it), so seqs are
+//! never handed out twice.
+
+use super::live::LiveMap;
+use super::{now_ns, Engine, Error, Result};
+use crate::model::{validate_map_name, EventKind, Invalid, MapInfo, MapSchema, Place, PlaceSelector};
+use crate::store::{Commit, Event, StoredMap};
+use std::collections::HashSet;
+use std::sync::Arc;
+
+/// Client-chosen ids stay below this so id arithmetic can never overflow.
+const MAX_CLIENT_ID: u64 = 1 << 63;
+
+/// What an acknowledged `AddPlaces` returns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Added {
+    /// The places' ids, in request order.
+    pub ids: Vec<u64>,
+    /// The map's last seq after the batch.
+    pub last_seq: u64,
+}
+
+/// What an acknowledged delete returns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Deleted {
+    pub deleted: u64,
+    pub last_seq: u64,
+}
+
+impl Engine {
+    pub fn create_map(&self, name: &str, mut schema: MapSchema) -> Result<MapInfo> {
+        validate_map_name(name, &self.config.limits)?;
+        schema.validate(&self.config.limits)?;
+        let mut maps = self.maps.write().unwrap_or_else(|e| e.into_inner());
+        if maps.contains_key(name) {
+            return Err(Error::AlreadyExists(format!("map {name:?} already exists")));
+        }
+        let stored = StoredMap::new(name, schema, now_ns());
+        match self.store.create_map(&stored) {
+            Ok(true) => {}
+            Ok(false) => return Err(Error::AlreadyExists(format!("map {name:?} already exists"))),
+            Err(e) => {
+                // Half a creation may be on disk; take it back so the name stays free
+                // and a restart does not bring up a map the client was told failed.
+                if let Err(undo) = self.store.delete_map(name) {
+                    tracing::error!(map = name, error = %undo, "could not undo a failed CreateMap");
+                }
+                return Err(e.into());
+            }
+        }
+        let live = Arc::new(LiveMap::new(stored));
+        maps.insert(name.to_string(), live.clone());
+        Ok(live.info())
+    }
+
+    pub fn delete_map(&self, name: &str) -> Result<()> {
+        let mut maps = self.maps.write().unwrap_or_else(|e| e.into_inner());
+        let live = maps.get(name).cloned().ok_or_else(|| Error::NotFound(format!("map {name:?} does not exist")))?;
+        let _writer = live.lock_writer();
+        if let Err(e) = self.store.delete_map(name) {
+            // The store may have got as far as dropping the catalog entry, after which a
+            // restart would not load the map: then it is gone now too, so no write is
+            // acknowledged that a restart would lose.
+            let still_there = self.store.maps().map(|ms| ms.iter().any(|m| m.name == name)).unwrap_or(true);
+            if !still_there {
+                live.write().deleted = true;
+                maps.remove(name);
+            }
+            return Err(e.into());
+        }
+        live.write().deleted = true;
+        maps.remove(name);
+        Ok(())
+    }
+
+    /// Adds a batch: every place is checked first, and either all are stored durably and
+    /// indexed, or none is.
+    pub fn add_places(&self, map: &str, mut places: Vec<Place>) -> Result<Added> {
+        let live = self.map(map)?;
+        if places.is_empty() {
+            return Err(Invalid::new("places", "the batch is empty").into());
+        }
+        for (i, p) in places.iter().enumerate() {
+            live.schema.validate_place(&format!("places[{i}]"), p, &self.config.limits)?;
+        }
+        let mut seen = HashSet::new();
+        for (i, p) in places.iter().enumerate() {
+            if p.id >= MAX_CLIENT_ID {
+                return Err(
+                    Invalid::new(format!("places[{i}].id"), format!("must be below 2^63 (got {})", p.id)).into()
+                );
+            }
+            if p.id != 0 && !seen.insert(p.id) {
+                return Err(
+                    Invalid::new(format!("places[{i}].id"), format!("id {} appears twice in the batch", p.id)).into()
+                );
+            }
+        }
+
+        let writer = live.lock_writer();
+        let (mut next_id, mut seq) = {
+            let st = live.read();
+            if st.deleted {
+                return Err(Error::NotFound(format!("map {map:?} does not exist")));
+            }
+            if let Some((i, p)) = places.iter().enumerate().find(|(_, p)| p.id != 0 && st.id_taken(p.id)) {
+                return Err(Error::AlreadyExists(format!(
+                    "places[{i}].id: place {} already exists in map {map:?}",
+                    p.id
+                )));
+            }
+            (st.next_id, st.last_seq)
+        };
+        // Server-assigned ids start above every id the batch names, so they cannot collide.
+        next_id = next_id.max(seen.iter().max().map_or(0, |m| m + 1));
+        let time_ns = now_ns();
+        let mut events = Vec::with_capacity(places.len());
+        for p in places.iter_mut() {
+            if p.id == 0 {
+                p.id = next_id;
+                next_id += 1;
+            } else {
+                next_id = next_id.max(p.id + 1);
+            }
+            seq += 1;
+            p.seq = seq;
+            events.push(Event { seq, kind: EventKind::Added, place_id: p.id, robot_id: p.robot_id.clone(), time_ns });
+        }
+        self.store.stage(map, &Commit { adds: &places, deletes: &[], events: &events, next_id, last_seq: seq })?;
+        {
+            let mut st = live.write();
+            st.next_id = next_id;
+            st.last_seq = seq;
+            st.reserved.extend(places.iter().map(|p| p.id));
+        }
+        drop(writer);
+        // Durable outside the writer lock, so concurrent writers share syncs (group
+        // commit); only then is the batch indexed, published and acknowledged. Events
+        // may reach the channel out of seq order here; `Watch` fills gaps from the log.
+        let synced = self.store.sync();
+        {
+            // Index even when the sync failed: the batch is staged whole in the store.
+            // The client gets the error and a retry with the same ids gets ALREADY_EXISTS.
+            let mut st = live.write();
+            for p in &places {
+                st.reserved.remove(&p.id);
+                st.index_place(&live.schema, p);
+            }
+            if synced.is_ok() {
+                // A sync covers everything staged before it, so every seq up to ours is durable.
+                st.durable_seq = st.durable_seq.max(seq);
+            }
+        }
+        synced?;
+        events.into_iter().for_each(|e| drop(live.events.send(e)));
+        self.trim_if_over(&live);
+        Ok(Added { ids: places.iter().map(|p| p.id).collect(), last_seq: seq })
+    }
+
+    /// Deletes the ids that exist (unknown ids are ignored: deleting is idempotent).
+    /// With `owner`, every existing id must belong to that robot, or nothing is deleted.
+    pub fn delete_places(&self, map: &str, ids: &[u64], owner: Option<&str>) -> Result<Deleted> {
+        let live = self.map(map)?;
+        let writer = live.lock_writer();
+        let existing = {
+            let st = live.read();
+            let mut seen = HashSet::new();
+            let existing: Vec<(u64, String)> = ids
+                .iter()
+                .filter(|id| seen.insert(**id))
+                .filter_map(|id| st.places.get(id).map(|m| (*id, m.robot_id.to_string())))
+                .collect();
+            existing
+        };
+        if let Some(owner) = owner {
+            if let Some((id, robot)) = existing.iter().find(|(_, r)| r != owner) {
+                return Err(Error::PermissionDenied(format!(
+                    "ids: place {id} belongs to robot {robot:?}; robot {owner:?} may delete only its own places"
+                )));
+            }
+        }
+        self.delete_locked(&live, writer, existing)
+    }
+
+    /// Deletes every place the selector matches (at least one condition is required).
+    pub fn delete_where(&self, map: &str, sel: &PlaceSelector) -> Result<Deleted> {
+        if sel.is_empty() {
+            return Err(Invalid::new(
+                "query",
+                "a bulk delete needs at least one of robot, session, stamp_min_ns, stamp_max_ns (use DELETE /v1/maps/{map} to drop the whole map)",
+            )
+            .into());
+        }
+        let live = self.map(map)?;
+        let writer = live.lock_writer();
+        let existing = {
+            let st = live.read();
+            let mut v: Vec<(u64, String)> = st
+                .places
+                .iter()
+                .filter(|(_, m)| sel.matches(&m.robot_id, &m.session_id, m.stamp_ns))
+                .map(|(id, m)| (*id, m.robot_id.to_string()))
+                .collect();
+            v.sort_unstable();
+            v
+        };
+        self.delete_locked(&live, writer, existing)
+    }
+
+    /// The shared tail of both deletes: stage under the writer lock, sync outside it.
+    fn delete_locked(
+        &self,
+        live: &LiveMap,
+        writer: std::sync::MutexGuard<'_, ()>,
+        existing: Vec<(u64, String)>,
+    ) -> Result<Deleted> {
+        let (mut seq, next_id) = {
+            let st = live.read();
+            if st.deleted {
+                return Err(Error::NotFound(format!("map {:?} does not exist", live.name)));
+            }
+            (st.last_seq, st.next_id)
+        };
+        if existing.is_empty() {
+            return Ok(Deleted { deleted: 0, last_seq: seq });
+        }
+        let time_ns = now_ns();
+        let events: Vec<Event> = existing
+            .iter()
+            .map(|(id, robot)| {
+                seq += 1;
+                Event { seq, kind: EventKind::Deleted, place_id: *id, robot_id: robot.clone(), time_ns }
+            })
+            .collect();
+        let ids: Vec<u64> = existing.iter().map(|(id, _)| *id).collect();
+        self.store.stage(&live.name, &Commit { adds: &[], deletes: &ids, events: &events, next_id, last_seq: seq })?;
+        {
+            // Staged is what the store holds from now on, synced or not.
+            let mut st = live.write();
+            ids.iter().for_each(|id| st.unindex_place(*id));
+            st.last_seq = seq;
+        }
+        drop(writer);
+        self.store.sync()?;
+        {
+            let mut st = live.write();
+            st.durable_seq = st.durable_seq.max(seq);
+        }
+        events.into_iter().for_each(|e| drop(live.events.send(e)));
+        self.trim_if_over(live);
+        Ok(Deleted { deleted: ids.len() as u64, last_seq: seq })
+    }
+}

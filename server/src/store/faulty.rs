@@ -1,0 +1,126 @@
+//! A store wrapper that fails calls on demand, so the engine's unit tests reach the
+//! paths no end-to-end test can: a sync that fails after the batch was staged, a
+//! CreateMap or DeleteMap that fails half-way, a sync that blocks mid-write.
+
+use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use crate::model::Place;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{Receiver, Sender};
+use std::sync::{Arc, Mutex};
+
+/// Which calls fail. Counters fail that many next calls; flags fail every call.
+#[derive(Default)]
+pub struct Faults {
+    /// `sync` fails (what was staged stays staged, as on a real disk error).
+    pub sync: AtomicUsize,
+    /// `stage` fails and changes nothing.
+    pub stage: AtomicUsize,
+    /// `create_map` applies the creation, then reports an error.
+    pub create_after_apply: AtomicBool,
+    /// `delete_map` applies the deletion, then reports an error.
+    pub delete_after_apply: AtomicBool,
+    /// `delete_map` fails and changes nothing.
+    pub delete_before_apply: AtomicBool,
+}
+
+/// The next `sync` says so on `entered`, then waits for a message on `release`.
+pub struct Gate {
+    pub entered: Sender<()>,
+    pub release: Receiver<()>,
+}
+
+pub struct FaultyStore {
+    pub inner: Arc<dyn Store>,
+    pub faults: Faults,
+    pub gate: Mutex<Option<Gate>>,
+}
+
+fn injected(what: &str) -> StoreError {
+    StoreError::Backend(format!("injected fault: {what}"))
+}
+
+fn take(n: &AtomicUsize) -> bool {
+    n.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |v| v.checked_sub(1)).is_ok()
+}
+
+impl FaultyStore {
+    pub fn new(inner: Arc<dyn Store>) -> Self {
+        FaultyStore { inner, faults: Faults::default(), gate: Mutex::new(None) }
+    }
+}
+
+impl Store for FaultyStore {
+    fn maps(&self) -> Result<Vec<StoredMap>> {
+        self.inner.maps()
+    }
+    fn create_map(&self, map: &StoredMap) -> Result<bool> {
+        let created = self.inner.create_map(map)?;
+        if self.faults.create_after_apply.load(Ordering::SeqCst) {
+            return Err(injected("create_map after applying"));
+        }
+        Ok(created)
+    }
+    fn finish_import(&self, name: &str) -> Result<()> {
+        self.inner.finish_import(name)
+    }
+    fn delete_map(&self, name: &str) -> Result<bool> {
+        if self.faults.delete_before_apply.load(Ordering::SeqCst) {
+            return Err(injected("delete_map before applying"));
+        }
+        let deleted = self.inner.delete_map(name)?;
+        if self.faults.delete_after_apply.load(Ordering::SeqCst) {
+            return Err(injected("delete_map after applying"));
+        }
+        Ok(deleted)
+    }
+    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()> {
+        self.inner.for_each_place(map, f)
+    }
+    fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+        self.inner.get_place(map, id, with_local)
+    }
+    fn stage(&self, map: &str, commit: &Commit<'_>) -> Result<()> {
+        if take(&self.faults.stage) {
+            return Err(injected("stage"));
+        }
+        self.inner.stage(map, commit)
+    }
+    fn sync(&self) -> Result<()> {
+        let gate = self.gate.lock().unwrap_or_else(|e| e.into_inner()).take();
+        if let Some(g) = gate {
+            let _ = g.entered.send(());
+            let _ = g.release.recv();
+        }
+        if take(&self.faults.sync) {
+            return Err(injected("sync"));
+        }
+        self.inner.sync()
+    }
+    fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+        self.inner.events(map, after_seq, limit)
+    }
+    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+        self.inner.trim_events(map, below_seq, older_than_ns)
+    }
+    fn bytes_on_disk(&self, map: &str) -> Result<u64> {
+        self.inner.bytes_on_disk(map)
+    }
+    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>> {
+        self.inner.view(map)
+    }
+    fn consistent_views(&self) -> bool {
+        self.inner.consistent_views()
+    }
+    fn put_robot(&self, map: &str, robot: &StoredRobot) -> Result<bool> {
+        self.inner.put_robot(map, robot)
+    }
+    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>> {
+        self.inner.get_robot(map, robot_id)
+    }
+    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>> {
+        self.inner.robots(map)
+    }
+    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
+        self.inner.delete_robot(map, robot_id)
+    }
+}

@@ -1,0 +1,167 @@
+//! An in-memory store: the engine's unit tests run on it (alone or wrapped in
+//! `faulty::FaultyStore`). It keeps nothing across processes; `placedb serve` never uses it.
+
+use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use crate::model::Place;
+use std::collections::BTreeMap;
+use std::sync::{Mutex, MutexGuard};
+
+#[derive(Clone)]
+struct MemMap {
+    map: StoredMap,
+    places: BTreeMap<u64, Place>,
+    events: BTreeMap<u64, Event>,
+    robots: BTreeMap<String, StoredRobot>,
+}
+
+#[derive(Default)]
+pub struct MemStore {
+    maps: Mutex<BTreeMap<String, MemMap>>,
+}
+
+fn missing(map: &str) -> StoreError {
+    StoreError::Backend(format!("no map {map:?} in the store"))
+}
+
+fn without_local(p: &Place) -> Place {
+    Place { vision: Default::default(), lidar: Default::default(), ..p.clone() }
+}
+
+impl MemStore {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    fn lock(&self) -> MutexGuard<'_, BTreeMap<String, MemMap>> {
+        self.maps.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn with<T>(&self, map: &str, f: impl FnOnce(&mut MemMap) -> T) -> Result<T> {
+        self.lock().get_mut(map).map(f).ok_or_else(|| missing(map))
+    }
+}
+
+impl Store for MemStore {
+    fn maps(&self) -> Result<Vec<StoredMap>> {
+        let mut maps = self.lock();
+        maps.retain(|_, m| !m.map.importing);
+        let first = |m: &MemMap| m.events.keys().next().copied().unwrap_or(m.map.last_seq + 1);
+        Ok(maps.values().map(|m| StoredMap { first_seq: first(m), ..m.map.clone() }).collect())
+    }
+
+    fn create_map(&self, map: &StoredMap) -> Result<bool> {
+        let mut maps = self.lock();
+        if maps.contains_key(&map.name) {
+            return Ok(false);
+        }
+        let m = MemMap { map: map.clone(), places: BTreeMap::new(), events: BTreeMap::new(), robots: BTreeMap::new() };
+        maps.insert(map.name.clone(), m);
+        Ok(true)
+    }
+
+    fn finish_import(&self, name: &str) -> Result<()> {
+        self.with(name, |m| m.map.importing = false)
+    }
+
+    fn delete_map(&self, name: &str) -> Result<bool> {
+        Ok(self.lock().remove(name).is_some())
+    }
+
+    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()> {
+        let places: Vec<Place> = self.with(map, |m| m.places.values().map(without_local).collect())?;
+        places.into_iter().for_each(f);
+        Ok(())
+    }
+
+    fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+        self.with(map, |m| m.places.get(&id).map(|p| if with_local { p.clone() } else { without_local(p) }))
+    }
+
+    fn stage(&self, map: &str, c: &Commit<'_>) -> Result<()> {
+        self.with(map, |m| {
+            for p in c.adds {
+                m.places.insert(p.id, p.clone());
+            }
+            for id in c.deletes {
+                m.places.remove(id);
+            }
+            for e in c.events {
+                m.events.insert(e.seq, e.clone());
+            }
+            m.map.next_id = c.next_id;
+            m.map.last_seq = c.last_seq;
+        })
+    }
+
+    fn sync(&self) -> Result<()> {
+        Ok(())
+    }
+
+    fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+        self.with(map, |m| m.events.range(after_seq.saturating_add(1)..).take(limit).map(|(_, e)| e.clone()).collect())
+    }
+
+    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+        self.with(map, |m| {
+            while let Some(e) = m.events.first_key_value().map(|(_, e)| e.clone()) {
+                if e.seq < below_seq || (e.time_ns != 0 && e.time_ns < older_than_ns) {
+                    m.events.remove(&e.seq);
+                } else {
+                    return e.seq;
+                }
+            }
+            m.map.last_seq + 1
+        })
+    }
+
+    fn bytes_on_disk(&self, map: &str) -> Result<u64> {
+        self.with(map, |m| {
+            m.places.values().map(|p| 64 + 4 * (p.vision.descriptors.len() + p.lidar.descriptors.len()) as u64).sum()
+        })
+    }
+
+    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>> {
+        Ok(self.lock().get(map).cloned().map(|m| Box::new(m) as Box<dyn MapView>))
+    }
+
+    fn consistent_views(&self) -> bool {
+        true
+    }
+
+    fn put_robot(&self, map: &str, robot: &StoredRobot) -> Result<bool> {
+        self.with(map, |m| {
+            if m.robots.contains_key(&robot.robot_id) {
+                return false;
+            }
+            m.robots.insert(robot.robot_id.clone(), robot.clone());
+            true
+        })
+    }
+
+    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>> {
+        self.with(map, |m| m.robots.get(robot_id).cloned())
+    }
+
+    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>> {
+        self.with(map, |m| m.robots.values().cloned().collect())
+    }
+
+    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
+        self.with(map, |m| m.robots.remove(robot_id).is_some())
+    }
+}
+
+impl MapView for MemMap {
+    fn map(&self) -> &StoredMap {
+        &self.map
+    }
+    fn robots(&self) -> Result<Vec<StoredRobot>> {
+        Ok(self.robots.values().cloned().collect())
+    }
+    fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()> {
+        self.places.values().try_for_each(|p| f(if with_local { p.clone() } else { without_local(p) }))
+    }
+    fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
+        Ok(self.places.get(&id).map(|p| if with_local { p.clone() } else { without_local(p) }))
+    }
+}

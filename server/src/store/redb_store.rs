@@ -1,0 +1,502 @@
+//! The redb backend, the default. One file, `placedb.redb`, in the data directory.
+//!
+//! Layout: table `catalog` maps a map name to its `MapRecord`, `headers` a map name to
+//! its `HeaderRecord` (counters, byte count). Each map has four tables of its own:
+//! `places/<map>` id → `PlaceRecord` (metadata and globals: all start-up reads),
+//! `local/<map>` (id, chunk) → a slice of the `LocalRecord`, `events/<map>` seq →
+//! `EventRecord`, `robots/<map>` robot id → `RobotRecord`. A transaction spans tables,
+//! so creating or deleting a map, and every commit, is atomic.
+//!
+//! Local features are cut into chunks because redb gives a value bigger than a page a
+//! power-of-two run of 4 KiB pages: a 184 KB record whole would take 256 KiB. Chunks a
+//! little under 16 KiB fill their runs (see `LOCAL_CHUNK`).
+//!
+//! `stage` commits without fsync (`Durability::None`); `sync` makes everything staged
+//! before it durable with one fsync'd commit, shared by every writer waiting on it.
+
+use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
+use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use crate::model::Place;
+use prost::Message;
+use redb::{Durability, ReadTransaction, ReadableDatabase, ReadableTable, TableDefinition, WriteTransaction};
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+
+const CATALOG: TableDefinition<&str, &[u8]> = TableDefinition::new("catalog");
+const HEADERS: TableDefinition<&str, &[u8]> = TableDefinition::new("headers");
+
+/// Bytes of a local-feature chunk: a 16 KiB leaf (a power-of-two run of four pages)
+/// minus redb's ~84 B of leaf overhead. Measured on 3 000 × 184 KB records: 1.03 ×
+/// the payload allocated, against 1.43 × for whole values and 1.07 × for 64 KiB chunks;
+/// chunks under 8 KiB are as tight but twice the entries and slower.
+pub const LOCAL_CHUNK: usize = 16_300;
+
+type Places<'a> = TableDefinition<'a, u64, &'static [u8]>;
+type Locals<'a> = TableDefinition<'a, (u64, u32), &'static [u8]>;
+type Robots<'a> = TableDefinition<'a, &'static str, &'static [u8]>;
+
+/// The names of one map's tables.
+struct Names {
+    places: String,
+    local: String,
+    events: String,
+    robots: String,
+}
+
+impl Names {
+    fn of(map: &str) -> Self {
+        Names {
+            places: format!("places/{map}"),
+            local: format!("local/{map}"),
+            events: format!("events/{map}"),
+            robots: format!("robots/{map}"),
+        }
+    }
+    fn places(&self) -> Places<'_> {
+        TableDefinition::new(&self.places)
+    }
+    fn local(&self) -> Locals<'_> {
+        TableDefinition::new(&self.local)
+    }
+    fn events(&self) -> Places<'_> {
+        TableDefinition::new(&self.events)
+    }
+    fn robots(&self) -> Robots<'_> {
+        TableDefinition::new(&self.robots)
+    }
+}
+
+pub struct RedbStore {
+    db: redb::Database,
+    /// Count of non-durable commits so far; `sync` fsyncs only if it is past `durable`.
+    staged: AtomicU64,
+    /// The `staged` count the last durable commit covered; its lock orders syncs.
+    durable: Mutex<u64>,
+}
+
+fn be(e: impl std::fmt::Display) -> StoreError {
+    StoreError::Backend(e.to_string())
+}
+
+fn corrupt(map: &str, key: impl std::fmt::Display, reason: impl std::fmt::Display) -> StoreError {
+    StoreError::Corrupt { map: map.to_string(), key: key.to_string(), reason: reason.to_string() }
+}
+
+fn decode<M: Message + Default>(map: &str, key: impl std::fmt::Display, bytes: &[u8]) -> Result<M> {
+    M::decode(bytes).map_err(|e| corrupt(map, key, e))
+}
+
+impl RedbStore {
+    /// Opens (or creates) the database file; `cache_bytes` bounds redb's page cache.
+    pub fn open(path: &Path, cache_bytes: u64) -> Result<Self> {
+        let db = redb::Database::builder().set_cache_size(cache_bytes as usize).create(path).map_err(be)?;
+        let store = RedbStore { db, staged: AtomicU64::new(0), durable: Mutex::new(0) };
+        let tx = store.begin(Durability::Immediate)?;
+        tx.open_table(CATALOG).map_err(be)?;
+        tx.open_table(HEADERS).map_err(be)?;
+        tx.commit().map_err(be)?;
+        Ok(store)
+    }
+
+    fn begin(&self, durability: Durability) -> Result<WriteTransaction> {
+        let mut tx = self.db.begin_write().map_err(be)?;
+        // Durable commits save the allocator state, so reopening after a crash
+        // (`kill -9`) does not walk the whole file to rebuild it.
+        tx.set_quick_repair(matches!(durability, Durability::Immediate));
+        tx.set_durability(durability).map_err(be)?;
+        Ok(tx)
+    }
+
+    fn read(&self) -> Result<ReadTransaction> {
+        self.db.begin_read().map_err(be)
+    }
+
+    fn header(tx: &WriteTransaction, map: &str) -> Result<HeaderRecord> {
+        let headers = tx.open_table(HEADERS).map_err(be)?;
+        let h = headers.get(map).map_err(be)?;
+        match h {
+            Some(v) => decode(map, "header", v.value()),
+            None => Err(StoreError::Backend(format!("no map {map:?} in the store"))),
+        }
+    }
+
+    fn put_header(tx: &WriteTransaction, map: &str, h: &HeaderRecord) -> Result<()> {
+        tx.open_table(HEADERS).map_err(be)?.insert(map, h.encode_to_vec().as_slice()).map_err(be)?;
+        Ok(())
+    }
+
+    /// Commits `tx` durably; everything staged before is durable then too.
+    fn commit_durably(&self, tx: WriteTransaction) -> Result<()> {
+        let mut durable = self.durable.lock().unwrap_or_else(|e| e.into_inner());
+        let covered = self.staged.load(Ordering::SeqCst);
+        tx.commit().map_err(be)?;
+        *durable = (*durable).max(covered);
+        Ok(())
+    }
+
+    fn delete_tables(tx: &WriteTransaction, map: &str) -> Result<()> {
+        let n = Names::of(map);
+        tx.delete_table(n.places()).map_err(be)?;
+        tx.delete_table(n.local()).map_err(be)?;
+        tx.delete_table(n.events()).map_err(be)?;
+        tx.delete_table(n.robots()).map_err(be)?;
+        tx.open_table(HEADERS).map_err(be)?.remove(map).map_err(be)?;
+        tx.open_table(CATALOG).map_err(be)?.remove(map).map_err(be)?;
+        Ok(())
+    }
+}
+
+/// The map's catalog entry and counters as of `tx`.
+fn stored_map(tx: &ReadTransaction, name: &str, rec: &[u8]) -> Result<StoredMap> {
+    let rec: MapRecord = decode(name, "catalog", rec)?;
+    let schema = rec.schema().ok_or_else(|| corrupt(name, "catalog", "unknown metric in schema"))?;
+    let headers = tx.open_table(HEADERS).map_err(be)?;
+    let header: HeaderRecord = match headers.get(name).map_err(be)? {
+        Some(v) => decode(name, "header", v.value())?,
+        None => return Err(corrupt(name, "header", "missing")),
+    };
+    let n = Names::of(name);
+    let first_seq = match tx.open_table(n.events()).map_err(be)?.first().map_err(be)? {
+        Some((k, _)) => k.value(),
+        None => header.last_seq + 1,
+    };
+    Ok(StoredMap {
+        name: rec.name,
+        schema,
+        created_ns: rec.created_ns,
+        next_id: header.next_id,
+        last_seq: header.last_seq,
+        first_seq,
+        importing: rec.importing,
+    })
+}
+
+fn read_place(tx: &ReadTransaction, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+    let n = Names::of(map);
+    let places = tx.open_table(n.places()).map_err(be)?;
+    let Some(v) = places.get(id).map_err(be)? else { return Ok(None) };
+    let mut place = decode::<PlaceRecord>(map, format_args!("place {id}"), v.value())?.into_place();
+    if with_local {
+        fill_local(tx, &n, map, &mut place)?;
+    }
+    Ok(Some(place))
+}
+
+fn fill_local(tx: &ReadTransaction, n: &Names, map: &str, place: &mut Place) -> Result<()> {
+    let local = tx.open_table(n.local()).map_err(be)?;
+    let mut bytes = Vec::new();
+    for kv in local.range((place.id, 0)..=(place.id, u32::MAX)).map_err(be)? {
+        let (_, v) = kv.map_err(be)?;
+        bytes.extend_from_slice(v.value());
+    }
+    if !bytes.is_empty() {
+        let key = format!("local {}", place.id);
+        decode::<LocalRecord>(map, &key, &bytes)?.fill(place).map_err(|r| corrupt(map, &key, r))?;
+    }
+    Ok(())
+}
+
+fn robot(map: &str, v: &[u8]) -> Result<StoredRobot> {
+    let rec: RobotRecord = decode(map, "robot", v)?;
+    let secret_hash = rec
+        .secret_hash
+        .as_slice()
+        .try_into()
+        .map_err(|_| corrupt(map, &rec.robot_id, "robot secret hash is not 32 bytes"))?;
+    Ok(StoredRobot { robot_id: rec.robot_id, secret_hash, created_ns: rec.created_ns })
+}
+
+fn robots_of(tx: &ReadTransaction, map: &str) -> Result<Vec<StoredRobot>> {
+    let n = Names::of(map);
+    let table = tx.open_table(n.robots()).map_err(be)?;
+    let mut out = Vec::new();
+    for kv in table.iter().map_err(be)? {
+        out.push(robot(map, kv.map_err(be)?.1.value())?);
+    }
+    Ok(out)
+}
+
+impl Store for RedbStore {
+    fn maps(&self) -> Result<Vec<StoredMap>> {
+        let tx = self.read()?;
+        let catalog = tx.open_table(CATALOG).map_err(be)?;
+        let (mut out, mut unfinished) = (Vec::new(), Vec::new());
+        for kv in catalog.iter().map_err(be)? {
+            let (k, v) = kv.map_err(be)?;
+            let map = stored_map(&tx, k.value(), v.value())?;
+            if map.importing {
+                unfinished.push(map.name);
+            } else {
+                out.push(map);
+            }
+        }
+        drop((catalog, tx));
+        for name in unfinished {
+            // An import that never finished was never visible, so it goes.
+            tracing::warn!(map = name, "dropping a map whose snapshot import did not finish");
+            self.delete_map(&name)?;
+        }
+        Ok(out)
+    }
+
+    fn create_map(&self, map: &StoredMap) -> Result<bool> {
+        let tx = self.begin(Durability::Immediate)?;
+        {
+            let mut catalog = tx.open_table(CATALOG).map_err(be)?;
+            if catalog.get(map.name.as_str()).map_err(be)?.is_some() {
+                return Ok(false);
+            }
+            let rec = MapRecord { importing: map.importing, ..MapRecord::new(&map.name, &map.schema, map.created_ns) };
+            catalog.insert(map.name.as_str(), rec.encode_to_vec().as_slice()).map_err(be)?;
+        }
+        let n = Names::of(&map.name);
+        tx.open_table(n.places()).map_err(be)?;
+        tx.open_table(n.local()).map_err(be)?;
+        tx.open_table(n.events()).map_err(be)?;
+        tx.open_table(n.robots()).map_err(be)?;
+        Self::put_header(&tx, &map.name, &HeaderRecord { next_id: map.next_id, last_seq: map.last_seq, bytes: 0 })?;
+        self.commit_durably(tx)?;
+        Ok(true)
+    }
+
+    fn finish_import(&self, name: &str) -> Result<()> {
+        let tx = self.begin(Durability::Immediate)?;
+        {
+            let mut catalog = tx.open_table(CATALOG).map_err(be)?;
+            let mut rec: MapRecord = match catalog.get(name).map_err(be)? {
+                Some(v) => decode(name, "catalog", v.value())?,
+                None => return Err(StoreError::Backend(format!("map {name:?} vanished during import"))),
+            };
+            rec.importing = false;
+            catalog.insert(name, rec.encode_to_vec().as_slice()).map_err(be)?;
+        }
+        self.commit_durably(tx)
+    }
+
+    fn delete_map(&self, name: &str) -> Result<bool> {
+        let tx = self.begin(Durability::Immediate)?;
+        if tx.open_table(CATALOG).map_err(be)?.get(name).map_err(be)?.is_none() {
+            return Ok(false);
+        }
+        Self::delete_tables(&tx, name)?;
+        self.commit_durably(tx)?;
+        Ok(true)
+    }
+
+    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()> {
+        let tx = self.read()?;
+        let n = Names::of(map);
+        for kv in tx.open_table(n.places()).map_err(be)?.iter().map_err(be)? {
+            let (k, v) = kv.map_err(be)?;
+            f(decode::<PlaceRecord>(map, format_args!("place {}", k.value()), v.value())?.into_place());
+        }
+        Ok(())
+    }
+
+    fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+        read_place(&self.read()?, map, id, with_local)
+    }
+
+    fn stage(&self, map: &str, c: &Commit<'_>) -> Result<()> {
+        let tx = self.begin(Durability::None)?;
+        let mut header = Self::header(&tx, map)?;
+        let mut delta: i64 = 0;
+        {
+            let n = Names::of(map);
+            let mut places = tx.open_table(n.places()).map_err(be)?;
+            let mut local = tx.open_table(n.local()).map_err(be)?;
+            let mut events = tx.open_table(n.events()).map_err(be)?;
+            for p in c.adds {
+                let rec = PlaceRecord::from_place(p).encode_to_vec();
+                delta += 8 + rec.len() as i64;
+                places.insert(p.id, rec.as_slice()).map_err(be)?;
+                if let Some(l) = LocalRecord::from_place(p) {
+                    for (i, chunk) in l.encode_to_vec().chunks(LOCAL_CHUNK).enumerate() {
+                        delta += 12 + chunk.len() as i64;
+                        local.insert((p.id, i as u32), chunk).map_err(be)?;
+                    }
+                }
+            }
+            for e in c.events {
+                let rec = EventRecord::new(e).encode_to_vec();
+                delta += 8 + rec.len() as i64;
+                events.insert(e.seq, rec.as_slice()).map_err(be)?;
+            }
+            for &id in c.deletes {
+                if let Some(v) = places.remove(id).map_err(be)? {
+                    delta -= 8 + v.value().len() as i64;
+                }
+                for i in 0u32.. {
+                    match local.remove((id, i)).map_err(be)? {
+                        Some(v) => delta -= 12 + v.value().len() as i64,
+                        None => break,
+                    }
+                }
+            }
+        }
+        header.next_id = c.next_id;
+        header.last_seq = c.last_seq;
+        header.bytes = header.bytes.saturating_add_signed(delta);
+        Self::put_header(&tx, map, &header)?;
+        tx.commit().map_err(be)?;
+        self.staged.fetch_add(1, Ordering::SeqCst);
+        Ok(())
+    }
+
+    fn sync(&self) -> Result<()> {
+        let target = self.staged.load(Ordering::SeqCst);
+        let mut durable = self.durable.lock().unwrap_or_else(|e| e.into_inner());
+        if *durable >= target {
+            // A sync that started after our stage already covered it (group commit).
+            return Ok(());
+        }
+        let covered = self.staged.load(Ordering::SeqCst);
+        self.begin(Durability::Immediate)?.commit().map_err(be)?;
+        *durable = covered;
+        Ok(())
+    }
+
+    fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+        let tx = self.read()?;
+        let n = Names::of(map);
+        let table = tx.open_table(n.events()).map_err(be)?;
+        let mut out = Vec::new();
+        for kv in table.range(after_seq.saturating_add(1)..).map_err(be)?.take(limit) {
+            let (k, v) = kv.map_err(be)?;
+            let seq = k.value();
+            let rec: EventRecord = decode(map, format_args!("event {seq}"), v.value())?;
+            out.push(rec.into_event(seq).map_err(|r| corrupt(map, format_args!("event {seq}"), r))?);
+        }
+        Ok(out)
+    }
+
+    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+        let tx = self.begin(Durability::Immediate)?;
+        let mut header = Self::header(&tx, map)?;
+        let mut first = None;
+        {
+            let mut events = tx.open_table(Names::of(map).events()).map_err(be)?;
+            let mut delta = 0i64;
+            loop {
+                let Some((seq, len, time_ns)) = events
+                    .first()
+                    .map_err(be)?
+                    .map(|(k, v)| {
+                        let rec: Result<EventRecord> = decode(map, "event", v.value());
+                        rec.map(|r| (k.value(), v.value().len(), r.time_ns))
+                    })
+                    .transpose()?
+                else {
+                    break;
+                };
+                if seq < below_seq || (time_ns != 0 && time_ns < older_than_ns) {
+                    events.remove(seq).map_err(be)?;
+                    delta -= 8 + len as i64;
+                } else {
+                    first = Some(seq);
+                    break;
+                }
+            }
+            header.bytes = header.bytes.saturating_add_signed(delta);
+        }
+        Self::put_header(&tx, map, &header)?;
+        self.commit_durably(tx)?;
+        Ok(first.unwrap_or(header.last_seq + 1))
+    }
+
+    fn bytes_on_disk(&self, map: &str) -> Result<u64> {
+        let tx = self.read()?;
+        let headers = tx.open_table(HEADERS).map_err(be)?;
+        let h = headers.get(map).map_err(be)?;
+        match h {
+            Some(v) => Ok(decode::<HeaderRecord>(map, "header", v.value())?.bytes),
+            None => Ok(0),
+        }
+    }
+
+    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>> {
+        let tx = self.read()?;
+        let rec = {
+            let catalog = tx.open_table(CATALOG).map_err(be)?;
+            let v = catalog.get(map).map_err(be)?;
+            v.map(|v| v.value().to_vec())
+        };
+        let Some(rec) = rec else { return Ok(None) };
+        let map = stored_map(&tx, map, &rec)?;
+        Ok(Some(Box::new(RedbView { tx, map })))
+    }
+
+    fn consistent_views(&self) -> bool {
+        true
+    }
+
+    fn put_robot(&self, map: &str, r: &StoredRobot) -> Result<bool> {
+        let tx = self.begin(Durability::Immediate)?;
+        {
+            let n = Names::of(map);
+            let mut robots = tx.open_table(n.robots()).map_err(be)?;
+            if robots.get(r.robot_id.as_str()).map_err(be)?.is_some() {
+                return Ok(false);
+            }
+            let rec = RobotRecord {
+                robot_id: r.robot_id.clone(),
+                secret_hash: r.secret_hash.to_vec(),
+                created_ns: r.created_ns,
+            };
+            robots.insert(r.robot_id.as_str(), rec.encode_to_vec().as_slice()).map_err(be)?;
+        }
+        self.commit_durably(tx)?;
+        Ok(true)
+    }
+
+    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>> {
+        let tx = self.read()?;
+        let n = Names::of(map);
+        let table = tx.open_table(n.robots()).map_err(be)?;
+        let v = table.get(robot_id).map_err(be)?;
+        v.map(|v| robot(map, v.value())).transpose()
+    }
+
+    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>> {
+        robots_of(&self.read()?, map)
+    }
+
+    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
+        let tx = self.begin(Durability::Immediate)?;
+        let existed = tx.open_table(Names::of(map).robots()).map_err(be)?.remove(robot_id).map_err(be)?.is_some();
+        self.commit_durably(tx)?;
+        Ok(existed)
+    }
+}
+
+/// One read transaction: redb's MVCC keeps what it sees fixed while writers go on.
+struct RedbView {
+    tx: ReadTransaction,
+    map: StoredMap,
+}
+
+impl MapView for RedbView {
+    fn map(&self) -> &StoredMap {
+        &self.map
+    }
+    fn robots(&self) -> Result<Vec<StoredRobot>> {
+        robots_of(&self.tx, &self.map.name)
+    }
+    fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()> {
+        let name = &self.map.name;
+        let n = Names::of(name);
+        for kv in self.tx.open_table(n.places()).map_err(be)?.iter().map_err(be)? {
+            let (k, v) = kv.map_err(be)?;
+            let mut place = decode::<PlaceRecord>(name, format_args!("place {}", k.value()), v.value())?.into_place();
+            if with_local {
+                fill_local(&self.tx, &n, name, &mut place)?;
+            }
+            f(place)?;
+        }
+        Ok(())
+    }
+    fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
+        read_place(&self.tx, &self.map.name, id, with_local)
+    }
+}

@@ -1,0 +1,308 @@
+//! One conformance suite for every backend (tantivy's `directory/tests.rs` is the
+//! model): each test is a function over a [`Fixture`], and `conformance!` runs all of
+//! them against redb, sled and the in-memory store.
+
+use super::{Commit, Event, MemStore, RedbStore, SledStore, Store, StoredMap, StoredRobot};
+use crate::model::{Channel, EventKind, LocalSchema, MapSchema, Metric, Place, RerankParams};
+use std::sync::Arc;
+
+/// Opens a backend over the same state as often as a test asks: a real reopen of the
+/// same directory for the disk backends, the same instance for the in-memory one.
+pub trait Fixture {
+    fn open(&self) -> Arc<dyn Store>;
+}
+
+struct Redb(tempfile::TempDir);
+struct Sled(tempfile::TempDir);
+struct Mem(Arc<MemStore>);
+
+impl Fixture for Redb {
+    fn open(&self) -> Arc<dyn Store> {
+        Arc::new(RedbStore::open(&self.0.path().join("placedb.redb"), 8 << 20).unwrap())
+    }
+}
+impl Fixture for Sled {
+    fn open(&self) -> Arc<dyn Store> {
+        Arc::new(SledStore::open(self.0.path(), 8 << 20).unwrap())
+    }
+}
+impl Fixture for Mem {
+    fn open(&self) -> Arc<dyn Store> {
+        self.0.clone()
+    }
+}
+
+fn schema() -> MapSchema {
+    MapSchema {
+        channels: vec![Channel { name: "g".into(), dim: 2, metric: Metric::L2 }],
+        vision: LocalSchema { descriptor_dim: 128, keypoint_dim: 2, ..Default::default() },
+        lidar: LocalSchema { descriptor_dim: 32, keypoint_dim: 3, ..Default::default() },
+        defaults: RerankParams { threshold: Some(3.5), ..Default::default() },
+    }
+}
+
+fn stored(name: &str) -> StoredMap {
+    StoredMap::new(name, schema(), 42)
+}
+
+/// A place with `rows` vision features (spanning many redb chunks at 300 rows).
+fn place(id: u64, rows: usize) -> Place {
+    let mut p = Place {
+        id,
+        robot_id: format!("r{}", id % 3),
+        session_id: "s".into(),
+        seq: id,
+        stamp_ns: id as i64,
+        ..Place::default()
+    };
+    p.globals.insert("g".into(), vec![id as f32, -1.5]);
+    p.labels.insert("terrain".into(), "lava".into());
+    p.vision.keypoints = (0..2 * rows).map(|i| (i as f32 * 0.37 + id as f32).sin()).collect();
+    p.vision.descriptors = (0..128 * rows).map(|i| (i as f32 * 0.11 + id as f32).cos()).collect();
+    p.lidar.keypoints = (0..3 * rows / 2).map(|i| i as f32 * 0.01).collect();
+    p.lidar.descriptors = (0..32 * rows / 2).map(|i| i as f32 * -0.02).collect();
+    p
+}
+
+fn meta(p: &Place) -> Place {
+    Place { vision: Default::default(), lidar: Default::default(), ..p.clone() }
+}
+
+fn ev(seq: u64, kind: EventKind, id: u64, time_ns: i64) -> Event {
+    Event { seq, kind, place_id: id, robot_id: format!("r{}", id % 3), time_ns }
+}
+
+fn add(s: &dyn Store, map: &str, places: &[Place], first_seq: u64, time_ns: i64) -> u64 {
+    let events: Vec<Event> =
+        places.iter().enumerate().map(|(i, p)| ev(first_seq + i as u64, EventKind::Added, p.id, time_ns)).collect();
+    let last = first_seq + places.len() as u64 - 1;
+    let next_id = places.iter().map(|p| p.id + 1).max().unwrap();
+    s.commit(map, &Commit { adds: places, deletes: &[], events: &events, next_id, last_seq: last }).unwrap();
+    last
+}
+
+pub fn round_trip_survives_reopen(f: &dyn Fixture) {
+    let big = place(7, 300);
+    let small = place(8, 1);
+    let bare = Place { id: 9, seq: 3, ..Place::default() };
+    {
+        let s = f.open();
+        assert!(s.create_map(&stored("m")).unwrap());
+        assert!(!s.create_map(&stored("m")).unwrap(), "a taken name is refused");
+        add(&*s, "m", &[big.clone(), small.clone(), bare.clone()], 1, 5);
+    }
+    let s = f.open();
+    let maps = s.maps().unwrap();
+    assert_eq!(maps.len(), 1);
+    assert_eq!((maps[0].next_id, maps[0].last_seq, maps[0].first_seq), (10, 3, 1));
+    assert_eq!(maps[0].schema, schema());
+    assert_eq!(maps[0].created_ns, 42);
+    assert_eq!(s.get_place("m", 7, true).unwrap().unwrap(), big, "every float comes back");
+    assert_eq!(s.get_place("m", 8, true).unwrap().unwrap(), small);
+    assert_eq!(s.get_place("m", 9, true).unwrap().unwrap(), bare);
+    assert_eq!(s.get_place("m", 7, false).unwrap().unwrap(), meta(&big), "no local features unless asked");
+    assert!(s.get_place("m", 10, true).unwrap().is_none());
+    let mut seen = Vec::new();
+    s.for_each_place("m", &mut |p| seen.push(p)).unwrap();
+    assert_eq!(seen, vec![meta(&big), meta(&small), bare], "metadata only, in id order");
+}
+
+pub fn staged_batches_share_one_sync(f: &dyn Fixture) {
+    {
+        let s = f.open();
+        s.create_map(&stored("m")).unwrap();
+        for id in 1..=5u64 {
+            let e = [ev(id, EventKind::Added, id, 1)];
+            let c = Commit { adds: &[place(id, 2)], deletes: &[], events: &e, next_id: id + 1, last_seq: id };
+            s.stage("m", &c).unwrap();
+            assert!(s.get_place("m", id, true).unwrap().is_some(), "a staged batch is readable at once");
+        }
+        s.sync().unwrap();
+        s.sync().unwrap();
+    }
+    let s = f.open();
+    assert_eq!(s.maps().unwrap()[0].last_seq, 5);
+    for id in 1..=5 {
+        assert_eq!(s.get_place("m", id, true).unwrap().unwrap(), place(id, 2));
+    }
+}
+
+pub fn deletes_remove_places_and_features(f: &dyn Fixture) {
+    let s = f.open();
+    s.create_map(&stored("m")).unwrap();
+    add(&*s, "m", &[place(1, 50), place(2, 50), place(3, 50)], 1, 1);
+    let e = [ev(4, EventKind::Deleted, 2, 1), ev(5, EventKind::Deleted, 99, 1)];
+    s.commit("m", &Commit { adds: &[place(4, 3)], deletes: &[2, 99], events: &e, next_id: 5, last_seq: 5 }).unwrap();
+    drop(s);
+    let s = f.open();
+    assert!(s.get_place("m", 2, true).unwrap().is_none());
+    assert_eq!(s.get_place("m", 3, true).unwrap().unwrap(), place(3, 50), "a neighbour's features are untouched");
+    let mut ids = Vec::new();
+    s.for_each_place("m", &mut |p| ids.push(p.id)).unwrap();
+    assert_eq!(ids, vec![1, 3, 4]);
+    // A place added again under a deleted id carries only its new features.
+    let e = [ev(6, EventKind::Added, 2, 1)];
+    s.commit("m", &Commit { adds: &[place(2, 1)], deletes: &[], events: &e, next_id: 5, last_seq: 6 }).unwrap();
+    assert_eq!(s.get_place("m", 2, true).unwrap().unwrap(), place(2, 1));
+}
+
+pub fn events_in_seq_order_with_limits(f: &dyn Fixture) {
+    let s = f.open();
+    s.create_map(&stored("m")).unwrap();
+    add(&*s, "m", &[place(1, 1), place(2, 1), place(3, 1)], 1, 77);
+    let e = [ev(4, EventKind::Deleted, 1, 78)];
+    s.commit("m", &Commit { adds: &[], deletes: &[1], events: &e, next_id: 4, last_seq: 4 }).unwrap();
+    let all = s.events("m", 0, 100).unwrap();
+    assert_eq!(all.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
+    assert_eq!(all[3], ev(4, EventKind::Deleted, 1, 78), "kind, place, robot and time round-trip");
+    assert_eq!(s.events("m", 1, 2).unwrap().iter().map(|e| e.seq).collect::<Vec<_>>(), vec![2, 3]);
+    assert!(s.events("m", 4, 10).unwrap().is_empty());
+    assert!(s.events("m", u64::MAX, 10).unwrap().is_empty());
+}
+
+pub fn trim_drops_the_oldest_events(f: &dyn Fixture) {
+    {
+        let s = f.open();
+        s.create_map(&stored("m")).unwrap();
+        add(&*s, "m", &[place(1, 1), place(2, 1)], 1, 100);
+        add(&*s, "m", &[place(3, 1), place(4, 1)], 3, 0); // time unknown (old logs)
+        add(&*s, "m", &[place(5, 1), place(6, 1)], 5, 300);
+        assert_eq!(s.trim_events("m", 0, 50).unwrap(), 1, "nothing is older than 50");
+        assert_eq!(s.trim_events("m", 0, 200).unwrap(), 3, "age stops at an event of unknown time");
+        assert_eq!(s.trim_events("m", 5, 0).unwrap(), 5, "by count");
+    }
+    let s = f.open();
+    assert_eq!(s.maps().unwrap()[0].first_seq, 5, "the trimmed start survives a reopen");
+    assert_eq!(s.events("m", 0, 10).unwrap().iter().map(|e| e.seq).collect::<Vec<_>>(), vec![5, 6]);
+    assert_eq!(s.trim_events("m", 100, 0).unwrap(), 7, "an emptied log starts after the last seq");
+    assert_eq!(s.maps().unwrap()[0].first_seq, 7);
+    assert!(s.get_place("m", 1, false).unwrap().is_some(), "trimming the log keeps the places");
+}
+
+pub fn deleted_map_leaves_nothing_behind(f: &dyn Fixture) {
+    let s = f.open();
+    s.create_map(&stored("m")).unwrap();
+    s.create_map(&stored("other")).unwrap();
+    add(&*s, "m", &[place(1, 20)], 1, 1);
+    add(&*s, "other", &[place(1, 2)], 1, 1);
+    let robot = StoredRobot { robot_id: "r".into(), secret_hash: [7; 32], created_ns: 1 };
+    assert!(s.put_robot("m", &robot).unwrap());
+    assert!(s.delete_map("m").unwrap());
+    assert!(!s.delete_map("m").unwrap());
+    drop(s);
+    let s = f.open();
+    assert_eq!(s.maps().unwrap().iter().map(|m| m.name.as_str()).collect::<Vec<_>>(), vec!["other"]);
+    assert!(s.create_map(&stored("m")).unwrap());
+    assert!(s.get_place("m", 1, true).unwrap().is_none(), "a new map under an old name starts empty");
+    assert!(s.events("m", 0, 10).unwrap().is_empty());
+    assert!(s.robots("m").unwrap().is_empty());
+    assert_eq!(s.maps().unwrap().iter().find(|m| m.name == "m").unwrap().last_seq, 0);
+    assert_eq!(s.get_place("other", 1, true).unwrap().unwrap(), place(1, 2), "other maps untouched");
+}
+
+pub fn robots_register_once(f: &dyn Fixture) {
+    let s = f.open();
+    s.create_map(&stored("m")).unwrap();
+    let a = StoredRobot { robot_id: "rover-a".into(), secret_hash: [1; 32], created_ns: 5 };
+    let b = StoredRobot { robot_id: "rover-b".into(), secret_hash: [2; 32], created_ns: 6 };
+    assert!(s.put_robot("m", &a).unwrap());
+    assert!(!s.put_robot("m", &StoredRobot { secret_hash: [9; 32], ..a.clone() }).unwrap());
+    assert!(s.put_robot("m", &b).unwrap());
+    drop(s);
+    let s = f.open();
+    assert_eq!(s.get_robot("m", "rover-a").unwrap().unwrap(), a, "the first registration stands");
+    assert_eq!(s.robots("m").unwrap(), vec![a.clone(), b.clone()]);
+    assert!(s.delete_robot("m", "rover-a").unwrap());
+    assert!(!s.delete_robot("m", "rover-a").unwrap());
+    assert!(s.get_robot("m", "rover-a").unwrap().is_none());
+}
+
+pub fn byte_count_follows_adds_and_deletes(f: &dyn Fixture) {
+    let s = f.open();
+    s.create_map(&stored("m")).unwrap();
+    let empty = s.bytes_on_disk("m").unwrap();
+    add(&*s, "m", &[place(1, 100), place(2, 100)], 1, 1);
+    let two = s.bytes_on_disk("m").unwrap();
+    assert!(two >= empty + 2 * 4 * 128 * 100, "at least the descriptors: {empty} -> {two}");
+    let e = [ev(3, EventKind::Deleted, 1, 1)];
+    s.commit("m", &Commit { adds: &[], deletes: &[1], events: &e, next_id: 3, last_seq: 3 }).unwrap();
+    let one = s.bytes_on_disk("m").unwrap();
+    assert!(one < two - 4 * 128 * 90, "a delete gives its bytes back: {two} -> {one}");
+    drop(s);
+    assert_eq!(f.open().bytes_on_disk("m").unwrap(), one, "the count survives a reopen");
+}
+
+pub fn unfinished_import_is_invisible_and_dropped(f: &dyn Fixture) {
+    let s = f.open();
+    let hidden = StoredMap { importing: true, ..stored("imp") };
+    assert!(s.create_map(&hidden).unwrap());
+    add(&*s, "imp", &[place(1, 2)], 1, 1);
+    s.create_map(&StoredMap { importing: true, ..stored("done") }).unwrap();
+    s.finish_import("done").unwrap();
+    drop(s);
+    let s = f.open();
+    let names: Vec<String> = s.maps().unwrap().into_iter().map(|m| m.name).collect();
+    assert_eq!(names, vec!["done".to_string()]);
+    assert!(s.create_map(&stored("imp")).unwrap(), "the unfinished import's name is free again");
+    assert!(s.get_place("imp", 1, false).unwrap().is_none());
+}
+
+pub fn views_read_one_moment(f: &dyn Fixture) {
+    let s = f.open();
+    s.create_map(&stored("m")).unwrap();
+    add(&*s, "m", &[place(1, 10), place(2, 10)], 1, 1);
+    let robot = StoredRobot { robot_id: "r".into(), secret_hash: [3; 32], created_ns: 9 };
+    s.put_robot("m", &robot).unwrap();
+    assert!(s.view("nope").unwrap().is_none());
+    let view = s.view("m").unwrap().unwrap();
+    assert_eq!((view.map().last_seq, view.map().next_id), (2, 3));
+    if s.consistent_views() {
+        let e = [ev(3, EventKind::Deleted, 1, 1), ev(4, EventKind::Added, 3, 1)];
+        s.commit("m", &Commit { adds: &[place(3, 1)], deletes: &[1], events: &e, next_id: 4, last_seq: 4 }).unwrap();
+    }
+    let mut seen = Vec::new();
+    view.for_each_place(true, &mut |p| {
+        seen.push(p);
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(seen, vec![place(1, 10), place(2, 10)], "the view does not see later writes");
+    assert_eq!(view.get_place(1, true).unwrap().unwrap(), place(1, 10));
+    assert_eq!(view.robots().unwrap(), vec![robot]);
+}
+
+macro_rules! conformance {
+    ($backend:ident, $fixture:expr) => {
+        mod $backend {
+            use super::*;
+            conformance!(@each $fixture; round_trip_survives_reopen, staged_batches_share_one_sync,
+                deletes_remove_places_and_features, events_in_seq_order_with_limits,
+                trim_drops_the_oldest_events, deleted_map_leaves_nothing_behind, robots_register_once,
+                byte_count_follows_adds_and_deletes, unfinished_import_is_invisible_and_dropped,
+                views_read_one_moment);
+        }
+    };
+    (@each $fixture:expr; $($test:ident),*) => {
+        $(#[test] fn $test() { super::$test(&$fixture); })*
+    };
+}
+
+conformance!(redb, Redb(tempfile::tempdir().unwrap()));
+conformance!(sled, Sled(tempfile::tempdir().unwrap()));
+conformance!(mem, Mem(Arc::new(MemStore::new())));
+
+#[test]
+fn redb_chunks_keep_the_file_near_the_payload() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("placedb.redb");
+    let s = RedbStore::open(&path, 8 << 20).unwrap();
+    s.create_map(&stored("m")).unwrap();
+    let places: Vec<Place> = (1..=200).map(|id| place(id, 300)).collect();
+    for (i, batch) in places.chunks(10).enumerate() {
+        add(&s, "m", batch, 1 + 10 * i as u64, 1);
+    }
+    let payload = s.bytes_on_disk("m").unwrap();
+    drop(s);
+    let file = std::fs::metadata(&path).unwrap().len();
+    assert!((file as f64) < 1.25 * payload as f64, "file {file} B for {payload} B of records");
+}
