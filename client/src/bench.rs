@@ -8,7 +8,7 @@ use rand::{rngs::StdRng, Rng, SeedableRng};
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-#[derive(clap::Args)]
+#[derive(clap::Args, Clone)]
 pub struct BenchArgs {
     /// Map to create for the run (refused if it exists, unless --reuse).
     #[arg(long, default_value = "bench")]
@@ -58,6 +58,33 @@ pub struct BenchArgs {
     /// rest are unrelated (0: skip).
     #[arg(long, default_value_t = 0)]
     rerank_queries: usize,
+    /// Directory on the server's disk where the yardstick writes: batches of --batch
+    /// records of one place's size, each batch fsync'd, as a plain program would.
+    #[arg(long, default_value = ".")]
+    fsync_dir: std::path::PathBuf,
+    /// Batches the fsync yardstick writes (0: skip it).
+    #[arg(long, default_value_t = 50)]
+    fsync_batches: usize,
+}
+
+/// The disk's own durable write rate: `batches` × (`batch` records of `bytes` each, then
+/// fsync), appended to a scratch file that is removed afterwards. Records per second.
+fn fsync_rate(dir: &std::path::Path, batch: usize, bytes: usize, batches: usize) -> Result<f64> {
+    use std::io::Write;
+    let path = dir.join(format!(".placedb-fsync-yardstick-{}", std::process::id()));
+    let mut f = std::fs::File::create(&path).with_context(|| format!("cannot write {}", path.display()))?;
+    let record: Vec<u8> = (0..bytes).map(|i| (i * 31 % 251) as u8).collect();
+    let started = Instant::now();
+    for _ in 0..batches {
+        for _ in 0..batch {
+            f.write_all(&record)?;
+        }
+        f.sync_data()?;
+    }
+    let secs = started.elapsed().as_secs_f64();
+    drop(f);
+    std::fs::remove_file(&path)?;
+    Ok((batches * batch) as f64 / secs)
 }
 
 fn values(rng: &mut StdRng, n: usize) -> Vec<f32> {
@@ -170,6 +197,17 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
                 "ingest: {n} places in {secs:.1} s = {:.0} places/s (durable, data generation included)",
                 n as f64 / secs
             );
+            if a.fsync_batches > 0 {
+                let bytes = prost::Message::encoded_len(&place(&a, &mut StdRng::seed_from_u64(0), 0));
+                let rate = fsync_rate(&a.fsync_dir, a.batch, bytes, a.fsync_batches)?;
+                println!(
+                    "disk yardstick: {rate:.0} places/s (write + fsync of {} × {} KB per batch, {} batches, in {})",
+                    a.batch,
+                    bytes / 1000,
+                    a.fsync_batches,
+                    a.fsync_dir.display()
+                );
+            }
         }
         if sample.is_empty() {
             bail!("the map holds no places from this run to query with; drop --reuse or raise --checkpoints");
@@ -275,18 +313,18 @@ async fn localize_phase(client: &Client, a: &BenchArgs, base: usize) -> Result<(
         let client = client.clone();
         let map = a.map.clone();
         let mut rng = StdRng::seed_from_u64(a.seed.wrapping_add(1000 + r as u64));
-        let frames: Vec<pb::Place> = (0..ticks)
-            .map(|k| {
-                let mut p = place(a, &mut rng, base + k);
+        let args = a.clone();
+        tasks.push(tokio::spawn(async move {
+            // Made one per tick: a 10-minute run would not fit in memory made up front.
+            let frames = (0..ticks).map(move |k| {
+                let mut p = place(&args, &mut rng, base + k);
                 p.robot_id = format!("fleet-{r}");
                 p.stamp_ns = (k as i64) * period.as_nanos() as i64;
                 p
-            })
-            .collect();
-        tasks.push(tokio::spawn(async move {
+            });
             let (tx, rx) = tokio::sync::mpsc::channel(4);
             let mut answers = client.localize(tokio_stream::wrappers::ReceiverStream::new(rx)).await?;
-            let mut lat = Vec::with_capacity(frames.len());
+            let mut lat = Vec::with_capacity(ticks);
             let mut errors = 0usize;
             let mut tick = tokio::time::interval(period);
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -314,11 +352,27 @@ async fn localize_phase(client: &Client, a: &BenchArgs, base: usize) -> Result<(
         }));
     }
     let started = Instant::now();
+    // Server memory every 30 s while the fleet runs, to show whether it stays flat.
+    let sampler = a.http.clone().map(|http| {
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs(30));
+            loop {
+                tick.tick().await;
+                if let Ok(rss) = server_rss(&http).await {
+                    let mib = rss / (1024.0 * 1024.0);
+                    println!("localize: server RSS at {:>4.0} s: {mib:.0} MiB", started.elapsed().as_secs_f64());
+                }
+            }
+        })
+    });
     let (mut lat, mut errors) = (Vec::new(), 0);
     for t in tasks {
         let (l, e) = t.await??;
         lat.extend(l);
         errors += e;
+    }
+    if let Some(s) = sampler {
+        s.abort();
     }
     let secs = started.elapsed().as_secs_f64();
     println!(

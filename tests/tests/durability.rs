@@ -1,8 +1,8 @@
 //! An acknowledged `AddPlaces` survives `kill -9`. Runs as a loop: write batches, kill
 //! the server mid-stream, restart on the same directory, check every acknowledged place
 //! byte for byte and searchable, and the batch in flight all-or-nothing.
-//! `PLACEDB_DURABILITY_CYCLES` sets the number of cycles (default 3; the torture run
-//! in the closing note of issue #2 used more).
+//! Runs on every embedded backend. `PLACEDB_DURABILITY_CYCLES` sets the number of cycles
+//! (default 3; the torture runs in the closing notes of issues #2 and #10 used 50+).
 
 use placedb_client::pb;
 use placedb_tests::{as_stored, random_place, schema, Server};
@@ -23,7 +23,17 @@ fn batch(cycle: u64, n: u64) -> Vec<pb::Place> {
 }
 
 #[tokio::test]
-async fn acknowledged_writes_survive_kill_9() {
+async fn acknowledged_writes_survive_kill_9_on_redb() {
+    torture(&["--store", "redb"]).await;
+}
+
+#[tokio::test]
+async fn acknowledged_writes_survive_kill_9_on_sled() {
+    torture(&["--store", "sled"]).await;
+}
+
+/// Cycles of: start on the same directory, verify, write until killed.
+async fn torture(args: &[&str]) {
     let cycles: u64 = std::env::var("PLACEDB_DURABILITY_CYCLES").ok().and_then(|v| v.parse().ok()).unwrap_or(3);
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("data");
@@ -31,7 +41,7 @@ async fn acknowledged_writes_survive_kill_9() {
     let mut in_doubt: Vec<Vec<pb::Place>> = Vec::new();
 
     for cycle in 0..cycles {
-        let server = Server::start_in(&dir, &[]).await;
+        let server = Server::start_in(&dir, args).await;
         let client = server.client().await;
         if cycle == 0 {
             client.create_map("m", schema(16, pb::Metric::L2)).await.unwrap();
