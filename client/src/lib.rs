@@ -33,7 +33,12 @@ pub enum Error {
     Token,
     #[error("{}: {}", .0.code(), .0.message())]
     Status(#[from] tonic::Status),
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
 }
+
+/// Bytes per `ImportMap` message when importing from a file.
+pub const SNAPSHOT_CHUNK_BYTES: usize = 1 << 20;
 
 /// A cheap-to-clone handle on one server connection.
 #[derive(Clone)]
@@ -136,6 +141,75 @@ impl Client {
 
     pub async fn query(&self, req: pb::QueryRequest) -> Result<pb::QueryResponse, Error> {
         Ok(self.raw().query(self.request(req)).await?.into_inner())
+    }
+
+    /// A consistent snapshot of `map` as a stream of chunks; concatenated, they are the file.
+    pub async fn export_map(&self, map: &str) -> Result<tonic::Streaming<pb::SnapshotChunk>, Error> {
+        let req = pb::ExportMapRequest { map: map.to_string() };
+        Ok(self.raw().export_map(self.request(req)).await?.into_inner())
+    }
+
+    /// Writes a snapshot of `map` to `out`, calling `progress` with the bytes written so
+    /// far after each chunk; returns the total. A stream that fails midway is an error
+    /// (what was written then is a truncated file, which an import refuses).
+    pub async fn export_map_to<W>(&self, map: &str, out: &mut W, mut progress: impl FnMut(u64)) -> Result<u64, Error>
+    where
+        W: tokio::io::AsyncWrite + Unpin,
+    {
+        use tokio::io::AsyncWriteExt;
+        let mut stream = self.export_map(map).await?;
+        let mut total = 0u64;
+        while let Some(chunk) = stream.message().await? {
+            out.write_all(&chunk.data).await?;
+            total += chunk.data.len() as u64;
+            progress(total);
+        }
+        out.flush().await?;
+        Ok(total)
+    }
+
+    /// Creates map `map` from a snapshot file given as a stream of byte chunks.
+    pub async fn import_map<S>(&self, map: &str, chunks: S) -> Result<pb::MapInfo, Error>
+    where
+        S: tokio_stream::Stream<Item = Vec<u8>> + Send + 'static,
+    {
+        use tokio_stream::StreamExt;
+        // The first message names the map; the file follows.
+        let first = pb::ImportMapRequest { map: map.to_string(), data: Vec::new() };
+        let rest = chunks.map(|data| pb::ImportMapRequest { map: String::new(), data });
+        let requests = tokio_stream::once(first).chain(rest);
+        Ok(self.raw().import_map(self.request(requests)).await?.into_inner())
+    }
+
+    /// Creates map `map` from the snapshot file at `path`, calling `progress` with the
+    /// bytes sent so far.
+    pub async fn import_map_from(
+        &self,
+        map: &str,
+        path: &std::path::Path,
+        progress: impl Fn(u64) + Send + 'static,
+    ) -> Result<pb::MapInfo, Error> {
+        use tokio::io::AsyncReadExt;
+        let mut file = tokio::fs::File::open(path).await?;
+        let (tx, rx) = tokio::sync::mpsc::channel::<Vec<u8>>(4);
+        let reader = tokio::spawn(async move {
+            let mut sent = 0u64;
+            loop {
+                let mut buf = Vec::with_capacity(SNAPSHOT_CHUNK_BYTES);
+                let n = (&mut file).take(SNAPSHOT_CHUNK_BYTES as u64).read_to_end(&mut buf).await?;
+                if n == 0 || tx.send(buf).await.is_err() {
+                    return Ok::<(), std::io::Error>(());
+                }
+                sent += n as u64;
+                progress(sent);
+            }
+        });
+        let imported = self.import_map(map, tokio_stream::wrappers::ReceiverStream::new(rx)).await;
+        // A read error cuts the upload short: report it rather than the server's "truncated".
+        match reader.await {
+            Ok(Err(e)) => Err(Error::Io(e)),
+            _ => imported,
+        }
     }
 }
 

@@ -2,6 +2,7 @@
 
 use super::{convert, ApiError, Code, Shared};
 use crate::auth::Identity;
+use crate::engine::snapshot::{ChunkWriter, Spool};
 use placedb_proto::v1 as pb;
 use placedb_proto::v1::place_db_server::{PlaceDb, PlaceDbServer};
 use std::pin::Pin;
@@ -55,6 +56,9 @@ pub fn oversize_to_resource_exhausted<B>(mut res: http::Response<B>) -> http::Re
 
 type EventStream = Pin<Box<dyn Stream<Item = Result<pb::MapEvent, Status>> + Send>>;
 type LocalizeStream = Pin<Box<dyn Stream<Item = Result<pb::LocalizeResponse, Status>> + Send>>;
+type SnapshotStream = Pin<Box<dyn Stream<Item = Result<pb::SnapshotChunk, Status>> + Send>>;
+/// A snapshot file as it is produced, chunk by chunk (shared with the REST face).
+pub(super) type Chunks = Pin<Box<dyn Stream<Item = Result<Vec<u8>, ApiError>> + Send>>;
 
 impl GrpcApi {
     /// The caller's identity from the `authorization` metadata.
@@ -209,6 +213,89 @@ impl PlaceDb for GrpcApi {
             }
         });
         Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(out))))
+    }
+
+    type ExportMapStream = SnapshotStream;
+
+    async fn export_map(&self, req: Request<pb::ExportMapRequest>) -> Result<Response<Self::ExportMapStream>, Status> {
+        use tokio_stream::StreamExt;
+        self.who(&req).await?.require_admin().map_err(ApiError::from)?;
+        let chunks = export_chunks(&self.shared, "grpc", "ExportMap", req.into_inner().map).await?;
+        Ok(Response::new(Box::pin(chunks.map(|c| c.map(|data| pb::SnapshotChunk { data }).map_err(Status::from)))))
+    }
+
+    async fn import_map(&self, req: Request<Streaming<pb::ImportMapRequest>>) -> Result<Response<pb::MapInfo>, Status> {
+        self.who(&req).await?.require_admin().map_err(ApiError::from)?;
+        let mut input = req.into_inner();
+        let first = input
+            .message()
+            .await?
+            .ok_or_else(|| Status::invalid_argument("map: the first message names the map to import into"))?;
+        let name = first.map;
+        // Refuse a bad or taken name before receiving the file; spool it to disk chunk by
+        // chunk, then import from the spooled file (nothing is created unless it is whole).
+        let mut spool = spool_chunk(&self.shared, None, &name, first.data).await?;
+        while let Some(m) = input.message().await? {
+            spool = spool_chunk(&self.shared, Some(spool), &name, m.data).await?;
+        }
+        self.call("ImportMap", move |e| {
+            let path = spool.finish()?;
+            Ok(convert::map_info_out(e.import_map(&name, path)?))
+        })
+        .await
+    }
+}
+
+/// Appends `data` to the spool on the blocking pool. Without a spool, first refuses
+/// the name `map` if it cannot be imported into, then opens one.
+async fn spool_chunk(shared: &Shared, spool: Option<Spool>, map: &str, data: Vec<u8>) -> Result<Spool, ApiError> {
+    let (engine, map) = (shared.engine.clone(), map.to_string());
+    tokio::task::spawn_blocking(move || -> Result<Spool, ApiError> {
+        let mut spool = match spool {
+            Some(s) => s,
+            None => {
+                engine.check_import_name(&map)?;
+                Spool::create()?
+            }
+        };
+        spool.write(&data)?;
+        Ok(spool)
+    })
+    .await
+    .map_err(|_| ApiError::new(Code::Internal, "spooling the snapshot failed; see the server log"))?
+}
+
+/// Runs an export on the blocking pool, its chunks passed through a bounded channel
+/// (never the whole file in memory). Resolves once the first chunk, or the error that
+/// came before any, is there, so a refused export is an ordinary error answer.
+pub(super) async fn export_chunks(
+    shared: &Shared,
+    surface: &'static str,
+    method: &'static str,
+    map: String,
+) -> Result<Chunks, ApiError> {
+    let (tx, mut rx) = tokio::sync::mpsc::channel::<Result<Vec<u8>, ApiError>>(4);
+    let s = shared.clone();
+    tokio::spawn(async move {
+        let errors = tx.clone();
+        let done = s
+            .call(surface, method, move |e| {
+                let mut out = ChunkWriter::new(|chunk| tx.blocking_send(Ok(chunk)).is_ok());
+                e.export_map(&map, &mut out)?;
+                Ok(())
+            })
+            .await;
+        if let Err(e) = done {
+            let _ = errors.send(Err(e)).await;
+        }
+    });
+    match rx.recv().await {
+        Some(Ok(first)) => {
+            let rest = tokio_stream::wrappers::ReceiverStream::new(rx);
+            Ok(Box::pin(tokio_stream::StreamExt::chain(tokio_stream::once(Ok(first)), rest)))
+        }
+        Some(Err(e)) => Err(e),
+        None => Err(ApiError::new(Code::Internal, "the export ended without data; see the server log")),
     }
 }
 

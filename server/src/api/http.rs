@@ -28,6 +28,7 @@ pub fn router(shared: Shared, max_request_bytes: usize) -> Router {
         .route("/v1/maps/{map}/query", axum::routing::post(query))
         .route("/v1/maps/{map}/robots", get(list_robots).post(register_robot))
         .route("/v1/maps/{map}/robots/{robot}", axum::routing::delete(revoke_robot))
+        .route("/v1/maps/{map}/snapshot", get(export_snapshot).post(import_snapshot))
         .route_layer(axum::middleware::from_fn_with_state(shared.clone(), admin_only));
     Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
@@ -268,4 +269,46 @@ async fn query(State(s): State<Shared>, Path(map): Path<String>, raw: Result<Byt
     })
     .await?;
     Ok(Json(to_json(&convert::query_result_out(result))))
+}
+
+/// `GET /v1/maps/{map}/snapshot`: the map's snapshot file, streamed as it is written.
+async fn export_snapshot(State(s): State<Shared>, Path(map): Path<String>) -> Result<Response, ApiError> {
+    use tokio_stream::StreamExt;
+    let file = format!("attachment; filename=\"{map}.placedb-snapshot\"");
+    let chunks = super::grpc::export_chunks(&s, "http", "GET /v1/maps/{map}/snapshot", map).await?;
+    // An error after the first chunk can only cut the body short; the file's trailer
+    // is then missing, so an import of it is refused as truncated.
+    let body = axum::body::Body::from_stream(chunks.map(|c| c.map_err(|e| std::io::Error::other(e.message))));
+    let headers = [
+        (axum::http::header::CONTENT_TYPE, "application/octet-stream".to_string()),
+        (axum::http::header::CONTENT_DISPOSITION, file),
+    ];
+    Ok((headers, body).into_response())
+}
+
+/// `POST /v1/maps/{map}/snapshot`: creates `map` from the snapshot file in the body
+/// (at most `max_request_bytes`; larger files go over gRPC `ImportMap`).
+async fn import_snapshot(
+    State(s): State<Shared>,
+    Path(map): Path<String>,
+    raw: Result<Bytes, BytesRejection>,
+) -> Result<(StatusCode, Json<Value>), ApiError> {
+    let bytes = raw.map_err(|r| {
+        if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::new(
+                Code::ResourceExhausted,
+                format!("snapshot is larger than the REST body limit ({}); use gRPC ImportMap", r.body_text()),
+            )
+        } else {
+            ApiError::new(Code::InvalidArgument, format!("cannot read request body: {}", r.body_text()))
+        }
+    })?;
+    let info = call(&s, "POST /v1/maps/{map}/snapshot", move |e| {
+        e.check_import_name(&map)?;
+        let mut spool = crate::engine::snapshot::Spool::create()?;
+        spool.write(&bytes)?;
+        Ok(e.import_map(&map, spool.finish()?)?)
+    })
+    .await?;
+    Ok((StatusCode::CREATED, Json(to_json(&convert::map_info_out(info)))))
 }

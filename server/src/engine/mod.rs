@@ -12,6 +12,7 @@ mod live;
 mod reads;
 mod rerank;
 mod robots;
+pub mod snapshot;
 #[cfg(test)]
 mod tests;
 mod writes;

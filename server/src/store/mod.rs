@@ -10,7 +10,7 @@
 #[cfg(test)]
 pub mod faulty;
 mod mem_store;
-mod records;
+pub(crate) mod records;
 mod redb_store;
 mod sled_store;
 #[cfg(test)]

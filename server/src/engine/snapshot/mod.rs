@@ -1,0 +1,323 @@
+//! Map snapshots: a consistent point-in-time export of one map while it keeps serving
+//! writes, and import of such a file under a name (also the way to move a map between
+//! backends). The file format is in `format.rs`; docs/snapshots.md describes both.
+//!
+//! Export reads one [`MapView`](crate::store::MapView). Where the store's views are
+//! isolated from later writes (redb, memory) the writer lock is held only while the
+//! view is taken, so the snapshot ends on a batch boundary and writes go on meanwhile;
+//! sled's views are not isolated, so there the map's writer lock is held for the whole
+//! export (writes to that map wait; queries do not).
+//!
+//! Import is all or nothing: the adapters spool the upload to a file, [`format::verify`]
+//! checks its framing and checksum before anything is created, then the map is created
+//! with `importing` set (invisible, dropped at start-up if never finished), filled in
+//! batches, finished, indexed and made live. Any failure removes it again.
+
+pub mod format;
+
+use super::live::LiveMap;
+use super::{now_ns, Engine, Error, Result};
+use crate::model::{validate_map_name, Invalid, MapInfo};
+use crate::store::records::{LocalRecord, PlaceRecord, RobotRecord};
+use crate::store::{Commit, StoreError, StoredMap, StoredRobot};
+use format::{FormatError, Frame, HeaderFrame, PlaceFrame, SnapshotReader, SnapshotWriter};
+use std::collections::HashSet;
+use std::io::{BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, OnceLock};
+
+/// Places per commit during an import.
+const IMPORT_BATCH: usize = 256;
+/// Bytes per chunk handed to the transport during an export.
+pub const CHUNK_BYTES: usize = 1 << 20;
+/// Client-chosen ids stay below this (as in `writes.rs`).
+const MAX_ID: u64 = 1 << 63;
+
+/// What an export wrote.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Exported {
+    pub bytes: u64,
+    pub places: u64,
+    pub last_seq: u64,
+}
+
+fn invalid(e: FormatError) -> Error {
+    Invalid::new("file", e.0).into()
+}
+
+fn corrupt(reason: impl Into<String>) -> Error {
+    Invalid::new("file", format!("corrupt snapshot: {}", reason.into())).into()
+}
+
+fn io(what: &str, e: std::io::Error) -> Error {
+    Error::Store(StoreError::Backend(format!("{what}: {e}")))
+}
+
+impl Engine {
+    /// Writes a snapshot of `name` to `out` (see the module notes on consistency). An
+    /// error from `out` (the client went away) aborts the export.
+    pub fn export_map(&self, name: &str, out: &mut dyn Write) -> Result<Exported> {
+        let live = self.map(name)?;
+        let writer = live.lock_writer();
+        let view = self.store.view(name)?.ok_or_else(|| Error::NotFound(format!("map {name:?} does not exist")))?;
+        // Isolated views need no lock beyond this point; sled's keep writers off.
+        let _writer = if self.store.consistent_views() {
+            drop(writer);
+            None
+        } else {
+            Some(writer)
+        };
+        let map = view.map().clone();
+        let mut order = Vec::new();
+        view.for_each_place(false, &mut |p| {
+            order.push((p.seq, p.id));
+            Ok(())
+        })?;
+        order.sort_unstable();
+        let robots = view.robots()?;
+        let aborted = |e: std::io::Error| Error::FailedPrecondition(format!("the snapshot stream was closed: {e}"));
+        let mut w = SnapshotWriter::new(out).map_err(aborted)?;
+        w.write(&Frame::Header(HeaderFrame {
+            map: Some(crate::store::records::MapRecord::new(&map.name, &map.schema, map.created_ns)),
+            next_id: map.next_id,
+            last_seq: map.last_seq,
+            robot_count: robots.len() as u64,
+            place_count: order.len() as u64,
+            exported_ns: now_ns(),
+        }))
+        .map_err(aborted)?;
+        for r in robots {
+            let rec =
+                RobotRecord { robot_id: r.robot_id, secret_hash: r.secret_hash.to_vec(), created_ns: r.created_ns };
+            w.write(&Frame::Robot(rec)).map_err(aborted)?;
+        }
+        for (_, id) in &order {
+            let p = view.get_place(*id, true)?.ok_or_else(|| StoreError::Corrupt {
+                map: name.to_string(),
+                key: format!("place {id}"),
+                reason: "listed by the view but not readable from it".into(),
+            })?;
+            let frame = PlaceFrame { place: Some(PlaceRecord::from_place(&p)), local: LocalRecord::from_place(&p) };
+            w.write(&Frame::Place(frame)).map_err(aborted)?;
+        }
+        let (_, bytes) = w.finish().map_err(aborted)?;
+        Ok(Exported { bytes, places: order.len() as u64, last_seq: map.last_seq })
+    }
+
+    /// Refuses an import name up front: invalid, or taken.
+    pub fn check_import_name(&self, name: &str) -> Result<()> {
+        validate_map_name(name, &self.config.limits)?;
+        if self.maps.read().unwrap_or_else(|e| e.into_inner()).contains_key(name) {
+            return Err(Error::AlreadyExists(format!("map {name:?} already exists")));
+        }
+        Ok(())
+    }
+
+    /// Creates map `name` from the snapshot file at `path`: all of it or nothing.
+    pub fn import_map(&self, name: &str, path: &Path) -> Result<MapInfo> {
+        self.check_import_name(name)?;
+        let open = || std::fs::File::open(path).map(BufReader::new).map_err(|e| io("opening the snapshot", e));
+        format::verify(open()?).map_err(invalid)?;
+        let mut r = SnapshotReader::new(open()?).map_err(invalid)?;
+        let Some(Frame::Header(header)) = r.next_frame().map_err(invalid)? else {
+            return Err(corrupt("no header frame"));
+        };
+        let rec = header.map.clone().ok_or_else(|| corrupt("the header has no map"))?;
+        let mut schema = rec.schema().ok_or_else(|| corrupt("the schema names a metric this server does not know"))?;
+        schema.validate(&self.config.limits).map_err(|e| Invalid::new(format!("file.{}", e.field), e.reason))?;
+        let stored = StoredMap {
+            name: name.to_string(),
+            schema,
+            created_ns: rec.created_ns,
+            next_id: header.next_id.max(1),
+            last_seq: header.last_seq,
+            first_seq: header.last_seq + 1,
+            importing: true,
+        };
+        if !self.store.create_map(&stored)? {
+            return Err(Error::AlreadyExists(format!("map {name:?} already exists")));
+        }
+        let live = LiveMap::new(StoredMap { importing: false, ..stored.clone() });
+        let filled =
+            self.fill_import(&live, &stored, &header, &mut r).and_then(|()| Ok(self.store.finish_import(name)?));
+        if let Err(e) = filled {
+            if let Err(undo) = self.store.delete_map(name) {
+                tracing::error!(map = name, error = %undo, "could not remove a failed import");
+            }
+            return Err(e);
+        }
+        let live = Arc::new(live);
+        self.maps.write().unwrap_or_else(|e| e.into_inner()).insert(name.to_string(), live.clone());
+        tracing::info!(map = name, places = header.place_count, last_seq = header.last_seq, "map imported");
+        Ok(live.info())
+    }
+
+    /// Robots and places from `r` into the (importing) map, indexed into `live`.
+    fn fill_import(
+        &self,
+        live: &LiveMap,
+        stored: &StoredMap,
+        header: &HeaderFrame,
+        r: &mut SnapshotReader<BufReader<std::fs::File>>,
+    ) -> Result<()> {
+        let (name, limits) = (stored.name.as_str(), &self.config.limits);
+        let (mut robots, mut places, mut last_seq) = (0u64, 0u64, 0u64);
+        let mut ids = HashSet::new();
+        let mut batch = Vec::with_capacity(IMPORT_BATCH);
+        let commit = |batch: &mut Vec<crate::model::Place>| -> Result<()> {
+            let c =
+                Commit { adds: batch, deletes: &[], events: &[], next_id: stored.next_id, last_seq: stored.last_seq };
+            self.store.commit(name, &c)?;
+            let mut st = live.write();
+            batch.iter().for_each(|p| st.index_place(&live.schema, p));
+            batch.clear();
+            Ok(())
+        };
+        while let Some(frame) = r.next_frame().map_err(invalid)? {
+            match frame {
+                Frame::Header(_) => return Err(corrupt("a second header frame")),
+                Frame::Robot(rr) => {
+                    let field = format!("file.robots[{robots}]");
+                    if rr.robot_id.is_empty() || rr.robot_id.len() > limits.max_string_len {
+                        return Err(Invalid::new(field, "robot_id must be 1 to max_string_len bytes").into());
+                    }
+                    let secret_hash: [u8; 32] = rr.secret_hash.as_slice().try_into().map_err(|_| {
+                        Invalid::new(field.clone(), format!("a token hash of {} bytes, not 32", rr.secret_hash.len()))
+                    })?;
+                    let robot = StoredRobot { robot_id: rr.robot_id, secret_hash, created_ns: rr.created_ns };
+                    if !self.store.put_robot(name, &robot)? {
+                        return Err(Invalid::new(field, format!("robot {:?} appears twice", robot.robot_id)).into());
+                    }
+                    robots += 1;
+                }
+                Frame::Place(pf) => {
+                    let field = format!("file.places[{places}]");
+                    let mut p = pf.place.ok_or_else(|| corrupt(format!("{field} has no place record")))?.into_place();
+                    if let Some(local) = pf.local {
+                        local.fill(&mut p).map_err(|e| Invalid::new(format!("{field}.local"), e))?;
+                    }
+                    live.schema.validate_place(&field, &p, limits).map_err(|e| Invalid::new(e.field, e.reason))?;
+                    if p.id == 0 || p.id >= MAX_ID || p.id >= stored.next_id || !ids.insert(p.id) {
+                        return Err(Invalid::new(
+                            format!("{field}.id"),
+                            format!("id {} is 0, repeated, or not below the map's next id {}", p.id, stored.next_id),
+                        )
+                        .into());
+                    }
+                    if p.seq <= last_seq || p.seq > stored.last_seq {
+                        return Err(Invalid::new(
+                            format!("{field}.seq"),
+                            format!("seq {} is out of order or above the map's last seq {}", p.seq, stored.last_seq),
+                        )
+                        .into());
+                    }
+                    last_seq = p.seq;
+                    places += 1;
+                    batch.push(p);
+                    if batch.len() == IMPORT_BATCH {
+                        commit(&mut batch)?;
+                    }
+                }
+            }
+        }
+        if !batch.is_empty() {
+            commit(&mut batch)?;
+        }
+        if (robots, places) != (header.robot_count, header.place_count) {
+            return Err(corrupt(format!(
+                "the header promises {} robots and {} places, the file holds {robots} and {places}",
+                header.robot_count, header.place_count
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// An `io::Write` that hands out chunks of [`CHUNK_BYTES`] to `send` (`false`: the
+/// receiver is gone, and the write fails).
+pub struct ChunkWriter<F: FnMut(Vec<u8>) -> bool> {
+    buf: Vec<u8>,
+    send: F,
+}
+
+impl<F: FnMut(Vec<u8>) -> bool> ChunkWriter<F> {
+    pub fn new(send: F) -> Self {
+        ChunkWriter { buf: Vec::with_capacity(CHUNK_BYTES), send }
+    }
+
+    fn ship(&mut self) -> std::io::Result<()> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        let chunk = std::mem::replace(&mut self.buf, Vec::with_capacity(CHUNK_BYTES));
+        if (self.send)(chunk) {
+            Ok(())
+        } else {
+            Err(std::io::Error::new(std::io::ErrorKind::BrokenPipe, "the client went away"))
+        }
+    }
+}
+
+impl<F: FnMut(Vec<u8>) -> bool> Write for ChunkWriter<F> {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        let n = b.len().min(CHUNK_BYTES - self.buf.len());
+        self.buf.extend_from_slice(&b[..n]);
+        if self.buf.len() == CHUNK_BYTES {
+            self.ship()?;
+        }
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.ship()
+    }
+}
+
+static SPOOL_DIR: OnceLock<PathBuf> = OnceLock::new();
+
+/// Where uploads are spooled before an import (default: the system temp directory).
+/// `serve` should point this inside the data directory.
+pub fn set_spool_dir(dir: PathBuf) {
+    let _ = SPOOL_DIR.set(dir);
+}
+
+/// An uploaded snapshot on its way to disk; the file is removed when this is dropped.
+pub struct Spool {
+    file: std::io::BufWriter<std::fs::File>,
+    path: PathBuf,
+    pub bytes: u64,
+}
+
+impl Spool {
+    pub fn create() -> Result<Spool> {
+        static N: AtomicU64 = AtomicU64::new(0);
+        let dir = SPOOL_DIR.get().cloned().unwrap_or_else(std::env::temp_dir);
+        std::fs::create_dir_all(&dir).map_err(|e| io("creating the import spool directory", e))?;
+        let n = N.fetch_add(1, Ordering::Relaxed);
+        let path = dir.join(format!(".placedb-import-{}-{n}.snapshot", std::process::id()));
+        let file = std::fs::File::create(&path).map_err(|e| io("creating the import spool file", e))?;
+        Ok(Spool { file: std::io::BufWriter::with_capacity(CHUNK_BYTES, file), path, bytes: 0 })
+    }
+
+    pub fn write(&mut self, data: &[u8]) -> Result<()> {
+        self.file.write_all(data).map_err(|e| io("spooling the snapshot", e))?;
+        self.bytes += data.len() as u64;
+        Ok(())
+    }
+
+    /// Flushes what was written; the path to import from.
+    pub fn finish(&mut self) -> Result<&Path> {
+        self.file.flush().map_err(|e| io("spooling the snapshot", e))?;
+        Ok(&self.path)
+    }
+}
+
+impl Drop for Spool {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+#[cfg(test)]
+mod tests;
