@@ -130,7 +130,7 @@ fn an_id_held_by_a_batch_still_syncing_is_refused() {
     let engine = Arc::new(engine);
     let (entered_tx, entered) = std::sync::mpsc::channel();
     let (release, release_rx) = std::sync::mpsc::channel();
-    *store.gate.lock().unwrap() = Some(Gate { entered: entered_tx, release: release_rx });
+    *store.gate.lock().unwrap() = Some(Gate { op: "sync", entered: entered_tx, release: release_rx });
     let first = std::thread::spawn({
         let engine = engine.clone();
         move || engine.add_places("m", vec![place(7)])
@@ -179,4 +179,61 @@ fn retention_by_age_drops_old_events() {
     assert_eq!(seqs(&*store), vec![(2, EventKind::Added, 2)], "the old event goes, the fresh one stays");
     assert!(matches!(engine.replay("m", 0, 10), Err(Error::OutOfRange(_))));
     assert_eq!(engine.replay("m", 1, 10).unwrap().len(), 1);
+}
+
+/// Runs `f` on another thread and fails the test if it has not finished in 20 s: a
+/// deadlock detector, not a timing assertion.
+fn finishes<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> T {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || tx.send(f()).unwrap());
+    rx.recv_timeout(std::time::Duration::from_secs(20)).expect("blocked behind another map's DeleteMap/CreateMap")
+}
+
+#[test]
+fn a_slow_delete_or_create_map_does_not_stall_other_maps() {
+    for op in ["delete_map", "create_map"] {
+        let (store, engine) = faulty();
+        let engine = Arc::new(engine);
+        engine.create_map("slow", schema()).unwrap();
+        let (entered_tx, entered) = std::sync::mpsc::channel();
+        let (release, release_rx) = std::sync::mpsc::channel();
+        *store.gate.lock().unwrap() = Some(Gate { op, entered: entered_tx, release: release_rx });
+        let slow = std::thread::spawn({
+            let engine = engine.clone();
+            move || {
+                if op == "delete_map" {
+                    engine.delete_map("slow").map(|_| ())
+                } else {
+                    engine.create_map("new", schema()).map(|_| ())
+                }
+            }
+        });
+        entered.recv().unwrap(); // the store call is in progress
+        let e = engine.clone();
+        let listed = finishes(move || {
+            e.add_places("m", vec![place(1)]).unwrap();
+            e.get_map("m").unwrap();
+            e.list_maps().len()
+        });
+        assert!(listed >= 2, "{op}: other maps answered");
+        release.send(()).unwrap();
+        slow.join().unwrap().unwrap();
+    }
+}
+
+#[test]
+fn concurrent_deletes_of_one_map_succeed_once() {
+    let (_, engine) = faulty();
+    let engine = Arc::new(engine);
+    let results: Vec<_> = (0..4)
+        .map(|_| {
+            let e = engine.clone();
+            std::thread::spawn(move || e.delete_map("m"))
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .map(|t| t.join().unwrap())
+        .collect();
+    assert_eq!(results.iter().filter(|r| r.is_ok()).count(), 1);
+    assert!(results.iter().filter(|r| r.is_err()).all(|r| matches!(r, Err(Error::NotFound(_)))));
 }

@@ -30,17 +30,19 @@ pub struct Deleted {
 }
 
 impl Engine {
+    /// Creates a map. The store call (an fsync) runs without the engine-wide maps lock,
+    /// so other maps keep answering; the store itself refuses a name taken meanwhile.
     pub fn create_map(&self, name: &str, mut schema: MapSchema) -> Result<MapInfo> {
         validate_map_name(name, &self.config.limits)?;
         schema.validate(&self.config.limits)?;
-        let mut maps = self.maps.write().unwrap_or_else(|e| e.into_inner());
-        if maps.contains_key(name) {
-            return Err(Error::AlreadyExists(format!("map {name:?} already exists")));
+        let exists = || Error::AlreadyExists(format!("map {name:?} already exists"));
+        if self.maps.read().unwrap_or_else(|e| e.into_inner()).contains_key(name) {
+            return Err(exists());
         }
         let stored = StoredMap::new(name, schema, now_ns());
         match self.store.create_map(&stored) {
             Ok(true) => {}
-            Ok(false) => return Err(Error::AlreadyExists(format!("map {name:?} already exists"))),
+            Ok(false) => return Err(exists()),
             Err(e) => {
                 // Half a creation may be on disk; take it back so the name stays free
                 // and a restart does not bring up a map the client was told failed.
@@ -51,27 +53,36 @@ impl Engine {
             }
         }
         let live = Arc::new(LiveMap::new(stored));
-        maps.insert(name.to_string(), live.clone());
+        self.maps.write().unwrap_or_else(|e| e.into_inner()).insert(name.to_string(), live.clone());
         Ok(live.info())
     }
 
+    /// Deletes a map. Holds only that map's writer lock across the store call, so other
+    /// maps keep answering; queries on this one run until it is gone.
     pub fn delete_map(&self, name: &str) -> Result<()> {
-        let mut maps = self.maps.write().unwrap_or_else(|e| e.into_inner());
-        let live = maps.get(name).cloned().ok_or_else(|| Error::NotFound(format!("map {name:?} does not exist")))?;
+        let live = self.map(name)?;
         let _writer = live.lock_writer();
+        if live.read().deleted {
+            return Err(Error::NotFound(format!("map {name:?} does not exist")));
+        }
+        let gone = || {
+            live.write().deleted = true;
+            let mut maps = self.maps.write().unwrap_or_else(|e| e.into_inner());
+            if maps.get(name).is_some_and(|m| Arc::ptr_eq(m, &live)) {
+                maps.remove(name);
+            }
+        };
         if let Err(e) = self.store.delete_map(name) {
             // The store may have got as far as dropping the catalog entry, after which a
             // restart would not load the map: then it is gone now too, so no write is
             // acknowledged that a restart would lose.
             let still_there = self.store.maps().map(|ms| ms.iter().any(|m| m.name == name)).unwrap_or(true);
             if !still_there {
-                live.write().deleted = true;
-                maps.remove(name);
+                gone();
             }
             return Err(e.into());
         }
-        live.write().deleted = true;
-        maps.remove(name);
+        gone();
         Ok(())
     }
 

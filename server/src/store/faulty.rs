@@ -23,8 +23,10 @@ pub struct Faults {
     pub delete_before_apply: AtomicBool,
 }
 
-/// The next `sync` says so on `entered`, then waits for a message on `release`.
+/// The next call of `op` ("sync", "create_map" or "delete_map") says so on `entered`,
+/// then waits for a message on `release`.
 pub struct Gate {
+    pub op: &'static str,
     pub entered: Sender<()>,
     pub release: Receiver<()>,
 }
@@ -47,6 +49,22 @@ impl FaultyStore {
     pub fn new(inner: Arc<dyn Store>) -> Self {
         FaultyStore { inner, faults: Faults::default(), gate: Mutex::new(None) }
     }
+
+    /// Waits at the gate if it is set for `op`.
+    fn pass(&self, op: &str) {
+        let gate = {
+            let mut g = self.gate.lock().unwrap_or_else(|e| e.into_inner());
+            if g.as_ref().is_some_and(|g| g.op == op) {
+                g.take()
+            } else {
+                None
+            }
+        };
+        if let Some(g) = gate {
+            let _ = g.entered.send(());
+            let _ = g.release.recv();
+        }
+    }
 }
 
 impl Store for FaultyStore {
@@ -54,6 +72,7 @@ impl Store for FaultyStore {
         self.inner.maps()
     }
     fn create_map(&self, map: &StoredMap) -> Result<bool> {
+        self.pass("create_map");
         let created = self.inner.create_map(map)?;
         if self.faults.create_after_apply.load(Ordering::SeqCst) {
             return Err(injected("create_map after applying"));
@@ -64,6 +83,7 @@ impl Store for FaultyStore {
         self.inner.finish_import(name)
     }
     fn delete_map(&self, name: &str) -> Result<bool> {
+        self.pass("delete_map");
         if self.faults.delete_before_apply.load(Ordering::SeqCst) {
             return Err(injected("delete_map before applying"));
         }
@@ -86,11 +106,7 @@ impl Store for FaultyStore {
         self.inner.stage(map, commit)
     }
     fn sync(&self) -> Result<()> {
-        let gate = self.gate.lock().unwrap_or_else(|e| e.into_inner()).take();
-        if let Some(g) = gate {
-            let _ = g.entered.send(());
-            let _ = g.release.recv();
-        }
+        self.pass("sync");
         if take(&self.faults.sync) {
             return Err(injected("sync"));
         }
