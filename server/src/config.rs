@@ -220,4 +220,25 @@ mod tests {
         let e = Config::load(Some(&path), &Overrides::default()).unwrap_err();
         assert!(e.to_string().contains("data_dri"), "{e}");
     }
+
+    #[test]
+    fn store_and_retention_come_from_file_and_flags() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("placedb.toml");
+        std::fs::write(&path, "store = \"sled\"\nretain_events = 10\nretain_days = 0.5\n").unwrap();
+        let c = Config::load(Some(&path), &Overrides::default()).unwrap();
+        assert_eq!((c.store, c.retain_events, c.retain_days), (crate::store::Backend::Sled, 10, 0.5));
+        let over = Overrides { store: Some("redb".into()), ..Overrides::default() };
+        assert_eq!(Config::load(Some(&path), &over).unwrap().store, crate::store::Backend::Redb);
+        assert_eq!(Config::load(None, &Overrides::default()).unwrap().store, crate::store::Backend::Redb);
+        let bad = Overrides { store: Some("rocksdb".into()), ..Overrides::default() };
+        let e = Config::load(None, &bad).unwrap_err().to_string();
+        assert!(e.contains("rocksdb") && e.contains("redb"), "{e}");
+    }
+
+    #[test]
+    fn the_shipped_example_file_loads() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/placedb.toml");
+        Config::load(Some(&path), &Overrides::default()).unwrap();
+    }
 }

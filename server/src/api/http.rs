@@ -46,7 +46,7 @@ impl IntoResponse for ApiError {
             Code::InvalidArgument => StatusCode::BAD_REQUEST,
             Code::NotFound => StatusCode::NOT_FOUND,
             Code::AlreadyExists => StatusCode::CONFLICT,
-            Code::FailedPrecondition => StatusCode::PRECONDITION_FAILED,
+            Code::FailedPrecondition => StatusCode::BAD_REQUEST,
             Code::PermissionDenied => StatusCode::FORBIDDEN,
             Code::Unauthenticated => StatusCode::UNAUTHORIZED,
             Code::ResourceExhausted => StatusCode::PAYLOAD_TOO_LARGE,
