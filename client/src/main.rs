@@ -83,6 +83,12 @@ enum MapCmd {
     Show { name: String },
     /// Delete a map and everything in it.
     Delete { name: String },
+    /// Write a consistent snapshot of a map to FILE while it keeps serving writes
+    /// (schema, robots with their token hashes, every place; see docs/snapshots.md).
+    Export { name: String, file: PathBuf },
+    /// Create map NAME from a snapshot FILE (refused if NAME exists; nothing is created
+    /// if the file is truncated or corrupt). Also moves a map between backends.
+    Import { name: String, file: PathBuf },
 }
 
 #[derive(Subcommand)]
@@ -272,7 +278,60 @@ async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
             println!("deleted map {name}");
             Ok(())
         }
+        MapCmd::Export { name, file } => export_map(client, &name, &file).await,
+        MapCmd::Import { name, file } => import_map(client, &name, &file).await,
     }
+}
+
+fn byte_bar(total: Option<u64>) -> ProgressBar {
+    let (bar, template) = match total {
+        Some(n) => (
+            ProgressBar::new(n),
+            "{spinner} [{elapsed_precise}] {wide_bar} {bytes}/{total_bytes} ({bytes_per_sec}, eta {eta})",
+        ),
+        None => (ProgressBar::new_spinner(), "{spinner} [{elapsed_precise}] {bytes} ({bytes_per_sec})"),
+    };
+    bar.set_style(ProgressStyle::with_template(template).expect("valid template"));
+    bar
+}
+
+/// Streams the snapshot into FILE.partial and renames it once whole, so a failed
+/// export never leaves a file that looks finished.
+async fn export_map(client: &Client, name: &str, file: &std::path::Path) -> Result<()> {
+    let mut partial = file.as_os_str().to_owned();
+    partial.push(".partial");
+    let partial = PathBuf::from(partial);
+    let mut out = tokio::io::BufWriter::new(
+        tokio::fs::File::create(&partial).await.with_context(|| format!("cannot create {}", partial.display()))?,
+    );
+    let bar = byte_bar(None);
+    let written = client.export_map_to(name, &mut out, |n| bar.set_position(n)).await;
+    bar.finish_and_clear();
+    let bytes = match written {
+        Ok(n) => n,
+        Err(e) => {
+            let _ = tokio::fs::remove_file(&partial).await;
+            return Err(e).with_context(|| format!("exporting map {name}"));
+        }
+    };
+    drop(out);
+    tokio::fs::rename(&partial, file).await.with_context(|| format!("cannot write {}", file.display()))?;
+    println!("exported map {name} to {} ({bytes} bytes)", file.display());
+    Ok(())
+}
+
+async fn import_map(client: &Client, name: &str, file: &std::path::Path) -> Result<()> {
+    let total = std::fs::metadata(file).with_context(|| format!("cannot read {}", file.display()))?.len();
+    let bar = byte_bar(Some(total));
+    let progress = {
+        let bar = bar.clone();
+        move |n| bar.set_position(n)
+    };
+    let info = client.import_map_from(name, file, progress).await;
+    bar.finish_and_clear();
+    let info = info.with_context(|| format!("importing {} as map {name}", file.display()))?;
+    println!("imported map {name}: {} places, last_seq {}", info.place_count, info.last_seq);
+    Ok(())
 }
 
 async fn place_cmd(client: &Client, cmd: PlaceCmd) -> Result<()> {
