@@ -18,7 +18,7 @@ fn schema() -> MapSchema {
 fn place(i: u64) -> Place {
     let mut p = Place { robot_id: "r".into(), session_id: "s".into(), stamp_ns: i as i64, ..Place::default() };
     p.globals.insert("g".into(), vec![i as f32, 1.0]);
-    if i % 2 == 0 {
+    if i.is_multiple_of(2) {
         p.vision = LocalFeatures { keypoints: vec![1.0, 2.0], descriptors: vec![0.5, i as f32], ..Default::default() };
     }
     p
