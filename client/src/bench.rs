@@ -25,6 +25,10 @@ pub struct BenchArgs {
     /// Places per AddPlaces request.
     #[arg(long, default_value_t = 64)]
     batch: usize,
+    /// AddPlaces requests in flight at once during ingest, as several robots would
+    /// send (the server shares one fsync among concurrent writers).
+    #[arg(long, default_value_t = 1)]
+    writers: usize,
     #[arg(long, default_value_t = 256)]
     global_dim: usize,
     #[arg(long, default_value_t = 200)]
@@ -178,6 +182,7 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
             );
             let started = Instant::now();
             let n = target - have;
+            let mut inflight = tokio::task::JoinSet::new();
             while have < target {
                 let m = a.batch.min(target - have);
                 let batch: Vec<pb::Place> = (have..have + m).map(|i| place(&a, &mut rng, i)).collect();
@@ -186,16 +191,21 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
                 }
                 let keep: Vec<pb::Place> =
                     if revisit.len() < 256 && a.rerank_queries > 0 { batch[..m.min(4)].to_vec() } else { Vec::new() };
-                let ids = client.add_places(&a.map, batch).await?.ids;
-                revisit.extend(keep.into_iter().zip(ids).map(|(p, id)| pb::Place { id, ..p }));
+                let (client, map) = (client.clone(), a.map.clone());
+                inflight.spawn(async move { anyhow::Ok((keep, client.add_places(&map, batch).await?.ids)) });
                 have += m;
-                bar.inc(m as u64);
+                while inflight.len() >= a.writers.max(1) || (have >= target && !inflight.is_empty()) {
+                    let (keep, ids) = inflight.join_next().await.expect("a batch in flight")??;
+                    bar.inc(ids.len() as u64);
+                    revisit.extend(keep.into_iter().zip(ids).map(|(p, id)| pb::Place { id, ..p }));
+                }
             }
             bar.finish_and_clear();
             let secs = started.elapsed().as_secs_f64();
             println!(
-                "ingest: {n} places in {secs:.1} s = {:.0} places/s (durable, data generation included)",
-                n as f64 / secs
+                "ingest: {n} places in {secs:.1} s = {:.0} places/s (durable, {} writer(s), data generation included)",
+                n as f64 / secs,
+                a.writers.max(1)
             );
             if a.fsync_batches > 0 {
                 let bytes = prost::Message::encoded_len(&place(&a, &mut StdRng::seed_from_u64(0), 0));

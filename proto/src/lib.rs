@@ -1,7 +1,9 @@
 //! The placedb v1 wire contract (`proto/placedb/v1/placedb.proto`): prost messages, the
-//! tonic `PlaceDb` client and server, and serde impls that follow proto3's JSON mapping
+//! tonic `PlaceDb` client and server (with the codec in `codec.rs`), and serde impls that follow proto3's JSON mapping
 //! (snake_case field names, enum value names, 64-bit integers as numbers or strings).
 //! Nothing else lives here.
+
+pub mod codec;
 
 pub mod v1 {
     #![allow(clippy::all, missing_docs)]

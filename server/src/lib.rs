@@ -54,6 +54,7 @@ pub async fn serve(
                         events: config.retain_events,
                         max_age_s: (config.retain_days * 86_400.0) as u64,
                     },
+                    spool_dir: Some(config.data_dir.join("import-spool")),
                 },
             )
         }

@@ -255,7 +255,7 @@ async fn spool_chunk(shared: &Shared, spool: Option<Spool>, map: &str, data: Vec
             Some(s) => s,
             None => {
                 engine.check_import_name(&map)?;
-                Spool::create()?
+                engine.spool()?
             }
         };
         spool.write(&data)?;

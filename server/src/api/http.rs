@@ -305,7 +305,7 @@ async fn import_snapshot(
     })?;
     let info = call(&s, "POST /v1/maps/{map}/snapshot", move |e| {
         e.check_import_name(&map)?;
-        let mut spool = crate::engine::snapshot::Spool::create()?;
+        let mut spool = e.spool()?;
         spool.write(&bytes)?;
         Ok(e.import_map(&map, spool.finish()?)?)
     })

@@ -59,6 +59,9 @@ pub struct EngineConfig {
     /// `Localize` skips the robot's own places this recent unless the query says otherwise.
     pub exclude_recent_window_ns: i64,
     pub retention: Retention,
+    /// Where snapshot uploads are written (and checked) before an import; leftovers of
+    /// a crash are removed at start-up. `None`: the system temp directory, not cleaned.
+    pub spool_dir: Option<std::path::PathBuf>,
 }
 
 impl Default for EngineConfig {
@@ -68,6 +71,7 @@ impl Default for EngineConfig {
             query_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
             exclude_recent_window_ns: 30_000_000_000,
             retention: Retention::default(),
+            spool_dir: None,
         }
     }
 }
@@ -113,7 +117,9 @@ impl Engine {
             .thread_name(|i| format!("placedb-query-{i}"))
             .build()
             .map_err(|e| StoreError::Backend(format!("cannot start query threads: {e}")))?;
-        Ok(Engine { store, config, maps: RwLock::new(maps), pool })
+        let engine = Engine { store, config, maps: RwLock::new(maps), pool };
+        engine.clear_spool_dir();
+        Ok(engine)
     }
 
     pub fn config(&self) -> &EngineConfig {

@@ -68,6 +68,10 @@ pub fn validate_map_name(name: &str, limits: &Limits) -> Result<(), Invalid> {
 }
 
 fn check_finite(field: &str, values: &[f32]) -> Result<(), Invalid> {
+    // A branch-free pass first (it vectorises); the position only once one is bad.
+    if values.iter().fold(true, |ok, v| ok & v.is_finite()) {
+        return Ok(());
+    }
     match values.iter().position(|v| !v.is_finite()) {
         Some(i) => Err(Invalid::new(format!("{field}[{i}]"), format!("is {}; values must be finite", values[i]))),
         None => Ok(()),

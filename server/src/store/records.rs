@@ -148,7 +148,10 @@ pub struct FeaturesRecord {
 }
 
 fn to_le_bytes(v: &[f32]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    // Sized up front: `flat_map(..).collect()` grew the vector as it went (perf, ingest).
+    let mut out = Vec::with_capacity(4 * v.len());
+    v.iter().for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+    out
 }
 
 /// The floats of a stored array; a length that is not a whole number of floats means

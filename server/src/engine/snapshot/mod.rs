@@ -25,7 +25,7 @@ use std::collections::HashSet;
 use std::io::{BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 
 /// Places per commit during an import.
 const IMPORT_BATCH: usize = 256;
@@ -274,12 +274,27 @@ impl<F: FnMut(Vec<u8>) -> bool> Write for ChunkWriter<F> {
     }
 }
 
-static SPOOL_DIR: OnceLock<PathBuf> = OnceLock::new();
+/// Names of spool files start with this, so start-up can remove a crash's leftovers.
+const SPOOL_PREFIX: &str = ".placedb-import-";
 
-/// Where uploads are spooled before an import (default: the system temp directory).
-/// `serve` should point this inside the data directory.
-pub fn set_spool_dir(dir: PathBuf) {
-    let _ = SPOOL_DIR.set(dir);
+impl Engine {
+    /// A new spool file for an upload, in the configured spool directory.
+    pub fn spool(&self) -> Result<Spool> {
+        match &self.config.spool_dir {
+            Some(dir) => Spool::create(dir),
+            None => Spool::create(&std::env::temp_dir()),
+        }
+    }
+
+    /// Removes spool files a crashed import left behind.
+    pub(crate) fn clear_spool_dir(&self) {
+        let Some(Ok(entries)) = self.config.spool_dir.as_ref().map(std::fs::read_dir) else { return };
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(SPOOL_PREFIX) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
 }
 
 /// An uploaded snapshot on its way to disk; the file is removed when this is dropped.
@@ -290,12 +305,11 @@ pub struct Spool {
 }
 
 impl Spool {
-    pub fn create() -> Result<Spool> {
+    fn create(dir: &Path) -> Result<Spool> {
         static N: AtomicU64 = AtomicU64::new(0);
-        let dir = SPOOL_DIR.get().cloned().unwrap_or_else(std::env::temp_dir);
-        std::fs::create_dir_all(&dir).map_err(|e| io("creating the import spool directory", e))?;
+        std::fs::create_dir_all(dir).map_err(|e| io("creating the import spool directory", e))?;
         let n = N.fetch_add(1, Ordering::Relaxed);
-        let path = dir.join(format!(".placedb-import-{}-{n}.snapshot", std::process::id()));
+        let path = dir.join(format!("{SPOOL_PREFIX}{}-{n}.snapshot", std::process::id()));
         let file = std::fs::File::create(&path).map_err(|e| io("creating the import spool file", e))?;
         Ok(Spool { file: std::io::BufWriter::with_capacity(CHUNK_BYTES, file), path, bytes: 0 })
     }

@@ -36,7 +36,7 @@ fn export(e: &Engine, map: &str) -> Vec<u8> {
 }
 
 fn import(e: &Engine, map: &str, bytes: &[u8]) -> crate::engine::Result<crate::model::MapInfo> {
-    let mut spool = super::Spool::create().unwrap();
+    let mut spool = e.spool().unwrap();
     spool.write(bytes).unwrap();
     e.import_map(map, spool.finish().unwrap())
 }
