@@ -134,14 +134,19 @@ fn p50_p99(v: &mut [Duration]) -> String {
 
 /// Reads `placedb_process_resident_bytes` from the server's /metrics.
 async fn server_rss(http: &str) -> Result<f64> {
+    server_gauge(http, "placedb_process_resident_bytes").await
+}
+
+/// One gauge of the server's `/metrics`.
+async fn server_gauge(http: &str, name: &str) -> Result<f64> {
     let mut s = tokio::net::TcpStream::connect(http).await.with_context(|| format!("cannot reach {http}"))?;
     s.write_all(format!("GET /metrics HTTP/1.1\r\nHost: {http}\r\nConnection: close\r\n\r\n").as_bytes()).await?;
     let mut text = String::new();
     s.read_to_string(&mut text).await?;
     text.lines()
-        .find_map(|l| l.strip_prefix("placedb_process_resident_bytes "))
+        .find_map(|l| l.strip_prefix(name).and_then(|v| v.strip_prefix(' ')))
         .and_then(|v| v.trim().parse().ok())
-        .context("the server's /metrics has no placedb_process_resident_bytes")
+        .with_context(|| format!("the server's /metrics has no {name}"))
 }
 
 pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
@@ -368,9 +373,18 @@ async fn localize_phase(client: &Client, a: &BenchArgs, base: usize) -> Result<(
             let mut tick = tokio::time::interval(Duration::from_secs(30));
             loop {
                 tick.tick().await;
-                if let Ok(rss) = server_rss(&http).await {
-                    let mib = rss / (1024.0 * 1024.0);
-                    println!("localize: server RSS at {:>4.0} s: {mib:.0} MiB", started.elapsed().as_secs_f64());
+                if let (Ok(rss), Ok(places), Ok(vectors)) = (
+                    server_rss(&http).await,
+                    server_gauge(&http, "placedb_places").await,
+                    server_gauge(&http, "placedb_vector_bytes").await,
+                ) {
+                    let mib = |b: f64| b / (1024.0 * 1024.0);
+                    println!(
+                        "localize: server RSS at {:>4.0} s: {:.0} MiB ({places:.0} places, {:.0} MiB of them global vectors)",
+                        started.elapsed().as_secs_f64(),
+                        mib(rss),
+                        mib(vectors)
+                    );
                 }
             }
         })

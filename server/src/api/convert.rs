@@ -120,6 +120,7 @@ pub fn map_info_out(i: m::MapInfo) -> pb::MapInfo {
         place_count: i.place_count,
         last_seq: i.last_seq,
         created_ns: i.created_ns,
+        uid: i.uid,
     }
 }
 

@@ -57,6 +57,7 @@ pub(super) struct LiveMap {
     pub name: String,
     pub schema: MapSchema,
     pub created_ns: i64,
+    pub uid: u64,
     /// Every committed change, in seq order, for `Watch` subscribers. A subscriber that
     /// falls behind the channel's capacity is served from the store's log instead.
     pub events: broadcast::Sender<Event>,
@@ -72,6 +73,7 @@ impl LiveMap {
             name: stored.name,
             schema: stored.schema,
             created_ns: stored.created_ns,
+            uid: stored.uid,
             events: broadcast::channel(EVENT_CHANNEL).0,
             writer: Mutex::new(()),
             state: RwLock::new(MapState {
@@ -108,6 +110,7 @@ impl LiveMap {
             place_count: st.places.len() as u64,
             last_seq: st.last_seq,
             created_ns: self.created_ns,
+            uid: self.uid,
         }
     }
 }

@@ -83,6 +83,20 @@ pub struct Engine {
     pool: rayon::ThreadPool,
 }
 
+/// A stored place the indices can take: every global of a known channel and its length.
+fn check_stored(schema: &crate::model::MapSchema, p: &crate::model::Place) -> std::result::Result<(), String> {
+    for (name, v) in &p.globals {
+        match schema.channel(name) {
+            None => return Err(format!("a global descriptor of channel {name:?}, which the schema does not have")),
+            Some((_, c)) if c.dim != v.len() => {
+                return Err(format!("channel {name:?} holds {} values, the schema says {}", v.len(), c.dim))
+            }
+            Some(_) => {}
+        }
+    }
+    Ok(())
+}
+
 fn now_ns() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64)
 }
@@ -97,7 +111,32 @@ impl Engine {
             let live = LiveMap::new(stored);
             {
                 let mut st = live.write();
-                store.for_each_place(&live.name, &mut |p| st.index_place(&live.schema, &p))?;
+                let mut bad = None;
+                store.for_each_place(&live.name, &mut |p| match check_stored(&live.schema, &p) {
+                    Ok(()) => st.index_place(&live.schema, &p),
+                    Err(reason) => {
+                        bad.get_or_insert(StoreError::Corrupt {
+                            map: live.name.clone(),
+                            key: format!("place {}", p.id),
+                            reason,
+                        });
+                    }
+                })?;
+                if let Some(e) = bad {
+                    // Refuse clearly rather than index a vector that would misalign the matrix.
+                    return Err(e.into());
+                }
+                // The counter must be above every stored id, whatever wrote them.
+                let max_id = st.places.keys().max().copied().unwrap_or(0);
+                if st.next_id <= max_id {
+                    tracing::warn!(
+                        map = live.name,
+                        next_id = st.next_id,
+                        max_id,
+                        "next id raised above the largest stored id"
+                    );
+                    st.next_id = max_id + 1;
+                }
                 total += st.places.len();
             }
             maps.insert(live.name.clone(), Arc::new(live));

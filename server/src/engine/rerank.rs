@@ -6,6 +6,7 @@
 
 use super::{Engine, Result};
 use crate::model::{Hit, Invalid, LocalFeatures, LocalModality, MapSchema, Modality, Place, Query, Rerank, Scoring};
+use crate::store::StoreError;
 use crate::verify::matching::QuerySet;
 use crate::verify::{homography, ransac, rigid, superfeatures, RansacParams};
 use rayon::prelude::*;
@@ -201,24 +202,46 @@ pub(super) fn rerank(engine: &Engine, map: &str, schema: &MapSchema, q: &Query, 
             (m, set)
         })
         .collect();
-    let scored: Vec<Result<Option<Hit>>> = engine.pool.install(|| {
+    let scored: Vec<Result<Scored>> = engine.pool.install(|| {
         hits.into_par_iter()
             .map(|mut h| {
-                // A candidate deleted since the global stage simply drops out.
-                let Some(place) = engine.store.get_place(map, h.place_id, true)? else { return Ok(None) };
+                let place = match engine.store.get_place(map, h.place_id, true) {
+                    Ok(Some(place)) => place,
+                    // A candidate deleted since the global stage simply drops out.
+                    Ok(None) => return Ok(Scored::Gone),
+                    // One unreadable record must not fail the query: it goes last, unscored.
+                    Err(StoreError::Corrupt { key, reason, .. }) => {
+                        tracing::error!(
+                            map,
+                            place = h.place_id,
+                            key,
+                            reason,
+                            "corrupt local features skipped in re-ranking"
+                        );
+                        h.score = 0.0;
+                        add_note(
+                            &mut h,
+                            format!("not re-ranked: its stored local features are unreadable ({key}: {reason})"),
+                        );
+                        return Ok(Scored::Unreadable(h));
+                    }
+                    Err(e) => return Err(e.into()),
+                };
                 h.score = 0.0;
                 match q.rerank {
                     Rerank::Superfeatures => score_superfeatures(schema, q, &sets, &place, &mut h),
                     _ => score_ransac(schema, q, &sets, &place, &mut h),
                 }
-                Ok(Some(h))
+                Ok(Scored::Hit(h))
             })
             .collect()
     });
-    let mut out = Vec::with_capacity(scored.len());
+    let (mut out, mut unreadable) = (Vec::with_capacity(scored.len()), Vec::new());
     for r in scored {
-        if let Some(h) = r? {
-            out.push(h);
+        match r? {
+            Scored::Hit(h) => out.push(h),
+            Scored::Unreadable(h) => unreadable.push(h),
+            Scored::Gone => {}
         }
     }
     out.sort_by(|a, b| {
@@ -230,5 +253,15 @@ pub(super) fn rerank(engine: &Engine, map: &str, schema: &MapSchema, q: &Query, 
     if let Some(t) = q.params.threshold {
         out.iter_mut().for_each(|h| h.is_match = h.score > t);
     }
+    out.extend(unreadable);
     Ok(out)
+}
+
+/// What re-ranking made of one candidate.
+enum Scored {
+    Hit(Hit),
+    /// Its local features could not be read: kept, unscored, never a match.
+    Unreadable(Hit),
+    /// Deleted since the global stage.
+    Gone,
 }

@@ -237,3 +237,83 @@ fn concurrent_deletes_of_one_map_succeed_once() {
     assert_eq!(results.iter().filter(|r| r.is_ok()).count(), 1);
     assert!(results.iter().filter(|r| r.is_err()).all(|r| matches!(r, Err(Error::NotFound(_)))));
 }
+
+#[test]
+fn a_map_created_again_is_a_new_incarnation() {
+    let (_, engine) = faulty();
+    engine.add_places("m", vec![place(1), place(2)]).unwrap();
+    let old = engine.get_map("m").unwrap().uid;
+    assert!(engine.resume("m", 2, old, 10).unwrap().is_empty());
+    engine.delete_map("m").unwrap();
+    engine.create_map("m", schema()).unwrap();
+    engine.add_places("m", vec![place(1), place(2), place(3)]).unwrap();
+    let new = engine.get_map("m").unwrap().uid;
+    assert_ne!(old, new);
+    // Seq 2 exists in both incarnations: only the uid tells a stale resume apart.
+    assert!(matches!(engine.resume("m", 2, old, 10), Err(Error::FailedPrecondition(m)) if m.contains("uid")));
+    assert_eq!(engine.resume("m", 2, new, 10).unwrap().len(), 1);
+    assert_eq!(engine.resume("m", 2, 0, 10).unwrap().len(), 1, "uid 0 is not checked");
+}
+
+#[test]
+fn a_stored_vector_of_the_wrong_length_stops_start_up_naming_the_place() {
+    let store = Arc::new(FaultyStore::new(Arc::new(MemStore::new())));
+    store.create_map(&crate::store::StoredMap::new("m", schema(), 1)).unwrap();
+    let mut bad = place(9);
+    bad.globals.insert("g".into(), vec![1.0, 2.0, 3.0]);
+    let c = crate::store::Commit { adds: &[place(1), bad], deletes: &[], events: &[], next_id: 10, last_seq: 2 };
+    store.commit("m", &c).unwrap();
+    let err = Engine::open(store, EngineConfig::default()).err().expect("start-up refused");
+    let msg = err.to_string();
+    assert!(msg.contains("place 9") && msg.contains("3 values"), "{msg}");
+}
+
+#[test]
+fn next_id_is_raised_above_the_largest_stored_id_at_start_up() {
+    let store = Arc::new(FaultyStore::new(Arc::new(MemStore::new())));
+    store.create_map(&crate::store::StoredMap::new("m", schema(), 1)).unwrap();
+    // A counter behind the data (an older version, a hand-edited import): 1 while id 41 exists.
+    let c = crate::store::Commit { adds: &[place(41)], deletes: &[], events: &[], next_id: 1, last_seq: 1 };
+    store.commit("m", &c).unwrap();
+    let engine = reopened(&store);
+    assert_eq!(engine.add_places("m", vec![place(0)]).unwrap().ids, vec![42]);
+}
+
+#[test]
+fn a_corrupt_candidate_is_left_out_of_re_ranking_with_a_note() {
+    use crate::model::{Filter, LocalFeatures, Modality, Query, Rerank, RerankParams};
+    let store = Arc::new(FaultyStore::new(Arc::new(MemStore::new())));
+    let engine = Engine::open(store.clone(), EngineConfig { query_threads: 1, ..EngineConfig::default() }).unwrap();
+    let mut s = schema();
+    s.vision = LocalSchema { descriptor_dim: 4, keypoint_dim: 2, ..Default::default() };
+    engine.create_map("m", s).unwrap();
+    let feats = |shift: f32| LocalFeatures {
+        keypoints: (0..40).map(|i| (i * 7 % 50) as f32 + shift).collect(),
+        descriptors: (0..80).map(|i| ((i * 13 % 17) as f32).sin()).collect(),
+        ..Default::default()
+    };
+    let mut a = place(1);
+    a.vision = feats(0.0);
+    let mut b = place(2);
+    b.vision = feats(1.0);
+    engine.add_places("m", vec![a, b]).unwrap();
+    store.faults.corrupt_local.store(1, Ordering::SeqCst);
+    let q = Query {
+        channel: String::new(),
+        vector: vec![1.0, 1.0],
+        vision: feats(0.5),
+        lidar: LocalFeatures::default(),
+        k: 2,
+        candidates: 2,
+        rerank: Rerank::Ransac,
+        modality: Modality::Vision,
+        filter: Filter::default(),
+        params: RerankParams { threshold: Some(-1.0), ..Default::default() },
+        stamp_ns: 0,
+        seed: 1,
+    };
+    let hits = engine.query("m", q).expect("one unreadable candidate does not fail the query").hits;
+    assert_eq!(hits.iter().map(|h| h.place_id).collect::<Vec<_>>(), vec![2, 1], "the unreadable one goes last");
+    assert!(hits[1].note.contains("unreadable") && !hits[1].is_match, "{:?}", hits[1]);
+    assert!(!hits[0].note.contains("unreadable"));
+}

@@ -354,6 +354,8 @@ pub struct MapInfo {
     pub place_count: u64,
     pub last_seq: u64,
     pub created_ns: i64,
+    /// The incarnation: new for every CreateMap or import of the name.
+    pub uid: u64,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -28,7 +28,10 @@ pub struct Limits {
     pub max_local_rows: usize,
     pub max_superfeatures: usize,
     pub max_labels: usize,
+    /// Robot and session ids, label keys and values, `Pose.frame`, filter entries.
     pub max_string_len: usize,
+    /// Entries in each of a query filter's `robots`, `exclude_robots`, `sessions`.
+    pub max_filter_values: usize,
 }
 
 impl Default for Limits {
@@ -43,6 +46,7 @@ impl Default for Limits {
             max_superfeatures: 4096,
             max_labels: 64,
             max_string_len: 256,
+            max_filter_values: 256,
         }
     }
 }
@@ -59,6 +63,16 @@ fn check_name(field: &str, name: &str, max_len: usize) -> Result<(), Invalid> {
     }
     if let Some(c) = name.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-'))) {
         return Err(Invalid::new(field, format!("contains {c:?}; only A-Z a-z 0-9 _ . - are allowed")));
+    }
+    Ok(())
+}
+
+fn check_string(field: &str, value: &str, limits: &Limits) -> Result<(), Invalid> {
+    if value.len() > limits.max_string_len {
+        return Err(Invalid::new(
+            field,
+            format!("is {} bytes long, the limit is {}", value.len(), limits.max_string_len),
+        ));
     }
     Ok(())
 }
@@ -175,6 +189,12 @@ impl MapSchema {
             check_vector(&f, v, c)?;
         }
         if let Some(pose) = &p.pose {
+            if pose.frame.len() > limits.max_string_len {
+                return Err(Invalid::new(
+                    format!("{field}.pose.frame"),
+                    format!("is {} bytes long, the limit is {}", pose.frame.len(), limits.max_string_len),
+                ));
+            }
             let vals = [pose.x, pose.y, pose.z, pose.qw, pose.qx, pose.qy, pose.qz];
             if vals.iter().any(|v| !v.is_finite()) {
                 return Err(Invalid::new(format!("{field}.pose"), "values must be finite"));
@@ -361,6 +381,24 @@ impl Query {
             if ex.window_ns < 0 {
                 return Err(Invalid::new("filter.exclude_recent.window_ns", "must be ≥ 0"));
             }
+            check_string("filter.exclude_recent.robot_id", &ex.robot_id, limits)?;
+        }
+        let f = &self.filter;
+        for (name, values) in [("robots", &f.robots), ("exclude_robots", &f.exclude_robots), ("sessions", &f.sessions)]
+        {
+            if values.len() > limits.max_filter_values {
+                return Err(Invalid::new(
+                    format!("filter.{name}"),
+                    format!(
+                        "has {} entries, the limit is {} (limits.max_filter_values)",
+                        values.len(),
+                        limits.max_filter_values
+                    ),
+                ));
+            }
+            for (i, v) in values.iter().enumerate() {
+                check_string(&format!("filter.{name}[{i}]"), v, limits)?;
+            }
         }
         self.params.validate("query")?;
         self.params = schema.defaults.overridden_by(&self.params);
@@ -464,5 +502,41 @@ mod tests {
         assert!(f.accepts(&key("b", 95, 1.0), 100), "recent place of another robot");
         assert!(!f.accepts(&key("c", 10, 1.0), 100), "robot not listed");
         assert!(!f.accepts(&key("b", 10, 6.0), 100), "too far");
+    }
+
+    #[test]
+    fn unbounded_strings_and_filter_lists_are_refused_naming_the_field() {
+        let mut s = schema();
+        s.validate(&Limits::default()).unwrap();
+        let l = Limits::default();
+        let mut p = place();
+        p.pose = Some(Pose { qw: 1.0, frame: "f".repeat(l.max_string_len + 1), ..Pose::default() });
+        assert_eq!(s.validate_place("places[1]", &p, &l).unwrap_err().field, "places[1].pose.frame");
+
+        let query = |filter: Filter| Query {
+            channel: String::new(),
+            vector: vec![1.0, 0.0, 0.0, 0.0],
+            vision: LocalFeatures::default(),
+            lidar: LocalFeatures::default(),
+            k: 0,
+            candidates: 0,
+            rerank: Rerank::default(),
+            modality: Modality::default(),
+            filter,
+            params: RerankParams::default(),
+            stamp_ns: 0,
+            seed: 0,
+        };
+        let many = vec!["r".to_string(); l.max_filter_values + 1];
+        for (field, f) in [
+            ("filter.robots", Filter { robots: many.clone(), ..Filter::default() }),
+            ("filter.exclude_robots", Filter { exclude_robots: many.clone(), ..Filter::default() }),
+            ("filter.sessions", Filter { sessions: many.clone(), ..Filter::default() }),
+            ("filter.robots[1]", Filter { robots: vec!["a".into(), "b".repeat(300)], ..Filter::default() }),
+        ] {
+            assert_eq!(query(f).resolve(&s, &l).unwrap_err().field, field);
+        }
+        let ok = Filter { robots: vec!["r".into(); l.max_filter_values], ..Filter::default() };
+        assert!(query(ok).resolve(&s, &l).is_ok(), "at the limit is fine");
     }
 }

@@ -21,6 +21,8 @@ pub struct Faults {
     pub delete_after_apply: AtomicBool,
     /// `delete_map` fails and changes nothing.
     pub delete_before_apply: AtomicBool,
+    /// Reading this place's local features reports a corrupt record (0: none).
+    pub corrupt_local: std::sync::atomic::AtomicU64,
 }
 
 /// The next call of `op` ("sync", "create_map" or "delete_map") says so on `entered`,
@@ -97,6 +99,10 @@ impl Store for FaultyStore {
         self.inner.for_each_place(map, f)
     }
     fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+        if with_local && id != 0 && self.faults.corrupt_local.load(Ordering::SeqCst) == id {
+            let (map, key) = (map.to_string(), format!("local {id}"));
+            return Err(StoreError::Corrupt { map, key, reason: "injected: invalid wire type".into() });
+        }
         self.inner.get_place(map, id, with_local)
     }
     fn stage(&self, map: &str, commit: &Commit<'_>) -> Result<()> {

@@ -68,6 +68,9 @@ pub struct MapRecord {
     /// Set while a snapshot import is in progress; such a map is dropped at start-up.
     #[prost(bool, tag = "7")]
     pub importing: bool,
+    /// The incarnation; 0 in maps created before it existed (their `created_ns` stands in).
+    #[prost(uint64, tag = "8")]
+    pub uid: u64,
 }
 
 /// A map's counters, rewritten atomically with every change.
@@ -250,6 +253,16 @@ impl MapRecord {
             }),
             created_ns,
             importing: false,
+            uid: 0,
+        }
+    }
+
+    /// The stored incarnation, or for older maps one derived from the creation time.
+    pub fn uid(&self) -> u64 {
+        if self.uid != 0 {
+            self.uid
+        } else {
+            self.created_ns as u64 | 1
         }
     }
 

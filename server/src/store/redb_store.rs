@@ -162,6 +162,7 @@ fn stored_map(tx: &ReadTransaction, name: &str, rec: &[u8]) -> Result<StoredMap>
         None => header.last_seq + 1,
     };
     Ok(StoredMap {
+        uid: rec.uid(),
         name: rec.name,
         schema,
         created_ns: rec.created_ns,
@@ -247,7 +248,11 @@ impl Store for RedbStore {
             if catalog.get(map.name.as_str()).map_err(be)?.is_some() {
                 return Ok(false);
             }
-            let rec = MapRecord { importing: map.importing, ..MapRecord::new(&map.name, &map.schema, map.created_ns) };
+            let rec = MapRecord {
+                importing: map.importing,
+                uid: map.uid,
+                ..MapRecord::new(&map.name, &map.schema, map.created_ns)
+            };
             catalog.insert(map.name.as_str(), rec.encode_to_vec().as_slice()).map_err(be)?;
         }
         let n = Names::of(&map.name);

@@ -126,7 +126,11 @@ impl Store for SledStore {
     }
 
     fn create_map(&self, map: &StoredMap) -> Result<bool> {
-        let rec = MapRecord { importing: map.importing, ..MapRecord::new(&map.name, &map.schema, map.created_ns) };
+        let rec = MapRecord {
+            importing: map.importing,
+            uid: map.uid,
+            ..MapRecord::new(&map.name, &map.schema, map.created_ns)
+        };
         // A leftover tree from an interrupted delete must not leak into the new map.
         self.db.drop_tree(tree_name(&map.name)).map_err(backend)?;
         let swapped = self
@@ -391,10 +395,11 @@ impl SledStore {
             None => header.last_seq + 1,
         };
         Ok(StoredMap {
-            name: rec.name,
+            uid: rec.uid(),
+        name: rec.name,
             schema,
             created_ns: rec.created_ns,
-            next_id: header.next_id,
+                next_id: header.next_id,
             last_seq: header.last_seq,
             first_seq,
             importing: rec.importing,

@@ -130,6 +130,8 @@ impl Engine {
             name: name.to_string(),
             schema,
             created_ns: rec.created_ns,
+            // An import is a new incarnation: seqs of the source do not resume into it.
+            uid: crate::store::new_uid(),
             next_id: header.next_id.max(1),
             last_seq: header.last_seq,
             first_seq: header.last_seq + 1,
