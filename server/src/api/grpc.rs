@@ -168,13 +168,13 @@ impl PlaceDb for GrpcApi {
         let req = req.into_inner();
         who.require_map(&req.map).map_err(ApiError::from)?;
         let map = req.map.clone();
-        let after_seq = req.after_seq;
+        let (after_seq, uid) = (req.after_seq, req.uid);
         let sub = self
             .shared
             .call("grpc", "Watch", move |e| {
                 let sub = e.subscribe(&map)?;
                 // Refuses a resume from beyond the map or from before its retained log.
-                e.replay(&map, after_seq, 0)?;
+                e.resume(&map, after_seq, uid, 0)?;
                 Ok(sub)
             })
             .await?;

@@ -46,7 +46,19 @@ impl Engine {
     /// Logged changes with `seq > after_seq`, oldest first, at most `limit`. Refused
     /// with OUT_OF_RANGE when `after_seq` is ahead of the map or behind its retained log.
     pub fn replay(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+        self.resume(map, after_seq, 0, limit)
+    }
+
+    /// `replay`, and first, when `uid` is set, a check that `after_seq` belongs to this
+    /// incarnation of the map (FAILED_PRECONDITION otherwise).
+    pub fn resume(&self, map: &str, after_seq: u64, uid: u64, limit: usize) -> Result<Vec<Event>> {
         let live = self.map(map)?;
+        if uid != 0 && uid != live.uid {
+            return Err(Error::FailedPrecondition(format!(
+                "uid: map {map:?} was deleted and created again (or imported) since: its uid is {}, not {uid}; seqs of the old map do not carry over, so re-list the places and resume from the new last_seq",
+                live.uid
+            )));
+        }
         let (first, last) = {
             let st = live.read();
             (st.first_seq, st.last_seq)

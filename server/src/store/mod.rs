@@ -38,6 +38,8 @@ pub struct StoredMap {
     pub name: String,
     pub schema: MapSchema,
     pub created_ns: i64,
+    /// The incarnation (`MapInfo.uid`).
+    pub uid: u64,
     pub next_id: u64,
     pub last_seq: u64,
     /// Oldest seq still in the event log (`last_seq + 1` when the log is empty).
@@ -54,12 +56,18 @@ impl StoredMap {
             name: name.to_string(),
             schema,
             created_ns,
+            uid: new_uid(),
             next_id: 1,
             last_seq: 0,
             first_seq: 1,
             importing: false,
         }
     }
+}
+
+/// A fresh, non-zero map incarnation id.
+pub fn new_uid() -> u64 {
+    rand::random::<u64>() | 1
 }
 
 /// A robot registered on a map.
