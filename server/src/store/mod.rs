@@ -10,6 +10,7 @@
 #[cfg(test)]
 pub mod faulty;
 mod mem_store;
+mod postgres;
 pub(crate) mod records;
 mod redb_store;
 mod sled_store;
@@ -17,6 +18,7 @@ mod sled_store;
 mod tests;
 
 pub use mem_store::MemStore;
+pub use postgres::PostgresStore;
 pub use redb_store::RedbStore;
 pub use sled_store::SledStore;
 
@@ -153,11 +155,33 @@ pub trait Store: Send + Sync {
     fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool>;
 }
 
-/// Which embedded backend `--store` names.
-#[derive(Clone, Debug, PartialEq, Eq)]
+/// Which backend `--store` names: an embedded one, or a PostgreSQL URL.
+#[derive(Clone, PartialEq, Eq)]
 pub enum Backend {
     Redb,
     Sled,
+    /// `postgres://USER@HOST:PORT/DB` (or `postgresql://`), optionally `?pool_size=N`.
+    Postgres(String),
+}
+
+impl std::fmt::Debug for Backend {
+    /// Logged at start-up: a PostgreSQL URL is shown without its password.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Backend::Redb => f.write_str("Redb"),
+            Backend::Sled => f.write_str("Sled"),
+            Backend::Postgres(url) => {
+                let shown = match (url.find("://"), url.rfind('@')) {
+                    (Some(s), Some(at)) if at > s => match url[s + 3..at].split_once(':') {
+                        Some((user, _)) => format!("{}{user}:***{}", &url[..s + 3], &url[at..]),
+                        None => url.clone(),
+                    },
+                    _ => url.clone(),
+                };
+                write!(f, "Postgres({shown:?})")
+            }
+        }
+    }
 }
 
 impl std::str::FromStr for Backend {
@@ -167,9 +191,11 @@ impl std::str::FromStr for Backend {
             "redb" => Ok(Backend::Redb),
             "sled" => Ok(Backend::Sled),
             other if other.starts_with("postgres://") || other.starts_with("postgresql://") => {
-                Err("the PostgreSQL store is not built yet (issue #15); use redb or sled".into())
+                Ok(Backend::Postgres(other.to_string()))
             }
-            other => Err(format!("unknown store {other:?}: expected redb (default) or sled")),
+            other => Err(format!(
+                "unknown store {other:?}: expected redb (default), sled or a postgres://USER@HOST:PORT/DB URL"
+            )),
         }
     }
 }
@@ -177,9 +203,13 @@ impl std::str::FromStr for Backend {
 /// The file redb keeps inside the data directory.
 pub const REDB_FILE: &str = "placedb.redb";
 
-/// Opens the chosen backend in `dir`. A directory that holds the other backend's data
-/// is refused with what to do, rather than silently starting an empty map set.
+/// Opens the chosen backend in `dir` (PostgreSQL keeps nothing there but the import
+/// spool). A directory that holds the other embedded backend's data is refused with
+/// what to do, rather than silently starting an empty map set.
 pub fn open(backend: &Backend, dir: &std::path::Path, cache_bytes: u64) -> Result<Box<dyn Store>> {
+    if let Backend::Postgres(url) = backend {
+        return Ok(Box::new(PostgresStore::open(url)?));
+    }
     let has_sled = dir.join("conf").is_file() && dir.join("db").is_file();
     let has_redb = dir.join(REDB_FILE).is_file();
     match backend {
@@ -193,5 +223,6 @@ pub fn open(backend: &Backend, dir: &std::path::Path, cache_bytes: u64) -> Resul
         ))),
         Backend::Redb => Ok(Box::new(RedbStore::open(&dir.join(REDB_FILE), cache_bytes)?)),
         Backend::Sled => Ok(Box::new(SledStore::open(dir, cache_bytes)?)),
+        Backend::Postgres(_) => unreachable!("opened above"),
     }
 }

@@ -2,7 +2,7 @@
 //! model): each test is a function over a [`Fixture`], and `conformance!` runs all of
 //! them against redb, sled and the in-memory store.
 
-use super::{Commit, Event, MemStore, RedbStore, SledStore, Store, StoredMap, StoredRobot};
+use super::{Commit, Event, MemStore, PostgresStore, RedbStore, SledStore, Store, StoredMap, StoredRobot};
 use crate::model::{Channel, EventKind, LocalSchema, MapSchema, Metric, Place, RerankParams};
 use std::sync::Arc;
 
@@ -26,6 +26,59 @@ impl Fixture for Sled {
         Arc::new(SledStore::open(self.0.path(), 8 << 20).unwrap())
     }
 }
+/// A fresh database on the server `PLACEDB_TEST_POSTGRES` names, dropped afterwards;
+/// every `open` is a new store with new connections.
+struct Postgres {
+    admin: String,
+    url: String,
+    db: String,
+}
+
+impl Postgres {
+    /// `None` (and a loud line) when `PLACEDB_TEST_POSTGRES` is not set.
+    fn new() -> Option<Self> {
+        let Ok(admin) = std::env::var("PLACEDB_TEST_POSTGRES") else {
+            eprintln!(
+                "SKIPPED: set PLACEDB_TEST_POSTGRES=postgres://USER@HOST:PORT/DB to run the PostgreSQL conformance tests"
+            );
+            return None;
+        };
+        let db = format!("placedb_t_{:016x}", rand::random::<u64>());
+        let mut c = ::postgres::Client::connect(&admin, ::postgres::NoTls).expect("connect to PLACEDB_TEST_POSTGRES");
+        c.batch_execute(&format!("CREATE DATABASE {db}")).unwrap();
+        let url = with_database(&admin, &db);
+        Some(Postgres { admin, url, db })
+    }
+}
+
+/// `url` with its database name replaced (query parameters kept).
+fn with_database(url: &str, db: &str) -> String {
+    let (base, query) = url.split_once('?').map_or((url, None), |(b, q)| (b, Some(q)));
+    let host_end = base.find("://").map_or(0, |i| i + 3);
+    let base = match base[host_end..].find('/') {
+        Some(slash) => &base[..host_end + slash],
+        None => base,
+    };
+    match query {
+        Some(q) => format!("{base}/{db}?{q}"),
+        None => format!("{base}/{db}"),
+    }
+}
+
+impl Fixture for Postgres {
+    fn open(&self) -> Arc<dyn Store> {
+        Arc::new(PostgresStore::open(&format!("{}?pool_size=4", self.url)).unwrap())
+    }
+}
+
+impl Drop for Postgres {
+    fn drop(&mut self) {
+        if let Ok(mut c) = ::postgres::Client::connect(&self.admin, ::postgres::NoTls) {
+            let _ = c.batch_execute(&format!("DROP DATABASE IF EXISTS {} WITH (FORCE)", self.db));
+        }
+    }
+}
+
 impl Fixture for Mem {
     fn open(&self) -> Arc<dyn Store> {
         self.0.clone()
@@ -290,6 +343,21 @@ macro_rules! conformance {
 conformance!(redb, Redb(tempfile::tempdir().unwrap()));
 conformance!(sled, Sled(tempfile::tempdir().unwrap()));
 conformance!(mem, Mem(Arc::new(MemStore::new())));
+// Skipped (with a line on stderr) unless PLACEDB_TEST_POSTGRES names a server.
+conformance!(
+    postgres,
+    match Postgres::new() {
+        Some(f) => f,
+        None => return,
+    }
+);
+
+#[test]
+fn postgres_urls_get_a_database_of_their_own() {
+    assert_eq!(with_database("postgres://root@127.0.0.1:5432/test", "x"), "postgres://root@127.0.0.1:5432/x");
+    assert_eq!(with_database("postgresql://u:p@h/test?sslmode=disable", "x"), "postgresql://u:p@h/x?sslmode=disable");
+    assert_eq!(with_database("postgres://u@h:1", "x"), "postgres://u@h:1/x");
+}
 
 #[test]
 fn redb_chunks_keep_the_file_near_the_payload() {

@@ -1,0 +1,503 @@
+//! The PostgreSQL backend: `--store postgres://USER@HOST:PORT/DB` (or `postgresql://`).
+//! One node for now (issue #15); the schema is laid out for several nodes on one
+//! database.
+//!
+//! Client: the synchronous `postgres` crate. The [`Store`] trait is blocking and is
+//! called from `spawn_blocking` and engine threads, so a blocking client fits it without
+//! a runtime of our own; `postgres` wraps `tokio-postgres` with a current-thread runtime
+//! per connection, polled only while a call runs. Such a connection must not be dropped
+//! inside an async context (its `Drop` blocks on that runtime), so the pool drops its
+//! idle connections on a plain thread. A small pool (`Pool`) keeps at most `pool_size`
+//! connections (URL parameter `pool_size`, default 16, stripped before the URL is
+//! handed to the driver), each with its own prepared-statement cache. A connection that
+//! failed (I/O, closed, FATAL) is dropped and the next call connects afresh; a read, or
+//! a write whose `BEGIN` failed, is retried once on a new connection. Connections idle
+//! for over a second are checked (`is_valid`) before reuse, so a PostgreSQL restart
+//! costs a reconnect, not an error.
+//!
+//! Schema (`MIGRATIONS`, applied at start-up in one transaction under an advisory lock,
+//! the version recorded in `placedb_schema_version`): `maps` (name → uid, `MapRecord`,
+//! counters, byte count, importing flag) and, keyed by the map's uid so that a map
+//! deleted and created again never sees old rows (and a node with a stale uid cannot
+//! write into the new incarnation), `places` ((uid, id) → seq, `PlaceRecord`; index on
+//! (uid, seq)), `local_features` ((uid, id) → one `LocalRecord` per place, STORAGE
+//! EXTERNAL: TOAST stores it out of line without trying to compress float data),
+//! `events` ((uid, seq) → time, `EventRecord`) and `robots` ((uid, robot id) →
+//! `RobotRecord`). The per-map tables reference `maps(uid)` ON DELETE CASCADE, so a
+//! DeleteMap is one statement. Records are the prost records the embedded stores use.
+//!
+//! Semantics: every `stage` is one committed transaction (durable: the connection sets
+//! `synchronous_commit = on`), so `sync` has nothing left to do; a stage takes its map
+//! row `FOR UPDATE`, which orders writers of one map. A [`MapView`] holds a
+//! `REPEATABLE READ READ ONLY` transaction on a connection of its own.
+
+mod pool;
+mod schema;
+
+use super::records::{EventRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
+use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use crate::model::Place;
+use pool::{be, Conn, Mode, PgResult, Pool, Session, SNAPSHOT};
+use postgres::{Config, Row};
+use prost::Message;
+use std::cell::RefCell;
+use std::time::Duration;
+
+/// Places read per round trip when walking a map.
+const PAGE: i64 = 512;
+
+const MAP: &str = "SELECT m.name, m.uid, m.record, m.next_id, m.last_seq, m.importing, \
+     coalesce((SELECT min(e.seq) FROM events e WHERE e.map_uid = m.uid), m.last_seq + 1) \
+     FROM maps m WHERE m.name = $1";
+const MAPS: &str = "SELECT m.name, m.uid, m.record, m.next_id, m.last_seq, m.importing, \
+     coalesce((SELECT min(e.seq) FROM events e WHERE e.map_uid = m.uid), m.last_seq + 1) \
+     FROM maps m ORDER BY m.name COLLATE \"C\"";
+const GET_PLACE: &str = "SELECT p.id, p.record, NULL::bytea FROM places p JOIN maps m ON m.uid = p.map_uid \
+     WHERE m.name = $1 AND p.id = $2";
+const GET_PLACE_LOCAL: &str = "SELECT p.id, p.record, l.record FROM places p JOIN maps m ON m.uid = p.map_uid \
+     LEFT JOIN local_features l ON l.map_uid = p.map_uid AND l.id = p.id WHERE m.name = $1 AND p.id = $2";
+const PAGE_PLACES: &str = "SELECT p.id, p.record, NULL::bytea FROM places p JOIN maps m ON m.uid = p.map_uid \
+     WHERE m.name = $1 AND p.id > $2 ORDER BY p.id LIMIT $3";
+const PAGE_PLACES_LOCAL: &str = "SELECT p.id, p.record, l.record FROM places p JOIN maps m ON m.uid = p.map_uid \
+     LEFT JOIN local_features l ON l.map_uid = p.map_uid AND l.id = p.id \
+     WHERE m.name = $1 AND p.id > $2 ORDER BY p.id LIMIT $3";
+const ROBOTS: &str = "SELECT r.record FROM robots r JOIN maps m ON m.uid = r.map_uid WHERE m.name = $1 \
+     ORDER BY r.robot_id COLLATE \"C\"";
+/// The map row, locked: writers of one map (on any node) go one at a time.
+const LOCK_MAP: &str = "SELECT uid FROM maps WHERE name = $1 FOR UPDATE";
+
+fn corrupt(map: &str, key: impl std::fmt::Display, reason: impl std::fmt::Display) -> StoreError {
+    StoreError::Corrupt { map: map.to_string(), key: key.to_string(), reason: reason.to_string() }
+}
+
+fn decode<M: Message + Default>(map: &str, key: impl std::fmt::Display, bytes: &[u8]) -> Result<M> {
+    M::decode(bytes).map_err(|e| corrupt(map, key, e))
+}
+
+fn no_map(map: &str) -> StoreError {
+    StoreError::Backend(format!("no map {map:?} in the store"))
+}
+
+/// Ids and seqs stay below 2^63 (the engine refuses larger ids), so BIGINT holds them.
+fn sql_u64(v: u64) -> i64 {
+    v.min(i64::MAX as u64) as i64
+}
+
+/// Key plus value bytes of a row, for the map's byte count (as the redb store counts).
+fn row_bytes(key: usize, value: &[u8]) -> i64 {
+    (key + value.len()) as i64
+}
+
+fn stored_map(row: &Row) -> Result<StoredMap> {
+    let name: String = row.get(0);
+    let rec: MapRecord = decode(&name, "maps.record", row.get::<_, &[u8]>(2))?;
+    let schema = rec.schema().ok_or_else(|| corrupt(&name, "maps.record", "unknown metric in schema"))?;
+    Ok(StoredMap {
+        schema,
+        created_ns: rec.created_ns,
+        uid: row.get::<_, i64>(1) as u64,
+        next_id: row.get::<_, i64>(3) as u64,
+        last_seq: row.get::<_, i64>(4) as u64,
+        first_seq: row.get::<_, i64>(6) as u64,
+        importing: row.get(5),
+        name,
+    })
+}
+
+/// A place from `(id, record, local record or NULL)`.
+fn place_of(map: &str, row: &Row) -> Result<Place> {
+    let id = row.get::<_, i64>(0);
+    let mut place = decode::<PlaceRecord>(map, format_args!("place {id}"), row.get::<_, &[u8]>(1))?.into_place();
+    if let Some(local) = row.get::<_, Option<&[u8]>>(2) {
+        let key = format!("local {id}");
+        decode::<LocalRecord>(map, &key, local)?.fill(&mut place).map_err(|r| corrupt(map, &key, r))?;
+    }
+    Ok(place)
+}
+
+fn robot_of(map: &str, row: &Row) -> Result<StoredRobot> {
+    let rec: RobotRecord = decode(map, "robot", row.get::<_, &[u8]>(0))?;
+    let secret_hash = rec
+        .secret_hash
+        .as_slice()
+        .try_into()
+        .map_err(|_| corrupt(map, &rec.robot_id, "robot secret hash is not 32 bytes"))?;
+    Ok(StoredRobot { robot_id: rec.robot_id, secret_hash, created_ns: rec.created_ns })
+}
+
+fn read_place(s: &mut Session<'_>, map: &str, id: u64, with_local: bool) -> PgResult<Result<Option<Place>>> {
+    let row = s.query_opt(if with_local { GET_PLACE_LOCAL } else { GET_PLACE }, &[&map, &sql_u64(id)])?;
+    Ok(row.map(|r| place_of(map, &r)).transpose())
+}
+
+fn read_robots(s: &mut Session<'_>, map: &str) -> PgResult<Result<Vec<StoredRobot>>> {
+    Ok(s.query(ROBOTS, &[&map])?.iter().map(|r| robot_of(map, r)).collect())
+}
+
+/// Every place of `map` in id order, a page per round trip (inside a snapshot, so the
+/// pages agree with each other).
+fn walk(
+    s: &mut Session<'_>,
+    map: &str,
+    with_local: bool,
+    f: &mut dyn FnMut(Place) -> Result<()>,
+) -> PgResult<Result<()>> {
+    let mut after = 0i64;
+    loop {
+        let rows = s.query(if with_local { PAGE_PLACES_LOCAL } else { PAGE_PLACES }, &[&map, &after, &PAGE])?;
+        for row in &rows {
+            if let Err(e) = place_of(map, row).and_then(&mut *f) {
+                return Ok(Err(e));
+            }
+        }
+        match rows.last() {
+            Some(last) if rows.len() as i64 == PAGE => after = last.get(0),
+            _ => return Ok(Ok(())),
+        }
+    }
+}
+
+pub struct PostgresStore {
+    pool: Pool,
+}
+
+impl PostgresStore {
+    /// Connects to `url` (which may carry a `pool_size` parameter) and brings the
+    /// schema up to date.
+    pub fn open(url: &str) -> Result<Self> {
+        let (url, max) = pool::split_pool_size(url).map_err(StoreError::Backend)?;
+        let mut config: Config = url.parse().map_err(be)?;
+        if config.get_connect_timeout().is_none() {
+            config.connect_timeout(Duration::from_secs(10));
+        }
+        config.application_name("placedb");
+        let store = PostgresStore { pool: Pool::new(config, max) };
+        store.pool.run_r(Mode::Write, schema::migrate)?;
+        Ok(store)
+    }
+
+    /// A connection in a snapshot transaction, for a view or a walk of a map.
+    fn snapshot(&self) -> Result<Conn> {
+        let mut conn = self.pool.get()?;
+        match conn.batch(SNAPSHOT) {
+            Ok(()) => Ok(conn),
+            Err(e) => {
+                self.pool.discard(conn);
+                Err(be(e))
+            }
+        }
+    }
+}
+
+impl Store for PostgresStore {
+    fn maps(&self) -> Result<Vec<StoredMap>> {
+        let rows = self.pool.run(Mode::Read, |s| s.query(MAPS, &[]))?;
+        let mut out = Vec::new();
+        for row in &rows {
+            let map = stored_map(row)?;
+            if map.importing {
+                // An import that never finished was never visible, so it goes.
+                // TODO(multi-node): only imports of a node that is gone.
+                tracing::warn!(map = map.name, "dropping a map whose snapshot import did not finish");
+                self.delete_map(&map.name)?;
+            } else {
+                out.push(map);
+            }
+        }
+        Ok(out)
+    }
+
+    fn create_map(&self, map: &StoredMap) -> Result<bool> {
+        let rec = MapRecord { uid: map.uid, ..MapRecord::new(&map.name, &map.schema, map.created_ns) };
+        let rec = rec.encode_to_vec();
+        let n = self.pool.run(Mode::Write, |s| {
+            s.execute(
+                "INSERT INTO maps (name, uid, record, next_id, last_seq, importing) VALUES ($1, $2, $3, $4, $5, $6) \
+                 ON CONFLICT (name) DO NOTHING",
+                &[&map.name, &(map.uid as i64), &rec, &sql_u64(map.next_id), &sql_u64(map.last_seq), &map.importing],
+            )
+        })?;
+        Ok(n == 1)
+    }
+
+    fn finish_import(&self, name: &str) -> Result<()> {
+        let n =
+            self.pool.run(Mode::Write, |s| s.execute("UPDATE maps SET importing = false WHERE name = $1", &[&name]))?;
+        if n == 0 {
+            return Err(StoreError::Backend(format!("map {name:?} vanished during import")));
+        }
+        Ok(())
+    }
+
+    fn delete_map(&self, name: &str) -> Result<bool> {
+        // Every per-map row goes with it (ON DELETE CASCADE), in the same transaction.
+        Ok(self.pool.run(Mode::Write, |s| s.execute("DELETE FROM maps WHERE name = $1", &[&name]))? == 1)
+    }
+
+    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()> {
+        let mut conn = self.snapshot()?;
+        let walked = walk(&mut conn.session(), map, false, &mut |p| {
+            f(p);
+            Ok(())
+        });
+        match walked.and_then(|r| conn.batch("COMMIT").map(|_| r)) {
+            Ok(r) => {
+                self.pool.put(conn);
+                r
+            }
+            Err(e) => {
+                self.pool.discard(conn);
+                Err(be(e))
+            }
+        }
+    }
+
+    fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+        self.pool.run_r(Mode::Read, |s| read_place(s, map, id, with_local))
+    }
+
+    fn stage(&self, map: &str, c: &Commit<'_>) -> Result<()> {
+        // Encoded once, outside the transaction (a retry after a failed BEGIN reuses it).
+        let ids: Vec<i64> = c.adds.iter().map(|p| p.id as i64).collect();
+        let seqs: Vec<i64> = c.adds.iter().map(|p| p.seq as i64).collect();
+        let recs: Vec<Vec<u8>> = c.adds.iter().map(|p| PlaceRecord::from_place(p).encode_to_vec()).collect();
+        let (mut local_ids, mut locals, mut bare) = (Vec::new(), Vec::new(), Vec::new());
+        for p in c.adds {
+            match LocalRecord::from_place(p) {
+                Some(l) => {
+                    local_ids.push(p.id as i64);
+                    locals.push(l.encode_to_vec());
+                }
+                None => bare.push(p.id as i64),
+            }
+        }
+        let ev_seqs: Vec<i64> = c.events.iter().map(|e| e.seq as i64).collect();
+        let ev_times: Vec<i64> = c.events.iter().map(|e| e.time_ns).collect();
+        let ev_recs: Vec<Vec<u8>> = c.events.iter().map(|e| EventRecord::new(e).encode_to_vec()).collect();
+        let deletes: Vec<i64> = c.deletes.iter().map(|&id| sql_u64(id)).collect();
+        let delta: i64 = recs.iter().map(|r| row_bytes(16, r)).sum::<i64>()
+            + locals.iter().map(|r| row_bytes(16, r)).sum::<i64>()
+            + ev_recs.iter().map(|r| row_bytes(16, r)).sum::<i64>();
+        self.pool.run_r(Mode::Write, |s| {
+            let Some(row) = s.query_opt(LOCK_MAP, &[&map])? else { return Ok(Err(no_map(map))) };
+            let uid: i64 = row.get(0);
+            if !ids.is_empty() {
+                s.execute(
+                    "INSERT INTO places (map_uid, id, seq, record) SELECT $1::int8, * FROM unnest($2::int8[], $3::int8[], $4::bytea[]) \
+                     ON CONFLICT (map_uid, id) DO UPDATE SET seq = excluded.seq, record = excluded.record",
+                    &[&uid, &ids, &seqs, &recs],
+                )?;
+            }
+            if !local_ids.is_empty() {
+                s.execute(
+                    "INSERT INTO local_features (map_uid, id, record) SELECT $1::int8, * FROM unnest($2::int8[], $3::bytea[]) \
+                     ON CONFLICT (map_uid, id) DO UPDATE SET record = excluded.record",
+                    &[&uid, &local_ids, &locals],
+                )?;
+            }
+            // A place stored again without local features loses the old ones (and deletes
+            // give their bytes back).
+            let mut freed = 0i64;
+            for gone in [&bare, &deletes] {
+                if gone.is_empty() {
+                    continue;
+                }
+                let del_local = s.query_one(
+                    "WITH d AS (DELETE FROM local_features WHERE map_uid = $1 AND id = ANY($2::int8[]) RETURNING octet_length(record) AS n) \
+                     SELECT coalesce(sum(n + 16), 0)::int8 FROM d",
+                    &[&uid, gone],
+                )?;
+                freed += del_local.get::<_, i64>(0);
+            }
+            if !deletes.is_empty() {
+                let del = s.query_one(
+                    "WITH d AS (DELETE FROM places WHERE map_uid = $1 AND id = ANY($2::int8[]) RETURNING octet_length(record) AS n) \
+                     SELECT coalesce(sum(n + 16), 0)::int8 FROM d",
+                    &[&uid, &deletes],
+                )?;
+                freed += del.get::<_, i64>(0);
+            }
+            if !ev_seqs.is_empty() {
+                s.execute(
+                    "INSERT INTO events (map_uid, seq, time_ns, record) SELECT $1::int8, * FROM unnest($2::int8[], $3::int8[], $4::bytea[])",
+                    &[&uid, &ev_seqs, &ev_times, &ev_recs],
+                )?;
+            }
+            s.execute(
+                "UPDATE maps SET next_id = $2, last_seq = $3, bytes = greatest(bytes + $4, 0) WHERE uid = $1",
+                &[&uid, &sql_u64(c.next_id), &sql_u64(c.last_seq), &(delta - freed)],
+            )?;
+            Ok(Ok(()))
+        })
+    }
+
+    fn sync(&self) -> Result<()> {
+        // Every stage was a committed transaction with synchronous_commit on.
+        Ok(())
+    }
+
+    fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+        let rows = self.pool.run(Mode::Read, |s| {
+            s.query(
+                "SELECT e.seq, e.record FROM events e JOIN maps m ON m.uid = e.map_uid \
+                 WHERE m.name = $1 AND e.seq > $2 ORDER BY e.seq LIMIT $3",
+                &[&map, &sql_u64(after_seq), &(limit.min(i64::MAX as usize) as i64)],
+            )
+        })?;
+        rows.iter()
+            .map(|r| {
+                let seq = r.get::<_, i64>(0) as u64;
+                let rec: EventRecord = decode(map, format_args!("event {seq}"), r.get::<_, &[u8]>(1))?;
+                rec.into_event(seq).map_err(|e| corrupt(map, format_args!("event {seq}"), e))
+            })
+            .collect()
+    }
+
+    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+        self.pool.run_r(Mode::Write, |s| {
+            let Some(row) = s.query_opt("SELECT uid, last_seq FROM maps WHERE name = $1 FOR UPDATE", &[&map])? else {
+                return Ok(Err(no_map(map)));
+            };
+            let (uid, last_seq): (i64, i64) = (row.get(0), row.get(1));
+            // The oldest event kept: the first neither below the count bound nor known old.
+            let keep = s.query_opt(
+                "SELECT seq FROM events WHERE map_uid = $1 AND seq >= $2 AND (time_ns = 0 OR time_ns >= $3) \
+                 ORDER BY seq LIMIT 1",
+                &[&uid, &sql_u64(below_seq), &older_than_ns],
+            )?;
+            let keep: i64 = keep.map_or(last_seq + 1, |r| r.get(0));
+            let freed = s.query_one(
+                "WITH d AS (DELETE FROM events WHERE map_uid = $1 AND seq < $2 RETURNING octet_length(record) AS n) \
+                 SELECT coalesce(sum(n + 16), 0)::int8 FROM d",
+                &[&uid, &keep],
+            )?;
+            s.execute(
+                "UPDATE maps SET bytes = greatest(bytes - $2, 0) WHERE uid = $1",
+                &[&uid, &freed.get::<_, i64>(0)],
+            )?;
+            Ok(Ok(keep as u64))
+        })
+    }
+
+    fn bytes_on_disk(&self, map: &str) -> Result<u64> {
+        let row = self.pool.run(Mode::Read, |s| s.query_opt("SELECT bytes FROM maps WHERE name = $1", &[&map]))?;
+        Ok(row.map_or(0, |r| r.get::<_, i64>(0) as u64))
+    }
+
+    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>> {
+        let mut conn = self.snapshot()?;
+        // The first read fixes the snapshot: the view sees the map as of now.
+        let row = conn.session().query_opt(MAP, &[&map]);
+        match row {
+            Ok(Some(row)) => match stored_map(&row) {
+                Ok(m) => Ok(Some(Box::new(PostgresView { pool: &self.pool, conn: RefCell::new(Some(conn)), map: m }))),
+                Err(e) => {
+                    let _ = conn.batch("ROLLBACK");
+                    self.pool.put(conn);
+                    Err(e)
+                }
+            },
+            Ok(None) => {
+                let _ = conn.batch("ROLLBACK");
+                self.pool.put(conn);
+                Ok(None)
+            }
+            Err(e) => {
+                self.pool.discard(conn);
+                Err(be(e))
+            }
+        }
+    }
+
+    fn consistent_views(&self) -> bool {
+        true
+    }
+
+    fn put_robot(&self, map: &str, r: &StoredRobot) -> Result<bool> {
+        let rec =
+            RobotRecord { robot_id: r.robot_id.clone(), secret_hash: r.secret_hash.to_vec(), created_ns: r.created_ns };
+        let rec = rec.encode_to_vec();
+        let n = self.pool.run(Mode::Write, |s| {
+            s.execute(
+                "INSERT INTO robots (map_uid, robot_id, record) SELECT uid, $2, $3 FROM maps WHERE name = $1 \
+                 ON CONFLICT (map_uid, robot_id) DO NOTHING",
+                &[&map, &r.robot_id, &rec],
+            )
+        })?;
+        Ok(n == 1)
+    }
+
+    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>> {
+        let row = self.pool.run(Mode::Read, |s| {
+            s.query_opt(
+                "SELECT r.record FROM robots r JOIN maps m ON m.uid = r.map_uid WHERE m.name = $1 AND r.robot_id = $2",
+                &[&map, &robot_id],
+            )
+        })?;
+        row.map(|r| robot_of(map, &r)).transpose()
+    }
+
+    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>> {
+        self.pool.run_r(Mode::Read, |s| read_robots(s, map))
+    }
+
+    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
+        let n = self.pool.run(Mode::Write, |s| {
+            s.execute(
+                "DELETE FROM robots r USING maps m WHERE m.uid = r.map_uid AND m.name = $1 AND r.robot_id = $2",
+                &[&map, &robot_id],
+            )
+        })?;
+        Ok(n == 1)
+    }
+}
+
+/// A `REPEATABLE READ READ ONLY` transaction on a connection of its own, ended (and
+/// the connection given back) when the view is dropped.
+struct PostgresView<'a> {
+    pool: &'a Pool,
+    conn: RefCell<Option<Conn>>,
+    map: StoredMap,
+}
+
+impl PostgresView<'_> {
+    fn with<T>(&self, f: impl FnOnce(&mut Session<'_>) -> PgResult<Result<T>>) -> Result<T> {
+        let mut conn = self.conn.borrow_mut();
+        let c = conn.as_mut().ok_or_else(|| StoreError::Backend("the view's connection failed".into()))?;
+        match f(&mut c.session()) {
+            Ok(r) => r,
+            Err(e) => {
+                if let Some(c) = conn.take() {
+                    self.pool.discard(c);
+                }
+                Err(be(e))
+            }
+        }
+    }
+}
+
+impl Drop for PostgresView<'_> {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.conn.get_mut().take() {
+            match c.batch("ROLLBACK") {
+                Ok(()) => self.pool.put(c),
+                Err(_) => self.pool.discard(c),
+            }
+        }
+    }
+}
+
+impl MapView for PostgresView<'_> {
+    fn map(&self) -> &StoredMap {
+        &self.map
+    }
+    fn robots(&self) -> Result<Vec<StoredRobot>> {
+        self.with(|s| read_robots(s, &self.map.name))
+    }
+    fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()> {
+        self.with(|s| walk(s, &self.map.name, with_local, f))
+    }
+    fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
+        self.with(|s| read_place(s, &self.map.name, id, with_local))
+    }
+}
