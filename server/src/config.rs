@@ -26,6 +26,8 @@ pub struct Config {
     pub retain_days: f64,
     /// `Localize` skips the robot's own places this many seconds old or newer by default.
     pub exclude_recent_s: f64,
+    /// Open `Watch` streams allowed at once; the next is refused with RESOURCE_EXHAUSTED.
+    pub max_watch_streams: usize,
     /// With a token set, every request must authenticate (see README, "Access").
     pub admin_token: Option<String>,
     pub limits: Limits,
@@ -44,6 +46,7 @@ impl Default for Config {
             retain_events: 1_000_000,
             retain_days: 30.0,
             exclude_recent_s: 30.0,
+            max_watch_streams: 256,
             admin_token: None,
             limits: Limits::default(),
         }
@@ -64,6 +67,7 @@ pub struct FileConfig {
     pub retain_events: Option<u64>,
     pub retain_days: Option<f64>,
     pub exclude_recent_s: Option<f64>,
+    pub max_watch_streams: Option<usize>,
     pub auth: Option<FileAuth>,
     pub limits: Option<FileLimits>,
 }
@@ -118,6 +122,9 @@ pub struct Overrides {
     /// Seconds of a robot's own recent places that Localize skips by default [default: 30].
     #[arg(long, env = "PLACEDB_EXCLUDE_RECENT_S")]
     pub exclude_recent_s: Option<f64>,
+    /// Open `Watch` streams allowed at once (the next is refused with RESOURCE_EXHAUSTED) [default: 256].
+    #[arg(long, env = "PLACEDB_MAX_WATCH_STREAMS")]
+    pub max_watch_streams: Option<usize>,
     /// Admin token; when set, every request must carry `authorization: Bearer <token>`
     /// (admin or a robot token). Prefer the env var over the flag (flags show in `ps`).
     #[arg(long, env = "PLACEDB_ADMIN_TOKEN", hide_env_values = true)]
@@ -163,6 +170,7 @@ impl Config {
             retain_events: over.retain_events.or(fc.retain_events).unwrap_or(d.retain_events),
             retain_days: over.retain_days.or(fc.retain_days).unwrap_or(d.retain_days),
             exclude_recent_s: over.exclude_recent_s.or(fc.exclude_recent_s).unwrap_or(d.exclude_recent_s),
+            max_watch_streams: over.max_watch_streams.or(fc.max_watch_streams).unwrap_or(d.max_watch_streams),
             admin_token: over.admin_token.clone().or(fc.auth.and_then(|a| a.admin_token)).filter(|t| !t.is_empty()),
             limits: Limits {
                 max_dim: fl.max_dim.unwrap_or(dl.max_dim),
@@ -186,6 +194,9 @@ impl Config {
         }
         if !(c.retain_days.is_finite() && c.retain_days >= 0.0) {
             return Err(ConfigError::Invalid("retain_days must be a number of days ≥ 0".into()));
+        }
+        if c.max_watch_streams == 0 || c.max_watch_streams > tokio::sync::Semaphore::MAX_PERMITS {
+            return Err(ConfigError::Invalid("max_watch_streams must be at least 1".into()));
         }
         if c.query_threads == 0 {
             return Err(ConfigError::Invalid("query_threads must be at least 1".into()));

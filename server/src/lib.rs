@@ -17,6 +17,10 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use tokio::net::TcpListener;
 
+/// How long a shutdown waits for connections that are still open after every stream of
+/// ours has ended.
+pub const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(10);
+
 /// Why the server could not start or stopped with an error.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
@@ -29,7 +33,8 @@ pub enum ServeError {
 }
 
 /// Opens the data directory, binds both listeners and serves until `shutdown` resolves,
-/// then stops accepting, lets in-flight requests finish and returns. `on_bound` is
+/// then stops accepting, ends open streams with UNAVAILABLE, lets in-flight requests
+/// finish and returns. `on_bound` is
 /// called with the bound gRPC and HTTP addresses before serving starts.
 pub async fn serve(
     config: Config,
@@ -81,10 +86,16 @@ pub async fn serve(
             }
         })
     };
+    // One shutdown signal, fanned out to both servers, the open streams and the health
+    // service.
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let shared = api::Shared {
         engine: engine.clone(),
         metrics: Arc::new(metrics::Metrics::default()),
         admin_hash: config.admin_token.as_deref().map(|t| auth::hash(t.as_bytes())),
+        shutdown: stop_rx.clone(),
+        watch_streams: Arc::new(tokio::sync::Semaphore::new(config.max_watch_streams)),
+        max_watch_streams: config.max_watch_streams,
     };
     let grpc_listener = TcpListener::bind(config.grpc_addr)
         .await
@@ -96,8 +107,6 @@ pub async fn serve(
     let http_addr = http_listener.local_addr().map_err(|e| ServeError::Runtime(e.to_string()))?;
     on_bound(grpc_addr, http_addr);
 
-    // One shutdown signal, fanned out to both servers.
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     tokio::spawn(async move {
         shutdown.await;
         let _ = stop_tx.send(true);
@@ -106,9 +115,34 @@ pub async fn serve(
         let _ = rx.wait_for(|v| *v).await;
     };
 
+    // grpc.health.v1.Health: SERVING for "" and placedb.v1.PlaceDb until shutdown starts.
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<api::grpc::Server>().await;
+    health.set_service_status("", tonic_health::ServingStatus::Serving).await;
+    tokio::spawn({
+        let stop = stopped(stop_rx.clone());
+        async move {
+            stop.await;
+            health.set_not_serving::<api::grpc::Server>().await;
+            health.set_service_status("", tonic_health::ServingStatus::NotServing).await;
+        }
+    });
+    // Server reflection, v1 and v1alpha, so `grpcurl list` works without the .proto.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(placedb_proto::v1::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection().build_v1().map_err(|e| ServeError::Runtime(format!("reflection: {e}")))?;
+    let reflection_v1alpha =
+        reflection().build_v1alpha().map_err(|e| ServeError::Runtime(format!("reflection: {e}")))?;
+
     let grpc = tonic::transport::Server::builder()
         .layer(tower::util::MapResponseLayer::new(api::grpc::oversize_to_resource_exhausted))
         .add_service(api::grpc::service(shared.clone(), config.max_request_bytes))
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         // Small request/response exchanges: without TCP_NODELAY, Nagle plus delayed ACKs
         // add ~40 ms to every query.
         .serve_with_incoming_shutdown(
@@ -116,8 +150,21 @@ pub async fn serve(
             stopped(stop_rx.clone()),
         );
     let http = axum::serve(http_listener, api::http::router(shared.clone(), config.max_request_bytes))
-        .with_graceful_shutdown(stopped(stop_rx));
-    let (g, h) = tokio::join!(grpc, http);
+        .with_graceful_shutdown(stopped(stop_rx.clone()));
+    // Our own streams end at once on shutdown (UNAVAILABLE); anything else still open
+    // (a health Watch, a client not reading an export) gets SHUTDOWN_GRACE, then the
+    // process stops without it. Requests running on the blocking pool still finish.
+    let grace = async move {
+        stopped(stop_rx).await;
+        tokio::time::sleep(SHUTDOWN_GRACE).await;
+    };
+    let (g, h) = tokio::select! {
+        done = async { tokio::join!(grpc, http) } => done,
+        _ = grace => {
+            tracing::warn!("connections still open {} s after shutdown started; closing them", SHUTDOWN_GRACE.as_secs());
+            (Ok(()), Ok(()))
+        }
+    };
     trimmer.abort();
     g.map_err(|e| ServeError::Runtime(format!("gRPC server: {e}")))?;
     h.map_err(|e| ServeError::Runtime(format!("HTTP server: {e}")))?;

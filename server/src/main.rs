@@ -25,7 +25,8 @@ enum Command {
     /// then PLACEDB_* environment variables, then these flags. With port 0 the server
     /// picks free ports and prints the bound addresses on stdout, one line each:
     /// "grpc listening on ADDR" and "http listening on ADDR". SIGTERM or Ctrl-C stops
-    /// it gracefully (in-flight requests finish; every acknowledged write is on disk).
+    /// it gracefully (in-flight requests finish, open streams end with UNAVAILABLE; every
+    /// acknowledged write is on disk).
     /// PLACEDB_LOG sets the log filter (e.g. debug); PLACEDB_PORTABLE=1 turns off the
     /// AVX-512 re-ranking kernels (the start-up log names the ones in use).
     Serve {
@@ -53,7 +54,7 @@ async fn shutdown_signal() {
     #[cfg(not(unix))]
     let term = std::future::pending::<()>();
     tokio::select! { _ = ctrl_c => {}, _ = term => {} }
-    tracing::info!("shutdown requested; finishing in-flight requests");
+    tracing::info!("shutdown requested; ending open streams, finishing in-flight requests");
 }
 
 fn main() -> ExitCode {

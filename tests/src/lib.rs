@@ -90,6 +90,24 @@ impl Server {
         Client::connect(&self.grpc).await.expect("connect to placedb")
     }
 
+    /// A plain gRPC channel to the server, for services the client does not wrap
+    /// (health, reflection).
+    pub async fn channel(&self) -> tonic::transport::Channel {
+        tonic::transport::Endpoint::from_shared(format!("http://{}", self.grpc))
+            .expect("gRPC address")
+            .connect()
+            .await
+            .expect("connect to placedb")
+    }
+
+    /// Registers `robot` on `map` through the REST face (as `admin`); returns its token.
+    pub async fn register_robot(&self, admin: &str, map: &str, robot: &str) -> String {
+        let body = serde_json::json!({ "robot_id": robot }).to_string();
+        let (status, v) = self.http_as(admin, "POST", &format!("/v1/maps/{map}/robots"), Some(&body)).await;
+        assert_eq!(status, 201, "register {robot} on {map}: {v}");
+        v["token"].as_str().expect("token in the answer").to_string()
+    }
+
     /// `kill -9`: no chance to flush or clean up.
     pub async fn kill9(mut self) {
         self.child.kill().await.expect("SIGKILL placedb");

@@ -1,17 +1,22 @@
 //! The gRPC face (`placedb.v1.PlaceDb`), for SLAM frontends and fleet tools.
 
-use super::{convert, ApiError, Code, Shared};
+use super::{convert, ApiError, Code, Shared, StreamAuth};
 use crate::auth::Identity;
 use crate::engine::snapshot::{ChunkWriter, Spool};
 use placedb_proto::v1 as pb;
 use placedb_proto::v1::place_db_server::{PlaceDb, PlaceDbServer};
 use std::pin::Pin;
+use std::sync::Arc;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
 pub struct GrpcApi {
     shared: Shared,
 }
+
+/// The tonic service type (its name, `placedb.v1.PlaceDb`, is what health reports on).
+pub type Server = PlaceDbServer<GrpcApi>;
 
 /// The tonic service, with the request size limit applied.
 pub fn service(shared: Shared, max_request_bytes: usize) -> PlaceDbServer<GrpcApi> {
@@ -60,11 +65,29 @@ type SnapshotStream = Pin<Box<dyn Stream<Item = Result<pb::SnapshotChunk, Status
 /// A snapshot file as it is produced, chunk by chunk (shared with the REST face).
 pub(super) type Chunks = Pin<Box<dyn Stream<Item = Result<Vec<u8>, ApiError>> + Send>>;
 
+/// Events a `Watch` stream may have queued for a slow client: at most this many, and at
+/// most [`WATCH_BUFFER_BYTES`] of them (an event with local features can be megabytes; a
+/// single larger one still goes, alone).
+pub const WATCH_BUFFER_EVENTS: usize = 8;
+pub const WATCH_BUFFER_BYTES: usize = 8 << 20;
+
+/// How every open stream ends once shutdown has started.
+pub fn shutting_down() -> Status {
+    Status::unavailable(
+        "server shutting down; reconnect to another instance or once it is back (Watch: resume from the last seq seen)",
+    )
+}
+
 impl GrpcApi {
     /// The caller's identity from the `authorization` metadata.
     async fn who<T>(&self, req: &Request<T>) -> Result<Identity, Status> {
+        Ok(self.auth(req).await?.who)
+    }
+
+    /// The caller's identity and what it authenticated with, for streams that re-check it.
+    async fn auth<T>(&self, req: &Request<T>) -> Result<StreamAuth, Status> {
         let header = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
-        Ok(self.shared.identify(header).await?)
+        Ok(self.shared.authenticate(header).await?)
     }
 
     async fn call<T, F>(&self, method: &str, f: F) -> Result<Response<T>, Status>
@@ -164,9 +187,17 @@ impl PlaceDb for GrpcApi {
     type WatchStream = EventStream;
 
     async fn watch(&self, req: Request<pb::WatchRequest>) -> Result<Response<Self::WatchStream>, Status> {
-        let who = self.who(&req).await?;
+        // Subscribed before the token is checked, so no revocation falls in between.
+        let revocations = self.shared.engine.revocations();
+        let auth = self.auth(&req).await?;
         let req = req.into_inner();
-        who.require_map(&req.map).map_err(ApiError::from)?;
+        auth.who.require_map(&req.map).map_err(ApiError::from)?;
+        let n = self.shared.max_watch_streams;
+        let slot = self.shared.watch_streams.clone().try_acquire_owned().map_err(|_| {
+            Status::resource_exhausted(format!(
+                "max_watch_streams: {n} Watch streams are open, the most this server allows; close one or raise max_watch_streams"
+            ))
+        })?;
         let map = req.map.clone();
         let (after_seq, uid) = (req.after_seq, req.uid);
         let sub = self
@@ -178,9 +209,14 @@ impl PlaceDb for GrpcApi {
                 Ok(sub)
             })
             .await?;
-        let (tx, out) = tokio::sync::mpsc::channel(64);
-        tokio::spawn(watch_loop(self.shared.clone(), req, sub.events, sub.durable_seq, tx));
-        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(out))))
+        let (tx, out) = tokio::sync::mpsc::channel(WATCH_BUFFER_EVENTS);
+        let out = Budgeted { rx: out };
+        let w = Watcher { shared: self.shared.clone(), req, tx, budget: Arc::new(Semaphore::new(WATCH_BUFFER_BYTES)) };
+        tokio::spawn(async move {
+            let _slot = slot;
+            w.run(sub.events, sub.durable_seq, auth, revocations).await;
+        });
+        Ok(Response::new(Box::pin(out)))
     }
 
     type LocalizeStream = LocalizeStream;
@@ -189,23 +225,36 @@ impl PlaceDb for GrpcApi {
         &self,
         req: Request<Streaming<pb::LocalizeRequest>>,
     ) -> Result<Response<Self::LocalizeStream>, Status> {
-        let who = self.who(&req).await?;
+        let auth = self.auth(&req).await?;
         let mut input = req.into_inner();
         let (tx, out) = tokio::sync::mpsc::channel(16);
         let shared = self.shared.clone();
         tokio::spawn(async move {
             loop {
-                let msg = match input.message().await {
-                    Ok(Some(m)) => m,
-                    Ok(None) => break,
-                    Err(status) => {
-                        let _ = tx.send(Err(status)).await;
+                let msg = tokio::select! {
+                    biased;
+                    _ = shared.shutting_down() => {
+                        let _ = tx.send(Err(shutting_down())).await;
                         break;
                     }
+                    msg = input.message() => match msg {
+                        Ok(Some(m)) => m,
+                        Ok(None) => break,
+                        Err(status) => {
+                            let _ = tx.send(Err(status)).await;
+                            break;
+                        }
+                    },
                 };
-                let who = who.clone();
-                let answer =
-                    shared.call("grpc", "Localize", move |e| localize_one(e, &who, msg)).await.map_err(Status::from);
+                let auth = auth.clone();
+                let answer = shared
+                    .call("grpc", "Localize", move |e| {
+                        // Every keyframe: a token revoked since the stream opened stops it.
+                        auth.recheck(e)?;
+                        localize_one(e, &auth.who, msg)
+                    })
+                    .await
+                    .map_err(Status::from);
                 let failed = answer.is_err();
                 if tx.send(answer).await.is_err() || failed {
                     break;
@@ -299,95 +348,154 @@ pub(super) async fn export_chunks(
     }
 }
 
-/// Events after `req.after_seq`: the log up to `head` (durable at subscription) first,
-/// then live ones; any gap in the live stream (a lagging subscriber, or writers whose
-/// syncs finished out of order) is filled from the log up to the durable seq, so the
-/// client sees every durable seq once, in order, and never a change that could still
-/// be lost.
-async fn watch_loop(
-    shared: Shared,
-    req: pb::WatchRequest,
-    mut rx: tokio::sync::broadcast::Receiver<crate::engine::Event>,
-    head: u64,
-    tx: tokio::sync::mpsc::Sender<Result<pb::MapEvent, Status>>,
-) {
-    use tokio::sync::broadcast::error::RecvError;
-    let mut next = req.after_seq;
-    let mut target = head;
-    loop {
-        // Catch up from the log to `target`.
-        while next < target {
-            let map = req.map.clone();
-            let batch = match shared.call("grpc", "Watch.replay", move |e| Ok(e.replay(&map, next, 256)?)).await {
-                Ok(b) => b,
-                Err(err) => {
-                    let _ = tx.send(Err(err.into())).await;
-                    return;
-                }
-            };
-            if batch.first().is_none_or(|ev| ev.seq > target) {
-                break;
-            }
-            for ev in batch {
-                // Logged but not yet durable: it will come live once its writer has synced.
-                if ev.seq > target {
-                    break;
-                }
-                next = ev.seq;
-                if !send_event(&shared, &req, ev, &tx).await {
-                    return;
-                }
-            }
-        }
-        match rx.recv().await {
-            Ok(ev) if ev.seq <= next => {}
-            Ok(ev) if ev.seq == next + 1 => {
-                next = ev.seq;
-                if !send_event(&shared, &req, ev, &tx).await {
-                    return;
-                }
-            }
-            Ok(ev) => target = ev.seq,
-            Err(RecvError::Lagged(_)) => {
-                let map = req.map.clone();
-                match shared.call("grpc", "Watch.head", move |e| Ok(e.durable_seq(&map)?)).await {
-                    Ok(seq) => target = seq,
-                    Err(err) => {
-                        let _ = tx.send(Err(err.into())).await;
-                        return;
-                    }
-                }
-            }
-            Err(RecvError::Closed) => {
-                let _ = tx.send(Err(Status::not_found(format!("map {:?} was deleted", req.map)))).await;
-                return;
-            }
-        }
+/// An event on its way to a `Watch` client with its share of the stream's byte budget.
+type Queued = (Result<pb::MapEvent, Status>, Option<OwnedSemaphorePermit>);
+
+/// The client's end of a `Watch`: hands the events to tonic, releasing each one's share
+/// of the byte budget as it goes.
+struct Budgeted {
+    rx: tokio::sync::mpsc::Receiver<Queued>,
+}
+
+impl Stream for Budgeted {
+    type Item = Result<pb::MapEvent, Status>;
+
+    fn poll_next(mut self: Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> std::task::Poll<Option<Self::Item>> {
+        self.rx.poll_recv(cx).map(|q| q.map(|(item, _share)| item))
     }
 }
 
-/// Sends one event if it passes the robot filter; `false` when the client has gone.
-async fn send_event(
-    shared: &Shared,
-    req: &pb::WatchRequest,
-    ev: crate::engine::Event,
-    tx: &tokio::sync::mpsc::Sender<Result<pb::MapEvent, Status>>,
-) -> bool {
-    if !req.robots.is_empty() && !req.robots.contains(&ev.robot_id) {
-        return true;
+/// The server's end of one `Watch` stream.
+struct Watcher {
+    shared: Shared,
+    req: pb::WatchRequest,
+    tx: tokio::sync::mpsc::Sender<Queued>,
+    /// [`WATCH_BUFFER_BYTES`] permits, one per queued byte.
+    budget: Arc<Semaphore>,
+}
+
+impl Watcher {
+    /// Streams until the client goes, the map is deleted, the caller's token is revoked
+    /// (noticed at the revocation, not at the next event) or shutdown starts; the last
+    /// three end the stream with a status saying so.
+    async fn run(
+        self,
+        rx: tokio::sync::broadcast::Receiver<crate::engine::Event>,
+        head: u64,
+        auth: StreamAuth,
+        revocations: tokio::sync::watch::Receiver<u64>,
+    ) {
+        let end = tokio::select! {
+            biased;
+            _ = self.shared.shutting_down() => Some(shutting_down()),
+            _ = self.tx.closed() => None,
+            status = revoked(&self.shared, &auth, revocations) => Some(status),
+            status = self.events(rx, head) => status,
+        };
+        if let Some(status) = end {
+            // Bounded: a client that has stopped reading must not hold up a shutdown.
+            let _ = tokio::time::timeout(std::time::Duration::from_secs(5), self.tx.send((Err(status), None))).await;
+        }
     }
-    let (map, with_local) = (req.map.clone(), !req.omit_local_features);
-    let seq = ev.seq;
-    let kind = match ev.kind {
-        crate::model::EventKind::Added => pb::EventKind::EventAdded,
-        crate::model::EventKind::Deleted => pb::EventKind::EventDeleted,
-    };
-    let place = shared.call("grpc", "Watch.event", move |e| Ok(e.event_place(&map, &ev, with_local)?)).await;
-    let msg = place
-        .map(|p| pb::MapEvent { seq, kind: kind as i32, place: Some(convert::place_out(p)) })
-        .map_err(Status::from);
-    let failed = msg.is_err();
-    tx.send(msg).await.is_ok() && !failed
+
+    /// Events after `req.after_seq`: the log up to `head` (durable at subscription)
+    /// first, then live ones; any gap in the live stream (a lagging subscriber, or
+    /// writers whose syncs finished out of order) is filled from the log up to the
+    /// durable seq, so the client sees every durable seq once, in order, and never a
+    /// change that could still be lost. Returns the status to end with, `None` when the
+    /// client has gone.
+    async fn events(
+        &self,
+        mut rx: tokio::sync::broadcast::Receiver<crate::engine::Event>,
+        head: u64,
+    ) -> Option<Status> {
+        use tokio::sync::broadcast::error::RecvError;
+        let (shared, req) = (&self.shared, &self.req);
+        let mut next = req.after_seq;
+        let mut target = head;
+        loop {
+            // Catch up from the log to `target`.
+            while next < target {
+                let map = req.map.clone();
+                let batch = match shared.call("grpc", "Watch.replay", move |e| Ok(e.replay(&map, next, 256)?)).await {
+                    Ok(b) => b,
+                    Err(err) => return Some(err.into()),
+                };
+                if batch.first().is_none_or(|ev| ev.seq > target) {
+                    break;
+                }
+                for ev in batch {
+                    // Logged but not yet durable: it will come live once its writer has synced.
+                    if ev.seq > target {
+                        break;
+                    }
+                    next = ev.seq;
+                    if let Err(end) = self.send_event(ev).await {
+                        return end;
+                    }
+                }
+            }
+            match rx.recv().await {
+                Ok(ev) if ev.seq <= next => {}
+                Ok(ev) if ev.seq == next + 1 => {
+                    next = ev.seq;
+                    if let Err(end) = self.send_event(ev).await {
+                        return end;
+                    }
+                }
+                Ok(ev) => target = ev.seq,
+                Err(RecvError::Lagged(_)) => {
+                    let map = req.map.clone();
+                    match shared.call("grpc", "Watch.head", move |e| Ok(e.durable_seq(&map)?)).await {
+                        Ok(seq) => target = seq,
+                        Err(err) => return Some(err.into()),
+                    }
+                }
+                Err(RecvError::Closed) => return Some(Status::not_found(format!("map {:?} was deleted", req.map))),
+            }
+        }
+    }
+
+    /// Queues one event if it passes the robot filter, once the byte budget has room
+    /// for it. `Err(None)` when the client has gone, `Err(status)` to end the stream.
+    async fn send_event(&self, ev: crate::engine::Event) -> Result<(), Option<Status>> {
+        let req = &self.req;
+        if !req.robots.is_empty() && !req.robots.contains(&ev.robot_id) {
+            return Ok(());
+        }
+        let (map, with_local) = (req.map.clone(), !req.omit_local_features);
+        let seq = ev.seq;
+        let kind = match ev.kind {
+            crate::model::EventKind::Added => pb::EventKind::EventAdded,
+            crate::model::EventKind::Deleted => pb::EventKind::EventDeleted,
+        };
+        let place = self
+            .shared
+            .call("grpc", "Watch.event", move |e| Ok(e.event_place(&map, &ev, with_local)?))
+            .await
+            .map_err(|e| Some(e.into()))?;
+        let msg = pb::MapEvent { seq, kind: kind as i32, place: Some(convert::place_out(place)) };
+        let bytes = prost::Message::encoded_len(&msg).clamp(1, WATCH_BUFFER_BYTES) as u32;
+        let share = self.budget.clone().acquire_many_owned(bytes).await.map_err(|_| None)?;
+        self.tx.send((Ok(msg), Some(share))).await.map_err(|_| None)
+    }
+}
+
+/// Resolves with the status to end a stream with once the caller's token no longer
+/// stands; never for the admin or with auth off.
+async fn revoked(shared: &Shared, auth: &StreamAuth, mut revocations: tokio::sync::watch::Receiver<u64>) -> Status {
+    if auth.secret_hash.is_none() {
+        return std::future::pending().await;
+    }
+    loop {
+        if revocations.changed().await.is_err() {
+            return std::future::pending().await;
+        }
+        let a = auth.clone();
+        if let Err(e) = shared.call("grpc", "Watch.auth", move |e| a.recheck(e)).await {
+            return e.into();
+        }
+    }
 }
 
 /// One keyframe of a `Localize` session: query (own recent places excluded by

@@ -19,6 +19,47 @@ pub struct Shared {
     pub metrics: Arc<Metrics>,
     /// SHA-256 of the admin token; `None` means auth is off.
     pub admin_hash: Option<[u8; 32]>,
+    /// Turns `true` once shutdown has started: open streams then end with UNAVAILABLE
+    /// (tonic's graceful shutdown waits for every open stream).
+    pub shutdown: tokio::sync::watch::Receiver<bool>,
+    /// One permit per open `Watch` stream (`max_watch_streams`).
+    pub watch_streams: Arc<tokio::sync::Semaphore>,
+    pub max_watch_streams: usize,
+}
+
+/// What authenticated a stream, kept so that every later step can check that it still
+/// stands: a robot revoked (or revoked and registered again, or its map deleted and
+/// created again) while its stream is open loses the stream too.
+#[derive(Clone, Debug)]
+pub struct StreamAuth {
+    pub who: Identity,
+    /// For a robot: the stored hash its token matched when the stream opened.
+    pub secret_hash: Option<[u8; 32]>,
+}
+
+impl StreamAuth {
+    /// `Ok` while the robot is still registered on its map with the same token hash
+    /// (always for the admin and with auth off). Blocking: one store read.
+    pub fn recheck(&self, e: &Engine) -> Result<(), ApiError> {
+        let (Identity::Robot { map, robot_id }, Some(hash)) = (&self.who, &self.secret_hash) else {
+            return Ok(());
+        };
+        let revoked = |why: String| {
+            ApiError::new(
+                Code::Unauthenticated,
+                format!("token revoked: {why}; this stream ends (reconnect with a valid token)"),
+            )
+        };
+        match e.robot_secret_hash(map, robot_id) {
+            Ok(Some(now)) if auth::constant_time_eq(&now, hash) => Ok(()),
+            Ok(Some(_)) => Err(revoked(format!(
+                "robot {robot_id:?} was revoked and registered again on map {map:?} with a new token"
+            ))),
+            Ok(None) => Err(revoked(format!("robot {robot_id:?} is no longer registered on map {map:?}"))),
+            Err(engine::Error::NotFound(_)) => Err(revoked(format!("map {map:?} was deleted"))),
+            Err(e) => Err(e.into()),
+        }
+    }
 }
 
 /// A status code the two surfaces agree on (gRPC names; HTTP numbers follow CONTRACT.md).
@@ -124,13 +165,25 @@ impl Shared {
         result
     }
 
+    /// Resolves once shutdown has started (at once if it already has).
+    pub async fn shutting_down(&self) {
+        let mut rx = self.shutdown.clone();
+        // An error means the sender is gone, which only happens as the server stops.
+        let _ = rx.wait_for(|stopping| *stopping).await;
+    }
+
     /// Who holds this `authorization` header value. Robot tokens are checked against the
     /// stored hash of their secret (a store read, so it runs on the blocking pool).
     pub async fn identify(&self, header: Option<&str>) -> Result<Identity, ApiError> {
-        let Some(admin) = self.admin_hash else { return Ok(Identity::Open) };
+        Ok(self.authenticate(header).await?.who)
+    }
+
+    /// [`Shared::identify`], keeping the robot's stored hash for later re-checks.
+    pub async fn authenticate(&self, header: Option<&str>) -> Result<StreamAuth, ApiError> {
+        let Some(admin) = self.admin_hash else { return Ok(StreamAuth { who: Identity::Open, secret_hash: None }) };
         let token = auth::bearer(header)?;
         if auth::constant_time_eq(&auth::hash(token.as_bytes()), &admin) {
-            return Ok(Identity::Admin);
+            return Ok(StreamAuth { who: Identity::Admin, secret_hash: None });
         }
         let bad = || ApiError::new(Code::Unauthenticated, "unknown or revoked token");
         let (map, robot_id, secret) = auth::parse_robot_token(token).ok_or_else(bad)?;
@@ -140,7 +193,9 @@ impl Shared {
             .await
             .map_err(|_| ApiError::new(Code::Internal, "token check failed"))?;
         match stored {
-            Ok(Some(h)) if auth::constant_time_eq(&auth::hash(&secret), &h) => Ok(Identity::Robot { map, robot_id }),
+            Ok(Some(h)) if auth::constant_time_eq(&auth::hash(&secret), &h) => {
+                Ok(StreamAuth { who: Identity::Robot { map, robot_id }, secret_hash: Some(h) })
+            }
             Ok(_) | Err(engine::Error::NotFound(_)) => Err(bad()),
             Err(e) => Err(e.into()),
         }

@@ -77,12 +77,17 @@ impl Engine {
         Ok(self.store.events(&live.name, after_seq, limit)?)
     }
 
-    /// The place an event is about: the stored place for an addition (if it still
-    /// exists), otherwise just its id and robot.
+    /// The place an event is about: the stored place for an addition if it is still the
+    /// place that this event added, otherwise just its id and robot. Looked up by id and
+    /// checked by seq: an id deleted and added again holds a newer place (a later seq),
+    /// which must not be passed off as the old event's — that one is "added, since
+    /// deleted".
     pub fn event_place(&self, map: &str, e: &Event, with_local: bool) -> Result<Place> {
         if e.kind == EventKind::Added {
             if let Some(p) = self.store.get_place(map, e.place_id, with_local)? {
-                return Ok(p);
+                if p.seq == e.seq {
+                    return Ok(p);
+                }
             }
         }
         Ok(Place { id: e.place_id, robot_id: e.robot_id.clone(), ..Place::default() })

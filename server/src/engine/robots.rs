@@ -2,6 +2,14 @@
 
 use super::{now_ns, Engine, Error, Result};
 use crate::model::Invalid;
+use std::sync::LazyLock;
+use tokio::sync::watch;
+
+/// Bumped after every revocation so that open robot streams (`Watch`) re-check their
+/// token at once instead of at their next event. Process-wide rather than per engine: a
+/// revocation anywhere makes each open robot stream re-read its own robot record (one
+/// store read); revocations are rare.
+static REVOCATIONS: LazyLock<watch::Sender<u64>> = LazyLock::new(|| watch::Sender::new(0));
 
 impl Engine {
     /// Registers a robot on a map with the hash of its token's secret.
@@ -32,7 +40,14 @@ impl Engine {
         if !self.store.delete_robot(&live.name, robot_id)? {
             return Err(Error::NotFound(format!("robot {robot_id:?} is not registered on map {map:?}")));
         }
+        REVOCATIONS.send_modify(|n| *n += 1);
         Ok(())
+    }
+
+    /// Changes after every revocation (see `REVOCATIONS`); subscribe before checking a
+    /// token so that no revocation can fall between the check and the subscription.
+    pub fn revocations(&self) -> watch::Receiver<u64> {
+        REVOCATIONS.subscribe()
     }
 
     /// The stored secret hash of a registered robot.
