@@ -126,13 +126,15 @@ impl RedbStore {
         Ok(())
     }
 
-    /// Commits `tx` durably; everything staged before is durable then too.
-    fn commit_durably(&self, tx: WriteTransaction) -> Result<()> {
-        let mut durable = self.durable.lock().unwrap_or_else(|e| e.into_inner());
+    /// A write transaction that commits durably. The `durable` lock is taken *before*
+    /// redb's write slot, in the same order as `sync`: the other order deadlocked against
+    /// a concurrent sync (seen under 8 Localize sessions when the minute's retention trim
+    /// ran; test `durable_writes_and_syncs_from_many_threads_finish`).
+    fn begin_durable(&self) -> Result<DurableTx<'_>> {
+        let guard = self.durable.lock().unwrap_or_else(|e| e.into_inner());
         let covered = self.staged.load(Ordering::SeqCst);
-        tx.commit().map_err(be)?;
-        *durable = (*durable).max(covered);
-        Ok(())
+        let tx = self.begin(Durability::Immediate)?;
+        Ok(DurableTx { guard, covered, tx })
     }
 
     fn delete_tables(tx: &WriteTransaction, map: &str) -> Result<()> {
@@ -143,6 +145,21 @@ impl RedbStore {
         tx.delete_table(n.robots()).map_err(be)?;
         tx.open_table(HEADERS).map_err(be)?.remove(map).map_err(be)?;
         tx.open_table(CATALOG).map_err(be)?.remove(map).map_err(be)?;
+        Ok(())
+    }
+}
+
+struct DurableTx<'a> {
+    guard: std::sync::MutexGuard<'a, u64>,
+    /// Stages committed before this transaction began: durable once it commits.
+    covered: u64,
+    tx: WriteTransaction,
+}
+
+impl DurableTx<'_> {
+    fn commit(mut self) -> Result<()> {
+        self.tx.commit().map_err(be)?;
+        *self.guard = (*self.guard).max(self.covered);
         Ok(())
     }
 }
@@ -242,7 +259,8 @@ impl Store for RedbStore {
     }
 
     fn create_map(&self, map: &StoredMap) -> Result<bool> {
-        let tx = self.begin(Durability::Immediate)?;
+        let d = self.begin_durable()?;
+        let tx = &d.tx;
         {
             let mut catalog = tx.open_table(CATALOG).map_err(be)?;
             if catalog.get(map.name.as_str()).map_err(be)?.is_some() {
@@ -261,12 +279,13 @@ impl Store for RedbStore {
         tx.open_table(n.events()).map_err(be)?;
         tx.open_table(n.robots()).map_err(be)?;
         Self::put_header(&tx, &map.name, &HeaderRecord { next_id: map.next_id, last_seq: map.last_seq, bytes: 0 })?;
-        self.commit_durably(tx)?;
+        d.commit()?;
         Ok(true)
     }
 
     fn finish_import(&self, name: &str) -> Result<()> {
-        let tx = self.begin(Durability::Immediate)?;
+        let d = self.begin_durable()?;
+        let tx = &d.tx;
         {
             let mut catalog = tx.open_table(CATALOG).map_err(be)?;
             let mut rec: MapRecord = match catalog.get(name).map_err(be)? {
@@ -276,16 +295,17 @@ impl Store for RedbStore {
             rec.importing = false;
             catalog.insert(name, rec.encode_to_vec().as_slice()).map_err(be)?;
         }
-        self.commit_durably(tx)
+        d.commit()
     }
 
     fn delete_map(&self, name: &str) -> Result<bool> {
-        let tx = self.begin(Durability::Immediate)?;
+        let d = self.begin_durable()?;
+        let tx = &d.tx;
         if tx.open_table(CATALOG).map_err(be)?.get(name).map_err(be)?.is_none() {
             return Ok(false);
         }
         Self::delete_tables(&tx, name)?;
-        self.commit_durably(tx)?;
+        d.commit()?;
         Ok(true)
     }
 
@@ -377,7 +397,8 @@ impl Store for RedbStore {
     }
 
     fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
-        let tx = self.begin(Durability::Immediate)?;
+        let d = self.begin_durable()?;
+        let tx = &d.tx;
         let mut header = Self::header(&tx, map)?;
         let mut first = None;
         {
@@ -406,7 +427,7 @@ impl Store for RedbStore {
             header.bytes = header.bytes.saturating_add_signed(delta);
         }
         Self::put_header(&tx, map, &header)?;
-        self.commit_durably(tx)?;
+        d.commit()?;
         Ok(first.unwrap_or(header.last_seq + 1))
     }
 
@@ -437,7 +458,8 @@ impl Store for RedbStore {
     }
 
     fn put_robot(&self, map: &str, r: &StoredRobot) -> Result<bool> {
-        let tx = self.begin(Durability::Immediate)?;
+        let d = self.begin_durable()?;
+        let tx = &d.tx;
         {
             let n = Names::of(map);
             let mut robots = tx.open_table(n.robots()).map_err(be)?;
@@ -451,7 +473,7 @@ impl Store for RedbStore {
             };
             robots.insert(r.robot_id.as_str(), rec.encode_to_vec().as_slice()).map_err(be)?;
         }
-        self.commit_durably(tx)?;
+        d.commit()?;
         Ok(true)
     }
 
@@ -468,9 +490,10 @@ impl Store for RedbStore {
     }
 
     fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
-        let tx = self.begin(Durability::Immediate)?;
+        let d = self.begin_durable()?;
+        let tx = &d.tx;
         let existed = tx.open_table(Names::of(map).robots()).map_err(be)?.remove(robot_id).map_err(be)?.is_some();
-        self.commit_durably(tx)?;
+        d.commit()?;
         Ok(existed)
     }
 }

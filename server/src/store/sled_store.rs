@@ -396,10 +396,10 @@ impl SledStore {
         };
         Ok(StoredMap {
             uid: rec.uid(),
-        name: rec.name,
+            name: rec.name,
             schema,
             created_ns: rec.created_ns,
-                next_id: header.next_id,
+            next_id: header.next_id,
             last_seq: header.last_seq,
             first_seq,
             importing: rec.importing,

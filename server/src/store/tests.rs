@@ -138,9 +138,10 @@ pub fn round_trip_survives_reopen(f: &dyn Fixture) {
     let big = place(7, 300);
     let small = place(8, 1);
     let bare = Place { id: 9, seq: 3, ..Place::default() };
+    let m = stored("m");
     {
         let s = f.open();
-        assert!(s.create_map(&stored("m")).unwrap());
+        assert!(s.create_map(&m).unwrap());
         assert!(!s.create_map(&stored("m")).unwrap(), "a taken name is refused");
         add(&*s, "m", &[big.clone(), small.clone(), bare.clone()], 1, 5);
     }
@@ -150,6 +151,7 @@ pub fn round_trip_survives_reopen(f: &dyn Fixture) {
     assert_eq!((maps[0].next_id, maps[0].last_seq, maps[0].first_seq), (10, 3, 1));
     assert_eq!(maps[0].schema, schema());
     assert_eq!(maps[0].created_ns, 42);
+    assert_eq!(maps[0].uid, m.uid, "the incarnation survives a reopen");
     assert_eq!(s.get_place("m", 7, true).unwrap().unwrap(), big, "every float comes back");
     assert_eq!(s.get_place("m", 8, true).unwrap().unwrap(), small);
     assert_eq!(s.get_place("m", 9, true).unwrap().unwrap(), bare);
@@ -324,6 +326,36 @@ pub fn views_read_one_moment(f: &dyn Fixture) {
     assert_eq!(view.robots().unwrap(), vec![robot]);
 }
 
+/// Writers syncing while others commit durably (robots, trims) from other threads: all
+/// of it finishes. redb once took its two locks in opposite orders here and hung.
+pub fn durable_writes_and_syncs_from_many_threads_finish(f: &dyn Fixture) {
+    let s = f.open();
+    s.create_map(&stored("m")).unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    for t in 0..4u64 {
+        let (s, tx) = (s.clone(), tx.clone());
+        std::thread::spawn(move || {
+            for i in 0..60u64 {
+                if t < 2 {
+                    let id = 1 + t * 1000 + i;
+                    let c = Commit { adds: &[place(id, 1)], deletes: &[], events: &[], next_id: id + 1, last_seq: id };
+                    s.stage("m", &c).unwrap();
+                    s.sync().unwrap();
+                } else {
+                    let robot = StoredRobot { robot_id: format!("r{t}-{i}"), secret_hash: [1; 32], created_ns: 1 };
+                    s.put_robot("m", &robot).unwrap();
+                    s.trim_events("m", 0, 0).unwrap();
+                }
+            }
+            tx.send(()).unwrap();
+        });
+    }
+    for _ in 0..4 {
+        rx.recv_timeout(std::time::Duration::from_secs(60)).expect("a store call is stuck (deadlock)");
+    }
+    assert_eq!(s.robots("m").unwrap().len(), 120);
+}
+
 macro_rules! conformance {
     ($backend:ident, $fixture:expr) => {
         mod $backend {
@@ -332,7 +364,7 @@ macro_rules! conformance {
                 deletes_remove_places_and_features, events_in_seq_order_with_limits,
                 trim_drops_the_oldest_events, deleted_map_leaves_nothing_behind, robots_register_once,
                 byte_count_follows_adds_and_deletes, unfinished_import_is_invisible_and_dropped,
-                views_read_one_moment);
+                views_read_one_moment, durable_writes_and_syncs_from_many_threads_finish);
         }
     };
     (@each $fixture:expr; $($test:ident),*) => {
