@@ -278,7 +278,7 @@ impl Store for RedbStore {
         tx.open_table(n.local()).map_err(be)?;
         tx.open_table(n.events()).map_err(be)?;
         tx.open_table(n.robots()).map_err(be)?;
-        Self::put_header(&tx, &map.name, &HeaderRecord { next_id: map.next_id, last_seq: map.last_seq, bytes: 0 })?;
+        Self::put_header(tx, &map.name, &HeaderRecord { next_id: map.next_id, last_seq: map.last_seq, bytes: 0 })?;
         d.commit()?;
         Ok(true)
     }
@@ -304,7 +304,7 @@ impl Store for RedbStore {
         if tx.open_table(CATALOG).map_err(be)?.get(name).map_err(be)?.is_none() {
             return Ok(false);
         }
-        Self::delete_tables(&tx, name)?;
+        Self::delete_tables(tx, name)?;
         d.commit()?;
         Ok(true)
     }
@@ -399,7 +399,7 @@ impl Store for RedbStore {
     fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
         let d = self.begin_durable()?;
         let tx = &d.tx;
-        let mut header = Self::header(&tx, map)?;
+        let mut header = Self::header(tx, map)?;
         let mut first = None;
         {
             let mut events = tx.open_table(Names::of(map).events()).map_err(be)?;
@@ -426,7 +426,7 @@ impl Store for RedbStore {
             }
             header.bytes = header.bytes.saturating_add_signed(delta);
         }
-        Self::put_header(&tx, map, &header)?;
+        Self::put_header(tx, map, &header)?;
         d.commit()?;
         Ok(first.unwrap_or(header.last_seq + 1))
     }
