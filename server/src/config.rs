@@ -6,8 +6,8 @@ use serde::Deserialize;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-/// Settings of one `placedb serve` process.
-#[derive(Clone, Debug)]
+/// Settings of one `placedb serve` process. `Debug` prints the admin token as `"***"`.
+#[derive(Clone)]
 pub struct Config {
     pub data_dir: PathBuf,
     pub grpc_addr: SocketAddr,
@@ -72,7 +72,7 @@ pub struct FileConfig {
     pub limits: Option<FileLimits>,
 }
 
-#[derive(Debug, Default, Deserialize)]
+#[derive(Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FileAuth {
     pub admin_token: Option<String>,
@@ -87,8 +87,9 @@ pub struct FileLimits {
     pub max_local_rows: Option<usize>,
 }
 
-/// Flag and environment overrides (clap fills these; `None` = not given).
-#[derive(Debug, Default, Clone, clap::Args)]
+/// Flag and environment overrides (clap fills these; `None` = not given). `Debug` prints
+/// the admin token as `"***"`.
+#[derive(Default, Clone, clap::Args)]
 pub struct Overrides {
     /// Directory of the embedded database (created if missing).
     #[arg(long, env = "PLACEDB_DATA_DIR")]
@@ -129,6 +130,56 @@ pub struct Overrides {
     /// (admin or a robot token). Prefer the env var over the flag (flags show in `ps`).
     #[arg(long, env = "PLACEDB_ADMIN_TOKEN", hide_env_values = true)]
     pub admin_token: Option<String>,
+}
+
+/// What `Debug` shows for a secret: `Some("***")` when set, `None` when not.
+fn redacted(secret: &Option<String>) -> Option<&'static str> {
+    secret.as_ref().map(|_| "***")
+}
+
+impl std::fmt::Debug for Config {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Config")
+            .field("data_dir", &self.data_dir)
+            .field("grpc_addr", &self.grpc_addr)
+            .field("http_addr", &self.http_addr)
+            .field("max_request_bytes", &self.max_request_bytes)
+            .field("query_threads", &self.query_threads)
+            .field("store", &self.store)
+            .field("store_cache_mb", &self.store_cache_mb)
+            .field("retain_events", &self.retain_events)
+            .field("retain_days", &self.retain_days)
+            .field("exclude_recent_s", &self.exclude_recent_s)
+            .field("max_watch_streams", &self.max_watch_streams)
+            .field("admin_token", &redacted(&self.admin_token))
+            .field("limits", &self.limits)
+            .finish()
+    }
+}
+
+impl std::fmt::Debug for FileAuth {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FileAuth").field("admin_token", &redacted(&self.admin_token)).finish()
+    }
+}
+
+impl std::fmt::Debug for Overrides {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Overrides")
+            .field("data_dir", &self.data_dir)
+            .field("grpc_addr", &self.grpc_addr)
+            .field("http_addr", &self.http_addr)
+            .field("max_request_bytes", &self.max_request_bytes)
+            .field("query_threads", &self.query_threads)
+            .field("store", &self.store)
+            .field("retain_events", &self.retain_events)
+            .field("retain_days", &self.retain_days)
+            .field("store_cache_mb", &self.store_cache_mb)
+            .field("exclude_recent_s", &self.exclude_recent_s)
+            .field("max_watch_streams", &self.max_watch_streams)
+            .field("admin_token", &redacted(&self.admin_token))
+            .finish()
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -245,6 +296,24 @@ mod tests {
         let bad = Overrides { store: Some("rocksdb".into()), ..Overrides::default() };
         let e = Config::load(None, &bad).unwrap_err().to_string();
         assert!(e.contains("rocksdb") && e.contains("redb"), "{e}");
+    }
+
+    #[test]
+    fn debug_output_redacts_the_admin_token() {
+        let token = "s3cret-admin-token-0123456789";
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("placedb.toml");
+        std::fs::write(&path, format!("[auth]\nadmin_token = \"{token}\"\n")).unwrap();
+        let over = Overrides { admin_token: Some(token.into()), ..Overrides::default() };
+        let c = Config::load(Some(&path), &over).unwrap();
+        assert_eq!(c.admin_token.as_deref(), Some(token));
+        let fc: FileConfig = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        for text in [format!("{c:?}"), format!("{over:?}"), format!("{fc:?}")] {
+            assert!(!text.contains(token), "{text}");
+            assert!(text.contains("admin_token: Some(\"***\")"), "{text}");
+        }
+        assert!(!format!("{c:#?}").contains(token));
+        assert!(format!("{:?}", Config::default()).contains("admin_token: None"));
     }
 
     #[test]
