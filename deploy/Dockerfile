@@ -1,9 +1,10 @@
 # Build: docker build -f deploy/Dockerfile -t placedb .
 # Run:   docker run -p 50051:50051 -p 8080:8080 -v placedb-data:/data placedb
-FROM rust:1.85-bookworm AS build
+# The toolchain is the workspace's rust-version (Cargo.toml; redb 5 needs 1.90, tonic 0.14 1.88).
+FROM rust:1.90-bookworm AS build
 WORKDIR /src
 COPY . .
-RUN cargo build --release -p placedb-server -p placedb-client
+RUN cargo build --release --locked -p placedb-server -p placedb-client
 
 FROM debian:bookworm-slim
 RUN useradd --system --home /data placedb && mkdir /data && chown placedb /data
