@@ -33,9 +33,29 @@ enum Command {
         /// TOML configuration file (see deploy/placedb.toml).
         #[arg(long, env = "PLACEDB_CONFIG")]
         config: Option<PathBuf>,
+        /// Log line format on stderr: `text` (colours only when stderr is a terminal) or
+        /// `json` (one JSON object per line).
+        #[arg(long, env = "PLACEDB_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+        log_format: LogFormat,
         #[command(flatten)]
         overrides: Overrides,
     },
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
+}
+
+/// Logs to stderr, filtered by `PLACEDB_LOG` (default `info`); ANSI colours only on a terminal.
+fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("PLACEDB_LOG").unwrap_or_else(|_| "info".into());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => builder.with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).init(),
+        LogFormat::Json => builder.json().with_ansi(false).init(),
+    }
 }
 
 async fn shutdown_signal() {
@@ -58,13 +78,10 @@ async fn shutdown_signal() {
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_env("PLACEDB_LOG").unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .init();
     let cli = Cli::parse();
     match cli.command {
-        Command::Serve { config, overrides } => {
+        Command::Serve { config, log_format, overrides } => {
+            init_logging(log_format);
             let config = match Config::load(config.as_deref(), &overrides) {
                 Ok(c) => c,
                 Err(e) => {
