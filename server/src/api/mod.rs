@@ -122,11 +122,24 @@ impl From<engine::Error> for ApiError {
             E::OutOfRange(_) => Code::OutOfRange,
             E::Store(_) => Code::Internal,
         };
+        if let E::Store(_) = &e {
+            // Backend text (paths, SQL, record keys) is for the operator, not the client:
+            // the client gets an id to quote, the log has the full error under that id.
+            let id = next_error_id();
+            tracing::error!(error_id = id, error = %e, "internal storage error");
+            return ApiError::new(code, format!("internal storage error; see the server log, error id {id}"));
+        }
         if code == Code::Internal {
             tracing::error!(error = %e, "internal error");
         }
         ApiError::new(code, e.to_string())
     }
+}
+
+/// Ids that tie an answer's generic message to the log line with the full error.
+fn next_error_id() -> u64 {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+    NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
 }
 
 impl From<AuthError> for ApiError {
@@ -218,4 +231,32 @@ fn resident_bytes() -> f64 {
         .ok()
         .and_then(|s| s.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()));
     pages.map_or(0.0, |p| p * 4096.0)
+}
+
+#[cfg(test)]
+mod store_error_tests {
+    use super::*;
+    use crate::store::StoreError;
+
+    #[test]
+    fn store_errors_reach_clients_as_a_generic_message_with_an_id() {
+        let secret = "/srv/placedb/data.redb: Input/output error (os error 5) at page 4711";
+        let a = ApiError::from(engine::Error::Store(StoreError::Backend(secret.into())));
+        let b = ApiError::from(engine::Error::Store(StoreError::Corrupt {
+            map: "etna".into(),
+            key: "place/7".into(),
+            reason: secret.into(),
+        }));
+        for e in [&a, &b] {
+            assert_eq!(e.code, Code::Internal);
+            assert!(!e.message.contains("os error") && !e.message.contains("/srv"), "{}", e.message);
+            assert!(!e.message.contains("place/7") && !e.message.contains("etna"), "{}", e.message);
+            assert!(e.message.starts_with("internal storage error; see the server log, error id "), "{}", e.message);
+        }
+        let id = |e: &ApiError| e.message.rsplit(' ').next().unwrap().parse::<u64>().unwrap();
+        assert_ne!(id(&a), id(&b), "each error gets its own id");
+        // Other errors keep their text: it is about the request, not the server.
+        let nf = ApiError::from(engine::Error::NotFound("map \"etna\" not found".into()));
+        assert_eq!((nf.code, nf.message.as_str()), (Code::NotFound, "map \"etna\" not found"));
+    }
 }
