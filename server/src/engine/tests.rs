@@ -317,3 +317,24 @@ fn a_corrupt_candidate_is_left_out_of_re_ranking_with_a_note() {
     assert!(hits[1].note.contains("unreadable") && !hits[1].is_match, "{:?}", hits[1]);
     assert!(!hits[0].note.contains("unreadable"));
 }
+
+#[test]
+fn an_id_near_the_top_does_not_push_assigned_ids_past_what_a_client_may_send() {
+    let (_, engine) = faulty();
+    // The largest id a client may pick for a new place; 2^62 and above are refused.
+    let top = (1u64 << 62) - 1;
+    assert_eq!(engine.add_places("m", vec![place(top)]).unwrap().ids, [top]);
+    for bad in [1u64 << 62, (1 << 63) - 1] {
+        let e = engine.add_places("m", vec![place(bad)]).unwrap_err();
+        assert!(matches!(e, Error::Invalid(_)), "{bad}: {e:?}");
+    }
+    // Later assigned ids continue above it...
+    let assigned = engine.add_places("m", vec![place(0), place(0)]).unwrap().ids;
+    assert_eq!(assigned, [top + 1, top + 2]);
+    // ...and each one is an id a client may send back: delete it, add it again by id.
+    engine.delete_places("m", &assigned, None).unwrap();
+    assert_eq!(engine.add_places("m", vec![place(assigned[0]), place(assigned[1])]).unwrap().ids, assigned);
+    // Ids the server has not reached yet stay refused above 2^62.
+    assert!(matches!(engine.add_places("m", vec![place(top + 3)]), Err(Error::Invalid(_))));
+    assert_eq!(engine.add_places("m", vec![place(0)]).unwrap().ids, [top + 3]);
+}

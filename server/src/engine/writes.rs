@@ -10,8 +10,14 @@ use crate::store::{Commit, Event, StoredMap};
 use std::collections::HashSet;
 use std::sync::Arc;
 
-/// Client-chosen ids stay below this so id arithmetic can never overflow.
-const MAX_CLIENT_ID: u64 = 1 << 63;
+/// Every id is below this, server-assigned ones included, so id arithmetic can never
+/// overflow and every id the server hands out is one a client may send back.
+const ID_LIMIT: u64 = 1 << 63;
+
+/// A client may name any id below this, and above it only an id below the map's next id
+/// (one the server has already reached, e.g. a place it assigned, deleted, added again).
+/// So whatever ids robots pick, at least 2^62 ids remain for the server to assign.
+const MAX_NEW_CLIENT_ID: u64 = 1 << 62;
 
 /// What an acknowledged `AddPlaces` returns.
 #[derive(Clone, Debug, PartialEq)]
@@ -98,7 +104,7 @@ impl Engine {
         }
         let mut seen = HashSet::new();
         for (i, p) in places.iter().enumerate() {
-            if p.id >= MAX_CLIENT_ID {
+            if p.id >= ID_LIMIT {
                 return Err(
                     Invalid::new(format!("places[{i}].id"), format!("must be below 2^63 (got {})", p.id)).into()
                 );
@@ -116,6 +122,15 @@ impl Engine {
             if st.deleted {
                 return Err(Error::NotFound(format!("map {map:?} does not exist")));
             }
+            if let Some((i, p)) =
+                places.iter().enumerate().find(|(_, p)| p.id >= MAX_NEW_CLIENT_ID && p.id >= st.next_id)
+            {
+                return Err(Invalid::new(
+                    format!("places[{i}].id"),
+                    format!("must be below 2^62, or an id the server has already assigned in this map (got {})", p.id),
+                )
+                .into());
+            }
             if let Some((i, p)) = places.iter().enumerate().find(|(_, p)| p.id != 0 && st.id_taken(p.id)) {
                 return Err(Error::AlreadyExists(format!(
                     "places[{i}].id: place {} already exists in map {map:?}",
@@ -126,6 +141,14 @@ impl Engine {
         };
         // Server-assigned ids start above every id the batch names, so they cannot collide.
         next_id = next_id.max(seen.iter().max().map_or(0, |m| m + 1));
+        let assigned = places.iter().filter(|p| p.id == 0).count() as u64;
+        if assigned > ID_LIMIT.saturating_sub(next_id) {
+            // Unreachable in practice (client ids leave 2^62 free), but never wrap or
+            // hand out an id a client could not send back.
+            return Err(Error::OutOfRange(format!(
+                "map {map:?} has no ids left to assign (next id {next_id}); give the places explicit ids"
+            )));
+        }
         let time_ns = now_ns();
         let mut events = Vec::with_capacity(places.len());
         for p in places.iter_mut() {
