@@ -26,6 +26,8 @@ pub struct Config {
     pub retain_days: f64,
     /// `Localize` skips the robot's own places this many seconds old or newer by default.
     pub exclude_recent_s: f64,
+    /// Longest a query may run, seconds (the client's gRPC deadline can only shorten it).
+    pub query_timeout_s: f64,
     /// Open `Watch` streams allowed at once; the next is refused with RESOURCE_EXHAUSTED.
     pub max_watch_streams: usize,
     /// With a token set, every request must authenticate (see README, "Access").
@@ -46,6 +48,7 @@ impl Default for Config {
             retain_events: 1_000_000,
             retain_days: 30.0,
             exclude_recent_s: 30.0,
+            query_timeout_s: 30.0,
             max_watch_streams: 256,
             admin_token: None,
             limits: Limits::default(),
@@ -67,6 +70,7 @@ pub struct FileConfig {
     pub retain_events: Option<u64>,
     pub retain_days: Option<f64>,
     pub exclude_recent_s: Option<f64>,
+    pub query_timeout_s: Option<f64>,
     pub max_watch_streams: Option<usize>,
     pub auth: Option<FileAuth>,
     pub limits: Option<FileLimits>,
@@ -85,6 +89,8 @@ pub struct FileLimits {
     pub max_k: Option<usize>,
     pub max_candidates: Option<usize>,
     pub max_local_rows: Option<usize>,
+    pub max_rerank_rows: Option<usize>,
+    pub max_filter_values: Option<usize>,
 }
 
 /// Flag and environment overrides (clap fills these; `None` = not given). `Debug` prints
@@ -123,6 +129,10 @@ pub struct Overrides {
     /// Seconds of a robot's own recent places that Localize skips by default [default: 30].
     #[arg(long, env = "PLACEDB_EXCLUDE_RECENT_S")]
     pub exclude_recent_s: Option<f64>,
+    /// Longest a query may run in seconds; re-ranking stops then with DEADLINE_EXCEEDED.
+    /// A client's gRPC deadline can only shorten it [default: 30].
+    #[arg(long, env = "PLACEDB_QUERY_TIMEOUT_S")]
+    pub query_timeout_s: Option<f64>,
     /// Open `Watch` streams allowed at once (the next is refused with RESOURCE_EXHAUSTED) [default: 256].
     #[arg(long, env = "PLACEDB_MAX_WATCH_STREAMS")]
     pub max_watch_streams: Option<usize>,
@@ -150,6 +160,7 @@ impl std::fmt::Debug for Config {
             .field("retain_events", &self.retain_events)
             .field("retain_days", &self.retain_days)
             .field("exclude_recent_s", &self.exclude_recent_s)
+            .field("query_timeout_s", &self.query_timeout_s)
             .field("max_watch_streams", &self.max_watch_streams)
             .field("admin_token", &redacted(&self.admin_token))
             .field("limits", &self.limits)
@@ -176,6 +187,7 @@ impl std::fmt::Debug for Overrides {
             .field("retain_days", &self.retain_days)
             .field("store_cache_mb", &self.store_cache_mb)
             .field("exclude_recent_s", &self.exclude_recent_s)
+            .field("query_timeout_s", &self.query_timeout_s)
             .field("max_watch_streams", &self.max_watch_streams)
             .field("admin_token", &redacted(&self.admin_token))
             .finish()
@@ -221,6 +233,7 @@ impl Config {
             retain_events: over.retain_events.or(fc.retain_events).unwrap_or(d.retain_events),
             retain_days: over.retain_days.or(fc.retain_days).unwrap_or(d.retain_days),
             exclude_recent_s: over.exclude_recent_s.or(fc.exclude_recent_s).unwrap_or(d.exclude_recent_s),
+            query_timeout_s: over.query_timeout_s.or(fc.query_timeout_s).unwrap_or(d.query_timeout_s),
             max_watch_streams: over.max_watch_streams.or(fc.max_watch_streams).unwrap_or(d.max_watch_streams),
             admin_token: over.admin_token.clone().or(fc.auth.and_then(|a| a.admin_token)).filter(|t| !t.is_empty()),
             limits: Limits {
@@ -228,6 +241,8 @@ impl Config {
                 max_k: fl.max_k.unwrap_or(dl.max_k),
                 max_candidates: fl.max_candidates.unwrap_or(dl.max_candidates),
                 max_local_rows: fl.max_local_rows.unwrap_or(dl.max_local_rows),
+                max_rerank_rows: fl.max_rerank_rows.unwrap_or(dl.max_rerank_rows),
+                max_filter_values: fl.max_filter_values.unwrap_or(dl.max_filter_values),
                 ..dl
             },
         };
@@ -236,6 +251,9 @@ impl Config {
                 "max_request_bytes is {}; it must be at least 1024",
                 c.max_request_bytes
             )));
+        }
+        if !(c.query_timeout_s.is_finite() && c.query_timeout_s > 0.0) {
+            return Err(ConfigError::Invalid("query_timeout_s must be a number of seconds > 0".into()));
         }
         if !(c.exclude_recent_s.is_finite() && c.exclude_recent_s >= 0.0) {
             return Err(ConfigError::Invalid("exclude_recent_s must be a number of seconds ≥ 0".into()));

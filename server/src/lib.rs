@@ -55,6 +55,7 @@ pub async fn serve(
                     limits: config.limits.clone(),
                     query_threads: config.query_threads,
                     exclude_recent_window_ns: (config.exclude_recent_s * 1e9) as i64,
+                    query_timeout: std::time::Duration::from_secs_f64(config.query_timeout_s),
                     retention: engine::Retention {
                         events: config.retain_events,
                         max_age_s: (config.retain_days * 86_400.0) as u64,

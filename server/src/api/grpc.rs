@@ -38,10 +38,30 @@ impl From<ApiError> for Status {
             Code::ResourceExhausted => tonic::Code::ResourceExhausted,
             Code::Unimplemented => tonic::Code::Unimplemented,
             Code::OutOfRange => tonic::Code::OutOfRange,
+            Code::DeadlineExceeded => tonic::Code::DeadlineExceeded,
+            Code::Cancelled => tonic::Code::Cancelled,
             Code::Internal => tonic::Code::Internal,
         };
         Status::new(code, e.message)
     }
+}
+
+/// The client's deadline from the `grpc-timeout` header (digits and a unit: H M S m u n).
+fn client_deadline(md: &tonic::metadata::MetadataMap) -> Option<std::time::Instant> {
+    use std::time::Duration;
+    let v = md.get("grpc-timeout")?.to_str().ok()?;
+    let (digits, unit) = v.split_at(v.len().checked_sub(1)?);
+    let n: u64 = digits.parse().ok()?;
+    let d = match unit {
+        "H" => Duration::from_secs(n.saturating_mul(3600)),
+        "M" => Duration::from_secs(n.saturating_mul(60)),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    };
+    std::time::Instant::now().checked_add(d)
 }
 
 /// tonic answers an over-long message with `OutOfRange`; CONTRACT.md promises
@@ -174,12 +194,13 @@ impl PlaceDb for GrpcApi {
 
     async fn query(&self, req: Request<pb::QueryRequest>) -> Result<Response<pb::QueryResponse>, Status> {
         let who = self.who(&req).await?;
+        let (stop, _cancel_on_drop) = super::CancelOnDrop::stop(client_deadline(req.metadata()));
         let req = req.into_inner();
         who.require_map(&req.map).map_err(ApiError::from)?;
         self.call("Query", move |e| {
             let map = req.map.clone();
             let q = convert::query(req)?;
-            Ok(convert::query_result_out(e.query(&map, q)?))
+            Ok(convert::query_result_out(e.query_until(&map, q, stop)?))
         })
         .await
     }

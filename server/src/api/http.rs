@@ -52,6 +52,9 @@ impl IntoResponse for ApiError {
             Code::ResourceExhausted => StatusCode::PAYLOAD_TOO_LARGE,
             Code::Unimplemented => StatusCode::NOT_IMPLEMENTED,
             Code::OutOfRange => StatusCode::BAD_REQUEST,
+            Code::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
+            // Nobody is left to read it; 408 is the nearest standard status.
+            Code::Cancelled => StatusCode::REQUEST_TIMEOUT,
             Code::Internal => StatusCode::INTERNAL_SERVER_ERROR,
         };
         (status, Json(json!({"error": {"code": self.code.name(), "message": self.message}}))).into_response()
@@ -257,6 +260,7 @@ async fn delete_place(State(s): State<Shared>, Path((map, id)): Path<(String, St
 
 async fn query(State(s): State<Shared>, Path(map): Path<String>, raw: Result<Bytes, BytesRejection>) -> ApiResult {
     let req = body::<pb::QueryRequest>(raw);
+    let (stop, _cancel_on_drop) = super::CancelOnDrop::stop(None);
     let result = call(&s, "POST /v1/maps/{map}/query", move |e| {
         let req = req?;
         if !req.map.is_empty() && req.map != map {
@@ -265,7 +269,7 @@ async fn query(State(s): State<Shared>, Path(map): Path<String>, raw: Result<Byt
                 format!("map: body names {:?} but the path names {map:?}", req.map),
             ));
         }
-        Ok(e.query(&map, convert::query(req)?)?)
+        Ok(e.query_until(&map, convert::query(req)?, stop)?)
     })
     .await?;
     Ok(Json(to_json(&convert::query_result_out(result))))

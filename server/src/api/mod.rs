@@ -75,6 +75,8 @@ pub enum Code {
     ResourceExhausted,
     Unimplemented,
     OutOfRange,
+    DeadlineExceeded,
+    Cancelled,
     Internal,
 }
 
@@ -91,6 +93,8 @@ impl Code {
             Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
             Code::Unimplemented => "UNIMPLEMENTED",
             Code::OutOfRange => "OUT_OF_RANGE",
+            Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+            Code::Cancelled => "CANCELLED",
             Code::Internal => "INTERNAL",
         }
     }
@@ -120,6 +124,9 @@ impl From<engine::Error> for ApiError {
             E::PermissionDenied(_) => Code::PermissionDenied,
             E::Unimplemented(_) => Code::Unimplemented,
             E::OutOfRange(_) => Code::OutOfRange,
+            E::ResourceExhausted(_) => Code::ResourceExhausted,
+            E::DeadlineExceeded(_) => Code::DeadlineExceeded,
+            E::Cancelled => Code::Cancelled,
             E::Store(_) => Code::Internal,
         };
         if let E::Store(_) = &e {
@@ -231,6 +238,24 @@ fn resident_bytes() -> f64 {
         .ok()
         .and_then(|s| s.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()));
     pages.map_or(0.0, |p| p * 4096.0)
+}
+
+/// A query's stop conditions as the adapters see them: the client's deadline, and a flag
+/// that this guard sets when it is dropped — which happens when the transport drops the
+/// handler of a client that went away, so its re-ranking stops instead of running on.
+pub struct CancelOnDrop(std::sync::Arc<std::sync::atomic::AtomicBool>);
+
+impl CancelOnDrop {
+    pub fn stop(deadline: Option<std::time::Instant>) -> (engine::Stop, CancelOnDrop) {
+        let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        (engine::Stop { deadline, cancelled: Some(flag.clone()) }, CancelOnDrop(flag))
+    }
+}
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
 }
 
 #[cfg(test)]

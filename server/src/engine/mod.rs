@@ -19,6 +19,7 @@ mod writes;
 
 pub use crate::store::Event;
 pub use events::{Retention, Subscription};
+pub use reads::Stop;
 pub use writes::{Added, Deleted};
 
 use crate::model::{Invalid, Limits, MapInfo};
@@ -44,6 +45,13 @@ pub enum Error {
     Unimplemented(String),
     #[error("{0}")]
     OutOfRange(String),
+    #[error("{0}")]
+    ResourceExhausted(String),
+    #[error("{0}")]
+    DeadlineExceeded(String),
+    /// The client went away; nobody reads the answer.
+    #[error("the client cancelled the request")]
+    Cancelled,
     #[error(transparent)]
     Store(#[from] StoreError),
 }
@@ -59,6 +67,8 @@ pub struct EngineConfig {
     /// `Localize` skips the robot's own places this recent unless the query says otherwise.
     pub exclude_recent_window_ns: i64,
     pub retention: Retention,
+    /// Longest a query may run, whatever deadline the client set (re-ranking stops then).
+    pub query_timeout: std::time::Duration,
     /// Where snapshot uploads are written (and checked) before an import; leftovers of
     /// a crash are removed at start-up. `None`: the system temp directory, not cleaned.
     pub spool_dir: Option<std::path::PathBuf>,
@@ -72,6 +82,7 @@ impl Default for EngineConfig {
             exclude_recent_window_ns: 30_000_000_000,
             retention: Retention::default(),
             spool_dir: None,
+            query_timeout: std::time::Duration::from_secs(30),
         }
     }
 }

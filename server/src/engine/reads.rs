@@ -3,7 +3,33 @@
 
 use super::{rerank, Engine, Error, Result};
 use crate::model::{Hit, MapStats, Place, PlaceSummary, Query, QueryResult, Rerank, Timing};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
+
+/// When a query must give up: the client's deadline (gRPC `grpc-timeout`), and a flag the
+/// adapter sets when the client goes away. The engine adds its own `query_timeout`.
+#[derive(Clone, Debug, Default)]
+pub struct Stop {
+    pub deadline: Option<Instant>,
+    pub cancelled: Option<Arc<AtomicBool>>,
+}
+
+impl Stop {
+    /// Err once the query should stop; checked between candidates, so the work done
+    /// past it is at most one candidate per pool thread.
+    pub(super) fn check(&self) -> Result<()> {
+        if self.cancelled.as_ref().is_some_and(|c| c.load(Ordering::Relaxed)) {
+            return Err(Error::Cancelled);
+        }
+        if self.deadline.is_some_and(|d| Instant::now() >= d) {
+            return Err(Error::DeadlineExceeded(
+                "the query ran past its deadline (the client's, or the server's query_timeout_s) and was stopped; ask for fewer candidates or keypoints".into(),
+            ));
+        }
+        Ok(())
+    }
+}
 
 impl Engine {
     pub fn get_place(&self, map: &str, id: u64) -> Result<Place> {
@@ -57,9 +83,17 @@ impl Engine {
         Ok(stats)
     }
 
-    /// Retrieval (exact, filters inside the scan) and optional re-ranking.
+    /// Retrieval (exact, filters inside the scan) and optional re-ranking, within the
+    /// server's `query_timeout`.
     pub fn query(&self, map: &str, query: Query) -> Result<QueryResult> {
+        self.query_until(map, query, Stop::default())
+    }
+
+    /// `query`, stopping early (DEADLINE_EXCEEDED / CANCELLED) as `stop` says.
+    pub fn query_until(&self, map: &str, query: Query, mut stop: Stop) -> Result<QueryResult> {
         let started = Instant::now();
+        let server_deadline = started + self.config.query_timeout;
+        stop.deadline = Some(stop.deadline.map_or(server_deadline, |d| d.min(server_deadline)));
         let live = self.map(map)?;
         let q = query.resolve(&live.schema, &self.config.limits)?;
         let (channel, _) = live.schema.channel(&q.channel).expect("resolve checked the channel");
@@ -94,7 +128,10 @@ impl Engine {
 
         let mut hits = match q.rerank {
             Rerank::None => rerank::decide_global(hits, &q),
-            _ => rerank::rerank(self, &live.name, &live.schema, &q, hits)?,
+            _ => {
+                stop.check()?;
+                rerank::rerank(self, &live.name, &live.schema, &q, hits, &stop)?
+            }
         };
         hits.truncate(q.k);
         let done = Instant::now();

@@ -188,7 +188,14 @@ fn score_superfeatures(schema: &MapSchema, q: &Query, sets: &[(LocalModality, Qu
 
 /// Re-scores the candidates by local features, re-orders them (score, then global
 /// distance, then id) and decides `is_match = score > θ` where θ is set.
-pub(super) fn rerank(engine: &Engine, map: &str, schema: &MapSchema, q: &Query, hits: Vec<Hit>) -> Result<Vec<Hit>> {
+pub(super) fn rerank(
+    engine: &Engine,
+    map: &str,
+    schema: &MapSchema,
+    q: &Query,
+    hits: Vec<Hit>,
+    stop: &super::Stop,
+) -> Result<Vec<Hit>> {
     let mods = modalities(schema, q)?;
     // Each query descriptor set is prepared once and shared by all candidates.
     let sets: Vec<(LocalModality, QuerySet)> = mods
@@ -205,6 +212,7 @@ pub(super) fn rerank(engine: &Engine, map: &str, schema: &MapSchema, q: &Query, 
     let scored: Vec<Result<Scored>> = engine.pool.install(|| {
         hits.into_par_iter()
             .map(|mut h| {
+                stop.check()?;
                 let place = match engine.store.get_place(map, h.place_id, true) {
                     Ok(Some(place)) => place,
                     // A candidate deleted since the global stage simply drops out.

@@ -319,6 +319,39 @@ fn a_corrupt_candidate_is_left_out_of_re_ranking_with_a_note() {
 }
 
 #[test]
+fn a_re_ranked_query_stops_when_cancelled_or_past_its_deadline() {
+    use crate::model::{Filter, LocalFeatures, Modality, Query, Rerank, RerankParams};
+    use std::sync::atomic::AtomicBool;
+    let (_, engine) = faulty();
+    let mut s = schema();
+    s.vision = LocalSchema { descriptor_dim: 2, keypoint_dim: 2, ..Default::default() };
+    engine.create_map("v", s).unwrap();
+    let feats = LocalFeatures { keypoints: vec![1.0; 8], descriptors: vec![0.5; 8], ..Default::default() };
+    let mut p = place(1);
+    p.vision = feats.clone();
+    engine.add_places("v", vec![p]).unwrap();
+    let q = Query {
+        channel: String::new(),
+        vector: vec![1.0, 1.0],
+        vision: feats,
+        lidar: LocalFeatures::default(),
+        k: 1,
+        candidates: 1,
+        rerank: Rerank::Ransac,
+        modality: Modality::Vision,
+        filter: Filter::default(),
+        params: RerankParams::default(),
+        stamp_ns: 0,
+        seed: 1,
+    };
+    let gone = super::Stop { deadline: None, cancelled: Some(Arc::new(AtomicBool::new(true))) };
+    assert!(matches!(engine.query_until("v", q.clone(), gone), Err(Error::Cancelled)));
+    let late = super::Stop { deadline: Some(std::time::Instant::now()), cancelled: None };
+    assert!(matches!(engine.query_until("v", q.clone(), late), Err(Error::DeadlineExceeded(_))));
+    assert_eq!(engine.query_until("v", q, super::Stop::default()).unwrap().hits.len(), 1);
+}
+
+#[test]
 fn an_id_near_the_top_does_not_push_assigned_ids_past_what_a_client_may_send() {
     let (_, engine) = faulty();
     // The largest id a client may pick for a new place; 2^62 and above are refused.

@@ -32,6 +32,10 @@ pub struct Limits {
     pub max_string_len: usize,
     /// Entries in each of a query filter's `robots`, `exclude_robots`, `sessions`.
     pub max_filter_values: usize,
+    /// Re-ranking work a query may ask for: its local rows (keypoints or Super-features,
+    /// all modalities) times its candidates. With `max_local_rows` on the stored side it
+    /// bounds the matching a query can cause; `query_timeout_s` bounds the time.
+    pub max_rerank_rows: usize,
 }
 
 impl Default for Limits {
@@ -42,11 +46,12 @@ impl Default for Limits {
             max_name_len: 128,
             max_k: 1000,
             max_candidates: 1000,
-            max_local_rows: 100_000,
+            max_local_rows: 16_384,
             max_superfeatures: 4096,
             max_labels: 64,
             max_string_len: 256,
             max_filter_values: 256,
+            max_rerank_rows: 100_000,
         }
     }
 }
@@ -400,6 +405,30 @@ impl Query {
                 check_string(&format!("filter.{name}[{i}]"), v, limits)?;
             }
         }
+        if self.rerank != Rerank::None {
+            let rows: usize = LocalModality::ALL
+                .iter()
+                .map(|&m| {
+                    let (f, s) = (self.local(m), schema.local(m));
+                    let (values, dim) = match self.rerank {
+                        Rerank::Superfeatures => (f.superfeatures.len(), s.superfeature_dim),
+                        _ => (f.descriptors.len(), s.descriptor_dim),
+                    };
+                    values.checked_div(dim).unwrap_or(0)
+                })
+                .sum();
+            let work = rows.saturating_mul(self.candidates.max(self.k));
+            if work > limits.max_rerank_rows {
+                return Err(Invalid::new(
+                    "candidates",
+                    format!(
+                        "re-ranking {} candidates with {rows} local rows (keypoints or superfeatures, all modalities) is {work} row-candidates, the limit is {} (limits.max_rerank_rows); send fewer keypoints or ask for fewer candidates",
+                        self.candidates.max(self.k),
+                        limits.max_rerank_rows
+                    ),
+                ));
+            }
+        }
         self.params.validate("query")?;
         self.params = schema.defaults.overridden_by(&self.params);
         Ok(self)
@@ -538,5 +567,36 @@ mod tests {
         }
         let ok = Filter { robots: vec!["r".into(); l.max_filter_values], ..Filter::default() };
         assert!(query(ok).resolve(&s, &l).is_ok(), "at the limit is fine");
+    }
+
+    #[test]
+    fn re_ranking_work_is_bounded_up_front() {
+        let mut s = schema();
+        s.validate(&Limits::default()).unwrap();
+        let l = Limits { max_rerank_rows: 100, ..Limits::default() };
+        let query = |rows: usize, candidates: usize| Query {
+            channel: String::new(),
+            vector: vec![1.0, 0.0, 0.0, 0.0],
+            vision: LocalFeatures {
+                keypoints: vec![1.0; 2 * rows],
+                descriptors: vec![0.5; 3 * rows],
+                ..LocalFeatures::default()
+            },
+            lidar: LocalFeatures::default(),
+            k: 1,
+            candidates,
+            rerank: Rerank::Ransac,
+            modality: Modality::Vision,
+            filter: Filter::default(),
+            params: RerankParams::default(),
+            stamp_ns: 0,
+            seed: 0,
+        };
+        let e = query(11, 10).resolve(&s, &l).unwrap_err();
+        assert_eq!(e.field, "candidates");
+        assert!(e.reason.contains("110") && e.reason.contains("max_rerank_rows"), "{}", e.reason);
+        assert!(query(10, 10).resolve(&s, &l).is_ok(), "at the limit is fine");
+        let global_only = Query { rerank: Rerank::None, ..query(11, 10) };
+        assert!(global_only.resolve(&s, &l).is_ok(), "no re-ranking, no budget");
     }
 }
