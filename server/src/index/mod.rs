@@ -115,11 +115,14 @@ pub fn squared_l2(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
-/// L2-normalises in place; the caller has already refused zero vectors.
+/// L2-normalises in place; the caller has already refused zero vectors. The norm is
+/// computed in f64, where the square of any finite f32 neither overflows (|x| up to
+/// 3.4e38) nor underflows to zero (down to the subnormal 1.4e-45), so huge and tiny
+/// vectors come out unit length like any other.
 pub fn normalize(v: &mut [f32]) {
-    let n = dot(v, v).sqrt();
-    if n > 0.0 {
-        v.iter_mut().for_each(|x| *x /= n);
+    let n = v.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>().sqrt();
+    if n > 0.0 && n.is_finite() {
+        v.iter_mut().for_each(|x| *x = (f64::from(*x) / n) as f32);
     }
 }
 
@@ -261,6 +264,37 @@ mod tests {
             let q: Vec<f32> = (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect();
             let got: Vec<u64> = idx.search(&q, 10, &|_| true).iter().map(|n| n.id).collect();
             assert_eq!(got, brute(&rows, &q, 10, metric), "{metric:?}");
+        }
+    }
+
+    #[test]
+    fn cosine_ranks_huge_and_tiny_vectors_as_at_scale_one() {
+        let mut rng = StdRng::seed_from_u64(11);
+        let dim = 8;
+        let rows: Vec<(u64, Vec<f32>)> =
+            (1..=300u64).map(|i| (i, (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect())).collect();
+        let q: Vec<f32> = (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let ranking = |scale: f32| {
+            let mut idx = FlatIndex::new(dim, Metric::Cosine);
+            for (id, v) in &rows {
+                idx.insert(*id, &v.iter().map(|x| x * scale).collect::<Vec<f32>>());
+            }
+            let q: Vec<f32> = q.iter().map(|x| x * scale).collect();
+            idx.search(&q, 20, &|_| true)
+        };
+        let at_one = ranking(1.0);
+        for scale in [1e30f32, 1e-30, 1e38] {
+            let got = ranking(scale);
+            let ids = |n: &[Neighbor]| n.iter().map(|n| n.id).collect::<Vec<u64>>();
+            assert_eq!(ids(&got), ids(&at_one), "scale {scale}");
+            for (g, a) in got.iter().zip(&at_one) {
+                assert!((g.distance - a.distance).abs() < 1e-5, "scale {scale}: {g:?} vs {a:?}");
+            }
+        }
+        for v in [[3e38f32, 3e38], [1e-40, 1e-40]] {
+            let mut v = v;
+            normalize(&mut v);
+            assert!((v[0] - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-6, "{v:?}");
         }
     }
 
