@@ -70,8 +70,19 @@ impl SledStore {
         Ok(store)
     }
 
+    /// The map's tree, created if missing: for writes to a map in the catalog.
     fn tree(&self, map: &str) -> Result<sled::Tree> {
         self.db.open_tree(tree_name(map)).map_err(backend)
+    }
+
+    /// The map's tree for reads: `None` when the map is not in the catalog, so a read
+    /// through a deleted map's name creates nothing (`open_tree` would create an empty
+    /// orphan tree). A read racing a delete may still reopen it; `open` sweeps those.
+    fn tree_if_exists(&self, map: &str) -> Result<Option<sled::Tree>> {
+        if !self.catalog.contains_key(map.as_bytes()).map_err(backend)? {
+            return Ok(None);
+        }
+        self.tree(map).map(Some)
     }
 
     fn robot_key(robot_id: &str) -> Vec<u8> {
@@ -172,7 +183,8 @@ impl Store for SledStore {
     }
 
     fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()> {
-        for kv in self.tree(map)?.scan_prefix([PLACE]) {
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(()) };
+        for kv in tree.scan_prefix([PLACE]) {
             let (k, v) = kv.map_err(backend)?;
             let rec: PlaceRecord = decode(map, &k, &v)?;
             f(rec.into_place());
@@ -181,7 +193,7 @@ impl Store for SledStore {
     }
 
     fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
-        let tree = self.tree(map)?;
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(None) };
         let pk = key(PLACE, id);
         let Some(v) = tree.get(pk).map_err(backend)? else { return Ok(None) };
         let mut place = decode::<PlaceRecord>(map, &pk, &v)?.into_place();
@@ -239,7 +251,7 @@ impl Store for SledStore {
     }
 
     fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
-        let tree = self.tree(map)?;
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(Vec::new()) };
         let mut out = Vec::new();
         for kv in tree.range(key(EVENT, after_seq.saturating_add(1))..=key(EVENT, u64::MAX)).take(limit) {
             let (k, v) = kv.map_err(backend)?;
@@ -251,7 +263,7 @@ impl Store for SledStore {
     }
 
     fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
-        let tree = self.tree(map)?;
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(1) };
         let mut batch = sled::Batch::default();
         let mut delta = 0i64;
         let mut first = None;
@@ -301,15 +313,17 @@ impl Store for SledStore {
 
     fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>> {
         let k = Self::robot_key(robot_id);
-        match self.tree(map)?.get(&k).map_err(backend)? {
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(None) };
+        match tree.get(&k).map_err(backend)? {
             Some(v) => Ok(Some(Self::robot(map, &k, &v)?)),
             None => Ok(None),
         }
     }
 
     fn robots(&self, map: &str) -> Result<Vec<StoredRobot>> {
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(Vec::new()) };
         let mut out = Vec::new();
-        for kv in self.tree(map)?.scan_prefix([ROBOT]) {
+        for kv in tree.scan_prefix([ROBOT]) {
             let (k, v) = kv.map_err(backend)?;
             out.push(Self::robot(map, &k, &v)?);
         }
@@ -317,7 +331,8 @@ impl Store for SledStore {
     }
 
     fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
-        let existed = self.tree(map)?.remove(Self::robot_key(robot_id)).map_err(backend)?.is_some();
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(false) };
+        let existed = tree.remove(Self::robot_key(robot_id)).map_err(backend)?.is_some();
         self.flush()?;
         Ok(existed)
     }
@@ -327,8 +342,9 @@ impl Store for SledStore {
             return Ok(*n);
         }
         // First use: one full scan (it reads every value, blobs included), then counted.
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(0) };
         let mut total = 0u64;
-        for kv in self.tree(map)?.iter() {
+        for kv in tree.iter() {
             let (k, v) = kv.map_err(backend)?;
             total += (k.len() + v.len()) as u64;
         }
@@ -353,7 +369,7 @@ impl MapView for SledView<'_> {
     }
     fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()> {
         let name = &self.map.name;
-        let tree = self.store.tree(name)?;
+        let Some(tree) = self.store.tree_if_exists(name)? else { return Ok(()) };
         for kv in tree.scan_prefix([PLACE]) {
             let (k, v) = kv.map_err(backend)?;
             let mut place = decode::<PlaceRecord>(name, &k, &v)?.into_place();
@@ -376,7 +392,10 @@ impl SledStore {
     fn header(&self, map: &str) -> Result<HeaderRecord> {
         // A missing header means the process stopped between creating the catalog
         // entry and the header: the map is simply empty.
-        match self.tree(map)?.get(HEADER).map_err(backend)? {
+        let Some(tree) = self.tree_if_exists(map)? else {
+            return Ok(HeaderRecord { next_id: 1, last_seq: 0, bytes: 0 });
+        };
+        match tree.get(HEADER).map_err(backend)? {
             Some(h) => decode(map, HEADER, &h),
             None => Ok(HeaderRecord { next_id: 1, last_seq: 0, bytes: 0 }),
         }
@@ -390,7 +409,10 @@ impl SledStore {
             reason: "unknown metric in schema".into(),
         })?;
         let header = self.header(name)?;
-        let first_seq = match self.tree(name)?.range(key(EVENT, 0)..=key(EVENT, u64::MAX)).next() {
+        let Some(tree) = self.tree_if_exists(name)? else {
+            return Err(StoreError::Backend(format!("map {name:?} was deleted while being read")));
+        };
+        let first_seq = match tree.range(key(EVENT, 0)..=key(EVENT, u64::MAX)).next() {
             Some(kv) => u64::from_be_bytes(kv.map_err(backend)?.0[1..9].try_into().expect("event keys are 9 bytes")),
             None => header.last_seq + 1,
         };
@@ -409,5 +431,43 @@ impl SledStore {
     fn robot_record(r: &StoredRobot) -> Vec<u8> {
         RobotRecord { robot_id: r.robot_id.clone(), secret_hash: r.secret_hash.to_vec(), created_ns: r.created_ns }
             .encode_to_vec()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{Channel, MapSchema, Metric};
+
+    fn map_trees(store: &SledStore) -> Vec<String> {
+        let names = store.db.tree_names().into_iter().map(|n| String::from_utf8_lossy(&n).into_owned());
+        names.filter(|n| n.starts_with("map/")).collect()
+    }
+
+    #[test]
+    fn reads_through_a_deleted_map_name_create_no_tree() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SledStore::open(dir.path(), 1 << 20).unwrap();
+        let schema = MapSchema {
+            channels: vec![Channel { name: "g".into(), dim: 2, metric: Metric::L2 }],
+            vision: Default::default(),
+            lidar: Default::default(),
+            defaults: Default::default(),
+        };
+        assert!(store.create_map(&StoredMap::new("gone", schema, 1)).unwrap());
+        assert_eq!(map_trees(&store), ["map/gone"]);
+        assert!(store.delete_map("gone").unwrap());
+        assert!(map_trees(&store).is_empty());
+
+        assert_eq!(store.get_place("gone", 1, true).unwrap(), None);
+        assert!(store.events("gone", 0, 10).unwrap().is_empty());
+        assert!(store.robots("gone").unwrap().is_empty());
+        assert_eq!(store.get_robot("gone", "r").unwrap(), None);
+        assert!(!store.delete_robot("gone", "r").unwrap());
+        let mut n = 0;
+        store.for_each_place("gone", &mut |_| n += 1).unwrap();
+        assert_eq!((n, store.bytes_on_disk("gone").unwrap()), (0, 0));
+        assert!(store.view("gone").unwrap().is_none());
+        assert!(map_trees(&store).is_empty(), "{:?}", map_trees(&store));
     }
 }
