@@ -257,6 +257,23 @@ impl MapRecord {
         }
     }
 
+    /// The map as the engine sees it, from its catalog entry and header; `first_seq` is
+    /// the oldest logged seq (`header.last_seq + 1` for an empty log). `Err` says why the
+    /// record is unusable.
+    pub fn into_stored(self, header: &HeaderRecord, first_seq: Option<u64>) -> Result<super::StoredMap, String> {
+        let schema = self.schema().ok_or("unknown metric in schema")?;
+        Ok(super::StoredMap {
+            uid: self.uid(),
+            name: self.name,
+            schema,
+            created_ns: self.created_ns,
+            next_id: header.next_id,
+            last_seq: header.last_seq,
+            first_seq: first_seq.unwrap_or(header.last_seq + 1),
+            importing: self.importing,
+        })
+    }
+
     /// The stored incarnation, or for older maps one derived from the creation time.
     pub fn uid(&self) -> u64 {
         if self.uid != 0 {

@@ -167,27 +167,14 @@ impl DurableTx<'_> {
 /// The map's catalog entry and counters as of `tx`.
 fn stored_map(tx: &ReadTransaction, name: &str, rec: &[u8]) -> Result<StoredMap> {
     let rec: MapRecord = decode(name, "catalog", rec)?;
-    let schema = rec.schema().ok_or_else(|| corrupt(name, "catalog", "unknown metric in schema"))?;
     let headers = tx.open_table(HEADERS).map_err(be)?;
     let header: HeaderRecord = match headers.get(name).map_err(be)? {
         Some(v) => decode(name, "header", v.value())?,
         None => return Err(corrupt(name, "header", "missing")),
     };
     let n = Names::of(name);
-    let first_seq = match tx.open_table(n.events()).map_err(be)?.first().map_err(be)? {
-        Some((k, _)) => k.value(),
-        None => header.last_seq + 1,
-    };
-    Ok(StoredMap {
-        uid: rec.uid(),
-        name: rec.name,
-        schema,
-        created_ns: rec.created_ns,
-        next_id: header.next_id,
-        last_seq: header.last_seq,
-        first_seq,
-        importing: rec.importing,
-    })
+    let first_seq = tx.open_table(n.events()).map_err(be)?.first().map_err(be)?.map(|(k, _)| k.value());
+    rec.into_stored(&header, first_seq).map_err(|r| corrupt(name, "catalog", r))
 }
 
 fn read_place(tx: &ReadTransaction, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {

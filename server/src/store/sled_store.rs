@@ -403,29 +403,17 @@ impl SledStore {
 
     fn stored_map(&self, name: &str, v: &[u8]) -> Result<StoredMap> {
         let rec: MapRecord = decode(name, name.as_bytes(), v)?;
-        let schema = rec.schema().ok_or_else(|| StoreError::Corrupt {
-            map: name.to_string(),
-            key: "catalog".into(),
-            reason: "unknown metric in schema".into(),
-        })?;
         let header = self.header(name)?;
         let Some(tree) = self.tree_if_exists(name)? else {
             return Err(StoreError::Backend(format!("map {name:?} was deleted while being read")));
         };
         let first_seq = match tree.range(key(EVENT, 0)..=key(EVENT, u64::MAX)).next() {
-            Some(kv) => u64::from_be_bytes(kv.map_err(backend)?.0[1..9].try_into().expect("event keys are 9 bytes")),
-            None => header.last_seq + 1,
+            Some(kv) => {
+                Some(u64::from_be_bytes(kv.map_err(backend)?.0[1..9].try_into().expect("event keys are 9 bytes")))
+            }
+            None => None,
         };
-        Ok(StoredMap {
-            uid: rec.uid(),
-            name: rec.name,
-            schema,
-            created_ns: rec.created_ns,
-            next_id: header.next_id,
-            last_seq: header.last_seq,
-            first_seq,
-            importing: rec.importing,
-        })
+        rec.into_stored(&header, first_seq).map_err(|r| corrupt(name, b"catalog", r))
     }
 
     fn robot_record(r: &StoredRobot) -> Vec<u8> {
