@@ -7,7 +7,6 @@
 use placedb_client::pb;
 use placedb_tests::{as_stored, random_place, schema, Server};
 use rand::{rngs::StdRng, SeedableRng};
-use tokio::sync::mpsc;
 
 /// A database of its own on the test server, dropped with this value.
 struct Db {
@@ -109,72 +108,10 @@ async fn everything_survives_a_restart_on_postgres() {
     check(&client, &stored, "after the restart").await;
 }
 
-const BATCH: u64 = 8;
-
-fn batch(cycle: u64, n: u64) -> Vec<pb::Place> {
-    let mut rng = StdRng::seed_from_u64(cycle * 1_000_003 + n);
-    (0..BATCH)
-        .map(|j| {
-            let mut p = random_place(&mut rng, 16, "rover", (n * BATCH + j) as i64);
-            p.id = cycle * 1_000_000 + n * BATCH + j + 1;
-            p
-        })
-        .collect()
-}
-
-/// Start, verify every acknowledged place, write until killed; five times and more.
+/// The shared kill -9 loop, on PostgreSQL, five cycles and more.
 #[tokio::test]
 async fn acknowledged_writes_survive_kill_9_on_postgres() {
     let Some(db) = Db::new() else { return };
     let cycles: u64 = std::env::var("PLACEDB_DURABILITY_CYCLES").ok().and_then(|v| v.parse().ok()).unwrap_or(5).max(5);
-    let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("data");
-    let args = ["--store", db.url.as_str()];
-    let mut acked: Vec<pb::Place> = Vec::new();
-    let mut in_doubt: Option<Vec<pb::Place>> = None;
-
-    for cycle in 0..cycles {
-        let server = Server::start_in(&dir, &args).await;
-        let client = server.client().await;
-        if cycle == 0 {
-            client.create_map("m", schema(16, pb::Metric::L2)).await.unwrap();
-        }
-        // The batch in flight at the kill landed whole or not at all.
-        if let Some(b) = in_doubt.take() {
-            let present = client.get_place("m", b[0].id).await.is_ok();
-            for p in &b {
-                assert_eq!(
-                    client.get_place("m", p.id).await.is_ok(),
-                    present,
-                    "cycle {cycle}: a batch was half-written"
-                );
-            }
-            if present {
-                acked.extend(b);
-            }
-        }
-        check(&client, &acked, &format!("cycle {cycle}")).await;
-
-        let (tx, mut rx) = mpsc::unbounded_channel::<Vec<pb::Place>>();
-        let writer = tokio::spawn(async move {
-            let mut sent = None;
-            for n in 0.. {
-                let b = batch(cycle, n);
-                sent = Some(b.clone());
-                if client.add_places("m", b.clone()).await.is_err() || tx.send(b).is_err() {
-                    break;
-                }
-            }
-            sent
-        });
-        for _ in 0..2 + cycle % 4 {
-            acked.extend(rx.recv().await.expect("writer acknowledged a batch"));
-        }
-        server.kill9().await;
-        let last_sent = writer.await.unwrap();
-        while let Ok(b) = rx.try_recv() {
-            acked.extend(b);
-        }
-        in_doubt = last_sent.filter(|b| !acked.iter().any(|p| p.id == b[0].id));
-    }
+    placedb_tests::torture::kill9_torture(&["--store", db.url.as_str()], cycles).await;
 }
