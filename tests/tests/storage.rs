@@ -54,7 +54,7 @@ async fn each_backend_keeps_its_data_and_refuses_the_others_directory() {
         }
     }
     let err = refused(&tmp.path().join("x"), &["--store", "mongodb"]).await;
-    assert!(err.contains("expected redb (default) or sled"), "{err}");
+    assert!(err.contains("expected redb (default), sled or a postgres://"), "{err}");
 }
 
 #[tokio::test]
