@@ -112,8 +112,9 @@ pub struct Overrides {
     /// Threads shared by all queries for scans and re-ranking [default: CPU count].
     #[arg(long, env = "PLACEDB_QUERY_THREADS")]
     pub query_threads: Option<usize>,
-    /// Storage backend: `redb` (default; bounded memory) or `sled` (for data directories
-    /// written by earlier versions; its memory grows with what is written, see README).
+    /// Storage backend: `redb` (default; bounded memory), `sled` (for data directories
+    /// written by earlier versions; its memory grows with what is written, see README), or
+    /// a `postgres://USER@HOST:PORT/DB` URL (one node per database for now).
     /// Move maps between backends with `placedb-cli map export` / `map import`.
     #[arg(long, env = "PLACEDB_STORE")]
     pub store: Option<String>,
