@@ -484,4 +484,27 @@ mod tests {
         let err = features(Some(r)).unwrap_err();
         assert!(err.contains("10 bytes"), "{err}");
     }
+
+    proptest::proptest! {
+        /// A damaged record on disk is an error the store names, never a panic: every
+        /// record type decoded from arbitrary bytes, and turned into its model type.
+        #[test]
+        fn arbitrary_bytes_never_panic_the_record_decoders(b in proptest::collection::vec(proptest::num::u8::ANY, 0..256)) {
+            if let Ok(r) = MapRecord::decode(b.as_slice()) {
+                let _ = r.schema();
+                let _ = r.into_stored(&HeaderRecord::default(), None);
+            }
+            if let Ok(r) = PlaceRecord::decode(b.as_slice()) {
+                let _ = r.into_place();
+            }
+            if let Ok(r) = LocalRecord::decode(b.as_slice()) {
+                let _ = r.fill(&mut Place::default());
+            }
+            if let Ok(r) = EventRecord::decode(b.as_slice()) {
+                let _ = r.into_event(1);
+            }
+            let _ = HeaderRecord::decode(b.as_slice());
+            let _ = RobotRecord::decode(b.as_slice());
+        }
+    }
 }

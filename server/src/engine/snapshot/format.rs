@@ -226,8 +226,17 @@ impl<R: Read> SnapshotReader<R> {
         if len > MAX_FRAME {
             return Err(err(format!("corrupt snapshot: a frame of {len} bytes at byte {at}")));
         }
-        let mut body = vec![0u8; len as usize];
-        self.exact(&mut body, true)?;
+        // Grown as the bytes arrive: a frame that claims a gigabyte in a short (hostile or
+        // truncated) upload allocates only what is really there.
+        let mut body = Vec::with_capacity((len as usize).min(1 << 20));
+        let mut chunk = [0u8; 64 * 1024];
+        let mut left = len as usize;
+        while left > 0 {
+            let n = left.min(chunk.len());
+            self.exact(&mut chunk[..n], true)?;
+            body.extend_from_slice(&chunk[..n]);
+            left -= n;
+        }
         Ok(Some((kind, body)))
     }
 
@@ -387,5 +396,30 @@ mod tests {
         let (_, mut bytes) = sample();
         bytes[8] = 9;
         assert!(verify(bytes.as_slice()).unwrap_err().0.contains("unsupported snapshot version 9"));
+    }
+
+    #[test]
+    fn a_frame_claiming_more_than_the_file_holds_is_reported_as_truncation() {
+        let (_, bytes) = sample();
+        // Keep the magic, version and first frame kind, then claim a 1 GiB frame.
+        let mut b = bytes[..13].to_vec();
+        b.extend_from_slice(&(1u32 << 30).to_le_bytes());
+        b.extend_from_slice(&[0u8; 100]);
+        let e = verify(b.as_slice()).unwrap_err();
+        assert!(e.0.contains("truncated"), "{e}");
+    }
+
+    proptest::proptest! {
+        /// Whatever an upload holds, reading it ends in frames or an error, never a panic.
+        #[test]
+        fn arbitrary_bytes_never_panic_the_reader(tail in proptest::collection::vec(proptest::num::u8::ANY, 0..512), cut in 0usize..64) {
+            let (_, bytes) = sample();
+            let mut b = bytes[..cut.min(bytes.len())].to_vec();
+            b.extend_from_slice(&tail);
+            let _ = verify(b.as_slice());
+            if let Ok(mut r) = SnapshotReader::new(b.as_slice()) {
+                while let Ok(Some(_)) = r.next_frame() {}
+            }
+        }
     }
 }
