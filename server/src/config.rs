@@ -32,6 +32,8 @@ pub struct Config {
     pub max_watch_streams: usize,
     /// With a token set, every request must authenticate (see README, "Access").
     pub admin_token: Option<String>,
+    /// Serve a non-loopback address with auth off anyway.
+    pub allow_unauthenticated: bool,
     pub limits: Limits,
 }
 
@@ -51,6 +53,7 @@ impl Default for Config {
             query_timeout_s: 30.0,
             max_watch_streams: 256,
             admin_token: None,
+            allow_unauthenticated: false,
             limits: Limits::default(),
         }
     }
@@ -74,6 +77,7 @@ pub struct FileConfig {
     pub max_watch_streams: Option<usize>,
     pub auth: Option<FileAuth>,
     pub limits: Option<FileLimits>,
+    pub allow_unauthenticated: Option<bool>,
 }
 
 #[derive(Default, Deserialize)]
@@ -141,6 +145,10 @@ pub struct Overrides {
     /// (admin or a robot token). Prefer the env var over the flag (flags show in `ps`).
     #[arg(long, env = "PLACEDB_ADMIN_TOKEN", hide_env_values = true)]
     pub admin_token: Option<String>,
+    /// Serve a non-loopback address with auth off (every map open to whoever reaches the
+    /// port). Without it such a start is refused with what to set.
+    #[arg(long, env = "PLACEDB_ALLOW_UNAUTHENTICATED")]
+    pub allow_unauthenticated: bool,
 }
 
 /// What `Debug` shows for a secret: `Some("***")` when set, `None` when not.
@@ -164,6 +172,7 @@ impl std::fmt::Debug for Config {
             .field("query_timeout_s", &self.query_timeout_s)
             .field("max_watch_streams", &self.max_watch_streams)
             .field("admin_token", &redacted(&self.admin_token))
+            .field("allow_unauthenticated", &self.allow_unauthenticated)
             .field("limits", &self.limits)
             .finish()
     }
@@ -191,6 +200,7 @@ impl std::fmt::Debug for Overrides {
             .field("query_timeout_s", &self.query_timeout_s)
             .field("max_watch_streams", &self.max_watch_streams)
             .field("admin_token", &redacted(&self.admin_token))
+            .field("allow_unauthenticated", &self.allow_unauthenticated)
             .finish()
     }
 }
@@ -237,6 +247,7 @@ impl Config {
             query_timeout_s: over.query_timeout_s.or(fc.query_timeout_s).unwrap_or(d.query_timeout_s),
             max_watch_streams: over.max_watch_streams.or(fc.max_watch_streams).unwrap_or(d.max_watch_streams),
             admin_token: over.admin_token.clone().or(fc.auth.and_then(|a| a.admin_token)).filter(|t| !t.is_empty()),
+            allow_unauthenticated: over.allow_unauthenticated || fc.allow_unauthenticated.unwrap_or(false),
             limits: Limits {
                 max_dim: fl.max_dim.unwrap_or(dl.max_dim),
                 max_k: fl.max_k.unwrap_or(dl.max_k),
@@ -258,6 +269,12 @@ impl Config {
         }
         if !(c.exclude_recent_s.is_finite() && c.exclude_recent_s >= 0.0) {
             return Err(ConfigError::Invalid("exclude_recent_s must be a number of seconds ≥ 0".into()));
+        }
+        let exposed = [c.grpc_addr, c.http_addr].into_iter().find(|a| !a.ip().is_loopback());
+        if let (None, Some(addr), false) = (&c.admin_token, exposed, c.allow_unauthenticated) {
+            return Err(ConfigError::Invalid(format!(
+                "{addr} is not a loopback address and auth is off, so every map would be open to anyone who can reach it: set an admin token (PLACEDB_ADMIN_TOKEN, or auth.admin_token in the config file; README \"Access\"), or pass --allow-unauthenticated (PLACEDB_ALLOW_UNAUTHENTICATED=true) if that is really meant"
+            )));
         }
         if c.admin_token.as_ref().is_some_and(|t| t.len() < 16) {
             return Err(ConfigError::Invalid("auth.admin_token must be at least 16 characters".into()));
@@ -336,8 +353,22 @@ mod tests {
     }
 
     #[test]
-    fn the_shipped_example_file_loads() {
+    fn the_shipped_example_file_loads_with_the_token_its_unit_provides() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/placedb.toml");
-        Config::load(Some(&path), &Overrides::default()).unwrap();
+        let token = Overrides { admin_token: Some("a-token-of-16-chars-or-more".into()), ..Overrides::default() };
+        Config::load(Some(&path), &token).unwrap();
+    }
+
+    #[test]
+    fn a_non_loopback_address_with_auth_off_is_refused_unless_allowed() {
+        let exposed = Overrides { grpc_addr: Some("0.0.0.0:50051".parse().unwrap()), ..Overrides::default() };
+        let e = Config::load(None, &exposed).unwrap_err().to_string();
+        assert!(
+            e.contains("0.0.0.0:50051") && e.contains("PLACEDB_ADMIN_TOKEN") && e.contains("--allow-unauthenticated"),
+            "{e}"
+        );
+        let allowed = Overrides { allow_unauthenticated: true, ..exposed };
+        assert!(Config::load(None, &allowed).unwrap().allow_unauthenticated);
+        assert!(Config::load(None, &Overrides::default()).is_ok(), "loopback with auth off is fine");
     }
 }

@@ -35,3 +35,39 @@ async fn json_log_format_writes_one_json_object_per_line() {
     assert!(messages.iter().any(|m| m == "serving"), "{messages:?}");
     assert!(messages.iter().any(|m| m.starts_with("shutdown requested")), "{messages:?}");
 }
+
+/// `placedb serve` on a non-loopback address with auth off: refused with what to set,
+/// unless explicitly allowed (then it serves).
+#[tokio::test]
+async fn an_exposed_address_without_auth_is_refused_unless_allowed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let serve = |allow: bool| {
+        let mut cmd = tokio::process::Command::new(placedb_tests::binary());
+        cmd.arg("serve")
+            .arg("--data-dir")
+            .arg(tmp.path().join("data"))
+            .args(["--grpc-addr", "0.0.0.0:0", "--http-addr", "127.0.0.1:0"])
+            .env_remove("PLACEDB_ADMIN_TOKEN")
+            .env_remove("PLACEDB_CONFIG")
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .kill_on_drop(true);
+        if allow {
+            cmd.env("PLACEDB_ALLOW_UNAUTHENTICATED", "true");
+        } else {
+            cmd.env_remove("PLACEDB_ALLOW_UNAUTHENTICATED");
+        }
+        cmd
+    };
+    let out = serve(false).output().await.unwrap();
+    assert!(!out.status.success(), "served 0.0.0.0 with auth off");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("PLACEDB_ADMIN_TOKEN") && err.contains("--allow-unauthenticated"), "{err}");
+
+    let mut child = serve(true).spawn().unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let mut lines = tokio::io::AsyncBufReadExt::lines(tokio::io::BufReader::new(stdout));
+    let first = lines.next_line().await.unwrap().unwrap_or_default();
+    assert!(first.starts_with("grpc listening on 0.0.0.0:"), "{first:?}");
+    child.kill().await.unwrap();
+}
