@@ -1,0 +1,159 @@
+//! Unit tests of `validate.rs`.
+use super::*;
+
+fn schema() -> MapSchema {
+    MapSchema {
+        channels: vec![Channel { name: "umf".into(), dim: 4, metric: Metric::Cosine }],
+        vision: LocalSchema { descriptor_dim: 3, keypoint_dim: 0, superfeature_dim: 2, superfeature_count: 2 },
+        lidar: LocalSchema::default(),
+        defaults: RerankParams::default(),
+    }
+}
+
+fn place() -> Place {
+    Place { globals: [("umf".to_string(), vec![1.0, 0.0, 0.0, 0.0])].into(), ..Place::default() }
+}
+
+#[test]
+fn schema_fills_natural_keypoint_dim_and_rejects_others() {
+    let mut s = schema();
+    s.validate(&Limits::default()).unwrap();
+    assert_eq!(s.vision.keypoint_dim, 2);
+    let mut bad = schema();
+    bad.vision.keypoint_dim = 3;
+    let e = bad.validate(&Limits::default()).unwrap_err();
+    assert_eq!(e.field, "schema.vision.keypoint_dim");
+}
+
+#[test]
+fn schema_rejects_absurd_dims_and_duplicate_channels() {
+    let mut s = schema();
+    s.channels[0].dim = 5000;
+    assert_eq!(s.validate(&Limits::default()).unwrap_err().field, "schema.channels[0].dim");
+    let mut s = schema();
+    s.channels.push(s.channels[0].clone());
+    assert_eq!(s.validate(&Limits::default()).unwrap_err().field, "schema.channels[1].name");
+}
+
+#[test]
+fn map_names_are_checked() {
+    let l = Limits::default();
+    assert!(validate_map_name("etna-2026_a.b", &l).is_ok());
+    assert!(validate_map_name("", &l).is_err());
+    assert!(validate_map_name("a/b", &l).is_err());
+    assert!(validate_map_name(&"x".repeat(129), &l).is_err());
+}
+
+#[test]
+fn place_checks_name_the_field() {
+    let mut s = schema();
+    s.validate(&Limits::default()).unwrap();
+    let l = Limits::default();
+    assert!(s.validate_place("places[0]", &place(), &l).is_ok());
+
+    let mut p = place();
+    p.globals.insert("umf".into(), vec![1.0, f32::NAN, 0.0, 0.0]);
+    let e = s.validate_place("places[2]", &p, &l).unwrap_err();
+    assert_eq!(e.field, "places[2].global_descriptors[\"umf\"][1]");
+
+    let mut p = place();
+    p.globals.insert("umf".into(), vec![0.0; 4]);
+    assert!(s.validate_place("p", &p, &l).unwrap_err().reason.contains("zero vector"));
+
+    let mut p = place();
+    p.vision.keypoints = vec![1.0, 2.0, 3.0, 4.0];
+    p.vision.descriptors = vec![0.0; 5];
+    assert_eq!(s.validate_place("p", &p, &l).unwrap_err().field, "p.vision.descriptors");
+
+    let mut p = place();
+    p.lidar.keypoints = vec![1.0, 2.0, 3.0];
+    assert_eq!(s.validate_place("p", &p, &l).unwrap_err().field, "p.lidar");
+
+    let mut p = place();
+    p.vision.superfeatures = vec![0.0; 3];
+    assert_eq!(s.validate_place("p", &p, &l).unwrap_err().field, "p.vision.superfeatures");
+}
+
+#[test]
+fn filter_composes_conditions() {
+    let f = Filter {
+        robots: vec!["a".into(), "b".into()],
+        exclude_recent: Some(ExcludeRecent { robot_id: "a".into(), window_ns: 10 }),
+        near: Some(Near { center: [0.0, 0.0, 0.0], radius_m: 5.0 }),
+        ..Filter::default()
+    };
+    let key =
+        |robot, stamp, x| PlaceKey { robot_id: robot, session_id: "", stamp_ns: stamp, position: Some([x, 0.0, 0.0]) };
+    assert!(f.accepts(&key("a", 80, 1.0), 100));
+    assert!(!f.accepts(&key("a", 95, 1.0), 100), "recent own place");
+    assert!(f.accepts(&key("b", 95, 1.0), 100), "recent place of another robot");
+    assert!(!f.accepts(&key("c", 10, 1.0), 100), "robot not listed");
+    assert!(!f.accepts(&key("b", 10, 6.0), 100), "too far");
+}
+
+#[test]
+fn unbounded_strings_and_filter_lists_are_refused_naming_the_field() {
+    let mut s = schema();
+    s.validate(&Limits::default()).unwrap();
+    let l = Limits::default();
+    let mut p = place();
+    p.pose = Some(Pose { qw: 1.0, frame: "f".repeat(l.max_string_len + 1), ..Pose::default() });
+    assert_eq!(s.validate_place("places[1]", &p, &l).unwrap_err().field, "places[1].pose.frame");
+
+    let query = |filter: Filter| Query {
+        channel: String::new(),
+        vector: vec![1.0, 0.0, 0.0, 0.0],
+        vision: LocalFeatures::default(),
+        lidar: LocalFeatures::default(),
+        k: 0,
+        candidates: 0,
+        rerank: Rerank::default(),
+        modality: Modality::default(),
+        filter,
+        params: RerankParams::default(),
+        stamp_ns: 0,
+        seed: 0,
+    };
+    let many = vec!["r".to_string(); l.max_filter_values + 1];
+    for (field, f) in [
+        ("filter.robots", Filter { robots: many.clone(), ..Filter::default() }),
+        ("filter.exclude_robots", Filter { exclude_robots: many.clone(), ..Filter::default() }),
+        ("filter.sessions", Filter { sessions: many.clone(), ..Filter::default() }),
+        ("filter.robots[1]", Filter { robots: vec!["a".into(), "b".repeat(300)], ..Filter::default() }),
+    ] {
+        assert_eq!(query(f).resolve(&s, &l).unwrap_err().field, field);
+    }
+    let ok = Filter { robots: vec!["r".into(); l.max_filter_values], ..Filter::default() };
+    assert!(query(ok).resolve(&s, &l).is_ok(), "at the limit is fine");
+}
+
+#[test]
+fn re_ranking_work_is_bounded_up_front() {
+    let mut s = schema();
+    s.validate(&Limits::default()).unwrap();
+    let l = Limits { max_rerank_rows: 100, ..Limits::default() };
+    let query = |rows: usize, candidates: usize| Query {
+        channel: String::new(),
+        vector: vec![1.0, 0.0, 0.0, 0.0],
+        vision: LocalFeatures {
+            keypoints: vec![1.0; 2 * rows],
+            descriptors: vec![0.5; 3 * rows],
+            ..LocalFeatures::default()
+        },
+        lidar: LocalFeatures::default(),
+        k: 1,
+        candidates,
+        rerank: Rerank::Ransac,
+        modality: Modality::Vision,
+        filter: Filter::default(),
+        params: RerankParams::default(),
+        stamp_ns: 0,
+        seed: 0,
+    };
+    let e = query(11, 10).resolve(&s, &l).unwrap_err();
+    assert_eq!(e.field, "candidates");
+    assert!(e.reason.contains("110") && e.reason.contains("max_rerank_rows"), "{}", e.reason);
+    assert!(query(10, 10).resolve(&s, &l).is_ok(), "at the limit is fine");
+    let global_only = Query { rerank: Rerank::None, ..query(11, 10) };
+    assert!(global_only.resolve(&s, &l).is_ok(), "no re-ranking, no budget");
+}

@@ -1,0 +1,75 @@
+//! Unit tests of `records.rs`.
+use super::*;
+use prost::Message;
+
+/// The layout these records had before: `repeated float` fields.
+#[derive(Clone, PartialEq, prost::Message)]
+struct OldFeaturesRecord {
+    #[prost(float, repeated, tag = "1")]
+    keypoints: Vec<f32>,
+    #[prost(float, repeated, tag = "2")]
+    descriptors: Vec<f32>,
+    #[prost(float, repeated, tag = "3")]
+    scores: Vec<f32>,
+    #[prost(float, repeated, tag = "4")]
+    superfeatures: Vec<f32>,
+}
+
+#[test]
+fn features_read_the_same_as_the_old_repeated_float_layout() {
+    let f = LocalFeatures {
+        keypoints: vec![1.5, -2.25, 224.0, f32::MIN_POSITIVE],
+        descriptors: (0..300).map(|i| (i as f32 * 0.37).sin()).collect(),
+        scores: vec![],
+        superfeatures: vec![0.0, -0.0, 1e30],
+    };
+    let old = OldFeaturesRecord {
+        keypoints: f.keypoints.clone(),
+        descriptors: f.descriptors.clone(),
+        scores: f.scores.clone(),
+        superfeatures: f.superfeatures.clone(),
+    };
+    let new = features_record(&f).unwrap();
+    // Same bytes on disk both ways, so old maps read unchanged and new ones stay
+    // readable by the old layout.
+    assert_eq!(old.encode_to_vec(), new.encode_to_vec());
+    let read = FeaturesRecord::decode(old.encode_to_vec().as_slice()).unwrap();
+    let back = features(Some(read)).unwrap();
+    assert_eq!(back.keypoints, f.keypoints);
+    assert_eq!(back.descriptors, f.descriptors);
+    assert!(back.scores.is_empty());
+    assert_eq!(
+        back.superfeatures.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+        f.superfeatures.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+    );
+}
+
+#[test]
+fn a_truncated_float_array_is_reported_not_dropped() {
+    let r = FeaturesRecord { descriptors: vec![0; 10], ..Default::default() };
+    let err = features(Some(r)).unwrap_err();
+    assert!(err.contains("10 bytes"), "{err}");
+}
+
+proptest::proptest! {
+    /// A damaged record on disk is an error the store names, never a panic: every
+    /// record type decoded from arbitrary bytes, and turned into its model type.
+    #[test]
+    fn arbitrary_bytes_never_panic_the_record_decoders(b in proptest::collection::vec(proptest::num::u8::ANY, 0..256)) {
+        if let Ok(r) = MapRecord::decode(b.as_slice()) {
+            let _ = r.schema();
+            let _ = r.into_stored(&HeaderRecord::default(), None);
+        }
+        if let Ok(r) = PlaceRecord::decode(b.as_slice()) {
+            let _ = r.into_place();
+        }
+        if let Ok(r) = LocalRecord::decode(b.as_slice()) {
+            let _ = r.fill(&mut Place::default());
+        }
+        if let Ok(r) = EventRecord::decode(b.as_slice()) {
+            let _ = r.into_event(1);
+        }
+        let _ = HeaderRecord::decode(b.as_slice());
+        let _ = RobotRecord::decode(b.as_slice());
+    }
+}
