@@ -5,6 +5,7 @@
 pub mod convert;
 pub mod grpc;
 pub mod http;
+mod watch;
 
 use crate::auth::{self, AuthError, Identity};
 use crate::engine::{self, Engine};

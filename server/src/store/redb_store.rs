@@ -164,63 +164,9 @@ impl DurableTx<'_> {
     }
 }
 
-/// The map's catalog entry and counters as of `tx`.
-fn stored_map(tx: &ReadTransaction, name: &str, rec: &[u8]) -> Result<StoredMap> {
-    let rec: MapRecord = decode(name, "catalog", rec)?;
-    let headers = tx.open_table(HEADERS).map_err(be)?;
-    let header: HeaderRecord = match headers.get(name).map_err(be)? {
-        Some(v) => decode(name, "header", v.value())?,
-        None => return Err(corrupt(name, "header", "missing")),
-    };
-    let n = Names::of(name);
-    let first_seq = tx.open_table(n.events()).map_err(be)?.first().map_err(be)?.map(|(k, _)| k.value());
-    rec.into_stored(&header, first_seq).map_err(|r| corrupt(name, "catalog", r))
-}
-
-fn read_place(tx: &ReadTransaction, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
-    let n = Names::of(map);
-    let places = tx.open_table(n.places()).map_err(be)?;
-    let Some(v) = places.get(id).map_err(be)? else { return Ok(None) };
-    let mut place = decode::<PlaceRecord>(map, format_args!("place {id}"), v.value())?.into_place();
-    if with_local {
-        fill_local(tx, &n, map, &mut place)?;
-    }
-    Ok(Some(place))
-}
-
-fn fill_local(tx: &ReadTransaction, n: &Names, map: &str, place: &mut Place) -> Result<()> {
-    let local = tx.open_table(n.local()).map_err(be)?;
-    let mut bytes = Vec::new();
-    for kv in local.range((place.id, 0)..=(place.id, u32::MAX)).map_err(be)? {
-        let (_, v) = kv.map_err(be)?;
-        bytes.extend_from_slice(v.value());
-    }
-    if !bytes.is_empty() {
-        let key = format!("local {}", place.id);
-        decode::<LocalRecord>(map, &key, &bytes)?.fill(place).map_err(|r| corrupt(map, &key, r))?;
-    }
-    Ok(())
-}
-
-fn robot(map: &str, v: &[u8]) -> Result<StoredRobot> {
-    let rec: RobotRecord = decode(map, "robot", v)?;
-    let secret_hash = rec
-        .secret_hash
-        .as_slice()
-        .try_into()
-        .map_err(|_| corrupt(map, &rec.robot_id, "robot secret hash is not 32 bytes"))?;
-    Ok(StoredRobot { robot_id: rec.robot_id, secret_hash, created_ns: rec.created_ns })
-}
-
-fn robots_of(tx: &ReadTransaction, map: &str) -> Result<Vec<StoredRobot>> {
-    let n = Names::of(map);
-    let table = tx.open_table(n.robots()).map_err(be)?;
-    let mut out = Vec::new();
-    for kv in table.iter().map_err(be)? {
-        out.push(robot(map, kv.map_err(be)?.1.value())?);
-    }
-    Ok(out)
-}
+#[path = "redb_read.rs"]
+mod read;
+use read::{read_place, robot, robots_of, stored_map, RedbView};
 
 impl Store for RedbStore {
     fn maps(&self) -> Result<Vec<StoredMap>> {
@@ -482,36 +428,5 @@ impl Store for RedbStore {
         let existed = tx.open_table(Names::of(map).robots()).map_err(be)?.remove(robot_id).map_err(be)?.is_some();
         d.commit()?;
         Ok(existed)
-    }
-}
-
-/// One read transaction: redb's MVCC keeps what it sees fixed while writers go on.
-struct RedbView {
-    tx: ReadTransaction,
-    map: StoredMap,
-}
-
-impl MapView for RedbView {
-    fn map(&self) -> &StoredMap {
-        &self.map
-    }
-    fn robots(&self) -> Result<Vec<StoredRobot>> {
-        robots_of(&self.tx, &self.map.name)
-    }
-    fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()> {
-        let name = &self.map.name;
-        let n = Names::of(name);
-        for kv in self.tx.open_table(n.places()).map_err(be)?.iter().map_err(be)? {
-            let (k, v) = kv.map_err(be)?;
-            let mut place = decode::<PlaceRecord>(name, format_args!("place {}", k.value()), v.value())?.into_place();
-            if with_local {
-                fill_local(&self.tx, &n, name, &mut place)?;
-            }
-            f(place)?;
-        }
-        Ok(())
-    }
-    fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
-        read_place(&self.tx, &self.map.name, id, with_local)
     }
 }
