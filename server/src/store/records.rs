@@ -431,6 +431,18 @@ pub struct RobotRecord {
     pub created_ns: i64,
 }
 
+impl RobotRecord {
+    pub fn new(r: &super::StoredRobot) -> Self {
+        RobotRecord { robot_id: r.robot_id.clone(), secret_hash: r.secret_hash.to_vec(), created_ns: r.created_ns }
+    }
+
+    /// The robot as the engine sees it; `Err` says what is corrupt.
+    pub fn into_stored(self) -> Result<super::StoredRobot, String> {
+        let secret_hash = self.secret_hash.as_slice().try_into().map_err(|_| "robot secret hash is not 32 bytes")?;
+        Ok(super::StoredRobot { robot_id: self.robot_id, secret_hash, created_ns: self.created_ns })
+    }
+}
+
 #[cfg(test)]
 #[path = "records_tests.rs"]
 mod tests;

@@ -47,12 +47,8 @@ fn fill_local(tx: &ReadTransaction, n: &Names, map: &str, place: &mut Place) -> 
 
 pub(super) fn robot(map: &str, v: &[u8]) -> Result<StoredRobot> {
     let rec: RobotRecord = decode(map, "robot", v)?;
-    let secret_hash = rec
-        .secret_hash
-        .as_slice()
-        .try_into()
-        .map_err(|_| corrupt(map, &rec.robot_id, "robot secret hash is not 32 bytes"))?;
-    Ok(StoredRobot { robot_id: rec.robot_id, secret_hash, created_ns: rec.created_ns })
+    let key = rec.robot_id.clone();
+    rec.into_stored().map_err(|r| corrupt(map, key, r))
 }
 
 pub(super) fn robots_of(tx: &ReadTransaction, map: &str) -> Result<Vec<StoredRobot>> {

@@ -399,11 +399,7 @@ impl Store for RedbStore {
             if robots.get(r.robot_id.as_str()).map_err(be)?.is_some() {
                 return Ok(false);
             }
-            let rec = RobotRecord {
-                robot_id: r.robot_id.clone(),
-                secret_hash: r.secret_hash.to_vec(),
-                created_ns: r.created_ns,
-            };
+            let rec = RobotRecord::new(r);
             robots.insert(r.robot_id.as_str(), rec.encode_to_vec().as_slice()).map_err(be)?;
         }
         d.commit()?;

@@ -93,12 +93,7 @@ impl SledStore {
 
     fn robot(map: &str, k: &[u8], v: &[u8]) -> Result<StoredRobot> {
         let rec: RobotRecord = decode(map, k, v)?;
-        let secret_hash = rec.secret_hash.as_slice().try_into().map_err(|_| StoreError::Corrupt {
-            map: map.to_string(),
-            key: String::from_utf8_lossy(k).into_owned(),
-            reason: "robot secret hash is not 32 bytes".into(),
-        })?;
-        Ok(StoredRobot { robot_id: rec.robot_id, secret_hash, created_ns: rec.created_ns })
+        rec.into_stored().map_err(|r| corrupt(map, k, r))
     }
 
     /// Adds `delta` bytes to a map's counted size, if it is being counted.
@@ -417,8 +412,7 @@ impl SledStore {
     }
 
     fn robot_record(r: &StoredRobot) -> Vec<u8> {
-        RobotRecord { robot_id: r.robot_id.clone(), secret_hash: r.secret_hash.to_vec(), created_ns: r.created_ns }
-            .encode_to_vec()
+        RobotRecord::new(r).encode_to_vec()
     }
 }
 

@@ -19,7 +19,7 @@ use super::live::LiveMap;
 use super::{now_ns, Engine, Error, Result};
 use crate::model::{validate_map_name, Invalid, MapInfo};
 use crate::store::records::{LocalRecord, PlaceRecord, RobotRecord};
-use crate::store::{Commit, StoreError, StoredMap, StoredRobot};
+use crate::store::{Commit, StoreError, StoredMap};
 use format::{FormatError, Frame, HeaderFrame, PlaceFrame, SnapshotReader, SnapshotWriter};
 use std::collections::HashSet;
 use std::io::{BufReader, Write};
@@ -88,9 +88,7 @@ impl Engine {
         }))
         .map_err(aborted)?;
         for r in robots {
-            let rec =
-                RobotRecord { robot_id: r.robot_id, secret_hash: r.secret_hash.to_vec(), created_ns: r.created_ns };
-            w.write(&Frame::Robot(rec)).map_err(aborted)?;
+            w.write(&Frame::Robot(RobotRecord::new(&r))).map_err(aborted)?;
         }
         for (_, id) in &order {
             let p = view.get_place(*id, true)?.ok_or_else(|| StoreError::Corrupt {
@@ -184,10 +182,7 @@ impl Engine {
                     if rr.robot_id.is_empty() || rr.robot_id.len() > limits.max_string_len {
                         return Err(Invalid::new(field, "robot_id must be 1 to max_string_len bytes").into());
                     }
-                    let secret_hash: [u8; 32] = rr.secret_hash.as_slice().try_into().map_err(|_| {
-                        Invalid::new(field.clone(), format!("a token hash of {} bytes, not 32", rr.secret_hash.len()))
-                    })?;
-                    let robot = StoredRobot { robot_id: rr.robot_id, secret_hash, created_ns: rr.created_ns };
+                    let robot = rr.into_stored().map_err(|r| Invalid::new(field.clone(), r))?;
                     if !self.store.put_robot(name, &robot)? {
                         return Err(Invalid::new(field, format!("robot {:?} appears twice", robot.robot_id)).into());
                     }

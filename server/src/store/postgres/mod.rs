@@ -117,12 +117,8 @@ fn place_of(map: &str, row: &Row) -> Result<Place> {
 
 fn robot_of(map: &str, row: &Row) -> Result<StoredRobot> {
     let rec: RobotRecord = decode(map, "robot", row.get::<_, &[u8]>(0))?;
-    let secret_hash = rec
-        .secret_hash
-        .as_slice()
-        .try_into()
-        .map_err(|_| corrupt(map, &rec.robot_id, "robot secret hash is not 32 bytes"))?;
-    Ok(StoredRobot { robot_id: rec.robot_id, secret_hash, created_ns: rec.created_ns })
+    let key = rec.robot_id.clone();
+    rec.into_stored().map_err(|r| corrupt(map, key, r))
 }
 
 fn read_place(s: &mut Session<'_>, map: &str, id: u64, with_local: bool) -> PgResult<Result<Option<Place>>> {
@@ -414,9 +410,7 @@ impl Store for PostgresStore {
     }
 
     fn put_robot(&self, map: &str, r: &StoredRobot) -> Result<bool> {
-        let rec =
-            RobotRecord { robot_id: r.robot_id.clone(), secret_hash: r.secret_hash.to_vec(), created_ns: r.created_ns };
-        let rec = rec.encode_to_vec();
+        let rec = RobotRecord::new(r).encode_to_vec();
         let n = self.pool.run(Mode::Write, |s| {
             s.execute(
                 "INSERT INTO robots (map_uid, robot_id, record) SELECT uid, $2, $3 FROM maps WHERE name = $1 \
