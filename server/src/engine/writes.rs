@@ -82,7 +82,8 @@ impl Engine {
             // The store may have got as far as dropping the catalog entry, after which a
             // restart would not load the map: then it is gone now too, so no write is
             // acknowledged that a restart would lose.
-            let still_there = self.store.maps().map(|ms| ms.iter().any(|m| m.name == name)).unwrap_or(true);
+            // `view` only reads; `maps()` would also drop unfinished imports under a running one.
+            let still_there = self.store.view(name).map(|v| v.is_some()).unwrap_or(true);
             if !still_there {
                 gone();
             }

@@ -330,6 +330,32 @@ impl Store for RedbStore {
     }
 
     fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+        let drop_it = |seq: u64, time_ns: i64| seq < below_seq || (time_ns != 0 && time_ns < older_than_ns);
+        {
+            // The once-a-minute age check mostly finds nothing to drop: answer that from a
+            // read transaction, without taking the writer slot and an fsync.
+            let tx = self.read()?;
+            let n = Names::of(map);
+            let events = tx.open_table(n.events()).map_err(be)?;
+            let oldest = events.first().map_err(be)?;
+            match oldest {
+                Some((k, v)) => {
+                    let rec: EventRecord = decode(map, "event", v.value())?;
+                    if !drop_it(k.value(), rec.time_ns) {
+                        return Ok(k.value());
+                    }
+                }
+                None => {
+                    let headers = tx.open_table(HEADERS).map_err(be)?;
+                    let h = headers.get(map).map_err(be)?;
+                    let header: HeaderRecord = match h {
+                        Some(v) => decode(map, "header", v.value())?,
+                        None => return Err(corrupt(map, "header", "missing")),
+                    };
+                    return Ok(header.last_seq + 1);
+                }
+            }
+        }
         let d = self.begin_durable()?;
         let tx = &d.tx;
         let mut header = Self::header(tx, map)?;
@@ -349,7 +375,7 @@ impl Store for RedbStore {
                 else {
                     break;
                 };
-                if seq < below_seq || (time_ns != 0 && time_ns < older_than_ns) {
+                if drop_it(seq, time_ns) {
                     events.remove(seq).map_err(be)?;
                     delta -= 8 + len as i64;
                 } else {
