@@ -1,0 +1,60 @@
+"""Python client for placedb, the place-recognition database.
+
+A thin, typed layer over the generated ``placedb.v1`` gRPC stubs that takes and
+returns NumPy arrays::
+
+    import numpy as np
+    import placedb
+
+    c = placedb.Client("127.0.0.1:50051", token=None)
+    c.create_map("m", channels={"g": (256, "cosine")}, vision=(128, 2), lidar=(32, 3))
+    ids = c.add_places("m", [placedb.Place(robot="r", session="s", stamp_ns=1,
+                                           pose=(0.0, 0.0, 0.0),
+                                           globals={"g": np.random.rand(256)})])
+    hits = c.query("m", np.random.rand(256), k=5)
+
+Every failure raises :class:`placedb.Error` (``.code`` is the gRPC status name,
+``.message`` the server's text naming the field). ``placedb.pb`` is the generated
+message module, ``Client.stub`` the raw stub, for what this layer does not cover.
+See docs/python.md in the repository.
+"""
+
+from ._client import MAX_MESSAGE_BYTES, Client, LocalizeSession, Watch
+from ._proto import placedb_pb2 as pb
+from ._types import (
+    Error,
+    Event,
+    Features,
+    Hit,
+    Hits,
+    LocalizeResult,
+    LocalSchema,
+    MapInfo,
+    Place,
+    Pose,
+    StoredPlace,
+    Timing,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Client",
+    "Error",
+    "Event",
+    "Features",
+    "Hit",
+    "Hits",
+    "LocalizeResult",
+    "LocalizeSession",
+    "LocalSchema",
+    "MapInfo",
+    "MAX_MESSAGE_BYTES",
+    "Place",
+    "Pose",
+    "StoredPlace",
+    "Timing",
+    "Watch",
+    "pb",
+    "__version__",
+]

@@ -1,0 +1,540 @@
+"""``placedb.Client``: a thin, typed, blocking wrapper over the generated gRPC stub."""
+
+from __future__ import annotations
+
+import queue
+import threading
+from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
+
+import grpc
+
+from . import _types as t
+from ._proto import placedb_pb2 as pb
+from ._proto import placedb_pb2_grpc as pb_grpc
+from ._types import (
+    ArrayLike,
+    Error,
+    Event,
+    FeaturesLike,
+    Hits,
+    LocalizeResult,
+    LocalSchema,
+    MapInfo,
+    Place,
+    PoseLike,
+    StoredPlace,
+)
+
+__all__ = ["Client", "Watch", "LocalizeSession", "MAX_MESSAGE_BYTES"]
+
+#: Largest message sent or accepted (a place with many local features can exceed
+#: gRPC's 4 MiB default); the same bound as the Rust client's.
+MAX_MESSAGE_BYTES = 256 * 1024 * 1024
+
+#: ``near=((x, y, z), radius_m)``
+Near = Tuple[PoseLike, float]
+
+
+class Client:
+    """A connection to a placedb server's gRPC face.
+
+    >>> import numpy as np, placedb
+    >>> c = placedb.Client("127.0.0.1:50051")                       # doctest: +SKIP
+    >>> c.create_map("m", channels={"g": (256, "cosine")})          # doctest: +SKIP
+    >>> c.add_places("m", [placedb.Place(robot="r", globals={"g": np.ones(256)})])  # doctest: +SKIP
+    [1]
+
+    ``address`` is ``HOST:PORT``, ``http://HOST:PORT`` or ``https://HOST:PORT`` (TLS
+    with the system's roots; pass ``credentials`` for a private CA or client
+    certificates). ``token`` (the admin token or a robot's) is sent with every call as
+    ``authorization: Bearer <token>``. ``timeout`` (seconds) bounds each unary call.
+    Every method raises :class:`placedb.Error` on failure. A client is safe to share
+    between threads; ``close()`` it (or use ``with``) when done.
+    """
+
+    def __init__(
+        self,
+        address: str,
+        token: Optional[str] = None,
+        *,
+        timeout: Optional[float] = None,
+        credentials: Optional[grpc.ChannelCredentials] = None,
+        options: Sequence[Tuple[str, Any]] = (),
+    ) -> None:
+        target, secure = address, credentials is not None
+        if address.startswith("http://"):
+            target = address[len("http://") :]
+        elif address.startswith("https://"):
+            target, secure = address[len("https://") :], True
+        target = target.rstrip("/")
+        if not target or "://" in target:
+            raise Error("INVALID_ARGUMENT", f"address: {address!r}; expected HOST:PORT or http(s)://HOST:PORT")
+        if token is not None and (not token or not token.isascii() or not token.isprintable()):
+            raise Error("INVALID_ARGUMENT", "token: must be non-empty printable ASCII")
+        opts = [
+            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
+            *options,
+        ]
+        if secure:
+            self._channel = grpc.secure_channel(target, credentials or grpc.ssl_channel_credentials(), options=opts)
+        else:
+            self._channel = grpc.insecure_channel(target, options=opts)
+        self.address = address
+        self._stub = pb_grpc.PlaceDbStub(self._channel)  # type: ignore[no-untyped-call]
+        self._metadata: Tuple[Tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
+        self._timeout = timeout
+        self._schemas: Dict[str, Tuple[Optional[LocalSchema], Optional[LocalSchema]]] = {}
+        self._lock = threading.Lock()
+
+    # -- plumbing -----------------------------------------------------------------
+
+    @property
+    def stub(self) -> pb_grpc.PlaceDbStub:
+        """The generated stub, for RPCs and fields this wrapper does not cover. Pass
+        ``metadata=client.metadata`` to authenticate its calls."""
+        return self._stub
+
+    @property
+    def metadata(self) -> Tuple[Tuple[str, str], ...]:
+        """The call metadata (the ``authorization`` header, when there is a token)."""
+        return self._metadata
+
+    def _call(self, method: Any, request: Any) -> Any:
+        try:
+            return method(request, metadata=self._metadata, timeout=self._timeout)
+        except grpc.RpcError as e:
+            raise Error._from_rpc(e) from None
+
+    def wait_ready(self, timeout: float = 10.0) -> None:
+        """Blocks until the channel is connected (raises ``Error("UNAVAILABLE")`` after
+        ``timeout`` seconds)."""
+        try:
+            grpc.channel_ready_future(self._channel).result(timeout=timeout)
+        except grpc.FutureTimeoutError:
+            raise Error("UNAVAILABLE", f"no connection to {self.address} within {timeout} s") from None
+
+    def close(self) -> None:
+        """Closes the channel; streams still open are cancelled."""
+        self._channel.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def _local_schemas(self, map: str, refresh: bool = False) -> Tuple[Optional[LocalSchema], Optional[LocalSchema]]:
+        with self._lock:
+            cached = self._schemas.get(map)
+        if cached is None or refresh:
+            info = self.get_map(map)
+            cached = (info.vision, info.lidar)
+            with self._lock:
+                self._schemas[map] = cached
+        return cached
+
+    def _place_out(self, map: str, p: pb.Place) -> StoredPlace:
+        # Local features reshape by the keypoint dims the server enforces; the schema
+        # (cached per map) is only fetched when Super-features need their row count.
+        if p.vision.superfeatures or p.lidar.superfeatures:
+            try:
+                vision, lidar = self._local_schemas(map)
+            except Error:
+                vision = lidar = None
+            return t.place_out(p, vision, lidar)
+        return t.place_out(p)
+
+    # -- maps ----------------------------------------------------------------------
+
+    def create_map(
+        self,
+        name: str,
+        channels: Mapping[str, Tuple[int, str]],
+        vision: Optional[Union[Tuple[int, ...], LocalSchema]] = None,
+        lidar: Optional[Union[Tuple[int, ...], LocalSchema]] = None,
+        *,
+        defaults: Optional[Mapping[str, Any]] = None,
+    ) -> MapInfo:
+        """Creates map ``name``.
+
+        ``channels`` maps each global-descriptor channel to ``(dim, metric)``, metric
+        ``"l2"``, ``"cosine"`` or ``"inner_product"`` (the first channel is the default
+        for queries). ``vision`` / ``lidar`` give the local parts the map keeps as
+        ``(descriptor_dim, keypoint_dim)`` or ``(descriptor_dim, keypoint_dim,
+        superfeature_dim, superfeature_count)`` — keypoints are 2-D for vision, 3-D for
+        LiDAR; None keeps none. ``defaults`` sets per-map re-ranking defaults
+        (``RerankDefaults`` field names: ``threshold``, ``min_matches_vision``, ...,
+        ``scoring`` as ``"fused"``/``"normalized"``). ``ALREADY_EXISTS`` if taken.
+        """
+        schema = pb.MapSchema()
+        for i, (ch, spec) in enumerate(channels.items()):
+            try:
+                dim, metric = spec
+            except (TypeError, ValueError):
+                raise Error("INVALID_ARGUMENT", f"schema.channels[{i}]: expected (dim, metric), got {spec!r}") from None
+            schema.channels.add(name=ch, dim=int(dim), metric=t.metric_of(metric, f"schema.channels[{i}].metric"))
+        for mod, value in (("vision", vision), ("lidar", lidar)):
+            s = t.local_schema_in(value, f"schema.{mod}")
+            if s is not None:
+                getattr(schema, mod).CopyFrom(s)
+        if defaults:
+            d = dict(defaults)
+            if "scoring" in d:
+                d["scoring"] = t.scoring_of(d["scoring"])
+            try:
+                schema.defaults.CopyFrom(pb.RerankDefaults(**d))
+            except (TypeError, ValueError) as e:
+                raise Error("INVALID_ARGUMENT", f"schema.defaults: {e}") from None
+        info = self._call(self._stub.CreateMap, pb.CreateMapRequest(name=name, schema=schema))
+        with self._lock:
+            self._schemas.pop(name, None)
+        return t.map_info_out(info)
+
+    def get_map(self, name: str) -> MapInfo:
+        """The map's schema and counters (``NOT_FOUND`` if there is none)."""
+        return t.map_info_out(self._call(self._stub.GetMap, pb.GetMapRequest(name=name)))
+
+    def list_maps(self) -> List[MapInfo]:
+        """Every map the caller may see."""
+        return [t.map_info_out(m) for m in self._call(self._stub.ListMaps, pb.ListMapsRequest()).maps]
+
+    def delete_map(self, name: str) -> bool:
+        """Deletes map ``name`` with all its places (``NOT_FOUND`` if there is none);
+        returns the server's ``deleted`` flag."""
+        with self._lock:
+            self._schemas.pop(name, None)
+        return bool(self._call(self._stub.DeleteMap, pb.DeleteMapRequest(name=name)).deleted)
+
+    # -- places --------------------------------------------------------------------
+
+    def add_places(self, map: str, places: Iterable[Place]) -> List[int]:
+        """Adds a batch of places, all or nothing, durable before it returns; returns
+        their ids in order (assigned where ``Place.id`` is 0)."""
+        req = pb.AddPlacesRequest(map=map)
+        for i, p in enumerate(places):
+            req.places.append(t.place_in(p, f"places[{i}]"))
+        return list(self._call(self._stub.AddPlaces, req).ids)
+
+    def get_place(self, map: str, id: int) -> StoredPlace:
+        """One place with its descriptors and local features (``NOT_FOUND`` if absent)."""
+        return self._place_out(map, self._call(self._stub.GetPlace, pb.GetPlaceRequest(map=map, id=int(id))))
+
+    def delete_places(self, map: str, ids: Iterable[int]) -> int:
+        """Deletes the given places (unknown ids are ignored); returns how many were."""
+        req = pb.DeletePlacesRequest(map=map, ids=[int(i) for i in ids])
+        return int(self._call(self._stub.DeletePlaces, req).deleted)
+
+    # -- queries -------------------------------------------------------------------
+
+    def _query_request(
+        self,
+        map: str,
+        v: Optional[ArrayLike],
+        *,
+        k: int,
+        channel: str,
+        rerank: Optional[str],
+        vision: Optional[FeaturesLike],
+        lidar: Optional[FeaturesLike],
+        robots: Optional[Sequence[str]],
+        exclude_robots: Optional[Sequence[str]],
+        sessions: Optional[Sequence[str]],
+        near: Optional[Near],
+        stamp_min_ns: int,
+        stamp_max_ns: int,
+        exclude_recent: Optional[Tuple[str, int]],
+        candidates: int,
+        modality: Optional[str],
+        stamp_ns: int,
+        options: Mapping[str, Any],
+    ) -> pb.QueryRequest:
+        req = pb.QueryRequest(
+            map=map,
+            channel=channel,
+            k=int(k),
+            candidates=int(candidates),
+            rerank=t.rerank_of(rerank),
+            modality=t.modality_of(modality),
+            stamp_ns=int(stamp_ns),
+        )
+        if v is not None:
+            req.global_descriptor.extend(t.vector(v, "global_descriptor"))
+        for mod, value in (("vision", vision), ("lidar", lidar)):
+            f = t.features_in(value, mod)
+            if f is not None:
+                getattr(req, mod).CopyFrom(f)
+        flt = pb.Filter(
+            robots=list(robots or ()),
+            exclude_robots=list(exclude_robots or ()),
+            sessions=list(sessions or ()),
+            stamp_min_ns=int(stamp_min_ns),
+            stamp_max_ns=int(stamp_max_ns),
+        )
+        if near is not None:
+            try:
+                center, radius = near
+            except (TypeError, ValueError):
+                raise Error("INVALID_ARGUMENT", "filter.near: expected ((x, y, z), radius_m)") from None
+            flt.near.center.CopyFrom(t.pose_in(center, "filter.near.center") or pb.Pose())
+            flt.near.radius_m = float(radius)
+        if exclude_recent is not None:
+            robot, window_ns = exclude_recent
+            flt.exclude_recent.robot_id = robot
+            flt.exclude_recent.window_ns = int(window_ns)
+        if flt.ByteSize():
+            req.filter.CopyFrom(flt)
+        for name, value in options.items():
+            if value is None:
+                continue
+            if name == "scoring":
+                req.scoring = t.scoring_of(value)
+            elif name in _QUERY_OPTIONS:
+                setattr(req, name, value)
+            else:
+                raise TypeError(f"query() got an unexpected keyword argument {name!r}")
+        return req
+
+    def query(
+        self,
+        map: str,
+        v: ArrayLike,
+        k: int = 5,
+        *,
+        channel: str = "",
+        rerank: Optional[str] = None,
+        vision: Optional[FeaturesLike] = None,
+        lidar: Optional[FeaturesLike] = None,
+        robots: Optional[Sequence[str]] = None,
+        exclude_robots: Optional[Sequence[str]] = None,
+        sessions: Optional[Sequence[str]] = None,
+        near: Optional[Near] = None,
+        stamp_min_ns: int = 0,
+        stamp_max_ns: int = 0,
+        exclude_recent: Optional[Tuple[str, int]] = None,
+        candidates: int = 0,
+        modality: Optional[str] = None,
+        stamp_ns: int = 0,
+        threshold: Optional[float] = None,
+        seed: Optional[int] = None,
+        min_matches_vision: Optional[int] = None,
+        min_matches_lidar: Optional[int] = None,
+        inlier_threshold_vision: Optional[float] = None,
+        inlier_threshold_lidar: Optional[float] = None,
+        ratio_test: Optional[float] = None,
+        superfeature_ratio: Optional[float] = None,
+        scoring: Optional[str] = None,
+    ) -> Hits:
+        """The ``k`` places nearest to global descriptor ``v``, best first.
+
+        ``channel`` picks the descriptor channel ("" = the map's first). ``rerank`` is
+        None, ``"ransac"`` (verifies the ``candidates`` nearest by matching ``vision``
+        and/or ``lidar`` local features: a homography per vision hit, a rigid transform
+        per LiDAR hit) or ``"superfeatures"``; ``modality`` (``"vision"``/``"lidar"``,
+        None = both) limits it. Filters, all of which must hold: ``robots``,
+        ``exclude_robots``, ``sessions``, ``near=((x, y, z), radius_m)``, a stamp range,
+        ``exclude_recent=(robot_id, window_ns)`` relative to ``stamp_ns``. The rest
+        override the map's re-ranking defaults. Returns :class:`Hits` (a list of
+        :class:`Hit` with ``.timing``).
+        """
+        req = self._query_request(
+            map, v, k=k, channel=channel, rerank=rerank, vision=vision, lidar=lidar, robots=robots,
+            exclude_robots=exclude_robots, sessions=sessions, near=near, stamp_min_ns=stamp_min_ns,
+            stamp_max_ns=stamp_max_ns, exclude_recent=exclude_recent, candidates=candidates, modality=modality,
+            stamp_ns=stamp_ns,
+            options=dict(
+                threshold=threshold, seed=seed, min_matches_vision=min_matches_vision,
+                min_matches_lidar=min_matches_lidar, inlier_threshold_vision=inlier_threshold_vision,
+                inlier_threshold_lidar=inlier_threshold_lidar, ratio_test=ratio_test,
+                superfeature_ratio=superfeature_ratio, scoring=scoring,
+            ),
+        )  # fmt: skip
+        resp = self._call(self._stub.Query, req)
+        return t.hits_out(resp.hits, resp.timing if resp.HasField("timing") else None)
+
+    # -- streams -------------------------------------------------------------------
+
+    def watch(
+        self,
+        map: str,
+        after_seq: int = 0,
+        *,
+        robots: Optional[Sequence[str]] = None,
+        omit_local_features: bool = False,
+        uid: int = 0,
+        timeout: Optional[float] = None,
+    ) -> "Watch":
+        """Every change of ``map`` with seq > ``after_seq``, in seq order, then live
+        changes as they happen: an iterator of :class:`Event`. It blocks waiting for the
+        next change; ``cancel()`` it (from any thread) or use it as a context manager to
+        stop. ``robots`` keeps only their places' changes; ``uid`` (a ``MapInfo.uid``)
+        refuses a resume into another incarnation of the map (``FAILED_PRECONDITION``);
+        ``timeout`` ends the stream after that many seconds (``DEADLINE_EXCEEDED``).
+        """
+        req = pb.WatchRequest(
+            map=map,
+            after_seq=int(after_seq),
+            omit_local_features=omit_local_features,
+            robots=list(robots or ()),
+            uid=int(uid),
+        )
+        try:
+            call = self._stub.Watch(req, metadata=self._metadata, timeout=timeout)
+        except grpc.RpcError as e:  # pragma: no cover - errors arrive on iteration
+            raise Error._from_rpc(e) from None
+        return Watch(self, map, call)
+
+    def localize(
+        self,
+        map: str,
+        k: int = 5,
+        *,
+        channel: str = "",
+        rerank: Optional[str] = None,
+        robots: Optional[Sequence[str]] = None,
+        exclude_robots: Optional[Sequence[str]] = None,
+        sessions: Optional[Sequence[str]] = None,
+        near: Optional[Near] = None,
+        exclude_recent: Optional[Tuple[str, int]] = None,
+        candidates: int = 0,
+        modality: Optional[str] = None,
+        **options: Any,
+    ) -> "LocalizeSession":
+        """Opens a SLAM frontend's session on ``map``: ``send`` keyframes one by one;
+        each is queried (with these options, as in :meth:`query`; its descriptor of
+        ``channel`` and its local features are the query) and, if sent with
+        ``add=True``, stored. Unless ``exclude_recent`` is given, the robot's own places
+        of the server's recent window are skipped. Close it (or use ``with``) when done.
+        """
+        template = self._query_request(
+            map, None, k=k, channel=channel, rerank=rerank, vision=None, lidar=None, robots=robots,
+            exclude_robots=exclude_robots, sessions=sessions, near=near, stamp_min_ns=0, stamp_max_ns=0,
+            exclude_recent=exclude_recent, candidates=candidates, modality=modality, stamp_ns=0, options=options,
+        )  # fmt: skip
+        return LocalizeSession(self, map, template)
+
+
+_QUERY_OPTIONS = {
+    "threshold",
+    "seed",
+    "min_matches_vision",
+    "min_matches_lidar",
+    "inlier_threshold_vision",
+    "inlier_threshold_lidar",
+    "ratio_test",
+    "superfeature_ratio",
+}
+
+
+class Watch(Iterator[Event]):
+    """The iterator ``Client.watch`` returns. Iteration ends (``StopIteration``) after
+    ``cancel()``; the server ending the stream raises :class:`placedb.Error` (for
+    example ``NOT_FOUND`` when the map is deleted, ``OUT_OF_RANGE`` for an
+    ``after_seq`` beyond the map's last seq)."""
+
+    def __init__(self, client: Client, map: str, call: Any) -> None:
+        self._client, self._map, self._call = client, map, call
+        self._cancelled = False
+
+    def __iter__(self) -> "Watch":
+        return self
+
+    def __next__(self) -> Event:
+        try:
+            ev = next(self._call)
+        except StopIteration:
+            raise
+        except grpc.RpcError as e:
+            if self._cancelled and e.code() == grpc.StatusCode.CANCELLED:
+                raise StopIteration from None
+            raise Error._from_rpc(e) from None
+        kind = {pb.EVENT_ADDED: "added", pb.EVENT_DELETED: "deleted"}.get(ev.kind, "unspecified")
+        place = self._client._place_out(self._map, ev.place) if ev.HasField("place") else None
+        return Event(seq=ev.seq, kind=kind, place=place)
+
+    def cancel(self) -> None:
+        """Stops the stream; a blocked ``next()`` returns with ``StopIteration``."""
+        self._cancelled = True
+        self._call.cancel()
+
+    def __enter__(self) -> "Watch":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.cancel()
+
+
+_CLOSE = object()
+
+
+class LocalizeSession:
+    """A ``Localize`` stream (from ``Client.localize``): :meth:`send` one keyframe,
+    get its :class:`LocalizeResult`. A keyframe the server refuses raises
+    :class:`placedb.Error` and ends the session (open a new one)."""
+
+    def __init__(self, client: Client, map: str, template: pb.QueryRequest) -> None:
+        self._client, self._map, self._template = client, map, template
+        self._requests: "queue.Queue[Any]" = queue.Queue()
+        self._closed = False
+        self._error: Optional[Error] = None
+        self._responses = client._stub.Localize(self._request_iter(), metadata=client._metadata)
+
+    def _request_iter(self) -> Iterator[pb.LocalizeRequest]:
+        while True:
+            item = self._requests.get()
+            if item is _CLOSE:
+                return
+            yield item
+
+    def send(
+        self,
+        keyframe: Place,
+        add: bool = False,
+        *,
+        vision: Optional[FeaturesLike] = None,
+        lidar: Optional[FeaturesLike] = None,
+    ) -> LocalizeResult:
+        """Queries with ``keyframe`` (its global descriptor of the session's channel,
+        its local features unless ``vision``/``lidar`` replace them, its stamp), then
+        stores it if ``add``. Blocks until the answer arrives."""
+        if self._error is not None:
+            raise self._error
+        if self._closed:
+            raise Error("FAILED_PRECONDITION", "the localize session is closed")
+        query = pb.QueryRequest()
+        query.CopyFrom(self._template)
+        for mod, value in (("vision", vision), ("lidar", lidar)):
+            f = t.features_in(value, f"query.{mod}")
+            if f is not None:
+                getattr(query, mod).CopyFrom(f)
+        req = pb.LocalizeRequest(keyframe=t.place_in(keyframe, "keyframe"), query=query, add=add)
+        self._requests.put(req)
+        try:
+            resp = next(self._responses)
+        except StopIteration:
+            self._error = Error("UNAVAILABLE", "the server ended the localize session")
+            raise self._error from None
+        except grpc.RpcError as e:
+            self._error = Error._from_rpc(e)
+            raise self._error from None
+        timing = t.timing_out(resp.timing) if resp.HasField("timing") else None
+        return LocalizeResult(hits=t.hits_out(resp.hits, resp.timing), place_id=resp.place_id, timing=timing)
+
+    def close(self) -> None:
+        """Ends the session (the request stream is half-closed and the answer stream
+        drained)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._requests.put(_CLOSE)
+        try:
+            for _ in self._responses:
+                pass
+        except grpc.RpcError:
+            pass
+
+    def __enter__(self) -> "LocalizeSession":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

@@ -1,0 +1,469 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class Metric(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    METRIC_UNSPECIFIED: _ClassVar[Metric]
+    METRIC_L2: _ClassVar[Metric]
+    METRIC_COSINE: _ClassVar[Metric]
+    METRIC_INNER_PRODUCT: _ClassVar[Metric]
+
+class Scoring(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    SCORING_DEFAULT: _ClassVar[Scoring]
+    SCORING_FUSED: _ClassVar[Scoring]
+    SCORING_NORMALIZED: _ClassVar[Scoring]
+
+class Rerank(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    RERANK_NONE: _ClassVar[Rerank]
+    RERANK_RANSAC: _ClassVar[Rerank]
+    RERANK_SUPERFEATURES: _ClassVar[Rerank]
+
+class Modality(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    MODALITY_BOTH: _ClassVar[Modality]
+    MODALITY_VISION: _ClassVar[Modality]
+    MODALITY_LIDAR: _ClassVar[Modality]
+
+class EventKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    EVENT_UNSPECIFIED: _ClassVar[EventKind]
+    EVENT_ADDED: _ClassVar[EventKind]
+    EVENT_DELETED: _ClassVar[EventKind]
+METRIC_UNSPECIFIED: Metric
+METRIC_L2: Metric
+METRIC_COSINE: Metric
+METRIC_INNER_PRODUCT: Metric
+SCORING_DEFAULT: Scoring
+SCORING_FUSED: Scoring
+SCORING_NORMALIZED: Scoring
+RERANK_NONE: Rerank
+RERANK_RANSAC: Rerank
+RERANK_SUPERFEATURES: Rerank
+MODALITY_BOTH: Modality
+MODALITY_VISION: Modality
+MODALITY_LIDAR: Modality
+EVENT_UNSPECIFIED: EventKind
+EVENT_ADDED: EventKind
+EVENT_DELETED: EventKind
+
+class DescriptorChannel(_message.Message):
+    __slots__ = ("name", "dim", "metric")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    DIM_FIELD_NUMBER: _ClassVar[int]
+    METRIC_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    dim: int
+    metric: Metric
+    def __init__(self, name: _Optional[str] = ..., dim: _Optional[int] = ..., metric: _Optional[_Union[Metric, str]] = ...) -> None: ...
+
+class LocalSchema(_message.Message):
+    __slots__ = ("descriptor_dim", "keypoint_dim", "superfeature_dim", "superfeature_count")
+    DESCRIPTOR_DIM_FIELD_NUMBER: _ClassVar[int]
+    KEYPOINT_DIM_FIELD_NUMBER: _ClassVar[int]
+    SUPERFEATURE_DIM_FIELD_NUMBER: _ClassVar[int]
+    SUPERFEATURE_COUNT_FIELD_NUMBER: _ClassVar[int]
+    descriptor_dim: int
+    keypoint_dim: int
+    superfeature_dim: int
+    superfeature_count: int
+    def __init__(self, descriptor_dim: _Optional[int] = ..., keypoint_dim: _Optional[int] = ..., superfeature_dim: _Optional[int] = ..., superfeature_count: _Optional[int] = ...) -> None: ...
+
+class RerankDefaults(_message.Message):
+    __slots__ = ("threshold", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring")
+    THRESHOLD_FIELD_NUMBER: _ClassVar[int]
+    MIN_MATCHES_VISION_FIELD_NUMBER: _ClassVar[int]
+    MIN_MATCHES_LIDAR_FIELD_NUMBER: _ClassVar[int]
+    INLIER_THRESHOLD_VISION_FIELD_NUMBER: _ClassVar[int]
+    INLIER_THRESHOLD_LIDAR_FIELD_NUMBER: _ClassVar[int]
+    RATIO_TEST_FIELD_NUMBER: _ClassVar[int]
+    SUPERFEATURE_RATIO_FIELD_NUMBER: _ClassVar[int]
+    SCORING_FIELD_NUMBER: _ClassVar[int]
+    threshold: float
+    min_matches_vision: int
+    min_matches_lidar: int
+    inlier_threshold_vision: float
+    inlier_threshold_lidar: float
+    ratio_test: float
+    superfeature_ratio: float
+    scoring: Scoring
+    def __init__(self, threshold: _Optional[float] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ...) -> None: ...
+
+class MapSchema(_message.Message):
+    __slots__ = ("channels", "vision", "lidar", "defaults")
+    CHANNELS_FIELD_NUMBER: _ClassVar[int]
+    VISION_FIELD_NUMBER: _ClassVar[int]
+    LIDAR_FIELD_NUMBER: _ClassVar[int]
+    DEFAULTS_FIELD_NUMBER: _ClassVar[int]
+    channels: _containers.RepeatedCompositeFieldContainer[DescriptorChannel]
+    vision: LocalSchema
+    lidar: LocalSchema
+    defaults: RerankDefaults
+    def __init__(self, channels: _Optional[_Iterable[_Union[DescriptorChannel, _Mapping]]] = ..., vision: _Optional[_Union[LocalSchema, _Mapping]] = ..., lidar: _Optional[_Union[LocalSchema, _Mapping]] = ..., defaults: _Optional[_Union[RerankDefaults, _Mapping]] = ...) -> None: ...
+
+class MapInfo(_message.Message):
+    __slots__ = ("name", "schema", "place_count", "last_seq", "created_ns", "uid")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    SCHEMA_FIELD_NUMBER: _ClassVar[int]
+    PLACE_COUNT_FIELD_NUMBER: _ClassVar[int]
+    LAST_SEQ_FIELD_NUMBER: _ClassVar[int]
+    CREATED_NS_FIELD_NUMBER: _ClassVar[int]
+    UID_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    schema: MapSchema
+    place_count: int
+    last_seq: int
+    created_ns: int
+    uid: int
+    def __init__(self, name: _Optional[str] = ..., schema: _Optional[_Union[MapSchema, _Mapping]] = ..., place_count: _Optional[int] = ..., last_seq: _Optional[int] = ..., created_ns: _Optional[int] = ..., uid: _Optional[int] = ...) -> None: ...
+
+class CreateMapRequest(_message.Message):
+    __slots__ = ("name", "schema")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    SCHEMA_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    schema: MapSchema
+    def __init__(self, name: _Optional[str] = ..., schema: _Optional[_Union[MapSchema, _Mapping]] = ...) -> None: ...
+
+class GetMapRequest(_message.Message):
+    __slots__ = ("name",)
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    def __init__(self, name: _Optional[str] = ...) -> None: ...
+
+class ListMapsRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class ListMapsResponse(_message.Message):
+    __slots__ = ("maps",)
+    MAPS_FIELD_NUMBER: _ClassVar[int]
+    maps: _containers.RepeatedCompositeFieldContainer[MapInfo]
+    def __init__(self, maps: _Optional[_Iterable[_Union[MapInfo, _Mapping]]] = ...) -> None: ...
+
+class DeleteMapRequest(_message.Message):
+    __slots__ = ("name",)
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    def __init__(self, name: _Optional[str] = ...) -> None: ...
+
+class DeleteMapResponse(_message.Message):
+    __slots__ = ("deleted",)
+    DELETED_FIELD_NUMBER: _ClassVar[int]
+    deleted: bool
+    def __init__(self, deleted: _Optional[bool] = ...) -> None: ...
+
+class Vector(_message.Message):
+    __slots__ = ("values",)
+    VALUES_FIELD_NUMBER: _ClassVar[int]
+    values: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, values: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class Pose(_message.Message):
+    __slots__ = ("x", "y", "z", "qw", "qx", "qy", "qz", "frame")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    QW_FIELD_NUMBER: _ClassVar[int]
+    QX_FIELD_NUMBER: _ClassVar[int]
+    QY_FIELD_NUMBER: _ClassVar[int]
+    QZ_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    z: float
+    qw: float
+    qx: float
+    qy: float
+    qz: float
+    frame: str
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ..., qw: _Optional[float] = ..., qx: _Optional[float] = ..., qy: _Optional[float] = ..., qz: _Optional[float] = ..., frame: _Optional[str] = ...) -> None: ...
+
+class LocalFeatures(_message.Message):
+    __slots__ = ("keypoints", "descriptors", "scores", "superfeatures")
+    KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
+    DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
+    SCORES_FIELD_NUMBER: _ClassVar[int]
+    SUPERFEATURES_FIELD_NUMBER: _ClassVar[int]
+    keypoints: _containers.RepeatedScalarFieldContainer[float]
+    descriptors: _containers.RepeatedScalarFieldContainer[float]
+    scores: _containers.RepeatedScalarFieldContainer[float]
+    superfeatures: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, keypoints: _Optional[_Iterable[float]] = ..., descriptors: _Optional[_Iterable[float]] = ..., scores: _Optional[_Iterable[float]] = ..., superfeatures: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class Place(_message.Message):
+    __slots__ = ("id", "robot_id", "session_id", "stamp_ns", "pose", "global_descriptors", "vision", "lidar", "labels", "seq")
+    class GlobalDescriptorsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: Vector
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Vector, _Mapping]] = ...) -> None: ...
+    class LabelsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+    ID_FIELD_NUMBER: _ClassVar[int]
+    ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    GLOBAL_DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
+    VISION_FIELD_NUMBER: _ClassVar[int]
+    LIDAR_FIELD_NUMBER: _ClassVar[int]
+    LABELS_FIELD_NUMBER: _ClassVar[int]
+    SEQ_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    robot_id: str
+    session_id: str
+    stamp_ns: int
+    pose: Pose
+    global_descriptors: _containers.MessageMap[str, Vector]
+    vision: LocalFeatures
+    lidar: LocalFeatures
+    labels: _containers.ScalarMap[str, str]
+    seq: int
+    def __init__(self, id: _Optional[int] = ..., robot_id: _Optional[str] = ..., session_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_descriptors: _Optional[_Mapping[str, Vector]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ..., seq: _Optional[int] = ...) -> None: ...
+
+class AddPlacesRequest(_message.Message):
+    __slots__ = ("map", "places")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    PLACES_FIELD_NUMBER: _ClassVar[int]
+    map: str
+    places: _containers.RepeatedCompositeFieldContainer[Place]
+    def __init__(self, map: _Optional[str] = ..., places: _Optional[_Iterable[_Union[Place, _Mapping]]] = ...) -> None: ...
+
+class AddPlacesResponse(_message.Message):
+    __slots__ = ("ids", "last_seq")
+    IDS_FIELD_NUMBER: _ClassVar[int]
+    LAST_SEQ_FIELD_NUMBER: _ClassVar[int]
+    ids: _containers.RepeatedScalarFieldContainer[int]
+    last_seq: int
+    def __init__(self, ids: _Optional[_Iterable[int]] = ..., last_seq: _Optional[int] = ...) -> None: ...
+
+class GetPlaceRequest(_message.Message):
+    __slots__ = ("map", "id")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    ID_FIELD_NUMBER: _ClassVar[int]
+    map: str
+    id: int
+    def __init__(self, map: _Optional[str] = ..., id: _Optional[int] = ...) -> None: ...
+
+class DeletePlacesRequest(_message.Message):
+    __slots__ = ("map", "ids")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    IDS_FIELD_NUMBER: _ClassVar[int]
+    map: str
+    ids: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, map: _Optional[str] = ..., ids: _Optional[_Iterable[int]] = ...) -> None: ...
+
+class DeletePlacesResponse(_message.Message):
+    __slots__ = ("deleted", "last_seq")
+    DELETED_FIELD_NUMBER: _ClassVar[int]
+    LAST_SEQ_FIELD_NUMBER: _ClassVar[int]
+    deleted: int
+    last_seq: int
+    def __init__(self, deleted: _Optional[int] = ..., last_seq: _Optional[int] = ...) -> None: ...
+
+class ExcludeRecent(_message.Message):
+    __slots__ = ("robot_id", "window_ns")
+    ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    WINDOW_NS_FIELD_NUMBER: _ClassVar[int]
+    robot_id: str
+    window_ns: int
+    def __init__(self, robot_id: _Optional[str] = ..., window_ns: _Optional[int] = ...) -> None: ...
+
+class Near(_message.Message):
+    __slots__ = ("center", "radius_m")
+    CENTER_FIELD_NUMBER: _ClassVar[int]
+    RADIUS_M_FIELD_NUMBER: _ClassVar[int]
+    center: Pose
+    radius_m: float
+    def __init__(self, center: _Optional[_Union[Pose, _Mapping]] = ..., radius_m: _Optional[float] = ...) -> None: ...
+
+class Filter(_message.Message):
+    __slots__ = ("robots", "exclude_robots", "sessions", "stamp_min_ns", "stamp_max_ns", "exclude_recent", "near")
+    ROBOTS_FIELD_NUMBER: _ClassVar[int]
+    EXCLUDE_ROBOTS_FIELD_NUMBER: _ClassVar[int]
+    SESSIONS_FIELD_NUMBER: _ClassVar[int]
+    STAMP_MIN_NS_FIELD_NUMBER: _ClassVar[int]
+    STAMP_MAX_NS_FIELD_NUMBER: _ClassVar[int]
+    EXCLUDE_RECENT_FIELD_NUMBER: _ClassVar[int]
+    NEAR_FIELD_NUMBER: _ClassVar[int]
+    robots: _containers.RepeatedScalarFieldContainer[str]
+    exclude_robots: _containers.RepeatedScalarFieldContainer[str]
+    sessions: _containers.RepeatedScalarFieldContainer[str]
+    stamp_min_ns: int
+    stamp_max_ns: int
+    exclude_recent: ExcludeRecent
+    near: Near
+    def __init__(self, robots: _Optional[_Iterable[str]] = ..., exclude_robots: _Optional[_Iterable[str]] = ..., sessions: _Optional[_Iterable[str]] = ..., stamp_min_ns: _Optional[int] = ..., stamp_max_ns: _Optional[int] = ..., exclude_recent: _Optional[_Union[ExcludeRecent, _Mapping]] = ..., near: _Optional[_Union[Near, _Mapping]] = ...) -> None: ...
+
+class QueryRequest(_message.Message):
+    __slots__ = ("map", "channel", "global_descriptor", "vision", "lidar", "k", "candidates", "rerank", "modality", "filter", "threshold", "stamp_ns", "seed", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    CHANNEL_FIELD_NUMBER: _ClassVar[int]
+    GLOBAL_DESCRIPTOR_FIELD_NUMBER: _ClassVar[int]
+    VISION_FIELD_NUMBER: _ClassVar[int]
+    LIDAR_FIELD_NUMBER: _ClassVar[int]
+    K_FIELD_NUMBER: _ClassVar[int]
+    CANDIDATES_FIELD_NUMBER: _ClassVar[int]
+    RERANK_FIELD_NUMBER: _ClassVar[int]
+    MODALITY_FIELD_NUMBER: _ClassVar[int]
+    FILTER_FIELD_NUMBER: _ClassVar[int]
+    THRESHOLD_FIELD_NUMBER: _ClassVar[int]
+    STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    SEED_FIELD_NUMBER: _ClassVar[int]
+    MIN_MATCHES_VISION_FIELD_NUMBER: _ClassVar[int]
+    MIN_MATCHES_LIDAR_FIELD_NUMBER: _ClassVar[int]
+    INLIER_THRESHOLD_VISION_FIELD_NUMBER: _ClassVar[int]
+    INLIER_THRESHOLD_LIDAR_FIELD_NUMBER: _ClassVar[int]
+    RATIO_TEST_FIELD_NUMBER: _ClassVar[int]
+    SUPERFEATURE_RATIO_FIELD_NUMBER: _ClassVar[int]
+    SCORING_FIELD_NUMBER: _ClassVar[int]
+    map: str
+    channel: str
+    global_descriptor: _containers.RepeatedScalarFieldContainer[float]
+    vision: LocalFeatures
+    lidar: LocalFeatures
+    k: int
+    candidates: int
+    rerank: Rerank
+    modality: Modality
+    filter: Filter
+    threshold: float
+    stamp_ns: int
+    seed: int
+    min_matches_vision: int
+    min_matches_lidar: int
+    inlier_threshold_vision: float
+    inlier_threshold_lidar: float
+    ratio_test: float
+    superfeature_ratio: float
+    scoring: Scoring
+    def __init__(self, map: _Optional[str] = ..., channel: _Optional[str] = ..., global_descriptor: _Optional[_Iterable[float]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., k: _Optional[int] = ..., candidates: _Optional[int] = ..., rerank: _Optional[_Union[Rerank, str]] = ..., modality: _Optional[_Union[Modality, str]] = ..., filter: _Optional[_Union[Filter, _Mapping]] = ..., threshold: _Optional[float] = ..., stamp_ns: _Optional[int] = ..., seed: _Optional[int] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ...) -> None: ...
+
+class Hit(_message.Message):
+    __slots__ = ("place_id", "robot_id", "stamp_ns", "pose", "global_distance", "score", "inliers_vision", "inliers_lidar", "superfeature_matches", "homography", "rigid_transform", "is_match", "session_id", "note")
+    PLACE_ID_FIELD_NUMBER: _ClassVar[int]
+    ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    GLOBAL_DISTANCE_FIELD_NUMBER: _ClassVar[int]
+    SCORE_FIELD_NUMBER: _ClassVar[int]
+    INLIERS_VISION_FIELD_NUMBER: _ClassVar[int]
+    INLIERS_LIDAR_FIELD_NUMBER: _ClassVar[int]
+    SUPERFEATURE_MATCHES_FIELD_NUMBER: _ClassVar[int]
+    HOMOGRAPHY_FIELD_NUMBER: _ClassVar[int]
+    RIGID_TRANSFORM_FIELD_NUMBER: _ClassVar[int]
+    IS_MATCH_FIELD_NUMBER: _ClassVar[int]
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    NOTE_FIELD_NUMBER: _ClassVar[int]
+    place_id: int
+    robot_id: str
+    stamp_ns: int
+    pose: Pose
+    global_distance: float
+    score: float
+    inliers_vision: int
+    inliers_lidar: int
+    superfeature_matches: int
+    homography: _containers.RepeatedScalarFieldContainer[float]
+    rigid_transform: _containers.RepeatedScalarFieldContainer[float]
+    is_match: bool
+    session_id: str
+    note: str
+    def __init__(self, place_id: _Optional[int] = ..., robot_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_distance: _Optional[float] = ..., score: _Optional[float] = ..., inliers_vision: _Optional[int] = ..., inliers_lidar: _Optional[int] = ..., superfeature_matches: _Optional[int] = ..., homography: _Optional[_Iterable[float]] = ..., rigid_transform: _Optional[_Iterable[float]] = ..., is_match: _Optional[bool] = ..., session_id: _Optional[str] = ..., note: _Optional[str] = ...) -> None: ...
+
+class Timing(_message.Message):
+    __slots__ = ("retrieve_ms", "rerank_ms", "total_ms")
+    RETRIEVE_MS_FIELD_NUMBER: _ClassVar[int]
+    RERANK_MS_FIELD_NUMBER: _ClassVar[int]
+    TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
+    retrieve_ms: float
+    rerank_ms: float
+    total_ms: float
+    def __init__(self, retrieve_ms: _Optional[float] = ..., rerank_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
+
+class QueryResponse(_message.Message):
+    __slots__ = ("hits", "timing")
+    HITS_FIELD_NUMBER: _ClassVar[int]
+    TIMING_FIELD_NUMBER: _ClassVar[int]
+    hits: _containers.RepeatedCompositeFieldContainer[Hit]
+    timing: Timing
+    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ...) -> None: ...
+
+class WatchRequest(_message.Message):
+    __slots__ = ("map", "after_seq", "omit_local_features", "robots", "uid")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    AFTER_SEQ_FIELD_NUMBER: _ClassVar[int]
+    OMIT_LOCAL_FEATURES_FIELD_NUMBER: _ClassVar[int]
+    ROBOTS_FIELD_NUMBER: _ClassVar[int]
+    UID_FIELD_NUMBER: _ClassVar[int]
+    map: str
+    after_seq: int
+    omit_local_features: bool
+    robots: _containers.RepeatedScalarFieldContainer[str]
+    uid: int
+    def __init__(self, map: _Optional[str] = ..., after_seq: _Optional[int] = ..., omit_local_features: _Optional[bool] = ..., robots: _Optional[_Iterable[str]] = ..., uid: _Optional[int] = ...) -> None: ...
+
+class MapEvent(_message.Message):
+    __slots__ = ("seq", "kind", "place")
+    SEQ_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    PLACE_FIELD_NUMBER: _ClassVar[int]
+    seq: int
+    kind: EventKind
+    place: Place
+    def __init__(self, seq: _Optional[int] = ..., kind: _Optional[_Union[EventKind, str]] = ..., place: _Optional[_Union[Place, _Mapping]] = ...) -> None: ...
+
+class LocalizeRequest(_message.Message):
+    __slots__ = ("keyframe", "query", "add")
+    KEYFRAME_FIELD_NUMBER: _ClassVar[int]
+    QUERY_FIELD_NUMBER: _ClassVar[int]
+    ADD_FIELD_NUMBER: _ClassVar[int]
+    keyframe: Place
+    query: QueryRequest
+    add: bool
+    def __init__(self, keyframe: _Optional[_Union[Place, _Mapping]] = ..., query: _Optional[_Union[QueryRequest, _Mapping]] = ..., add: _Optional[bool] = ...) -> None: ...
+
+class LocalizeResponse(_message.Message):
+    __slots__ = ("hits", "place_id", "timing")
+    HITS_FIELD_NUMBER: _ClassVar[int]
+    PLACE_ID_FIELD_NUMBER: _ClassVar[int]
+    TIMING_FIELD_NUMBER: _ClassVar[int]
+    hits: _containers.RepeatedCompositeFieldContainer[Hit]
+    place_id: int
+    timing: Timing
+    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., place_id: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ...) -> None: ...
+
+class ExportMapRequest(_message.Message):
+    __slots__ = ("map",)
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    map: str
+    def __init__(self, map: _Optional[str] = ...) -> None: ...
+
+class SnapshotChunk(_message.Message):
+    __slots__ = ("data",)
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    data: bytes
+    def __init__(self, data: _Optional[bytes] = ...) -> None: ...
+
+class ImportMapRequest(_message.Message):
+    __slots__ = ("map", "data")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    map: str
+    data: bytes
+    def __init__(self, map: _Optional[str] = ..., data: _Optional[bytes] = ...) -> None: ...
