@@ -17,7 +17,7 @@
 
 use pb::place_db_client::PlaceDbClient;
 pub use placedb_proto::v1 as pb;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 
 /// Largest message the client accepts from the server (a place with many local
 /// features can exceed tonic's 4 MiB default).
@@ -35,6 +35,21 @@ pub enum Error {
     Status(#[from] tonic::Status),
     #[error("{0}")]
     Io(#[from] std::io::Error),
+    #[error("TLS settings: {0}")]
+    Tls(String),
+}
+
+/// How to reach a server that serves TLS (`placedb serve --tls-cert …`).
+#[derive(Clone, Debug, Default)]
+pub struct TlsOptions {
+    /// PEM certificates to trust: the server's own or its CA. `None`: the system roots
+    /// are not consulted, so this is needed for a private CA.
+    pub ca_pem: Option<Vec<u8>>,
+    /// The name the server's certificate must carry, when it differs from the host in
+    /// the address (connecting by IP to a certificate for `placedb.local`, say).
+    pub domain: Option<String>,
+    /// This client's certificate chain and key (PEM), for a server with `--tls-client-ca`.
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
 }
 
 /// Bytes per `ImportMap` message when importing from a file.
@@ -58,6 +73,28 @@ impl Client {
     pub async fn connect(addr: &str) -> Result<Client, Error> {
         let url = if addr.contains("://") { addr.to_string() } else { format!("http://{addr}") };
         let endpoint = Endpoint::from_shared(url).map_err(|_| Error::Address(addr.to_string()))?;
+        let channel = endpoint.connect().await.map_err(|source| Error::Connect { addr: addr.to_string(), source })?;
+        Ok(Client::from_channel(channel))
+    }
+
+    /// Connects over TLS to `addr` (`HOST:PORT` or `https://HOST:PORT`).
+    pub async fn connect_tls(addr: &str, tls: &TlsOptions) -> Result<Client, Error> {
+        let url =
+            if addr.contains("://") { addr.replacen("http://", "https://", 1) } else { format!("https://{addr}") };
+        let mut config = ClientTlsConfig::new();
+        if let Some(ca) = &tls.ca_pem {
+            config = config.ca_certificate(Certificate::from_pem(ca));
+        }
+        if let Some(d) = &tls.domain {
+            config = config.domain_name(d.clone());
+        }
+        if let Some((cert, key)) = &tls.identity {
+            config = config.identity(Identity::from_pem(cert, key));
+        }
+        let endpoint = Endpoint::from_shared(url)
+            .map_err(|_| Error::Address(addr.to_string()))?
+            .tls_config(config)
+            .map_err(|e| Error::Tls(e.to_string()))?;
         let channel = endpoint.connect().await.map_err(|source| Error::Connect { addr: addr.to_string(), source })?;
         Ok(Client::from_channel(channel))
     }

@@ -25,8 +25,37 @@ struct Cli {
     /// Token (admin or robot) when the server has auth on.
     #[arg(long, global = true, env = "PLACEDB_TOKEN", hide_env_values = true)]
     token: Option<String>,
+    /// PEM certificate (the server's or its CA's) to trust: connects over TLS.
+    #[arg(long, global = true, env = "PLACEDB_TLS_CA")]
+    tls_ca: Option<std::path::PathBuf>,
+    /// Name the server's certificate carries, if not the host of --server.
+    #[arg(long, global = true, env = "PLACEDB_TLS_DOMAIN")]
+    tls_domain: Option<String>,
+    /// This client's PEM certificate, for a server that verifies clients (with --tls-key).
+    #[arg(long, global = true, env = "PLACEDB_CLIENT_TLS_CERT")]
+    tls_cert: Option<std::path::PathBuf>,
+    /// PEM key of --tls-cert.
+    #[arg(long, global = true, env = "PLACEDB_CLIENT_TLS_KEY")]
+    tls_key: Option<std::path::PathBuf>,
     #[command(subcommand)]
     command: Command,
+}
+
+/// The TLS options the flags ask for, or `None` for plain TCP.
+fn tls_options(cli: &Cli) -> Result<Option<placedb_client::TlsOptions>> {
+    let read = |p: &std::path::Path, flag: &str| {
+        std::fs::read(p).with_context(|| format!("{flag} {}: cannot read the file", p.display()))
+    };
+    let identity = match (&cli.tls_cert, &cli.tls_key) {
+        (Some(c), Some(k)) => Some((read(c, "--tls-cert")?, read(k, "--tls-key")?)),
+        (None, None) => None,
+        _ => anyhow::bail!("--tls-cert and --tls-key go together"),
+    };
+    if cli.tls_ca.is_none() && identity.is_none() && cli.tls_domain.is_none() {
+        return Ok(None);
+    }
+    let ca_pem = cli.tls_ca.as_deref().map(|p| read(p, "--tls-ca")).transpose()?;
+    Ok(Some(placedb_client::TlsOptions { ca_pem, domain: cli.tls_domain.clone(), identity }))
 }
 
 #[derive(Subcommand)]
@@ -198,7 +227,10 @@ async fn main() -> Result<()> {
     if let Command::Synth(args) = cli.command {
         return synth::run(args);
     }
-    let mut client = Client::connect(&cli.server).await?;
+    let mut client = match tls_options(&cli)? {
+        Some(tls) => Client::connect_tls(&cli.server, &tls).await?,
+        None => Client::connect(&cli.server).await?,
+    };
     if let Some(t) = &cli.token {
         client = client.with_token(t)?;
     }

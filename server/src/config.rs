@@ -34,7 +34,23 @@ pub struct Config {
     pub admin_token: Option<String>,
     /// Serve a non-loopback address with auth off anyway.
     pub allow_unauthenticated: bool,
+    /// TLS on both listeners; `None` serves plain TCP.
+    pub tls: Option<TlsFiles>,
+    /// Requests (unary RPCs, REST calls, uploads) served at once. Past it a request waits
+    /// up to `queue_wait_ms` for a turn, then gets RESOURCE_EXHAUSTED / HTTP 429.
+    pub max_concurrent_requests: usize,
+    pub queue_wait_ms: u64,
     pub limits: Limits,
+}
+
+/// PEM files of the server's TLS identity, and of the CA its clients' certificates must
+/// chain to (mutual TLS) when set. TOML `[tls] cert`, `key`, `client_ca`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsFiles {
+    pub cert: PathBuf,
+    pub key: PathBuf,
+    pub client_ca: Option<PathBuf>,
 }
 
 impl Default for Config {
@@ -54,6 +70,9 @@ impl Default for Config {
             max_watch_streams: 256,
             admin_token: None,
             allow_unauthenticated: false,
+            tls: None,
+            max_concurrent_requests: 64,
+            queue_wait_ms: 250,
             limits: Limits::default(),
         }
     }
@@ -78,6 +97,17 @@ pub struct FileConfig {
     pub auth: Option<FileAuth>,
     pub limits: Option<FileLimits>,
     pub allow_unauthenticated: Option<bool>,
+    pub tls: Option<FileTls>,
+    pub max_concurrent_requests: Option<usize>,
+    pub queue_wait_ms: Option<u64>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileTls {
+    pub cert: Option<PathBuf>,
+    pub key: Option<PathBuf>,
+    pub client_ca: Option<PathBuf>,
 }
 
 #[derive(Default, Deserialize)]
@@ -149,6 +179,25 @@ pub struct Overrides {
     /// port). Without it such a start is refused with what to set.
     #[arg(long, env = "PLACEDB_ALLOW_UNAUTHENTICATED")]
     pub allow_unauthenticated: bool,
+    /// PEM certificate chain for TLS on both listeners (with --tls-key). Clients then
+    /// connect with https:// and trust this certificate or its CA.
+    #[arg(long, env = "PLACEDB_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key (PKCS#8, PKCS#1 or SEC1) of --tls-cert.
+    #[arg(long, env = "PLACEDB_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA certificates: with it, every client must present a certificate signed by
+    /// one of them (mutual TLS), on both listeners.
+    #[arg(long, env = "PLACEDB_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// Requests served at once, gRPC and REST together; health checks and /metrics do not
+    /// count. Past it a request waits --queue-wait-ms for a turn, then is refused with
+    /// RESOURCE_EXHAUSTED (HTTP 429, Retry-After: 1) [default: 64].
+    #[arg(long, env = "PLACEDB_MAX_CONCURRENT_REQUESTS")]
+    pub max_concurrent_requests: Option<usize>,
+    /// How long a request may wait for a turn before the overload answer [default: 250].
+    #[arg(long, env = "PLACEDB_QUEUE_WAIT_MS")]
+    pub queue_wait_ms: Option<u64>,
 }
 
 /// What `Debug` shows for a secret: `Some("***")` when set, `None` when not.
@@ -173,6 +222,9 @@ impl std::fmt::Debug for Config {
             .field("max_watch_streams", &self.max_watch_streams)
             .field("admin_token", &redacted(&self.admin_token))
             .field("allow_unauthenticated", &self.allow_unauthenticated)
+            .field("tls", &self.tls)
+            .field("max_concurrent_requests", &self.max_concurrent_requests)
+            .field("queue_wait_ms", &self.queue_wait_ms)
             .field("limits", &self.limits)
             .finish()
     }
@@ -201,6 +253,11 @@ impl std::fmt::Debug for Overrides {
             .field("max_watch_streams", &self.max_watch_streams)
             .field("admin_token", &redacted(&self.admin_token))
             .field("allow_unauthenticated", &self.allow_unauthenticated)
+            .field("tls_cert", &self.tls_cert)
+            .field("tls_key", &self.tls_key)
+            .field("tls_client_ca", &self.tls_client_ca)
+            .field("max_concurrent_requests", &self.max_concurrent_requests)
+            .field("queue_wait_ms", &self.queue_wait_ms)
             .finish()
     }
 }
@@ -248,6 +305,12 @@ impl Config {
             max_watch_streams: over.max_watch_streams.or(fc.max_watch_streams).unwrap_or(d.max_watch_streams),
             admin_token: over.admin_token.clone().or(fc.auth.and_then(|a| a.admin_token)).filter(|t| !t.is_empty()),
             allow_unauthenticated: over.allow_unauthenticated || fc.allow_unauthenticated.unwrap_or(false),
+            tls: tls_files(over, fc.tls.unwrap_or_default())?,
+            max_concurrent_requests: over
+                .max_concurrent_requests
+                .or(fc.max_concurrent_requests)
+                .unwrap_or(d.max_concurrent_requests),
+            queue_wait_ms: over.queue_wait_ms.or(fc.queue_wait_ms).unwrap_or(d.queue_wait_ms),
             limits: Limits {
                 max_dim: fl.max_dim.unwrap_or(dl.max_dim),
                 max_k: fl.max_k.unwrap_or(dl.max_k),
@@ -285,10 +348,35 @@ impl Config {
         if c.max_watch_streams == 0 || c.max_watch_streams > tokio::sync::Semaphore::MAX_PERMITS {
             return Err(ConfigError::Invalid("max_watch_streams must be at least 1".into()));
         }
+        if c.max_concurrent_requests == 0 || c.max_concurrent_requests > tokio::sync::Semaphore::MAX_PERMITS {
+            return Err(ConfigError::Invalid("max_concurrent_requests must be at least 1".into()));
+        }
         if c.query_threads == 0 {
             return Err(ConfigError::Invalid("query_threads must be at least 1".into()));
         }
         Ok(c)
+    }
+}
+
+/// The TLS files from flags over the file's `[tls]`: a certificate and its key together or
+/// neither, and a client CA only with them.
+fn tls_files(over: &Overrides, file: FileTls) -> Result<Option<TlsFiles>, ConfigError> {
+    let cert = over.tls_cert.clone().or(file.cert);
+    let key = over.tls_key.clone().or(file.key);
+    let client_ca = over.tls_client_ca.clone().or(file.client_ca);
+    match (cert, key) {
+        (Some(cert), Some(key)) => Ok(Some(TlsFiles { cert, key, client_ca })),
+        (None, None) if client_ca.is_none() => Ok(None),
+        (None, None) => Err(ConfigError::Invalid(
+            "tls client_ca (--tls-client-ca) needs the server's own certificate too: set --tls-cert and --tls-key"
+                .into(),
+        )),
+        (Some(_), None) => Err(ConfigError::Invalid(
+            "--tls-cert (tls.cert) is set but --tls-key (tls.key) is not: TLS needs both".into(),
+        )),
+        (None, Some(_)) => Err(ConfigError::Invalid(
+            "--tls-key (tls.key) is set but --tls-cert (tls.cert) is not: TLS needs both".into(),
+        )),
     }
 }
 
@@ -357,6 +445,29 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/placedb.toml");
         let token = Overrides { admin_token: Some("a-token-of-16-chars-or-more".into()), ..Overrides::default() };
         Config::load(Some(&path), &token).unwrap();
+    }
+
+    #[test]
+    fn tls_files_come_in_pairs_and_flags_beat_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("placedb.toml");
+        std::fs::write(&path, "[tls]\ncert = \"/etc/a.pem\"\nkey = \"/etc/a.key\"\n").unwrap();
+        let c = Config::load(Some(&path), &Overrides::default()).unwrap();
+        assert_eq!(c.tls, Some(TlsFiles { cert: "/etc/a.pem".into(), key: "/etc/a.key".into(), client_ca: None }));
+        let over = Overrides {
+            tls_cert: Some("/b.pem".into()),
+            tls_client_ca: Some("/ca.pem".into()),
+            ..Overrides::default()
+        };
+        let t = Config::load(Some(&path), &over).unwrap().tls.unwrap();
+        assert_eq!((t.cert, t.key, t.client_ca), ("/b.pem".into(), "/etc/a.key".into(), Some("/ca.pem".into())));
+        let half = Overrides { tls_cert: Some("/b.pem".into()), ..Overrides::default() };
+        let e = Config::load(None, &half).unwrap_err().to_string();
+        assert!(e.contains("--tls-key"), "{e}");
+        let ca_only = Overrides { tls_client_ca: Some("/ca.pem".into()), ..Overrides::default() };
+        let e = Config::load(None, &ca_only).unwrap_err().to_string();
+        assert!(e.contains("--tls-cert"), "{e}");
+        assert_eq!(Config::load(None, &Overrides::default()).unwrap().tls, None);
     }
 
     #[test]

@@ -9,6 +9,7 @@ pub mod index;
 pub mod metrics;
 pub mod model;
 pub mod store;
+pub mod tls;
 pub mod verify;
 
 use config::Config;
@@ -97,7 +98,19 @@ pub async fn serve(
         shutdown: stop_rx.clone(),
         watch_streams: Arc::new(tokio::sync::Semaphore::new(config.max_watch_streams)),
         max_watch_streams: config.max_watch_streams,
+        gate: api::admission::Gate::new(
+            config.max_concurrent_requests,
+            std::time::Duration::from_millis(config.queue_wait_ms),
+        ),
     };
+    // Read before binding, so a bad file stops the start with its name and nothing listens.
+    let tls = config.tls.as_ref().map(tls::load).transpose().map_err(ServeError::Runtime)?;
+    if tls.is_none() && config.admin_token.is_some() {
+        let exposed = [config.grpc_addr, config.http_addr].into_iter().find(|a| !a.ip().is_loopback());
+        if let Some(addr) = exposed {
+            tracing::warn!(%addr, "TLS is off on a non-loopback address: tokens cross the network in clear text. Set --tls-cert and --tls-key (or terminate TLS in front of placedb)");
+        }
+    }
     let grpc_listener = TcpListener::bind(config.grpc_addr)
         .await
         .map_err(|source| ServeError::Bind { addr: config.grpc_addr, source })?;
@@ -140,18 +153,46 @@ pub async fn serve(
 
     let grpc = tonic::transport::Server::builder()
         .layer(tower::util::MapResponseLayer::new(api::grpc::oversize_to_resource_exhausted))
+        .layer(api::admission::Layer { gate: shared.gate.clone(), refuse: api::admission::refuse_grpc })
         .add_service(api::grpc::service(shared.clone(), config.max_request_bytes))
         .add_service(health_service)
         .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
-        // Small request/response exchanges: without TCP_NODELAY, Nagle plus delayed ACKs
-        // add ~40 ms to every query.
-        .serve_with_incoming_shutdown(
-            tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
-            stopped(stop_rx.clone()),
-        );
-    let http = axum::serve(http_listener, api::http::router(shared.clone(), config.max_request_bytes))
-        .with_graceful_shutdown(stopped(stop_rx.clone()));
+        .add_service(reflection_v1alpha);
+    let http_router = api::http::router(shared.clone(), config.max_request_bytes)
+        .layer(api::admission::Layer { gate: shared.gate.clone(), refuse: api::admission::refuse_http });
+    type Served = std::pin::Pin<Box<dyn std::future::Future<Output = Result<(), String>> + Send>>;
+    let (stop_g, stop_h) = (stopped(stop_rx.clone()), stopped(stop_rx.clone()));
+    let (grpc, http): (Served, Served) = match tls {
+        None => {
+            // Small request/response exchanges: without TCP_NODELAY, Nagle plus delayed
+            // ACKs add ~40 ms to every query.
+            let grpc_in = tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true));
+            (
+                Box::pin(
+                    async move { grpc.serve_with_incoming_shutdown(grpc_in, stop_g).await.map_err(|e| e.to_string()) },
+                ),
+                Box::pin(async move {
+                    axum::serve(http_listener, http_router)
+                        .with_graceful_shutdown(stop_h)
+                        .await
+                        .map_err(|e| e.to_string())
+                }),
+            )
+        }
+        Some(tls) => {
+            tracing::info!(mutual = tls.mutual, "TLS on both listeners");
+            let grpc_in = tls::incoming(tls::accept(grpc_listener, tls.grpc));
+            let http_in = tls::TlsListener { rx: tls::accept(http_listener, tls.http), local: http_addr };
+            (
+                Box::pin(
+                    async move { grpc.serve_with_incoming_shutdown(grpc_in, stop_g).await.map_err(|e| e.to_string()) },
+                ),
+                Box::pin(async move {
+                    axum::serve(http_in, http_router).with_graceful_shutdown(stop_h).await.map_err(|e| e.to_string())
+                }),
+            )
+        }
+    };
     // Our own streams end at once on shutdown (UNAVAILABLE); anything else still open
     // (a health Watch, a client not reading an export) gets SHUTDOWN_GRACE, then the
     // process stops without it. Requests running on the blocking pool still finish.

@@ -2,6 +2,7 @@
 //! module knows tonic, axum or JSON; it converts, maps errors to status codes, records
 //! metrics, and moves every engine call off the async workers.
 
+pub mod admission;
 pub mod convert;
 pub mod grpc;
 pub mod http;
@@ -26,6 +27,8 @@ pub struct Shared {
     /// One permit per open `Watch` stream (`max_watch_streams`).
     pub watch_streams: Arc<tokio::sync::Semaphore>,
     pub max_watch_streams: usize,
+    /// The bound on requests served at once (`max_concurrent_requests`).
+    pub gate: admission::Gate,
 }
 
 /// What authenticated a stream, kept so that every later step can check that it still
@@ -229,6 +232,12 @@ impl Shared {
             ("placedb_places", "Places held across all maps.", mem.places as f64),
             ("placedb_vector_bytes", "Bytes of global descriptors held in memory.", mem.vector_bytes as f64),
             ("placedb_process_resident_bytes", "Resident memory of the server process.", resident_bytes()),
+            ("placedb_requests_in_flight", "Requests being served now (max_concurrent_requests).", self.gate.in_flight() as f64),
+            (
+                "placedb_requests_refused_overload",
+                "Requests refused with RESOURCE_EXHAUSTED / 429 because max_concurrent_requests were in flight, since start.",
+                self.gate.refused() as f64,
+            ),
         ])
     }
 }
