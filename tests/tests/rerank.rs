@@ -134,7 +134,11 @@ fn invert3(m: &[f64; 9]) -> [f64; 9] {
 /// A map where the look-alike (id 2) has the query's exact global descriptor and the
 /// true place (id 1) is only fifth by global distance.
 async fn aliased_map(c: &Client, rng: &mut StdRng) -> pb::QueryRequest {
-    c.create_map("m", map_schema()).await.unwrap();
+    aliased_map_in(c, rng, map_schema()).await
+}
+
+async fn aliased_map_in(c: &Client, rng: &mut StdRng, schema: pb::MapSchema) -> pb::QueryRequest {
+    c.create_map("m", schema).await.unwrap();
     let q_global = random_vec(rng, 8);
     let near =
         |rng: &mut StdRng, r: f32| -> Vec<f32> { q_global.iter().map(|x| x + rng.random_range(-r..r)).collect() };
@@ -237,6 +241,63 @@ async fn superfeatures_put_the_true_place_first() {
     let (status, v) = s.http_json("POST", "/v1/maps/m/query", Some(&body.to_string())).await;
     assert_eq!(status, 200, "{v}");
     assert_eq!(v["hits"][0]["place_id"], "1");
+}
+
+#[tokio::test]
+async fn scoring_defaults_are_per_re_rank_kind_and_a_query_can_ask_for_counts() {
+    let s = Server::start().await;
+    let c = s.client().await;
+    let mut rng = StdRng::seed_from_u64(24);
+    // The one-for-both default FUSED: RANSAC queries get it, Super-feature queries count
+    // (before, every Super-feature query on such a map was refused).
+    let mut schema = map_schema();
+    let d = schema.defaults.get_or_insert_with(Default::default);
+    d.scoring = pb::Scoring::Fused as i32;
+    let q = aliased_map_in(&c, &mut rng, schema).await;
+    let sf = c.query(pb::QueryRequest { rerank: pb::Rerank::Superfeatures as i32, ..q.clone() }).await.unwrap();
+    assert_eq!(sf.hits[0].place_id, 1);
+    assert_eq!(sf.hits[0].score, sf.hits[0].superfeature_matches as f32, "counted");
+    let fused = c.query(pb::QueryRequest { rerank: pb::Rerank::Ransac as i32, ..q.clone() }).await.unwrap();
+    let top = &fused.hits[0];
+    assert!(top.score > 0.5 && top.score < 2.0, "the map's FUSED: {top:?}");
+    // SCORING_COUNT overrides a map's FUSED for one query.
+    let counted = c
+        .query(pb::QueryRequest { rerank: pb::Rerank::Ransac as i32, scoring: pb::Scoring::Count as i32, ..q.clone() })
+        .await
+        .unwrap();
+    assert_eq!(counted.hits[0].score, (counted.hits[0].inliers_vision + counted.hits[0].inliers_lidar) as f32);
+    // A query's own wrong choice is still refused, naming the field.
+    let e = c
+        .query(pb::QueryRequest {
+            rerank: pb::Rerank::Superfeatures as i32,
+            scoring: pb::Scoring::Fused as i32,
+            ..q.clone()
+        })
+        .await
+        .unwrap_err();
+    assert!(e.to_string().contains("scoring"), "{e}");
+    let info = c.get_map("m").await.unwrap();
+    let d = info.schema.unwrap().defaults.unwrap();
+    assert_eq!((d.scoring_ransac, d.scoring_superfeatures), (pb::Scoring::Fused as i32, pb::Scoring::Default as i32));
+
+    // Both kinds at once, each its own mode.
+    c.delete_map("m").await.unwrap();
+    let mut schema = map_schema();
+    let d = schema.defaults.get_or_insert_with(Default::default);
+    d.scoring_ransac = pb::Scoring::Fused as i32;
+    d.scoring_superfeatures = pb::Scoring::Normalized as i32;
+    let q = aliased_map_in(&c, &mut rng, schema).await;
+    let sf = c.query(pb::QueryRequest { rerank: pb::Rerank::Superfeatures as i32, ..q.clone() }).await.unwrap();
+    assert_eq!(sf.hits[0].score, 2.0, "normalised: 1.0 per modality");
+    let r = c.query(pb::QueryRequest { rerank: pb::Rerank::Ransac as i32, ..q.clone() }).await.unwrap();
+    assert!(r.hits[0].score < 2.0, "fused: {:?}", r.hits[0]);
+
+    // A per-kind default of the other kind's mode is refused at CreateMap, naming it.
+    let mut schema = map_schema();
+    schema.defaults.get_or_insert_with(Default::default).scoring_ransac = pb::Scoring::Normalized as i32;
+    let e = c.create_map("bad", schema).await.unwrap_err();
+    assert_eq!(e.code(), Some(Code::InvalidArgument));
+    assert!(e.to_string().contains("schema.defaults.scoring_ransac"), "{e}");
 }
 
 #[tokio::test]

@@ -40,14 +40,20 @@ fn local_schema_out(s: &m::LocalSchema) -> pb::LocalSchema {
     }
 }
 
+fn scoring(field: &str, value: i32) -> Result<Option<m::Scoring>, Invalid> {
+    match pb::Scoring::try_from(value) {
+        Ok(pb::Scoring::Default) => Ok(None),
+        Ok(pb::Scoring::Count) => Ok(Some(m::Scoring::Count)),
+        Ok(pb::Scoring::Fused) => Ok(Some(m::Scoring::Fused)),
+        Ok(pb::Scoring::Normalized) => Ok(Some(m::Scoring::Normalized)),
+        Err(_) => Err(Invalid::new(field, format!("unknown value {value}"))),
+    }
+}
+
+/// Re-ranking parameters; `scoring` is the query's own choice (map defaults: see
+/// [`defaults`]).
 fn params(field: &str, d: Option<pb::RerankDefaults>) -> Result<m::RerankParams, Invalid> {
     let d = d.unwrap_or_default();
-    let scoring = match pb::Scoring::try_from(d.scoring) {
-        Ok(pb::Scoring::Default) => None,
-        Ok(pb::Scoring::Fused) => Some(m::Scoring::Fused),
-        Ok(pb::Scoring::Normalized) => Some(m::Scoring::Normalized),
-        Err(_) => return Err(Invalid::new(field, format!("unknown value {}", d.scoring))),
-    };
     Ok(m::RerankParams {
         threshold: d.threshold,
         min_matches_vision: d.min_matches_vision,
@@ -56,7 +62,34 @@ fn params(field: &str, d: Option<pb::RerankDefaults>) -> Result<m::RerankParams,
         inlier_threshold_lidar: d.inlier_threshold_lidar,
         ratio_test: d.ratio_test,
         superfeature_ratio: d.superfeature_ratio,
-        scoring,
+        scoring: scoring(field, d.scoring)?,
+        scoring_ransac: None,
+        scoring_superfeatures: None,
+    })
+}
+
+/// A map's defaults: the per-kind scoring fields, with the one-for-both `scoring` filling
+/// the kind it applies to.
+fn defaults(d: Option<pb::RerankDefaults>) -> Result<m::RerankParams, Invalid> {
+    let d = d.unwrap_or_default();
+    let shared = scoring("schema.defaults.scoring", d.scoring)?;
+    let ransac = scoring("schema.defaults.scoring_ransac", d.scoring_ransac)?;
+    let superfeatures = scoring("schema.defaults.scoring_superfeatures", d.scoring_superfeatures)?;
+    if ransac == Some(m::Scoring::Normalized) {
+        return Err(Invalid::new("schema.defaults.scoring_ransac", "must be SCORING_COUNT or SCORING_FUSED"));
+    }
+    if superfeatures == Some(m::Scoring::Fused) {
+        return Err(Invalid::new(
+            "schema.defaults.scoring_superfeatures",
+            "must be SCORING_COUNT or SCORING_NORMALIZED",
+        ));
+    }
+    let fits = |kind: m::Scoring| shared.filter(|s| *s == kind || *s == m::Scoring::Count);
+    Ok(m::RerankParams {
+        scoring: None,
+        scoring_ransac: ransac.or(fits(m::Scoring::Fused)),
+        scoring_superfeatures: superfeatures.or(fits(m::Scoring::Normalized)),
+        ..params("schema.defaults", Some(pb::RerankDefaults { scoring: 0, ..d }))?
     })
 }
 
@@ -78,8 +111,17 @@ pub fn schema(s: Option<pb::MapSchema>) -> Result<m::MapSchema, Invalid> {
         channels,
         vision: local_schema(s.vision),
         lidar: local_schema(s.lidar),
-        defaults: params("schema.defaults.scoring", s.defaults)?,
+        defaults: defaults(s.defaults)?,
     })
+}
+
+fn scoring_out(s: Option<m::Scoring>) -> i32 {
+    (match s {
+        None => pb::Scoring::Default,
+        Some(m::Scoring::Count) => pb::Scoring::Count,
+        Some(m::Scoring::Fused) => pb::Scoring::Fused,
+        Some(m::Scoring::Normalized) => pb::Scoring::Normalized,
+    }) as i32
 }
 
 pub fn schema_out(s: &m::MapSchema) -> pb::MapSchema {
@@ -104,11 +146,14 @@ pub fn schema_out(s: &m::MapSchema) -> pb::MapSchema {
             inlier_threshold_lidar: d.inlier_threshold_lidar,
             ratio_test: d.ratio_test,
             superfeature_ratio: d.superfeature_ratio,
-            scoring: match d.scoring {
-                None | Some(m::Scoring::Count) => pb::Scoring::Default,
-                Some(m::Scoring::Fused) => pb::Scoring::Fused,
-                Some(m::Scoring::Normalized) => pb::Scoring::Normalized,
+            // The one-for-both field echoes a non-counting default, for older clients.
+            scoring: match (d.scoring_ransac, d.scoring_superfeatures) {
+                (Some(m::Scoring::Fused), _) => pb::Scoring::Fused,
+                (_, Some(m::Scoring::Normalized)) => pb::Scoring::Normalized,
+                _ => pb::Scoring::Default,
             } as i32,
+            scoring_ransac: scoring_out(d.scoring_ransac),
+            scoring_superfeatures: scoring_out(d.scoring_superfeatures),
         }),
     }
 }
@@ -248,6 +293,7 @@ pub fn query(q: pb::QueryRequest) -> Result<m::Query, Invalid> {
                 ratio_test: q.ratio_test,
                 superfeature_ratio: q.superfeature_ratio,
                 scoring: q.scoring,
+                ..Default::default()
             }),
         )?,
         stamp_ns: q.stamp_ns,

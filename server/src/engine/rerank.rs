@@ -73,8 +73,7 @@ fn modalities(schema: &MapSchema, q: &Query) -> Result<Vec<LocalModality>> {
             .into());
         }
     }
-    let scoring = q.params.scoring.unwrap_or(Scoring::Count);
-    match (q.rerank, scoring) {
+    match (q.rerank, q.params.scoring_for(q.rerank)) {
         (Rerank::Ransac, Scoring::Normalized) => {
             Err(Invalid::new("scoring", "SCORING_NORMALIZED applies to RERANK_SUPERFEATURES").into())
         }
@@ -163,7 +162,7 @@ fn score_ransac(schema: &MapSchema, q: &Query, sets: &[(LocalModality, QuerySet)
             }
         }
     }
-    h.score = match q.params.scoring.unwrap_or(Scoring::Count) {
+    h.score = match q.params.scoring_for(Rerank::Ransac) {
         Scoring::Fused => fused as f32,
         _ => (h.inliers_vision + h.inliers_lidar) as f32,
     };
@@ -171,7 +170,7 @@ fn score_ransac(schema: &MapSchema, q: &Query, sets: &[(LocalModality, QuerySet)
 
 fn score_superfeatures(schema: &MapSchema, q: &Query, sets: &[(LocalModality, QuerySet)], place: &Place, h: &mut Hit) {
     let tau = q.params.superfeature_ratio.unwrap_or(DEFAULT_SUPERFEATURE_RATIO);
-    let normalized = q.params.scoring == Some(Scoring::Normalized);
+    let normalized = q.params.scoring_for(Rerank::Superfeatures) == Scoring::Normalized;
     let mut score = 0.0f64;
     for (m, qs) in sets {
         let cand = &place.local(*m).superfeatures;

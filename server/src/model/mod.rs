@@ -55,7 +55,13 @@ pub struct RerankParams {
     pub inlier_threshold_lidar: Option<f32>,
     pub ratio_test: Option<f32>,
     pub superfeature_ratio: Option<f32>,
+    /// A query's choice, for its own re-rank kind; once the query is resolved, the mode
+    /// it is scored with (`None`: counting).
     pub scoring: Option<Scoring>,
+    /// A map's defaults, one per re-rank kind, so a RANSAC default never makes
+    /// Super-feature queries fail (and the other way round).
+    pub scoring_ransac: Option<Scoring>,
+    pub scoring_superfeatures: Option<Scoring>,
 }
 
 /// How re-ranked candidates are scored; higher is better in every mode.
@@ -82,7 +88,20 @@ impl RerankParams {
             ratio_test: over.ratio_test.or(self.ratio_test),
             superfeature_ratio: over.superfeature_ratio.or(self.superfeature_ratio),
             scoring: over.scoring.or(self.scoring),
+            scoring_ransac: over.scoring_ransac.or(self.scoring_ransac),
+            scoring_superfeatures: over.scoring_superfeatures.or(self.scoring_superfeatures),
         }
+    }
+
+    /// The scoring a query of `kind` gets: its own choice, else the map's default for
+    /// that kind, else counting.
+    pub fn scoring_for(&self, kind: Rerank) -> Scoring {
+        let default = match kind {
+            Rerank::Ransac => self.scoring_ransac,
+            Rerank::Superfeatures => self.scoring_superfeatures,
+            Rerank::None => None,
+        };
+        self.scoring.or(default).unwrap_or(Scoring::Count)
     }
 }
 

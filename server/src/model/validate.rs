@@ -431,6 +431,7 @@ impl Query {
         }
         self.params.validate("query")?;
         self.params = schema.defaults.overridden_by(&self.params);
+        self.params.scoring = Some(self.params.scoring_for(self.rerank));
         Ok(self)
     }
 }

@@ -45,9 +45,32 @@ pub struct DefaultsRecord {
     pub ratio_test: Option<f32>,
     #[prost(float, optional, tag = "7")]
     pub superfeature_ratio: Option<f32>,
-    /// 1 count, 2 fused, 3 normalised.
+    /// One default for both kinds, as maps made before the per-kind fields stored it:
+    /// 1 count, 2 fused, 3 normalised. Read only; new records write the two below.
     #[prost(uint32, optional, tag = "8")]
     pub scoring: Option<u32>,
+    /// The RANSAC and Super-feature defaults, coded as `scoring`.
+    #[prost(uint32, optional, tag = "9")]
+    pub scoring_ransac: Option<u32>,
+    #[prost(uint32, optional, tag = "10")]
+    pub scoring_superfeatures: Option<u32>,
+}
+
+fn scoring_code(s: Option<model::Scoring>) -> Option<u32> {
+    s.map(|s| match s {
+        model::Scoring::Count => 1,
+        model::Scoring::Fused => 2,
+        model::Scoring::Normalized => 3,
+    })
+}
+
+fn scoring_of(code: Option<u32>) -> Option<model::Scoring> {
+    match code {
+        Some(1) => Some(model::Scoring::Count),
+        Some(2) => Some(model::Scoring::Fused),
+        Some(3) => Some(model::Scoring::Normalized),
+        _ => None,
+    }
 }
 
 /// A map's catalog entry: what never changes after creation.
@@ -245,11 +268,9 @@ impl MapRecord {
                 inlier_threshold_lidar: d.inlier_threshold_lidar,
                 ratio_test: d.ratio_test,
                 superfeature_ratio: d.superfeature_ratio,
-                scoring: d.scoring.map(|s| match s {
-                    model::Scoring::Count => 1,
-                    model::Scoring::Fused => 2,
-                    model::Scoring::Normalized => 3,
-                }),
+                scoring: None,
+                scoring_ransac: scoring_code(d.scoring_ransac),
+                scoring_superfeatures: scoring_code(d.scoring_superfeatures),
             }),
             created_ns,
             importing: false,
@@ -303,12 +324,16 @@ impl MapRecord {
                 inlier_threshold_lidar: d.inlier_threshold_lidar,
                 ratio_test: d.ratio_test,
                 superfeature_ratio: d.superfeature_ratio,
-                scoring: match d.scoring {
-                    Some(1) => Some(model::Scoring::Count),
-                    Some(2) => Some(model::Scoring::Fused),
-                    Some(3) => Some(model::Scoring::Normalized),
+                scoring: None,
+                // An older record's one default fills the kind it applies to.
+                scoring_ransac: scoring_of(d.scoring_ransac).or(match scoring_of(d.scoring) {
+                    s @ Some(model::Scoring::Count | model::Scoring::Fused) => s,
                     _ => None,
-                },
+                }),
+                scoring_superfeatures: scoring_of(d.scoring_superfeatures).or(match scoring_of(d.scoring) {
+                    s @ Some(model::Scoring::Count | model::Scoring::Normalized) => s,
+                    _ => None,
+                }),
             },
         })
     }

@@ -73,3 +73,38 @@ proptest::proptest! {
         let _ = RobotRecord::decode(b.as_slice());
     }
 }
+
+#[test]
+fn a_map_stored_with_the_one_for_both_scoring_reads_it_for_the_kind_it_fits() {
+    use crate::model::{Channel, LocalSchema, Metric, RerankParams, Scoring};
+    let schema = MapSchema {
+        channels: vec![Channel { name: "g".into(), dim: 4, metric: Metric::Cosine }],
+        vision: LocalSchema::default(),
+        lidar: LocalSchema::default(),
+        defaults: RerankParams::default(),
+    };
+    let mut rec = MapRecord::new("m", &schema, 0);
+    let both = |code| DefaultsRecord { scoring: Some(code), ..DefaultsRecord::default() };
+    // What an older server wrote: only tag 8.
+    for (code, ransac, sf) in [
+        (1, Some(Scoring::Count), Some(Scoring::Count)),
+        (2, Some(Scoring::Fused), None),
+        (3, None, Some(Scoring::Normalized)),
+    ] {
+        rec.defaults = Some(both(code));
+        let back = MapRecord::decode(rec.encode_to_vec().as_slice()).unwrap().schema().unwrap();
+        assert_eq!((back.defaults.scoring_ransac, back.defaults.scoring_superfeatures), (ransac, sf), "code {code}");
+        assert_eq!(back.defaults.scoring, None);
+    }
+    // New records keep both per-kind defaults.
+    let both_kinds = MapSchema {
+        defaults: RerankParams {
+            scoring_ransac: Some(Scoring::Fused),
+            scoring_superfeatures: Some(Scoring::Normalized),
+            ..RerankParams::default()
+        },
+        ..schema
+    };
+    let rec = MapRecord::new("m", &both_kinds, 0);
+    assert_eq!(MapRecord::decode(rec.encode_to_vec().as_slice()).unwrap().schema().unwrap(), both_kinds);
+}

@@ -19,6 +19,7 @@ class Scoring(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     SCORING_DEFAULT: _ClassVar[Scoring]
     SCORING_FUSED: _ClassVar[Scoring]
     SCORING_NORMALIZED: _ClassVar[Scoring]
+    SCORING_COUNT: _ClassVar[Scoring]
 
 class Rerank(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -44,6 +45,7 @@ METRIC_INNER_PRODUCT: Metric
 SCORING_DEFAULT: Scoring
 SCORING_FUSED: Scoring
 SCORING_NORMALIZED: Scoring
+SCORING_COUNT: Scoring
 RERANK_NONE: Rerank
 RERANK_RANSAC: Rerank
 RERANK_SUPERFEATURES: Rerank
@@ -77,7 +79,7 @@ class LocalSchema(_message.Message):
     def __init__(self, descriptor_dim: _Optional[int] = ..., keypoint_dim: _Optional[int] = ..., superfeature_dim: _Optional[int] = ..., superfeature_count: _Optional[int] = ...) -> None: ...
 
 class RerankDefaults(_message.Message):
-    __slots__ = ("threshold", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring")
+    __slots__ = ("threshold", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring", "scoring_ransac", "scoring_superfeatures")
     THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     MIN_MATCHES_VISION_FIELD_NUMBER: _ClassVar[int]
     MIN_MATCHES_LIDAR_FIELD_NUMBER: _ClassVar[int]
@@ -86,6 +88,8 @@ class RerankDefaults(_message.Message):
     RATIO_TEST_FIELD_NUMBER: _ClassVar[int]
     SUPERFEATURE_RATIO_FIELD_NUMBER: _ClassVar[int]
     SCORING_FIELD_NUMBER: _ClassVar[int]
+    SCORING_RANSAC_FIELD_NUMBER: _ClassVar[int]
+    SCORING_SUPERFEATURES_FIELD_NUMBER: _ClassVar[int]
     threshold: float
     min_matches_vision: int
     min_matches_lidar: int
@@ -94,7 +98,9 @@ class RerankDefaults(_message.Message):
     ratio_test: float
     superfeature_ratio: float
     scoring: Scoring
-    def __init__(self, threshold: _Optional[float] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ...) -> None: ...
+    scoring_ransac: Scoring
+    scoring_superfeatures: Scoring
+    def __init__(self, threshold: _Optional[float] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., scoring_ransac: _Optional[_Union[Scoring, str]] = ..., scoring_superfeatures: _Optional[_Union[Scoring, str]] = ...) -> None: ...
 
 class MapSchema(_message.Message):
     __slots__ = ("channels", "vision", "lidar", "defaults")
