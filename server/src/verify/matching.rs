@@ -133,17 +133,33 @@ fn two_smallest(row: &[f32]) -> (usize, f32, f32) {
     (j, d1, d2)
 }
 
-/// The portable backend: faer GEMM, then a row pass and a column pass.
+/// Entries of the distance matrix the portable backend holds at once (4 MiB): it works
+/// through the query rows in bands of `TILE_ENTRIES / |b|` rows, so its memory stays
+/// bounded whatever the set sizes (a 16k × 16k pair would otherwise take 1 GiB).
+const TILE_ENTRIES: usize = 1 << 20;
+
+/// The portable backend: faer GEMM one band of query rows at a time, then a row pass
+/// and a column pass over that band.
 fn nearest_generic(a: &[f32], b: &[f32], dim: usize) -> Nearest {
+    nearest_tiled(a, b, dim, TILE_ENTRIES)
+}
+
+fn nearest_tiled(a: &[f32], b: &[f32], dim: usize, tile_entries: usize) -> Nearest {
     let (na, nb) = (a.len() / dim, b.len() / dim);
-    let d = squared_distances(a, b, dim);
     let mut out = Nearest { col_min: vec![f32::INFINITY; nb], ..Nearest::default() };
-    for row in d.chunks_exact(nb).take(na) {
-        out.col_min.iter_mut().zip(row).for_each(|(c, &v)| *c = lesser(*c, v));
-        let (j, d1, d2) = two_smallest(row);
-        out.best.push(j);
-        out.d1.push(d1);
-        out.d2.push(d2);
+    if nb == 0 {
+        return out;
+    }
+    let band = (tile_entries / nb).max(1);
+    for rows in a[..na * dim].chunks(band.saturating_mul(dim)) {
+        let d = squared_distances(rows, b, dim);
+        for row in d.chunks_exact(nb) {
+            out.col_min.iter_mut().zip(row).for_each(|(c, &v)| *c = lesser(*c, v));
+            let (j, d1, d2) = two_smallest(row);
+            out.best.push(j);
+            out.d1.push(d1);
+            out.d2.push(d2);
+        }
     }
     out
 }
@@ -413,6 +429,29 @@ mod tests {
             assert!(close(&finite_d2(&f.d2), &finite_d2(&g.d2)), "{na}×{nb}×{dim}");
             let pairs = |n: &Nearest| mutual(n, Some(0.8)).iter().map(|m| (m.query, m.candidate)).collect::<Vec<_>>();
             assert_eq!(pairs(&f), pairs(&g), "{na}×{nb}×{dim}");
+        }
+    }
+
+    /// Bands of one, a few and all rows give the same reductions as one whole matrix.
+    #[test]
+    fn tiling_the_portable_backend_changes_nothing() {
+        let mut rng = StdRng::seed_from_u64(4);
+        for (na, nb, dim) in [(1, 1, 1), (37, 29, 16), (130, 7, 8), (5, 200, 3)] {
+            let (a, mut b) = (rand_set(&mut rng, na, dim), rand_set(&mut rng, nb, dim));
+            for j in (0..nb.min(na)).step_by(4) {
+                b[j * dim..(j + 1) * dim].copy_from_slice(&a[j * dim..(j + 1) * dim]);
+            }
+            let whole = nearest_tiled(&a, &b, dim, usize::MAX);
+            // The GEMM may block a smaller product differently: equal up to rounding.
+            let close = |x: &[f32], y: &[f32]| {
+                x.len() == y.len() && x.iter().zip(y).all(|(p, q)| p == q || (p - q).abs() <= 1e-5 * (1.0 + q.abs()))
+            };
+            for tile in [1, nb, 3 * nb + 1, 10 * nb] {
+                let t = nearest_tiled(&a, &b, dim, tile);
+                assert_eq!(t.best, whole.best, "{na}×{nb}×{dim}, tile {tile}");
+                assert!(close(&t.d1, &whole.d1) && close(&t.d2, &whole.d2), "{na}×{nb}×{dim}, tile {tile}");
+                assert!(close(&t.col_min, &whole.col_min), "{na}×{nb}×{dim}, tile {tile}");
+            }
         }
     }
 
