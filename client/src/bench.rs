@@ -118,7 +118,7 @@ fn place(a: &BenchArgs, rng: &mut StdRng, i: usize) -> pb::Place {
     }
 }
 
-fn percentile(sorted: &[Duration], p: f64) -> f64 {
+pub(crate) fn percentile(sorted: &[Duration], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
     }
@@ -138,7 +138,7 @@ async fn server_rss(http: &str) -> Result<f64> {
 }
 
 /// One gauge of the server's `/metrics`.
-async fn server_gauge(http: &str, name: &str) -> Result<f64> {
+pub(crate) async fn server_gauge(http: &str, name: &str) -> Result<f64> {
     let mut s = tokio::net::TcpStream::connect(http).await.with_context(|| format!("cannot reach {http}"))?;
     s.write_all(format!("GET /metrics HTTP/1.1\r\nHost: {http}\r\nConnection: close\r\n\r\n").as_bytes()).await?;
     let mut text = String::new();

@@ -3,6 +3,7 @@
 mod bench;
 mod eval;
 mod recall;
+mod soak;
 mod synth;
 
 use anyhow::{bail, Context, Result};
@@ -70,6 +71,9 @@ enum Command {
     Query(QueryArgs),
     /// Measure ingest and query speed against a running server with synthetic places.
     Bench(bench::BenchArgs),
+    /// Many clients for a long time (gRPC adds, RANSAC queries, deletes, Watch; REST
+    /// queries, listings, deletes): throughput, latency, errors and server memory.
+    Soak(soak::SoakArgs),
     /// Write a seeded synthetic multi-robot dataset with aliasing (no server needed).
     Synth(synth::SynthArgs),
     /// Recall@N, top-1 % recall and precision-recall of the server on a dataset.
@@ -237,12 +241,15 @@ async fn main() -> Result<()> {
     if let Command::Bench(args) = cli.command {
         return bench::run(client, args).await;
     }
+    if let Command::Soak(args) = cli.command {
+        return soak::run(client, args).await;
+    }
     match cli.command {
         Command::Map(cmd) => map_cmd(&client, cmd).await,
         Command::Place(cmd) => place_cmd(&client, cmd).await,
         Command::Query(args) => query_cmd(&client, args).await,
         Command::Eval(args) => eval::run(&client, args).await,
-        Command::Bench(_) | Command::Synth(_) => unreachable!("handled above"),
+        Command::Bench(_) | Command::Soak(_) | Command::Synth(_) => unreachable!("handled above"),
     }
 }
 
