@@ -29,10 +29,12 @@ pub fn router(shared: Shared, max_request_bytes: usize) -> Router {
         .route("/v1/maps/{map}/robots", get(list_robots).post(register_robot))
         .route("/v1/maps/{map}/robots/{robot}", axum::routing::delete(revoke_robot))
         .route("/v1/maps/{map}/snapshot", get(export_snapshot).post(import_snapshot))
+        .merge(super::page::admin_routes())
         .route_layer(axum::middleware::from_fn_with_state(shared.clone(), admin_only));
     Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/metrics", get(metrics))
+        .merge(super::page::public_routes())
         .merge(admin)
         .fallback(|| async { ApiError::new(Code::NotFound, "no such route; see the REST table in README.md") })
         .layer(DefaultBodyLimit::max(max_request_bytes))

@@ -6,6 +6,7 @@ pub mod admission;
 pub mod convert;
 pub mod grpc;
 pub mod http;
+mod page;
 mod watch;
 
 use crate::auth::{self, AuthError, Identity};
