@@ -4,7 +4,7 @@
 FROM rust:1.90-bookworm AS build
 WORKDIR /src
 COPY . .
-RUN cargo build --release --locked -p placedb-server -p placedb-client
+RUN cargo build --release --locked -p placedb-server -p placedb-cli
 
 FROM debian:bookworm-slim
 RUN useradd --system --home /data placedb && mkdir /data && chown placedb /data

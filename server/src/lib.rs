@@ -10,7 +10,8 @@ pub mod metrics;
 pub mod model;
 pub mod store;
 pub mod tls;
-pub mod verify;
+/// The re-ranking algorithms, a crate of their own so the compiler holds the boundary.
+pub use placedb_verify as verify;
 
 use config::Config;
 use engine::{Engine, EngineConfig};

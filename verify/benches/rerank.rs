@@ -1,4 +1,4 @@
-//! Re-ranking cost of one query on one core: `cargo bench -p placedb-server --bench rerank`.
+//! Re-ranking cost of one query on one core: `cargo bench -p placedb-verify --bench rerank`.
 //!
 //! RANSAC: 25 candidates, vision 300 keypoints × 128-d, LiDAR 200 keypoints × 32-d,
 //! 40 % of each candidate's keypoints true matches of the query's (the rest unrelated),
@@ -7,7 +7,7 @@
 //! Super-features: 25 candidates, 64 × 128 vision and 128 × 32 LiDAR sets.
 //! Prints figures; asserts nothing. `PLACEDB_PORTABLE=1` runs the portable backend.
 
-use placedb_server::verify::{homography, matching, rigid, superfeatures, RansacParams};
+use placedb_verify::{homography, matching, rigid, superfeatures, RansacParams};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -129,7 +129,7 @@ fn main() {
     };
     println!(
         "re-ranking, one core, 25 candidates, vision 300×128-d, LiDAR 200×32-d ({} backend; PLACEDB_PORTABLE=1 forces the portable one)",
-        if placedb_server::verify::avx512() { "AVX-512" } else { "portable" }
+        if placedb_verify::avx512() { "AVX-512" } else { "portable" }
     );
     {
         // Descriptor matching alone, as a rate: how close the distance products run to
