@@ -1,4 +1,4 @@
-//! Place-recognition metrics (REFERENCE.md, "How results are judged"): Recall@N,
+//! Place-recognition metrics (../shared/REFERENCE.md, "How results are judged"): Recall@N,
 //! top-1 % recall, and precision–recall over the same-place threshold θ. Pure functions.
 
 /// One answered query: for each returned hit in rank order, whether it is a positive

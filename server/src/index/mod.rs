@@ -1,7 +1,7 @@
 //! In-memory global-descriptor index: an exact scan over a contiguous row-major matrix.
 //!
-//! At 256-D a well-vectorised scan beats tree indices (kiddo is for the 3-D position
-//! index), and exactness lets filters run *inside* the scan, so a filtered top-k is the
+//! At 256-D a well-vectorised scan beats tree indices (a k-d tree only pays off in a few
+//! dimensions, such as robot positions), and exactness lets filters run *inside* the scan, so a filtered top-k is the
 //! true top-k among the eligible places rather than a short post-filtered list.
 
 use crate::model::Metric;

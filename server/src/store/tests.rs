@@ -1,4 +1,4 @@
-//! One conformance suite for every backend (tantivy's `directory/tests.rs` is the
+//! One conformance suite for every backend (tantivy's directory test suite is the
 //! model): each test is a function over a [`Fixture`], and `conformance!` runs all of
 //! them against redb, sled and the in-memory store.
 

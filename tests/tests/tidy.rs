@@ -1,0 +1,137 @@
+//! Tidy: rules over the whole repository that the compiler cannot hold (after
+//! rust-analyzer's xtask tidy test).
+//! - Transport stays in the adapters: no tonic, axum or serde_json outside `server/src/api`
+//!   and the wiring that starts them (`lib.rs`, `main.rs`, `tls.rs`), and none in the
+//!   re-ranking crate.
+//! - Every Rust source file opens with a `//!` doc saying what it is for.
+//! - Every file a doc names exists: paths in the Markdown files and in Rust comments.
+//!   The project's steering documents live beside the repository, in `../shared/`, and
+//!   are named with that prefix.
+
+use std::path::{Path, PathBuf};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ sits in the repository").to_path_buf()
+}
+
+/// Every file under `dir` whose name ends with `ext`, skipping build output and VCS data.
+fn files(dir: &Path, ext: &str, out: &mut Vec<PathBuf>) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for e in entries.flatten() {
+        let p = e.path();
+        let name = e.file_name().to_string_lossy().into_owned();
+        if p.is_dir() {
+            if !matches!(name.as_str(), "target" | ".git" | "corpus" | "artifacts" | "node_modules" | "__pycache__")
+                && !name.starts_with('.')
+                && !name.ends_with("-venv")
+            {
+                files(&p, ext, out);
+            }
+        } else if name.ends_with(ext) {
+            out.push(p);
+        }
+    }
+}
+
+fn all(ext: &str) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    files(&repo(), ext, &mut out);
+    out.sort();
+    out
+}
+
+fn rel(p: &Path) -> String {
+    p.strip_prefix(repo()).unwrap_or(p).display().to_string()
+}
+
+#[test]
+fn transport_types_stay_in_the_adapters() {
+    let adapters = ["server/src/api/", "server/src/lib.rs", "server/src/main.rs", "server/src/tls.rs"];
+    let forbidden = ["tonic::", "axum::", "serde_json", "use tonic", "use axum"];
+    let mut bad = Vec::new();
+    for f in all(".rs") {
+        let r = rel(&f);
+        let guarded = (r.starts_with("server/src/") && !adapters.iter().any(|a| r.starts_with(a)))
+            || r.starts_with("verify/src/");
+        if !guarded {
+            continue;
+        }
+        let text = std::fs::read_to_string(&f).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            if line.trim_start().starts_with("//") {
+                continue;
+            }
+            if let Some(word) = forbidden.iter().find(|w| line.contains(*w)) {
+                bad.push(format!("{r}:{}: `{word}` outside the adapters", i + 1));
+            }
+        }
+    }
+    assert!(bad.is_empty(), "move transport code into server/src/api:\n{}", bad.join("\n"));
+}
+
+#[test]
+fn every_rust_file_opens_with_a_module_doc() {
+    let bad: Vec<String> = all(".rs")
+        .into_iter()
+        .filter(|f| !std::fs::read_to_string(f).unwrap().trim_start().starts_with("//!"))
+        .map(|f| rel(&f))
+        .collect();
+    assert!(bad.is_empty(), "start these with a `//!` line saying what the file is for:\n{}", bad.join("\n"));
+}
+
+/// Extensions of the files docs refer to.
+const NAMED: [&str; 7] = [".rs", ".md", ".toml", ".proto", ".py", ".png", ".yml"];
+
+/// Candidate file names in `text`: words ending in a known extension, without the
+/// punctuation around them; templates (`<dir>`, `{a,b}`, `*`) and URLs are skipped.
+fn named_files(text: &str) -> Vec<String> {
+    text.split(|c: char| c.is_whitespace() || "()[]`'\",;|".contains(c))
+        .map(|w| w.trim_end_matches(['.', ':', '!', '?']).trim_start_matches("./"))
+        .filter(|w| NAMED.iter().any(|e| w.ends_with(e) && w.len() > e.len()))
+        .filter(|w| !w.contains("://") && !w.contains(['<', '>', '{', '}', '*', '$', '=', '#']))
+        .map(str::to_string)
+        .collect()
+}
+
+#[test]
+fn every_file_a_doc_names_exists() {
+    let root = repo();
+    let shared = root.join("../shared");
+    let names: std::collections::HashSet<String> =
+        all("").iter().filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned())).collect();
+    let mut docs: Vec<(PathBuf, String)> =
+        all(".md").into_iter().map(|f| (f.clone(), std::fs::read_to_string(&f).unwrap())).collect();
+    for f in all(".rs") {
+        let comments: String = std::fs::read_to_string(&f)
+            .unwrap()
+            .lines()
+            .filter(|l| l.trim_start().starts_with("//"))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        docs.push((f, comments));
+    }
+    let mut bad = Vec::new();
+    for (doc, text) in &docs {
+        let here = doc.parent().unwrap();
+        for name in named_files(text) {
+            let found = if let Some(s) = name.strip_prefix("../shared/") {
+                // Beside the repository; check it where that copy is present.
+                !shared.exists() || shared.join(s).exists()
+            } else if name.contains('/') {
+                [root.join(&name), here.join(&name), root.join("server/src").join(&name)].iter().any(|p| p.exists())
+            } else {
+                names.contains(&name)
+            };
+            if !found {
+                bad.push(format!("{}: names `{name}`, which is not in the repository", rel(doc)));
+            }
+        }
+    }
+    bad.sort();
+    bad.dedup();
+    assert!(
+        bad.is_empty(),
+        "fix these references (steering documents: prefix them with ../shared/):\n{}",
+        bad.join("\n")
+    );
+}
