@@ -40,6 +40,11 @@ pub struct Config {
     /// up to `queue_wait_ms` for a turn, then gets RESOURCE_EXHAUSTED / HTTP 429.
     pub max_concurrent_requests: usize,
     pub queue_wait_ms: u64,
+    /// Open connections per listener; past it the listener stops accepting.
+    pub max_connections: usize,
+    /// A new connection must send its first bytes (TLS handshake included), and an
+    /// HTTP/1 request its whole head, within this many seconds.
+    pub request_head_timeout_s: f64,
     pub limits: Limits,
 }
 
@@ -73,6 +78,8 @@ impl Default for Config {
             tls: None,
             max_concurrent_requests: 64,
             queue_wait_ms: 250,
+            max_connections: 8192,
+            request_head_timeout_s: 10.0,
             limits: Limits::default(),
         }
     }
@@ -100,6 +107,8 @@ pub struct FileConfig {
     pub tls: Option<FileTls>,
     pub max_concurrent_requests: Option<usize>,
     pub queue_wait_ms: Option<u64>,
+    pub max_connections: Option<usize>,
+    pub request_head_timeout_s: Option<f64>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -198,6 +207,14 @@ pub struct Overrides {
     /// How long a request may wait for a turn before the overload answer [default: 250].
     #[arg(long, env = "PLACEDB_QUEUE_WAIT_MS")]
     pub queue_wait_ms: Option<u64>,
+    /// Open connections per listener; past it the listener stops accepting until one
+    /// closes (keep it below the process's open-file limit) [default: 8192].
+    #[arg(long, env = "PLACEDB_MAX_CONNECTIONS")]
+    pub max_connections: Option<usize>,
+    /// Seconds a new connection has to send its first bytes (TLS handshake included), and
+    /// an HTTP/1 request its whole head; slower ones are closed [default: 10].
+    #[arg(long, env = "PLACEDB_REQUEST_HEAD_TIMEOUT_S")]
+    pub request_head_timeout_s: Option<f64>,
 }
 
 /// What `Debug` shows for a secret: `Some("***")` when set, `None` when not.
@@ -225,6 +242,8 @@ impl std::fmt::Debug for Config {
             .field("tls", &self.tls)
             .field("max_concurrent_requests", &self.max_concurrent_requests)
             .field("queue_wait_ms", &self.queue_wait_ms)
+            .field("max_connections", &self.max_connections)
+            .field("request_head_timeout_s", &self.request_head_timeout_s)
             .field("limits", &self.limits)
             .finish()
     }
@@ -258,6 +277,8 @@ impl std::fmt::Debug for Overrides {
             .field("tls_client_ca", &self.tls_client_ca)
             .field("max_concurrent_requests", &self.max_concurrent_requests)
             .field("queue_wait_ms", &self.queue_wait_ms)
+            .field("max_connections", &self.max_connections)
+            .field("request_head_timeout_s", &self.request_head_timeout_s)
             .finish()
     }
 }
@@ -311,6 +332,11 @@ impl Config {
                 .or(fc.max_concurrent_requests)
                 .unwrap_or(d.max_concurrent_requests),
             queue_wait_ms: over.queue_wait_ms.or(fc.queue_wait_ms).unwrap_or(d.queue_wait_ms),
+            max_connections: over.max_connections.or(fc.max_connections).unwrap_or(d.max_connections),
+            request_head_timeout_s: over
+                .request_head_timeout_s
+                .or(fc.request_head_timeout_s)
+                .unwrap_or(d.request_head_timeout_s),
             limits: Limits {
                 max_dim: fl.max_dim.unwrap_or(dl.max_dim),
                 max_k: fl.max_k.unwrap_or(dl.max_k),
@@ -351,6 +377,12 @@ impl Config {
         if c.max_concurrent_requests == 0 || c.max_concurrent_requests > tokio::sync::Semaphore::MAX_PERMITS {
             return Err(ConfigError::Invalid("max_concurrent_requests must be at least 1".into()));
         }
+        if c.max_connections == 0 || c.max_connections > tokio::sync::Semaphore::MAX_PERMITS {
+            return Err(ConfigError::Invalid("max_connections must be at least 1".into()));
+        }
+        if !(c.request_head_timeout_s.is_finite() && c.request_head_timeout_s > 0.0) {
+            return Err(ConfigError::Invalid("request_head_timeout_s must be a number of seconds > 0".into()));
+        }
         if c.query_threads == 0 {
             return Err(ConfigError::Invalid("query_threads must be at least 1".into()));
         }
@@ -381,105 +413,5 @@ fn tls_files(over: &Overrides, file: FileTls) -> Result<Option<TlsFiles>, Config
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn flags_beat_file_and_file_beats_defaults() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("placedb.toml");
-        std::fs::write(&path, "data_dir = \"/srv/placedb\"\nhttp_addr = \"0.0.0.0:9000\"\n[limits]\nmax_k = 50\n")
-            .unwrap();
-        let over = Overrides { http_addr: Some("127.0.0.1:0".parse().unwrap()), ..Overrides::default() };
-        let c = Config::load(Some(&path), &over).unwrap();
-        assert_eq!(c.data_dir, PathBuf::from("/srv/placedb"));
-        assert_eq!(c.http_addr, "127.0.0.1:0".parse().unwrap());
-        assert_eq!(c.grpc_addr, Config::default().grpc_addr);
-        assert_eq!(c.limits.max_k, 50);
-    }
-
-    #[test]
-    fn unknown_keys_are_refused() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("placedb.toml");
-        std::fs::write(&path, "data_dri = \"x\"\n").unwrap();
-        let e = Config::load(Some(&path), &Overrides::default()).unwrap_err();
-        assert!(e.to_string().contains("data_dri"), "{e}");
-    }
-
-    #[test]
-    fn store_and_retention_come_from_file_and_flags() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("placedb.toml");
-        std::fs::write(&path, "store = \"sled\"\nretain_events = 10\nretain_days = 0.5\n").unwrap();
-        let c = Config::load(Some(&path), &Overrides::default()).unwrap();
-        assert_eq!((c.store, c.retain_events, c.retain_days), (crate::store::Backend::Sled, 10, 0.5));
-        let over = Overrides { store: Some("redb".into()), ..Overrides::default() };
-        assert_eq!(Config::load(Some(&path), &over).unwrap().store, crate::store::Backend::Redb);
-        assert_eq!(Config::load(None, &Overrides::default()).unwrap().store, crate::store::Backend::Redb);
-        let bad = Overrides { store: Some("rocksdb".into()), ..Overrides::default() };
-        let e = Config::load(None, &bad).unwrap_err().to_string();
-        assert!(e.contains("rocksdb") && e.contains("redb"), "{e}");
-    }
-
-    #[test]
-    fn debug_output_redacts_the_admin_token() {
-        let token = "s3cret-admin-token-0123456789";
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("placedb.toml");
-        std::fs::write(&path, format!("[auth]\nadmin_token = \"{token}\"\n")).unwrap();
-        let over = Overrides { admin_token: Some(token.into()), ..Overrides::default() };
-        let c = Config::load(Some(&path), &over).unwrap();
-        assert_eq!(c.admin_token.as_deref(), Some(token));
-        let fc: FileConfig = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-        for text in [format!("{c:?}"), format!("{over:?}"), format!("{fc:?}")] {
-            assert!(!text.contains(token), "{text}");
-            assert!(text.contains("admin_token: Some(\"***\")"), "{text}");
-        }
-        assert!(!format!("{c:#?}").contains(token));
-        assert!(format!("{:?}", Config::default()).contains("admin_token: None"));
-    }
-
-    #[test]
-    fn the_shipped_example_file_loads_with_the_token_its_unit_provides() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/placedb.toml");
-        let token = Overrides { admin_token: Some("a-token-of-16-chars-or-more".into()), ..Overrides::default() };
-        Config::load(Some(&path), &token).unwrap();
-    }
-
-    #[test]
-    fn tls_files_come_in_pairs_and_flags_beat_the_file() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("placedb.toml");
-        std::fs::write(&path, "[tls]\ncert = \"/etc/a.pem\"\nkey = \"/etc/a.key\"\n").unwrap();
-        let c = Config::load(Some(&path), &Overrides::default()).unwrap();
-        assert_eq!(c.tls, Some(TlsFiles { cert: "/etc/a.pem".into(), key: "/etc/a.key".into(), client_ca: None }));
-        let over = Overrides {
-            tls_cert: Some("/b.pem".into()),
-            tls_client_ca: Some("/ca.pem".into()),
-            ..Overrides::default()
-        };
-        let t = Config::load(Some(&path), &over).unwrap().tls.unwrap();
-        assert_eq!((t.cert, t.key, t.client_ca), ("/b.pem".into(), "/etc/a.key".into(), Some("/ca.pem".into())));
-        let half = Overrides { tls_cert: Some("/b.pem".into()), ..Overrides::default() };
-        let e = Config::load(None, &half).unwrap_err().to_string();
-        assert!(e.contains("--tls-key"), "{e}");
-        let ca_only = Overrides { tls_client_ca: Some("/ca.pem".into()), ..Overrides::default() };
-        let e = Config::load(None, &ca_only).unwrap_err().to_string();
-        assert!(e.contains("--tls-cert"), "{e}");
-        assert_eq!(Config::load(None, &Overrides::default()).unwrap().tls, None);
-    }
-
-    #[test]
-    fn a_non_loopback_address_with_auth_off_is_refused_unless_allowed() {
-        let exposed = Overrides { grpc_addr: Some("0.0.0.0:50051".parse().unwrap()), ..Overrides::default() };
-        let e = Config::load(None, &exposed).unwrap_err().to_string();
-        assert!(
-            e.contains("0.0.0.0:50051") && e.contains("PLACEDB_ADMIN_TOKEN") && e.contains("--allow-unauthenticated"),
-            "{e}"
-        );
-        let allowed = Overrides { allow_unauthenticated: true, ..exposed };
-        assert!(Config::load(None, &allowed).unwrap().allow_unauthenticated);
-        assert!(Config::load(None, &Overrides::default()).is_ok(), "loopback with auth off is fine");
-    }
-}
+#[path = "config_tests.rs"]
+mod tests;

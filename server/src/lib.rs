@@ -8,6 +8,7 @@ pub mod engine;
 pub mod index;
 pub mod metrics;
 pub mod model;
+pub mod net;
 pub mod store;
 pub mod tls;
 /// The re-ranking algorithms, a crate of their own so the compiler holds the boundary.
@@ -161,38 +162,24 @@ pub async fn serve(
         .add_service(reflection_v1alpha);
     let http_router = api::http::router(shared.clone(), config.max_request_bytes)
         .layer(api::admission::Layer { gate: shared.gate.clone(), refuse: api::admission::refuse_http });
-    type Served = std::pin::Pin<Box<dyn std::future::Future<Output = Result<(), String>> + Send>>;
     let (stop_g, stop_h) = (stopped(stop_rx.clone()), stopped(stop_rx.clone()));
-    let (grpc, http): (Served, Served) = match tls {
-        None => {
-            // Small request/response exchanges: without TCP_NODELAY, Nagle plus delayed
-            // ACKs add ~40 ms to every query.
-            let grpc_in = tonic::transport::server::TcpIncoming::from(grpc_listener).with_nodelay(Some(true));
-            (
-                Box::pin(
-                    async move { grpc.serve_with_incoming_shutdown(grpc_in, stop_g).await.map_err(|e| e.to_string()) },
-                ),
-                Box::pin(async move {
-                    axum::serve(http_listener, http_router)
-                        .with_graceful_shutdown(stop_h)
-                        .await
-                        .map_err(|e| e.to_string())
-                }),
-            )
+    let limits = net::ConnLimits {
+        max_connections: config.max_connections,
+        first_byte: std::time::Duration::from_secs_f64(config.request_head_timeout_s),
+    };
+    let (grpc_tls, http_tls) = match tls {
+        Some(t) => {
+            tracing::info!(mutual = t.mutual, "TLS on both listeners");
+            (Some(t.grpc), Some(t.http))
         }
-        Some(tls) => {
-            tracing::info!(mutual = tls.mutual, "TLS on both listeners");
-            let grpc_in = tls::incoming(tls::accept(grpc_listener, tls.grpc));
-            let http_in = tls::TlsListener { rx: tls::accept(http_listener, tls.http), local: http_addr };
-            (
-                Box::pin(
-                    async move { grpc.serve_with_incoming_shutdown(grpc_in, stop_g).await.map_err(|e| e.to_string()) },
-                ),
-                Box::pin(async move {
-                    axum::serve(http_in, http_router).with_graceful_shutdown(stop_h).await.map_err(|e| e.to_string())
-                }),
-            )
-        }
+        None => (None, None),
+    };
+    let grpc_in = net::incoming(net::accept(grpc_listener, grpc_tls, limits));
+    let http_in = net::accept(http_listener, http_tls, limits);
+    let grpc = async move { grpc.serve_with_incoming_shutdown(grpc_in, stop_g).await.map_err(|e| e.to_string()) };
+    let http = async move {
+        net::serve_http(http_in, http_router, limits, stop_h).await;
+        Ok::<(), String>(())
     };
     // Our own streams end at once on shutdown (UNAVAILABLE); anything else still open
     // (a health Watch, a client not reading an export) gets SHUTDOWN_GRACE, then the

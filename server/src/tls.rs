@@ -1,22 +1,10 @@
-//! TLS for both listeners: rustls (ring provider), one acceptor per listener, handshakes
-//! off the accept loop so a client that stalls mid-handshake holds up nobody else.
-//! Both servers then take already-decrypted streams: tonic as an `incoming` stream, axum
-//! through [`TlsListener`].
+//! TLS for both listeners: the PEM files become one rustls configuration (ring
+//! provider), with an acceptor per listener; `net.rs` runs the handshakes.
 
 use crate::config::TlsFiles;
-use std::net::SocketAddr;
 use std::sync::Arc;
-use std::time::Duration;
-use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::mpsc;
 use tokio_rustls::rustls::{self, pki_types::pem::PemObject, pki_types::CertificateDer, pki_types::PrivateKeyDer};
-use tokio_rustls::server::TlsStream;
 use tokio_rustls::TlsAcceptor;
-
-/// A client gets this long to finish its handshake.
-const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
-/// Finished handshakes waiting for the server to pick them up.
-const ACCEPTED_BACKLOG: usize = 128;
 
 /// The server TLS settings built from the PEM files, one per listener (they differ only
 /// in ALPN: gRPC speaks h2 alone, REST h2 or HTTP/1.1).
@@ -77,69 +65,4 @@ fn read_certs(path: &std::path::Path, flag: &str) -> Result<Vec<CertificateDer<'
         return Err(format!("{flag} {}: no PEM certificate in the file", path.display()));
     }
     Ok(certs)
-}
-
-/// Accepts TCP connections on `listener` and hands out the ones whose handshake
-/// succeeded. A failed or slow handshake only costs its own task.
-pub fn accept(listener: TcpListener, acceptor: TlsAcceptor) -> mpsc::Receiver<(TlsStream<TcpStream>, SocketAddr)> {
-    let (tx, rx) = mpsc::channel(ACCEPTED_BACKLOG);
-    tokio::spawn(async move {
-        loop {
-            let (tcp, peer) = match listener.accept().await {
-                Ok(c) => c,
-                Err(e) => {
-                    // EMFILE and the like: back off instead of spinning.
-                    tracing::warn!(error = %e, "accept failed");
-                    tokio::time::sleep(Duration::from_millis(50)).await;
-                    continue;
-                }
-            };
-            let _ = tcp.set_nodelay(true);
-            if tx.is_closed() {
-                return;
-            }
-            let (acceptor, tx) = (acceptor.clone(), tx.clone());
-            tokio::spawn(async move {
-                match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(tcp)).await {
-                    Ok(Ok(tls)) => {
-                        let _ = tx.send((tls, peer)).await;
-                    }
-                    Ok(Err(e)) => tracing::debug!(%peer, error = %e, "TLS handshake failed"),
-                    Err(_) => tracing::debug!(%peer, "TLS handshake timed out"),
-                }
-            });
-        }
-    });
-    rx
-}
-
-/// The gRPC side: finished handshakes as the `incoming` stream tonic serves.
-pub fn incoming(
-    rx: mpsc::Receiver<(TlsStream<TcpStream>, SocketAddr)>,
-) -> impl tokio_stream::Stream<Item = Result<TlsStream<TcpStream>, std::io::Error>> {
-    use tokio_stream::StreamExt;
-    tokio_stream::wrappers::ReceiverStream::new(rx).map(|(tls, _)| Ok(tls))
-}
-
-/// The REST side: an `axum::serve` listener over finished handshakes.
-pub struct TlsListener {
-    pub rx: mpsc::Receiver<(TlsStream<TcpStream>, SocketAddr)>,
-    pub local: SocketAddr,
-}
-
-impl axum::serve::Listener for TlsListener {
-    type Io = TlsStream<TcpStream>;
-    type Addr = SocketAddr;
-
-    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
-        match self.rx.recv().await {
-            Some(c) => c,
-            // The accept task only ends with the runtime; never hand out a connection then.
-            None => std::future::pending().await,
-        }
-    }
-
-    fn local_addr(&self) -> std::io::Result<Self::Addr> {
-        Ok(self.local)
-    }
 }
