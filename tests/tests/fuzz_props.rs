@@ -782,7 +782,6 @@ fn with_last_seq(file: &[u8], last_seq: u64) -> Vec<u8> {
 /// panic in a debug build (REST 500), a wrapped `first_seq` of 0 in a release build,
 /// after which the map's next write overflows its seq too.
 #[test]
-#[ignore = "open bug found by fuzz/snapshot (import of last_seq u64::MAX overflows); run with --ignored once fixed"]
 fn a_snapshot_claiming_the_largest_seq_is_no_server_fault() {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let s = rt.block_on(Server::start());
@@ -812,7 +811,6 @@ fn a_snapshot_claiming_the_largest_seq_is_no_server_fault() {
 /// log makes `MapRecord::into_stored` (server/src/store/records.rs, `header.last_seq + 1`)
 /// and `RedbStore::trim_events` overflow: start-up panics instead of naming the record.
 #[test]
-#[ignore = "open bug found by fuzz/records (a stored last_seq of u64::MAX overflows at start-up); run with --ignored once fixed"]
 fn a_stored_map_at_the_largest_seq_reopens_without_a_panic() {
     use placedb_server::store::{RedbStore, Store, StoreError, StoredMap};
     let dir = tempfile::tempdir().unwrap();

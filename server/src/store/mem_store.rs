@@ -45,7 +45,7 @@ impl Store for MemStore {
     fn maps(&self) -> Result<Vec<StoredMap>> {
         let mut maps = self.lock();
         maps.retain(|_, m| !m.map.importing);
-        let first = |m: &MemMap| m.events.keys().next().copied().unwrap_or(m.map.last_seq + 1);
+        let first = |m: &MemMap| m.events.keys().next().copied().unwrap_or(m.map.last_seq.saturating_add(1));
         Ok(maps.values().map(|m| StoredMap { first_seq: first(m), ..m.map.clone() }).collect())
     }
 

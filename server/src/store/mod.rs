@@ -68,6 +68,10 @@ impl StoredMap {
 }
 
 /// A fresh, non-zero map incarnation id.
+/// Seqs (and the ids the server assigns) stay below this: a stored or imported map at or
+/// past it is refused, since no write could follow without overflowing.
+pub const MAX_COUNTER: u64 = 1 << 62;
+
 pub fn new_uid() -> u64 {
     rand::random::<u64>() | 1
 }

@@ -283,6 +283,12 @@ impl MapRecord {
     /// record is unusable.
     pub fn into_stored(self, header: &HeaderRecord, first_seq: Option<u64>) -> Result<super::StoredMap, String> {
         let schema = self.schema().ok_or("unknown metric in schema")?;
+        if header.last_seq >= super::MAX_COUNTER || header.next_id >= 2 * super::MAX_COUNTER {
+            return Err(format!(
+                "counters past what any write could follow (last_seq {}, next_id {})",
+                header.last_seq, header.next_id
+            ));
+        }
         Ok(super::StoredMap {
             uid: self.uid(),
             name: self.name,

@@ -352,7 +352,7 @@ impl Store for RedbStore {
                         Some(v) => decode(map, "header", v.value())?,
                         None => return Err(corrupt(map, "header", "missing")),
                     };
-                    return Ok(header.last_seq + 1);
+                    return Ok(header.last_seq.saturating_add(1));
                 }
             }
         }
@@ -387,7 +387,7 @@ impl Store for RedbStore {
         }
         Self::put_header(tx, map, &header)?;
         d.commit()?;
-        Ok(first.unwrap_or(header.last_seq + 1))
+        Ok(first.unwrap_or(header.last_seq.saturating_add(1)))
     }
 
     fn bytes_on_disk(&self, map: &str) -> Result<u64> {

@@ -279,7 +279,7 @@ impl Store for SledStore {
         self.count(map, delta);
         match first {
             Some(seq) => Ok(seq),
-            None => Ok(self.header(map)?.last_seq + 1),
+            None => Ok(self.header(map)?.last_seq.saturating_add(1)),
         }
     }
 

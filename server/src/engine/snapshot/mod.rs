@@ -124,6 +124,13 @@ impl Engine {
         let rec = header.map.clone().ok_or_else(|| corrupt("the header has no map"))?;
         let mut schema = rec.schema().ok_or_else(|| corrupt("the schema names a metric this server does not know"))?;
         schema.validate(&self.config.limits).map_err(|e| Invalid::new(format!("file.{}", e.field), e.reason))?;
+        // Counters a write could not follow (found by fuzzing: u64::MAX overflowed).
+        if header.last_seq >= crate::store::MAX_COUNTER {
+            return Err(Invalid::new("file.last_seq", format!("{} is not below 2^62", header.last_seq)).into());
+        }
+        if header.next_id >= 2 * crate::store::MAX_COUNTER {
+            return Err(Invalid::new("file.next_id", format!("{} is not below 2^63", header.next_id)).into());
+        }
         let stored = StoredMap {
             name: name.to_string(),
             schema,
@@ -147,6 +154,7 @@ impl Engine {
             }
             return Err(e);
         }
+        live.write().spatial.rebuild_now();
         let live = Arc::new(live);
         self.maps.write().unwrap_or_else(|e| e.into_inner()).insert(name.to_string(), live.clone());
         tracing::info!(map = name, places = header.place_count, last_seq = header.last_seq, "map imported");
