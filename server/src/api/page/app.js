@@ -1,0 +1,323 @@
+// The page's state and wiring: the token, the maps, the chosen map's places (listed
+// once, then kept current by the map's live changes), robots, deletes and queries.
+// URL fragment: #map=NAME picks a map; #token=T stores the admin token (then is removed).
+'use strict';
+
+(() => {
+  const $ = (id) => document.getElementById(id);
+  const { api, enc } = Net;
+  const PAGE = 10000;
+  const S = { maps: [], map: null, info: null, stats: null, places: new Map(), stream: null, gen: 0, lastSeq: '0' };
+
+  /// A place as the page keeps it (ids and seqs stay strings: they are 64-bit).
+  function norm(p) {
+    const pose = p.pose;
+    return {
+      id: String(p.id || '0'), robot: p.robot_id || '', session: p.session_id || '',
+      stamp: Number(p.stamp_ns || 0), seqNum: Number(p.seq || 0),
+      x: pose ? pose.x || 0 : null, y: pose ? pose.y || 0 : null,
+    };
+  }
+
+  function fail(what, e) {
+    if (e.code === 'UNAUTHENTICATED') {
+      $('token-form').classList.add('needed');
+      $('server-status').textContent = 'this server needs the admin token';
+      Panels.say(`${what}: ${e.message}. Enter the admin token above.`);
+    } else {
+      Panels.say(`${what}: ${e.message}`);
+    }
+  }
+
+  function setHash() {
+    history.replaceState(null, '', S.map ? '#map=' + enc(S.map) : location.pathname);
+  }
+
+  // ---- maps ----
+
+  async function refreshMaps() {
+    try {
+      const { maps } = await api('GET', '/v1/maps');
+      S.maps = (maps || []).sort((a, b) => a.name.localeCompare(b.name));
+      $('token-form').classList.remove('needed');
+      const authText = Net.token() ? 'admin token set' : 'no token (auth off)';
+      $('server-status').textContent = `connected · ${S.maps.length} map${S.maps.length === 1 ? '' : 's'} · ${authText}`;
+      renderMaps();
+      return true;
+    } catch (e) {
+      fail('Listing maps', e);
+      return false;
+    }
+  }
+
+  function renderMaps() {
+    const ul = $('maps');
+    ul.innerHTML = S.maps.map((m) => {
+      const n = m.name === S.map ? S.places.size : Number(m.place_count || 0);
+      return `<li data-map="${Plot.esc(m.name)}"${m.name === S.map ? ' class="selected"' : ''}>`
+        + `<span class="map-name">${Plot.esc(m.name)}</span><span class="map-count" data-count="${n}">${n.toLocaleString('en')}</span></li>`;
+    }).join('');
+    $('maps-empty').hidden = S.maps.length > 0;
+  }
+
+  // ---- one map ----
+
+  async function selectMap(name) {
+    const gen = ++S.gen;
+    if (S.stream) S.stream.close();
+    S.stream = null;
+    S.map = name;
+    setHash();
+    renderMaps();
+    $('no-map').hidden = true;
+    $('map-view').hidden = false;
+    $('map-name').textContent = name;
+    $('map-summary').textContent = 'loading…';
+    $('place-detail').hidden = true;
+    $('hits').hidden = true;
+    $('query-info').textContent = '';
+    Panels.hideToken();
+    Panels.clearChanges();
+    Panels.liveStatus('off', '');
+    try {
+      const [info, stats] = await Promise.all([api('GET', `/v1/maps/${enc(name)}`), api('GET', `/v1/maps/${enc(name)}/stats`)]);
+      // Every change after this seq comes through the stream; listing after taking it
+      // may show some of them already, which the stream then repeats harmlessly.
+      const places = new Map();
+      let cursor = '0';
+      for (;;) {
+        const page = await api('GET', `/v1/maps/${enc(name)}/places?after_seq=${cursor}&limit=${PAGE}`);
+        for (const p of page.places || []) places.set(String(p.id), norm(p));
+        if (!page.next_after_seq || gen !== S.gen) break;
+        cursor = String(page.next_after_seq);
+      }
+      if (gen !== S.gen) return;
+      Object.assign(S, { info, stats, places, lastSeq: String(stats.last_seq || 0) });
+      Plot.setPlaces(places);
+      renderAll();
+      fillChannels();
+      S.stream = Net.follow(name, S.lastSeq, {
+        change: (ev) => gen === S.gen && onChange(ev),
+        status: (state, text) => gen === S.gen && Panels.liveStatus(state, text),
+        fatal: (e) => gen === S.gen && onStreamEnd(name, e),
+      });
+      loadRobots(gen);
+    } catch (e) {
+      if (gen !== S.gen) return;
+      $('map-summary').textContent = '';
+      fail(`Loading map "${name}"`, e);
+    }
+  }
+
+  function onChange(ev) {
+    const p = ev.place || {};
+    const id = String(p.id || '0');
+    if (ev.kind === 'EVENT_ADDED') {
+      // An addition since deleted carries no pose; its deletion follows.
+      if (p.pose || !S.places.has(id)) S.places.set(id, norm(p));
+      Plot.changed(id);
+    } else if (ev.kind === 'EVENT_DELETED') {
+      S.places.delete(id);
+      Plot.changed();
+    }
+    S.lastSeq = ev.seq;
+    Panels.addChange(ev);
+    scheduleCounts();
+  }
+
+  function onStreamEnd(name, e) {
+    if (e.code === 'NOT_FOUND') {
+      Panels.say(`Map "${name}" was deleted: ${e.message}`);
+      S.map = null;
+      S.places = new Map();
+      $('map-view').hidden = true;
+      $('no-map').hidden = false;
+      setHash();
+      refreshMaps();
+    } else if (e.code === 'OUT_OF_RANGE' || e.code === 'FAILED_PRECONDITION') {
+      Panels.say(`Live changes of "${name}" could not resume (${e.message}); the map was loaded again.`, 'info');
+      selectMap(name);
+    } else {
+      fail(`Live changes of "${name}" stopped`, e);
+    }
+  }
+
+  let countsPending = false;
+  function scheduleCounts() {
+    if (countsPending) return;
+    countsPending = true;
+    setTimeout(() => { countsPending = false; renderAll(); }, 0);
+  }
+
+  function renderAll() {
+    Panels.renderCounts(S.places);
+    renderMaps();
+    const robots = new Set(), sessions = new Set();
+    for (const p of S.places.values()) { robots.add(p.robot); sessions.add(p.robot + '\u0000' + p.session); }
+    const mb = (Number(S.stats.bytes_on_disk || 0) / 1048576).toFixed(1);
+    const ch = ((S.info.schema || {}).channels || []).map((c) => `${c.name} (${c.dim}-d ${(c.metric || '').replace('METRIC_', '').toLowerCase()})`).join(', ');
+    $('map-summary').innerHTML = `<span id="place-count">${S.places.size.toLocaleString('en')}</span> places · ${robots.size} robots · `
+      + `${sessions.size} sessions · last seq ${Plot.esc(S.lastSeq)} · ${mb} MB on disk · channels ${Plot.esc(ch || '—')}`;
+  }
+
+  function fillChannels() {
+    const chans = (S.info.schema || {}).channels || [];
+    $('query-channel').innerHTML = chans.map((c) => `<option value="${Plot.esc(c.name)}">${Plot.esc(c.name)} (${c.dim}-d)</option>`).join('');
+  }
+
+  // ---- robots ----
+
+  async function loadRobots(gen) {
+    try {
+      const { robots } = await api('GET', `/v1/maps/${enc(S.map)}/robots`);
+      if (gen === undefined || gen === S.gen) Panels.renderRobots(robots || []);
+    } catch (e) {
+      fail('Listing robots', e);
+    }
+  }
+
+  async function register(robot) {
+    try {
+      const r = await api('POST', `/v1/maps/${enc(S.map)}/robots`, { robot_id: robot });
+      Panels.showToken(r.robot_id, r.token);
+      $('register-robot').value = '';
+      loadRobots();
+    } catch (e) {
+      fail(`Registering robot "${robot}"`, e);
+    }
+  }
+
+  async function revoke(robot) {
+    if (!await Panels.confirm(`Revoke the token of robot "${robot}" on map "${S.map}"? It stops working at once, open streams included. Its places stay.`, 'Revoke')) return;
+    try {
+      await api('DELETE', `/v1/maps/${enc(S.map)}/robots/${enc(robot)}`);
+      Panels.say(`Robot "${robot}" revoked.`, 'info');
+      loadRobots();
+    } catch (e) {
+      fail(`Revoking robot "${robot}"`, e);
+    }
+  }
+
+  // ---- deletes ----
+
+  async function deleteWhere(robot, session) {
+    let n = 0;
+    for (const p of S.places.values()) if (p.robot === robot && (session === undefined || p.session === session)) n++;
+    const what = session === undefined ? `robot "${robot}"` : `robot "${robot}" in session "${session}"`;
+    if (!await Panels.confirm(`Delete the ${n} place${n === 1 ? '' : 's'} of ${what} from map "${S.map}"? This cannot be undone.`)) return;
+    const q = new URLSearchParams({ robot });
+    if (session !== undefined) q.set('session', session);
+    try {
+      const r = await api('DELETE', `/v1/maps/${enc(S.map)}/places?${q}`);
+      Panels.say(`Deleted ${r.deleted || 0} places of ${what}.`, 'info');
+    } catch (e) {
+      fail(`Deleting the places of ${what}`, e);
+    }
+  }
+
+  async function deletePlace(id) {
+    if (!await Panels.confirm(`Delete place ${id} from map "${S.map}"? This cannot be undone.`)) return;
+    try {
+      await api('DELETE', `/v1/maps/${enc(S.map)}/places/${enc(id)}`);
+      $('place-detail').hidden = true;
+    } catch (e) {
+      fail(`Deleting place ${id}`, e);
+    }
+  }
+
+  async function showPlace(id) {
+    try {
+      S.detail = await api('GET', `/v1/maps/${enc(S.map)}/places/${enc(id)}`);
+      Panels.showPlace(S.detail, (S.info.schema || {}).channels || []);
+    } catch (e) {
+      fail(`Reading place ${id}`, e);
+    }
+  }
+
+  // ---- query ----
+
+  async function runQuery() {
+    let vector;
+    try {
+      vector = Panels.parseVector($('query-vector').value);
+    } catch (e) {
+      Panels.say(`Query: ${e.message}`);
+      return;
+    }
+    const body = { global_descriptor: vector, k: Number($('query-k').value) || 10, channel: $('query-channel').value };
+    $('query-info').textContent = 'searching…';
+    try {
+      const r = await api('POST', `/v1/maps/${enc(S.map)}/query`, body);
+      const hits = r.hits || [];
+      Panels.renderHits(hits);
+      Plot.setHits(hits.map((h) => String(h.place_id)));
+      const ms = r.timing && r.timing.total_ms ? ` in ${r.timing.total_ms.toFixed(1)} ms` : '';
+      $('query-info').textContent = `${hits.length} hit${hits.length === 1 ? '' : 's'}${ms}`;
+    } catch (e) {
+      $('query-info').textContent = '';
+      fail('Query', e);
+    }
+  }
+
+  // ---- wiring ----
+
+  function wire() {
+    $('message-close').onclick = Panels.unsay;
+    $('token-form').onsubmit = (e) => {
+      e.preventDefault();
+      Net.setToken($('token-input').value.trim());
+      $('token-input').value = '';
+      Panels.unsay();
+      start(S.map || S.wanted);
+    };
+    $('token-forget').onclick = () => { Net.setToken(''); refreshMaps(); };
+    $('maps').onclick = (e) => { const li = e.target.closest('li'); if (li) selectMap(li.dataset.map); };
+    $('counts').onclick = (e) => {
+      const b = e.target.closest('button[data-del-robot]');
+      if (b) deleteWhere(b.dataset.delRobot, b.dataset.delSession);
+    };
+    $('robots').onclick = (e) => { const b = e.target.closest('button[data-revoke]'); if (b) revoke(b.dataset.revoke); };
+    $('register-form').onsubmit = (e) => { e.preventDefault(); register($('register-robot').value.trim()); };
+    $('new-token-done').onclick = Panels.hideToken;
+    $('new-token-copy').onclick = () => navigator.clipboard && navigator.clipboard.writeText($('new-token-value').textContent);
+    $('query-form').onsubmit = (e) => { e.preventDefault(); runQuery(); };
+    $('hits').onclick = (e) => { const tr = e.target.closest('tr[data-id]'); if (tr) showPlace(tr.dataset.id); };
+    $('show-paths').onchange = (e) => Plot.setShowPaths(e.target.checked);
+    $('place-detail').onclick = (e) => {
+      const b = e.target.closest('button');
+      if (!b) return;
+      if (b.dataset.closeDetail) $('place-detail').hidden = true;
+      if (b.dataset.deletePlace) deletePlace(b.dataset.deletePlace);
+      if (b.dataset.queryWith) {
+        const v = ((S.detail.global_descriptors || {})[b.dataset.queryWith] || {}).values || [];
+        $('query-vector').value = v.map((x) => +x.toPrecision(6)).join(', ');
+        $('query-channel').value = b.dataset.queryWith;
+        runQuery();
+      }
+    };
+    Plot.init($('plot'), $('plot-tip'), showPlace);
+  }
+
+  /// Lists the maps and opens `wanted` (or the first); false when the server refused.
+  async function start(wanted) {
+    if (!await refreshMaps()) return false;
+    const pick = S.maps.find((m) => m.name === wanted) || S.maps[0];
+    if (wanted && !S.maps.some((m) => m.name === wanted)) Panels.say(`There is no map "${wanted}".`);
+    if (pick) selectMap(pick.name);
+    return true;
+  }
+
+  function boot() {
+    const params = new URLSearchParams(location.hash.slice(1));
+    if (params.has('token')) Net.setToken(params.get('token'));
+    S.wanted = params.get('map');
+    // The token leaves the address bar (and the history) at once.
+    history.replaceState(null, '', S.wanted ? '#map=' + enc(S.wanted) : location.pathname);
+    wire();
+    start(S.wanted);
+    // Other maps' counts change too; the chosen map's come live.
+    setInterval(() => { if (S.maps.length && document.visibilityState !== 'hidden') refreshMaps(); }, 15000);
+  }
+
+  boot();
+})();
