@@ -1,6 +1,7 @@
 //! The in-memory half of a live map: place metadata for filters, the global indices,
 //! the counters, and the channel that feeds `Watch`.
 
+use crate::index::spatial::SpatialIndex;
 use crate::index::FlatIndex;
 use crate::model::{MapInfo, MapSchema, Place, PlaceKey, Pose};
 use crate::store::{Event, StoredMap};
@@ -49,6 +50,8 @@ pub(super) struct MapState {
     pub by_seq: BTreeMap<u64, u64>,
     /// One index per schema channel, in schema order.
     pub indices: Vec<FlatIndex>,
+    /// Positions of the places that have a pose, for `near` (places without one are not in it).
+    pub spatial: SpatialIndex,
     /// Set when the map is deleted, so a writer queued behind the delete gives up.
     pub deleted: bool,
 }
@@ -85,6 +88,7 @@ impl LiveMap {
                 reserved: HashSet::new(),
                 by_seq: BTreeMap::new(),
                 indices,
+                spatial: SpatialIndex::default(),
                 deleted: false,
             }),
         }
@@ -115,12 +119,31 @@ impl LiveMap {
     }
 }
 
+impl LiveMap {
+    /// Rebuilds the spatial snapshot on `pool` once enough has changed since the last one:
+    /// the job is cut under the write lock (copying only the changes), built off it, and
+    /// installed under a brief write lock again. Queries meanwhile use the old snapshot + delta.
+    pub fn spatial_upkeep(self: &Arc<Self>, pool: &rayon::ThreadPool) {
+        let Some(job) = self.write().spatial.rebuild_job() else { return };
+        let live = self.clone();
+        pool.spawn(move || {
+            let built = job.build();
+            let old = live.write().spatial.install(built);
+            drop(old); // a whole tree: freed outside the lock
+        });
+    }
+}
+
 impl MapState {
     pub fn index_place(&mut self, schema: &MapSchema, p: &Place) {
         for (name, v) in &p.globals {
             if let Some((i, _)) = schema.channel(name) {
                 self.indices[i].insert(p.id, v);
             }
+        }
+        match &p.pose {
+            Some(pose) => self.spatial.insert(p.id, pose.position()),
+            None => self.spatial.remove(p.id),
         }
         self.places.insert(
             p.id,
@@ -140,6 +163,7 @@ impl MapState {
         if let Some(meta) = self.places.remove(&id) {
             self.by_seq.remove(&meta.seq);
         }
+        self.spatial.remove(id);
         self.indices.iter_mut().for_each(|ix| {
             ix.remove(id);
         });

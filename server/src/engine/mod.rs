@@ -148,6 +148,7 @@ impl Engine {
                     );
                     st.next_id = max_id + 1;
                 }
+                st.spatial.rebuild_now();
                 total += st.places.len();
             }
             maps.insert(live.name.clone(), Arc::new(live));

@@ -4,7 +4,7 @@
 use super::{rerank, Engine, Error, Result};
 use crate::model::{Hit, MapStats, Place, PlaceSummary, Query, QueryResult, Rerank, Timing};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 /// When a query must give up: the client's deadline (gRPC `grpc-timeout`), and a flag the
@@ -29,6 +29,36 @@ impl Stop {
         }
         Ok(())
     }
+}
+
+/// The query plan's one rule: a `near` filter scans only the places the spatial index
+/// finds inside its ball when those are at most this share of the map. Past it the
+/// contiguous, vectorised, parallel full scan beats looking rows up by id.
+pub(crate) const SPATIAL_MAX_SHARE: f64 = 0.10;
+
+/// [`SPATIAL_MAX_SHARE`], or `PLACEDB_SPATIAL_MAX_SHARE` from the environment: 0 turns
+/// the spatial path off, which is how the benchmark measures the full scan it replaces.
+fn spatial_max_share() -> f64 {
+    static SHARE: OnceLock<f64> = OnceLock::new();
+    *SHARE.get_or_init(|| {
+        std::env::var("PLACEDB_SPATIAL_MAX_SHARE")
+            .ok()
+            .and_then(|v| v.parse::<f64>().ok())
+            .filter(|v| (0.0..=1.0).contains(v))
+            .unwrap_or(SPATIAL_MAX_SHARE)
+    })
+}
+
+/// The ids a `near` filter can accept, when few enough that scanning only them pays
+/// (see [`SPATIAL_MAX_SHARE`]); `None`: scan the whole map. Either way every row then
+/// passes the whole filter, so the answer is the same.
+fn spatial_candidates(st: &super::live::MapState, filter: &crate::model::Filter) -> Option<Vec<u64>> {
+    let near = filter.near.as_ref()?;
+    let share = spatial_max_share();
+    if share == 0.0 {
+        return None;
+    }
+    st.spatial.within(near, (st.places.len() as f64 * share) as usize)
 }
 
 impl Engine {
@@ -102,10 +132,11 @@ impl Engine {
         let hits: Vec<Hit> = {
             let st = live.read();
             let eligible = |id: u64| st.places.get(&id).is_some_and(|m| q.filter.accepts(&m.key(), q.stamp_ns));
-            let found = if q.filter.is_empty() {
-                self.pool.install(|| st.indices[channel].search(&q.vector, wanted, &|_| true))
-            } else {
-                self.pool.install(|| st.indices[channel].search(&q.vector, wanted, &eligible))
+            let index = &st.indices[channel];
+            let found = match spatial_candidates(&st, &q.filter) {
+                Some(ids) => index.search_among(&q.vector, wanted, &ids, &eligible),
+                None if q.filter.is_empty() => self.pool.install(|| index.search(&q.vector, wanted, &|_| true)),
+                None => self.pool.install(|| index.search(&q.vector, wanted, &eligible)),
             };
             found
                 .into_iter()

@@ -188,6 +188,7 @@ impl Engine {
                 st.durable_seq = st.durable_seq.max(seq);
             }
         }
+        live.spatial_upkeep(&self.pool);
         synced?;
         events.into_iter().for_each(|e| drop(live.events.send(e)));
         self.trim_if_over(&live);
@@ -247,7 +248,7 @@ impl Engine {
     /// The shared tail of both deletes: stage under the writer lock, sync outside it.
     fn delete_locked(
         &self,
-        live: &LiveMap,
+        live: &Arc<LiveMap>,
         writer: std::sync::MutexGuard<'_, ()>,
         existing: Vec<(u64, String)>,
     ) -> Result<Deleted> {
@@ -278,6 +279,7 @@ impl Engine {
             st.last_seq = seq;
         }
         drop(writer);
+        live.spatial_upkeep(&self.pool);
         self.store.sync()?;
         {
             let mut st = live.write();

@@ -3,6 +3,10 @@
 //! At 256-D a well-vectorised scan beats tree indices (a k-d tree only pays off in a few
 //! dimensions, such as robot positions), and exactness lets filters run *inside* the scan, so a filtered top-k is the
 //! true top-k among the eligible places rather than a short post-filtered list.
+//! [`spatial`] is that k-d tree: it preselects the rows a `near` filter can accept, and
+//! [`FlatIndex::search_among`] scans only those.
+
+pub mod spatial;
 
 use crate::model::Metric;
 use rayon::prelude::*;
@@ -179,16 +183,54 @@ impl FlatIndex {
         }
     }
 
+    /// The query as rows are stored (COSINE: normalised).
+    fn prepare(&self, query: &[f32]) -> Vec<f32> {
+        let mut q = query.to_vec();
+        if self.metric == Metric::Cosine {
+            normalize(&mut q);
+        }
+        q
+    }
+
+    /// Distances as reported: L2 is square-rooted (ranking used the squares).
+    fn finish(&self, mut best: Vec<Neighbor>) -> Vec<Neighbor> {
+        if self.metric == Metric::L2 {
+            best.iter_mut().for_each(|nb| nb.distance = nb.distance.sqrt());
+        }
+        best
+    }
+
+    /// [`FlatIndex::search`] restricted to `ids` (unknown ids are skipped): the same
+    /// distances and the same total order, so the same answer as a full scan whose
+    /// filter accepts only `ids`, in time proportional to `ids`.
+    pub fn search_among(
+        &self,
+        query: &[f32],
+        k: usize,
+        ids: &[u64],
+        eligible: &(dyn Fn(u64) -> bool + Sync),
+    ) -> Vec<Neighbor> {
+        if k == 0 || self.is_empty() {
+            return Vec::new();
+        }
+        let q = self.prepare(query);
+        let mut top = TopK::new(k);
+        for &id in ids {
+            let Some(&r) = self.row_of.get(&id) else { continue };
+            if eligible(id) {
+                top.push(Neighbor { id, distance: self.distance(&q, &self.data[r * self.dim..(r + 1) * self.dim]) });
+            }
+        }
+        self.finish(top.into_sorted())
+    }
+
     /// Exact k nearest neighbours of `query` among the ids `eligible` accepts, best first,
     /// ties broken by id. Distances are final (L2 is square-rooted).
     pub fn search(&self, query: &[f32], k: usize, eligible: &(dyn Fn(u64) -> bool + Sync)) -> Vec<Neighbor> {
         if k == 0 || self.is_empty() {
             return Vec::new();
         }
-        let mut q = query.to_vec();
-        if self.metric == Metric::Cosine {
-            normalize(&mut q);
-        }
+        let q = self.prepare(query);
         let scan = |start: usize, end: usize| {
             let mut top = TopK::new(k);
             for r in start..end {
@@ -202,7 +244,7 @@ impl FlatIndex {
             top.into_sorted()
         };
         let n = self.len();
-        let mut best = if n <= PAR_CHUNK_ROWS {
+        let best = if n <= PAR_CHUNK_ROWS {
             scan(0, n)
         } else {
             let parts: Vec<Vec<Neighbor>> = (0..n.div_ceil(PAR_CHUNK_ROWS))
@@ -213,10 +255,7 @@ impl FlatIndex {
             parts.into_iter().flatten().for_each(|nb| top.push(nb));
             top.into_sorted()
         };
-        if self.metric == Metric::L2 {
-            best.iter_mut().for_each(|nb| nb.distance = nb.distance.sqrt());
-        }
-        best
+        self.finish(best)
     }
 
     /// Bytes held by the vectors (for stats and memory reports).

@@ -243,6 +243,15 @@ pub struct Near {
     pub radius_m: f64,
 }
 
+impl Near {
+    /// The one definition of "inside" (closed ball, squared distances), shared by the
+    /// filter and the spatial index so both answer alike at the boundary.
+    pub fn contains(&self, pos: [f64; 3]) -> bool {
+        let d2: f64 = pos.iter().zip(self.center.iter()).map(|(a, b)| (a - b) * (a - b)).sum();
+        d2 <= self.radius_m * self.radius_m
+    }
+}
+
 /// Conditions a place must meet to be retrieved; all set parts must hold.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Filter {
@@ -295,9 +304,7 @@ impl Filter {
             }
         }
         if let Some(near) = &self.near {
-            let Some(pos) = p.position else { return false };
-            let d2: f64 = pos.iter().zip(near.center.iter()).map(|(a, b)| (a - b) * (a - b)).sum();
-            if d2 > near.radius_m * near.radius_m {
+            if !p.position.is_some_and(|pos| near.contains(pos)) {
                 return false;
             }
         }
