@@ -1,93 +1,390 @@
 //! The REST admin face (JSON following proto3's JSON mapping), for operators and scripts.
+//! [`routes`] is its one table: per route the method, path, parameters, bodies and error
+//! statuses. The router is built from it, and so is the OpenAPI document
+//! (`GET /openapi.json`, see `openapi.rs`), so neither can name a route the other lacks.
 
-use super::{convert, ApiError, Code, Shared};
+mod handlers;
+
+use super::openapi::{self, Body, In, Operation, Param};
+use super::{ApiError, Code, Shared};
 use axum::body::Bytes;
-use axum::extract::rejection::BytesRejection;
-use axum::extract::{DefaultBodyLimit, Path, Query, State};
-use axum::http::StatusCode;
+use axum::extract::rejection::{BytesRejection, QueryRejection};
+use axum::extract::{DefaultBodyLimit, Query, State};
+use axum::http::{Method, StatusCode};
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
+use axum::routing::{on, MethodFilter, MethodRouter};
 use axum::{Json, Router};
+use handlers as h;
 use placedb_proto::v1 as pb;
 use serde::de::DeserializeOwned;
-use serde::Deserialize;
 use serde_json::{json, Value};
 
-/// Largest page of `GET /v1/maps/{map}/places`.
-const MAX_PAGE: usize = 10_000;
-const DEFAULT_PAGE: usize = 100;
+/// One row of the table: what the OpenAPI document says, and the handler that does it
+/// (`None`: a route of the admin page, `page.rs`, which serves it itself).
+pub struct Route {
+    pub op: Operation,
+    handler: Option<MethodRouter<Shared>>,
+}
+
+/// Every REST route (the admin page's `GET /` aside: `page.rs`).
+pub fn routes() -> Vec<Route> {
+    use Method as M;
+    let text = |ct| Body::Raw(ct, || json!({"type": "string"}));
+    let file = || Body::Raw("application/octet-stream", || json!({"type": "string", "format": "binary"}));
+    vec![
+        route(M::GET, "/healthz", "healthz", "Liveness: answers `ok`.", || async { "ok\n" })
+            .ok(200, "`ok`", text("text/plain; charset=utf-8"))
+            .ungated(),
+        route(M::GET, "/metrics", "metrics", "Prometheus metrics.", h::metrics)
+            .ok(200, "Prometheus text format", text("text/plain; version=0.0.4"))
+            .ungated(),
+        route(M::GET, "/openapi.json", "openapi", "This document.", h::openapi).ok(
+            200,
+            "OpenAPI 3.1",
+            Body::Raw("application/json", || json!({"type": "object"})),
+        ),
+        route(M::GET, "/v1/maps", "listMaps", "All maps.", h::list_maps).ok(200, "The maps", h::MapList::BODY),
+        route(M::POST, "/v1/maps", "createMap", "Creates a map with its schema.", h::create_map)
+            .body(Body::proto::<pb::CreateMapRequest>())
+            .example(json!({"name": "etna", "schema": {
+                "channels": [{"name": "umf", "dim": 4, "metric": "METRIC_COSINE"}],
+                "vision": {"descriptor_dim": 8},
+            }}))
+            .ok(201, "The new map", Body::proto::<pb::MapInfo>())
+            .errors(&[409]),
+        route(M::GET, "/v1/maps/{map}", "getMap", "One map.", h::get_map).map().ok(
+            200,
+            "The map",
+            Body::proto::<pb::MapInfo>(),
+        ),
+        route(M::DELETE, "/v1/maps/{map}", "deleteMap", "Deletes a map and all its places.", h::delete_map).map().ok(
+            200,
+            "Deleted",
+            h::MapDeleted::BODY,
+        ),
+        route(M::GET, "/v1/maps/{map}/stats", "mapStats", "Counts per robot and session, size on disk.", h::stats)
+            .map()
+            .ok(200, "The counts", h::Stats::BODY),
+        route(
+            M::GET,
+            "/v1/maps/{map}/places",
+            "listPlaces",
+            "Places in seq order, without local features.",
+            h::list_places,
+        )
+        .map()
+        .query::<h::ListParams>(vec![
+            query("robot", openapi::string(), "Only this robot's places."),
+            query("session", openapi::string(), "Only this session's places."),
+            query("after_seq", openapi::uint(), "Only places added after this seq (resume from `next_after_seq`)."),
+            query(
+                "limit",
+                json!({"type": "integer", "minimum": 1, "maximum": h::MAX_PAGE, "default": h::DEFAULT_PAGE}),
+                "Page size.",
+            ),
+        ])
+        .ok(200, "One page", h::PlacePage::BODY),
+        route(
+            M::DELETE,
+            "/v1/maps/{map}/places",
+            "deletePlacesWhere",
+            "Deletes the places that match every condition given (at least one).",
+            h::delete_where,
+        )
+        .map()
+        .query::<h::DeleteParams>(vec![
+            query("robot", openapi::string(), "This robot's places."),
+            query("session", openapi::string(), "This session's places."),
+            query("stamp_min_ns", openapi::int(), "Places stamped at or after this time."),
+            query("stamp_max_ns", openapi::int(), "Places stamped at or before this time."),
+        ])
+        .ok(200, "How many were deleted", h::PlacesDeleted::BODY),
+        route(M::GET, "/v1/maps/{map}/places/{id}", "getPlace", "One place, with its local features.", h::get_place)
+            .map()
+            .path("id", openapi::uint(), "The place id.", json!(1))
+            .ok(200, "The place", Body::proto::<pb::Place>()),
+        route(M::DELETE, "/v1/maps/{map}/places/{id}", "deletePlace", "Deletes one place.", h::delete_place)
+            .map()
+            .path("id", openapi::uint(), "The place id.", json!(1))
+            .ok(200, "Deleted", h::PlacesDeleted::BODY),
+        route(
+            M::POST,
+            "/v1/maps/{map}/query",
+            "query",
+            "Global retrieval, optionally re-ranked by local features.",
+            h::query,
+        )
+        .map()
+        .body(Body::proto::<pb::QueryRequest>())
+        .example(json!({"global_descriptor": [1, 0, 0, 0], "k": 2, "filter": {"robots": ["rover-b"]}}))
+        .ok(200, "The hits, best first", Body::proto::<pb::QueryResponse>())
+        .errors(&[504]),
+        route(M::GET, "/v1/maps/{map}/robots", "listRobots", "The robots registered on a map.", h::list_robots)
+            .map()
+            .ok(200, "The robots", h::RobotList::BODY),
+        route(
+            M::POST,
+            "/v1/maps/{map}/robots",
+            "registerRobot",
+            "Registers a robot; its token is shown once.",
+            h::register_robot,
+        )
+        .map()
+        .body(h::RegisterRobot::BODY)
+        .example(json!({"robot_id": "rover-c"}))
+        .ok(201, "The robot and its token", h::RobotToken::BODY)
+        .errors(&[409]),
+        route(M::DELETE, "/v1/maps/{map}/robots/{robot}", "revokeRobot", "Revokes a robot's token.", h::revoke_robot)
+            .map()
+            .path("robot", openapi::string(), "The robot id.", json!("rover-a"))
+            .ok(200, "Revoked", h::Revoked::BODY),
+        page_route(M::GET, "/v1/maps/{map}/events", "mapEvents", "The map's changes as server-sent events, for the admin page: every change after `after_seq` from the log, then live ones (the gRPC Watch stream).")
+            .map()
+            .query_read_elsewhere(vec![query("after_seq", openapi::uint(), "Only changes after this seq.")])
+            .ok(200, "An event stream that stays open", Body::Raw("text/event-stream", || json!({
+                "type": "string",
+                "description": "`change` events (`id:` the seq, `data:` a MapEvent in proto3 JSON, global descriptors left out), then one `error` event (`data:` `{\"code\", \"message\"}`) when the stream ends.",
+                "x-event-data": openapi::reference("MapEvent"),
+            }))),
+        route(
+            M::GET,
+            "/v1/maps/{map}/snapshot",
+            "exportSnapshot",
+            "A consistent snapshot file of the map (docs/snapshots.md), streamed.",
+            h::export_snapshot,
+        )
+        .map()
+        .ok(200, "The snapshot file", file()),
+        route(
+            M::POST,
+            "/v1/maps/{map}/snapshot",
+            "importSnapshot",
+            "Creates `map` from a snapshot file (at most max_request_bytes; larger ones over gRPC ImportMap).",
+            h::import_snapshot,
+        )
+        .map()
+        .body(file())
+        .ok(201, "The new map", Body::proto::<pb::MapInfo>())
+        .errors(&[409]),
+    ]
+}
+
+fn route<H, T>(method: Method, path: &'static str, id: &'static str, summary: &'static str, handler: H) -> Route
+where
+    H: axum::handler::Handler<T, Shared>,
+    T: 'static,
+{
+    let filter = MethodFilter::try_from(method.clone()).expect("a method the router can serve");
+    let op = Operation {
+        method,
+        path,
+        id,
+        summary,
+        // Everything under /v1 is administration: it needs the admin token when auth is on.
+        admin: path.starts_with("/v1/"),
+        gated: true,
+        params: Vec::new(),
+        request: None,
+        example: None,
+        ok: (200, "", Body::Raw("application/json", || json!({}))),
+        errors: Vec::new(),
+    };
+    Route { op, handler: Some(on(filter, handler)) }
+}
+
+/// A `/v1` route the admin page (`page.rs`) serves; documented here with the others
+/// (the router test checks that it is served).
+fn page_route(method: Method, path: &'static str, id: &'static str, summary: &'static str) -> Route {
+    let mut r = route(method, path, id, summary, || async {});
+    r.handler = None;
+    r
+}
+
+fn query(name: &'static str, schema: Value, description: &'static str) -> Param {
+    Param { name, location: In::Query, schema, description, example: None }
+}
+
+impl Route {
+    fn path(mut self, name: &'static str, schema: Value, description: &'static str, example: Value) -> Route {
+        assert!(self.op.path.contains(&format!("{{{name}}}")), "{}: no {{{name}}} in the path", self.op.path);
+        self.op.params.push(Param { name, location: In::Path, schema, description, example: Some(example) });
+        // Every path names something that may not exist.
+        self.errors(&[400, 404])
+    }
+
+    fn map(self) -> Route {
+        self.path("map", openapi::string(), "The map name.", json!("etna"))
+    }
+
+    /// Query parameters, read into `P`: the table must name exactly `P`'s fields.
+    fn query<P: DeserializeOwned>(self, params: Vec<Param>) -> Route {
+        let mut documented: Vec<&str> = params.iter().map(|p| p.name).collect();
+        let mut read = fields_of::<P>().to_vec();
+        documented.sort();
+        read.sort();
+        assert_eq!(documented, read, "{}: the documented query parameters are not the ones read", self.op.path);
+        self.query_read_elsewhere(params)
+    }
+
+    /// Query parameters of a route whose handler is not in this module.
+    fn query_read_elsewhere(mut self, params: Vec<Param>) -> Route {
+        self.op.params.extend(params);
+        self
+    }
+
+    fn body(mut self, b: Body) -> Route {
+        self.op.request = Some(b);
+        self
+    }
+
+    fn example(mut self, body: Value) -> Route {
+        self.op.example = Some(body);
+        self
+    }
+
+    fn ok(mut self, status: u16, text: &'static str, b: Body) -> Route {
+        self.op.ok = (status, text, b);
+        self
+    }
+
+    fn errors(mut self, statuses: &[u16]) -> Route {
+        self.op.errors.extend(statuses);
+        self
+    }
+
+    /// Never refused for overload (see `admission::exempt`).
+    fn ungated(mut self) -> Route {
+        self.op.gated = false;
+        self
+    }
+}
+
+/// The field names serde's derive gives a struct (what a query string can set).
+fn fields_of<P: DeserializeOwned>() -> &'static [&'static str] {
+    use serde::de::{self, Visitor};
+    struct Capture<'a>(&'a mut &'static [&'static str]);
+    impl<'de> de::Deserializer<'de> for Capture<'_> {
+        type Error = de::value::Error;
+        fn deserialize_any<V: Visitor<'de>>(self, _: V) -> Result<V::Value, Self::Error> {
+            Err(de::Error::custom("not a struct"))
+        }
+        fn deserialize_struct<V: Visitor<'de>>(
+            self,
+            _: &'static str,
+            fields: &'static [&'static str],
+            _: V,
+        ) -> Result<V::Value, Self::Error> {
+            *self.0 = fields;
+            Err(de::Error::custom("fields captured"))
+        }
+        serde::forward_to_deserialize_any! {
+            bool i8 i16 i32 i64 i128 u8 u16 u32 u64 u128 f32 f64 char str string bytes byte_buf option unit
+            unit_struct newtype_struct seq tuple tuple_struct map enum identifier ignored_any
+        }
+    }
+    let mut fields: &'static [&'static str] = &[];
+    let _ = P::deserialize(Capture(&mut fields));
+    fields
+}
 
 pub fn router(shared: Shared, max_request_bytes: usize) -> Router {
-    // Everything under /v1 is administration: it needs the admin token when auth is on.
-    let admin = Router::new()
-        .route("/v1/maps", get(list_maps).post(create_map))
-        .route("/v1/maps/{map}", get(get_map).delete(delete_map))
-        .route("/v1/maps/{map}/stats", get(stats))
-        .route("/v1/maps/{map}/places", get(list_places).delete(delete_where))
-        .route("/v1/maps/{map}/places/{id}", get(get_place).delete(delete_place))
-        .route("/v1/maps/{map}/query", axum::routing::post(query))
-        .route("/v1/maps/{map}/robots", get(list_robots).post(register_robot))
-        .route("/v1/maps/{map}/robots/{robot}", axum::routing::delete(revoke_robot))
-        .route("/v1/maps/{map}/snapshot", get(export_snapshot).post(import_snapshot))
+    let (mut admin, mut public) = (Router::new(), Router::new());
+    for r in routes() {
+        match (r.handler, r.op.admin) {
+            (None, _) => {}
+            (Some(h), true) => admin = admin.route(r.op.path, h),
+            (Some(h), false) => public = public.route(r.op.path, h),
+        }
+    }
+    let admin = admin
         .merge(super::page::admin_routes())
         .route_layer(axum::middleware::from_fn_with_state(shared.clone(), admin_only));
-    Router::new()
-        .route("/healthz", get(|| async { "ok\n" }))
-        .route("/metrics", get(metrics))
+    public
         .merge(super::page::public_routes())
         .merge(admin)
-        .fallback(|| async { ApiError::new(Code::NotFound, "no such route; see the REST table in README.md") })
+        .fallback(|| async { ApiError::new(Code::NotFound, "no such route; see GET /openapi.json") })
         .layer(DefaultBodyLimit::max(max_request_bytes))
         .with_state(shared)
 }
 
-impl IntoResponse for ApiError {
-    fn into_response(self) -> Response {
-        let status = match self.code {
-            Code::Ok => StatusCode::OK,
-            Code::InvalidArgument => StatusCode::BAD_REQUEST,
-            Code::NotFound => StatusCode::NOT_FOUND,
-            Code::AlreadyExists => StatusCode::CONFLICT,
-            Code::FailedPrecondition => StatusCode::BAD_REQUEST,
-            Code::PermissionDenied => StatusCode::FORBIDDEN,
-            Code::Unauthenticated => StatusCode::UNAUTHORIZED,
-            Code::ResourceExhausted => StatusCode::PAYLOAD_TOO_LARGE,
-            Code::Unimplemented => StatusCode::NOT_IMPLEMENTED,
-            Code::OutOfRange => StatusCode::BAD_REQUEST,
-            Code::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
-            // Nobody is left to read it; 408 is the nearest standard status.
-            Code::Cancelled => StatusCode::REQUEST_TIMEOUT,
-            Code::Internal => StatusCode::INTERNAL_SERVER_ERROR,
-        };
-        (status, Json(json!({"error": {"code": self.code.name(), "message": self.message}}))).into_response()
+/// The HTTP status each code is answered with (CONTRACT.md).
+pub fn status(code: Code) -> StatusCode {
+    match code {
+        Code::Ok => StatusCode::OK,
+        Code::InvalidArgument => StatusCode::BAD_REQUEST,
+        Code::NotFound => StatusCode::NOT_FOUND,
+        Code::AlreadyExists => StatusCode::CONFLICT,
+        Code::FailedPrecondition => StatusCode::BAD_REQUEST,
+        Code::PermissionDenied => StatusCode::FORBIDDEN,
+        Code::Unauthenticated => StatusCode::UNAUTHORIZED,
+        Code::ResourceExhausted => StatusCode::PAYLOAD_TOO_LARGE,
+        Code::Unimplemented => StatusCode::NOT_IMPLEMENTED,
+        Code::OutOfRange => StatusCode::BAD_REQUEST,
+        Code::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
+        // Nobody is left to read it; 408 is the nearest standard status.
+        Code::Cancelled => StatusCode::REQUEST_TIMEOUT,
+        Code::Internal => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }
 
-type ApiResult = Result<Json<Value>, ApiError>;
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        (status(self.code), Json(json!({"error": {"code": self.code.name(), "message": self.message}}))).into_response()
+    }
+}
 
 /// Reads a JSON body into a proto message; size and syntax errors become our JSON errors.
 fn body<T: DeserializeOwned>(body: Result<Bytes, BytesRejection>) -> Result<T, ApiError> {
-    let bytes = body.map_err(|r| {
-        if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            ApiError::new(Code::ResourceExhausted, format!("request body is too large: {}", r.body_text()))
-        } else {
-            ApiError::new(Code::InvalidArgument, format!("cannot read request body: {}", r.body_text()))
-        }
-    })?;
+    let bytes = read(body, |limit| format!("request body is too large: {limit}"))?;
     if bytes.is_empty() {
         return Err(ApiError::new(Code::InvalidArgument, "request body is empty; expected a JSON object"));
     }
-    serde_json::from_slice(&bytes)
-        .map_err(|e| ApiError::new(Code::InvalidArgument, format!("malformed JSON body: {e}")))
+    serde_json::from_slice(&bytes).or_else(|e| {
+        // proto3 JSON lets integers be written as integral floats (`5.0`, `1e2`) and
+        // pbjson does not: retry with those rewritten (only on this error path).
+        let retried = serde_json::from_slice::<Value>(&bytes)
+            .ok()
+            .and_then(|mut v| integral_floats_to_integers(&mut v).then(|| serde_json::from_value(v)));
+        retried.unwrap_or(Err(e)).map_err(|e| ApiError::new(Code::InvalidArgument, format!("malformed JSON body: {e}")))
+    })
+}
+
+/// Rewrites every number written as a float with no fraction (within 64 bits) as an
+/// integer; true if any was. Float fields read integers as well, so this changes no value.
+fn integral_floats_to_integers(v: &mut Value) -> bool {
+    match v {
+        Value::Number(n) if n.is_f64() => {
+            let f = n.as_f64().unwrap_or(f64::NAN);
+            let int = if f.fract() != 0.0 || !f.is_finite() {
+                None
+            } else if (0.0..18_446_744_073_709_551_616.0).contains(&f) {
+                Some(Value::from(f as u64))
+            } else if (-9_223_372_036_854_775_808.0..0.0).contains(&f) {
+                Some(Value::from(f as i64))
+            } else {
+                None
+            };
+            int.map(|i| *v = i).is_some()
+        }
+        Value::Array(a) => a.iter_mut().fold(false, |any, v| integral_floats_to_integers(v) | any),
+        Value::Object(o) => o.values_mut().fold(false, |any, v| integral_floats_to_integers(v) | any),
+        _ => false,
+    }
+}
+/// The body's bytes; `too_large` words the error for one over the limit.
+fn read(body: Result<Bytes, BytesRejection>, too_large: fn(String) -> String) -> Result<Bytes, ApiError> {
+    body.map_err(|r| {
+        if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::new(Code::ResourceExhausted, too_large(r.body_text()))
+        } else {
+            ApiError::new(Code::InvalidArgument, format!("cannot read request body: {}", r.body_text()))
+        }
+    })
 }
 
 /// Query-string parameters; a malformed one is a 400 in our JSON error shape.
-fn query_params<T>(params: Result<Query<T>, axum::extract::rejection::QueryRejection>) -> Result<T, ApiError> {
+fn query_params<T>(params: Result<Query<T>, QueryRejection>) -> Result<T, ApiError> {
     params.map(|Query(p)| p).map_err(|r| ApiError::new(Code::InvalidArgument, r.body_text()))
-}
-
-fn to_json<T: serde::Serialize>(v: &T) -> Value {
-    serde_json::to_value(v).expect("proto messages always serialize")
 }
 
 /// Runs an engine call with metrics under the matched route name.
@@ -107,214 +404,5 @@ async fn admin_only(State(s): State<Shared>, req: axum::extract::Request, next: 
     }
 }
 
-#[derive(Deserialize)]
-struct RegisterRobot {
-    robot_id: String,
-}
-
-async fn register_robot(
-    State(s): State<Shared>,
-    Path(map): Path<String>,
-    raw: Result<Bytes, BytesRejection>,
-) -> Result<(StatusCode, Json<Value>), ApiError> {
-    let req = body::<RegisterRobot>(raw)?;
-    let robot_id = req.robot_id.clone();
-    let (token, secret_hash) = crate::auth::new_robot_token(&map, &robot_id);
-    let created_ns =
-        call(&s, "POST /v1/maps/{map}/robots", move |e| Ok(e.register_robot(&map, &req.robot_id, secret_hash)?))
-            .await?;
-    // The token is shown once: only a hash of its secret is stored.
-    Ok((StatusCode::CREATED, Json(json!({ "robot_id": robot_id, "token": token, "created_ns": created_ns }))))
-}
-
-async fn list_robots(State(s): State<Shared>, Path(map): Path<String>) -> ApiResult {
-    let robots = call(&s, "GET /v1/maps/{map}/robots", move |e| Ok(e.robots(&map)?)).await?;
-    let robots: Vec<Value> = robots.into_iter().map(|(r, t)| json!({ "robot_id": r, "created_ns": t })).collect();
-    Ok(Json(json!({ "robots": robots })))
-}
-
-async fn revoke_robot(State(s): State<Shared>, Path((map, robot)): Path<(String, String)>) -> ApiResult {
-    call(&s, "DELETE /v1/maps/{map}/robots/{robot}", move |e| Ok(e.revoke_robot(&map, &robot)?)).await?;
-    Ok(Json(json!({ "revoked": true })))
-}
-
-async fn metrics(State(s): State<Shared>) -> impl IntoResponse {
-    ([(axum::http::header::CONTENT_TYPE, "text/plain; version=0.0.4")], s.render_metrics())
-}
-
-async fn list_maps(State(s): State<Shared>) -> ApiResult {
-    let maps = call(&s, "GET /v1/maps", |e| Ok(e.list_maps())).await?;
-    let maps: Vec<Value> = maps.into_iter().map(|m| to_json(&convert::map_info_out(m))).collect();
-    Ok(Json(json!({ "maps": maps })))
-}
-
-async fn create_map(
-    State(s): State<Shared>,
-    raw: Result<Bytes, BytesRejection>,
-) -> Result<(StatusCode, Json<Value>), ApiError> {
-    let req = body::<pb::CreateMapRequest>(raw);
-    let info = call(&s, "POST /v1/maps", move |e| {
-        let req = req?;
-        Ok(e.create_map(&req.name, convert::schema(req.schema)?)?)
-    })
-    .await?;
-    Ok((StatusCode::CREATED, Json(to_json(&convert::map_info_out(info)))))
-}
-
-async fn get_map(State(s): State<Shared>, Path(map): Path<String>) -> ApiResult {
-    let info = call(&s, "GET /v1/maps/{map}", move |e| Ok(e.get_map(&map)?)).await?;
-    Ok(Json(to_json(&convert::map_info_out(info))))
-}
-
-async fn delete_map(State(s): State<Shared>, Path(map): Path<String>) -> ApiResult {
-    call(&s, "DELETE /v1/maps/{map}", move |e| Ok(e.delete_map(&map)?)).await?;
-    Ok(Json(json!({ "deleted": true })))
-}
-
-async fn stats(State(s): State<Shared>, Path(map): Path<String>) -> ApiResult {
-    let st = call(&s, "GET /v1/maps/{map}/stats", move |e| Ok(e.stats(&map)?)).await?;
-    Ok(Json(json!({
-        "place_count": st.place_count,
-        "per_robot": st.per_robot,
-        "per_session": st.per_session,
-        "bytes_on_disk": st.bytes_on_disk,
-        "last_seq": st.last_seq,
-    })))
-}
-
-#[derive(Deserialize)]
-struct ListParams {
-    robot: Option<String>,
-    session: Option<String>,
-    after_seq: Option<u64>,
-    limit: Option<usize>,
-}
-
-async fn list_places(
-    State(s): State<Shared>,
-    Path(map): Path<String>,
-    params: Result<Query<ListParams>, axum::extract::rejection::QueryRejection>,
-) -> ApiResult {
-    let p = query_params(params)?;
-    let limit = p.limit.unwrap_or(DEFAULT_PAGE);
-    if limit == 0 || limit > MAX_PAGE {
-        return Err(ApiError::new(Code::InvalidArgument, format!("limit: is {limit}; must be 1 to {MAX_PAGE}")));
-    }
-    let places = call(&s, "GET /v1/maps/{map}/places", move |e| {
-        Ok(e.list_places(&map, p.robot.as_deref(), p.session.as_deref(), p.after_seq.unwrap_or(0), limit)?)
-    })
-    .await?;
-    // A full page may have more behind it; the client resumes from the last seq it got.
-    let next = (places.len() == limit).then(|| places.last().map(|p| p.seq)).flatten();
-    let places: Vec<Value> = places.into_iter().map(|p| to_json(&convert::summary_out(p))).collect();
-    Ok(Json(json!({ "places": places, "next_after_seq": next })))
-}
-
-#[derive(Deserialize)]
-struct DeleteParams {
-    robot: Option<String>,
-    session: Option<String>,
-    stamp_min_ns: Option<i64>,
-    stamp_max_ns: Option<i64>,
-}
-
-async fn delete_where(
-    State(s): State<Shared>,
-    Path(map): Path<String>,
-    params: Result<Query<DeleteParams>, axum::extract::rejection::QueryRejection>,
-) -> ApiResult {
-    let p = query_params(params)?;
-    let sel = crate::model::PlaceSelector {
-        robot: p.robot,
-        session: p.session,
-        stamp_min_ns: p.stamp_min_ns,
-        stamp_max_ns: p.stamp_max_ns,
-    };
-    let crate::engine::Deleted { deleted, last_seq } =
-        call(&s, "DELETE /v1/maps/{map}/places", move |e| Ok(e.delete_where(&map, &sel)?)).await?;
-    Ok(Json(json!({ "deleted": deleted, "last_seq": last_seq })))
-}
-
-fn parse_id(id: &str) -> Result<u64, ApiError> {
-    id.parse().map_err(|_| {
-        ApiError::new(Code::InvalidArgument, format!("id: {id:?} is not a place id (an unsigned integer)"))
-    })
-}
-
-async fn get_place(State(s): State<Shared>, Path((map, id)): Path<(String, String)>) -> ApiResult {
-    let id = parse_id(&id)?;
-    let place = call(&s, "GET /v1/maps/{map}/places/{id}", move |e| Ok(e.get_place(&map, id)?)).await?;
-    Ok(Json(to_json(&convert::place_out(place))))
-}
-
-async fn delete_place(State(s): State<Shared>, Path((map, id)): Path<(String, String)>) -> ApiResult {
-    let id = parse_id(&id)?;
-    let (deleted, last_seq) = call(&s, "DELETE /v1/maps/{map}/places/{id}", move |e| {
-        let crate::engine::Deleted { deleted: n, last_seq: seq } = e.delete_places(&map, &[id], None)?;
-        if n == 0 {
-            return Err(ApiError::new(Code::NotFound, format!("place {id} does not exist in map {map:?}")));
-        }
-        Ok((n, seq))
-    })
-    .await?;
-    Ok(Json(json!({ "deleted": deleted, "last_seq": last_seq })))
-}
-
-async fn query(State(s): State<Shared>, Path(map): Path<String>, raw: Result<Bytes, BytesRejection>) -> ApiResult {
-    let req = body::<pb::QueryRequest>(raw);
-    let (stop, _cancel_on_drop) = super::CancelOnDrop::stop(None);
-    let result = call(&s, "POST /v1/maps/{map}/query", move |e| {
-        let req = req?;
-        if !req.map.is_empty() && req.map != map {
-            return Err(ApiError::new(
-                Code::InvalidArgument,
-                format!("map: body names {:?} but the path names {map:?}", req.map),
-            ));
-        }
-        Ok(e.query_until(&map, convert::query(req)?, stop)?)
-    })
-    .await?;
-    Ok(Json(to_json(&convert::query_result_out(result))))
-}
-
-/// `GET /v1/maps/{map}/snapshot`: the map's snapshot file, streamed as it is written.
-async fn export_snapshot(State(s): State<Shared>, Path(map): Path<String>) -> Result<Response, ApiError> {
-    use tokio_stream::StreamExt;
-    let file = format!("attachment; filename=\"{map}.placedb-snapshot\"");
-    let chunks = super::grpc::export_chunks(&s, "http", "GET /v1/maps/{map}/snapshot", map).await?;
-    // An error after the first chunk can only cut the body short; the file's trailer
-    // is then missing, so an import of it is refused as truncated.
-    let body = axum::body::Body::from_stream(chunks.map(|c| c.map_err(|e| std::io::Error::other(e.message))));
-    let headers = [
-        (axum::http::header::CONTENT_TYPE, "application/octet-stream".to_string()),
-        (axum::http::header::CONTENT_DISPOSITION, file),
-    ];
-    Ok((headers, body).into_response())
-}
-
-/// `POST /v1/maps/{map}/snapshot`: creates `map` from the snapshot file in the body
-/// (at most `max_request_bytes`; larger files go over gRPC `ImportMap`).
-async fn import_snapshot(
-    State(s): State<Shared>,
-    Path(map): Path<String>,
-    raw: Result<Bytes, BytesRejection>,
-) -> Result<(StatusCode, Json<Value>), ApiError> {
-    let bytes = raw.map_err(|r| {
-        if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            ApiError::new(
-                Code::ResourceExhausted,
-                format!("snapshot is larger than the REST body limit ({}); use gRPC ImportMap", r.body_text()),
-            )
-        } else {
-            ApiError::new(Code::InvalidArgument, format!("cannot read request body: {}", r.body_text()))
-        }
-    })?;
-    let info = call(&s, "POST /v1/maps/{map}/snapshot", move |e| {
-        e.check_import_name(&map)?;
-        let mut spool = e.spool()?;
-        spool.write(&bytes)?;
-        Ok(e.import_map(&map, spool.finish()?)?)
-    })
-    .await?;
-    Ok((StatusCode::CREATED, Json(to_json(&convert::map_info_out(info)))))
-}
+#[cfg(test)]
+mod tests;

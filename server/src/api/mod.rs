@@ -6,6 +6,7 @@ pub mod admission;
 pub mod convert;
 pub mod grpc;
 pub mod http;
+pub mod openapi;
 mod page;
 mod watch;
 
