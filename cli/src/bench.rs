@@ -69,6 +69,14 @@ pub struct BenchArgs {
     /// Batches the fsync yardstick writes (0: skip it).
     #[arg(long, default_value_t = 50)]
     fsync_batches: usize,
+    /// Spread the places uniformly over a square of this side (metres) at z = 0, as a
+    /// ground fleet's map; 0 puts them on a line, 0.5 m apart.
+    #[arg(long, default_value_t = 0.0)]
+    area_m: f64,
+    /// Per checkpoint, --queries `near` queries for each of these radii (metres), centred
+    /// on stored positions, e.g. 20,100000 (a radius covering the map measures the full scan).
+    #[arg(long, value_delimiter = ',')]
+    near_radii: Vec<f64>,
 }
 
 /// The disk's own durable write rate: `batches` × (`batch` records of `bytes` each, then
@@ -110,7 +118,16 @@ fn place(a: &BenchArgs, rng: &mut StdRng, i: usize) -> pb::Place {
         robot_id: format!("rover-{}", i % 4),
         session_id: format!("s{}", i / 5000),
         stamp_ns: i as i64 * 100_000_000,
-        pose: Some(pb::Pose { x: i as f64 * 0.5, qw: 1.0, ..Default::default() }),
+        pose: Some(if a.area_m > 0.0 {
+            pb::Pose {
+                x: rng.random_range(0.0..a.area_m),
+                y: rng.random_range(0.0..a.area_m),
+                qw: 1.0,
+                ..Default::default()
+            }
+        } else {
+            pb::Pose { x: i as f64 * 0.5, qw: 1.0, ..Default::default() }
+        }),
         global_descriptors: [("umf".to_string(), pb::Vector { values: values(rng, a.global_dim) })].into(),
         vision: Some(vision),
         lidar: Some(lidar),
@@ -176,6 +193,8 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
     let mut query_rng = StdRng::seed_from_u64(a.seed ^ 0x9e37_79b9_7f4a_7c15);
     // Queries are noisy copies of stored globals, so they resemble real revisits.
     let mut sample: Vec<Vec<f32>> = Vec::new();
+    // Positions of stored places, as centres of `near` queries.
+    let mut centres: Vec<pb::Pose> = Vec::new();
     // Whole places for the re-ranked queries (their local features too).
     let mut revisit: Vec<pb::Place> = Vec::new();
     for &target in &a.checkpoints {
@@ -193,6 +212,7 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
                 let batch: Vec<pb::Place> = (have..have + m).map(|i| place(&a, &mut rng, i)).collect();
                 if sample.len() < 4096 {
                     sample.extend(batch.iter().map(|p| p.global_descriptors["umf"].values.clone()));
+                    centres.extend(batch.iter().filter_map(|p| p.pose.clone()));
                 }
                 let keep: Vec<pb::Place> =
                     if revisit.len() < 256 && a.rerank_queries > 0 { batch[..m.min(4)].to_vec() } else { Vec::new() };
@@ -224,8 +244,20 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
                 );
             }
         }
+        if sample.is_empty() && a.area_m > 0.0 {
+            // --reuse of a map with nothing added now (e.g. the same map under a server
+            // started another way): random queries, centres anywhere in the area.
+            sample = (0..256).map(|_| values(&mut query_rng, a.global_dim)).collect();
+            centres = (0..4096)
+                .map(|_| pb::Pose {
+                    x: query_rng.random_range(0.0..a.area_m),
+                    y: query_rng.random_range(0.0..a.area_m),
+                    ..Default::default()
+                })
+                .collect();
+        }
         if sample.is_empty() {
-            bail!("the map holds no places from this run to query with; drop --reuse or raise --checkpoints");
+            bail!("the map holds no places from this run to query with; drop --reuse or raise --checkpoints (or give --area-m)");
         }
         let mut wall = Vec::with_capacity(a.queries);
         let mut server = Vec::with_capacity(a.queries);
@@ -245,6 +277,9 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
             p50_p99(&mut server),
             a.queries
         );
+        for &radius_m in &a.near_radii {
+            near_phase(&client, &a, &sample, &centres, radius_m, &mut query_rng, have).await?;
+        }
         if a.rerank_queries > 0 {
             rerank_phase(&client, &a, &revisit, &mut query_rng, have).await?;
         }
@@ -276,6 +311,45 @@ fn reobserve(p: &pb::Place, rng: &mut StdRng) -> (Vec<f32>, pb::LocalFeatures, p
     };
     let (vision, lidar) = (local(&p.vision, 0.5), local(&p.lidar, 0.03));
     (jitter(rng, &p.global_descriptors["umf"].values, 0.05), vision, lidar)
+}
+
+/// `--queries` global queries filtered by `near` (`radius_m` around a stored position).
+async fn near_phase(
+    client: &Client,
+    a: &BenchArgs,
+    sample: &[Vec<f32>],
+    centres: &[pb::Pose],
+    radius_m: f64,
+    rng: &mut StdRng,
+    have: usize,
+) -> Result<()> {
+    let (mut wall, mut server, mut hits) = (Vec::with_capacity(a.queries), Vec::with_capacity(a.queries), 0);
+    for _ in 0..a.queries {
+        let centre = centres[rng.random_range(0..centres.len())].clone();
+        let v = sample[rng.random_range(0..sample.len())].clone();
+        let filter = pb::Filter { near: Some(pb::Near { center: Some(centre), radius_m }), ..Default::default() };
+        let req = pb::QueryRequest {
+            map: a.map.clone(),
+            global_descriptor: v,
+            k: a.k,
+            filter: Some(filter),
+            ..Default::default()
+        };
+        let t = Instant::now();
+        let resp = client.query(req).await?;
+        wall.push(t.elapsed());
+        server.push(Duration::from_secs_f64(resp.timing.map_or(0.0, |t| t.total_ms) / 1e3));
+        hits += resp.hits.len();
+    }
+    println!(
+        "query @ {have} places (near {radius_m} m, k={}): {} end to end; server {} ({} queries, {:.1} hits each)",
+        a.k,
+        p50_p99(&mut wall),
+        p50_p99(&mut server),
+        a.queries,
+        hits as f64 / a.queries.max(1) as f64
+    );
+    Ok(())
 }
 
 async fn rerank_phase(
