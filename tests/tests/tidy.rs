@@ -1,7 +1,7 @@
 //! Tidy: rules over the whole repository that the compiler cannot hold (after
 //! rust-analyzer's xtask tidy test).
 //! - Transport stays in the adapters: no tonic, axum or serde_json outside `server/src/api`
-//!   and the wiring that starts them (`lib.rs`, `main.rs`, `tls.rs`), and none in the
+//!   and the wiring that starts them (`lib.rs`, `main.rs`, `net.rs`, `tls.rs`), and none in the
 //!   re-ranking crate.
 //! - Every Rust source file opens with a `//!` doc saying what it is for.
 //! - Every file a doc names exists: paths in the Markdown files and in Rust comments.
@@ -46,7 +46,8 @@ fn rel(p: &Path) -> String {
 
 #[test]
 fn transport_types_stay_in_the_adapters() {
-    let adapters = ["server/src/api/", "server/src/lib.rs", "server/src/main.rs", "server/src/tls.rs"];
+    let adapters =
+        ["server/src/api/", "server/src/lib.rs", "server/src/main.rs", "server/src/net.rs", "server/src/tls.rs"];
     let forbidden = ["tonic::", "axum::", "serde_json", "use tonic", "use axum"];
     let mut bad = Vec::new();
     for f in all(".rs") {
