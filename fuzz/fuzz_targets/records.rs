@@ -118,13 +118,6 @@ fn decoders(b: &[u8], header: &HeaderRecord, first_seq: Option<u64>) {
     }
 }
 
-/// Known bug (reported): `header.last_seq + 1` overflows for a stored `last_seq` of
-/// u64::MAX (`MapRecord::into_stored`, `RedbStore::trim_events`).
-fn hits_known_bug(l: &Layout<'_>) -> bool {
-    let max_seq = |b: &[u8]| HeaderRecord::decode(b).is_ok_and(|h| h.last_seq == u64::MAX);
-    placedb_fuzz::known_bugs_skipped() && l.headers.iter().any(|(_, b)| max_seq(b))
-}
-
 fn write_redb(path: &std::path::Path, l: &Layout<'_>, map: &str) -> Result<(), redb::Error> {
     let db = redb::Database::create(path)?;
     let tx = db.begin_write()?;
@@ -214,9 +207,6 @@ fn through_redb(l: &Layout<'_>) {
 
 fuzz_target!(|data: &[u8]| {
     let l = layout(data);
-    if hits_known_bug(&l) {
-        return;
-    }
     let header = l.headers.first().and_then(|(_, b)| HeaderRecord::decode(*b).ok()).unwrap_or_default();
     let first_seq = l.events.iter().map(|(s, _)| *s).min();
     let blobs = l.catalog.iter().chain(&l.headers).chain(&l.robots).map(|(_, b)| *b);

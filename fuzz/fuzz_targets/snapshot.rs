@@ -28,25 +28,12 @@ fn read_all(file: &[u8]) -> Result<usize, format::FormatError> {
     Ok(n)
 }
 
-/// Known bug (reported): `first_seq: header.last_seq + 1` in `Engine::import_map`
-/// overflows for a header `last_seq` of u64::MAX.
-fn hits_known_bug(file: &[u8]) -> bool {
-    if !placedb_fuzz::known_bugs_skipped() {
-        return false;
-    }
-    let Ok(mut r) = SnapshotReader::new(Cursor::new(file)) else { return false };
-    matches!(r.next_frame(), Ok(Some(Frame::Header(h))) if h.last_seq == u64::MAX)
-}
-
 fn import(file: &[u8]) {
     let verified = format::verify(Cursor::new(file));
     let read = read_all(file);
     if let (Ok(_), Err(e)) = (&verified, &read) {
         // `verify` checks framing, order and checksum, not what the frames hold.
         assert!(e.0.contains("undecodable frame"), "a verified file failed to read: {e}");
-    }
-    if hits_known_bug(file) {
-        return;
     }
     let engine = placedb_fuzz::blank_engine(2);
     let path = placedb_fuzz::scratch().join("import.snapshot");

@@ -1,11 +1,7 @@
 //! What the fuzz targets share: a tiny container format for inputs made of several
-//! parts, the maps and places every target starts from, a fresh engine over a
+//! parts (delimited, not length-prefixed), the maps and places every target starts from, a fresh engine over a
 //! `MemStore` per input (so a crash replays from its input alone), and in-process calls
 //! into the real gRPC service and REST router (tower `oneshot`, no sockets).
-//!
-//! Known, reported bugs are stepped around (see [`known_bugs_skipped`]) so that a short
-//! CI run stays green while they are open and a long run can get past them; set
-//! `PLACEDB_FUZZ_STRICT=1` to hit them again.
 
 pub mod store;
 
@@ -27,24 +23,27 @@ pub mod model {
     pub use placedb_server::model::*;
 }
 
-/// Whether to step around the known bugs listed in the report (`PLACEDB_FUZZ_STRICT=1`: no).
-pub fn known_bugs_skipped() -> bool {
-    static STRICT: OnceLock<bool> = OnceLock::new();
-    !*STRICT.get_or_init(|| std::env::var_os("PLACEDB_FUZZ_STRICT").is_some_and(|v| v == "1"))
-}
+/// What separates the parts of an input.
+pub const DELIMITER: &[u8] = b"\xfePDB";
 
-/// Splits `data` into parts: `tag u8 | len u16 LE | len bytes`, repeated. A short last
-/// part takes what is left. Easy for libFuzzer to mutate and for `seeds` to write.
+/// Splits `data` into parts at each [`DELIMITER`]: a part is `tag u8 | body`. Without
+/// lengths to keep right, libFuzzer's inserts and erases inside a part change only that
+/// part. Easy for `seeds` to write too.
 pub fn parts(data: &[u8]) -> Vec<(u8, &[u8])> {
     let mut out = Vec::new();
     let mut rest = data;
-    while rest.len() >= 3 && out.len() < 64 {
-        let tag = rest[0];
-        let len = u16::from_le_bytes([rest[1], rest[2]]) as usize;
-        let body = &rest[3..];
-        let n = len.min(body.len());
-        out.push((tag, &body[..n]));
-        rest = &body[n..];
+    while out.len() < 64 {
+        let (part, next) = match rest.windows(DELIMITER.len()).position(|w| w == DELIMITER) {
+            Some(i) => (&rest[..i], Some(&rest[i + DELIMITER.len()..])),
+            None => (rest, None),
+        };
+        if let Some((&tag, body)) = part.split_first() {
+            out.push((tag, body));
+        }
+        match next {
+            Some(n) => rest = n,
+            None => break,
+        }
     }
     out
 }
@@ -52,10 +51,11 @@ pub fn parts(data: &[u8]) -> Vec<(u8, &[u8])> {
 /// The inverse of [`parts`], for writing seeds.
 pub fn join(parts: &[(u8, Vec<u8>)]) -> Vec<u8> {
     let mut out = Vec::new();
-    for (tag, body) in parts {
-        let len = u16::try_from(body.len()).expect("a seed part is under 64 KiB");
+    for (i, (tag, body)) in parts.iter().enumerate() {
+        if i > 0 {
+            out.extend_from_slice(DELIMITER);
+        }
         out.push(*tag);
-        out.extend_from_slice(&len.to_le_bytes());
         out.extend_from_slice(body);
     }
     out

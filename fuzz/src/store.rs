@@ -3,7 +3,8 @@
 //! `records` target fuzzes directly (the redb part of the target reaches the same code
 //! through the public `RedbStore`).
 
-pub use placedb_server::store::{Event, StoredMap, StoredRobot};
+// Everything `records.rs` names through `super::` (a glob, so the file can name more).
+pub use placedb_server::store::*;
 
 #[allow(dead_code)]
 #[path = "../../server/src/store/records.rs"]

@@ -51,6 +51,10 @@ fn records(dir: &Path) {
         parts.push((5, named("r0", RobotRecord::new(&robot).encode_to_vec())));
         write(dir, if rich { "rich-map" } else { "plain-map" }, &join(&parts));
     }
+    // Regression (fixed in b393958): a stored last_seq of u64::MAX overflowed at start-up.
+    let map = MapRecord::new("m", &schema(false), 1).encode_to_vec();
+    let header = HeaderRecord { next_id: 1, last_seq: u64::MAX, bytes: 0 }.encode_to_vec();
+    write(dir, "last-seq-max", &join(&[(0, named("m", map)), (1, named("m", header))]));
 }
 
 /// Map `m` exported as a snapshot file.
@@ -84,6 +88,16 @@ fn snapshot(dir: &Path) {
         framed.extend(join(&parts));
         write(dir, &format!("framed-{}", if rich { "rich" } else { "plain" }), &framed);
     }
+    // Regression (fixed in b393958): a header's last_seq of u64::MAX overflowed the import.
+    let map = MapRecord::new("m", &schema(false), 1).encode_to_vec();
+    let mut header = vec![0x0a];
+    prost::encoding::encode_varint(map.len() as u64, &mut header);
+    header.extend(map);
+    header.push(0x18);
+    prost::encoding::encode_varint(u64::MAX, &mut header);
+    let mut framed = vec![0u8];
+    framed.extend(join(&[(0, header)]));
+    write(dir, "last-seq-max", &framed);
 }
 
 fn query(rerank: pb::Rerank) -> pb::QueryRequest {
