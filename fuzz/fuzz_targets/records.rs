@@ -162,7 +162,7 @@ fn through_redb(l: &Layout<'_>) {
     write_redb(&path, l, &map).expect("writing the test database");
     let store = Arc::new(RedbStore::open(&path, 1 << 20).expect("open the database just written"));
     let _ = store.maps();
-    let _ = store.for_each_place(&map, &mut |_| {});
+    let _ = store.for_each_place(&map, &mut |_, _| {});
     let ids = l.places.iter().map(|(k, _)| *k).chain(l.locals.iter().map(|(k, _, _)| *k));
     for id in ids.take(16) {
         let _ = store.get_place(&map, id, true);

@@ -34,6 +34,8 @@ pub struct Config {
     pub admin_token: Option<String>,
     /// Serve a non-loopback address with auth off anyway.
     pub allow_unauthenticated: bool,
+    /// Start despite undecodable place records, setting them aside (see `EngineConfig`).
+    pub quarantine_corrupt: bool,
     /// TLS on both listeners; `None` serves plain TCP.
     pub tls: Option<TlsFiles>,
     /// Requests (unary RPCs, REST calls, uploads) served at once. Past it a request waits
@@ -75,6 +77,7 @@ impl Default for Config {
             max_watch_streams: 256,
             admin_token: None,
             allow_unauthenticated: false,
+            quarantine_corrupt: false,
             tls: None,
             max_concurrent_requests: 64,
             queue_wait_ms: 250,
@@ -104,6 +107,7 @@ pub struct FileConfig {
     pub auth: Option<FileAuth>,
     pub limits: Option<FileLimits>,
     pub allow_unauthenticated: Option<bool>,
+    pub quarantine_corrupt: Option<bool>,
     pub tls: Option<FileTls>,
     pub max_concurrent_requests: Option<usize>,
     pub queue_wait_ms: Option<u64>,
@@ -188,6 +192,12 @@ pub struct Overrides {
     /// port). Without it such a start is refused with what to set.
     #[arg(long, env = "PLACEDB_ALLOW_UNAUTHENTICATED")]
     pub allow_unauthenticated: bool,
+    /// Start even if some place records do not decode: log each bad key, leave those
+    /// places out of every index (`placedb_quarantined_places` counts them) and serve the
+    /// rest; DeletePlaces of such an id removes the record. Without it start-up refuses,
+    /// naming the first bad key.
+    #[arg(long, env = "PLACEDB_QUARANTINE_CORRUPT")]
+    pub quarantine_corrupt: bool,
     /// PEM certificate chain for TLS on both listeners (with --tls-key). Clients then
     /// connect with https:// and trust this certificate or its CA.
     #[arg(long, env = "PLACEDB_TLS_CERT")]
@@ -239,6 +249,7 @@ impl std::fmt::Debug for Config {
             .field("max_watch_streams", &self.max_watch_streams)
             .field("admin_token", &redacted(&self.admin_token))
             .field("allow_unauthenticated", &self.allow_unauthenticated)
+            .field("quarantine_corrupt", &self.quarantine_corrupt)
             .field("tls", &self.tls)
             .field("max_concurrent_requests", &self.max_concurrent_requests)
             .field("queue_wait_ms", &self.queue_wait_ms)
@@ -272,6 +283,7 @@ impl std::fmt::Debug for Overrides {
             .field("max_watch_streams", &self.max_watch_streams)
             .field("admin_token", &redacted(&self.admin_token))
             .field("allow_unauthenticated", &self.allow_unauthenticated)
+            .field("quarantine_corrupt", &self.quarantine_corrupt)
             .field("tls_cert", &self.tls_cert)
             .field("tls_key", &self.tls_key)
             .field("tls_client_ca", &self.tls_client_ca)
@@ -326,6 +338,7 @@ impl Config {
             max_watch_streams: over.max_watch_streams.or(fc.max_watch_streams).unwrap_or(d.max_watch_streams),
             admin_token: over.admin_token.clone().or(fc.auth.and_then(|a| a.admin_token)).filter(|t| !t.is_empty()),
             allow_unauthenticated: over.allow_unauthenticated || fc.allow_unauthenticated.unwrap_or(false),
+            quarantine_corrupt: over.quarantine_corrupt || fc.quarantine_corrupt.unwrap_or(false),
             tls: tls_files(over, fc.tls.unwrap_or_default())?,
             max_concurrent_requests: over
                 .max_concurrent_requests

@@ -64,6 +64,7 @@ pub async fn serve(
                         max_age_s: (config.retain_days * 86_400.0) as u64,
                     },
                     spool_dir: Some(config.data_dir.join("import-spool")),
+                    quarantine_corrupt: config.quarantine_corrupt,
                 },
             )
         }

@@ -233,6 +233,11 @@ impl Shared {
         self.metrics.render(&[
             ("placedb_places", "Places held across all maps.", mem.places as f64),
             ("placedb_vector_bytes", "Bytes of global descriptors held in memory.", mem.vector_bytes as f64),
+            (
+                "placedb_quarantined_places",
+                "Place records set aside at start-up because they did not decode (--quarantine-corrupt).",
+                mem.quarantined as f64,
+            ),
             ("placedb_process_resident_bytes", "Resident memory of the server process.", resident_bytes()),
             ("placedb_requests_in_flight", "Requests being served now (max_concurrent_requests).", self.gate.in_flight() as f64),
             (

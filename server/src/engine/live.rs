@@ -5,7 +5,7 @@ use crate::index::spatial::SpatialIndex;
 use crate::index::FlatIndex;
 use crate::model::{MapInfo, MapSchema, Place, PlaceKey, Pose};
 use crate::store::{Event, StoredMap};
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::sync::{Arc, Mutex, RwLock};
 use tokio::sync::broadcast;
 
@@ -54,6 +54,9 @@ pub(super) struct MapState {
     pub spatial: SpatialIndex,
     /// Set when the map is deleted, so a writer queued behind the delete gives up.
     pub deleted: bool,
+    /// Ids whose stored records did not decode at start-up (`--quarantine-corrupt`):
+    /// not indexed, still on disk until a DeletePlaces names them.
+    pub quarantined: BTreeSet<u64>,
 }
 
 pub(super) struct LiveMap {
@@ -90,6 +93,7 @@ impl LiveMap {
                 indices,
                 spatial: SpatialIndex::default(),
                 deleted: false,
+                quarantined: BTreeSet::new(),
             }),
         }
     }
@@ -163,6 +167,7 @@ impl MapState {
         if let Some(meta) = self.places.remove(&id) {
             self.by_seq.remove(&meta.seq);
         }
+        self.quarantined.remove(&id);
         self.spatial.remove(id);
         self.indices.iter_mut().for_each(|ix| {
             ix.remove(id);
@@ -171,6 +176,6 @@ impl MapState {
 
     /// Taken by a stored place or by a batch still syncing.
     pub fn id_taken(&self, id: u64) -> bool {
-        self.places.contains_key(&id) || self.reserved.contains(&id)
+        self.places.contains_key(&id) || self.reserved.contains(&id) || self.quarantined.contains(&id)
     }
 }

@@ -72,6 +72,9 @@ pub struct EngineConfig {
     /// Where snapshot uploads are written (and checked) before an import; leftovers of
     /// a crash are removed at start-up. `None`: the system temp directory, not cleaned.
     pub spool_dir: Option<std::path::PathBuf>,
+    /// Start-up sets a corrupt place record aside (not indexed, named in the log and in
+    /// `/metrics`, removable with DeletePlaces) instead of refusing to start.
+    pub quarantine_corrupt: bool,
 }
 
 impl Default for EngineConfig {
@@ -83,6 +86,7 @@ impl Default for EngineConfig {
             retention: Retention::default(),
             spool_dir: None,
             query_timeout: std::time::Duration::from_secs(30),
+            quarantine_corrupt: false,
         }
     }
 }
@@ -123,22 +127,33 @@ impl Engine {
             {
                 let mut st = live.write();
                 let mut bad = None;
-                store.for_each_place(&live.name, &mut |p| match check_stored(&live.schema, &p) {
-                    Ok(()) => st.index_place(&live.schema, &p),
-                    Err(reason) => {
-                        bad.get_or_insert(StoreError::Corrupt {
-                            map: live.name.clone(),
-                            key: format!("place {}", p.id),
-                            reason,
-                        });
+                store.for_each_place(&live.name, &mut |id, p| {
+                    let checked = p.and_then(|p| match check_stored(&live.schema, &p) {
+                        Ok(()) => Ok(p),
+                        Err(reason) => {
+                            Err(StoreError::Corrupt { map: live.name.clone(), key: format!("place {id}"), reason })
+                        }
+                    });
+                    match checked {
+                        Ok(p) => st.index_place(&live.schema, &p),
+                        Err(e) if config.quarantine_corrupt && matches!(e, StoreError::Corrupt { .. }) => {
+                            tracing::error!(map = live.name, id, error = %e, "quarantined: not indexed, delete it or restore it from a snapshot");
+                            st.quarantined.insert(id);
+                        }
+                        Err(e) => drop(bad.get_or_insert(e)),
                     }
                 })?;
-                if let Some(e) = bad {
+                if let Some(mut e) = bad {
                     // Refuse clearly rather than index a vector that would misalign the matrix.
+                    if let StoreError::Corrupt { reason, .. } = &mut e {
+                        reason.push_str(
+                            " (start with --quarantine-corrupt to set such records aside and serve the rest)",
+                        );
+                    }
                     return Err(e.into());
                 }
                 // The counter must be above every stored id, whatever wrote them.
-                let max_id = st.places.keys().max().copied().unwrap_or(0);
+                let max_id = st.places.keys().chain(&st.quarantined).max().copied().unwrap_or(0);
                 if st.next_id <= max_id {
                     tracing::warn!(
                         map = live.name,
@@ -207,6 +222,7 @@ impl Engine {
             MemorySummary {
                 places: acc.places + st.places.len() as u64,
                 vector_bytes: acc.vector_bytes + st.indices.iter().map(|i| i.vector_bytes() as u64).sum::<u64>(),
+                quarantined: acc.quarantined + st.quarantined.len() as u64,
             }
         })
     }
@@ -217,4 +233,6 @@ impl Engine {
 pub struct MemorySummary {
     pub places: u64,
     pub vector_bytes: u64,
+    /// Place records set aside at start-up because they did not decode.
+    pub quarantined: u64,
 }

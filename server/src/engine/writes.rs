@@ -206,7 +206,12 @@ impl Engine {
             let existing: Vec<(u64, String)> = ids
                 .iter()
                 .filter(|id| seen.insert(**id))
-                .filter_map(|id| st.places.get(id).map(|m| (*id, m.robot_id.to_string())))
+                .filter_map(|id| match st.places.get(id) {
+                    Some(m) => Some((*id, m.robot_id.to_string())),
+                    // Whose a quarantined record was is unknown: only an admin removes it.
+                    None if st.quarantined.contains(id) && owner.is_none() => Some((*id, String::new())),
+                    None => None,
+                })
                 .collect();
             existing
         };

@@ -95,7 +95,7 @@ impl Store for FaultyStore {
         }
         Ok(deleted)
     }
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()> {
+    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
         self.inner.for_each_place(map, f)
     }
     fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {

@@ -67,9 +67,9 @@ impl Store for MemStore {
         Ok(self.lock().remove(name).is_some())
     }
 
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()> {
+    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
         let places: Vec<Place> = self.with(map, |m| m.places.values().map(without_local).collect())?;
-        places.into_iter().for_each(f);
+        places.into_iter().for_each(|p| f(p.id, Ok(p)));
         Ok(())
     }
 

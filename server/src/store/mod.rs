@@ -125,8 +125,10 @@ pub trait Store: Send + Sync {
     fn finish_import(&self, name: &str) -> Result<()>;
     /// Removes a map and all it holds; `false` if there was none.
     fn delete_map(&self, name: &str) -> Result<bool>;
-    /// Calls `f` with every place of the map, without local features, in id order.
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()>;
+    /// Calls `f` with every place of the map (without local features, in id order): its
+    /// id and the place, or why its record does not decode. Start-up decides what a
+    /// corrupt record means (refuse, or quarantine it); other errors end the walk.
+    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()>;
     /// One place; local features are read only when asked for.
     fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>>;
     /// Applies a change atomically (all of it or none), not yet durably.

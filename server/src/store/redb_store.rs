@@ -242,12 +242,13 @@ impl Store for RedbStore {
         Ok(true)
     }
 
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()> {
+    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
         let tx = self.read()?;
         let n = Names::of(map);
         for kv in tx.open_table(n.places()).map_err(be)?.iter().map_err(be)? {
             let (k, v) = kv.map_err(be)?;
-            f(decode::<PlaceRecord>(map, format_args!("place {}", k.value()), v.value())?.into_place());
+            let id = k.value();
+            f(id, decode::<PlaceRecord>(map, format_args!("place {id}"), v.value()).map(PlaceRecord::into_place));
         }
         Ok(())
     }

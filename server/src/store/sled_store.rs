@@ -177,12 +177,12 @@ impl Store for SledStore {
         Ok(existed)
     }
 
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()> {
+    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(()) };
         for kv in tree.scan_prefix([PLACE]) {
             let (k, v) = kv.map_err(backend)?;
-            let rec: PlaceRecord = decode(map, &k, &v)?;
-            f(rec.into_place());
+            let id = k.get(1..9).and_then(|b| b.try_into().ok()).map_or(0, u64::from_be_bytes);
+            f(id, decode::<PlaceRecord>(map, &k, &v).map(PlaceRecord::into_place));
         }
         Ok(())
     }
@@ -447,7 +447,7 @@ mod tests {
         assert_eq!(store.get_robot("gone", "r").unwrap(), None);
         assert!(!store.delete_robot("gone", "r").unwrap());
         let mut n = 0;
-        store.for_each_place("gone", &mut |_| n += 1).unwrap();
+        store.for_each_place("gone", &mut |_, _| n += 1).unwrap();
         assert_eq!((n, store.bytes_on_disk("gone").unwrap()), (0, 0));
         assert!(store.view("gone").unwrap().is_none());
         assert!(map_trees(&store).is_empty(), "{:?}", map_trees(&store));

@@ -158,7 +158,7 @@ pub fn round_trip_survives_reopen(f: &dyn Fixture) {
     assert_eq!(s.get_place("m", 7, false).unwrap().unwrap(), meta(&big), "no local features unless asked");
     assert!(s.get_place("m", 10, true).unwrap().is_none());
     let mut seen = Vec::new();
-    s.for_each_place("m", &mut |p| seen.push(p)).unwrap();
+    s.for_each_place("m", &mut |_, p| seen.push(p.unwrap())).unwrap();
     assert_eq!(seen, vec![meta(&big), meta(&small), bare], "metadata only, in id order");
 }
 
@@ -193,8 +193,8 @@ pub fn deletes_remove_places_and_features(f: &dyn Fixture) {
     assert!(s.get_place("m", 2, true).unwrap().is_none());
     assert_eq!(s.get_place("m", 3, true).unwrap().unwrap(), place(3, 50), "a neighbour's features are untouched");
     let mut ids = Vec::new();
-    s.for_each_place("m", &mut |p| ids.push(p.id)).unwrap();
-    assert_eq!(ids, vec![1, 3, 4]);
+    s.for_each_place("m", &mut |id, p| ids.push((id, p.unwrap().id))).unwrap();
+    assert_eq!(ids, vec![(1, 1), (3, 3), (4, 4)], "the key's id is the place's");
     // A place added again under a deleted id carries only its new features.
     let e = [ev(6, EventKind::Added, 2, 1)];
     s.commit("m", &Commit { adds: &[place(2, 1)], deletes: &[], events: &e, next_id: 5, last_seq: 6 }).unwrap();

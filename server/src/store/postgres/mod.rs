@@ -136,13 +136,13 @@ fn walk(
     s: &mut Session<'_>,
     map: &str,
     with_local: bool,
-    f: &mut dyn FnMut(Place) -> Result<()>,
+    f: &mut dyn FnMut(u64, Result<Place>) -> Result<()>,
 ) -> PgResult<Result<()>> {
     let mut after = 0i64;
     loop {
         let rows = s.query(if with_local { PAGE_PLACES_LOCAL } else { PAGE_PLACES }, &[&map, &after, &PAGE])?;
         for row in &rows {
-            if let Err(e) = place_of(map, row).and_then(&mut *f) {
+            if let Err(e) = f(row.get::<_, i64>(0) as u64, place_of(map, row)) {
                 return Ok(Err(e));
             }
         }
@@ -230,10 +230,10 @@ impl Store for PostgresStore {
         Ok(self.pool.run(Mode::Write, |s| s.execute("DELETE FROM maps WHERE name = $1", &[&name]))? == 1)
     }
 
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(Place)) -> Result<()> {
+    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
         let mut conn = self.snapshot()?;
-        let walked = walk(&mut conn.session(), map, false, &mut |p| {
-            f(p);
+        let walked = walk(&mut conn.session(), map, false, &mut |id, p| {
+            f(id, p);
             Ok(())
         });
         match walked.and_then(|r| conn.batch("COMMIT").map(|_| r)) {
@@ -489,7 +489,7 @@ impl MapView for PostgresView<'_> {
         self.with(|s| read_robots(s, &self.map.name))
     }
     fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()> {
-        self.with(|s| walk(s, &self.map.name, with_local, f))
+        self.with(|s| walk(s, &self.map.name, with_local, &mut |_, p| p.and_then(&mut *f)))
     }
     fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
         self.with(|s| read_place(s, &self.map.name, id, with_local))
