@@ -47,6 +47,14 @@ pub struct Config {
     /// A new connection must send its first bytes (TLS handshake included), and an
     /// HTTP/1 request its whole head, within this many seconds.
     pub request_head_timeout_s: f64,
+    /// Where encoder models (`Encoder.model`) are looked up; `None`: `<data_dir>/models`.
+    pub model_dir: Option<PathBuf>,
+    /// Threads that decode and encode images, apart from the query threads.
+    pub encode_threads: usize,
+    /// ONNX Runtime threads inside one model run.
+    pub encode_intra_threads: usize,
+    /// Images queued or being encoded at once; a request past it gets RESOURCE_EXHAUSTED.
+    pub encode_queue: usize,
     pub limits: Limits,
 }
 
@@ -83,6 +91,10 @@ impl Default for Config {
             queue_wait_ms: 250,
             max_connections: 8192,
             request_head_timeout_s: 10.0,
+            model_dir: None,
+            encode_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            encode_intra_threads: 1,
+            encode_queue: 16,
             limits: Limits::default(),
         }
     }
@@ -113,6 +125,10 @@ pub struct FileConfig {
     pub queue_wait_ms: Option<u64>,
     pub max_connections: Option<usize>,
     pub request_head_timeout_s: Option<f64>,
+    pub model_dir: Option<PathBuf>,
+    pub encode_threads: Option<usize>,
+    pub encode_intra_threads: Option<usize>,
+    pub encode_queue: Option<usize>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -225,6 +241,23 @@ pub struct Overrides {
     /// an HTTP/1 request its whole head; slower ones are closed [default: 10].
     #[arg(long, env = "PLACEDB_REQUEST_HEAD_TIMEOUT_S")]
     pub request_head_timeout_s: Option<f64>,
+    /// Directory of the ONNX models that map encoders name (`Encoder.model` is a file
+    /// inside it) [default: <data-dir>/models]. ONNX Runtime itself is loaded from
+    /// ORT_DYLIB_PATH or libonnxruntime.so beside the binary (scripts/install-onnxruntime).
+    #[arg(long, env = "PLACEDB_MODEL_DIR")]
+    pub model_dir: Option<PathBuf>,
+    /// Threads that decode and encode images, a pool apart from the query threads
+    /// [default: CPU count].
+    #[arg(long, env = "PLACEDB_ENCODE_THREADS")]
+    pub encode_threads: Option<usize>,
+    /// ONNX Runtime threads inside one model run (raise for lower latency per image,
+    /// keep 1 for throughput) [default: 1].
+    #[arg(long, env = "PLACEDB_ENCODE_INTRA_THREADS")]
+    pub encode_intra_threads: Option<usize>,
+    /// Images queued or being encoded at once; a request past it gets RESOURCE_EXHAUSTED
+    /// / 429 at once, so image bursts cannot hold descriptor queries up [default: 16].
+    #[arg(long, env = "PLACEDB_ENCODE_QUEUE")]
+    pub encode_queue: Option<usize>,
 }
 
 /// What `Debug` shows for a secret: `Some("***")` when set, `None` when not.
@@ -255,6 +288,10 @@ impl std::fmt::Debug for Config {
             .field("queue_wait_ms", &self.queue_wait_ms)
             .field("max_connections", &self.max_connections)
             .field("request_head_timeout_s", &self.request_head_timeout_s)
+            .field("model_dir", &self.model_dir)
+            .field("encode_threads", &self.encode_threads)
+            .field("encode_intra_threads", &self.encode_intra_threads)
+            .field("encode_queue", &self.encode_queue)
             .field("limits", &self.limits)
             .finish()
     }
@@ -291,6 +328,10 @@ impl std::fmt::Debug for Overrides {
             .field("queue_wait_ms", &self.queue_wait_ms)
             .field("max_connections", &self.max_connections)
             .field("request_head_timeout_s", &self.request_head_timeout_s)
+            .field("model_dir", &self.model_dir)
+            .field("encode_threads", &self.encode_threads)
+            .field("encode_intra_threads", &self.encode_intra_threads)
+            .field("encode_queue", &self.encode_queue)
             .finish()
     }
 }
@@ -350,6 +391,13 @@ impl Config {
                 .request_head_timeout_s
                 .or(fc.request_head_timeout_s)
                 .unwrap_or(d.request_head_timeout_s),
+            model_dir: over.model_dir.clone().or(fc.model_dir),
+            encode_threads: over.encode_threads.or(fc.encode_threads).unwrap_or(d.encode_threads),
+            encode_intra_threads: over
+                .encode_intra_threads
+                .or(fc.encode_intra_threads)
+                .unwrap_or(d.encode_intra_threads),
+            encode_queue: over.encode_queue.or(fc.encode_queue).unwrap_or(d.encode_queue),
             limits: Limits {
                 max_dim: fl.max_dim.unwrap_or(dl.max_dim),
                 max_k: fl.max_k.unwrap_or(dl.max_k),
@@ -395,6 +443,11 @@ impl Config {
         }
         if !(c.request_head_timeout_s.is_finite() && c.request_head_timeout_s > 0.0) {
             return Err(ConfigError::Invalid("request_head_timeout_s must be a number of seconds > 0".into()));
+        }
+        if c.encode_threads == 0 || c.encode_intra_threads == 0 || c.encode_queue == 0 {
+            return Err(ConfigError::Invalid(
+                "encode_threads, encode_intra_threads and encode_queue must be at least 1".into(),
+            ));
         }
         if c.query_threads == 0 {
             return Err(ConfigError::Invalid("query_threads must be at least 1".into()));

@@ -4,6 +4,7 @@
 pub mod api;
 pub mod auth;
 pub mod config;
+pub mod encode;
 pub mod engine;
 pub mod index;
 pub mod metrics;
@@ -65,6 +66,12 @@ pub async fn serve(
                     },
                     spool_dir: Some(config.data_dir.join("import-spool")),
                     quarantine_corrupt: config.quarantine_corrupt,
+                    encode: encode::EncodeConfig {
+                        model_dir: config.model_dir.clone().unwrap_or_else(|| config.data_dir.join("models")),
+                        threads: config.encode_threads,
+                        intra_threads: config.encode_intra_threads,
+                        max_queued: config.encode_queue,
+                    },
                 },
             )
         }

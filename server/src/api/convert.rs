@@ -104,6 +104,39 @@ pub fn schema(s: Option<pb::MapSchema>) -> Result<m::MapSchema, Invalid> {
                 metric: metric(&format!("schema.channels[{i}].metric"), c.metric)?,
                 name: c.name,
                 dim: c.dim as usize,
+                encoder: c.encoder,
+            })
+        })
+        .collect::<Result<Vec<_>, Invalid>>()?;
+    let encoders = s
+        .encoders
+        .into_iter()
+        .enumerate()
+        .map(|(i, e)| {
+            let pooling = match pb::Pooling::try_from(e.pooling) {
+                Ok(pb::Pooling::None) => m::Pooling::None,
+                Ok(pb::Pooling::Cls) => m::Pooling::Cls,
+                Ok(pb::Pooling::Mean) => m::Pooling::Mean,
+                Ok(pb::Pooling::Gem) => m::Pooling::Gem,
+                Err(_) => {
+                    return Err(Invalid::new(
+                        format!("schema.encoders[{i}].pooling"),
+                        format!("unknown value {}", e.pooling),
+                    ))
+                }
+            };
+            Ok(m::Encoder {
+                name: e.name,
+                model: e.model,
+                input: e.input,
+                output: e.output,
+                width: e.width as usize,
+                height: e.height as usize,
+                mean: e.mean,
+                std: e.std,
+                pooling,
+                normalize: e.normalize,
+                local_features: e.local_features,
             })
         })
         .collect::<Result<Vec<_>, Invalid>>()?;
@@ -112,7 +145,17 @@ pub fn schema(s: Option<pb::MapSchema>) -> Result<m::MapSchema, Invalid> {
         vision: local_schema(s.vision),
         lidar: local_schema(s.lidar),
         defaults: defaults(s.defaults)?,
+        encoders,
     })
+}
+
+fn pooling_out(p: m::Pooling) -> i32 {
+    (match p {
+        m::Pooling::None => pb::Pooling::None,
+        m::Pooling::Cls => pb::Pooling::Cls,
+        m::Pooling::Mean => pb::Pooling::Mean,
+        m::Pooling::Gem => pb::Pooling::Gem,
+    }) as i32
 }
 
 fn scoring_out(s: Option<m::Scoring>) -> i32 {
@@ -134,6 +177,24 @@ pub fn schema_out(s: &m::MapSchema) -> pb::MapSchema {
                 name: c.name.clone(),
                 dim: c.dim as u32,
                 metric: metric_out(c.metric) as i32,
+                encoder: c.encoder.clone(),
+            })
+            .collect(),
+        encoders: s
+            .encoders
+            .iter()
+            .map(|e| pb::Encoder {
+                name: e.name.clone(),
+                model: e.model.clone(),
+                input: e.input.clone(),
+                output: e.output.clone(),
+                width: e.width as u32,
+                height: e.height as u32,
+                mean: e.mean.clone(),
+                std: e.std.clone(),
+                pooling: pooling_out(e.pooling),
+                normalize: e.normalize,
+                local_features: e.local_features,
             })
             .collect(),
         vision: Some(local_schema_out(&s.vision)),
@@ -212,6 +273,7 @@ pub fn place(p: pb::Place) -> m::Place {
         labels: p.labels.into_iter().collect(),
         // The server assigns seqs; whatever a client sent is ignored.
         seq: 0,
+        image: p.image,
     }
 }
 
@@ -227,6 +289,7 @@ pub fn place_out(p: m::Place) -> pb::Place {
         lidar: features_out(p.lidar),
         labels: p.labels.into_iter().collect(),
         seq: p.seq,
+        image: Vec::new(),
     }
 }
 
@@ -298,6 +361,7 @@ pub fn query(q: pb::QueryRequest) -> Result<m::Query, Invalid> {
         )?,
         stamp_ns: q.stamp_ns,
         seed: q.seed.unwrap_or(0),
+        image: q.image,
     })
 }
 
@@ -327,6 +391,7 @@ pub fn query_result_out(r: m::QueryResult) -> pb::QueryResponse {
             retrieve_ms: r.timing.retrieve_ms,
             rerank_ms: r.timing.rerank_ms,
             total_ms: r.timing.total_ms,
+            encode_ms: r.timing.encode_ms,
         }),
     }
 }

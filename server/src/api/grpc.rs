@@ -371,7 +371,7 @@ fn localize_one(
     who: &Identity,
     msg: pb::LocalizeRequest,
 ) -> Result<pb::LocalizeResponse, ApiError> {
-    let keyframe = msg.keyframe.ok_or_else(|| ApiError::new(Code::InvalidArgument, "keyframe: is required"))?;
+    let mut keyframe = msg.keyframe.ok_or_else(|| ApiError::new(Code::InvalidArgument, "keyframe: is required"))?;
     let mut q = msg.query.unwrap_or_default();
     if q.map.is_empty() {
         return Err(ApiError::new(Code::InvalidArgument, "query.map: names the map of the session"));
@@ -380,6 +380,12 @@ fn localize_one(
     who.require_map(&map)?;
     if msg.add {
         who.require_writer(&map, &keyframe.robot_id, "keyframe.robot_id")?;
+    }
+    if !keyframe.image.is_empty() {
+        // Encoded once: the descriptors serve both the query and the add.
+        let mut kf = convert::place(keyframe);
+        e.encode_keyframe(&map, &mut kf)?;
+        keyframe = convert::place_out(kf);
     }
     if q.global_descriptor.is_empty() {
         let info = e.get_map(&map)?;

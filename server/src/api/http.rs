@@ -99,6 +99,18 @@ pub fn routes() -> Vec<Route> {
             query("stamp_max_ns", openapi::int(), "Places stamped at or before this time."),
         ])
         .ok(200, "How many were deleted", h::PlacesDeleted::BODY),
+        route(
+            M::POST,
+            "/v1/maps/{map}/places",
+            "addPlaces",
+            "Adds places (gRPC AddPlaces in JSON); a place may carry a base64 PNG/JPEG `image` for the map's encoders.",
+            h::add_places,
+        )
+        .map()
+        .body(Body::proto::<pb::AddPlacesRequest>())
+        .example(json!({"places": [{"robot_id": "rover-a", "global_descriptors": {"umf": {"values": [1, 0, 0, 0]}}}]}))
+        .ok(201, "The ids assigned, in order", Body::proto::<pb::AddPlacesResponse>())
+        .errors(&[409]),
         route(M::GET, "/v1/maps/{map}/places/{id}", "getPlace", "One place, with its local features.", h::get_place)
             .map()
             .path("id", openapi::uint(), "The place id.", json!(1))

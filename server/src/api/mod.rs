@@ -230,6 +230,7 @@ impl Shared {
     /// Gauges appended to `/metrics`.
     pub fn render_metrics(&self) -> String {
         let mem = self.engine.memory_summary();
+        let (images, encode_s) = self.engine.encoder_stats();
         self.metrics.render(&[
             ("placedb_places", "Places held across all maps.", mem.places as f64),
             ("placedb_vector_bytes", "Bytes of global descriptors held in memory.", mem.vector_bytes as f64),
@@ -238,6 +239,8 @@ impl Shared {
                 "Place records set aside at start-up because they did not decode (--quarantine-corrupt).",
                 mem.quarantined as f64,
             ),
+            ("placedb_images_encoded", "Images run through map encoders since start.", images as f64),
+            ("placedb_image_encode_seconds", "Seconds spent decoding and encoding those images, summed.", encode_s),
             ("placedb_process_resident_bytes", "Resident memory of the server process.", resident_bytes()),
             ("placedb_requests_in_flight", "Requests being served now (max_concurrent_requests).", self.gate.in_flight() as f64),
             (

@@ -8,6 +8,7 @@
 //! sees either all of a batch or none of it.
 
 mod events;
+mod images;
 mod live;
 mod reads;
 mod rerank;
@@ -75,6 +76,8 @@ pub struct EngineConfig {
     /// Start-up sets a corrupt place record aside (not indexed, named in the log and in
     /// `/metrics`, removable with DeletePlaces) instead of refusing to start.
     pub quarantine_corrupt: bool,
+    /// Where models live and how many threads run them.
+    pub encode: crate::encode::EncodeConfig,
 }
 
 impl Default for EngineConfig {
@@ -87,6 +90,7 @@ impl Default for EngineConfig {
             spool_dir: None,
             query_timeout: std::time::Duration::from_secs(30),
             quarantine_corrupt: false,
+            encode: crate::encode::EncodeConfig::default(),
         }
     }
 }
@@ -96,6 +100,7 @@ pub struct Engine {
     config: EngineConfig,
     maps: RwLock<HashMap<String, Arc<LiveMap>>>,
     pool: rayon::ThreadPool,
+    encoders: crate::encode::Encoders,
 }
 
 /// A stored place the indices can take: every global of a known channel and its length.
@@ -183,7 +188,8 @@ impl Engine {
             .thread_name(|i| format!("placedb-query-{i}"))
             .build()
             .map_err(|e| StoreError::Backend(format!("cannot start query threads: {e}")))?;
-        let engine = Engine { store, config, maps: RwLock::new(maps), pool };
+        let encoders = crate::encode::Encoders::new(config.encode.clone());
+        let engine = Engine { store, config, maps: RwLock::new(maps), pool, encoders };
         engine.clear_spool_dir();
         Ok(engine)
     }

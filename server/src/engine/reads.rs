@@ -120,11 +120,12 @@ impl Engine {
     }
 
     /// `query`, stopping early (DEADLINE_EXCEEDED / CANCELLED) as `stop` says.
-    pub fn query_until(&self, map: &str, query: Query, mut stop: Stop) -> Result<QueryResult> {
+    pub fn query_until(&self, map: &str, mut query: Query, mut stop: Stop) -> Result<QueryResult> {
         let started = Instant::now();
         let server_deadline = started + self.config.query_timeout;
         stop.deadline = Some(stop.deadline.map_or(server_deadline, |d| d.min(server_deadline)));
         let live = self.map(map)?;
+        let encode_ms = self.encode_query(&live.schema, &mut query)?;
         let q = query.resolve(&live.schema, &self.config.limits)?;
         let (channel, _) = live.schema.channel(&q.channel).expect("resolve checked the channel");
         let wanted = if q.rerank == Rerank::None { q.k } else { q.candidates.max(q.k) };
@@ -172,6 +173,7 @@ impl Engine {
                 retrieve_ms: (retrieved - started).as_secs_f64() * 1e3,
                 rerank_ms: (done - retrieved).as_secs_f64() * 1e3,
                 total_ms: (done - started).as_secs_f64() * 1e3,
+                encode_ms,
             },
         })
     }

@@ -10,7 +10,8 @@ use std::sync::Arc;
 
 fn schema() -> MapSchema {
     MapSchema {
-        channels: vec![Channel { name: "g".into(), dim: 2, metric: Metric::L2 }],
+        encoders: Vec::new(),
+        channels: vec![Channel::new("g", 2, Metric::L2)],
         vision: LocalSchema::default(),
         lidar: LocalSchema::default(),
         defaults: Default::default(),
@@ -299,6 +300,7 @@ fn a_corrupt_candidate_is_left_out_of_re_ranking_with_a_note() {
     engine.add_places("m", vec![a, b]).unwrap();
     store.faults.corrupt_local.store(1, Ordering::SeqCst);
     let q = Query {
+        image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 1.0],
         vision: feats(0.5),
@@ -331,6 +333,7 @@ fn a_re_ranked_query_stops_when_cancelled_or_past_its_deadline() {
     p.vision = feats.clone();
     engine.add_places("v", vec![p]).unwrap();
     let q = Query {
+        image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 1.0],
         vision: feats,

@@ -41,6 +41,7 @@ impl Engine {
     pub fn create_map(&self, name: &str, mut schema: MapSchema) -> Result<MapInfo> {
         validate_map_name(name, &self.config.limits)?;
         schema.validate(&self.config.limits)?;
+        self.check_encoders(&schema)?;
         let exists = || Error::AlreadyExists(format!("map {name:?} already exists"));
         if self.maps.read().unwrap_or_else(|e| e.into_inner()).contains_key(name) {
             return Err(exists());
@@ -100,6 +101,7 @@ impl Engine {
         if places.is_empty() {
             return Err(Invalid::new("places", "the batch is empty").into());
         }
+        self.encode_places(&live.schema, "places", &mut places)?;
         for (i, p) in places.iter().enumerate() {
             live.schema.validate_place(&format!("places[{i}]"), p, &self.config.limits)?;
         }

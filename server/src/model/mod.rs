@@ -25,6 +25,49 @@ pub struct Channel {
     pub name: String,
     pub dim: usize,
     pub metric: Metric,
+    /// The encoder that fills this channel from an image; empty: clients send it.
+    pub encoder: String,
+}
+
+impl Channel {
+    /// A channel clients fill themselves.
+    pub fn new(name: &str, dim: usize, metric: Metric) -> Self {
+        Channel { name: name.to_string(), dim, metric, encoder: String::new() }
+    }
+}
+
+/// How an encoder's output becomes a global descriptor (the proto's `Pooling`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Pooling {
+    /// The output is the descriptor.
+    #[default]
+    None,
+    /// Token 0 of a `[1, T, C]` output.
+    Cls,
+    /// The mean of tokens 1..T.
+    Mean,
+    /// The generalised mean (p = 3) of tokens 1..T.
+    Gem,
+}
+
+/// An ONNX model the server runs on images (the proto's `Encoder`; the pipeline is in
+/// `encode/`).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Encoder {
+    pub name: String,
+    /// A path relative to the server's model directory.
+    pub model: String,
+    pub input: String,
+    pub output: String,
+    pub width: usize,
+    pub height: usize,
+    /// Per RGB channel; empty: 0 and 1.
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+    pub pooling: Pooling,
+    pub normalize: bool,
+    /// Patch tokens become the vision local features.
+    pub local_features: bool,
 }
 
 /// Shape of one modality's local part; a zero dim means the map keeps no such part.
@@ -111,11 +154,15 @@ pub struct MapSchema {
     pub vision: LocalSchema,
     pub lidar: LocalSchema,
     pub defaults: RerankParams,
+    pub encoders: Vec<Encoder>,
 }
 
 impl MapSchema {
     pub fn channel(&self, name: &str) -> Option<(usize, &Channel)> {
         self.channels.iter().enumerate().find(|(_, c)| c.name == name)
+    }
+    pub fn encoder(&self, name: &str) -> Option<&Encoder> {
+        self.encoders.iter().find(|e| e.name == name)
     }
     pub fn local(&self, modality: LocalModality) -> &LocalSchema {
         match modality {
@@ -193,6 +240,8 @@ pub struct Place {
     pub labels: BTreeMap<String, String>,
     /// The map sequence number of the change that added this place (set by the engine).
     pub seq: u64,
+    /// PNG or JPEG for the map's encoders; emptied once encoded, never stored.
+    pub image: Vec<u8>,
 }
 
 impl Place {
@@ -327,6 +376,8 @@ pub struct Query {
     pub params: RerankParams,
     pub stamp_ns: i64,
     pub seed: u64,
+    /// PNG or JPEG instead of `vector` (and `vision`), for the channel's encoder.
+    pub image: Vec<u8>,
 }
 
 impl Query {
@@ -364,6 +415,8 @@ pub struct Timing {
     pub retrieve_ms: f64,
     pub rerank_ms: f64,
     pub total_ms: f64,
+    /// Of `total_ms`, the time spent encoding the query's image.
+    pub encode_ms: f64,
 }
 
 #[derive(Clone, Debug, Default, PartialEq)]

@@ -3,7 +3,8 @@ use super::*;
 
 fn schema() -> MapSchema {
     MapSchema {
-        channels: vec![Channel { name: "umf".into(), dim: 4, metric: Metric::Cosine }],
+        encoders: Vec::new(),
+        channels: vec![Channel::new("umf", 4, Metric::Cosine)],
         vision: LocalSchema { descriptor_dim: 3, keypoint_dim: 0, superfeature_dim: 2, superfeature_count: 2 },
         lidar: LocalSchema::default(),
         defaults: RerankParams::default(),
@@ -101,6 +102,7 @@ fn unbounded_strings_and_filter_lists_are_refused_naming_the_field() {
     assert_eq!(s.validate_place("places[1]", &p, &l).unwrap_err().field, "places[1].pose.frame");
 
     let query = |filter: Filter| Query {
+        image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 0.0, 0.0, 0.0],
         vision: LocalFeatures::default(),
@@ -133,6 +135,7 @@ fn re_ranking_work_is_bounded_up_front() {
     s.validate(&Limits::default()).unwrap();
     let l = Limits { max_rerank_rows: 100, ..Limits::default() };
     let query = |rows: usize, candidates: usize| Query {
+        image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 0.0, 0.0, 0.0],
         vision: LocalFeatures {

@@ -15,6 +15,80 @@ pub struct ChannelRecord {
     /// 1 L2, 2 COSINE, 3 INNER_PRODUCT.
     #[prost(uint32, tag = "3")]
     pub metric: u32,
+    #[prost(string, tag = "4")]
+    pub encoder: String,
+}
+
+/// `model::Encoder`; pooling 0 none, 1 CLS, 2 mean, 3 GeM (as the proto).
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct EncoderRecord {
+    #[prost(string, tag = "1")]
+    pub name: String,
+    #[prost(string, tag = "2")]
+    pub model: String,
+    #[prost(string, tag = "3")]
+    pub input: String,
+    #[prost(string, tag = "4")]
+    pub output: String,
+    #[prost(uint32, tag = "5")]
+    pub width: u32,
+    #[prost(uint32, tag = "6")]
+    pub height: u32,
+    #[prost(float, repeated, tag = "7")]
+    pub mean: Vec<f32>,
+    #[prost(float, repeated, tag = "8")]
+    pub std: Vec<f32>,
+    #[prost(uint32, tag = "9")]
+    pub pooling: u32,
+    #[prost(bool, tag = "10")]
+    pub normalize: bool,
+    #[prost(bool, tag = "11")]
+    pub local_features: bool,
+}
+
+impl EncoderRecord {
+    fn of(e: &model::Encoder) -> Self {
+        let pooling = match e.pooling {
+            model::Pooling::None => 0,
+            model::Pooling::Cls => 1,
+            model::Pooling::Mean => 2,
+            model::Pooling::Gem => 3,
+        };
+        let (name, model, input, output) = (e.name.clone(), e.model.clone(), e.input.clone(), e.output.clone());
+        let (width, height, mean, std) = (e.width as u32, e.height as u32, e.mean.clone(), e.std.clone());
+        EncoderRecord {
+            name,
+            model,
+            input,
+            output,
+            width,
+            height,
+            mean,
+            std,
+            pooling,
+            normalize: e.normalize,
+            local_features: e.local_features,
+        }
+    }
+    /// `None` for a pooling this build does not know.
+    fn encoder(&self) -> Option<model::Encoder> {
+        let pooling = [model::Pooling::None, model::Pooling::Cls, model::Pooling::Mean, model::Pooling::Gem]
+            .get(self.pooling as usize)
+            .copied()?;
+        Some(model::Encoder {
+            name: self.name.clone(),
+            model: self.model.clone(),
+            input: self.input.clone(),
+            output: self.output.clone(),
+            width: self.width as usize,
+            height: self.height as usize,
+            mean: self.mean.clone(),
+            std: self.std.clone(),
+            pooling,
+            normalize: self.normalize,
+            local_features: self.local_features,
+        })
+    }
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
@@ -94,6 +168,8 @@ pub struct MapRecord {
     /// The incarnation; 0 in maps created before it existed (their `created_ns` stands in).
     #[prost(uint64, tag = "8")]
     pub uid: u64,
+    #[prost(message, repeated, tag = "9")]
+    pub encoders: Vec<EncoderRecord>,
 }
 
 /// A map's counters, rewritten atomically with every change.
@@ -256,7 +332,12 @@ impl MapRecord {
             channels: s
                 .channels
                 .iter()
-                .map(|c| ChannelRecord { name: c.name.clone(), dim: c.dim as u32, metric: metric_code(c.metric) })
+                .map(|c| ChannelRecord {
+                    name: c.name.clone(),
+                    dim: c.dim as u32,
+                    metric: metric_code(c.metric),
+                    encoder: c.encoder.clone(),
+                })
                 .collect(),
             vision: Some(local_schema_record(&s.vision)),
             lidar: Some(local_schema_record(&s.lidar)),
@@ -275,6 +356,7 @@ impl MapRecord {
             created_ns,
             importing: false,
             uid: 0,
+            encoders: s.encoders.iter().map(EncoderRecord::of).collect(),
         }
     }
 
@@ -282,7 +364,7 @@ impl MapRecord {
     /// the oldest logged seq (`header.last_seq + 1` for an empty log). `Err` says why the
     /// record is unusable.
     pub fn into_stored(self, header: &HeaderRecord, first_seq: Option<u64>) -> Result<super::StoredMap, String> {
-        let schema = self.schema().ok_or("unknown metric in schema")?;
+        let schema = self.schema().ok_or("unknown metric or pooling in schema")?;
         if header.last_seq >= super::MAX_COUNTER || header.next_id >= 2 * super::MAX_COUNTER {
             return Err(format!(
                 "counters past what any write could follow (last_seq {}, next_id {})",
@@ -315,11 +397,16 @@ impl MapRecord {
         let channels = self
             .channels
             .iter()
-            .map(|c| Some(model::Channel { name: c.name.clone(), dim: c.dim as usize, metric: metric_from(c.metric)? }))
+            .map(|c| {
+                let (name, dim, encoder) = (c.name.clone(), c.dim as usize, c.encoder.clone());
+                Some(model::Channel { name, dim, metric: metric_from(c.metric)?, encoder })
+            })
             .collect::<Option<Vec<_>>>()?;
+        let encoders = self.encoders.iter().map(EncoderRecord::encoder).collect::<Option<Vec<_>>>()?;
         let d = self.defaults.clone().unwrap_or_default();
         Some(MapSchema {
             channels,
+            encoders,
             vision: local_schema(self.vision.clone()),
             lidar: local_schema(self.lidar.clone()),
             defaults: model::RerankParams {
@@ -409,6 +496,7 @@ impl PlaceRecord {
             lidar: LocalFeatures::default(),
             labels: self.labels,
             seq: self.seq,
+            image: Vec::new(),
         }
     }
 }

@@ -78,7 +78,8 @@ proptest::proptest! {
 fn a_map_stored_with_the_one_for_both_scoring_reads_it_for_the_kind_it_fits() {
     use crate::model::{Channel, LocalSchema, Metric, RerankParams, Scoring};
     let schema = MapSchema {
-        channels: vec![Channel { name: "g".into(), dim: 4, metric: Metric::Cosine }],
+        encoders: Vec::new(),
+        channels: vec![Channel::new("g", 4, Metric::Cosine)],
         vision: LocalSchema::default(),
         lidar: LocalSchema::default(),
         defaults: RerankParams::default(),

@@ -431,7 +431,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let store = SledStore::open(dir.path(), 1 << 20).unwrap();
         let schema = MapSchema {
-            channels: vec![Channel { name: "g".into(), dim: 2, metric: Metric::L2 }],
+            encoders: Vec::new(),
+            channels: vec![Channel::new("g", 2, Metric::L2)],
             vision: Default::default(),
             lidar: Default::default(),
             defaults: Default::default(),

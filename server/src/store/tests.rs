@@ -87,7 +87,8 @@ impl Fixture for Mem {
 
 fn schema() -> MapSchema {
     MapSchema {
-        channels: vec![Channel { name: "g".into(), dim: 2, metric: Metric::L2 }],
+        encoders: Vec::new(),
+        channels: vec![Channel::new("g", 2, Metric::L2)],
         vision: LocalSchema { descriptor_dim: 128, keypoint_dim: 2, ..Default::default() },
         lidar: LocalSchema { descriptor_dim: 32, keypoint_dim: 3, ..Default::default() },
         defaults: RerankParams { threshold: Some(3.5), ..Default::default() },

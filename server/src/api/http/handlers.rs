@@ -270,6 +270,27 @@ pub async fn delete_place(State(s): State<Shared>, Path((map, id)): Path<(String
     Ok(Json(PlacesDeleted { deleted, last_seq }))
 }
 
+/// `AddPlaces` in proto3 JSON (images base64, as proto3 JSON writes bytes).
+pub async fn add_places(
+    State(s): State<Shared>,
+    Path(map): Path<String>,
+    raw: Result<Bytes, BytesRejection>,
+) -> Created<pb::AddPlacesResponse> {
+    let req = body::<pb::AddPlacesRequest>(raw);
+    let added = call(&s, "POST /v1/maps/{map}/places", move |e| {
+        let req = req?;
+        if !req.map.is_empty() && req.map != map {
+            return Err(ApiError::new(
+                Code::InvalidArgument,
+                format!("map: body names {:?} but the path names {map:?}", req.map),
+            ));
+        }
+        Ok(e.add_places(&map, req.places.into_iter().map(convert::place).collect())?)
+    })
+    .await?;
+    Ok((StatusCode::CREATED, Json(pb::AddPlacesResponse { ids: added.ids, last_seq: added.last_seq })))
+}
+
 pub async fn query(
     State(s): State<Shared>,
     Path(map): Path<String>,

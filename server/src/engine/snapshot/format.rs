@@ -314,7 +314,8 @@ mod tests {
 
     fn sample() -> (Vec<Frame>, Vec<u8>) {
         let schema = MapSchema {
-            channels: vec![Channel { name: "g".into(), dim: 2, metric: Metric::L2 }],
+            encoders: Vec::new(),
+            channels: vec![Channel::new("g", 2, Metric::L2)],
             vision: Default::default(),
             lidar: Default::default(),
             defaults: Default::default(),

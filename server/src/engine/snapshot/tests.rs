@@ -8,7 +8,8 @@ use std::sync::Arc;
 
 fn schema() -> MapSchema {
     MapSchema {
-        channels: vec![Channel { name: "g".into(), dim: 2, metric: Metric::L2 }],
+        encoders: Vec::new(),
+        channels: vec![Channel::new("g", 2, Metric::L2)],
         vision: LocalSchema { descriptor_dim: 2, keypoint_dim: 2, ..Default::default() },
         lidar: LocalSchema::default(),
         defaults: Default::default(),
