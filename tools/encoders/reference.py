@@ -26,16 +26,18 @@ b. resize in_w x in_h -> W x H, bilinear, pixel centres aligned, no antialias, f
    on the 0..255 values;
 c. (v/255 - mean[c]) / std[c] per RGB channel (empty: 0 and 1), NCHW [1,3,H,W] float32;
 d. the model (onnxruntime, CPU), the named output;
-e. pooling: NONE flattens the output; CLS token 0 of [1,T,C]; MEAN the mean of tokens
+e. pooling: NONE the output itself ([1,D] or [D]); CLS token 0 of [1,T,C]; MEAN the mean of tokens
    1..T-1; GEM (mean over tokens 1..T-1 of max(x, 1e-6)^3)^(1/3) per dim;
 f. normalize: v / max(||v||_2, 1e-12);
-g. local_features ([1,T,C] only): the patch tokens 1..T-1, gw = round(sqrt((T-1) * W / H)),
-   gh = (T-1) // gw; patch k -> row k // gw, column k % gw; keypoint
+g. local_features ([1,T,C], T >= 2): the patch tokens 1..T-1, gw = round(sqrt((T-1) * W / H)),
+   gh = (T-1) // gw (refused unless gw * gh = T-1); patch k -> row k // gw, column k % gw; keypoint
    ((j + 0.5) * in_w / gw, (i + 0.5) * in_h / gh) in the original image's pixels;
    descriptor the token (L2-normalised as in f when normalize is set); score 1.
 
-Steps a-d are float32 as the server computes them (the coordinates sx, fx too); e-f are
-computed in float64 from the float32 output and rounded to float32 once.
+Steps a-d are float32 in the server's order of operations (server/src/encode/image.rs:
+scale = in_w / W first, then sx = (x + 0.5) * scale - 0.5), so the model input should
+match it bit for bit; e-g are computed in float64 from the float32 output and rounded to
+float32 once.
 """
 
 from __future__ import annotations
@@ -125,7 +127,8 @@ def decode_rgb(data: Union[bytes, str, Path]) -> np.ndarray:
 def _taps(out_n: int, in_n: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(i0, i1, frac) per output index, in float32 as the server computes them."""
     o = np.arange(out_n, dtype=np.float32)
-    s = (o + np.float32(0.5)) * np.float32(in_n) / np.float32(out_n) - np.float32(0.5)
+    scale = np.float32(in_n) / np.float32(out_n)
+    s = (o + np.float32(0.5)) * scale - np.float32(0.5)
     s = np.clip(s, np.float32(0.0), np.float32(in_n - 1)).astype(np.float32)
     i0 = np.floor(s).astype(np.int64)
     i1 = np.minimum(i0 + 1, in_n - 1)
@@ -200,22 +203,22 @@ def _l2(v: np.ndarray) -> np.ndarray:
 
 def _tokens(y: np.ndarray, what: str) -> np.ndarray:
     """[T, C] from a [1, T, C] (or [T, C]) output."""
-    if y.ndim == 3 and y.shape[0] == 1:
+    if y.ndim == 3 and y.shape[0] == 1 and y.shape[1] >= 2:
         return y[0]
-    if y.ndim == 2:
+    if y.ndim == 2 and y.shape[0] >= 2:
         return y
-    raise ValueError(f"{what} needs a [1, T, C] output; the model gave {list(y.shape)}")
+    raise ValueError(f"{what} needs a [1, T, C] output with T >= 2; the model gave {list(y.shape)}")
 
 
 def pool(y: np.ndarray, pooling: str) -> np.ndarray:
     """The global descriptor (float64) of a model output."""
     if pooling == "POOLING_NONE":
+        if not (y.ndim == 1 or (y.ndim == 2 and y.shape[0] == 1)) or y.size == 0:
+            raise ValueError(f"POOLING_NONE needs a [1, D] output; the model gave {list(y.shape)}")
         return y.astype(np.float64).reshape(-1)
     t = _tokens(y, pooling).astype(np.float64)
     if pooling == "POOLING_CLS":
         return t[0]
-    if t.shape[0] < 2:
-        raise ValueError(f"{pooling} needs patch tokens 1..T; the output has T = {t.shape[0]}")
     patches = t[1:]
     if pooling == "POOLING_MEAN":
         return patches.mean(axis=0)
@@ -225,9 +228,11 @@ def pool(y: np.ndarray, pooling: str) -> np.ndarray:
 
 
 def grid(tokens: int, width: int, height: int) -> Tuple[int, int]:
-    """(gw, gh) of T-1 = ``tokens`` patch tokens of a width x height input."""
-    gw = int(round(math.sqrt(tokens * width / height)))
-    gw = max(gw, 1)
+    """(gw, gh) of T-1 = ``tokens`` patch tokens of a width x height input; refused (as
+    the server refuses it) when they do not fill gw x gh exactly."""
+    gw = max(int(round(math.sqrt(tokens * width / height))), 1)
+    if tokens % gw:
+        raise ValueError(f"{tokens} patch tokens do not form a grid with the input's aspect {width}x{height}")
     return gw, tokens // gw
 
 
