@@ -22,6 +22,7 @@ See docs/python.md in the repository.
 from ._client import MAX_MESSAGE_BYTES, Client, LocalizeSession, Watch
 from ._proto import placedb_pb2 as pb
 from ._types import (
+    Encoder,
     Error,
     Event,
     Features,
@@ -40,6 +41,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Client",
+    "Encoder",
     "Error",
     "Event",
     "Features",

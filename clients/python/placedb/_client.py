@@ -13,10 +13,12 @@ from ._proto import placedb_pb2 as pb
 from ._proto import placedb_pb2_grpc as pb_grpc
 from ._types import (
     ArrayLike,
+    Encoder,
     Error,
     Event,
     FeaturesLike,
     Hits,
+    ImageLike,
     LocalizeResult,
     LocalSchema,
     MapInfo,
@@ -150,17 +152,22 @@ class Client:
     def create_map(
         self,
         name: str,
-        channels: Mapping[str, Tuple[int, str]],
+        channels: Mapping[str, Union[Tuple[int, str], Tuple[int, str, str]]],
         vision: Optional[Union[Tuple[int, ...], LocalSchema]] = None,
         lidar: Optional[Union[Tuple[int, ...], LocalSchema]] = None,
         *,
         defaults: Optional[Mapping[str, Any]] = None,
+        encoders: Sequence[Union[Encoder, Mapping[str, Any]]] = (),
     ) -> MapInfo:
         """Creates map ``name``.
 
         ``channels`` maps each global-descriptor channel to ``(dim, metric)``, metric
         ``"l2"``, ``"cosine"`` or ``"inner_product"`` (the first channel is the default
-        for queries). ``vision`` / ``lidar`` give the local parts the map keeps as
+        for queries), or to ``(dim, metric, encoder)`` for a channel the server fills
+        from images with that encoder. ``encoders`` declares the encoders: each an
+        :class:`Encoder` (or a dict of its fields) naming a model in the server's
+        ``--model-dir``.
+        ``vision`` / ``lidar`` give the local parts the map keeps as
         ``(descriptor_dim, keypoint_dim)`` or ``(descriptor_dim, keypoint_dim,
         superfeature_dim, superfeature_count)`` — keypoints are 2-D for vision, 3-D for
         LiDAR; None keeps none. ``defaults`` sets per-map re-ranking defaults
@@ -170,10 +177,21 @@ class Client:
         schema = pb.MapSchema()
         for i, (ch, spec) in enumerate(channels.items()):
             try:
-                dim, metric = spec
+                dim, metric, *rest = spec
+                if len(rest) > 1:
+                    raise ValueError
             except (TypeError, ValueError):
-                raise Error("INVALID_ARGUMENT", f"schema.channels[{i}]: expected (dim, metric), got {spec!r}") from None
-            schema.channels.add(name=ch, dim=int(dim), metric=t.metric_of(metric, f"schema.channels[{i}].metric"))
+                raise Error(
+                    "INVALID_ARGUMENT", f"schema.channels[{i}]: expected (dim, metric) or (dim, metric, encoder), got {spec!r}"
+                ) from None
+            schema.channels.add(
+                name=ch,
+                dim=int(dim),
+                metric=t.metric_of(metric, f"schema.channels[{i}].metric"),
+                encoder=str(rest[0]) if rest else "",
+            )
+        for i, e in enumerate(encoders):
+            schema.encoders.append(t.encoder_in(e, f"schema.encoders[{i}]"))
         for mod, value in (("vision", vision), ("lidar", lidar)):
             s = t.local_schema_in(value, f"schema.{mod}")
             if s is not None:
@@ -232,6 +250,7 @@ class Client:
         map: str,
         v: Optional[ArrayLike],
         *,
+        image: Optional[ImageLike] = None,
         k: int,
         channel: str,
         rerank: Optional[str],
@@ -260,6 +279,8 @@ class Client:
         )
         if v is not None:
             req.global_descriptor.extend(t.vector(v, "global_descriptor"))
+        if image is not None:
+            req.image = t.image_in(image, "image")
         for mod, value in (("vision", vision), ("lidar", lidar)):
             f = t.features_in(value, mod)
             if f is not None:
@@ -298,9 +319,10 @@ class Client:
     def query(
         self,
         map: str,
-        v: ArrayLike,
+        v: Optional[ArrayLike] = None,
         k: int = 5,
         *,
+        image: Optional[ImageLike] = None,
         channel: str = "",
         rerank: Optional[str] = None,
         vision: Optional[FeaturesLike] = None,
@@ -327,7 +349,10 @@ class Client:
     ) -> Hits:
         """The ``k`` places nearest to global descriptor ``v``, best first.
 
-        ``channel`` picks the descriptor channel ("" = the map's first). ``rerank`` is
+        Instead of ``v``, ``image`` (PNG or JPEG bytes, or a path) has the server encode
+        the query with the encoder of ``channel`` ("" = the first channel that has one);
+        give one of the two. ``channel`` picks the descriptor channel ("" = the map's
+        first). ``rerank`` is
         None, ``"ransac"`` (verifies the ``candidates`` nearest by matching ``vision``
         and/or ``lidar`` local features: a homography per vision hit, a rigid transform
         per LiDAR hit) or ``"superfeatures"``; ``modality`` (``"vision"``/``"lidar"``,
@@ -337,8 +362,15 @@ class Client:
         override the map's re-ranking defaults. Returns :class:`Hits` (a list of
         :class:`Hit` with ``.timing``).
         """
+        if (v is None) == (image is None):
+            raise Error(
+                "INVALID_ARGUMENT",
+                "global_descriptor: give the query's descriptor v or an image, not both"
+                if v is not None
+                else "global_descriptor: give the query's descriptor v or an image",
+            )
         req = self._query_request(
-            map, v, k=k, channel=channel, rerank=rerank, vision=vision, lidar=lidar, robots=robots,
+            map, v, image=image, k=k, channel=channel, rerank=rerank, vision=vision, lidar=lidar, robots=robots,
             exclude_robots=exclude_robots, sessions=sessions, near=near, stamp_min_ns=stamp_min_ns,
             stamp_max_ns=stamp_max_ns, exclude_recent=exclude_recent, candidates=candidates, modality=modality,
             stamp_ns=stamp_ns,
@@ -496,7 +528,8 @@ class LocalizeSession:
     ) -> LocalizeResult:
         """Queries with ``keyframe`` (its global descriptor of the session's channel,
         its local features unless ``vision``/``lidar`` replace them, its stamp), then
-        stores it if ``add``. Blocks until the answer arrives."""
+        stores it if ``add``. A keyframe with an ``image`` is encoded by the server
+        once, for both the query and the add. Blocks until the answer arrives."""
         if self._error is not None:
             raise self._error
         if self._closed:

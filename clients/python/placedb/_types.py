@@ -4,11 +4,13 @@ from the generated ``placedb.v1`` messages.
 Arrays go in as anything :func:`numpy.asarray` accepts and come out as ``float32``
 (descriptors, keypoints) or ``float64`` (poses, homographies, rigid transforms) NumPy
 arrays. Local features travel flattened row-major on the wire (``LocalFeatures``); here
-they are 2-D arrays with one row per keypoint.
+they are 2-D arrays with one row per keypoint. Images (``Place.image``, ``query(image=...)``)
+are PNG or JPEG file contents: ``bytes`` (or a path, which is read).
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
 
@@ -22,6 +24,7 @@ __all__ = [
     "Pose",
     "Features",
     "LocalSchema",
+    "Encoder",
     "Place",
     "StoredPlace",
     "Hit",
@@ -121,12 +124,44 @@ class LocalSchema(NamedTuple):
     superfeature_count: int = 0
 
 
+class Encoder(NamedTuple):
+    """An ONNX model the server runs on images (``MapSchema.encoders``; see ``create_map``).
+
+    ``model`` is a file in the server's model directory (``--model-dir``); ``input`` and
+    ``output`` the model's tensor names; the image is decoded to RGB, resized to ``width``
+    x ``height`` (bilinear), scaled to ``(x/255 - mean) / std`` per RGB channel (empty: 0
+    and 1) and fed as NCHW float32. ``pooling`` turns the output into the global
+    descriptor: ``"none"`` (the output is the descriptor), ``"cls"`` (token 0 of
+    ``[1, T, C]``), ``"mean"`` or ``"gem"`` (of the patch tokens 1..T); ``normalize``
+    L2-normalises it; ``local_features`` makes the patch tokens the place's vision local
+    features (keypoints at the patch centres in the image's pixels).
+    """
+
+    name: str
+    model: str
+    input: str
+    output: str
+    width: int
+    height: int
+    mean: Tuple[float, ...] = ()
+    std: Tuple[float, ...] = ()
+    pooling: str = "none"
+    normalize: bool = False
+    local_features: bool = False
+
+
+#: An image as a caller may give it: the PNG/JPEG file's bytes, or its path.
+ImageLike = Union[bytes, bytearray, memoryview, str, "os.PathLike[str]"]
+
+
 class Timing(NamedTuple):
-    """Server-side time spent on a query, in milliseconds."""
+    """Server-side time spent on a query, in milliseconds; ``encode_ms`` (part of
+    ``total_ms``) is the time spent encoding the query's image, 0 without one."""
 
     retrieve_ms: float
     rerank_ms: float
     total_ms: float
+    encode_ms: float = 0.0
 
 
 @dataclass
@@ -135,6 +170,9 @@ class Place:
 
     ``globals`` maps a channel name to its global descriptor (1-D); ``vision`` and
     ``lidar`` are local features (``(keypoints, descriptors)`` or :class:`Features`).
+    ``image`` (PNG or JPEG bytes, or a path) has the server run the map's encoders: it
+    fills every channel that has an encoder (and ``vision`` if one has local_features),
+    so leave those out; the image itself is not stored.
     ``id`` 0 asks the server to assign one on add; ``seq`` is set by the server.
     Places read back (``get_place``, ``watch``) are :class:`StoredPlace`.
     """
@@ -149,6 +187,7 @@ class Place:
     labels: Mapping[str, str] = field(default_factory=dict)
     id: int = 0
     seq: int = 0
+    image: Optional[ImageLike] = None
 
 
 @dataclass
@@ -156,7 +195,8 @@ class StoredPlace(Place):
     """A place as the server returns it (``get_place``, ``watch``): the same fields as
     :class:`Place`, always in their normalised types — a :class:`Pose`, ``float32``
     descriptor arrays, :class:`Features` with 2-D arrays (None for a modality without
-    features), and ``id`` and ``seq`` set."""
+    features), and ``id`` and ``seq`` set; ``image`` is always None (the server keeps
+    what its encoders made of an image, not the image)."""
 
     pose: Optional[Pose] = None
     globals: Dict[str, npt.NDArray[np.float32]] = field(default_factory=dict)
@@ -206,7 +246,9 @@ class MapInfo:
 
     ``channels`` maps each global-descriptor channel to ``(dim, metric)`` with metric
     one of ``"l2"``, ``"cosine"``, ``"inner_product"``; ``vision``/``lidar`` are None
-    when the map keeps no such local part. ``raw`` is the ``placedb.v1.MapInfo`` message.
+    when the map keeps no such local part. ``encoders`` maps each encoder's name to its
+    :class:`Encoder` and ``channel_encoders`` each channel filled by one to the encoder's
+    name. ``raw`` is the ``placedb.v1.MapInfo`` message.
     """
 
     name: str
@@ -218,6 +260,8 @@ class MapInfo:
     vision: Optional[LocalSchema]
     lidar: Optional[LocalSchema]
     raw: pb.MapInfo = field(repr=False, compare=False)
+    encoders: Dict[str, Encoder] = field(default_factory=dict)
+    channel_encoders: Dict[str, str] = field(default_factory=dict)
 
 
 @dataclass
@@ -253,6 +297,8 @@ _METRICS = {
 _METRIC_NAMES = {pb.METRIC_L2: "l2", pb.METRIC_COSINE: "cosine", pb.METRIC_INNER_PRODUCT: "inner_product"}
 _RERANK = {None: pb.RERANK_NONE, "none": pb.RERANK_NONE, "ransac": pb.RERANK_RANSAC, "superfeatures": pb.RERANK_SUPERFEATURES}
 _MODALITY = {None: pb.MODALITY_BOTH, "both": pb.MODALITY_BOTH, "vision": pb.MODALITY_VISION, "lidar": pb.MODALITY_LIDAR}
+_POOLING = {"none": pb.POOLING_NONE, "cls": pb.POOLING_CLS, "mean": pb.POOLING_MEAN, "gem": pb.POOLING_GEM}
+_POOLING_NAMES = {v: k for k, v in _POOLING.items()}
 _SCORING = {None: pb.SCORING_DEFAULT, "default": pb.SCORING_DEFAULT, "fused": pb.SCORING_FUSED, "normalized": pb.SCORING_NORMALIZED}
 # Keypoint dimensions the server accepts (schema validation): 2-D pixels, 3-D points.
 _KEYPOINT_DIM = {"vision": 2, "lidar": 3}
@@ -274,6 +320,80 @@ def metric_of(value: Any, field_name: str) -> Any:
     if isinstance(value, str) and value.upper().startswith("METRIC_"):
         value = value[len("METRIC_") :]
     return _choice(_METRICS, value, field_name)
+
+
+def pooling_of(value: Any, field_name: str) -> Any:
+    if isinstance(value, int) and not isinstance(value, bool) and value in _POOLING_NAMES:
+        return value
+    if isinstance(value, str) and value.upper().startswith("POOLING_"):
+        value = value[len("POOLING_") :]
+    return _choice(_POOLING, value, field_name)
+
+
+def image_in(value: Any, field_name: str) -> bytes:
+    """The bytes of an image given as bytes-like or a path (read here)."""
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        data = bytes(value)
+    elif isinstance(value, (str, os.PathLike)):
+        try:
+            with open(value, "rb") as f:
+                data = f.read()
+        except OSError as e:
+            raise _bad(field_name, f"cannot read {os.fspath(value)!r} ({e.strerror or e})") from None
+    else:
+        raise _bad(field_name, f"expected PNG/JPEG bytes or a path, got {type(value).__name__}")
+    if not data:
+        raise _bad(field_name, "is empty")
+    return data
+
+
+def encoder_in(value: Any, field_name: str) -> pb.Encoder:
+    """A ``placedb.v1.Encoder`` from an :class:`Encoder`, a mapping of its fields or the
+    message itself."""
+    if isinstance(value, pb.Encoder):
+        return value
+    if isinstance(value, Encoder):
+        fields: Dict[str, Any] = value._asdict()
+    elif isinstance(value, Mapping):
+        fields = dict(value)
+    else:
+        raise _bad(field_name, f"expected placedb.Encoder or a dict of its fields, got {type(value).__name__}")
+    unknown = sorted(set(fields) - set(Encoder._fields))
+    if unknown:
+        raise _bad(field_name, f"unknown field(s) {', '.join(unknown)}; expected {', '.join(Encoder._fields)}")
+    for req in ("name", "model", "input", "output", "width", "height"):
+        if req not in fields:
+            raise _bad(field_name, f"{req} is missing")
+    msg = pb.Encoder(
+        name=str(fields["name"]),
+        model=str(fields["model"]),
+        input=str(fields["input"]),
+        output=str(fields["output"]),
+        width=int(fields["width"]),
+        height=int(fields["height"]),
+        mean=[float(v) for v in fields.get("mean") or ()],
+        std=[float(v) for v in fields.get("std") or ()],
+        pooling=pooling_of(fields.get("pooling", "none"), f"{field_name}.pooling"),
+        normalize=bool(fields.get("normalize", False)),
+        local_features=bool(fields.get("local_features", False)),
+    )
+    return msg
+
+
+def encoder_out(e: pb.Encoder) -> Encoder:
+    return Encoder(
+        name=e.name,
+        model=e.model,
+        input=e.input,
+        output=e.output,
+        width=e.width,
+        height=e.height,
+        mean=tuple(e.mean),
+        std=tuple(e.std),
+        pooling=_POOLING_NAMES.get(e.pooling, str(e.pooling)),
+        normalize=e.normalize,
+        local_features=e.local_features,
+    )
 
 
 def rerank_of(value: Optional[str]) -> Any:
@@ -376,6 +496,8 @@ def place_in(p: Place, field_name: str) -> pb.Place:
         f = features_in(getattr(p, mod), f"{field_name}.{mod}")
         if f is not None:
             getattr(msg, mod).CopyFrom(f)
+    if p.image is not None:
+        msg.image = image_in(p.image, f"{field_name}.image")
     return msg
 
 
@@ -421,7 +543,7 @@ def place_out(
 
 
 def timing_out(t: pb.Timing) -> Timing:
-    return Timing(t.retrieve_ms, t.rerank_ms, t.total_ms)
+    return Timing(t.retrieve_ms, t.rerank_ms, t.total_ms, t.encode_ms)
 
 
 def hit_out(h: pb.Hit) -> Hit:
@@ -489,4 +611,6 @@ def map_info_out(m: pb.MapInfo) -> MapInfo:
         vision=local_schema_out(m.schema.vision),
         lidar=local_schema_out(m.schema.lidar),
         raw=m,
+        encoders={e.name: encoder_out(e) for e in m.schema.encoders},
+        channel_encoders={c.name: c.encoder for c in m.schema.channels if c.encoder},
     )

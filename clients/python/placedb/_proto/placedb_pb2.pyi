@@ -14,6 +14,13 @@ class Metric(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     METRIC_COSINE: _ClassVar[Metric]
     METRIC_INNER_PRODUCT: _ClassVar[Metric]
 
+class Pooling(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    POOLING_NONE: _ClassVar[Pooling]
+    POOLING_CLS: _ClassVar[Pooling]
+    POOLING_MEAN: _ClassVar[Pooling]
+    POOLING_GEM: _ClassVar[Pooling]
+
 class Scoring(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     SCORING_DEFAULT: _ClassVar[Scoring]
@@ -42,6 +49,10 @@ METRIC_UNSPECIFIED: Metric
 METRIC_L2: Metric
 METRIC_COSINE: Metric
 METRIC_INNER_PRODUCT: Metric
+POOLING_NONE: Pooling
+POOLING_CLS: Pooling
+POOLING_MEAN: Pooling
+POOLING_GEM: Pooling
 SCORING_DEFAULT: Scoring
 SCORING_FUSED: Scoring
 SCORING_NORMALIZED: Scoring
@@ -57,14 +68,42 @@ EVENT_ADDED: EventKind
 EVENT_DELETED: EventKind
 
 class DescriptorChannel(_message.Message):
-    __slots__ = ("name", "dim", "metric")
+    __slots__ = ("name", "dim", "metric", "encoder")
     NAME_FIELD_NUMBER: _ClassVar[int]
     DIM_FIELD_NUMBER: _ClassVar[int]
     METRIC_FIELD_NUMBER: _ClassVar[int]
+    ENCODER_FIELD_NUMBER: _ClassVar[int]
     name: str
     dim: int
     metric: Metric
-    def __init__(self, name: _Optional[str] = ..., dim: _Optional[int] = ..., metric: _Optional[_Union[Metric, str]] = ...) -> None: ...
+    encoder: str
+    def __init__(self, name: _Optional[str] = ..., dim: _Optional[int] = ..., metric: _Optional[_Union[Metric, str]] = ..., encoder: _Optional[str] = ...) -> None: ...
+
+class Encoder(_message.Message):
+    __slots__ = ("name", "model", "input", "output", "width", "height", "mean", "std", "pooling", "normalize", "local_features")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    INPUT_FIELD_NUMBER: _ClassVar[int]
+    OUTPUT_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    MEAN_FIELD_NUMBER: _ClassVar[int]
+    STD_FIELD_NUMBER: _ClassVar[int]
+    POOLING_FIELD_NUMBER: _ClassVar[int]
+    NORMALIZE_FIELD_NUMBER: _ClassVar[int]
+    LOCAL_FEATURES_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    model: str
+    input: str
+    output: str
+    width: int
+    height: int
+    mean: _containers.RepeatedScalarFieldContainer[float]
+    std: _containers.RepeatedScalarFieldContainer[float]
+    pooling: Pooling
+    normalize: bool
+    local_features: bool
+    def __init__(self, name: _Optional[str] = ..., model: _Optional[str] = ..., input: _Optional[str] = ..., output: _Optional[str] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., mean: _Optional[_Iterable[float]] = ..., std: _Optional[_Iterable[float]] = ..., pooling: _Optional[_Union[Pooling, str]] = ..., normalize: _Optional[bool] = ..., local_features: _Optional[bool] = ...) -> None: ...
 
 class LocalSchema(_message.Message):
     __slots__ = ("descriptor_dim", "keypoint_dim", "superfeature_dim", "superfeature_count")
@@ -103,16 +142,18 @@ class RerankDefaults(_message.Message):
     def __init__(self, threshold: _Optional[float] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., scoring_ransac: _Optional[_Union[Scoring, str]] = ..., scoring_superfeatures: _Optional[_Union[Scoring, str]] = ...) -> None: ...
 
 class MapSchema(_message.Message):
-    __slots__ = ("channels", "vision", "lidar", "defaults")
+    __slots__ = ("channels", "vision", "lidar", "defaults", "encoders")
     CHANNELS_FIELD_NUMBER: _ClassVar[int]
     VISION_FIELD_NUMBER: _ClassVar[int]
     LIDAR_FIELD_NUMBER: _ClassVar[int]
     DEFAULTS_FIELD_NUMBER: _ClassVar[int]
+    ENCODERS_FIELD_NUMBER: _ClassVar[int]
     channels: _containers.RepeatedCompositeFieldContainer[DescriptorChannel]
     vision: LocalSchema
     lidar: LocalSchema
     defaults: RerankDefaults
-    def __init__(self, channels: _Optional[_Iterable[_Union[DescriptorChannel, _Mapping]]] = ..., vision: _Optional[_Union[LocalSchema, _Mapping]] = ..., lidar: _Optional[_Union[LocalSchema, _Mapping]] = ..., defaults: _Optional[_Union[RerankDefaults, _Mapping]] = ...) -> None: ...
+    encoders: _containers.RepeatedCompositeFieldContainer[Encoder]
+    def __init__(self, channels: _Optional[_Iterable[_Union[DescriptorChannel, _Mapping]]] = ..., vision: _Optional[_Union[LocalSchema, _Mapping]] = ..., lidar: _Optional[_Union[LocalSchema, _Mapping]] = ..., defaults: _Optional[_Union[RerankDefaults, _Mapping]] = ..., encoders: _Optional[_Iterable[_Union[Encoder, _Mapping]]] = ...) -> None: ...
 
 class MapInfo(_message.Message):
     __slots__ = ("name", "schema", "place_count", "last_seq", "created_ns", "uid")
@@ -205,7 +246,7 @@ class LocalFeatures(_message.Message):
     def __init__(self, keypoints: _Optional[_Iterable[float]] = ..., descriptors: _Optional[_Iterable[float]] = ..., scores: _Optional[_Iterable[float]] = ..., superfeatures: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Place(_message.Message):
-    __slots__ = ("id", "robot_id", "session_id", "stamp_ns", "pose", "global_descriptors", "vision", "lidar", "labels", "seq")
+    __slots__ = ("id", "robot_id", "session_id", "stamp_ns", "pose", "global_descriptors", "vision", "lidar", "labels", "seq", "image")
     class GlobalDescriptorsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -230,6 +271,7 @@ class Place(_message.Message):
     LIDAR_FIELD_NUMBER: _ClassVar[int]
     LABELS_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_FIELD_NUMBER: _ClassVar[int]
     id: int
     robot_id: str
     session_id: str
@@ -240,7 +282,8 @@ class Place(_message.Message):
     lidar: LocalFeatures
     labels: _containers.ScalarMap[str, str]
     seq: int
-    def __init__(self, id: _Optional[int] = ..., robot_id: _Optional[str] = ..., session_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_descriptors: _Optional[_Mapping[str, Vector]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ..., seq: _Optional[int] = ...) -> None: ...
+    image: bytes
+    def __init__(self, id: _Optional[int] = ..., robot_id: _Optional[str] = ..., session_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_descriptors: _Optional[_Mapping[str, Vector]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ..., seq: _Optional[int] = ..., image: _Optional[bytes] = ...) -> None: ...
 
 class AddPlacesRequest(_message.Message):
     __slots__ = ("map", "places")
@@ -317,7 +360,7 @@ class Filter(_message.Message):
     def __init__(self, robots: _Optional[_Iterable[str]] = ..., exclude_robots: _Optional[_Iterable[str]] = ..., sessions: _Optional[_Iterable[str]] = ..., stamp_min_ns: _Optional[int] = ..., stamp_max_ns: _Optional[int] = ..., exclude_recent: _Optional[_Union[ExcludeRecent, _Mapping]] = ..., near: _Optional[_Union[Near, _Mapping]] = ...) -> None: ...
 
 class QueryRequest(_message.Message):
-    __slots__ = ("map", "channel", "global_descriptor", "vision", "lidar", "k", "candidates", "rerank", "modality", "filter", "threshold", "stamp_ns", "seed", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring")
+    __slots__ = ("map", "channel", "global_descriptor", "vision", "lidar", "k", "candidates", "rerank", "modality", "filter", "threshold", "stamp_ns", "seed", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring", "image")
     MAP_FIELD_NUMBER: _ClassVar[int]
     CHANNEL_FIELD_NUMBER: _ClassVar[int]
     GLOBAL_DESCRIPTOR_FIELD_NUMBER: _ClassVar[int]
@@ -338,6 +381,7 @@ class QueryRequest(_message.Message):
     RATIO_TEST_FIELD_NUMBER: _ClassVar[int]
     SUPERFEATURE_RATIO_FIELD_NUMBER: _ClassVar[int]
     SCORING_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_FIELD_NUMBER: _ClassVar[int]
     map: str
     channel: str
     global_descriptor: _containers.RepeatedScalarFieldContainer[float]
@@ -358,7 +402,8 @@ class QueryRequest(_message.Message):
     ratio_test: float
     superfeature_ratio: float
     scoring: Scoring
-    def __init__(self, map: _Optional[str] = ..., channel: _Optional[str] = ..., global_descriptor: _Optional[_Iterable[float]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., k: _Optional[int] = ..., candidates: _Optional[int] = ..., rerank: _Optional[_Union[Rerank, str]] = ..., modality: _Optional[_Union[Modality, str]] = ..., filter: _Optional[_Union[Filter, _Mapping]] = ..., threshold: _Optional[float] = ..., stamp_ns: _Optional[int] = ..., seed: _Optional[int] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ...) -> None: ...
+    image: bytes
+    def __init__(self, map: _Optional[str] = ..., channel: _Optional[str] = ..., global_descriptor: _Optional[_Iterable[float]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., k: _Optional[int] = ..., candidates: _Optional[int] = ..., rerank: _Optional[_Union[Rerank, str]] = ..., modality: _Optional[_Union[Modality, str]] = ..., filter: _Optional[_Union[Filter, _Mapping]] = ..., threshold: _Optional[float] = ..., stamp_ns: _Optional[int] = ..., seed: _Optional[int] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., image: _Optional[bytes] = ...) -> None: ...
 
 class Hit(_message.Message):
     __slots__ = ("place_id", "robot_id", "stamp_ns", "pose", "global_distance", "score", "inliers_vision", "inliers_lidar", "superfeature_matches", "homography", "rigid_transform", "is_match", "session_id", "note")
@@ -393,14 +438,16 @@ class Hit(_message.Message):
     def __init__(self, place_id: _Optional[int] = ..., robot_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_distance: _Optional[float] = ..., score: _Optional[float] = ..., inliers_vision: _Optional[int] = ..., inliers_lidar: _Optional[int] = ..., superfeature_matches: _Optional[int] = ..., homography: _Optional[_Iterable[float]] = ..., rigid_transform: _Optional[_Iterable[float]] = ..., is_match: _Optional[bool] = ..., session_id: _Optional[str] = ..., note: _Optional[str] = ...) -> None: ...
 
 class Timing(_message.Message):
-    __slots__ = ("retrieve_ms", "rerank_ms", "total_ms")
+    __slots__ = ("retrieve_ms", "rerank_ms", "total_ms", "encode_ms")
     RETRIEVE_MS_FIELD_NUMBER: _ClassVar[int]
     RERANK_MS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
+    ENCODE_MS_FIELD_NUMBER: _ClassVar[int]
     retrieve_ms: float
     rerank_ms: float
     total_ms: float
-    def __init__(self, retrieve_ms: _Optional[float] = ..., rerank_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
+    encode_ms: float
+    def __init__(self, retrieve_ms: _Optional[float] = ..., rerank_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ...) -> None: ...
 
 class QueryResponse(_message.Message):
     __slots__ = ("hits", "timing")
