@@ -171,6 +171,7 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
         bail!("--checkpoints must be ascending place counts, e.g. 10000,100000");
     }
     let schema = pb::MapSchema {
+        encoders: Vec::new(),
         channels: vec![placedb_client::channel("umf", a.global_dim as u32, pb::Metric::Cosine)],
         vision: Some(pb::LocalSchema { descriptor_dim: a.vision_dim as u32, ..Default::default() }),
         lidar: Some(pb::LocalSchema { descriptor_dim: a.lidar_dim as u32, ..Default::default() }),

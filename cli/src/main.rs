@@ -274,6 +274,7 @@ async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
                     let (vc, vd) = parse_superfeatures("--vision-superfeatures", &vision_superfeatures)?;
                     let (lc, ld) = parse_superfeatures("--lidar-superfeatures", &lidar_superfeatures)?;
                     pb::MapSchema {
+                        encoders: Vec::new(),
                         channels: channels.iter().map(|c| parse_channel(c)).collect::<Result<_>>()?,
                         vision: Some(pb::LocalSchema {
                             descriptor_dim: vision_dim,

@@ -69,6 +69,7 @@ fn grpc_outcome<T>(r: Result<T, placedb_client::Error>) -> Result<T, String> {
 
 fn schema() -> pb::MapSchema {
     pb::MapSchema {
+        encoders: Vec::new(),
         channels: vec![placedb_client::channel("umf", 256, pb::Metric::Cosine)],
         vision: Some(pb::LocalSchema { descriptor_dim: 128, keypoint_dim: 2, ..Default::default() }),
         lidar: Some(pb::LocalSchema { descriptor_dim: 32, keypoint_dim: 3, ..Default::default() }),

@@ -213,6 +213,7 @@ impl World {
 /// The map schema the files are made for.
 pub fn schema() -> pb::MapSchema {
     pb::MapSchema {
+        encoders: Vec::new(),
         channels: vec![placedb_client::channel("umf", GLOBAL_DIM as u32, pb::Metric::Cosine)],
         vision: Some(pb::LocalSchema {
             descriptor_dim: VISION_DIM as u32,

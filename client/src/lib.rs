@@ -65,7 +65,7 @@ pub struct Client {
 
 /// A descriptor channel for a schema.
 pub fn channel(name: &str, dim: u32, metric: pb::Metric) -> pb::DescriptorChannel {
-    pb::DescriptorChannel { name: name.to_string(), dim, metric: metric as i32 }
+    pb::DescriptorChannel { name: name.to_string(), dim, metric: metric as i32, ..Default::default() }
 }
 
 impl Client {

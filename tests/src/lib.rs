@@ -49,6 +49,11 @@ impl Server {
 
     /// A server on `data_dir` (which may hold a previous run's data).
     pub async fn start_in(data_dir: &Path, args: &[&str]) -> Server {
+        Server::start_in_env(data_dir, args, &[]).await
+    }
+
+    /// `start_in` with extra environment variables for the server process.
+    pub async fn start_in_env(data_dir: &Path, args: &[&str], env: &[(&str, &str)]) -> Server {
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
@@ -61,6 +66,7 @@ impl Server {
             .args(["--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"])
             .args(args)
             .env_remove("PLACEDB_CONFIG")
+            .envs(env.iter().copied())
             .stdout(Stdio::piped())
             .stderr(log)
             .kill_on_drop(true)
@@ -200,6 +206,7 @@ pub fn schema(dim: u32, metric: pb::Metric) -> pb::MapSchema {
         }),
         lidar: Some(pb::LocalSchema { descriptor_dim: 4, keypoint_dim: 3, ..Default::default() }),
         defaults: None,
+        encoders: Vec::new(),
     }
 }
 

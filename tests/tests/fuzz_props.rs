@@ -159,6 +159,7 @@ fn place() -> impl Strategy<Value = pb::Place> {
     let who = (id, text(), text(), any::<i64>(), pose, labels()).boxed();
     let what = (globals, features(2, 8, 12), features(3, 4, 0)).boxed();
     (who, what).prop_map(|((id, robot_id, session_id, stamp_ns, pose, labels), (g, vision, lidar))| pb::Place {
+        image: Vec::new(),
         id,
         robot_id,
         session_id,
@@ -245,6 +246,7 @@ fn query() -> impl Strategy<Value = pb::QueryRequest> {
             (channel, global_descriptor, vision, lidar, k, candidates, rerank, modality, filter),
             (threshold, inlier_v, inlier_l, ratio_test, sf_ratio, min_matches, scoring, seed),
         )| pb::QueryRequest {
+            image: Vec::new(),
             map: "m".into(),
             channel,
             global_descriptor,
@@ -296,6 +298,7 @@ fn schema_request() -> impl Strategy<Value = pb::CreateMapRequest> {
     ];
     let dim = prop_oneof![12 => 1u32..16, 1 => prop::sample::select(vec![0u32, 4096, 4097])];
     let channel = (name, dim, enum_value().prop_map(|m| m + 1)).prop_map(|(name, dim, metric)| pb::DescriptorChannel {
+        encoder: String::new(),
         name,
         dim,
         metric,
@@ -310,7 +313,7 @@ fn schema_request() -> impl Strategy<Value = pb::CreateMapRequest> {
     (map_name, prop::collection::vec(channel, 1..3), local_schema(2), local_schema(3), defaults).prop_map(
         |(name, channels, vision, lidar, defaults)| pb::CreateMapRequest {
             name,
-            schema: Some(pb::MapSchema { channels, vision, lidar, defaults }),
+            schema: Some(pb::MapSchema { encoders: Vec::new(), channels, vision, lidar, defaults }),
         },
     )
 }

@@ -13,6 +13,7 @@ const SD: usize = 6; // Super-feature dim
 
 fn map_schema() -> pb::MapSchema {
     pb::MapSchema {
+        encoders: Vec::new(),
         channels: vec![channel("g", 8, pb::Metric::L2)],
         vision: Some(pb::LocalSchema {
             descriptor_dim: VD as u32,
