@@ -143,12 +143,19 @@ pub async fn run(client: &Client, a: EvalArgs) -> Result<()> {
         let mut ranked = Vec::with_capacity(usable.len());
         let mut total_ms = 0.0;
         for q in &usable {
+            // A query that carries an image is encoded by the server (the map's encoders).
+            let by_image = !q.image.is_empty();
             let req = pb::QueryRequest {
                 map: a.map.clone(),
                 channel: channel.clone(),
-                global_descriptor: q.global_descriptors.get(&channel).map(|v| v.values.clone()).unwrap_or_default(),
-                vision: q.vision.clone(),
+                global_descriptor: if by_image {
+                    Vec::new()
+                } else {
+                    q.global_descriptors.get(&channel).map(|v| v.values.clone()).unwrap_or_default()
+                },
+                vision: if by_image { None } else { q.vision.clone() },
                 lidar: q.lidar.clone(),
+                image: q.image.clone(),
                 k: 25,
                 candidates: 25,
                 rerank: cfg.rerank as i32,
