@@ -117,9 +117,9 @@ mod tests {
         // Halving a horizontal ramp 0, 10, …, 70: output pixel o covers inputs 2o and 2o+1.
         let im = img(8, 2, |x, _, _| (x * 10) as u8);
         let t = to_tensor(&im, 4, 1, &[], &[]);
-        for o in 0..4 {
+        for (o, v) in t[..4].iter().enumerate() {
             let want = (2 * o) as f32 * 10.0 + 5.0;
-            assert!((t[o] * 255.0 - want).abs() < 1e-3, "{o}: {} vs {want}", t[o] * 255.0);
+            assert!((v * 255.0 - want).abs() < 1e-3, "{o}: {} vs {want}", v * 255.0);
         }
     }
 

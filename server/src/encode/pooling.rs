@@ -52,7 +52,7 @@ pub fn l2_normalize(v: &mut [f32]) {
 /// the factorisation whose aspect matches the input's.
 pub fn grid(patches: usize, width: usize, height: usize) -> Result<(usize, usize), String> {
     let cols = ((patches as f64 * width as f64 / height as f64).sqrt().round() as usize).max(1);
-    if patches % cols != 0 {
+    if !patches.is_multiple_of(cols) {
         return Err(format!("{patches} patch tokens do not form a grid with the input's aspect {width}x{height}"));
     }
     Ok((cols, patches / cols))
