@@ -97,7 +97,7 @@ pub fn engine_over(store: Arc<dyn Store>) -> placedb_server::engine::Result<Engi
 pub fn schema(rich: bool) -> MapSchema {
     if !rich {
         return MapSchema {
-            channels: vec![Channel { name: "g".into(), dim: 2, metric: Metric::L2 }],
+            channels: vec![Channel::new("g", 2, Metric::L2)],
             vision: LocalSchema::default(),
             lidar: LocalSchema::default(),
             defaults: Default::default(),
@@ -105,9 +105,9 @@ pub fn schema(rich: bool) -> MapSchema {
     }
     MapSchema {
         channels: vec![
-            Channel { name: "g".into(), dim: 4, metric: Metric::L2 },
-            Channel { name: "c".into(), dim: 3, metric: Metric::Cosine },
-            Channel { name: "ip".into(), dim: 2, metric: Metric::InnerProduct },
+            Channel::new("g", 4, Metric::L2),
+            Channel::new("c", 3, Metric::Cosine),
+            Channel::new("ip", 2, Metric::InnerProduct),
         ],
         vision: LocalSchema { descriptor_dim: 8, keypoint_dim: 2, superfeature_dim: 4, superfeature_count: 3 },
         lidar: LocalSchema { descriptor_dim: 4, keypoint_dim: 3, superfeature_dim: 0, superfeature_count: 0 },

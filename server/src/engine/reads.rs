@@ -170,7 +170,8 @@ impl Engine {
         Ok(QueryResult {
             hits,
             timing: Timing {
-                retrieve_ms: (retrieved - started).as_secs_f64() * 1e3,
+                // The image's encoding is reported apart (it ran before the scan).
+                retrieve_ms: (retrieved - started).as_secs_f64() * 1e3 - encode_ms,
                 rerank_ms: (done - retrieved).as_secs_f64() * 1e3,
                 total_ms: (done - started).as_secs_f64() * 1e3,
                 encode_ms,
