@@ -97,6 +97,7 @@ pub fn engine_over(store: Arc<dyn Store>) -> placedb_server::engine::Result<Engi
 pub fn schema(rich: bool) -> MapSchema {
     if !rich {
         return MapSchema {
+            encoders: Vec::new(),
             channels: vec![Channel::new("g", 2, Metric::L2)],
             vision: LocalSchema::default(),
             lidar: LocalSchema::default(),
@@ -104,6 +105,7 @@ pub fn schema(rich: bool) -> MapSchema {
         };
     }
     MapSchema {
+        encoders: Vec::new(),
         channels: vec![
             Channel::new("g", 4, Metric::L2),
             Channel::new("c", 3, Metric::Cosine),
