@@ -14,9 +14,9 @@ pub struct Rgb {
 }
 
 /// Largest side accepted; bounds the decoder's allocation together with [`MAX_DECODE_BYTES`].
-pub const MAX_SIDE: u32 = 16_384;
+pub const MAX_SIDE: u32 = 8192;
 /// What one decode may allocate.
-pub const MAX_DECODE_BYTES: u64 = 512 << 20;
+pub const MAX_DECODE_BYTES: u64 = 256 << 20;
 
 /// Decodes a PNG or JPEG (sniffed from its first bytes). `Err` says what is wrong in
 /// words a client can act on.
@@ -142,5 +142,35 @@ mod tests {
         let ok = decode(&png).unwrap();
         assert_eq!((ok.width, ok.height, &ok.pixels[..3]), (3, 2, &[0u8, 0, 9][..]));
         assert!(decode(&png[..png.len() / 2]).unwrap_err().contains("cannot be decoded"));
+    }
+
+    fn png_of(width: u32, height: u32) -> Vec<u8> {
+        let mut png = Vec::new();
+        let im =
+            image::RgbImage::from_fn(width, height, |x, y| image::Rgb([(x * 7) as u8, (y * 5) as u8, (x ^ y) as u8]));
+        im.write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        png
+    }
+
+    proptest::proptest! {
+        /// Hostile bytes (a real PNG with bytes flipped, cut or appended) give an answer, never a panic.
+        #[test]
+        fn damaged_images_never_panic(
+            flips in proptest::collection::vec((0usize..4096, proptest::num::u8::ANY), 0..8),
+            cut in 0usize..4096,
+            w in 1u32..40,
+            h in 1u32..40,
+        ) {
+            let mut png = png_of(w, h);
+            for (at, v) in flips {
+                let n = png.len();
+                png[at % n] = v;
+            }
+            png.truncate(cut.max(8));
+            if let Ok(img) = decode(&png) {
+                let t = to_tensor(&img, 7, 5, &[], &[]);
+                proptest::prop_assert_eq!(t.len(), 3 * 7 * 5);
+            }
+        }
     }
 }
