@@ -84,6 +84,7 @@ fn oracle(
 
 async fn check(c: &Client, rng: &mut StdRng, spots: &[(f64, f64)], all: &BTreeMap<u64, pb::Place>, stage: &str) {
     let posed: Vec<&pb::Pose> = all.values().filter_map(|p| p.pose.as_ref()).collect();
+    let mut plans = std::collections::BTreeSet::new();
     for i in 0..12 {
         let center = match i % 3 {
             0 => {
@@ -121,10 +122,17 @@ async fn check(c: &Client, rng: &mut StdRng, spots: &[(f64, f64)], all: &BTreeMa
                     .unwrap();
                 let got: Vec<u64> = resp.hits.iter().map(|h| h.place_id).collect();
                 let want = oracle(all, &q, 25, Some((center, radius)), robot);
-                assert_eq!(got, want, "{stage}: center {center:?} radius {radius} robot {robot:?}");
+                assert_eq!(got, want, "{stage}: center {center:?} radius {radius} robot {robot:?} ({})", resp.plan);
+                let kind = resp.plan.split(':').next().unwrap_or_default().to_string();
+                if radius == 1000.0 {
+                    assert_eq!(kind, "filtered scan", "{stage}: a radius holding the whole map: {}", resp.plan);
+                }
+                plans.insert(kind);
             }
         }
     }
+    // Both plans answered (and equalled the oracle) at every stage.
+    assert!(plans.contains("spatial") && plans.contains("filtered scan"), "{stage}: plans used {plans:?}");
     // Without `near`, places with no pose are found like any other.
     let unposed: Vec<u64> = all.iter().filter(|(_, p)| p.pose.is_none()).map(|(id, _)| *id).collect();
     let id = unposed[rng.random_range(0..unposed.len())];
@@ -135,6 +143,7 @@ async fn check(c: &Client, rng: &mut StdRng, spots: &[(f64, f64)], all: &BTreeMa
         .unwrap();
     assert_eq!(resp.hits.iter().map(|h| h.place_id).collect::<Vec<_>>(), oracle(all, &q, 5, None, None), "{stage}");
     assert_eq!(resp.hits[0].place_id, id, "{stage}: a place without a pose is found without `near`");
+    assert!(resp.plan.starts_with("scan: all"), "{stage}: {}", resp.plan);
 }
 
 #[tokio::test]

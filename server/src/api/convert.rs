@@ -393,5 +393,6 @@ pub fn query_result_out(r: m::QueryResult) -> pb::QueryResponse {
             total_ms: r.timing.total_ms,
             encode_ms: r.timing.encode_ms,
         }),
+        plan: r.plan,
     }
 }

@@ -416,5 +416,5 @@ fn localize_one(
     let result = e.query(&map, convert::query(q)?)?;
     let place_id = if msg.add { e.add_places(&map, vec![convert::place(keyframe)])?.ids[0] } else { 0 };
     let resp = convert::query_result_out(result);
-    Ok(pb::LocalizeResponse { hits: resp.hits, place_id, timing: resp.timing })
+    Ok(pb::LocalizeResponse { hits: resp.hits, place_id, timing: resp.timing, plan: resp.plan })
 }

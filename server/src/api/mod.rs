@@ -231,7 +231,17 @@ impl Shared {
     pub fn render_metrics(&self) -> String {
         let mem = self.engine.memory_summary();
         let (images, encode_s) = self.engine.encoder_stats();
-        self.metrics.render(&[
+        let plans: Vec<(String, f64)> = self
+            .engine
+            .plan_counts()
+            .into_iter()
+            .map(|(name, n)| (format!("placedb_query_plan_{name}"), n as f64))
+            .collect();
+        let mut gauges: Vec<(&str, &str, f64)> = plans
+            .iter()
+            .map(|(name, n)| (name.as_str(), "Queries answered by this plan (QueryResponse.plan) since start.", *n))
+            .collect();
+        gauges.extend_from_slice(&[
             ("placedb_places", "Places held across all maps.", mem.places as f64),
             ("placedb_vector_bytes", "Bytes of global descriptors held in memory.", mem.vector_bytes as f64),
             (
@@ -248,7 +258,8 @@ impl Shared {
                 "Requests refused with RESOURCE_EXHAUSTED / 429 because max_concurrent_requests were in flight, since start.",
                 self.gate.refused() as f64,
             ),
-        ])
+        ]);
+        self.metrics.render(&gauges)
     }
 }
 

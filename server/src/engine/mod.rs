@@ -101,6 +101,8 @@ pub struct Engine {
     maps: RwLock<HashMap<String, Arc<LiveMap>>>,
     pool: rayon::ThreadPool,
     encoders: crate::encode::Encoders,
+    /// Queries answered per plan (`reads::Plan::NAMES`), for `/metrics`.
+    plans: [std::sync::atomic::AtomicU64; 3],
 }
 
 /// A stored place the indices can take: every global of a known channel and its length.
@@ -189,7 +191,7 @@ impl Engine {
             .build()
             .map_err(|e| StoreError::Backend(format!("cannot start query threads: {e}")))?;
         let encoders = crate::encode::Encoders::new(config.encode.clone());
-        let engine = Engine { store, config, maps: RwLock::new(maps), pool, encoders };
+        let engine = Engine { store, config, maps: RwLock::new(maps), pool, encoders, plans: Default::default() };
         engine.clear_spool_dir();
         Ok(engine)
     }
@@ -219,6 +221,12 @@ impl Engine {
         let mut infos: Vec<MapInfo> = self.live_maps().iter().map(|m| m.info()).collect();
         infos.sort_by(|a, b| a.name.cmp(&b.name));
         infos
+    }
+
+    /// Queries answered by each plan since start: (name, count).
+    pub fn plan_counts(&self) -> Vec<(&'static str, u64)> {
+        let n = |i: usize| self.plans[i].load(std::sync::atomic::Ordering::Relaxed);
+        reads::Plan::NAMES.iter().enumerate().map(|(i, name)| (*name, n(i))).collect()
     }
 
     /// Total places across maps and bytes of in-memory vectors, for metrics.

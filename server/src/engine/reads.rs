@@ -49,16 +49,55 @@ fn spatial_max_share() -> f64 {
     })
 }
 
-/// The ids a `near` filter can accept, when few enough that scanning only them pays
-/// (see [`SPATIAL_MAX_SHARE`]); `None`: scan the whole map. Either way every row then
-/// passes the whole filter, so the answer is the same.
-fn spatial_candidates(st: &super::live::MapState, filter: &crate::model::Filter) -> Option<Vec<u64>> {
-    let near = filter.near.as_ref()?;
+/// How a query finds its candidates. Every plan gives the same answer (every row it
+/// looks at passes the whole filter); they differ in how many rows they look at.
+pub(super) enum Plan {
+    /// Every row, no filter.
+    Scan,
+    /// Every row, each checked against the filter.
+    FilteredScan,
+    /// Only the places the spatial index finds within the `near` filter.
+    Spatial(Vec<u64>),
+}
+
+impl Plan {
+    pub(super) const NAMES: [&'static str; 3] = ["scan", "filtered_scan", "spatial"];
+    pub(super) fn index(&self) -> usize {
+        match self {
+            Plan::Scan => 0,
+            Plan::FilteredScan => 1,
+            Plan::Spatial(_) => 2,
+        }
+    }
+}
+
+/// The planner: the one place that picks a query's plan, with the reason in words.
+/// The spatial index pays when a `near` filter holds few places (at most
+/// [`SPATIAL_MAX_SHARE`] of the map); otherwise a scan checks the filter row by row.
+pub(super) fn plan(st: &super::live::MapState, filter: &crate::model::Filter) -> (Plan, String) {
+    let rows = st.places.len();
+    if filter.is_empty() {
+        return (Plan::Scan, format!("scan: all {rows} rows, no filter"));
+    }
+    let Some(near) = filter.near.as_ref() else {
+        return (Plan::FilteredScan, format!("filtered scan: {rows} rows, the filter checked on each"));
+    };
     let share = spatial_max_share();
     if share == 0.0 {
-        return None;
+        return (Plan::FilteredScan, format!("filtered scan: {rows} rows (the spatial index is off)"));
     }
-    st.spatial.within(near, (st.places.len() as f64 * share) as usize)
+    let cap = (rows as f64 * share) as usize;
+    match st.spatial.within(near, cap) {
+        Some(ids) => {
+            let why =
+                format!("spatial: {} places within {} m, of {rows} (at most {cap} pays)", ids.len(), near.radius_m);
+            (Plan::Spatial(ids), why)
+        }
+        None => (
+            Plan::FilteredScan,
+            format!("filtered scan: {rows} rows; more than {cap} places lie within {} m", near.radius_m),
+        ),
+    }
 }
 
 impl Engine {
@@ -130,16 +169,18 @@ impl Engine {
         let (channel, _) = live.schema.channel(&q.channel).expect("resolve checked the channel");
         let wanted = if q.rerank == Rerank::None { q.k } else { q.candidates.max(q.k) };
 
-        let hits: Vec<Hit> = {
+        let (hits, reason): (Vec<Hit>, String) = {
             let st = live.read();
             let eligible = |id: u64| st.places.get(&id).is_some_and(|m| q.filter.accepts(&m.key(), q.stamp_ns));
             let index = &st.indices[channel];
-            let found = match spatial_candidates(&st, &q.filter) {
-                Some(ids) => index.search_among(&q.vector, wanted, &ids, &eligible),
-                None if q.filter.is_empty() => self.pool.install(|| index.search(&q.vector, wanted, &|_| true)),
-                None => self.pool.install(|| index.search(&q.vector, wanted, &eligible)),
+            let (chosen, why) = plan(&st, &q.filter);
+            self.plans[chosen.index()].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let found = match chosen {
+                Plan::Spatial(ids) => index.search_among(&q.vector, wanted, &ids, &eligible),
+                Plan::Scan => self.pool.install(|| index.search(&q.vector, wanted, &|_| true)),
+                Plan::FilteredScan => self.pool.install(|| index.search(&q.vector, wanted, &eligible)),
             };
-            found
+            let hits = found
                 .into_iter()
                 .filter_map(|nb| {
                     let m = st.places.get(&nb.id)?;
@@ -154,7 +195,8 @@ impl Engine {
                         ..Hit::default()
                     })
                 })
-                .collect()
+                .collect();
+            (hits, why)
         };
         let retrieved = Instant::now();
 
@@ -176,6 +218,7 @@ impl Engine {
                 total_ms: (done - started).as_secs_f64() * 1e3,
                 encode_ms,
             },
+            plan: reason,
         })
     }
 }

@@ -423,6 +423,8 @@ pub struct Timing {
 pub struct QueryResult {
     pub hits: Vec<Hit>,
     pub timing: Timing,
+    /// The planner's choice and its reason, for the client and the logs.
+    pub plan: String,
 }
 
 /// A map's identity and counters, as reported to clients.

@@ -450,12 +450,14 @@ class Timing(_message.Message):
     def __init__(self, retrieve_ms: _Optional[float] = ..., rerank_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ...) -> None: ...
 
 class QueryResponse(_message.Message):
-    __slots__ = ("hits", "timing")
+    __slots__ = ("hits", "timing", "plan")
     HITS_FIELD_NUMBER: _ClassVar[int]
     TIMING_FIELD_NUMBER: _ClassVar[int]
+    PLAN_FIELD_NUMBER: _ClassVar[int]
     hits: _containers.RepeatedCompositeFieldContainer[Hit]
     timing: Timing
-    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ...) -> None: ...
+    plan: str
+    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., plan: _Optional[str] = ...) -> None: ...
 
 class WatchRequest(_message.Message):
     __slots__ = ("map", "after_seq", "omit_local_features", "robots", "uid")
@@ -492,14 +494,16 @@ class LocalizeRequest(_message.Message):
     def __init__(self, keyframe: _Optional[_Union[Place, _Mapping]] = ..., query: _Optional[_Union[QueryRequest, _Mapping]] = ..., add: _Optional[bool] = ...) -> None: ...
 
 class LocalizeResponse(_message.Message):
-    __slots__ = ("hits", "place_id", "timing")
+    __slots__ = ("hits", "place_id", "timing", "plan")
     HITS_FIELD_NUMBER: _ClassVar[int]
     PLACE_ID_FIELD_NUMBER: _ClassVar[int]
     TIMING_FIELD_NUMBER: _ClassVar[int]
+    PLAN_FIELD_NUMBER: _ClassVar[int]
     hits: _containers.RepeatedCompositeFieldContainer[Hit]
     place_id: int
     timing: Timing
-    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., place_id: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ...) -> None: ...
+    plan: str
+    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., place_id: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., plan: _Optional[str] = ...) -> None: ...
 
 class ExportMapRequest(_message.Message):
     __slots__ = ("map",)

@@ -98,7 +98,7 @@ fn infinite_distances_are_proto3_json_strings() {
     let hit = |d: f32| pb::Hit { place_id: 1, global_distance: d, score: -d, ..Default::default() };
     let mut h = hit(f32::INFINITY);
     h.homography = vec![1.0, f64::NAN, f64::NEG_INFINITY];
-    let r = pb::QueryResponse { hits: vec![hit(0.5), h], timing: None };
+    let r = pb::QueryResponse { hits: vec![hit(0.5), h], timing: None, plan: String::new() };
     let v = handlers::query_json(&r);
     assert_eq!(v["hits"][0], json!({"place_id": "1", "global_distance": 0.5, "score": -0.5}));
     assert_eq!(v["hits"][1]["global_distance"], "Infinity");
