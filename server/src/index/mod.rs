@@ -6,6 +6,7 @@
 //! [`spatial`] is that k-d tree: it preselects the rows a `near` filter can accept, and
 //! [`FlatIndex::search_among`] scans only those.
 
+pub mod half;
 pub mod spatial;
 
 use crate::model::Metric;
@@ -15,6 +16,34 @@ use std::collections::{BinaryHeap, HashMap};
 
 /// Rows scanned per parallel task; below this a single thread is faster than the split.
 const PAR_CHUNK_ROWS: usize = 8192;
+/// Below this many rows the f32 scan is as fast as the f16 one and its rescoring.
+const HALF_MIN_ROWS: usize = 4096;
+
+/// Whether indices keep f16 rows for the fast exact scan: where the CPU has the kernel,
+/// unless `PLACEDB_EXACT_F16=0` (the A/B switch; answers are the same either way).
+fn half_enabled() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| half::supported() && std::env::var("PLACEDB_EXACT_F16").map_or(true, |v| v != "0"))
+}
+
+/// One chunk's first pass of the f16 scan: its k smallest upper bounds, and the rows
+/// kept with their lower bounds.
+type Pass = (Vec<Bound>, Vec<(usize, f32)>);
+
+/// An f32 kept in a max-heap by value.
+#[derive(PartialEq)]
+struct Bound(f32);
+impl Eq for Bound {}
+impl PartialOrd for Bound {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Bound {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.0.total_cmp(&o.0)
+    }
+}
 
 /// One channel's vectors, stored ready for comparison (COSINE rows are L2-normalised).
 #[derive(Debug)]
@@ -24,6 +53,8 @@ pub struct FlatIndex {
     ids: Vec<u64>,
     data: Vec<f32>,
     row_of: HashMap<u64, usize>,
+    /// f16 copies of `data` for the fast exact scan (`half.rs`), when enabled.
+    half: Option<half::HalfRows>,
 }
 
 /// A neighbour: place id and distance (smaller is closer for every metric).
@@ -132,7 +163,8 @@ pub fn normalize(v: &mut [f32]) {
 
 impl FlatIndex {
     pub fn new(dim: usize, metric: Metric) -> Self {
-        FlatIndex { dim, metric, ids: Vec::new(), data: Vec::new(), row_of: HashMap::new() }
+        let half = half_enabled().then(|| half::HalfRows::new(dim));
+        FlatIndex { dim, metric, ids: Vec::new(), data: Vec::new(), row_of: HashMap::new(), half }
     }
 
     pub fn len(&self) -> usize {
@@ -151,11 +183,19 @@ impl FlatIndex {
             normalize(&mut row);
         }
         match self.row_of.get(&id) {
-            Some(&r) => self.data[r * self.dim..(r + 1) * self.dim].copy_from_slice(&row),
+            Some(&r) => {
+                self.data[r * self.dim..(r + 1) * self.dim].copy_from_slice(&row);
+                if let Some(h) = &mut self.half {
+                    h.set(r, &row);
+                }
+            }
             None => {
                 self.row_of.insert(id, self.ids.len());
                 self.ids.push(id);
                 self.data.extend_from_slice(&row);
+                if let Some(h) = &mut self.half {
+                    h.push(&row);
+                }
             }
         }
     }
@@ -172,6 +212,9 @@ impl FlatIndex {
         }
         self.ids.pop();
         self.data.truncate(last * self.dim);
+        if let Some(h) = &mut self.half {
+            h.swap_remove(r);
+        }
         true
     }
 
@@ -231,6 +274,9 @@ impl FlatIndex {
             return Vec::new();
         }
         let q = self.prepare(query);
+        if let Some(h) = self.half.as_ref().filter(|_| self.len() >= HALF_MIN_ROWS) {
+            return self.finish(self.search_half(h, &q, k, eligible));
+        }
         let scan = |start: usize, end: usize| {
             let mut top = TopK::new(k);
             for r in start..end {
@@ -258,9 +304,106 @@ impl FlatIndex {
         self.finish(best)
     }
 
-    /// Bytes held by the vectors (for stats and memory reports).
+    /// Bytes held by the vectors (for stats and memory reports), f16 copies included.
     pub fn vector_bytes(&self) -> usize {
-        self.data.len() * std::mem::size_of::<f32>()
+        self.data.len() * std::mem::size_of::<f32>() + self.half.as_ref().map_or(0, half::HalfRows::bytes)
+    }
+
+    /// Bounds `[lo, hi]` on the distance the f32 scan computes for row `r`, from its f16
+    /// copy: the ranking distance is affine in `⟨q, x⟩` (COSINE `1 − ⟨q, x⟩`, INNER_PRODUCT
+    /// `−⟨q, x⟩`, L2 `‖q‖² + ‖x‖² − 2⟨q, x⟩`), and `dot_bound` bounds the dot product.
+    #[inline]
+    fn distance_bounds(&self, h: &half::HalfRows, r: usize, q: &[f32], q_norm: f32, q_sq: f32) -> (f32, f32) {
+        const U: f32 = 1.0 / 16_777_216.0;
+        let (a, b) = h.dot_bound(r, q, q_norm);
+        match self.metric {
+            Metric::Cosine | Metric::InnerProduct => {
+                let base = if self.metric == Metric::Cosine { 1.0 } else { 0.0 };
+                let pad = 4.0 * U * (base + a.abs() + b);
+                (base - a - b - pad, base - a + b + pad)
+            }
+            Metric::L2 => {
+                // ‖x‖ is stored rounded up by a few ulps; its lower bound comes off that.
+                let x_hi = h.norm(r) * h.norm(r);
+                let x_lo = x_hi * (1.0 - 1e-5);
+                let gamma = 2.0 * (self.dim as f32 + 4.0) * U;
+                let pad = 4.0 * U * (q_sq + x_hi + 2.0 * (a.abs() + b));
+                let lo = ((q_sq * (1.0 - 1e-6) + x_lo - 2.0 * (a + b) - pad) * (1.0 - gamma)).max(0.0);
+                let hi = (q_sq * (1.0 + 1e-6) + x_hi - 2.0 * (a - b) + pad) * (1.0 + gamma);
+                (lo, hi)
+            }
+        }
+    }
+
+    /// The exact top-k from the f16 rows: pass one keeps each row whose lower bound is
+    /// within the k-th smallest upper bound seen (no row of the true top-k can fail that),
+    /// pass two rescores the kept rows in f32 with the same `distance` and order as the
+    /// f32 scan, so the answer is identical.
+    fn search_half(
+        &self,
+        h: &half::HalfRows,
+        q: &[f32],
+        k: usize,
+        eligible: &(dyn Fn(u64) -> bool + Sync),
+    ) -> Vec<Neighbor> {
+        let q_sq64 = q.iter().map(|x| f64::from(*x) * f64::from(*x)).sum::<f64>();
+        let (q_norm, q_sq) = ((q_sq64.sqrt() * (1.0 + 1e-6)) as f32, q_sq64 as f32);
+        let pass = |start: usize, end: usize| {
+            let mut uppers: BinaryHeap<Bound> = BinaryHeap::with_capacity(k + 1);
+            let mut kept: Vec<(usize, f32)> = Vec::new();
+            let threshold = |u: &BinaryHeap<Bound>| {
+                if u.len() < k {
+                    f32::INFINITY
+                } else {
+                    u.peek().map_or(f32::INFINITY, |b| b.0)
+                }
+            };
+            for r in start..end {
+                if !eligible(self.ids[r]) {
+                    continue;
+                }
+                let (lo, hi) = self.distance_bounds(h, r, q, q_norm, q_sq);
+                if lo > threshold(&uppers) {
+                    continue;
+                }
+                uppers.push(Bound(hi));
+                if uppers.len() > k {
+                    uppers.pop();
+                }
+                kept.push((r, lo));
+                if kept.len() >= 8 * k + 1024 {
+                    let t = threshold(&uppers);
+                    kept.retain(|(_, lo)| *lo <= t);
+                }
+            }
+            (uppers.into_vec(), kept)
+        };
+        let n = self.len();
+        let parts: Vec<Pass> = if n <= PAR_CHUNK_ROWS {
+            vec![pass(0, n)]
+        } else {
+            (0..n.div_ceil(PAR_CHUNK_ROWS))
+                .into_par_iter()
+                .map(|c| pass(c * PAR_CHUNK_ROWS, ((c + 1) * PAR_CHUNK_ROWS).min(n)))
+                .collect()
+        };
+        let mut uppers: Vec<f32> = parts.iter().flat_map(|(u, _)| u.iter().map(|b| b.0)).collect();
+        let t = if uppers.len() < k { f32::INFINITY } else { *uppers.select_nth_unstable_by(k - 1, f32::total_cmp).1 };
+        let mut top = TopK::new(k);
+        for (r, lo) in parts.into_iter().flat_map(|(_, kept)| kept) {
+            if lo <= t {
+                let id = self.ids[r];
+                top.push(Neighbor { id, distance: self.distance(q, &self.data[r * self.dim..(r + 1) * self.dim]) });
+            }
+        }
+        top.into_sorted()
+    }
+
+    /// The f32 scan even where f16 rows exist (tests compare the two).
+    #[cfg(test)]
+    fn search_f32_only(&self, query: &[f32], k: usize, eligible: &(dyn Fn(u64) -> bool + Sync)) -> Vec<Neighbor> {
+        let ids: Vec<u64> = self.ids.clone();
+        self.search_among(query, k, &ids, eligible)
     }
 }
 
@@ -349,6 +492,55 @@ mod tests {
         // Only odd ids above 4: a post-filter of the top-3 would return just [5].
         let ids: Vec<u64> = idx.search(&[1.0, 1.0], 3, &|id| id > 4).iter().map(|n| n.id).collect();
         assert_eq!(ids, vec![5, 9, 7]);
+    }
+
+    /// Rows that make the f16 bounds work hard: tight clusters, exact duplicates (ties
+    /// broken by id), magnitudes from 1e-3 to 1e3 (L2, inner product).
+    fn hard_rows(rng: &mut StdRng, n: usize, dim: usize) -> Vec<(u64, Vec<f32>)> {
+        let centres: Vec<Vec<f32>> = (0..20).map(|_| (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
+        (0..n as u64)
+            .map(|i| {
+                let c = &centres[(i % 20) as usize];
+                let scale = 10f32.powi((i % 7) as i32 - 3);
+                let v = match i % 5 {
+                    0 => c.clone(),
+                    _ => c.iter().map(|x| x + rng.random_range(-0.01..0.01)).collect(),
+                };
+                (i * 2 + 1, v.into_iter().map(|x| x * scale).collect())
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_f16_scan_answers_exactly_what_the_f32_scan_does() {
+        if !half_enabled() {
+            eprintln!("SKIPPED: this CPU has no AVX2/FMA/F16C, the f16 scan is off");
+            return;
+        }
+        let mut rng = StdRng::seed_from_u64(23);
+        for (n, dim) in [(5000usize, 7usize), (20_000, 64), (12_000, 256)] {
+            let rows = hard_rows(&mut rng, n, dim);
+            for metric in [Metric::L2, Metric::Cosine, Metric::InnerProduct] {
+                let mut idx = FlatIndex::new(dim, metric);
+                rows.iter().for_each(|(id, v)| idx.insert(*id, v));
+                // Replacing and removing keep the f16 copies in step.
+                idx.insert(rows[3].0, &rows[4].1);
+                idx.remove(rows[10].0);
+                assert!(idx.half.is_some() && idx.len() >= HALF_MIN_ROWS);
+                for k in [1usize, 25, 300] {
+                    let q: Vec<f32> = match k {
+                        1 => rows[rng.random_range(0..n)].1.clone(),
+                        _ => rows[rng.random_range(0..n)].1.iter().map(|x| x + rng.random_range(-0.05..0.05)).collect(),
+                    };
+                    let odd = |id: u64| id % 4 == 1;
+                    for filter in [&(|_| true) as &(dyn Fn(u64) -> bool + Sync), &odd] {
+                        let fast = idx.search(&q, k, filter);
+                        let exact = idx.search_f32_only(&q, k, filter);
+                        assert_eq!(fast, exact, "{metric:?} n {n} dim {dim} k {k}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
