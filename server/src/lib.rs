@@ -86,6 +86,16 @@ pub async fn serve(
         );
     }
     let engine = Arc::new(engine);
+    if engine.store_is_shared() {
+        // Other nodes write this store too: follow their changes (woken by NOTIFY, at
+        // least once a second).
+        let follower = engine.clone();
+        std::thread::Builder::new()
+            .name("placedb-follow".into())
+            .spawn(move || follower.follow(std::time::Duration::from_secs(1)))
+            .map_err(|e| ServeError::Runtime(format!("cannot start the follower thread: {e}")))?;
+        tracing::info!("shared store: following other nodes' changes");
+    }
     // Age-based log retention runs once a minute (count-based runs with the writes).
     let trimmer = {
         let engine = engine.clone();

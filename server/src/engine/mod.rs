@@ -8,6 +8,7 @@
 //! sees either all of a batch or none of it.
 
 mod events;
+mod follow;
 mod images;
 mod live;
 mod reads;
@@ -123,6 +124,47 @@ fn now_ns() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64)
 }
 
+/// A stored map loaded into memory: every place indexed (or quarantined, as `config`
+/// says), the id counter reconciled with the ids found.
+fn load_map(store: &dyn Store, config: &EngineConfig, stored: crate::store::StoredMap) -> Result<LiveMap> {
+    let live = LiveMap::new(stored);
+    {
+        let mut st = live.write();
+        let mut bad = None;
+        store.for_each_place(&live.name, &mut |id, p| {
+            let checked = p.and_then(|p| match check_stored(&live.schema, &p) {
+                Ok(()) => Ok(p),
+                Err(reason) => {
+                    Err(StoreError::Corrupt { map: live.name.clone(), key: format!("place {id}"), reason })
+                }
+            });
+            match checked {
+                Ok(p) => st.index_place(&live.schema, &p),
+                Err(e) if config.quarantine_corrupt && matches!(e, StoreError::Corrupt { .. }) => {
+                    tracing::error!(map = live.name, id, error = %e, "quarantined: not indexed, delete it or restore it from a snapshot");
+                    st.quarantined.insert(id);
+                }
+                Err(e) => drop(bad.get_or_insert(e)),
+            }
+        })?;
+        if let Some(mut e) = bad {
+            // Refuse clearly rather than index a vector that would misalign the matrix.
+            if let StoreError::Corrupt { reason, .. } = &mut e {
+                reason.push_str(" (start with --quarantine-corrupt to set such records aside and serve the rest)");
+            }
+            return Err(e.into());
+        }
+        // The counter must be above every stored id, whatever wrote them.
+        let max_id = st.places.keys().chain(&st.quarantined).max().copied().unwrap_or(0);
+        if st.next_id <= max_id {
+            tracing::warn!(map = live.name, next_id = st.next_id, max_id, "next id raised above the largest stored id");
+            st.next_id = max_id + 1;
+        }
+        st.spatial.rebuild_now();
+    }
+    Ok(live)
+}
+
 impl Engine {
     /// Loads every map from the store and rebuilds its in-memory indices.
     pub fn open(store: Arc<dyn Store>, config: EngineConfig) -> Result<Engine> {
@@ -130,49 +172,8 @@ impl Engine {
         let mut maps = HashMap::new();
         let mut total = 0usize;
         for stored in store.maps()? {
-            let live = LiveMap::new(stored);
-            {
-                let mut st = live.write();
-                let mut bad = None;
-                store.for_each_place(&live.name, &mut |id, p| {
-                    let checked = p.and_then(|p| match check_stored(&live.schema, &p) {
-                        Ok(()) => Ok(p),
-                        Err(reason) => {
-                            Err(StoreError::Corrupt { map: live.name.clone(), key: format!("place {id}"), reason })
-                        }
-                    });
-                    match checked {
-                        Ok(p) => st.index_place(&live.schema, &p),
-                        Err(e) if config.quarantine_corrupt && matches!(e, StoreError::Corrupt { .. }) => {
-                            tracing::error!(map = live.name, id, error = %e, "quarantined: not indexed, delete it or restore it from a snapshot");
-                            st.quarantined.insert(id);
-                        }
-                        Err(e) => drop(bad.get_or_insert(e)),
-                    }
-                })?;
-                if let Some(mut e) = bad {
-                    // Refuse clearly rather than index a vector that would misalign the matrix.
-                    if let StoreError::Corrupt { reason, .. } = &mut e {
-                        reason.push_str(
-                            " (start with --quarantine-corrupt to set such records aside and serve the rest)",
-                        );
-                    }
-                    return Err(e.into());
-                }
-                // The counter must be above every stored id, whatever wrote them.
-                let max_id = st.places.keys().chain(&st.quarantined).max().copied().unwrap_or(0);
-                if st.next_id <= max_id {
-                    tracing::warn!(
-                        map = live.name,
-                        next_id = st.next_id,
-                        max_id,
-                        "next id raised above the largest stored id"
-                    );
-                    st.next_id = max_id + 1;
-                }
-                st.spatial.rebuild_now();
-                total += st.places.len();
-            }
+            let live = load_map(&*store, &config, stored)?;
+            total += live.read().places.len();
             maps.insert(live.name.clone(), Arc::new(live));
         }
         tracing::info!(

@@ -6,7 +6,7 @@
 use super::live::LiveMap;
 use super::{now_ns, Engine, Error, Result};
 use crate::model::{validate_map_name, EventKind, Invalid, MapInfo, MapSchema, Place, PlaceSelector};
-use crate::store::{Commit, Event, StoredMap};
+use crate::store::{Commit, Event, StoreError, StoredMap};
 use std::collections::HashSet;
 use std::sync::Arc;
 
@@ -102,6 +102,27 @@ impl Engine {
             return Err(Invalid::new("places", "the batch is empty").into());
         }
         self.encode_places(&live.schema, "places", &mut places)?;
+        if !self.store.shared() {
+            return self.add_batch(&live, map, places);
+        }
+        self.retrying(&live, || self.add_batch(&live, map, places.clone()))
+    }
+
+    /// Runs a write again after catching up when another node wrote the map first (a
+    /// shared store's `Conflict`): ids and seqs are then chosen afresh, and an explicit id
+    /// the other node took is refused as ALREADY_EXISTS.
+    fn retrying<T>(&self, live: &Arc<LiveMap>, mut write: impl FnMut() -> Result<T>) -> Result<T> {
+        const ATTEMPTS: usize = 16;
+        for _ in 1..ATTEMPTS {
+            match write() {
+                Err(Error::Store(StoreError::Conflict(_))) => self.catch_up_map(live)?,
+                done => return done,
+            }
+        }
+        write()
+    }
+
+    fn add_batch(&self, live: &Arc<LiveMap>, map: &str, mut places: Vec<Place>) -> Result<Added> {
         for (i, p) in places.iter().enumerate() {
             live.schema.validate_place(&format!("places[{i}]"), p, &self.config.limits)?;
         }
@@ -201,6 +222,10 @@ impl Engine {
     /// With `owner`, every existing id must belong to that robot, or nothing is deleted.
     pub fn delete_places(&self, map: &str, ids: &[u64], owner: Option<&str>) -> Result<Deleted> {
         let live = self.map(map)?;
+        self.retrying(&live, || self.delete_ids(&live, ids, owner))
+    }
+
+    fn delete_ids(&self, live: &Arc<LiveMap>, ids: &[u64], owner: Option<&str>) -> Result<Deleted> {
         let writer = live.lock_writer();
         let existing = {
             let st = live.read();
@@ -237,6 +262,10 @@ impl Engine {
             .into());
         }
         let live = self.map(map)?;
+        self.retrying(&live, || self.delete_selected(&live, sel))
+    }
+
+    fn delete_selected(&self, live: &Arc<LiveMap>, sel: &PlaceSelector) -> Result<Deleted> {
         let writer = live.lock_writer();
         let existing = {
             let st = live.read();

@@ -30,6 +30,9 @@ pub enum StoreError {
     Backend(String),
     #[error("corrupt record {key} in map {map:?}: {reason}")]
     Corrupt { map: String, key: String, reason: String },
+    /// Another node wrote the map first (a shared store): catch up and try again.
+    #[error("map {0:?} was changed by another node")]
+    Conflict(String),
 }
 
 pub type Result<T> = std::result::Result<T, StoreError>;
@@ -159,6 +162,21 @@ pub trait Store: Send + Sync {
     fn robots(&self, map: &str) -> Result<Vec<StoredRobot>>;
     /// Revokes a robot durably; `false` if there was none.
     fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool>;
+    /// Whether other processes write this store too (several nodes on one PostgreSQL):
+    /// the engine then follows their changes, and `stage` answers `Conflict` when the
+    /// map's log moved on since this node last looked.
+    fn shared(&self) -> bool {
+        false
+    }
+    /// Every visible map with its counters, for a node following others (unlike `maps`,
+    /// it never drops an unfinished import: another node may be running it).
+    fn heads(&self) -> Result<Vec<StoredMap>> {
+        self.maps()
+    }
+    /// Returns when another node may have changed something, or after `timeout`.
+    fn wait_for_change(&self, timeout: std::time::Duration) {
+        std::thread::sleep(timeout)
+    }
 }
 
 /// Which backend `--store` names: an embedded one, or a PostgreSQL URL.

@@ -38,7 +38,8 @@ use super::records::{EventRecord, LocalRecord, MapRecord, PlaceRecord, RobotReco
 use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use pool::{be, Conn, Mode, PgResult, Pool, Session, SNAPSHOT};
-use postgres::{Config, Row};
+use postgres::fallible_iterator::FallibleIterator;
+use postgres::{Config, NoTls, Row};
 use prost::Message;
 use std::cell::RefCell;
 use std::time::Duration;
@@ -64,7 +65,9 @@ const PAGE_PLACES_LOCAL: &str = "SELECT p.id, p.record, l.record FROM places p J
 const ROBOTS: &str = "SELECT r.record FROM robots r JOIN maps m ON m.uid = r.map_uid WHERE m.name = $1 \
      ORDER BY r.robot_id COLLATE \"C\"";
 /// The map row, locked: writers of one map (on any node) go one at a time.
-const LOCK_MAP: &str = "SELECT uid FROM maps WHERE name = $1 FOR UPDATE";
+const LOCK_MAP: &str = "SELECT uid, last_seq, importing FROM maps WHERE name = $1 FOR UPDATE";
+/// The channel a commit notifies (payload: the map's name), for nodes that follow.
+const CHANNEL: &str = "placedb_changes";
 
 fn corrupt(map: &str, key: impl std::fmt::Display, reason: impl std::fmt::Display) -> StoreError {
     StoreError::Corrupt { map: map.to_string(), key: key.to_string(), reason: reason.to_string() }
@@ -155,6 +158,10 @@ fn walk(
 
 pub struct PostgresStore {
     pool: Pool,
+    /// How to reach the database again, for the `LISTEN` connection.
+    config: Config,
+    /// A connection of its own that `LISTEN`s on [`CHANNEL`]; made on first wait.
+    listener: std::sync::Mutex<Option<postgres::Client>>,
 }
 
 impl PostgresStore {
@@ -167,7 +174,8 @@ impl PostgresStore {
             config.connect_timeout(Duration::from_secs(10));
         }
         config.application_name("placedb");
-        let store = PostgresStore { pool: Pool::new(config, max) };
+        let store =
+            PostgresStore { pool: Pool::new(config.clone(), max), config, listener: std::sync::Mutex::new(None) };
         store.pool.run_r(Mode::Write, schema::migrate)?;
         Ok(store)
     }
@@ -277,6 +285,14 @@ impl Store for PostgresStore {
         self.pool.run_r(Mode::Write, |s| {
             let Some(row) = s.query_opt(LOCK_MAP, &[&map])? else { return Ok(Err(no_map(map))) };
             let uid: i64 = row.get(0);
+            // Under the row lock: the log must continue where this node saw it end, or
+            // another node wrote in between (its ids and seqs may be the ones we chose).
+            let (stored_seq, importing): (i64, bool) = (row.get(1), row.get(2));
+            if let Some(first) = c.events.first() {
+                if !importing && stored_seq as u64 + 1 != first.seq {
+                    return Ok(Err(StoreError::Conflict(map.to_string())));
+                }
+            }
             if !ids.is_empty() {
                 s.execute(
                     "INSERT INTO places (map_uid, id, seq, record) SELECT $1::int8, * FROM unnest($2::int8[], $3::int8[], $4::bytea[]) \
@@ -320,9 +336,11 @@ impl Store for PostgresStore {
                 )?;
             }
             s.execute(
-                "UPDATE maps SET next_id = $2, last_seq = $3, bytes = greatest(bytes + $4, 0) WHERE uid = $1",
+                "UPDATE maps SET next_id = greatest(next_id, $2), last_seq = $3, bytes = greatest(bytes + $4, 0) WHERE uid = $1",
                 &[&uid, &sql_u64(c.next_id), &sql_u64(c.last_seq), &(delta - freed)],
             )?;
+            // Delivered at commit, to every node listening.
+            s.execute("SELECT pg_notify($1, $2)", &[&CHANNEL, &map])?;
             Ok(Ok(()))
         })
     }
@@ -443,6 +461,48 @@ impl Store for PostgresStore {
             )
         })?;
         Ok(n == 1)
+    }
+
+    fn shared(&self) -> bool {
+        true
+    }
+
+    fn heads(&self) -> Result<Vec<StoredMap>> {
+        let rows = self.pool.run(Mode::Read, |s| s.query(MAPS, &[]))?;
+        let maps = rows.iter().map(stored_map).collect::<Result<Vec<_>>>()?;
+        Ok(maps.into_iter().filter(|m| !m.importing).collect())
+    }
+
+    /// A notification, a dropped connection (it is made again next time) or the timeout:
+    /// whichever comes first. The caller re-reads the heads after each, so a lost
+    /// notification only delays a change by one timeout.
+    fn wait_for_change(&self, timeout: Duration) {
+        let mut slot = self.listener.lock().unwrap_or_else(|e| e.into_inner());
+        if slot.is_none() {
+            match self.config.connect(NoTls).and_then(|mut c| c.batch_execute(&format!("LISTEN {CHANNEL}")).map(|_| c))
+            {
+                Ok(c) => *slot = Some(c),
+                Err(e) => {
+                    tracing::warn!(error = %e, "cannot LISTEN for other nodes' changes; polling");
+                    drop(slot);
+                    std::thread::sleep(timeout);
+                    return;
+                }
+            }
+        }
+        let failed = {
+            let mut n = slot.as_mut().expect("set above").notifications();
+            let first = n.timeout_iter(timeout).next().err();
+            if first.is_none() {
+                // Drain what else arrived: one catch-up covers them all.
+                while let Ok(Some(_)) = n.iter().next() {}
+            }
+            first
+        };
+        if let Some(e) = failed {
+            tracing::warn!(error = %e, "the LISTEN connection failed; making it again");
+            *slot = None;
+        }
     }
 }
 

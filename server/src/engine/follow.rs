@@ -1,0 +1,119 @@
+//! Several nodes on one shared store (PostgreSQL): each keeps its own indices and follows
+//! the others' changes from the maps' event logs, woken by the store's notifications and
+//! reading by seq, so a lost notification only delays a change (the next wake-up, at most
+//! a second later, reads it). Maps created, deleted or created again elsewhere are picked
+//! up from the catalog. Applied changes are published like local ones, so `Watch` on any
+//! node streams every node's changes in seq order.
+
+use super::live::LiveMap;
+use super::{load_map, Engine, Result};
+use crate::model::EventKind;
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Events read per round trip while catching up.
+const PAGE: usize = 1024;
+
+impl Engine {
+    /// Whether other nodes may write the same store (see [`Engine::follow`]).
+    pub fn store_is_shared(&self) -> bool {
+        self.store.shared()
+    }
+
+    /// Brings this node up to the store: maps new elsewhere loaded, maps gone elsewhere
+    /// dropped, and every other node's changes applied in seq order. Returns how many
+    /// changes it applied.
+    pub fn catch_up(&self) -> Result<u64> {
+        let heads: HashMap<String, crate::store::StoredMap> =
+            self.store.heads()?.into_iter().map(|m| (m.name.clone(), m)).collect();
+        for live in self.live_maps() {
+            match heads.get(&live.name) {
+                Some(h) if h.uid == live.uid => {}
+                // Deleted (or deleted and created again) by another node.
+                _ => {
+                    live.write().deleted = true;
+                    let mut maps = self.maps.write().unwrap_or_else(|e| e.into_inner());
+                    if maps.get(&live.name).is_some_and(|m| Arc::ptr_eq(m, &live)) {
+                        maps.remove(&live.name);
+                    }
+                }
+            }
+        }
+        let mut applied = 0;
+        for (name, head) in heads {
+            let known = self.maps.read().unwrap_or_else(|e| e.into_inner()).get(&name).cloned();
+            match known {
+                Some(live) if head.last_seq > live.read().last_seq => {
+                    let _writer = live.lock_writer();
+                    applied += self.apply_remote(&live, head.next_id)?;
+                }
+                Some(_) => {}
+                None => {
+                    let live = Arc::new(load_map(&*self.store, &self.config, head)?);
+                    tracing::info!(map = name, places = live.read().places.len(), "map created by another node");
+                    self.maps.write().unwrap_or_else(|e| e.into_inner()).entry(name).or_insert(live);
+                }
+            }
+        }
+        Ok(applied)
+    }
+
+    /// Catches one map up (a writer whose stage met `Conflict` calls this, then retries).
+    pub(super) fn catch_up_map(&self, live: &Arc<LiveMap>) -> Result<()> {
+        let _writer = live.lock_writer();
+        let next_id = self.store.heads()?.into_iter().find(|m| m.uid == live.uid).map_or(0, |m| m.next_id);
+        self.apply_remote(live, next_id)?;
+        Ok(())
+    }
+
+    /// Applies the log after this node's last seq; the caller holds the writer lock, so
+    /// no local write interleaves.
+    fn apply_remote(&self, live: &Arc<LiveMap>, next_id: u64) -> Result<u64> {
+        let mut applied = 0u64;
+        loop {
+            let after = live.read().last_seq;
+            let events = self.store.events(&live.name, after, PAGE)?;
+            if events.is_empty() {
+                break;
+            }
+            for e in events {
+                let place = match e.kind {
+                    EventKind::Added => self.store.get_place(&live.name, e.place_id, false)?,
+                    EventKind::Deleted => None,
+                };
+                {
+                    let mut st = live.write();
+                    st.unindex_place(e.place_id);
+                    // A place deleted again later is gone from the store: nothing to index.
+                    if let Some(p) = place.filter(|p| p.seq == e.seq) {
+                        st.index_place(&live.schema, &p);
+                    }
+                    st.next_id = st.next_id.max(e.place_id + 1);
+                    st.last_seq = e.seq;
+                    st.durable_seq = e.seq;
+                }
+                drop(live.events.send(e));
+                applied += 1;
+            }
+        }
+        let mut st = live.write();
+        st.next_id = st.next_id.max(next_id);
+        drop(st);
+        live.spatial_upkeep(&self.pool);
+        Ok(applied)
+    }
+
+    /// Follows the other nodes until the process ends: waits for a notification (at most
+    /// `poll`), then catches up. Errors are logged and retried; they never stop it.
+    pub fn follow(self: Arc<Self>, poll: Duration) {
+        loop {
+            self.store.wait_for_change(poll);
+            match self.catch_up() {
+                Ok(0) => {}
+                Ok(n) => tracing::debug!(changes = n, "applied other nodes' changes"),
+                Err(e) => tracing::warn!(error = %e, "catching up with other nodes failed; retrying"),
+            }
+        }
+    }
+}

@@ -1,0 +1,171 @@
+//! Several `placedb` processes on one PostgreSQL (`--store postgres://…`): a place added
+//! on one node is found on the other, `Watch` on either streams both nodes' changes in
+//! seq order and resumes on the other node, and the same explicit id added on two nodes
+//! at once is taken once. Runs when `PLACEDB_TEST_POSTGRES` is set (a fresh database per
+//! test); says SKIPPED otherwise.
+//!
+//! Waiting for the other node polls its state with a deadline (a bound on a hang, not a
+//! timing assertion): how fresh a follower is depends on the machine.
+
+use placedb_client::{pb, Client};
+use placedb_tests::{random_place, schema, Server};
+use rand::{rngs::StdRng, SeedableRng};
+use std::time::{Duration, Instant};
+use tokio_stream::StreamExt;
+
+/// A database of its own on the test server, dropped with this value.
+struct Db {
+    admin: String,
+    name: String,
+    url: String,
+}
+
+impl Db {
+    fn new() -> Option<Db> {
+        let Ok(admin) = std::env::var("PLACEDB_TEST_POSTGRES") else {
+            eprintln!("SKIPPED: set PLACEDB_TEST_POSTGRES=postgres://USER@HOST:PORT/DB to run the multi-node tests");
+            return None;
+        };
+        let name = format!("placedb_nodes_{:016x}", rand::random::<u64>());
+        sql(&admin, format!("CREATE DATABASE {name}"));
+        let base = admin.split('?').next().unwrap();
+        let url = format!("{}/{name}", &base[..base.rfind('/').expect("a URL ending in /DB")]);
+        Some(Db { admin, name, url })
+    }
+}
+
+impl Drop for Db {
+    fn drop(&mut self) {
+        sql(&self.admin, format!("DROP DATABASE IF EXISTS {} WITH (FORCE)", self.name));
+    }
+}
+
+fn sql(url: &str, stmt: String) {
+    let url = url.to_string();
+    std::thread::spawn(move || {
+        let mut c = postgres::Client::connect(&url, postgres::NoTls).expect("connect to PLACEDB_TEST_POSTGRES");
+        c.batch_execute(&stmt).unwrap_or_else(|e| panic!("{stmt}: {e}"));
+    })
+    .join()
+    .unwrap();
+}
+
+async fn two_nodes(db: &Db) -> (Server, Server) {
+    let a = Server::start_with(&["--store", &db.url]).await;
+    let b = Server::start_with(&["--store", &db.url]).await;
+    (a, b)
+}
+
+/// Waits until `node` has applied `seq` of map `m` (and knows the map).
+async fn applied(node: &Client, seq: u64) -> pb::MapInfo {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        if let Ok(info) = node.get_map("m").await {
+            if info.last_seq >= seq {
+                return info;
+            }
+        }
+        assert!(Instant::now() < deadline, "the other node did not apply seq {seq} within 30 s");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[tokio::test]
+async fn a_place_added_on_one_node_is_found_and_watched_on_the_other() {
+    let Some(db) = Db::new() else { return };
+    let (a, b) = two_nodes(&db).await;
+    let (ca, cb) = (a.client().await, b.client().await);
+    ca.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
+    let info = applied(&cb, 0).await;
+    let mut watch_b =
+        cb.watch(pb::WatchRequest { map: "m".into(), uid: info.uid, ..Default::default() }).await.unwrap();
+
+    let mut rng = StdRng::seed_from_u64(3);
+    let mut added = Vec::new();
+    let mut last = 0;
+    for i in 0..10 {
+        let (node, robot) = if i % 2 == 0 { (&ca, "on-a") } else { (&cb, "on-b") };
+        let p = random_place(&mut rng, 8, robot, i);
+        let r = node.add_places("m", vec![p.clone()]).await.unwrap();
+        assert!(r.last_seq > last, "seqs grow across nodes: {} after {last}", r.last_seq);
+        last = r.last_seq;
+        added.push((r.ids[0], p));
+    }
+    // B finds what A added, by its descriptor.
+    applied(&cb, last).await;
+    for (id, p) in added.iter().filter(|(_, p)| p.robot_id == "on-a") {
+        let q = pb::QueryRequest {
+            map: "m".into(),
+            global_descriptor: p.global_descriptors["g"].values.clone(),
+            k: 1,
+            ..Default::default()
+        };
+        let hit = &cb.query(q).await.unwrap().hits[0];
+        assert_eq!((hit.place_id, hit.global_distance), (*id, 0.0));
+    }
+    assert_eq!(cb.get_map("m").await.unwrap().place_count, 10);
+
+    // Watch on B: both nodes' adds, seq 1..=10, gapless, in order.
+    let mut seen = Vec::new();
+    while seen.len() < 10 {
+        let e = tokio::time::timeout(Duration::from_secs(30), watch_b.next())
+            .await
+            .expect("watch stalled")
+            .unwrap()
+            .unwrap();
+        seen.push((e.seq, e.place.unwrap().id));
+    }
+    let want: Vec<(u64, u64)> = (1..=10).zip(added.iter().map(|(id, _)| *id)).collect();
+    assert_eq!(seen, want);
+    // And a resume on A from where B's stream was at seq 6.
+    let mut watch_a = ca
+        .watch(pb::WatchRequest { map: "m".into(), after_seq: 6, uid: info.uid, ..Default::default() })
+        .await
+        .unwrap();
+    let mut rest = Vec::new();
+    while rest.len() < 4 {
+        let e = tokio::time::timeout(Duration::from_secs(30), watch_a.next())
+            .await
+            .expect("watch stalled")
+            .unwrap()
+            .unwrap();
+        rest.push((e.seq, e.place.unwrap().id));
+    }
+    assert_eq!(rest, want[6..].to_vec());
+    // A delete on B reaches A.
+    assert_eq!(cb.delete_places("m", vec![added[0].0]).await.unwrap(), 1);
+    assert_eq!(applied(&ca, last + 1).await.place_count, 9);
+}
+
+#[tokio::test]
+async fn the_same_explicit_id_added_on_two_nodes_at_once_is_taken_once() {
+    let Some(db) = Db::new() else { return };
+    let (a, b) = two_nodes(&db).await;
+    let (ca, cb) = (a.client().await, b.client().await);
+    ca.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
+    applied(&cb, 0).await;
+    let mut rng = StdRng::seed_from_u64(9);
+    let rounds = 40u64;
+    for round in 0..rounds {
+        let id = 1000 + round;
+        let pa = pb::Place { id, ..random_place(&mut rng, 8, "a", round as i64) };
+        let pb_ = pb::Place { id, ..random_place(&mut rng, 8, "b", round as i64) };
+        let (ra, rb) = tokio::join!(ca.add_places("m", vec![pa.clone()]), cb.add_places("m", vec![pb_.clone()]));
+        let oks = [ra.is_ok(), rb.is_ok()];
+        assert_eq!(oks.iter().filter(|ok| **ok).count(), 1, "round {round}: {ra:?} / {rb:?}");
+        for r in [&ra, &rb] {
+            if let Err(placedb_client::Error::Status(s)) = r {
+                assert_eq!(s.code(), tonic::Code::AlreadyExists, "round {round}: {}", s.message());
+            }
+        }
+        // Both nodes agree on whose place it is.
+        let winner = if ra.is_ok() { "a" } else { "b" };
+        let seq = ra.as_ref().or(rb.as_ref()).unwrap().last_seq;
+        applied(&ca, seq).await;
+        applied(&cb, seq).await;
+        assert_eq!(ca.get_place("m", id).await.unwrap().robot_id, winner);
+        assert_eq!(cb.get_place("m", id).await.unwrap().robot_id, winner);
+    }
+    assert_eq!(ca.get_map("m").await.unwrap().place_count, rounds);
+    assert_eq!(cb.get_map("m").await.unwrap().place_count, rounds);
+}
