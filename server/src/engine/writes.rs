@@ -214,7 +214,7 @@ impl Engine {
         live.spatial_upkeep(&self.pool);
         synced?;
         events.into_iter().for_each(|e| drop(live.events.send(e)));
-        self.trim_if_over(&live);
+        self.trim_if_over(live);
         Ok(Added { ids: places.iter().map(|p| p.id).collect(), last_seq: seq })
     }
 
@@ -249,7 +249,7 @@ impl Engine {
                 )));
             }
         }
-        self.delete_locked(&live, writer, existing)
+        self.delete_locked(live, writer, existing)
     }
 
     /// Deletes every place the selector matches (at least one condition is required).
@@ -278,7 +278,7 @@ impl Engine {
             v.sort_unstable();
             v
         };
-        self.delete_locked(&live, writer, existing)
+        self.delete_locked(live, writer, existing)
     }
 
     /// The shared tail of both deletes: stage under the writer lock, sync outside it.
