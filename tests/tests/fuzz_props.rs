@@ -246,6 +246,7 @@ fn query() -> impl Strategy<Value = pb::QueryRequest> {
             (channel, global_descriptor, vision, lidar, k, candidates, rerank, modality, filter),
             (threshold, inlier_v, inlier_l, ratio_test, sf_ratio, min_matches, scoring, seed),
         )| pb::QueryRequest {
+            min_seq: None,
             image: Vec::new(),
             map: "m".into(),
             channel,

@@ -91,6 +91,25 @@ async fn a_place_added_on_one_node_is_found_and_watched_on_the_other() {
         last = r.last_seq;
         added.push((r.ids[0], p));
     }
+    // Read-your-writes on the other node: a write acknowledged on A, then at once a query
+    // on B that names A's seq (no waiting on the client side).
+    let p = random_place(&mut rng, 8, "on-a", 99);
+    let r = ca.add_places("m", vec![p.clone()]).await.unwrap();
+    let q = pb::QueryRequest {
+        map: "m".into(),
+        global_descriptor: p.global_descriptors["g"].values.clone(),
+        k: 1,
+        min_seq: Some(r.last_seq),
+        ..Default::default()
+    };
+    assert_eq!(cb.query(q.clone()).await.unwrap().hits[0].place_id, r.ids[0], "B answers after applying A's write");
+    let too_far = pb::QueryRequest { min_seq: Some(r.last_seq + 5), ..q };
+    match cb.query(too_far).await {
+        Err(placedb_client::Error::Status(s)) => assert_eq!(s.code(), tonic::Code::OutOfRange, "{}", s.message()),
+        other => panic!("a seq the map does not have: {other:?}"),
+    }
+    assert_eq!(cb.delete_places("m", vec![r.ids[0]]).await.unwrap(), 1);
+    let last = last + 2;
     // B finds what A added, by its descriptor.
     applied(&cb, last).await;
     for (id, p) in added.iter().filter(|(_, p)| p.robot_id == "on-a") {
@@ -105,7 +124,7 @@ async fn a_place_added_on_one_node_is_found_and_watched_on_the_other() {
     }
     assert_eq!(cb.get_map("m").await.unwrap().place_count, 10);
 
-    // Watch on B: both nodes' adds, seq 1..=10, gapless, in order.
+    // Watch on B: both nodes' adds, seq 1..=10, gapless, in order (then the extra add and delete).
     let mut seen = Vec::new();
     while seen.len() < 10 {
         let e = tokio::time::timeout(Duration::from_secs(30), watch_b.next())

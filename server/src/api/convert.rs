@@ -362,6 +362,7 @@ pub fn query(q: pb::QueryRequest) -> Result<m::Query, Invalid> {
         stamp_ns: q.stamp_ns,
         seed: q.seed.unwrap_or(0),
         image: q.image,
+        min_seq: q.min_seq,
     })
 }
 

@@ -59,6 +59,25 @@ impl Engine {
         Ok(applied)
     }
 
+    /// Returns once `live` has applied `seq`: at once if it has, after a catch-up from
+    /// the shared store otherwise (an acknowledged write on any node is there).
+    pub(super) fn wait_applied(&self, live: &Arc<LiveMap>, seq: u64) -> Result<()> {
+        if live.read().durable_seq >= seq {
+            return Ok(());
+        }
+        if self.store.shared() {
+            self.catch_up_map(live)?;
+        }
+        let have = live.read().durable_seq;
+        if have >= seq {
+            return Ok(());
+        }
+        Err(super::Error::OutOfRange(format!(
+            "min_seq: map {:?} has no seq {seq} yet (its last durable seq is {have})",
+            live.name
+        )))
+    }
+
     /// Catches one map up (a writer whose stage met `Conflict` calls this, then retries).
     pub(super) fn catch_up_map(&self, live: &Arc<LiveMap>) -> Result<()> {
         let _writer = live.lock_writer();

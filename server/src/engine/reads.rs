@@ -164,6 +164,9 @@ impl Engine {
         let server_deadline = started + self.config.query_timeout;
         stop.deadline = Some(stop.deadline.map_or(server_deadline, |d| d.min(server_deadline)));
         let live = self.map(map)?;
+        if let Some(seq) = query.min_seq {
+            self.wait_applied(&live, seq)?;
+        }
         let encode_ms = self.encode_query(&live.schema, &mut query)?;
         let q = query.resolve(&live.schema, &self.config.limits)?;
         let (channel, _) = live.schema.channel(&q.channel).expect("resolve checked the channel");

@@ -300,6 +300,7 @@ fn a_corrupt_candidate_is_left_out_of_re_ranking_with_a_note() {
     engine.add_places("m", vec![a, b]).unwrap();
     store.faults.corrupt_local.store(1, Ordering::SeqCst);
     let q = Query {
+        min_seq: None,
         image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 1.0],
@@ -333,6 +334,7 @@ fn a_re_ranked_query_stops_when_cancelled_or_past_its_deadline() {
     p.vision = feats.clone();
     engine.add_places("v", vec![p]).unwrap();
     let q = Query {
+        min_seq: None,
         image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 1.0],

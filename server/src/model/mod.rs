@@ -378,6 +378,8 @@ pub struct Query {
     pub seed: u64,
     /// PNG or JPEG instead of `vector` (and `vision`), for the channel's encoder.
     pub image: Vec<u8>,
+    /// Answer only once this node has applied this seq (read-your-writes across nodes).
+    pub min_seq: Option<u64>,
 }
 
 impl Query {

@@ -102,6 +102,7 @@ fn unbounded_strings_and_filter_lists_are_refused_naming_the_field() {
     assert_eq!(s.validate_place("places[1]", &p, &l).unwrap_err().field, "places[1].pose.frame");
 
     let query = |filter: Filter| Query {
+        min_seq: None,
         image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 0.0, 0.0, 0.0],
@@ -135,6 +136,7 @@ fn re_ranking_work_is_bounded_up_front() {
     s.validate(&Limits::default()).unwrap();
     let l = Limits { max_rerank_rows: 100, ..Limits::default() };
     let query = |rows: usize, candidates: usize| Query {
+        min_seq: None,
         image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 0.0, 0.0, 0.0],
