@@ -1,7 +1,8 @@
 //! Several `placedb` processes on one PostgreSQL (`--store postgres://…`): a place added
 //! on one node is found on the other, `Watch` on either streams both nodes' changes in
 //! seq order and resumes on the other node, and the same explicit id added on two nodes
-//! at once is taken once. Runs when `PLACEDB_TEST_POSTGRES` is set (a fresh database per
+//! at once is taken once, and killing a node mid-write (kill -9) loses nothing it
+//! acknowledged while the other keeps serving (`PLACEDB_NODES_CYCLES`, default 3). Runs when `PLACEDB_TEST_POSTGRES` is set (a fresh database per
 //! test); says SKIPPED otherwise.
 //!
 //! Waiting for the other node polls its state with a deadline (a bound on a hang, not a
@@ -187,4 +188,88 @@ async fn the_same_explicit_id_added_on_two_nodes_at_once_is_taken_once() {
     }
     assert_eq!(ca.get_map("m").await.unwrap().place_count, rounds);
     assert_eq!(cb.get_map("m").await.unwrap().place_count, rounds);
+}
+
+/// Polls `node` until map `m` holds at least `n` places.
+async fn holds(node: &Client, n: u64) -> u64 {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let have = node.get_map("m").await.map_or(0, |i| i.place_count);
+        if have >= n {
+            return have;
+        }
+        assert!(Instant::now() < deadline, "the surviving node holds {have} places, not {n}, after 30 s");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[tokio::test]
+async fn killing_a_node_mid_write_loses_nothing_acknowledged_and_the_other_keeps_serving() {
+    let Some(db) = Db::new() else { return };
+    let cycles: u64 = std::env::var("PLACEDB_NODES_CYCLES").ok().and_then(|v| v.parse().ok()).unwrap_or(3);
+    let survivor = Server::start_with(&["--store", &db.url]).await;
+    let cs = survivor.client().await;
+    cs.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
+    let mut acked: Vec<pb::Place> = Vec::new();
+    for cycle in 0..cycles {
+        let victim = Server::start_with(&["--store", &db.url]).await;
+        let cv = victim.client().await;
+        applied(&cv, 0).await;
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<Vec<pb::Place>>();
+        let writer = tokio::spawn(async move {
+            let mut rng = StdRng::seed_from_u64(cycle);
+            let mut last = None;
+            for n in 0u64.. {
+                let batch: Vec<pb::Place> = (0..8)
+                    .map(|j| pb::Place {
+                        id: cycle * 1_000_000 + n * 8 + j + 1,
+                        ..random_place(&mut rng, 8, "v", n as i64)
+                    })
+                    .collect();
+                last = Some(batch.clone());
+                if cv.add_places("m", batch.clone()).await.is_err() || tx.send(batch).is_err() {
+                    break;
+                }
+            }
+            last
+        });
+        for _ in 0..(2 + cycle % 4) {
+            acked.extend(rx.recv().await.expect("the victim acknowledged a batch"));
+        }
+        victim.kill9().await;
+        let in_flight = writer.await.unwrap();
+        while let Ok(b) = rx.try_recv() {
+            acked.extend(b);
+        }
+        // Every acknowledged place reaches the survivor.
+        holds(&cs, acked.len() as u64).await;
+        // The survivor keeps serving writes of its own; its commit catches up first, so
+        // after it the survivor has applied everything the victim committed.
+        let mut rng = StdRng::seed_from_u64(1000 + cycle);
+        let own = random_place(&mut rng, 8, "s", 0);
+        let id = cs.add_places("m", vec![own.clone()]).await.unwrap().ids[0];
+        acked.push(pb::Place { id, ..own });
+        // The batch in flight at the kill landed whole or not at all.
+        if let Some(b) = in_flight.filter(|b| !acked.iter().any(|p| p.id == b[0].id)) {
+            let present: Vec<bool> = presence(&cs, &b).await;
+            assert!(present.iter().all(|p| *p == present[0]), "cycle {cycle}: a batch was half-written: {present:?}");
+            if present[0] {
+                acked.extend(b);
+            }
+        }
+        assert_eq!(cs.get_map("m").await.unwrap().place_count, acked.len() as u64, "cycle {cycle}");
+        for p in &acked {
+            let got = cs.get_place("m", p.id).await.unwrap_or_else(|e| panic!("cycle {cycle}: place {}: {e}", p.id));
+            assert_eq!(got.robot_id, p.robot_id);
+            assert_eq!(got.global_descriptors["g"], p.global_descriptors["g"], "cycle {cycle}: place {}", p.id);
+        }
+    }
+}
+
+async fn presence(c: &Client, batch: &[pb::Place]) -> Vec<bool> {
+    let mut v = Vec::new();
+    for p in batch {
+        v.push(c.get_place("m", p.id).await.is_ok());
+    }
+    v
 }
