@@ -1,9 +1,10 @@
 //! Several `placedb` processes on one PostgreSQL (`--store postgres://…`): a place added
 //! on one node is found on the other, `Watch` on either streams both nodes' changes in
-//! seq order and resumes on the other node, and the same explicit id added on two nodes
-//! at once is taken once, and killing a node mid-write (kill -9) loses nothing it
-//! acknowledged while the other keeps serving (`PLACEDB_NODES_CYCLES`, default 3). Runs when `PLACEDB_TEST_POSTGRES` is set (a fresh database per
-//! test); says SKIPPED otherwise.
+//! seq order and resumes on the other node, the same explicit id added on two nodes at
+//! once is taken once, and killing a node mid-write (kill -9) loses nothing it
+//! acknowledged while the other keeps serving (`PLACEDB_NODES_CYCLES` rounds, default 3).
+//! Runs when `PLACEDB_TEST_POSTGRES` is set (a fresh database per test); says SKIPPED
+//! otherwise.
 //!
 //! Waiting for the other node polls its state with a deadline (a bound on a hang, not a
 //! timing assertion): how fresh a follower is depends on the machine.
