@@ -155,8 +155,30 @@ pub async fn serve(
     health.set_service_status("", tonic_health::ServingStatus::Serving).await;
     tokio::spawn({
         let stop = stopped(stop_rx.clone());
+        let (engine, health) = (engine.clone(), health.clone());
         async move {
-            stop.await;
+            // On a shared store, NOT_SERVING while the database is unreachable (the
+            // follower finds out within a second), SERVING again once it caught up.
+            let mut tick = tokio::time::interval(std::time::Duration::from_millis(250));
+            let mut serving = true;
+            let watch = async {
+                loop {
+                    tick.tick().await;
+                    let ok = engine.store_reachable();
+                    if ok != serving {
+                        serving = ok;
+                        let status = if ok {
+                            tonic_health::ServingStatus::Serving
+                        } else {
+                            tonic_health::ServingStatus::NotServing
+                        };
+                        tracing::warn!(serving = ok, "health follows the shared store");
+                        health.set_service_status("placedb.v1.PlaceDb", status).await;
+                        health.set_service_status("", status).await;
+                    }
+                }
+            };
+            tokio::select! { _ = stop => {}, _ = watch => {} }
             health.set_not_serving::<api::grpc::Server>().await;
             health.set_service_status("", tonic_health::ServingStatus::NotServing).await;
         }

@@ -42,6 +42,8 @@ impl From<ApiError> for Status {
             Code::DeadlineExceeded => tonic::Code::DeadlineExceeded,
             Code::Cancelled => tonic::Code::Cancelled,
             Code::Internal => tonic::Code::Internal,
+            Code::Unavailable => tonic::Code::Unavailable,
+            Code::Aborted => tonic::Code::Aborted,
         };
         Status::new(code, e.message)
     }

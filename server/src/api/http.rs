@@ -336,6 +336,8 @@ pub fn status(code: Code) -> StatusCode {
         // Nobody is left to read it; 408 is the nearest standard status.
         Code::Cancelled => StatusCode::REQUEST_TIMEOUT,
         Code::Internal => StatusCode::INTERNAL_SERVER_ERROR,
+        Code::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+        Code::Aborted => StatusCode::CONFLICT,
     }
 }
 

@@ -13,6 +13,7 @@ mod watch;
 use crate::auth::{self, AuthError, Identity};
 use crate::engine::{self, Engine};
 use crate::metrics::Metrics;
+use crate::store::StoreError;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -84,6 +85,10 @@ pub enum Code {
     DeadlineExceeded,
     Cancelled,
     Internal,
+    /// The shared database is unreachable for now: retry (HTTP 503).
+    Unavailable,
+    /// Another node kept changing the map faster than this write could catch up: retry.
+    Aborted,
 }
 
 impl Code {
@@ -102,6 +107,8 @@ impl Code {
             Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
             Code::Cancelled => "CANCELLED",
             Code::Internal => "INTERNAL",
+            Code::Unavailable => "UNAVAILABLE",
+            Code::Aborted => "ABORTED",
         }
     }
 }
@@ -133,8 +140,14 @@ impl From<engine::Error> for ApiError {
             E::ResourceExhausted(_) => Code::ResourceExhausted,
             E::DeadlineExceeded(_) => Code::DeadlineExceeded,
             E::Cancelled => Code::Cancelled,
+            E::Store(StoreError::Unavailable(_)) => Code::Unavailable,
+            E::Store(StoreError::Conflict(_)) => Code::Aborted,
             E::Store(_) => Code::Internal,
         };
+        if let E::Store(StoreError::Unavailable(_) | StoreError::Conflict(_)) = &e {
+            tracing::warn!(error = %e, "storage not available for this request");
+            return ApiError::new(code, format!("{e}; retry with backoff"));
+        }
         if let E::Store(_) = &e {
             // Backend text (paths, SQL, record keys) is for the operator, not the client:
             // the client gets an id to quote, the log has the full error under that id.
@@ -292,7 +305,15 @@ impl Drop for CancelOnDrop {
 #[cfg(test)]
 mod store_error_tests {
     use super::*;
-    use crate::store::StoreError;
+
+    #[test]
+    fn an_unreachable_shared_store_is_unavailable_and_retryable() {
+        let e = ApiError::from(engine::Error::Store(StoreError::Unavailable("postgres: connection closed".into())));
+        assert_eq!((e.code, crate::api::http::status(e.code).as_u16()), (Code::Unavailable, 503));
+        assert!(e.message.contains("retry"), "{}", e.message);
+        let c = ApiError::from(engine::Error::Store(StoreError::Conflict("m".into())));
+        assert_eq!(c.code, Code::Aborted);
+    }
 
     #[test]
     fn store_errors_reach_clients_as_a_generic_message_with_an_id() {

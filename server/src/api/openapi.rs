@@ -87,7 +87,7 @@ impl Operation {
         let mut s: BTreeSet<u16> = self.errors.iter().copied().collect();
         if self.gated {
             // Overload, and an engine or storage failure.
-            s.extend([429, 500]);
+            s.extend([429, 500, 503]);
         }
         if self.admin {
             s.extend([401, 403]);
@@ -113,7 +113,7 @@ fn codes_for(status: u16) -> Vec<&'static str> {
     codes
 }
 
-const ALL_CODES: [Code; 13] = [
+const ALL_CODES: [Code; 15] = [
     Code::Ok,
     Code::InvalidArgument,
     Code::NotFound,
@@ -127,6 +127,8 @@ const ALL_CODES: [Code; 13] = [
     Code::DeadlineExceeded,
     Code::Cancelled,
     Code::Internal,
+    Code::Unavailable,
+    Code::Aborted,
 ];
 
 // Fails to compile when a code is added to [`Code`] but not to [`ALL_CODES`].
@@ -153,6 +155,8 @@ const fn code_index(c: Code) -> usize {
         Code::DeadlineExceeded => 10,
         Code::Cancelled => 11,
         Code::Internal => 12,
+        Code::Unavailable => 13,
+        Code::Aborted => 14,
     }
 }
 
@@ -168,6 +172,7 @@ fn error_text(status: u16) -> &'static str {
         429 => "Overloaded: max_concurrent_requests were in flight for queue_wait_ms. Retry after the `Retry-After` seconds, with backoff.",
         500 => "The server failed; the message gives an error id that the server log has the details under.",
         501 => "Not implemented.",
+        503 => "The shared database (PostgreSQL) is unreachable for now; retry with backoff.",
         504 => "The query ran past the server's query_timeout_s and was stopped.",
         _ => "Error.",
     }

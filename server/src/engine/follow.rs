@@ -126,13 +126,27 @@ impl Engine {
     /// Follows the other nodes until the process ends: waits for a notification (at most
     /// `poll`), then catches up. Errors are logged and retried; they never stop it.
     pub fn follow(self: Arc<Self>, poll: Duration) {
+        use std::sync::atomic::Ordering;
         loop {
             self.store.wait_for_change(poll);
             match self.catch_up() {
-                Ok(0) => {}
-                Ok(n) => tracing::debug!(changes = n, "applied other nodes' changes"),
-                Err(e) => tracing::warn!(error = %e, "catching up with other nodes failed; retrying"),
+                Ok(n) => {
+                    if !self.store_ok.swap(true, Ordering::SeqCst) {
+                        tracing::info!(changes = n, "the shared store is back; caught up");
+                    } else if n > 0 {
+                        tracing::debug!(changes = n, "applied other nodes' changes");
+                    }
+                }
+                Err(e) => {
+                    self.store_ok.store(false, Ordering::SeqCst);
+                    tracing::warn!(error = %e, "catching up with other nodes failed; retrying");
+                }
             }
         }
+    }
+
+    /// Whether the last catch-up reached the store (always, for an embedded one).
+    pub fn store_reachable(&self) -> bool {
+        self.store_ok.load(std::sync::atomic::Ordering::SeqCst)
     }
 }

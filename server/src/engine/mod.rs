@@ -104,6 +104,8 @@ pub struct Engine {
     encoders: crate::encode::Encoders,
     /// Queries answered per plan (`reads::Plan::NAMES`), for `/metrics`.
     plans: [std::sync::atomic::AtomicU64; 3],
+    /// Cleared by the follower while a shared store cannot be reached (health reports it).
+    store_ok: std::sync::atomic::AtomicBool,
 }
 
 /// A stored place the indices can take: every global of a known channel and its length.
@@ -192,7 +194,15 @@ impl Engine {
             .build()
             .map_err(|e| StoreError::Backend(format!("cannot start query threads: {e}")))?;
         let encoders = crate::encode::Encoders::new(config.encode.clone());
-        let engine = Engine { store, config, maps: RwLock::new(maps), pool, encoders, plans: Default::default() };
+        let engine = Engine {
+            store,
+            config,
+            maps: RwLock::new(maps),
+            pool,
+            encoders,
+            plans: Default::default(),
+            store_ok: true.into(),
+        };
         engine.clear_spool_dir();
         Ok(engine)
     }

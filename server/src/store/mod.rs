@@ -30,6 +30,9 @@ pub enum StoreError {
     Backend(String),
     #[error("corrupt record {key} in map {map:?}: {reason}")]
     Corrupt { map: String, key: String, reason: String },
+    /// The database cannot be reached now (a shared store restarting): retry later.
+    #[error("storage unreachable: {0}")]
+    Unavailable(String),
     /// Another node wrote the map first (a shared store): catch up and try again.
     #[error("map {0:?} was changed by another node")]
     Conflict(String),

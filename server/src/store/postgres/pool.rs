@@ -15,6 +15,10 @@ pub type Params<'a> = &'a [&'a (dyn ToSql + Sync)];
 pub const DEFAULT_POOL_SIZE: usize = 16;
 
 pub fn be(e: postgres::Error) -> StoreError {
+    if broken(&e) {
+        // The connection or the server went away (a restart, a network cut): retryable.
+        return StoreError::Unavailable(format!("postgres: {e}"));
+    }
     StoreError::Backend(format!("postgres: {e}"))
 }
 
