@@ -4,6 +4,8 @@
 #   kubectl create secret generic placedb \
 #     --from-literal=admin-token=<16+ characters> \
 #     --from-literal=store='postgres://placedb:PASSWORD@postgres:5432/placedb?pool_size=16&options=-c%20statement_timeout%3D30000'
+#   (TLS to the database: add &sslmode=require, or &ssl_ca=/etc/placedb/pg-ca.pem from a mounted secret
+#   to check its certificate too)
 #   kubectl apply -f deploy/k8s/
 apiVersion: apps/v1
 kind: Deployment

@@ -115,3 +115,48 @@ async fn acknowledged_writes_survive_kill_9_on_postgres() {
     let cycles: u64 = std::env::var("PLACEDB_DURABILITY_CYCLES").ok().and_then(|v| v.parse().ok()).unwrap_or(5).max(5);
     placedb_tests::torture::kill9_torture(&["--store", db.url.as_str()], cycles).await;
 }
+
+/// Whether every connection `placedb` holds to database `db` is encrypted (and there is one).
+fn all_tls(admin: &str, db: &str) -> bool {
+    let (admin, db) = (admin.to_string(), db.to_string());
+    std::thread::spawn(move || {
+        let mut c = postgres::Client::connect(&admin, postgres::NoTls).unwrap();
+        let q =
+            "SELECT count(*), count(*) FILTER (WHERE s.ssl) FROM pg_stat_activity a JOIN pg_stat_ssl s USING (pid) \
+                 WHERE a.datname = $1 AND a.application_name = 'placedb'";
+        let row = c.query_one(q, &[&db]).unwrap();
+        let (all, tls): (i64, i64) = (row.get(0), row.get(1));
+        all > 0 && all == tls
+    })
+    .join()
+    .unwrap()
+}
+
+#[tokio::test]
+async fn the_store_url_asks_for_tls_and_a_foreign_ca_is_refused() {
+    let Some(db) = Db::new() else { return };
+    let tls_url = format!("{}?sslmode=require", db.url);
+    let server = Server::start_with(&["--store", &tls_url]).await;
+    let client = server.client().await;
+    client.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
+    let mut rng = StdRng::seed_from_u64(4);
+    client.add_places("m", vec![random_place(&mut rng, 8, "r", 1)]).await.unwrap();
+    assert!(all_tls(&db.admin, &db.name), "every placedb connection to the database is TLS");
+    drop(server);
+
+    // A CA that did not sign the server's certificate: start-up stops, saying why.
+    let tmp = tempfile::tempdir().unwrap();
+    let ca = rcgen::generate_simple_self_signed(vec!["not-the-db".into()]).unwrap();
+    let ca_file = tmp.path().join("ca.pem");
+    std::fs::write(&ca_file, ca.cert.pem()).unwrap();
+    let url = format!("{}?ssl_ca={}", db.url, ca_file.display());
+    let out = tokio::process::Command::new(placedb_tests::binary())
+        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0", "--store", &url, "--data-dir"])
+        .arg(tmp.path().join("d"))
+        .output()
+        .await
+        .unwrap();
+    assert!(!out.status.success(), "started although the server's certificate is not from ssl_ca");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.to_lowercase().contains("certificate"), "{err}");
+}

@@ -33,13 +33,14 @@
 
 mod pool;
 mod schema;
+mod tls;
 
 use super::records::{EventRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
 use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use pool::{be, Conn, Mode, PgResult, Pool, Session, SNAPSHOT};
 use postgres::fallible_iterator::FallibleIterator;
-use postgres::{Config, NoTls, Row};
+use postgres::{Config, Row};
 use prost::Message;
 use std::cell::RefCell;
 use std::time::Duration;
@@ -160,6 +161,7 @@ pub struct PostgresStore {
     pool: Pool,
     /// How to reach the database again, for the `LISTEN` connection.
     config: Config,
+    tls: tls::Tls,
     /// A connection of its own that `LISTEN`s on [`CHANNEL`]; made on first wait.
     listener: std::sync::Mutex<Option<postgres::Client>>,
 }
@@ -169,13 +171,20 @@ impl PostgresStore {
     /// schema up to date.
     pub fn open(url: &str) -> Result<Self> {
         let (url, max) = pool::split_pool_size(url).map_err(StoreError::Backend)?;
+        let (url, ca) = pool::take_param(&url, "ssl_ca");
         let mut config: Config = url.parse().map_err(be)?;
+        let tls =
+            tls::Tls::for_url(&mut config, ca.as_deref().map(std::path::Path::new)).map_err(StoreError::Backend)?;
         if config.get_connect_timeout().is_none() {
             config.connect_timeout(Duration::from_secs(10));
         }
         config.application_name("placedb");
-        let store =
-            PostgresStore { pool: Pool::new(config.clone(), max), config, listener: std::sync::Mutex::new(None) };
+        let store = PostgresStore {
+            pool: Pool::new(config.clone(), tls.clone(), max),
+            config,
+            tls,
+            listener: std::sync::Mutex::new(None),
+        };
         store.pool.run_r(Mode::Write, schema::migrate)?;
         Ok(store)
     }
@@ -479,7 +488,10 @@ impl Store for PostgresStore {
     fn wait_for_change(&self, timeout: Duration) {
         let mut slot = self.listener.lock().unwrap_or_else(|e| e.into_inner());
         if slot.is_none() {
-            match self.config.connect(NoTls).and_then(|mut c| c.batch_execute(&format!("LISTEN {CHANNEL}")).map(|_| c))
+            match self
+                .tls
+                .connect(&self.config)
+                .and_then(|mut c| c.batch_execute(&format!("LISTEN {CHANNEL}")).map(|_| c))
             {
                 Ok(c) => *slot = Some(c),
                 Err(e) => {

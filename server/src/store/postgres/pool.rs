@@ -3,7 +3,7 @@
 
 use super::super::{Result, StoreError};
 use postgres::types::ToSql;
-use postgres::{Client, Config, NoTls, Row, Statement};
+use postgres::{Client, Config, Row, Statement};
 use std::collections::HashMap;
 use std::sync::{Condvar, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
@@ -15,16 +15,32 @@ pub type Params<'a> = &'a [&'a (dyn ToSql + Sync)];
 pub const DEFAULT_POOL_SIZE: usize = 16;
 
 pub fn be(e: postgres::Error) -> StoreError {
+    // The driver's message leaves its cause out ("error performing TLS handshake"): add it.
+    let mut text = format!("postgres: {e}");
+    let mut cause = std::error::Error::source(&e);
+    while let Some(c) = cause {
+        text.push_str(&format!(": {c}"));
+        cause = c.source();
+    }
     if broken(&e) {
         // The connection or the server went away (a restart, a network cut): retryable.
-        return StoreError::Unavailable(format!("postgres: {e}"));
+        return StoreError::Unavailable(text);
     }
-    StoreError::Backend(format!("postgres: {e}"))
+    StoreError::Backend(text)
 }
 
 /// Whether the connection is unusable after `e` (anything but an ordinary SQL error).
 fn broken(e: &postgres::Error) -> bool {
     e.as_db_error().is_none_or(|d| matches!(d.severity(), "FATAL" | "PANIC"))
+}
+
+/// Splits parameter `key` (one of ours, not libpq's) off a URL: the URL without it, and its value.
+pub fn take_param(url: &str, key: &str) -> (String, Option<String>) {
+    let Some((base, query)) = url.split_once('?') else { return (url.to_string(), None) };
+    let prefix = format!("{key}=");
+    let (ours, kept): (Vec<&str>, Vec<&str>) = query.split('&').partition(|kv| kv.starts_with(&prefix));
+    let value = ours.last().map(|kv| kv[prefix.len()..].to_string());
+    (if kept.is_empty() { base.to_string() } else { format!("{base}?{}", kept.join("&")) }, value)
 }
 
 /// Splits the `pool_size` parameter (ours, not libpq's) off a URL.
@@ -134,14 +150,15 @@ struct Slots {
 
 pub struct Pool {
     config: Config,
+    tls: super::tls::Tls,
     max: usize,
     slots: Mutex<Slots>,
     freed: Condvar,
 }
 
 impl Pool {
-    pub fn new(config: Config, max: usize) -> Self {
-        Pool { config, max, slots: Mutex::default(), freed: Condvar::new() }
+    pub fn new(config: Config, tls: super::tls::Tls, max: usize) -> Self {
+        Pool { config, tls, max, slots: Mutex::default(), freed: Condvar::new() }
     }
 
     fn lock(&self) -> MutexGuard<'_, Slots> {
@@ -149,7 +166,7 @@ impl Pool {
     }
 
     fn connect(&self) -> Result<Conn> {
-        let mut client = self.config.connect(NoTls).map_err(be)?;
+        let mut client = self.tls.connect(&self.config).map_err(be)?;
         client.batch_execute("SET synchronous_commit = on").map_err(be)?;
         Ok(Conn { client, stmts: HashMap::new(), used: Instant::now() })
     }
