@@ -67,6 +67,13 @@ const ROBOTS: &str = "SELECT r.record FROM robots r JOIN maps m ON m.uid = r.map
      ORDER BY r.robot_id COLLATE \"C\"";
 /// The map row, locked: writers of one map (on any node) go one at a time.
 const LOCK_MAP: &str = "SELECT uid, last_seq, importing FROM maps WHERE name = $1 FOR UPDATE";
+/// An unfinished import older than this (6 h) is taken for one whose node died.
+const STALE_IMPORT_S: f64 = 6.0 * 3600.0;
+
+fn now_ns() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64)
+}
+
 /// The channel a commit notifies (payload: the map's name), for nodes that follow.
 const CHANNEL: &str = "placedb_changes";
 
@@ -209,10 +216,14 @@ impl Store for PostgresStore {
         for row in &rows {
             let map = stored_map(row)?;
             if map.importing {
-                // An import that never finished was never visible, so it goes.
-                // TODO(multi-node): only imports of a node that is gone.
-                tracing::warn!(map = map.name, "dropping a map whose snapshot import did not finish");
-                self.delete_map(&map.name)?;
+                // An import that never finished was never visible, so it goes; but another
+                // node may be running it now, so only once it is older than any import
+                // takes (its creation time is when the import began).
+                let age_s = (now_ns() - map.created_ns) as f64 / 1e9;
+                if age_s > STALE_IMPORT_S {
+                    tracing::warn!(map = map.name, age_s, "dropping a snapshot import that did not finish");
+                    self.delete_map(&map.name)?;
+                }
             } else {
                 out.push(map);
             }
