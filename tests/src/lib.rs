@@ -2,6 +2,7 @@
 //! port 0 and a temporary data directory, reads the bound addresses from its stdout, and
 //! offers the real client plus a minimal HTTP/1.1 client for the REST routes.
 
+pub mod pg;
 pub mod torture;
 
 use placedb_client::{pb, Client};

@@ -15,42 +15,7 @@ use rand::{rngs::StdRng, SeedableRng};
 use std::time::{Duration, Instant};
 use tokio_stream::StreamExt;
 
-/// A database of its own on the test server, dropped with this value.
-struct Db {
-    admin: String,
-    name: String,
-    url: String,
-}
-
-impl Db {
-    fn new() -> Option<Db> {
-        let Ok(admin) = std::env::var("PLACEDB_TEST_POSTGRES") else {
-            eprintln!("SKIPPED: set PLACEDB_TEST_POSTGRES=postgres://USER@HOST:PORT/DB to run the multi-node tests");
-            return None;
-        };
-        let name = format!("placedb_nodes_{:016x}", rand::random::<u64>());
-        sql(&admin, format!("CREATE DATABASE {name}"));
-        let base = admin.split('?').next().unwrap();
-        let url = format!("{}/{name}", &base[..base.rfind('/').expect("a URL ending in /DB")]);
-        Some(Db { admin, name, url })
-    }
-}
-
-impl Drop for Db {
-    fn drop(&mut self) {
-        sql(&self.admin, format!("DROP DATABASE IF EXISTS {} WITH (FORCE)", self.name));
-    }
-}
-
-fn sql(url: &str, stmt: String) {
-    let url = url.to_string();
-    std::thread::spawn(move || {
-        let mut c = postgres::Client::connect(&url, postgres::NoTls).expect("connect to PLACEDB_TEST_POSTGRES");
-        c.batch_execute(&stmt).unwrap_or_else(|e| panic!("{stmt}: {e}"));
-    })
-    .join()
-    .unwrap();
-}
+use placedb_tests::pg::Db;
 
 async fn two_nodes(db: &Db) -> (Server, Server) {
     let a = Server::start_with(&["--store", &db.url]).await;

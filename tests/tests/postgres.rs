@@ -8,45 +8,7 @@ use placedb_client::pb;
 use placedb_tests::{as_stored, random_place, schema, Server};
 use rand::{rngs::StdRng, SeedableRng};
 
-/// A database of its own on the test server, dropped with this value.
-struct Db {
-    admin: String,
-    name: String,
-    url: String,
-}
-
-impl Db {
-    fn new() -> Option<Db> {
-        let Ok(admin) = std::env::var("PLACEDB_TEST_POSTGRES") else {
-            eprintln!(
-                "SKIPPED: set PLACEDB_TEST_POSTGRES=postgres://USER@HOST:PORT/DB to run the PostgreSQL end-to-end tests"
-            );
-            return None;
-        };
-        let name = format!("placedb_e2e_{:016x}", rand::random::<u64>());
-        sql(&admin, format!("CREATE DATABASE {name}"));
-        let base = admin.split('?').next().unwrap();
-        let url = format!("{}/{name}", &base[..base.rfind('/').expect("a URL ending in /DB")]);
-        Some(Db { admin, name, url })
-    }
-}
-
-impl Drop for Db {
-    fn drop(&mut self) {
-        sql(&self.admin, format!("DROP DATABASE IF EXISTS {} WITH (FORCE)", self.name));
-    }
-}
-
-/// One statement on its own thread (the sync client must not block a tokio worker).
-fn sql(url: &str, stmt: String) {
-    let url = url.to_string();
-    std::thread::spawn(move || {
-        let mut c = postgres::Client::connect(&url, postgres::NoTls).expect("connect to PLACEDB_TEST_POSTGRES");
-        c.batch_execute(&stmt).unwrap_or_else(|e| panic!("{stmt}: {e}"));
-    })
-    .join()
-    .unwrap();
-}
+use placedb_tests::pg::Db;
 
 async fn check(client: &placedb_client::Client, acked: &[pb::Place], what: &str) {
     let info = client.get_map("m").await.unwrap();
