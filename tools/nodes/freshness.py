@@ -45,6 +45,8 @@ def main():
     ap.add_argument("--pg", default=os.environ.get("PLACEDB_TEST_POSTGRES", "postgres://root@127.0.0.1:5432/test"))
     ap.add_argument("--writes", type=int, default=300)
     ap.add_argument("--batches", type=int, default=40)
+    ap.add_argument("--restart-places", type=int, default=0,
+                    help="then fill the map to this many places and time a third node's start (load + catch-up)")
     a = ap.parse_args()
     db = "placedb_fresh_" + uuid.uuid4().hex[:12]
     psql(a.pg, f"CREATE DATABASE {db}")
@@ -90,6 +92,32 @@ def main():
         two = ingest([ca, cb])
         print(f"durable ingest, batches of 64 x 256-d, 2 writers: through one node {one:.0f} places/s, "
               f"split over two nodes {two:.0f} places/s")
+
+        def queries(clients, seconds=10.0):
+            n = [0]
+            end = time.perf_counter() + seconds
+            def run(c):
+                r = random.Random(id(c))
+                while time.perf_counter() < end:
+                    c.query("m", v=[r.uniform(-1, 1) for _ in range(256)], k=10)
+                    n[0] += 1
+            ts = [threading.Thread(target=run, args=(c,)) for c in clients]
+            [t.start() for t in ts]
+            [t.join() for t in ts]
+            return n[0] / seconds
+        size = ca.get_map("m").place_count
+        q1 = queries([ca, placedb.Client(addr_a), placedb.Client(addr_a), placedb.Client(addr_a)])
+        q2 = queries([ca, placedb.Client(addr_a), cb, placedb.Client(addr_b)])
+        print(f"global queries (k=10, {size} places), 4 clients: one node {q1:.0f}/s, two nodes {q2:.0f}/s")
+
+        if a.restart_places:
+            while ca.get_map("m").place_count < a.restart_places:
+                ca.add_places("m", [place(rng) for _ in range(500)])
+            n = ca.get_map("m").place_count
+            t0 = time.perf_counter()
+            pc, addr_c = start(a.bin, url, tmp)
+            nodes.append(pc)
+            print(f"a new node on the {n}-place map: listening (loaded and caught up) after {time.perf_counter() - t0:.2f} s")
     finally:
         for p in nodes:
             p.terminate()
