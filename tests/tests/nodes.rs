@@ -2,7 +2,8 @@
 //! on one node is found on the other, `Watch` on either streams both nodes' changes in
 //! seq order and resumes on the other node, the same explicit id added on two nodes at
 //! once is taken once, and killing a node mid-write (kill -9) loses nothing it
-//! acknowledged while the other keeps serving (`PLACEDB_NODES_CYCLES` rounds, default 3).
+//! acknowledged while the other keeps serving (`PLACEDB_NODES_CYCLES` rounds, default 3);
+//! robots, tokens (and their revocation) and map deletion hold on every node.
 //! Runs when `PLACEDB_TEST_POSTGRES` is set (a fresh database per test); says SKIPPED
 //! otherwise.
 //!
@@ -238,4 +239,39 @@ async fn presence(c: &Client, batch: &[pb::Place]) -> Vec<bool> {
         v.push(c.get_place("m", p.id).await.is_ok());
     }
     v
+}
+
+#[tokio::test]
+async fn robots_tokens_and_maps_are_the_same_on_every_node() {
+    let Some(db) = Db::new() else { return };
+    const ADMIN: &str = "admin-token-for-tests-0123456789";
+    let a = Server::start_with(&["--store", &db.url, "--admin-token", ADMIN]).await;
+    let b = Server::start_with(&["--store", &db.url, "--admin-token", ADMIN]).await;
+    let (admin_a, admin_b) = (a.client().await.with_token(ADMIN).unwrap(), b.client().await.with_token(ADMIN).unwrap());
+    admin_a.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
+    applied(&admin_b, 0).await;
+    // A robot registered on A writes through B with its token.
+    let token = a.register_robot(ADMIN, "m", "rover").await;
+    let robot_b = b.client().await.with_token(&token).unwrap();
+    let mut rng = StdRng::seed_from_u64(5);
+    robot_b.add_places("m", vec![random_place(&mut rng, 8, "rover", 1)]).await.unwrap();
+    // Revoked on B, refused on A.
+    assert_eq!(b.http_as(ADMIN, "DELETE", "/v1/maps/m/robots/rover", None).await.0, 200);
+    let robot_a = a.client().await.with_token(&token).unwrap();
+    match robot_a.add_places("m", vec![random_place(&mut rng, 8, "rover", 2)]).await {
+        Err(placedb_client::Error::Status(s)) => assert_eq!(s.code(), tonic::Code::Unauthenticated, "{}", s.message()),
+        other => panic!("a token revoked on the other node still wrote: {other:?}"),
+    }
+    // Deleted on A, gone on B; created again on B, a new incarnation on A.
+    let old = admin_b.get_map("m").await.unwrap().uid;
+    admin_a.delete_map("m").await.unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while admin_b.get_map("m").await.is_ok() {
+        assert!(Instant::now() < deadline, "B still has the map A deleted after 30 s");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    admin_b.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
+    let info = applied(&admin_a, 0).await;
+    assert_ne!(info.uid, old);
+    assert_eq!(info.place_count, 0);
 }
