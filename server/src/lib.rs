@@ -151,8 +151,15 @@ pub async fn serve(
 
     // grpc.health.v1.Health: SERVING for "" and placedb.v1.PlaceDb until shutdown starts.
     let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_serving::<api::grpc::Server>().await;
-    health.set_service_status("", tonic_health::ServingStatus::Serving).await;
+    // On a shared store: NOT_SERVING until the follower caught up with what other nodes
+    // wrote while this one loaded (the task below flips it).
+    let initially = if engine.store_reachable() {
+        tonic_health::ServingStatus::Serving
+    } else {
+        tonic_health::ServingStatus::NotServing
+    };
+    health.set_service_status("placedb.v1.PlaceDb", initially).await;
+    health.set_service_status("", initially).await;
     tokio::spawn({
         let stop = stopped(stop_rx.clone());
         let (engine, health) = (engine.clone(), health.clone());
@@ -160,7 +167,7 @@ pub async fn serve(
             // On a shared store, NOT_SERVING while the database is unreachable (the
             // follower finds out within a second), SERVING again once it caught up.
             let mut tick = tokio::time::interval(std::time::Duration::from_millis(250));
-            let mut serving = true;
+            let mut serving = engine.store_reachable();
             let watch = async {
                 loop {
                     tick.tick().await;

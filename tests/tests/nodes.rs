@@ -250,6 +250,21 @@ async fn robots_tokens_and_maps_are_the_same_on_every_node() {
     let (admin_a, admin_b) = (a.client().await.with_token(ADMIN).unwrap(), b.client().await.with_token(ADMIN).unwrap());
     admin_a.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
     applied(&admin_b, 0).await;
+    // Both nodes are SERVING once their followers caught up (NOT_SERVING before, and while
+    // the database is unreachable: tools/nodes/pg_restart.py).
+    for node in [&a, &b] {
+        use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
+        let mut health = HealthClient::new(node.channel().await);
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            let r = health.check(HealthCheckRequest { service: "placedb.v1.PlaceDb".into() }).await.unwrap();
+            if r.into_inner().status == ServingStatus::Serving as i32 {
+                break;
+            }
+            assert!(Instant::now() < deadline, "a node is not SERVING 30 s after start");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
     // A robot registered on A writes through B with its token.
     let token = a.register_robot(ADMIN, "m", "rover").await;
     let robot_b = b.client().await.with_token(&token).unwrap();

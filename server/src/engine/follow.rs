@@ -127,8 +127,12 @@ impl Engine {
     /// `poll`), then catches up. Errors are logged and retried; they never stop it.
     pub fn follow(self: Arc<Self>, poll: Duration) {
         use std::sync::atomic::Ordering;
+        let mut first = true;
         loop {
-            self.store.wait_for_change(poll);
+            // The first round runs at once: what other nodes wrote while this one loaded.
+            if !std::mem::take(&mut first) {
+                self.store.wait_for_change(poll);
+            }
             match self.catch_up() {
                 Ok(n) => {
                     if !self.store_ok.swap(true, Ordering::SeqCst) {

@@ -201,8 +201,10 @@ impl Engine {
             pool,
             encoders,
             plans: Default::default(),
+            // A node of a shared store is not ready until its follower has caught up once.
             store_ok: true.into(),
         };
+        engine.store_ok.store(!engine.store.shared(), std::sync::atomic::Ordering::SeqCst);
         engine.clear_spool_dir();
         Ok(engine)
     }
