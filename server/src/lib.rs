@@ -153,7 +153,8 @@ pub async fn serve(
     let (health, health_service) = tonic_health::server::health_reporter();
     // On a shared store: NOT_SERVING until the follower caught up with what other nodes
     // wrote while this one loaded (the task below flips it).
-    let initially = if engine.store_reachable() {
+    let ready = engine.store_reachable();
+    let initially = if ready {
         tonic_health::ServingStatus::Serving
     } else {
         tonic_health::ServingStatus::NotServing
@@ -167,7 +168,8 @@ pub async fn serve(
             // On a shared store, NOT_SERVING while the database is unreachable (the
             // follower finds out within a second), SERVING again once it caught up.
             let mut tick = tokio::time::interval(std::time::Duration::from_millis(250));
-            let mut serving = engine.store_reachable();
+            // What health says now (read once: the follower may flip the flag meanwhile).
+            let mut serving = ready;
             let watch = async {
                 loop {
                     tick.tick().await;
