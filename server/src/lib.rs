@@ -154,11 +154,7 @@ pub async fn serve(
     // On a shared store: NOT_SERVING until the follower caught up with what other nodes
     // wrote while this one loaded (the task below flips it).
     let ready = engine.store_reachable();
-    let initially = if ready {
-        tonic_health::ServingStatus::Serving
-    } else {
-        tonic_health::ServingStatus::NotServing
-    };
+    let initially = if ready { tonic_health::ServingStatus::Serving } else { tonic_health::ServingStatus::NotServing };
     health.set_service_status("placedb.v1.PlaceDb", initially).await;
     health.set_service_status("", initially).await;
     tokio::spawn({
