@@ -185,8 +185,16 @@ impl MapSchema {
                 return Err(Invalid::new(f("name"), format!("encoder {:?} is declared twice", e.name)));
             }
             crate::encode::model_path(std::path::Path::new(""), &e.model).map_err(|r| Invalid::new(f("model"), r))?;
-            check_name(&f("input"), &e.input, limits.max_string_len)?;
-            check_name(&f("output"), &e.output, limits.max_string_len)?;
+            // ONNX tensor names as exporters write them ("/backbone/layernorm/Add_1_output_0").
+            for (name, v) in [("input", &e.input), ("output", &e.output)] {
+                check_string(&f(name), v, limits)?;
+                if v.is_empty() || v.chars().any(char::is_control) {
+                    return Err(Invalid::new(
+                        f(name),
+                        "must be the model's tensor name (not empty, no control characters)",
+                    ));
+                }
+            }
             for (name, side) in [("width", e.width), ("height", e.height)] {
                 if side == 0 || side > MAX_SIDE {
                     return Err(Invalid::new(f(name), format!("is {side}; must be in 1..={MAX_SIDE}")));

@@ -162,3 +162,47 @@ fn re_ranking_work_is_bounded_up_front() {
     let global_only = Query { rerank: Rerank::None, ..query(11, 10) };
     assert!(global_only.resolve(&s, &l).is_ok(), "no re-ranking, no budget");
 }
+
+#[test]
+fn encoder_declarations_take_onnx_tensor_names_and_refuse_what_cannot_work() {
+    let l = Limits::default();
+    let with = |edit: &dyn Fn(&mut MapSchema)| {
+        let mut s = schema();
+        s.channels[0].encoder = "vit".into();
+        s.encoders = vec![Encoder {
+            name: "vit".into(),
+            model: "vit/vit_s14_tokens.onnx".into(),
+            input: "input_image".into(),
+            output: "/backbone/layernorm/Add_1_output_0".into(),
+            width: 224,
+            height: 224,
+            pooling: Pooling::Gem,
+            ..Encoder::default()
+        }];
+        edit(&mut s);
+        s.validate(&l).map_err(|e| e.field)
+    };
+    assert_eq!(with(&|_| {}), Ok(()), "exporters' names, with '/' and digits, are fine");
+    let refused = [
+        (with(&|s| s.encoders[0].output = "a\nb".into()), "schema.encoders[0].output"),
+        (with(&|s| s.encoders[0].input = String::new()), "schema.encoders[0].input"),
+        (with(&|s| s.encoders[0].model = "../x.onnx".into()), "schema.encoders[0].model"),
+        (with(&|s| s.encoders[0].width = 0), "schema.encoders[0].width"),
+        (with(&|s| s.encoders[0].std = vec![1.0, 0.0, 1.0]), "schema.encoders[0].std"),
+        (with(&|s| s.encoders[0].mean = vec![0.5]), "schema.encoders[0].mean"),
+        (
+            with(&|s| s.channels.push(Channel { encoder: "other".into(), ..Channel::new("b", 4, Metric::L2) })),
+            "schema.channels[1].encoder",
+        ),
+        (
+            with(&|s| {
+                s.encoders[0].local_features = true;
+                s.vision = LocalSchema::default();
+            }),
+            "schema.encoders[0].local_features",
+        ),
+    ];
+    for (got, field) in refused {
+        assert_eq!(got, Err(field.to_string()));
+    }
+}
