@@ -556,6 +556,9 @@ def main() -> int:
             f"sha256 {digest}…)" + "".join(f" {k}={v}" for k, v in envs.get(lab, {}).items()))
     log(f"load average at start: {' '.join('%.2f' % v for v in os.getloadavg())}")
 
+    # SIGTERM / SIGHUP: stop the servers and remove their data (the finally below)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, lambda *_: sys.exit(128 + 15))
     workdir = tempfile.mkdtemp(prefix="placedb-faiss-", dir=os.environ.get("TMPDIR", "/var/tmp"))
     servers: List[Server] = []
     results = []
