@@ -79,20 +79,20 @@ pub fn model_path(dir: &Path, model: &str) -> Result<PathBuf, String> {
 }
 
 impl Encoders {
-    pub fn new(config: EncodeConfig) -> Self {
+    pub fn new(config: EncodeConfig) -> Result<Self, String> {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(config.threads.max(1))
             .thread_name(|i| format!("placedb-encode-{i}"))
             .build()
-            .expect("start encoder threads");
-        Encoders {
+            .map_err(|e| format!("cannot start encoder threads: {e}"))?;
+        Ok(Encoders {
             config,
             models: Mutex::new(HashMap::new()),
             pool,
             queued: AtomicUsize::new(0),
             encoded: AtomicU64::new(0),
             encode_ns: AtomicU64::new(0),
-        }
+        })
     }
 
     pub fn config(&self) -> &EncodeConfig {

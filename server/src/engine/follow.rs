@@ -81,8 +81,8 @@ impl Engine {
     /// Catches one map up (a writer whose stage met `Conflict` calls this, then retries).
     pub(super) fn catch_up_map(&self, live: &Arc<LiveMap>) -> Result<()> {
         let _writer = live.lock_writer();
-        let next_id = self.store.heads()?.into_iter().find(|m| m.uid == live.uid).map_or(0, |m| m.next_id);
-        self.apply_remote(live, next_id)?;
+        // The log names every id added, so it alone raises `next_id` past them.
+        self.apply_remote(live, 0)?;
         Ok(())
     }
 

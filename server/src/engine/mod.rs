@@ -193,7 +193,7 @@ impl Engine {
             .thread_name(|i| format!("placedb-query-{i}"))
             .build()
             .map_err(|e| StoreError::Backend(format!("cannot start query threads: {e}")))?;
-        let encoders = crate::encode::Encoders::new(config.encode.clone());
+        let encoders = crate::encode::Encoders::new(config.encode.clone()).map_err(StoreError::Backend)?;
         let engine = Engine {
             store,
             config,

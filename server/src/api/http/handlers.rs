@@ -270,6 +270,14 @@ pub async fn delete_place(State(s): State<Shared>, Path((map, id)): Path<(String
     Ok(Json(PlacesDeleted { deleted, last_seq }))
 }
 
+/// A body may name its map; it must be the path's.
+fn same_map(body: &str, path: &str) -> Result<(), ApiError> {
+    if body.is_empty() || body == path {
+        return Ok(());
+    }
+    Err(ApiError::new(Code::InvalidArgument, format!("map: body names {body:?} but the path names {path:?}")))
+}
+
 /// `AddPlaces` in proto3 JSON (images base64, as proto3 JSON writes bytes).
 pub async fn add_places(
     State(s): State<Shared>,
@@ -279,12 +287,7 @@ pub async fn add_places(
     let req = body::<pb::AddPlacesRequest>(raw);
     let added = call(&s, "POST /v1/maps/{map}/places", move |e| {
         let req = req?;
-        if !req.map.is_empty() && req.map != map {
-            return Err(ApiError::new(
-                Code::InvalidArgument,
-                format!("map: body names {:?} but the path names {map:?}", req.map),
-            ));
-        }
+        same_map(&req.map, &map)?;
         Ok(e.add_places(&map, req.places.into_iter().map(convert::place).collect())?)
     })
     .await?;
@@ -300,12 +303,7 @@ pub async fn query(
     let (stop, _cancel_on_drop) = crate::api::CancelOnDrop::stop(None);
     let result = call(&s, "POST /v1/maps/{map}/query", move |e| {
         let req = req?;
-        if !req.map.is_empty() && req.map != map {
-            return Err(ApiError::new(
-                Code::InvalidArgument,
-                format!("map: body names {:?} but the path names {map:?}", req.map),
-            ));
-        }
+        same_map(&req.map, &map)?;
         Ok(e.query_until(&map, convert::query(req)?, stop)?)
     })
     .await?;
