@@ -31,6 +31,7 @@
 //! row `FOR UPDATE`, which orders writers of one map. A [`MapView`] holds a
 //! `REPEATABLE READ READ ONLY` transaction on a connection of its own.
 
+mod listen;
 mod pool;
 mod schema;
 mod tls;
@@ -39,7 +40,6 @@ use super::records::{EventRecord, LocalRecord, MapRecord, PlaceRecord, RobotReco
 use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use pool::{be, Conn, Mode, PgResult, Pool, Session, SNAPSHOT};
-use postgres::fallible_iterator::FallibleIterator;
 use postgres::{Config, Row};
 use prost::Message;
 use std::cell::RefCell;
@@ -493,39 +493,8 @@ impl Store for PostgresStore {
         Ok(maps.into_iter().filter(|m| !m.importing).collect())
     }
 
-    /// A notification, a dropped connection (it is made again next time) or the timeout:
-    /// whichever comes first. The caller re-reads the heads after each, so a lost
-    /// notification only delays a change by one timeout.
     fn wait_for_change(&self, timeout: Duration) {
-        let mut slot = self.listener.lock().unwrap_or_else(|e| e.into_inner());
-        if slot.is_none() {
-            match self
-                .tls
-                .connect(&self.config)
-                .and_then(|mut c| c.batch_execute(&format!("LISTEN {CHANNEL}")).map(|_| c))
-            {
-                Ok(c) => *slot = Some(c),
-                Err(e) => {
-                    tracing::warn!(error = %e, "cannot LISTEN for other nodes' changes; polling");
-                    drop(slot);
-                    std::thread::sleep(timeout);
-                    return;
-                }
-            }
-        }
-        let failed = {
-            let mut n = slot.as_mut().expect("set above").notifications();
-            let first = n.timeout_iter(timeout).next().err();
-            if first.is_none() {
-                // Drain what else arrived: one catch-up covers them all.
-                while let Ok(Some(_)) = n.iter().next() {}
-            }
-            first
-        };
-        if let Some(e) = failed {
-            tracing::warn!(error = %e, "the LISTEN connection failed; making it again");
-            *slot = None;
-        }
+        self.wait_for_notification(timeout)
     }
 }
 
