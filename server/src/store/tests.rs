@@ -22,8 +22,19 @@ impl Fixture for Redb {
     }
 }
 impl Fixture for Sled {
+    /// sled lets go of its file lock only when its flusher thread ends, a moment after the
+    /// last handle drops: a reopen right after a drop waits for it (a bound, not a timing).
     fn open(&self) -> Arc<dyn Store> {
-        Arc::new(SledStore::open(self.0.path(), 8 << 20).unwrap())
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        loop {
+            match SledStore::open(self.0.path(), 8 << 20) {
+                Ok(s) => return Arc::new(s),
+                Err(e) if e.to_string().contains("could not acquire lock") && std::time::Instant::now() < deadline => {
+                    std::thread::sleep(std::time::Duration::from_millis(20))
+                }
+                Err(e) => panic!("open sled: {e}"),
+            }
+        }
     }
 }
 /// A fresh database on the server `PLACEDB_TEST_POSTGRES` names, dropped afterwards;
