@@ -78,6 +78,7 @@ fn schema(enc: pb::Encoder, dim: u32, token_dim: u32) -> pb::MapSchema {
             dim,
             metric: pb::Metric::L2 as i32,
             encoder: enc.name.clone(),
+            ..Default::default()
         }],
         vision,
         encoders: vec![enc],

@@ -246,6 +246,9 @@ fn query() -> impl Strategy<Value = pb::QueryRequest> {
             (channel, global_descriptor, vision, lidar, k, candidates, rerank, modality, filter),
             (threshold, inlier_v, inlier_l, ratio_test, sf_ratio, min_matches, scoring, seed),
         )| pb::QueryRequest {
+            // Forced exact half the time; ef_search from unset to past its limit of 4096.
+            exact: seed.is_some_and(|s| s % 2 == 0),
+            ef_search: seed.map(|s| (s % 6000) as u32),
             min_seq: None,
             image: Vec::new(),
             map: "m".into(),
@@ -300,6 +303,13 @@ fn schema_request() -> impl Strategy<Value = pb::CreateMapRequest> {
     let dim = prop_oneof![12 => 1u32..16, 1 => prop::sample::select(vec![0u32, 4096, 4097])];
     let channel = (name, dim, enum_value().prop_map(|m| m + 1)).prop_map(|(name, dim, metric)| pb::DescriptorChannel {
         encoder: String::new(),
+        // No index, HNSW with defaults, exact with a stray m (refused), HNSW with m past 64 at times.
+        index: match dim % 4 {
+            0 => None,
+            1 => Some(pb::Index { kind: pb::IndexKind::IndexHnsw as i32, ..Default::default() }),
+            2 => Some(pb::Index { m: 8, ..Default::default() }),
+            _ => Some(pb::Index { kind: pb::IndexKind::IndexHnsw as i32, m: dim * 10, ..Default::default() }),
+        },
         name,
         dim,
         metric,

@@ -13,6 +13,16 @@ pub fn metric(field: &str, v: i32) -> Result<m::Metric, Invalid> {
     }
 }
 
+fn index(field: &str, ix: Option<pb::Index>) -> Result<m::IndexSpec, Invalid> {
+    let Some(ix) = ix else { return Ok(m::IndexSpec::default()) };
+    let kind = match pb::IndexKind::try_from(ix.kind) {
+        Ok(pb::IndexKind::IndexExact) => m::IndexKind::Exact,
+        Ok(pb::IndexKind::IndexHnsw) => m::IndexKind::Hnsw,
+        Err(_) => return Err(Invalid::new(format!("{field}.kind"), "must be INDEX_EXACT or INDEX_HNSW")),
+    };
+    Ok(m::IndexSpec { kind, m: ix.m, ef_construction: ix.ef_construction, ef_search: ix.ef_search })
+}
+
 fn metric_out(v: m::Metric) -> pb::Metric {
     match v {
         m::Metric::L2 => pb::Metric::L2,
@@ -102,6 +112,7 @@ pub fn schema(s: Option<pb::MapSchema>) -> Result<m::MapSchema, Invalid> {
         .map(|(i, c)| {
             Ok(m::Channel {
                 metric: metric(&format!("schema.channels[{i}].metric"), c.metric)?,
+                index: index(&format!("schema.channels[{i}].index"), c.index)?,
                 name: c.name,
                 dim: c.dim as usize,
                 encoder: c.encoder,
@@ -178,6 +189,12 @@ pub fn schema_out(s: &m::MapSchema) -> pb::MapSchema {
                 dim: c.dim as u32,
                 metric: metric_out(c.metric) as i32,
                 encoder: c.encoder.clone(),
+                index: (c.index.kind != m::IndexKind::Exact).then(|| pb::Index {
+                    kind: pb::IndexKind::IndexHnsw as i32,
+                    m: c.index.m,
+                    ef_construction: c.index.ef_construction,
+                    ef_search: c.index.ef_search,
+                }),
             })
             .collect(),
         encoders: s
@@ -363,6 +380,11 @@ pub fn query(q: pb::QueryRequest) -> Result<m::Query, Invalid> {
         seed: q.seed.unwrap_or(0),
         image: q.image,
         min_seq: q.min_seq,
+        exact: q.exact,
+        ef_search: match q.ef_search {
+            Some(0) => return Err(Invalid::new("ef_search", "must be at least 1 (leave it unset for the channel's)")),
+            v => v.unwrap_or(0) as usize,
+        },
     })
 }
 

@@ -119,7 +119,7 @@ impl Engine {
         let mut st = live.write();
         st.next_id = st.next_id.max(next_id);
         drop(st);
-        live.spatial_upkeep(&self.pool);
+        live.upkeep(&self.pool);
         Ok(applied)
     }
 

@@ -74,7 +74,7 @@ pub(super) struct LiveMap {
 
 impl LiveMap {
     pub fn new(stored: StoredMap) -> Self {
-        let indices = stored.schema.channels.iter().map(|c| FlatIndex::new(c.dim, c.metric)).collect();
+        let indices = stored.schema.channels.iter().map(|c| FlatIndex::with_index(c.dim, c.metric, &c.index)).collect();
         LiveMap {
             name: stored.name,
             schema: stored.schema,
@@ -135,6 +135,36 @@ impl LiveMap {
             let old = live.write().spatial.install(built);
             drop(old); // a whole tree: freed outside the lock
         });
+    }
+}
+
+impl LiveMap {
+    /// The background work a write may leave: a spatial rebuild, graph links.
+    pub fn upkeep(self: &Arc<Self>, pool: &rayon::ThreadPool) {
+        self.spatial_upkeep(pool);
+        self.ann_upkeep(pool);
+    }
+
+    /// Links the unlinked rows of every channel with a graph, on `pool`, in batches each
+    /// under the read lock (`index/ann.rs`); one job per channel at a time. A job that
+    /// finds rows appended after its last batch goes on, so none is left unlinked.
+    pub fn ann_upkeep(self: &Arc<Self>, pool: &rayon::ThreadPool) {
+        for channel in 0..self.schema.channels.len() {
+            if !self.read().indices[channel].ann_claim() {
+                continue;
+            }
+            let live = self.clone();
+            pool.spawn(move || loop {
+                let st = live.read();
+                let ix = &st.indices[channel];
+                if st.deleted || ix.ann_step() == 0 {
+                    ix.ann_release();
+                    if st.deleted || !ix.ann_claim() {
+                        return;
+                    }
+                }
+            });
+        }
     }
 }
 

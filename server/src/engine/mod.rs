@@ -103,7 +103,7 @@ pub struct Engine {
     pool: rayon::ThreadPool,
     encoders: crate::encode::Encoders,
     /// Queries answered per plan (`reads::Plan::NAMES`), for `/metrics`.
-    plans: [std::sync::atomic::AtomicU64; 3],
+    plans: [std::sync::atomic::AtomicU64; 4],
     /// Cleared by the follower while a shared store cannot be reached (health reports it).
     store_ok: std::sync::atomic::AtomicBool,
 }
@@ -205,6 +205,8 @@ impl Engine {
             store_ok: true.into(),
         };
         engine.store_ok.store(!engine.store.shared(), std::sync::atomic::Ordering::SeqCst);
+        // Graphs are linked in the background; the exact scan answers until they cover the map.
+        engine.maps.read().unwrap_or_else(|e| e.into_inner()).values().for_each(|m| m.upkeep(&engine.pool));
         engine.clear_spool_dir();
         Ok(engine)
     }

@@ -49,8 +49,22 @@ fn spatial_max_share() -> f64 {
     })
 }
 
-/// How a query finds its candidates. Every plan gives the same answer (every row it
-/// looks at passes the whole filter); they differ in how many rows they look at.
+/// An HNSW channel answers from its graph while at most this many rows are unlinked
+/// (each ANN query scans them exactly); past it, as while the graph is first built, the
+/// exact scan answers.
+pub(crate) const ANN_MAX_TAIL: usize = 16_384;
+
+/// Below this estimated share of eligible places a filtered graph search walks through
+/// ever more ineligible nodes to fill its top-k, and may miss some, so the exact scan
+/// answers; its result is then the exact filtered top-k.
+pub(crate) const ANN_MIN_SHARE: f64 = 0.05;
+
+/// Rows the planner samples to estimate how many places a filter accepts.
+const SHARE_SAMPLE: usize = 1024;
+
+/// How a query finds its candidates. The first three give the same answer (every row
+/// they look at passes the whole filter, and every eligible row is looked at); the graph
+/// returns only eligible places too, but may miss some of the true top-k.
 pub(super) enum Plan {
     /// Every row, no filter.
     Scan,
@@ -58,46 +72,92 @@ pub(super) enum Plan {
     FilteredScan,
     /// Only the places the spatial index finds within the `near` filter.
     Spatial(Vec<u64>),
+    /// The channel's HNSW graph with this search width, plus its unlinked tail.
+    Ann(usize),
 }
 
 impl Plan {
-    pub(super) const NAMES: [&'static str; 3] = ["scan", "filtered_scan", "spatial"];
+    pub(super) const NAMES: [&'static str; 4] = ["scan", "filtered_scan", "spatial", "ann"];
     pub(super) fn index(&self) -> usize {
         match self {
             Plan::Scan => 0,
             Plan::FilteredScan => 1,
             Plan::Spatial(_) => 2,
+            Plan::Ann(_) => 3,
         }
     }
 }
 
 /// The planner: the one place that picks a query's plan, with the reason in words.
-/// The spatial index pays when a `near` filter holds few places (at most
-/// [`SPATIAL_MAX_SHARE`] of the map); otherwise a scan checks the filter row by row.
-pub(super) fn plan(st: &super::live::MapState, filter: &crate::model::Filter) -> (Plan, String) {
+/// A `near` ball holding few places (at most [`SPATIAL_MAX_SHARE`] of the map) is read
+/// from the spatial index; otherwise an HNSW channel whose graph is ready answers from
+/// it, unless the query asks for `exact` or its filter leaves fewer than
+/// [`ANN_MIN_SHARE`] of the places; otherwise a scan checks the filter row by row.
+pub(super) fn plan(
+    st: &super::live::MapState,
+    channel: usize,
+    q: &crate::model::Query,
+    wanted: usize,
+) -> (Plan, String) {
     let rows = st.places.len();
-    if filter.is_empty() {
-        return (Plan::Scan, format!("scan: all {rows} rows, no filter"));
-    }
-    let Some(near) = filter.near.as_ref() else {
-        return (Plan::FilteredScan, format!("filtered scan: {rows} rows, the filter checked on each"));
-    };
+    let filter = &q.filter;
     let share = spatial_max_share();
-    if share == 0.0 {
-        return (Plan::FilteredScan, format!("filtered scan: {rows} rows (the spatial index is off)"));
-    }
-    let cap = (rows as f64 * share) as usize;
-    match st.spatial.within(near, cap) {
-        Some(ids) => {
-            let why =
-                format!("spatial: {} places within {} m, of {rows} (at most {cap} pays)", ids.len(), near.radius_m);
-            (Plan::Spatial(ids), why)
+    let mut note = String::new();
+    if let Some(near) = filter.near.as_ref() {
+        let cap = (rows as f64 * share) as usize;
+        match (share > 0.0).then(|| st.spatial.within(near, cap)).flatten() {
+            Some(ids) => {
+                let why =
+                    format!("spatial: {} places within {} m, of {rows} (at most {cap} pays)", ids.len(), near.radius_m);
+                return (Plan::Spatial(ids), why);
+            }
+            None if share == 0.0 => note = " (the spatial index is off)".into(),
+            None => note = format!("; more than {cap} places lie within {} m", near.radius_m),
         }
-        None => (
-            Plan::FilteredScan,
-            format!("filtered scan: {rows} rows; more than {cap} places lie within {} m", near.radius_m),
-        ),
     }
+    let index = &st.indices[channel];
+    if let (Some((linked, all)), Some(ann)) = (index.ann_coverage(), index.ann()) {
+        let tail = all - linked;
+        if q.exact {
+            note += " (exact requested)";
+        } else if tail > ANN_MAX_TAIL {
+            note += &format!(" (the graph links {linked} of {all} rows so far)");
+        } else {
+            let ef = if q.ef_search > 0 { q.ef_search } else { ann.ef_search }.max(wanted);
+            let accepted = if filter.is_empty() { None } else { Some(estimate_share(st, channel, q)) };
+            match accepted {
+                Some(s) if s < ANN_MIN_SHARE => {
+                    note += &format!(
+                        " (about {:.1} % of places pass the filter, below the {:.0} % a graph search needs)",
+                        s * 100.0,
+                        ANN_MIN_SHARE * 100.0
+                    )
+                }
+                _ => {
+                    let pass =
+                        accepted.map_or(String::new(), |s| format!(", about {:.0} % pass the filter", s * 100.0));
+                    return (
+                        Plan::Ann(ef),
+                        format!("ann: HNSW ef_search {ef} over {linked} rows + {tail} unlinked{pass}"),
+                    );
+                }
+            }
+        }
+    }
+    if filter.is_empty() {
+        (Plan::Scan, format!("scan: all {rows} rows, no filter{note}"))
+    } else {
+        (Plan::FilteredScan, format!("filtered scan: {rows} rows, the filter checked on each{note}"))
+    }
+}
+
+/// The share of a channel's places `q`'s filter accepts, from [`SHARE_SAMPLE`] rows
+/// spread evenly over the index.
+fn estimate_share(st: &super::live::MapState, channel: usize, q: &crate::model::Query) -> f64 {
+    let ids = st.indices[channel].sample_ids(SHARE_SAMPLE);
+    let accepted =
+        ids.iter().filter(|id| st.places.get(id).is_some_and(|m| q.filter.accepts(&m.key(), q.stamp_ns))).count();
+    accepted as f64 / ids.len().max(1) as f64
 }
 
 impl Engine {
@@ -176,10 +236,14 @@ impl Engine {
             let st = live.read();
             let eligible = |id: u64| st.places.get(&id).is_some_and(|m| q.filter.accepts(&m.key(), q.stamp_ns));
             let index = &st.indices[channel];
-            let (chosen, why) = plan(&st, &q.filter);
+            let (chosen, why) = plan(&st, channel, &q, wanted);
             self.plans[chosen.index()].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             let found = match chosen {
                 Plan::Spatial(ids) => index.search_among(&q.vector, wanted, &ids, &eligible),
+                Plan::Ann(ef) if q.filter.is_empty() => {
+                    index.search_ann(&q.vector, wanted, ef, &|_| true).unwrap_or_default()
+                }
+                Plan::Ann(ef) => index.search_ann(&q.vector, wanted, ef, &eligible).unwrap_or_default(),
                 Plan::Scan => self.pool.install(|| index.search(&q.vector, wanted, &|_| true)),
                 Plan::FilteredScan => self.pool.install(|| index.search(&q.vector, wanted, &eligible)),
             };

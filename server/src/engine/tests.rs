@@ -301,6 +301,8 @@ fn a_corrupt_candidate_is_left_out_of_re_ranking_with_a_note() {
     store.faults.corrupt_local.store(1, Ordering::SeqCst);
     let q = Query {
         min_seq: None,
+        exact: false,
+        ef_search: 0,
         image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 1.0],
@@ -335,6 +337,8 @@ fn a_re_ranked_query_stops_when_cancelled_or_past_its_deadline() {
     engine.add_places("v", vec![p]).unwrap();
     let q = Query {
         min_seq: None,
+        exact: false,
+        ef_search: 0,
         image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 1.0],

@@ -211,7 +211,7 @@ impl Engine {
                 st.durable_seq = st.durable_seq.max(seq);
             }
         }
-        live.spatial_upkeep(&self.pool);
+        live.upkeep(&self.pool);
         synced?;
         events.into_iter().for_each(|e| drop(live.events.send(e)));
         self.trim_if_over(live);
@@ -315,7 +315,7 @@ impl Engine {
             st.last_seq = seq;
         }
         drop(writer);
-        live.spatial_upkeep(&self.pool);
+        live.upkeep(&self.pool);
         self.store.sync()?;
         {
             let mut st = live.write();

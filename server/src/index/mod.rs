@@ -6,10 +6,14 @@
 //! [`spatial`] is that k-d tree: it preselects the rows a `near` filter can accept, and
 //! [`FlatIndex::search_among`] scans only those.
 
+mod ann;
 pub mod half;
+pub mod hnsw;
 pub mod spatial;
 
-use crate::model::Metric;
+pub use ann::Ann;
+
+use crate::model::{IndexKind, IndexSpec, Metric};
 use rayon::prelude::*;
 use std::cmp::Ordering;
 use std::collections::{BinaryHeap, HashMap};
@@ -55,7 +59,13 @@ pub struct FlatIndex {
     row_of: HashMap<u64, usize>,
     /// f16 copies of `data` for the fast exact scan (`half.rs`), when enabled.
     half: Option<half::HalfRows>,
+    /// The HNSW graph over the rows (`ann.rs`), for a channel that asked for one. Its
+    /// nodes are row numbers, so rows never move: a removed row stays, marked [`DEAD`].
+    ann: Option<Ann>,
 }
+
+/// The id of a removed row in an index whose rows must not move (one with a graph).
+const DEAD: u64 = u64::MAX;
 
 /// A neighbour: place id and distance (smaller is closer for every metric).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -162,17 +172,26 @@ pub fn normalize(v: &mut [f32]) {
 }
 
 impl FlatIndex {
+    /// An exact index.
     pub fn new(dim: usize, metric: Metric) -> Self {
-        let half = half_enabled().then(|| half::HalfRows::new(dim));
-        FlatIndex { dim, metric, ids: Vec::new(), data: Vec::new(), row_of: HashMap::new(), half }
+        Self::with_index(dim, metric, &IndexSpec::default())
     }
 
+    /// The index a channel declares. An HNSW channel keeps no f16 rows: its exact scans
+    /// are the filtered fallback, and the graph's memory takes their place.
+    pub fn with_index(dim: usize, metric: Metric, spec: &IndexSpec) -> Self {
+        let ann = (spec.kind == IndexKind::Hnsw).then(|| Ann::new(spec));
+        let half = (half_enabled() && ann.is_none()).then(|| half::HalfRows::new(dim));
+        FlatIndex { dim, metric, ids: Vec::new(), data: Vec::new(), row_of: HashMap::new(), half, ann }
+    }
+
+    /// Places indexed.
     pub fn len(&self) -> usize {
-        self.ids.len()
+        self.row_of.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.ids.is_empty()
+        self.row_of.is_empty()
     }
 
     /// Inserts or replaces the vector of `id`. `v` must have the index's dim.
@@ -181,6 +200,9 @@ impl FlatIndex {
         let mut row = v.to_vec();
         if self.metric == Metric::Cosine {
             normalize(&mut row);
+        }
+        if self.ann.is_some() {
+            return self.append_stable(id, &row);
         }
         match self.row_of.get(&id) {
             Some(&r) => {
@@ -203,6 +225,10 @@ impl FlatIndex {
     /// Removes `id` (swap-remove: the last row takes its slot). Returns whether it was there.
     pub fn remove(&mut self, id: u64) -> bool {
         let Some(r) = self.row_of.remove(&id) else { return false };
+        if self.ann.is_some() {
+            self.ids[r] = DEAD;
+            return true;
+        }
         let last = self.ids.len() - 1;
         if r != last {
             let moved = self.ids[last];
@@ -274,14 +300,14 @@ impl FlatIndex {
             return Vec::new();
         }
         let q = self.prepare(query);
-        if let Some(h) = self.half.as_ref().filter(|_| self.len() >= HALF_MIN_ROWS) {
+        if let Some(h) = self.half.as_ref().filter(|_| self.ids.len() >= HALF_MIN_ROWS) {
             return self.finish(self.search_half(h, &q, k, eligible));
         }
         let scan = |start: usize, end: usize| {
             let mut top = TopK::new(k);
             for r in start..end {
                 let id = self.ids[r];
-                if !eligible(id) {
+                if id == DEAD || !eligible(id) {
                     continue;
                 }
                 let d = self.distance(&q, &self.data[r * self.dim..(r + 1) * self.dim]);
@@ -289,7 +315,7 @@ impl FlatIndex {
             }
             top.into_sorted()
         };
-        let n = self.len();
+        let n = self.ids.len();
         let best = if n <= PAR_CHUNK_ROWS {
             scan(0, n)
         } else {
@@ -304,9 +330,18 @@ impl FlatIndex {
         self.finish(best)
     }
 
-    /// Bytes held by the vectors (for stats and memory reports), f16 copies included.
+    /// Up to `n` ids spread evenly over the rows, for the planner's estimates.
+    pub fn sample_ids(&self, n: usize) -> Vec<u64> {
+        let step = (self.ids.len() / n.max(1)).max(1);
+        self.ids.iter().step_by(step).copied().filter(|&id| id != DEAD).take(n).collect()
+    }
+
+    /// Bytes held by the vectors (for stats and memory reports), f16 copies and the
+    /// graph's links included.
     pub fn vector_bytes(&self) -> usize {
-        self.data.len() * std::mem::size_of::<f32>() + self.half.as_ref().map_or(0, half::HalfRows::bytes)
+        self.data.len() * std::mem::size_of::<f32>()
+            + self.half.as_ref().map_or(0, half::HalfRows::bytes)
+            + self.ann.as_ref().map_or(0, Ann::bytes)
     }
 
     /// Bounds `[lo, hi]` on the distance the f32 scan computes for row `r`, from its f16
@@ -378,7 +413,7 @@ impl FlatIndex {
             }
             (uppers.into_vec(), kept)
         };
-        let n = self.len();
+        let n = self.ids.len();
         let parts: Vec<Pass> = if n <= PAR_CHUNK_ROWS {
             vec![pass(0, n)]
         } else {

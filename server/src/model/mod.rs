@@ -27,13 +27,38 @@ pub struct Channel {
     pub metric: Metric,
     /// The encoder that fills this channel from an image; empty: clients send it.
     pub encoder: String,
+    /// How queries find this channel's nearest rows (the proto's `Index`).
+    pub index: IndexSpec,
 }
 
 impl Channel {
-    /// A channel clients fill themselves.
+    /// A channel clients fill themselves, searched by the exact scan.
     pub fn new(name: &str, dim: usize, metric: Metric) -> Self {
-        Channel { name: name.to_string(), dim, metric, encoder: String::new() }
+        Channel { name: name.to_string(), dim, metric, encoder: String::new(), index: IndexSpec::default() }
     }
+}
+
+/// The proto's `IndexKind`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum IndexKind {
+    /// Every query scans the rows: exact, linear in the map.
+    #[default]
+    Exact,
+    /// An HNSW graph (`index/hnsw.rs`) answers unfiltered and broadly filtered queries.
+    Hnsw,
+}
+
+/// A channel's index. For HNSW, zeros are filled with the defaults when the map is
+/// created (`MapSchema::validate`), so a stored schema always says what it runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct IndexSpec {
+    pub kind: IndexKind,
+    /// Links per node on the upper layers (layer 0 has twice as many).
+    pub m: u32,
+    /// Candidates kept while linking a node: larger builds slower and recalls more.
+    pub ef_construction: u32,
+    /// Candidates a query keeps unless it sets its own `ef_search`.
+    pub ef_search: u32,
 }
 
 /// How an encoder's output becomes a global descriptor (the proto's `Pooling`).
@@ -380,6 +405,10 @@ pub struct Query {
     pub image: Vec<u8>,
     /// Answer only once this node has applied this seq (read-your-writes across nodes).
     pub min_seq: Option<u64>,
+    /// Skip the channel's ANN index: always the exact plan.
+    pub exact: bool,
+    /// The ANN search width for this query (0: the channel's `ef_search`).
+    pub ef_search: usize,
 }
 
 impl Query {

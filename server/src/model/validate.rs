@@ -128,6 +128,9 @@ impl MapSchema {
                 return Err(Invalid::new(format!("{f}.name"), format!("channel {:?} is declared twice", c.name)));
             }
         }
+        for (i, c) in self.channels.iter_mut().enumerate() {
+            c.index = index_spec(&format!("schema.channels[{i}].index"), c.index)?;
+        }
         for (m, natural) in [(LocalModality::Vision, 2), (LocalModality::Lidar, 3)] {
             let f = format!("schema.{}", m.name());
             let s = match m {
@@ -350,6 +353,9 @@ impl Query {
     /// Applies defaults (`k` 0 → 5, `candidates` 0 → 25, empty `channel` → the map's first,
     /// re-ranking parameters from the map) and checks the query against the schema.
     pub fn resolve(mut self, schema: &MapSchema, limits: &Limits) -> Result<Query, Invalid> {
+        if self.ef_search > MAX_EF {
+            return Err(Invalid::new("ef_search", format!("is {}, the limit is {MAX_EF}", self.ef_search)));
+        }
         if self.channel.is_empty() {
             self.channel = schema.channels[0].name.clone();
         }
@@ -443,3 +449,35 @@ mod encoders;
 #[cfg(test)]
 #[path = "validate_tests.rs"]
 mod tests;
+
+/// The widest HNSW search a schema or a query may ask for.
+pub const MAX_EF: usize = 4096;
+
+/// An index declaration with HNSW's zeros filled in; out-of-range values are refused,
+/// and so are HNSW parameters on an exact channel (they would silently do nothing).
+fn index_spec(field: &str, mut ix: IndexSpec) -> Result<IndexSpec, Invalid> {
+    let params = [
+        ("m", ix.m, 16, 2, 64),
+        ("ef_construction", ix.ef_construction, 100, 1, 2048),
+        ("ef_search", ix.ef_search, 128, 1, MAX_EF as u32),
+    ];
+    if ix.kind == IndexKind::Exact {
+        if let Some((name, ..)) = params.iter().find(|p| p.1 != 0) {
+            return Err(Invalid::new(
+                format!("{field}.{name}"),
+                "is set, but the index kind is INDEX_EXACT; set kind INDEX_HNSW or leave it 0",
+            ));
+        }
+        return Ok(ix);
+    }
+    let mut out = [0u32; 3];
+    for (slot, (name, v, default, lo, hi)) in out.iter_mut().zip(params) {
+        let v = if v == 0 { default } else { v };
+        if !(lo..=hi).contains(&v) {
+            return Err(Invalid::new(format!("{field}.{name}"), format!("is {v}; must be in {lo}..={hi}")));
+        }
+        *slot = v;
+    }
+    [ix.m, ix.ef_construction, ix.ef_search] = out;
+    Ok(ix)
+}

@@ -103,6 +103,8 @@ fn unbounded_strings_and_filter_lists_are_refused_naming_the_field() {
 
     let query = |filter: Filter| Query {
         min_seq: None,
+        exact: false,
+        ef_search: 0,
         image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 0.0, 0.0, 0.0],
@@ -137,6 +139,8 @@ fn re_ranking_work_is_bounded_up_front() {
     let l = Limits { max_rerank_rows: 100, ..Limits::default() };
     let query = |rows: usize, candidates: usize| Query {
         min_seq: None,
+        exact: false,
+        ef_search: 0,
         image: Vec::new(),
         channel: String::new(),
         vector: vec![1.0, 0.0, 0.0, 0.0],

@@ -17,6 +17,21 @@ pub struct ChannelRecord {
     pub metric: u32,
     #[prost(string, tag = "4")]
     pub encoder: String,
+    #[prost(message, optional, tag = "5")]
+    pub index: Option<IndexRecord>,
+}
+
+/// `model::IndexSpec`; kind 0 exact, 1 HNSW (as the proto). Absent: exact (older maps).
+#[derive(Clone, Copy, PartialEq, prost::Message)]
+pub struct IndexRecord {
+    #[prost(uint32, tag = "1")]
+    pub kind: u32,
+    #[prost(uint32, tag = "2")]
+    pub m: u32,
+    #[prost(uint32, tag = "3")]
+    pub ef_construction: u32,
+    #[prost(uint32, tag = "4")]
+    pub ef_search: u32,
 }
 
 /// `model::Encoder`; pooling 0 none, 1 CLS, 2 mean, 3 GeM (as the proto).
@@ -337,6 +352,12 @@ impl MapRecord {
                     dim: c.dim as u32,
                     metric: metric_code(c.metric),
                     encoder: c.encoder.clone(),
+                    index: (c.index.kind != model::IndexKind::Exact).then_some(IndexRecord {
+                        kind: 1,
+                        m: c.index.m,
+                        ef_construction: c.index.ef_construction,
+                        ef_search: c.index.ef_search,
+                    }),
                 })
                 .collect(),
             vision: Some(local_schema_record(&s.vision)),
@@ -364,7 +385,7 @@ impl MapRecord {
     /// the oldest logged seq (`header.last_seq + 1` for an empty log). `Err` says why the
     /// record is unusable.
     pub fn into_stored(self, header: &HeaderRecord, first_seq: Option<u64>) -> Result<super::StoredMap, String> {
-        let schema = self.schema().ok_or("unknown metric or pooling in schema")?;
+        let schema = self.schema().ok_or("unknown metric, pooling or index kind in schema")?;
         if header.last_seq >= super::MAX_COUNTER || header.next_id >= 2 * super::MAX_COUNTER {
             return Err(format!(
                 "counters past what any write could follow (last_seq {}, next_id {})",
@@ -399,7 +420,20 @@ impl MapRecord {
             .iter()
             .map(|c| {
                 let (name, dim, encoder) = (c.name.clone(), c.dim as usize, c.encoder.clone());
-                Some(model::Channel { name, dim, metric: metric_from(c.metric)?, encoder })
+                let index = match c.index {
+                    None => model::IndexSpec::default(),
+                    Some(ix) => model::IndexSpec {
+                        kind: match ix.kind {
+                            0 => model::IndexKind::Exact,
+                            1 => model::IndexKind::Hnsw,
+                            _ => return None,
+                        },
+                        m: ix.m,
+                        ef_construction: ix.ef_construction,
+                        ef_search: ix.ef_search,
+                    },
+                };
+                Some(model::Channel { name, dim, metric: metric_from(c.metric)?, encoder, index })
             })
             .collect::<Option<Vec<_>>>()?;
         let encoders = self.encoders.iter().map(EncoderRecord::encoder).collect::<Option<Vec<_>>>()?;

@@ -1,0 +1,132 @@
+//! The HNSW side of a [`FlatIndex`]: rows are appended, never moved, and linked into the
+//! graph by a background job in short batches, each under the map's read lock (queries
+//! go on; a writer waits at most one batch). Rows not linked yet — the tail — are scanned
+//! exactly by every ANN query, so a new place is found the moment its write returns.
+//!
+//! A removed row stays in the graph, marked dead: it still routes searches but is never
+//! returned, so deletes need no relinking. Its memory comes back when the index is next
+//! built from the store (at start-up).
+
+use super::hnsw::{Graph, Space};
+use super::{FlatIndex, Neighbor, TopK, DEAD};
+use crate::model::IndexSpec;
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+/// Nodes linked per batch of the job (one read-lock hold): about 10 ms on one core at 1M rows.
+const BATCH: usize = 64;
+
+pub struct Ann {
+    graph: Graph,
+    /// Rows `0..linked` are in the graph; the rest is the tail.
+    linked: AtomicUsize,
+    /// A link job is running (at most one per index).
+    busy: AtomicBool,
+    /// The channel's default search width.
+    pub ef_search: usize,
+}
+
+impl std::fmt::Debug for Ann {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Ann {{ nodes: {}, linked: {} }}", self.graph.nodes(), self.linked.load(Ordering::Relaxed))
+    }
+}
+
+impl Ann {
+    pub fn new(spec: &IndexSpec) -> Self {
+        Ann {
+            graph: Graph::new(spec.m as usize, spec.ef_construction as usize, 0x706c_6163_6564_62),
+            linked: AtomicUsize::new(0),
+            busy: AtomicBool::new(false),
+            ef_search: spec.ef_search.max(1) as usize,
+        }
+    }
+
+    pub fn bytes(&self) -> usize {
+        self.graph.bytes()
+    }
+}
+
+impl FlatIndex {
+    /// Insert or replace for an index with a graph: the row is appended (a replaced
+    /// place's old row dies), and the graph gets an unlinked node for it.
+    pub(super) fn append_stable(&mut self, id: u64, row: &[f32]) {
+        if let Some(old) = self.row_of.remove(&id) {
+            self.ids[old] = DEAD;
+        }
+        self.row_of.insert(id, self.ids.len());
+        self.ids.push(id);
+        self.data.extend_from_slice(row);
+        if let Some(ann) = &mut self.ann {
+            ann.graph.push_node();
+        }
+    }
+
+    pub fn ann(&self) -> Option<&Ann> {
+        self.ann.as_ref()
+    }
+
+    /// `(linked rows, all rows)` for an index with a graph.
+    pub fn ann_coverage(&self) -> Option<(usize, usize)> {
+        self.ann.as_ref().map(|a| (a.linked.load(Ordering::Acquire), self.ids.len()))
+    }
+
+    /// Takes the index's link job if there are unlinked rows and no job holds it.
+    pub fn ann_claim(&self) -> bool {
+        let Some(a) = &self.ann else { return false };
+        a.linked.load(Ordering::Acquire) < self.ids.len()
+            && a.busy.compare_exchange(false, true, Ordering::AcqRel, Ordering::Acquire).is_ok()
+    }
+
+    /// Links the next batch of the tail on the current rayon pool; returns how many rows
+    /// it linked. Only the claimant calls it (so batches never overlap).
+    pub fn ann_step(&self) -> usize {
+        let Some(a) = &self.ann else { return 0 };
+        let from = a.linked.load(Ordering::Acquire);
+        let to = (from + BATCH).min(self.ids.len());
+        let space = Space { data: &self.data, dim: self.dim, metric: self.metric };
+        (from..to).into_par_iter().with_min_len(4).for_each(|r| a.graph.insert(&space, r as u32));
+        a.linked.store(to, Ordering::Release);
+        to - from
+    }
+
+    /// Gives the link job back.
+    pub fn ann_release(&self) {
+        if let Some(a) = &self.ann {
+            a.busy.store(false, Ordering::Release);
+        }
+    }
+
+    /// Approximate top-k among the ids `eligible` accepts: the graph's best `ef` linked
+    /// rows plus an exact scan of the tail, with the exact scan's distances and order.
+    /// `None` when the index has no graph.
+    pub fn search_ann(
+        &self,
+        query: &[f32],
+        k: usize,
+        ef: usize,
+        eligible: &(dyn Fn(u64) -> bool + Sync),
+    ) -> Option<Vec<Neighbor>> {
+        let a = self.ann.as_ref()?;
+        if k == 0 || self.is_empty() {
+            return Some(Vec::new());
+        }
+        let q = self.prepare(query);
+        let linked = a.linked.load(Ordering::Acquire).min(self.ids.len());
+        let space = Space { data: &self.data, dim: self.dim, metric: self.metric };
+        let ok = |node: u32| {
+            let id = self.ids[node as usize];
+            id != DEAD && eligible(id)
+        };
+        let mut top = TopK::new(k);
+        for (node, distance) in a.graph.search(&space, &q, k, ef, linked as u32, &ok) {
+            top.push(Neighbor { id: self.ids[node as usize], distance });
+        }
+        for r in linked..self.ids.len() {
+            if ok(r as u32) {
+                top.push(Neighbor { id: self.ids[r], distance: space.dist(&q, r as u32) });
+            }
+        }
+        Some(self.finish(top.into_sorted()))
+    }
+}
