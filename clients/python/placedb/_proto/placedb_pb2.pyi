@@ -14,6 +14,11 @@ class Metric(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     METRIC_COSINE: _ClassVar[Metric]
     METRIC_INNER_PRODUCT: _ClassVar[Metric]
 
+class IndexKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    INDEX_EXACT: _ClassVar[IndexKind]
+    INDEX_HNSW: _ClassVar[IndexKind]
+
 class Pooling(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     POOLING_NONE: _ClassVar[Pooling]
@@ -49,6 +54,8 @@ METRIC_UNSPECIFIED: Metric
 METRIC_L2: Metric
 METRIC_COSINE: Metric
 METRIC_INNER_PRODUCT: Metric
+INDEX_EXACT: IndexKind
+INDEX_HNSW: IndexKind
 POOLING_NONE: Pooling
 POOLING_CLS: Pooling
 POOLING_MEAN: Pooling
@@ -68,16 +75,30 @@ EVENT_ADDED: EventKind
 EVENT_DELETED: EventKind
 
 class DescriptorChannel(_message.Message):
-    __slots__ = ("name", "dim", "metric", "encoder")
+    __slots__ = ("name", "dim", "metric", "encoder", "index")
     NAME_FIELD_NUMBER: _ClassVar[int]
     DIM_FIELD_NUMBER: _ClassVar[int]
     METRIC_FIELD_NUMBER: _ClassVar[int]
     ENCODER_FIELD_NUMBER: _ClassVar[int]
+    INDEX_FIELD_NUMBER: _ClassVar[int]
     name: str
     dim: int
     metric: Metric
     encoder: str
-    def __init__(self, name: _Optional[str] = ..., dim: _Optional[int] = ..., metric: _Optional[_Union[Metric, str]] = ..., encoder: _Optional[str] = ...) -> None: ...
+    index: Index
+    def __init__(self, name: _Optional[str] = ..., dim: _Optional[int] = ..., metric: _Optional[_Union[Metric, str]] = ..., encoder: _Optional[str] = ..., index: _Optional[_Union[Index, _Mapping]] = ...) -> None: ...
+
+class Index(_message.Message):
+    __slots__ = ("kind", "m", "ef_construction", "ef_search")
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    M_FIELD_NUMBER: _ClassVar[int]
+    EF_CONSTRUCTION_FIELD_NUMBER: _ClassVar[int]
+    EF_SEARCH_FIELD_NUMBER: _ClassVar[int]
+    kind: IndexKind
+    m: int
+    ef_construction: int
+    ef_search: int
+    def __init__(self, kind: _Optional[_Union[IndexKind, str]] = ..., m: _Optional[int] = ..., ef_construction: _Optional[int] = ..., ef_search: _Optional[int] = ...) -> None: ...
 
 class Encoder(_message.Message):
     __slots__ = ("name", "model", "input", "output", "width", "height", "mean", "std", "pooling", "normalize", "local_features")
@@ -360,7 +381,7 @@ class Filter(_message.Message):
     def __init__(self, robots: _Optional[_Iterable[str]] = ..., exclude_robots: _Optional[_Iterable[str]] = ..., sessions: _Optional[_Iterable[str]] = ..., stamp_min_ns: _Optional[int] = ..., stamp_max_ns: _Optional[int] = ..., exclude_recent: _Optional[_Union[ExcludeRecent, _Mapping]] = ..., near: _Optional[_Union[Near, _Mapping]] = ...) -> None: ...
 
 class QueryRequest(_message.Message):
-    __slots__ = ("map", "channel", "global_descriptor", "vision", "lidar", "k", "candidates", "rerank", "modality", "filter", "threshold", "stamp_ns", "seed", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring", "image", "min_seq")
+    __slots__ = ("map", "channel", "global_descriptor", "vision", "lidar", "k", "candidates", "rerank", "modality", "filter", "threshold", "stamp_ns", "seed", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring", "image", "min_seq", "exact", "ef_search")
     MAP_FIELD_NUMBER: _ClassVar[int]
     CHANNEL_FIELD_NUMBER: _ClassVar[int]
     GLOBAL_DESCRIPTOR_FIELD_NUMBER: _ClassVar[int]
@@ -383,6 +404,8 @@ class QueryRequest(_message.Message):
     SCORING_FIELD_NUMBER: _ClassVar[int]
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     MIN_SEQ_FIELD_NUMBER: _ClassVar[int]
+    EXACT_FIELD_NUMBER: _ClassVar[int]
+    EF_SEARCH_FIELD_NUMBER: _ClassVar[int]
     map: str
     channel: str
     global_descriptor: _containers.RepeatedScalarFieldContainer[float]
@@ -405,7 +428,9 @@ class QueryRequest(_message.Message):
     scoring: Scoring
     image: bytes
     min_seq: int
-    def __init__(self, map: _Optional[str] = ..., channel: _Optional[str] = ..., global_descriptor: _Optional[_Iterable[float]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., k: _Optional[int] = ..., candidates: _Optional[int] = ..., rerank: _Optional[_Union[Rerank, str]] = ..., modality: _Optional[_Union[Modality, str]] = ..., filter: _Optional[_Union[Filter, _Mapping]] = ..., threshold: _Optional[float] = ..., stamp_ns: _Optional[int] = ..., seed: _Optional[int] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., image: _Optional[bytes] = ..., min_seq: _Optional[int] = ...) -> None: ...
+    exact: bool
+    ef_search: int
+    def __init__(self, map: _Optional[str] = ..., channel: _Optional[str] = ..., global_descriptor: _Optional[_Iterable[float]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., k: _Optional[int] = ..., candidates: _Optional[int] = ..., rerank: _Optional[_Union[Rerank, str]] = ..., modality: _Optional[_Union[Modality, str]] = ..., filter: _Optional[_Union[Filter, _Mapping]] = ..., threshold: _Optional[float] = ..., stamp_ns: _Optional[int] = ..., seed: _Optional[int] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., image: _Optional[bytes] = ..., min_seq: _Optional[int] = ..., exact: _Optional[bool] = ..., ef_search: _Optional[int] = ...) -> None: ...
 
 class Hit(_message.Message):
     __slots__ = ("place_id", "robot_id", "stamp_ns", "pose", "global_distance", "score", "inliers_vision", "inliers_lidar", "superfeature_matches", "homography", "rigid_transform", "is_match", "session_id", "note")
