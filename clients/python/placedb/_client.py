@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import operator
 import queue
 import threading
 from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
@@ -158,6 +159,7 @@ class Client:
         *,
         defaults: Optional[Mapping[str, Any]] = None,
         encoders: Sequence[Union[Encoder, Mapping[str, Any]]] = (),
+        index: Optional[Mapping[str, Union[str, Mapping[str, int]]]] = None,
     ) -> MapInfo:
         """Creates map ``name``.
 
@@ -172,8 +174,21 @@ class Client:
         superfeature_dim, superfeature_count)`` — keypoints are 2-D for vision, 3-D for
         LiDAR; None keeps none. ``defaults`` sets per-map re-ranking defaults
         (``RerankDefaults`` field names: ``threshold``, ``min_matches_vision``, ...,
-        ``scoring`` as ``"fused"``/``"normalized"``). ``ALREADY_EXISTS`` if taken.
+        ``scoring`` as ``"fused"``/``"normalized"``). ``index`` picks a channel's
+        retrieval index: channel name → ``"exact"`` (the default: an exact scan) or
+        ``"hnsw"`` (an HNSW graph the server links in the background after writes), or a
+        dict ``{"kind": "hnsw", "m": 16, "ef_construction": 100, "ef_search": 128}``
+        (kind defaults to ``"hnsw"``; numbers left out or 0 get the server's defaults,
+        echoed in ``MapInfo.indexes``; ``"exact"`` takes none). ``ALREADY_EXISTS`` if
+        taken.
         """
+        index = dict(index or {})
+        for ch in index:
+            if ch not in channels:
+                raise Error(
+                    "INVALID_ARGUMENT",
+                    f"index[{ch!r}]: no such channel; the map's channels are {', '.join(repr(c) for c in channels)}",
+                )
         schema = pb.MapSchema()
         for i, (ch, spec) in enumerate(channels.items()):
             try:
@@ -190,6 +205,8 @@ class Client:
                 metric=t.metric_of(metric, f"schema.channels[{i}].metric"),
                 encoder=str(rest[0]) if rest else "",
             )
+            if ch in index:
+                schema.channels[i].index.CopyFrom(t.index_in(index[ch], f"schema.channels[{i}].index"))
         for i, e in enumerate(encoders):
             schema.encoders.append(t.encoder_in(e, f"schema.encoders[{i}]"))
         for mod, value in (("vision", vision), ("lidar", lidar)):
@@ -310,6 +327,16 @@ class Client:
                 continue
             if name == "scoring":
                 req.scoring = t.scoring_of(value)
+            elif name == "exact":
+                req.exact = bool(value)
+            elif name == "ef_search":
+                try:
+                    n = operator.index(value) if not isinstance(value, bool) else -1
+                except TypeError:
+                    n = -1
+                if not 0 <= n < 2**32:  # the range itself (1..4096) is the server's to check
+                    raise Error("INVALID_ARGUMENT", f"ef_search: is {value!r}; expected an integer in 1..4096")
+                req.ef_search = n
             elif name in _QUERY_OPTIONS:
                 setattr(req, name, value)
             else:
@@ -346,6 +373,8 @@ class Client:
         ratio_test: Optional[float] = None,
         superfeature_ratio: Optional[float] = None,
         scoring: Optional[str] = None,
+        exact: bool = False,
+        ef_search: Optional[int] = None,
     ) -> Hits:
         """The ``k`` places nearest to global descriptor ``v``, best first.
 
@@ -359,8 +388,11 @@ class Client:
         None = both) limits it. Filters, all of which must hold: ``robots``,
         ``exclude_robots``, ``sessions``, ``near=((x, y, z), radius_m)``, a stamp range,
         ``exclude_recent=(robot_id, window_ns)`` relative to ``stamp_ns``. The rest
-        override the map's re-ranking defaults. Returns :class:`Hits` (a list of
-        :class:`Hit` with ``.timing``).
+        override the map's re-ranking defaults. On a channel with an HNSW index,
+        ``exact=True`` forces the exact scan and ``ef_search`` (1..4096) overrides the
+        channel's search breadth for this query. Returns :class:`Hits` (a list of
+        :class:`Hit` with ``.timing`` and ``.plan``, the server's search plan, e.g.
+        ``"ann: HNSW ef_search 128 over N rows + 0 unlinked ..."`` or ``"scan: ..."``).
         """
         if (v is None) == (image is None):
             raise Error(
@@ -378,11 +410,12 @@ class Client:
                 threshold=threshold, seed=seed, min_matches_vision=min_matches_vision,
                 min_matches_lidar=min_matches_lidar, inlier_threshold_vision=inlier_threshold_vision,
                 inlier_threshold_lidar=inlier_threshold_lidar, ratio_test=ratio_test,
-                superfeature_ratio=superfeature_ratio, scoring=scoring,
+                superfeature_ratio=superfeature_ratio, scoring=scoring, exact=exact or None,
+                ef_search=ef_search,
             ),
         )  # fmt: skip
         resp = self._call(self._stub.Query, req)
-        return t.hits_out(resp.hits, resp.timing if resp.HasField("timing") else None)
+        return t.hits_out(resp.hits, resp.timing if resp.HasField("timing") else None, resp.plan)
 
     # -- streams -------------------------------------------------------------------
 
@@ -551,7 +584,8 @@ class LocalizeSession:
             self._error = Error._from_rpc(e)
             raise self._error from None
         timing = t.timing_out(resp.timing) if resp.HasField("timing") else None
-        return LocalizeResult(hits=t.hits_out(resp.hits, resp.timing), place_id=resp.place_id, timing=timing)
+        hits = t.hits_out(resp.hits, resp.timing, resp.plan)
+        return LocalizeResult(hits=hits, place_id=resp.place_id, timing=timing)
 
     def close(self) -> None:
         """Ends the session (the request stream is half-closed and the answer stream

@@ -235,9 +235,13 @@ class Hit:
 
 
 class Hits(List[Hit]):
-    """The hits of one query (a ``list``), with the server's :class:`Timing`."""
+    """The hits of one query (a ``list``), with the server's :class:`Timing` and
+    ``plan``, the server's account of how it searched: it starts with the plan's kind
+    (``"ann: HNSW ef_search 128 over N rows + T unlinked ..."``, ``"scan: ..."``,
+    ``"filtered scan: ..."``, ``"spatial: ..."``)."""
 
     timing: Optional[Timing] = None
+    plan: str = ""
 
 
 @dataclass
@@ -248,7 +252,10 @@ class MapInfo:
     one of ``"l2"``, ``"cosine"``, ``"inner_product"``; ``vision``/``lidar`` are None
     when the map keeps no such local part. ``encoders`` maps each encoder's name to its
     :class:`Encoder` and ``channel_encoders`` each channel filled by one to the encoder's
-    name. ``raw`` is the ``placedb.v1.MapInfo`` message.
+    name. ``indexes`` maps each channel to its retrieval index as the server echoes
+    it, ``{"kind": "exact" | "hnsw", "m": ..., "ef_construction": ..., "ef_search":
+    ...}`` (the HNSW defaults filled in; all 0 for ``"exact"``), the form
+    ``create_map(index=...)`` takes. ``raw`` is the ``placedb.v1.MapInfo`` message.
     """
 
     name: str
@@ -262,6 +269,7 @@ class MapInfo:
     raw: pb.MapInfo = field(repr=False, compare=False)
     encoders: Dict[str, Encoder] = field(default_factory=dict)
     channel_encoders: Dict[str, str] = field(default_factory=dict)
+    indexes: Dict[str, Dict[str, Any]] = field(default_factory=dict)
 
 
 @dataclass
@@ -299,6 +307,9 @@ _RERANK = {None: pb.RERANK_NONE, "none": pb.RERANK_NONE, "ransac": pb.RERANK_RAN
 _MODALITY = {None: pb.MODALITY_BOTH, "both": pb.MODALITY_BOTH, "vision": pb.MODALITY_VISION, "lidar": pb.MODALITY_LIDAR}
 _POOLING = {"none": pb.POOLING_NONE, "cls": pb.POOLING_CLS, "mean": pb.POOLING_MEAN, "gem": pb.POOLING_GEM}
 _POOLING_NAMES = {v: k for k, v in _POOLING.items()}
+_INDEX_KINDS = {"exact": pb.INDEX_EXACT, "hnsw": pb.INDEX_HNSW}
+_INDEX_KIND_NAMES = {v: k for k, v in _INDEX_KINDS.items()}
+_INDEX_PARAMS = ("m", "ef_construction", "ef_search")
 _SCORING = {None: pb.SCORING_DEFAULT, "default": pb.SCORING_DEFAULT, "fused": pb.SCORING_FUSED, "normalized": pb.SCORING_NORMALIZED}
 # Keypoint dimensions the server accepts (schema validation): 2-D pixels, 3-D points.
 _KEYPOINT_DIM = {"vision": 2, "lidar": 3}
@@ -394,6 +405,48 @@ def encoder_out(e: pb.Encoder) -> Encoder:
         normalize=e.normalize,
         local_features=e.local_features,
     )
+
+
+def index_kind_of(value: Any, field_name: str) -> Any:
+    if isinstance(value, int) and not isinstance(value, bool) and value in _INDEX_KIND_NAMES:
+        return value
+    if isinstance(value, str) and value.upper().startswith("INDEX_"):
+        value = value[len("INDEX_") :]
+    return _choice(_INDEX_KINDS, value, field_name)
+
+
+def index_in(value: Any, field_name: str) -> pb.Index:
+    """A ``placedb.v1.Index`` from ``"hnsw"`` / ``"exact"``, a dict ``{"kind": ..., "m":
+    ..., "ef_construction": ..., "ef_search": ...}`` (kind defaults to ``"hnsw"``, the
+    numbers to 0, which the server fills with its HNSW defaults) or the message itself."""
+    if isinstance(value, pb.Index):
+        return value
+    if isinstance(value, str) or (isinstance(value, int) and not isinstance(value, bool)):
+        return pb.Index(kind=index_kind_of(value, f"{field_name}.kind"))
+    if not isinstance(value, Mapping):
+        raise _bad(field_name, f'expected "hnsw", "exact" or a dict of Index fields, got {type(value).__name__}')
+    fields = dict(value)
+    unknown = sorted(set(fields) - {"kind", *_INDEX_PARAMS})
+    if unknown:
+        raise _bad(field_name, f"unknown field(s) {', '.join(unknown)}; expected kind, {', '.join(_INDEX_PARAMS)}")
+    msg = pb.Index(kind=index_kind_of(fields.get("kind", "hnsw"), f"{field_name}.kind"))
+    for name in _INDEX_PARAMS:
+        v = fields.get(name)
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v < 2**32:
+            raise _bad(f"{field_name}.{name}", f"is {v!r}; expected a non-negative integer")
+        setattr(msg, name, int(v))
+    return msg
+
+
+def index_out(i: pb.Index) -> Dict[str, Any]:
+    return {
+        "kind": _INDEX_KIND_NAMES.get(i.kind, str(i.kind)),
+        "m": i.m,
+        "ef_construction": i.ef_construction,
+        "ef_search": i.ef_search,
+    }
 
 
 def rerank_of(value: Optional[str]) -> Any:
@@ -567,9 +620,10 @@ def hit_out(h: pb.Hit) -> Hit:
     )
 
 
-def hits_out(hits: Sequence[pb.Hit], timing: Optional[pb.Timing]) -> Hits:
+def hits_out(hits: Sequence[pb.Hit], timing: Optional[pb.Timing], plan: str = "") -> Hits:
     out = Hits(hit_out(h) for h in hits)
     out.timing = timing_out(timing) if timing is not None else None
+    out.plan = plan
     return out
 
 
@@ -613,4 +667,5 @@ def map_info_out(m: pb.MapInfo) -> MapInfo:
         raw=m,
         encoders={e.name: encoder_out(e) for e in m.schema.encoders},
         channel_encoders={c.name: c.encoder for c in m.schema.channels if c.encoder},
+        indexes={c.name: index_out(c.index) for c in m.schema.channels},
     )
