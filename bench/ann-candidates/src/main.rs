@@ -1,0 +1,348 @@
+//! Compares HNSW implementations on one clustered data set: placedb's own graph
+//! (`server/src/index/hnsw.rs`, compiled in unchanged), `hnsw_rs` and `instant-distance`.
+//! Same vectors, same queries, m = 16 (2m on layer 0), ef_construction = 100 for all.
+//! See README.md for the results and how parameters were matched.
+//!
+//! Env: `N` (default 100000) and `Q` (default 300) shrink the run for a smoke test;
+//! `ONLY=placedb,hnsw_rs,hnsw_rs_kernel,instant` picks candidates.
+
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand::distr::weighted::WeightedIndex;
+use rand_distr::{Distribution, LogNormal, Normal};
+use rayon::prelude::*;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
+use std::time::{Duration, Instant};
+
+mod model {
+    #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+    #[allow(dead_code)]
+    pub enum Metric {
+        L2,
+        Cosine,
+        InnerProduct,
+    }
+}
+
+// `#[path = "."]`: nested file modules resolve from src/ (src/index/ does not exist).
+#[path = "."]
+mod index {
+    //! `dot` and `squared_l2` as in `server/src/index/mod.rs`.
+
+    #[inline]
+    pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+        let mut acc = [0.0f32; 8];
+        let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+        let (ra, rb) = (ca.remainder(), cb.remainder());
+        for (x, y) in ca.zip(cb) {
+            for i in 0..8 {
+                acc[i] += x[i] * y[i];
+            }
+        }
+        let mut s: f32 = acc.iter().sum();
+        for (x, y) in ra.iter().zip(rb) {
+            s += x * y;
+        }
+        s
+    }
+
+    #[inline]
+    pub fn squared_l2(a: &[f32], b: &[f32]) -> f32 {
+        let mut acc = [0.0f32; 8];
+        let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+        let (ra, rb) = (ca.remainder(), cb.remainder());
+        for (x, y) in ca.zip(cb) {
+            for i in 0..8 {
+                let d = x[i] - y[i];
+                acc[i] += d * d;
+            }
+        }
+        let mut s: f32 = acc.iter().sum();
+        for (x, y) in ra.iter().zip(rb) {
+            s += (x - y) * (x - y);
+        }
+        s
+    }
+
+    #[path = "../../../server/src/index/hnsw.rs"]
+    #[allow(dead_code)]
+    pub mod hnsw;
+}
+
+use index::hnsw::{Graph, Space};
+use index::dot;
+use model::Metric;
+
+const DIM: usize = 256;
+const CENTRES: usize = 2000;
+const M: usize = 16;
+const EF_CONSTRUCTION: usize = 100;
+const K: usize = 25;
+const EFS: [usize; 4] = [32, 64, 128, 256];
+const TIMED_PASSES: usize = 5;
+
+fn env_usize(name: &str, default: usize) -> usize {
+    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+}
+
+/// `n` database vectors and `q` queries, row-major, L2-normalised, clustered.
+fn make_data(n: usize, q: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut rng = StdRng::seed_from_u64(42);
+    let gauss = Normal::new(0.0f32, 1.0).unwrap();
+    let mut centres = vec![0.0f32; CENTRES * DIM];
+    for c in centres.chunks_exact_mut(DIM) {
+        c.iter_mut().for_each(|x| *x = gauss.sample(&mut rng));
+        normalise(c);
+    }
+    let lognormal = LogNormal::new(0.0f64, 1.0).unwrap();
+    let weights: Vec<f64> = (0..CENTRES).map(|_| lognormal.sample(&mut rng)).collect();
+    let spread: Vec<f32> = (0..CENTRES).map(|_| 0.35 * rng.random_range(0.7f32..1.3)).collect();
+    let pick = WeightedIndex::new(&weights).unwrap();
+    let mut draw = |count: usize| {
+        let mut out = vec![0.0f32; count * DIM];
+        for row in out.chunks_exact_mut(DIM) {
+            let c = pick.sample(&mut rng);
+            let sd = spread[c] / (DIM as f32).sqrt();
+            for (x, &m) in row.iter_mut().zip(&centres[c * DIM..(c + 1) * DIM]) {
+                *x = m + sd * gauss.sample(&mut rng);
+            }
+            normalise(row);
+        }
+        out
+    };
+    let base = draw(n);
+    let queries = draw(q);
+    (base, queries)
+}
+
+fn normalise(v: &mut [f32]) {
+    let n = v.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>().sqrt();
+    v.iter_mut().for_each(|x| *x = (f64::from(*x) / n) as f32);
+}
+
+/// Exact top-K by brute force (cosine = dot on normalised rows), per query.
+fn ground_truth(base: &[f32], queries: &[f32]) -> Vec<Vec<u32>> {
+    queries
+        .par_chunks_exact(DIM)
+        .map(|q| {
+            let mut d: Vec<(f32, u32)> =
+                base.chunks_exact(DIM).enumerate().map(|(i, r)| (-dot(q, r), i as u32)).collect();
+            d.select_nth_unstable_by(K - 1, |a, b| a.0.total_cmp(&b.0));
+            d.truncate(K);
+            d.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+            d.into_iter().map(|x| x.1).collect()
+        })
+        .collect()
+}
+
+/// Counts heap bytes (live and peak) so each build's memory is measured exactly, whatever
+/// the allocator keeps from the candidate before (RSS would carry that over).
+struct Counting;
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        let p = unsafe { System.alloc(l) };
+        if !p.is_null() {
+            let now = LIVE.fetch_add(l.size(), Relaxed) + l.size();
+            PEAK.fetch_max(now, Relaxed);
+        }
+        p
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) };
+        LIVE.fetch_sub(l.size(), Relaxed);
+    }
+}
+#[global_allocator]
+static ALLOC: Counting = Counting;
+
+fn mib(bytes: usize) -> f64 {
+    bytes as f64 / (1024.0 * 1024.0)
+}
+
+/// One candidate, built: answers one query at a time with the ids of its top K.
+trait Index {
+    fn search(&mut self, q: &[f32], ef: usize) -> Vec<u32>;
+}
+
+struct Placedb<'a> {
+    g: Graph,
+    space: Space<'a>,
+}
+impl Index for Placedb<'_> {
+    fn search(&mut self, q: &[f32], ef: usize) -> Vec<u32> {
+        self.g.search(&self.space, q, K, ef, u32::MAX, &|_| true).into_iter().map(|x| x.0).collect()
+    }
+}
+
+fn build_placedb(base: &[f32]) -> Placedb<'_> {
+    let n = base.len() / DIM;
+    let space = Space { data: base, dim: DIM, metric: Metric::Cosine };
+    let mut g = Graph::new(M, EF_CONSTRUCTION, 42);
+    for _ in 0..n {
+        g.push_node();
+    }
+    (0..n as u32).into_par_iter().for_each(|i| g.insert(&space, i));
+    Placedb { g, space }
+}
+
+/// placedb's 8-accumulator dot as an `hnsw_rs` distance (1 - dot, as its DistDot).
+#[derive(Clone, Copy, Default)]
+struct KernelDot;
+impl hnsw_rs::prelude::Distance<f32> for KernelDot {
+    fn eval(&self, a: &[f32], b: &[f32]) -> f32 {
+        1.0 - dot(a, b)
+    }
+}
+
+struct HnswRs<D: hnsw_rs::prelude::Distance<f32> + Send + Sync + 'static>(hnsw_rs::hnsw::Hnsw<'static, f32, D>);
+impl<D: hnsw_rs::prelude::Distance<f32> + Send + Sync> Index for HnswRs<D> {
+    fn search(&mut self, q: &[f32], ef: usize) -> Vec<u32> {
+        self.0.search(q, K, ef).into_iter().map(|x| x.d_id as u32).collect()
+    }
+}
+
+fn build_hnsw_rs<D: hnsw_rs::prelude::Distance<f32> + Send + Sync>(base: &[f32], dist: D) -> HnswRs<D> {
+    let n = base.len() / DIM;
+    // max_nb_connection = m: hnsw_rs keeps m links on upper layers and 2m on layer 0,
+    // and draws levels with scale 1/ln(m), as placedb does. 16 = its NB_LAYER_MAX.
+    let mut h = hnsw_rs::hnsw::Hnsw::new(M, n, 16, EF_CONSTRUCTION, dist);
+    let rows: Vec<(&[f32], usize)> = base.chunks_exact(DIM).enumerate().map(|(i, r)| (r, i)).collect();
+    h.parallel_insert_slice(&rows);
+    h.set_searching_mode(true);
+    HnswRs(h)
+}
+
+/// A 256-f32 vector with cosine distance (1 - dot on normalised rows, placedb's kernel).
+#[derive(Clone)]
+struct Vec256([f32; DIM]);
+impl instant_distance::Point for Vec256 {
+    fn distance(&self, other: &Self) -> f32 {
+        1.0 - dot(&self.0, &other.0)
+    }
+}
+
+struct InstantIdx {
+    h: instant_distance::Hnsw<Vec256>,
+    /// Internal point id -> row number (the builder shuffles points).
+    row_of: Vec<u32>,
+    search: instant_distance::Search,
+}
+impl Index for InstantIdx {
+    fn search(&mut self, q: &[f32], ef: usize) -> Vec<u32> {
+        self.h.set_ef_search(ef);
+        let p = Vec256(q.try_into().unwrap());
+        self.h.search(&p, &mut self.search).take(K).map(|it| self.row_of[it.pid.into_inner() as usize]).collect()
+    }
+}
+
+fn build_instant(base: &[f32]) -> InstantIdx {
+    let points: Vec<Vec256> = base.chunks_exact(DIM).map(|r| Vec256(r.try_into().unwrap())).collect();
+    // The vendored copy has M = 16 (upstream: a constant 32): m links on upper layers, 2m
+    // on layer 0, levels with mL = 1/ln(M) (the default).
+    let (h, ids) = instant_distance::Builder::default().ef_construction(EF_CONSTRUCTION).seed(42).build_hnsw(points);
+    let mut row_of = vec![0u32; ids.len()];
+    for (row, pid) in ids.iter().enumerate() {
+        row_of[pid.into_inner() as usize] = row as u32;
+    }
+    InstantIdx { h, row_of, search: instant_distance::Search::default() }
+}
+
+struct Row {
+    name: &'static str,
+    build: Duration,
+    peak_mib: f64,
+    kept_mib: f64,
+    /// (ef, recall@K, p50 µs, p99 µs)
+    points: Vec<(usize, f64, f64, f64)>,
+}
+
+fn measure(idx: &mut dyn Index, queries: &[f32], truth: &[Vec<u32>]) -> Vec<(usize, f64, f64, f64)> {
+    EFS.iter()
+        .map(|&ef| {
+            let mut hits = 0usize;
+            for (q, t) in queries.chunks_exact(DIM).zip(truth) {
+                let got = idx.search(q, ef);
+                hits += got.iter().filter(|g| t.contains(g)).count();
+            }
+            let recall = hits as f64 / (truth.len() * K) as f64;
+            // Per query the best of TIMED_PASSES runs: the VM is shared, and a preempted
+            // run would otherwise set the tail.
+            let mut lat = vec![f64::INFINITY; truth.len()];
+            for _ in 0..TIMED_PASSES {
+                for (q, best) in queries.chunks_exact(DIM).zip(lat.iter_mut()) {
+                    let t0 = Instant::now();
+                    let got = idx.search(q, ef);
+                    *best = best.min(t0.elapsed().as_secs_f64() * 1e6);
+                    std::hint::black_box(got);
+                }
+            }
+            lat.sort_by(f64::total_cmp);
+            let pct = |p: f64| lat[((lat.len() as f64 * p) as usize).min(lat.len() - 1)];
+            (ef, recall, pct(0.50), pct(0.99))
+        })
+        .collect()
+}
+
+fn run<'a>(name: &'static str, queries: &[f32], truth: &[Vec<u32>], build: impl FnOnce() -> Box<dyn Index + 'a>) -> Row {
+    let before = LIVE.load(Relaxed);
+    PEAK.store(before, Relaxed);
+    let t0 = Instant::now();
+    let mut idx = build();
+    let build_time = t0.elapsed();
+    let peak = mib(PEAK.load(Relaxed) - before);
+    let kept = mib(LIVE.load(Relaxed).saturating_sub(before));
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    eprintln!("{name}: built in {:.1} s, heap peak +{peak:.0} MiB, kept {kept:.0} MiB (loadavg {})", build_time.as_secs_f64(), load.trim());
+    let points = measure(idx.as_mut(), queries, truth);
+    for p in &points {
+        eprintln!("  ef {:>3}: recall {:.4}  p50 {:.0} µs  p99 {:.0} µs", p.0, p.1, p.2, p.3);
+    }
+    Row { name, build: build_time, peak_mib: peak, kept_mib: kept, points }
+}
+
+fn main() {
+    let n = env_usize("N", 100_000);
+    let q = env_usize("Q", 300);
+    let only = std::env::var("ONLY").unwrap_or_default();
+    let want = |name: &str| only.is_empty() || only.split(',').any(|s| s == name);
+    let t0 = Instant::now();
+    let (base, queries) = make_data(n, q);
+    eprintln!("data: {n} x {DIM} + {q} queries in {:.1} s", t0.elapsed().as_secs_f64());
+    let t0 = Instant::now();
+    let truth = ground_truth(&base, &queries);
+    eprintln!("ground truth (exact top-{K}) in {:.1} s", t0.elapsed().as_secs_f64());
+
+    let mut rows = Vec::new();
+    if want("placedb") {
+        rows.push(run("placedb (server/src/index/hnsw.rs)", &queries, &truth, || Box::new(build_placedb(&base))));
+    }
+    if want("hnsw_rs") {
+        rows.push(run("hnsw_rs 0.3.5, DistDot", &queries, &truth, || {
+            Box::new(build_hnsw_rs(&base, hnsw_rs::prelude::DistDot))
+        }));
+    }
+    if want("hnsw_rs_kernel") {
+        rows.push(run("hnsw_rs 0.3.5, placedb dot kernel", &queries, &truth, || Box::new(build_hnsw_rs(&base, KernelDot))));
+    }
+    if want("instant") {
+        rows.push(run("instant-distance 0.6.1 (M=16 patch)", &queries, &truth, || Box::new(build_instant(&base))));
+    }
+
+    println!("\n{n} vectors x {DIM} dims, {q} queries, m = {M}, ef_construction = {EF_CONSTRUCTION}, k = {K}, threads = {}\n", rayon::current_num_threads());
+    println!("| candidate | build (s) | heap peak during build (MiB) | index heap (MiB) | ef_search | recall@{K} | p50 (µs) | p99 (µs) |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|");
+    for r in &rows {
+        for (i, p) in r.points.iter().enumerate() {
+            let (name, build, mem, kept) = if i == 0 {
+                let f = |x: f64| format!("{x:.0}");
+                (r.name.to_string(), format!("{:.1}", r.build.as_secs_f64()), f(r.peak_mib), f(r.kept_mib))
+            } else {
+                Default::default()
+            };
+            println!("| {name} | {build} | {mem} | {kept} | {} | {:.4} | {:.0} | {:.0} |", p.0, p.1, p.2, p.3);
+        }
+    }
+}
