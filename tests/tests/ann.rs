@@ -135,6 +135,14 @@ async fn an_hnsw_channel_answers_from_its_graph_and_keeps_filters_deletes_and_re
             .map(|j| pb::Place {
                 robot_id: robot_of(b * 500 + j).into(),
                 session_id: "s".into(),
+                // Poses, so spatial rebuilds (whose install takes the write lock) run
+                // while the graph is linked: the two once deadlocked on the query pool.
+                pose: Some(pb::Pose {
+                    x: rng.random_range(0.0..500.0),
+                    y: rng.random_range(0.0..500.0),
+                    qw: 1.0,
+                    ..Default::default()
+                }),
                 global_descriptors: [("g".to_string(), pb::Vector { values: clusters.draw(&mut rng) })].into(),
                 ..Default::default()
             })

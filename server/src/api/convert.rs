@@ -189,7 +189,7 @@ pub fn schema_out(s: &m::MapSchema) -> pb::MapSchema {
                 dim: c.dim as u32,
                 metric: metric_out(c.metric) as i32,
                 encoder: c.encoder.clone(),
-                index: (c.index.kind != m::IndexKind::Exact).then(|| pb::Index {
+                index: (c.index.kind != m::IndexKind::Exact).then_some(pb::Index {
                     kind: pb::IndexKind::IndexHnsw as i32,
                     m: c.index.m,
                     ef_construction: c.index.ef_construction,

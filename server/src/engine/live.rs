@@ -142,28 +142,34 @@ impl LiveMap {
     /// The background work a write may leave: a spatial rebuild, graph links.
     pub fn upkeep(self: &Arc<Self>, pool: &rayon::ThreadPool) {
         self.spatial_upkeep(pool);
-        self.ann_upkeep(pool);
+        self.ann_upkeep(pool.current_num_threads());
     }
 
-    /// Links the unlinked rows of every channel with a graph, on `pool`, in batches each
-    /// under the read lock (`index/ann.rs`); one job per channel at a time. A job that
-    /// finds rows appended after its last batch goes on, so none is left unlinked.
-    pub fn ann_upkeep(self: &Arc<Self>, pool: &rayon::ThreadPool) {
+    /// Links the unlinked rows of every channel with a graph, on a thread of its own
+    /// using `threads` cores, in batches each under the read lock (`index/ann.rs`); one
+    /// job per channel at a time. A job that finds rows appended after its last batch
+    /// goes on, so none is left unlinked.
+    pub fn ann_upkeep(self: &Arc<Self>, threads: usize) {
         for channel in 0..self.schema.channels.len() {
             if !self.read().indices[channel].ann_claim() {
                 continue;
             }
             let live = self.clone();
-            pool.spawn(move || loop {
+            let job = move || loop {
                 let st = live.read();
                 let ix = &st.indices[channel];
-                if st.deleted || ix.ann_step() == 0 {
+                if st.deleted || ix.ann_step(threads) == 0 {
                     ix.ann_release();
                     if st.deleted || !ix.ann_claim() {
                         return;
                     }
                 }
-            });
+            };
+            let spawned = std::thread::Builder::new().name(format!("placedb-link-{channel}")).spawn(job);
+            if let Err(e) = spawned {
+                tracing::error!(map = %self.name, error = %e, "cannot start a graph-linking thread; exact scans answer meanwhile");
+                self.read().indices[channel].ann_release();
+            }
         }
     }
 }

@@ -10,11 +10,10 @@
 use super::hnsw::{Graph, Space};
 use super::{FlatIndex, Neighbor, TopK, DEAD};
 use crate::model::IndexSpec;
-use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
-/// Nodes linked per batch of the job (one read-lock hold): about 10 ms on one core at 1M rows.
-const BATCH: usize = 64;
+/// Nodes linked per batch of the job (one read-lock hold, tens of ms at 1M rows).
+const BATCH: usize = 128;
 
 pub struct Ann {
     graph: Graph,
@@ -35,7 +34,7 @@ impl std::fmt::Debug for Ann {
 impl Ann {
     pub fn new(spec: &IndexSpec) -> Self {
         Ann {
-            graph: Graph::new(spec.m as usize, spec.ef_construction as usize, 0x706c_6163_6564_62),
+            graph: Graph::new(spec.m as usize, spec.ef_construction as usize, 0x0070_6c61_6365_6462),
             linked: AtomicUsize::new(0),
             busy: AtomicBool::new(false),
             ef_search: spec.ef_search.max(1) as usize,
@@ -78,14 +77,27 @@ impl FlatIndex {
             && a.busy.compare_exchange(false, true, Ordering::AcqRel, Ordering::Acquire).is_ok()
     }
 
-    /// Links the next batch of the tail on the current rayon pool; returns how many rows
-    /// it linked. Only the claimant calls it (so batches never overlap).
-    pub fn ann_step(&self) -> usize {
+    /// Links the next batch of the tail on `threads` scoped threads; returns how many rows
+    /// it linked. Only the claimant calls it (so batches never overlap). Plain threads,
+    /// not rayon: a rayon worker waiting inside a parallel loop runs other pool jobs, and
+    /// one that needs the map's write lock would wait forever on the read lock held here.
+    pub fn ann_step(&self, threads: usize) -> usize {
         let Some(a) = &self.ann else { return 0 };
         let from = a.linked.load(Ordering::Acquire);
         let to = (from + BATCH).min(self.ids.len());
         let space = Space { data: &self.data, dim: self.dim, metric: self.metric };
-        (from..to).into_par_iter().with_min_len(4).for_each(|r| a.graph.insert(&space, r as u32));
+        let next = AtomicUsize::new(from);
+        std::thread::scope(|sc| {
+            for _ in 0..threads.clamp(1, 64) {
+                sc.spawn(|| loop {
+                    let r = next.fetch_add(1, Ordering::Relaxed);
+                    if r >= to {
+                        break;
+                    }
+                    a.graph.insert(&space, r as u32);
+                });
+            }
+        });
         a.linked.store(to, Ordering::Release);
         to - from
     }

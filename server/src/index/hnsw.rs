@@ -259,9 +259,13 @@ impl Graph {
     }
 
     /// The heuristic of the paper's algorithm 4: take candidates best first, keeping one
-    /// only if it is closer to the base than to every one kept, so links spread out.
+    /// only if it is closer to the base than to every one kept, so links spread out; then
+    /// fill the free slots with the nearest of those passed over (the paper's
+    /// `keepPrunedConnections`: the slots are allocated anyway, and more links recall more
+    /// per unit of `ef`).
     fn select(&self, s: &Space, sorted: &[Cand], keep: usize) -> Vec<u32> {
         let mut kept: Vec<Cand> = Vec::with_capacity(keep);
+        let mut passed: Vec<Cand> = Vec::new();
         for &c in sorted {
             if kept.len() >= keep {
                 break;
@@ -269,8 +273,12 @@ impl Graph {
             let row = s.row(c.1);
             if kept.iter().all(|k| s.dist(row, k.1) > c.0) {
                 kept.push(c);
+            } else {
+                passed.push(c);
             }
         }
+        let free = keep - kept.len();
+        kept.extend(passed.into_iter().take(free));
         kept.into_iter().map(|c| c.1).collect()
     }
 

@@ -157,7 +157,7 @@ impl Engine {
         live.write().spatial.rebuild_now();
         let live = Arc::new(live);
         self.maps.write().unwrap_or_else(|e| e.into_inner()).insert(name.to_string(), live.clone());
-        live.ann_upkeep(&self.pool);
+        live.ann_upkeep(self.pool.current_num_threads());
         tracing::info!(map = name, places = header.place_count, last_seq = header.last_seq, "map imported");
         Ok(live.info())
     }
