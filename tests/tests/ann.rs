@@ -41,7 +41,7 @@ fn hnsw_schema(index: pb::Index) -> pb::MapSchema {
 
 /// 1 % of the places are the scout's, the rest spread over four robots.
 fn robot_of(i: usize) -> &'static str {
-    if i % 100 == 0 {
+    if i.is_multiple_of(100) {
         ROBOTS[0]
     } else {
         ROBOTS[1 + i % 4]
@@ -186,7 +186,7 @@ async fn an_hnsw_channel_answers_from_its_graph_and_keeps_filters_deletes_and_re
     for q in &queries {
         gone.extend(ids(&query(&c, q, true, &[]).await).into_iter().take(10));
     }
-    gone.extend(all.iter().copied().filter(|id| id % 5 == 0));
+    gone.extend(all.iter().copied().filter(|id| id.is_multiple_of(5)));
     c.delete_places(MAP, gone.iter().copied().collect()).await.unwrap();
     let r = check(&c, &queries, &gone, "after deletes").await;
     assert!(r >= 0.95, "recall@25 after deletes {r}");

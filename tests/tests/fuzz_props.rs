@@ -247,7 +247,7 @@ fn query() -> impl Strategy<Value = pb::QueryRequest> {
             (threshold, inlier_v, inlier_l, ratio_test, sf_ratio, min_matches, scoring, seed),
         )| pb::QueryRequest {
             // Forced exact half the time; ef_search from unset to past its limit of 4096.
-            exact: seed.is_some_and(|s| s % 2 == 0),
+            exact: seed.is_some_and(|s| s.is_multiple_of(2)),
             ef_search: seed.map(|s| (s % 6000) as u32),
             min_seq: None,
             image: Vec::new(),

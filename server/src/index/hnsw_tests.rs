@@ -78,7 +78,7 @@ fn filtered_search_returns_only_accepted_nodes_and_finds_most_of_the_filtered_to
     let queries = clustered(60, dim, 40, 5);
     let s = Space { data: &data, dim, metric: Metric::Cosine };
     let g = build(&data, dim, true);
-    let ok = |n: u32| n % 5 == 0; // 20 % of the nodes
+    let ok = |n: u32| n.is_multiple_of(5); // 20 % of the nodes
     let r = recall(&g, &s, &queries, 10, 96, &ok);
     assert!(r >= 0.9, "filtered recall@10 {r}");
     // `limit` hides nodes past it (the unlinked tail) from the results.
