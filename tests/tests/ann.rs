@@ -48,9 +48,15 @@ fn robot_of(i: usize) -> &'static str {
     }
 }
 
-async fn query(c: &Client, v: &[f32], exact: bool, robots: &[&str]) -> pb::QueryResponse {
-    let filter = (!robots.is_empty())
-        .then(|| pb::Filter { robots: robots.iter().map(|r| r.to_string()).collect(), ..Default::default() });
+fn robots(r: &[&str]) -> Option<pb::Filter> {
+    Some(pb::Filter { robots: r.iter().map(|r| r.to_string()).collect(), ..Default::default() })
+}
+
+fn sessions(r: &[&str]) -> Option<pb::Filter> {
+    Some(pb::Filter { sessions: r.iter().map(|r| r.to_string()).collect(), ..Default::default() })
+}
+
+async fn query(c: &Client, v: &[f32], exact: bool, filter: Option<pb::Filter>) -> pb::QueryResponse {
     c.query(pb::QueryRequest {
         map: MAP.into(),
         global_descriptor: v.to_vec(),
@@ -67,7 +73,7 @@ async fn query(c: &Client, v: &[f32], exact: bool, robots: &[&str]) -> pb::Query
 async fn wait_linked(c: &Client, v: &[f32]) {
     let deadline = Instant::now() + Duration::from_secs(120);
     loop {
-        let plan = query(c, v, false, &[]).await.plan;
+        let plan = query(c, v, false, None).await.plan;
         if plan.starts_with("ann:") && plan.contains("+ 0 unlinked") {
             return;
         }
@@ -85,9 +91,9 @@ fn ids(r: &pb::QueryResponse) -> Vec<u64> {
 async fn check(c: &Client, queries: &[Vec<f32>], gone: &HashSet<u64>, stage: &str) -> f64 {
     let (mut hit, mut total) = (0usize, 0usize);
     for q in queries {
-        let exact = query(c, q, true, &[]).await;
+        let exact = query(c, q, true, None).await;
         assert!(exact.plan.starts_with("scan:") && exact.plan.contains("exact requested"), "{stage}: {}", exact.plan);
-        let ann = query(c, q, false, &[]).await;
+        let ann = query(c, q, false, None).await;
         assert!(ann.plan.starts_with("ann:"), "{stage}: {}", ann.plan);
         let want: HashSet<u64> = ids(&exact).into_iter().collect();
         hit += ids(&ann).iter().filter(|id| want.contains(id)).count();
@@ -96,17 +102,26 @@ async fn check(c: &Client, queries: &[Vec<f32>], gone: &HashSet<u64>, stage: &st
             assert!(r.hits.iter().all(|h| !gone.contains(&h.place_id)), "{stage}: a deleted place came back");
             assert!(r.hits.windows(2).all(|w| w[0].global_distance <= w[1].global_distance), "{stage}: order");
         }
-        // 1 % of the map: the planner sends it to the exact scan, so it equals `exact`.
-        let narrow = query(c, q, false, &["scout"]).await;
+        // 1 % of the map by robot: only that robot's places are scored (exact).
+        let narrow = query(c, q, false, robots(&["scout"])).await;
+        assert!(narrow.plan.starts_with("robots:"), "{}", narrow.plan);
+        assert_eq!(ids(&narrow), ids(&query(c, q, true, robots(&["scout"])).await), "{stage}: the 1 % robot filter");
+        assert!(narrow.hits.iter().all(|h| h.robot_id == "scout"));
+        // 1 % by session: the sample says too few pass for the graph, so the exact
+        // filtered scan answers, and equals `exact`.
+        let narrow = query(c, q, false, sessions(&["s-scout"])).await;
         assert!(
             narrow.plan.starts_with("filtered scan:") && narrow.plan.contains("pass the filter"),
             "{}",
             narrow.plan
         );
-        assert_eq!(ids(&narrow), ids(&query(c, q, true, &["scout"]).await), "{stage}: the 1 % filter");
-        assert!(narrow.hits.iter().all(|h| h.robot_id == "scout"));
+        assert_eq!(
+            ids(&narrow),
+            ids(&query(c, q, true, sessions(&["s-scout"])).await),
+            "{stage}: the 1 % session filter"
+        );
         // Half the map: answered by the graph, and only by eligible places.
-        let broad = query(c, q, false, &["r1", "r2"]).await;
+        let broad = query(c, q, false, robots(&["r1", "r2"])).await;
         assert!(broad.plan.starts_with("ann:") && broad.plan.contains("pass the filter"), "{}", broad.plan);
         assert_eq!(broad.hits.len(), 25);
         assert!(broad.hits.iter().all(|h| h.robot_id == "r1" || h.robot_id == "r2"), "{stage}: an ineligible hit");
@@ -134,7 +149,7 @@ async fn an_hnsw_channel_answers_from_its_graph_and_keeps_filters_deletes_and_re
         let batch: Vec<pb::Place> = (0..500)
             .map(|j| pb::Place {
                 robot_id: robot_of(b * 500 + j).into(),
-                session_id: "s".into(),
+                session_id: format!("s-{}", robot_of(b * 500 + j)),
                 // Poses, so spatial rebuilds (whose install takes the write lock) run
                 // while the graph is linked: the two once deadlocked on the query pool.
                 pose: Some(pb::Pose {
@@ -184,7 +199,7 @@ async fn an_hnsw_channel_answers_from_its_graph_and_keeps_filters_deletes_and_re
     // Delete every place among the top hits of the queries, and a fifth of the rest.
     let mut gone: HashSet<u64> = HashSet::new();
     for q in &queries {
-        gone.extend(ids(&query(&c, q, true, &[]).await).into_iter().take(10));
+        gone.extend(ids(&query(&c, q, true, None).await).into_iter().take(10));
     }
     gone.extend(all.iter().copied().filter(|id| id.is_multiple_of(5)));
     c.delete_places(MAP, gone.iter().copied().collect()).await.unwrap();
@@ -195,7 +210,7 @@ async fn an_hnsw_channel_answers_from_its_graph_and_keeps_filters_deletes_and_re
     s.terminate().await;
     let s = Server::start_in(&data, &[]).await;
     let c = s.client().await;
-    let first = query(&c, &queries[0], false, &[]).await;
+    let first = query(&c, &queries[0], false, None).await;
     assert_eq!(first.hits.len(), 25, "answered while the graph is linked: {}", first.plan);
     wait_linked(&c, &queries[0]).await;
     let r = check(&c, &queries, &gone, "after a restart").await;

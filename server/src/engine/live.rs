@@ -48,6 +48,8 @@ pub(super) struct MapState {
     pub reserved: HashSet<u64>,
     /// Place ids by the seq that added them, for paged listings.
     pub by_seq: BTreeMap<u64, u64>,
+    /// Place ids by robot, so a query for a few robots scores only their places.
+    pub by_robot: HashMap<Arc<str>, HashSet<u64>>,
     /// One index per schema channel, in schema order.
     pub indices: Vec<FlatIndex>,
     /// Positions of the places that have a pose, for `near` (places without one are not in it).
@@ -90,6 +92,7 @@ impl LiveMap {
                 places: HashMap::new(),
                 reserved: HashSet::new(),
                 by_seq: BTreeMap::new(),
+                by_robot: HashMap::new(),
                 indices,
                 spatial: SpatialIndex::default(),
                 deleted: false,
@@ -185,10 +188,16 @@ impl MapState {
             Some(pose) => self.spatial.insert(p.id, pose.position()),
             None => self.spatial.remove(p.id),
         }
+        self.forget_robot(p.id);
+        let robot: Arc<str> = match self.by_robot.get_key_value(p.robot_id.as_str()) {
+            Some((r, _)) => r.clone(),
+            None => p.robot_id.as_str().into(),
+        };
+        self.by_robot.entry(robot.clone()).or_default().insert(p.id);
         self.places.insert(
             p.id,
             PlaceMeta {
-                robot_id: p.robot_id.as_str().into(),
+                robot_id: robot,
                 session_id: p.session_id.as_str().into(),
                 stamp_ns: p.stamp_ns,
                 pose: p.pose.clone(),
@@ -199,7 +208,19 @@ impl MapState {
         self.by_seq.insert(p.seq, p.id);
     }
 
+    /// Takes `id` out of its robot's set (the set goes when it empties).
+    fn forget_robot(&mut self, id: u64) {
+        let Some(m) = self.places.get(&id) else { return };
+        if let Some(set) = self.by_robot.get_mut(&m.robot_id) {
+            set.remove(&id);
+            if set.is_empty() {
+                self.by_robot.remove(&m.robot_id);
+            }
+        }
+    }
+
     pub fn unindex_place(&mut self, id: u64) {
+        self.forget_robot(id);
         if let Some(meta) = self.places.remove(&id) {
             self.by_seq.remove(&meta.seq);
         }

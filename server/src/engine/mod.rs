@@ -103,7 +103,7 @@ pub struct Engine {
     pool: rayon::ThreadPool,
     encoders: crate::encode::Encoders,
     /// Queries answered per plan (`reads::Plan::NAMES`), for `/metrics`.
-    plans: [std::sync::atomic::AtomicU64; 4],
+    plans: [std::sync::atomic::AtomicU64; 5],
     /// Cleared by the follower while a shared store cannot be reached (health reports it).
     store_ok: std::sync::atomic::AtomicBool,
 }

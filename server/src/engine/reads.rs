@@ -59,6 +59,10 @@ pub(crate) const ANN_MAX_TAIL: usize = 16_384;
 /// answers; its result is then the exact filtered top-k.
 pub(crate) const ANN_MIN_SHARE: f64 = 0.05;
 
+/// A `robots` filter whose robots hold at most this share of the map scores only their
+/// places (looked up by id); past it the scan's contiguous rows win.
+pub(crate) const ROBOTS_MAX_SHARE: f64 = 0.10;
+
 /// Rows the planner samples to estimate how many places a filter accepts.
 const SHARE_SAMPLE: usize = 1024;
 
@@ -74,23 +78,27 @@ pub(super) enum Plan {
     Spatial(Vec<u64>),
     /// The channel's HNSW graph with this search width, plus its unlinked tail.
     Ann(usize),
+    /// Only the places of the robots the filter names.
+    Robots(Vec<u64>),
 }
 
 impl Plan {
-    pub(super) const NAMES: [&'static str; 4] = ["scan", "filtered_scan", "spatial", "ann"];
+    pub(super) const NAMES: [&'static str; 5] = ["scan", "filtered_scan", "spatial", "ann", "robots"];
     pub(super) fn index(&self) -> usize {
         match self {
             Plan::Scan => 0,
             Plan::FilteredScan => 1,
             Plan::Spatial(_) => 2,
             Plan::Ann(_) => 3,
+            Plan::Robots(_) => 4,
         }
     }
 }
 
 /// The planner: the one place that picks a query's plan, with the reason in words.
 /// A `near` ball holding few places (at most [`SPATIAL_MAX_SHARE`] of the map) is read
-/// from the spatial index; otherwise an HNSW channel whose graph is ready answers from
+/// from the spatial index; a `robots` filter naming robots with few places (at most
+/// [`ROBOTS_MAX_SHARE`]) scores just those; otherwise an HNSW channel whose graph is ready answers from
 /// it, unless the query asks for `exact` or its filter leaves fewer than
 /// [`ANN_MIN_SHARE`] of the places; otherwise a scan checks the filter row by row.
 pub(super) fn plan(
@@ -113,6 +121,18 @@ pub(super) fn plan(
             }
             None if share == 0.0 => note = " (the spatial index is off)".into(),
             None => note = format!("; more than {cap} places lie within {} m", near.radius_m),
+        }
+    }
+    if !filter.robots.is_empty() {
+        let cap = (rows as f64 * ROBOTS_MAX_SHARE) as usize;
+        let sets: Vec<&std::collections::HashSet<u64>> =
+            filter.robots.iter().filter_map(|r| st.by_robot.get(r.as_str())).collect();
+        let n: usize = sets.iter().map(|s| s.len()).sum();
+        if n <= cap {
+            let ids: Vec<u64> = sets.into_iter().flatten().copied().collect();
+            let why =
+                format!("robots: the {n} places of {} robot(s), of {rows} (at most {cap} pays)", filter.robots.len());
+            return (Plan::Robots(ids), why);
         }
     }
     let index = &st.indices[channel];
@@ -239,7 +259,7 @@ impl Engine {
             let (chosen, why) = plan(&st, channel, &q, wanted);
             self.plans[chosen.index()].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             let found = match chosen {
-                Plan::Spatial(ids) => index.search_among(&q.vector, wanted, &ids, &eligible),
+                Plan::Spatial(ids) | Plan::Robots(ids) => index.search_among(&q.vector, wanted, &ids, &eligible),
                 Plan::Ann(ef) if q.filter.is_empty() => {
                     index.search_ann(&q.vector, wanted, ef, &|_| true).unwrap_or_default()
                 }
