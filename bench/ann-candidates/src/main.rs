@@ -1,10 +1,13 @@
 //! Compares HNSW implementations on one clustered data set: placedb's own graph
 //! (`server/src/index/hnsw.rs`, compiled in unchanged), `hnsw_rs` and `instant-distance`.
-//! Same vectors, same queries, m = 16 (2m on layer 0), ef_construction = 100 for all.
-//! See README.md for the results and how parameters were matched.
+//! Same vectors, same queries, ef_construction = 100 for all; m links on upper layers and
+//! 2m on layer 0, with m = 16 (placedb, hnsw_rs) and m = 32 (placedb, and instant-distance,
+//! whose registry release fixes M = 32). See README.md for the results and how parameters
+//! were matched.
 //!
 //! Env: `N` (default 100000) and `Q` (default 300) shrink the run for a smoke test;
-//! `ONLY=placedb,hnsw_rs,hnsw_rs_kernel,instant` picks candidates.
+//! `ONLY` is a comma list of `placedb` (both m), `placedb16`, `placedb32`, `hnsw_rs`,
+//! `hnsw_rs_kernel` and `instant`.
 
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -76,7 +79,10 @@ use model::Metric;
 
 const DIM: usize = 256;
 const CENTRES: usize = 2000;
+/// m for placedb's first row and for hnsw_rs.
 const M: usize = 16;
+/// instant-distance 0.6.1's `const M` (not settable); placedb's second row uses it too.
+const M_INSTANT: usize = 32;
 const EF_CONSTRUCTION: usize = 100;
 const K: usize = 25;
 const EFS: [usize; 4] = [32, 64, 128, 256];
@@ -177,10 +183,10 @@ impl Index for Placedb<'_> {
     }
 }
 
-fn build_placedb(base: &[f32]) -> Placedb<'_> {
+fn build_placedb(base: &[f32], m: usize) -> Placedb<'_> {
     let n = base.len() / DIM;
     let space = Space { data: base, dim: DIM, metric: Metric::Cosine };
-    let mut g = Graph::new(M, EF_CONSTRUCTION, 42);
+    let mut g = Graph::new(m, EF_CONSTRUCTION, 42);
     for _ in 0..n {
         g.push_node();
     }
@@ -226,32 +232,39 @@ impl instant_distance::Point for Vec256 {
 
 struct InstantIdx {
     h: instant_distance::Hnsw<Vec256>,
+    /// The ef_search the index was built with (0.6.1 fixes it at build time).
+    ef: usize,
     /// Internal point id -> row number (the builder shuffles points).
     row_of: Vec<u32>,
     search: instant_distance::Search,
 }
 impl Index for InstantIdx {
     fn search(&mut self, q: &[f32], ef: usize) -> Vec<u32> {
-        self.h.set_ef_search(ef);
+        assert_eq!(ef, self.ef, "instant-distance 0.6.1 searches with the ef_search it was built with");
         let p = Vec256(q.try_into().unwrap());
         self.h.search(&p, &mut self.search).take(K).map(|it| self.row_of[it.pid.into_inner() as usize]).collect()
     }
 }
 
-fn build_instant(base: &[f32]) -> InstantIdx {
+fn build_instant(base: &[f32], ef: usize) -> InstantIdx {
     let points: Vec<Vec256> = base.chunks_exact(DIM).map(|r| Vec256(r.try_into().unwrap())).collect();
-    // The vendored copy has M = 16 (upstream: a constant 32): m links on upper layers, 2m
-    // on layer 0, levels with mL = 1/ln(M) (the default).
-    let (h, ids) = instant_distance::Builder::default().ef_construction(EF_CONSTRUCTION).seed(42).build_hnsw(points);
+    // The registry release, unmodified: `const M = 32`, so 2M = 64 links on layer 0 and M = 32
+    // on the upper layers; layer sizes from mL = 1/ln(M) (the default). ef_search is set on
+    // the Builder and fixed in the built index.
+    let (h, ids) = instant_distance::Builder::default()
+        .ef_construction(EF_CONSTRUCTION)
+        .ef_search(ef)
+        .seed(42)
+        .build_hnsw(points);
     let mut row_of = vec![0u32; ids.len()];
     for (row, pid) in ids.iter().enumerate() {
         row_of[pid.into_inner() as usize] = row as u32;
     }
-    InstantIdx { h, row_of, search: instant_distance::Search::default() }
+    InstantIdx { h, ef, row_of, search: instant_distance::Search::default() }
 }
 
 struct Row {
-    name: &'static str,
+    name: String,
     build: Duration,
     peak_mib: f64,
     kept_mib: f64,
@@ -259,8 +272,8 @@ struct Row {
     points: Vec<(usize, f64, f64, f64)>,
 }
 
-fn measure(idx: &mut dyn Index, queries: &[f32], truth: &[Vec<u32>]) -> Vec<(usize, f64, f64, f64)> {
-    EFS.iter()
+fn measure(idx: &mut dyn Index, efs: &[usize], queries: &[f32], truth: &[Vec<u32>]) -> Vec<(usize, f64, f64, f64)> {
+    efs.iter()
         .map(|&ef| {
             let mut hits = 0usize;
             for (q, t) in queries.chunks_exact(DIM).zip(truth) {
@@ -286,7 +299,14 @@ fn measure(idx: &mut dyn Index, queries: &[f32], truth: &[Vec<u32>]) -> Vec<(usi
         .collect()
 }
 
-fn run<'a>(name: &'static str, queries: &[f32], truth: &[Vec<u32>], build: impl FnOnce() -> Box<dyn Index + 'a>) -> Row {
+/// Builds one index, then measures it at each of `efs`.
+fn run<'a>(
+    name: String,
+    efs: &[usize],
+    queries: &[f32],
+    truth: &[Vec<u32>],
+    build: impl FnOnce() -> Box<dyn Index + 'a>,
+) -> Row {
     let before = LIVE.load(Relaxed);
     PEAK.store(before, Relaxed);
     let t0 = Instant::now();
@@ -296,7 +316,7 @@ fn run<'a>(name: &'static str, queries: &[f32], truth: &[Vec<u32>], build: impl 
     let kept = mib(LIVE.load(Relaxed).saturating_sub(before));
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     eprintln!("{name}: built in {:.1} s, heap peak +{peak:.0} MiB, kept {kept:.0} MiB (loadavg {})", build_time.as_secs_f64(), load.trim());
-    let points = measure(idx.as_mut(), queries, truth);
+    let points = measure(idx.as_mut(), efs, queries, truth);
     for p in &points {
         eprintln!("  ef {:>3}: recall {:.4}  p50 {:.0} µs  p99 {:.0} µs", p.0, p.1, p.2, p.3);
     }
@@ -307,7 +327,7 @@ fn main() {
     let n = env_usize("N", 100_000);
     let q = env_usize("Q", 300);
     let only = std::env::var("ONLY").unwrap_or_default();
-    let want = |name: &str| only.is_empty() || only.split(',').any(|s| s == name);
+    let want = |name: &str| only.is_empty() || only.split(',').any(|s| s.trim() == name);
     let t0 = Instant::now();
     let (base, queries) = make_data(n, q);
     eprintln!("data: {n} x {DIM} + {q} queries in {:.1} s", t0.elapsed().as_secs_f64());
@@ -316,29 +336,37 @@ fn main() {
     eprintln!("ground truth (exact top-{K}) in {:.1} s", t0.elapsed().as_secs_f64());
 
     let mut rows = Vec::new();
-    if want("placedb") {
-        rows.push(run("placedb (server/src/index/hnsw.rs)", &queries, &truth, || Box::new(build_placedb(&base))));
+    for (key, m) in [("placedb16", M), ("placedb32", M_INSTANT)] {
+        if want("placedb") || want(key) {
+            let name = format!("placedb (server/src/index/hnsw.rs), m = {m}");
+            rows.push(run(name, &EFS, &queries, &truth, || Box::new(build_placedb(&base, m))));
+        }
     }
     if want("hnsw_rs") {
-        rows.push(run("hnsw_rs 0.3.5, DistDot", &queries, &truth, || {
+        rows.push(run(format!("hnsw_rs 0.3.5, DistDot, m = {M}"), &EFS, &queries, &truth, || {
             Box::new(build_hnsw_rs(&base, hnsw_rs::prelude::DistDot))
         }));
     }
     if want("hnsw_rs_kernel") {
-        rows.push(run("hnsw_rs 0.3.5, placedb dot kernel", &queries, &truth, || Box::new(build_hnsw_rs(&base, KernelDot))));
+        let name = format!("hnsw_rs 0.3.5, placedb dot kernel, m = {M}");
+        rows.push(run(name, &EFS, &queries, &truth, || Box::new(build_hnsw_rs(&base, KernelDot))));
     }
     if want("instant") {
-        rows.push(run("instant-distance 0.6.1 (M=16 patch)", &queries, &truth, || Box::new(build_instant(&base))));
+        // One build per ef_search: 0.6.1 takes it on the Builder and keeps it in the index.
+        for (i, &ef) in EFS.iter().enumerate() {
+            let name = format!("instant-distance 0.6.1, M = {M_INSTANT} (build {} of {}, ef_search = {ef})", i + 1, EFS.len());
+            rows.push(run(name, &[ef], &queries, &truth, || Box::new(build_instant(&base, ef))));
+        }
     }
 
-    println!("\n{n} vectors x {DIM} dims, {q} queries, m = {M}, ef_construction = {EF_CONSTRUCTION}, k = {K}, threads = {}\n", rayon::current_num_threads());
+    println!("\n{n} vectors x {DIM} dims, {q} queries, ef_construction = {EF_CONSTRUCTION}, k = {K}, threads = {}\n", rayon::current_num_threads());
     println!("| candidate | build (s) | heap peak during build (MiB) | index heap (MiB) | ef_search | recall@{K} | p50 (µs) | p99 (µs) |");
     println!("|---|---:|---:|---:|---:|---:|---:|---:|");
     for r in &rows {
         for (i, p) in r.points.iter().enumerate() {
             let (name, build, mem, kept) = if i == 0 {
                 let f = |x: f64| format!("{x:.0}");
-                (r.name.to_string(), format!("{:.1}", r.build.as_secs_f64()), f(r.peak_mib), f(r.kept_mib))
+                (r.name.clone(), format!("{:.1}", r.build.as_secs_f64()), f(r.peak_mib), f(r.kept_mib))
             } else {
                 Default::default()
             };
