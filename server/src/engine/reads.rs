@@ -2,7 +2,7 @@
 //! inside the scan → fetch local features → re-rank → decide).
 
 use super::{rerank, Engine, Error, Result};
-use crate::model::{Hit, MapStats, Place, PlaceSummary, Query, QueryResult, Rerank, Timing};
+use crate::model::{Hit, MapStats, Place, PlaceSummary, Query, QueryResult, Rerank, Resolved, Timing};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::Instant;
@@ -101,12 +101,7 @@ impl Plan {
 /// [`ROBOTS_MAX_SHARE`]) scores just those; otherwise an HNSW channel whose graph is ready answers from
 /// it, unless the query asks for `exact` or its filter leaves fewer than
 /// [`ANN_MIN_SHARE`] of the places; otherwise a scan checks the filter row by row.
-pub(super) fn plan(
-    st: &super::live::MapState,
-    channel: usize,
-    q: &crate::model::Query,
-    wanted: usize,
-) -> (Plan, String) {
+pub(super) fn plan(st: &super::live::MapState, q: &Resolved) -> (Plan, String) {
     let rows = st.places.len();
     let filter = &q.filter;
     let share = spatial_max_share();
@@ -135,16 +130,16 @@ pub(super) fn plan(
             return (Plan::Robots(ids), why);
         }
     }
-    let index = &st.indices[channel];
-    if let (Some((linked, all)), Some(ann)) = (index.ann_coverage(), index.ann()) {
+    let index = &st.indices[q.channel];
+    if let Some((linked, all)) = index.ann_coverage() {
         let tail = all - linked;
         if q.exact {
             note += " (exact requested)";
         } else if tail > ANN_MAX_TAIL {
             note += &format!(" (the graph links {linked} of {all} rows so far)");
         } else {
-            let ef = if q.ef_search > 0 { q.ef_search } else { ann.ef_search }.max(wanted);
-            let accepted = if filter.is_empty() { None } else { Some(estimate_share(st, channel, q)) };
+            let ef = q.ef_search;
+            let accepted = if filter.is_empty() { None } else { Some(estimate_share(st, q)) };
             match accepted {
                 Some(s) if s < ANN_MIN_SHARE => {
                     note += &format!(
@@ -173,8 +168,8 @@ pub(super) fn plan(
 
 /// The share of a channel's places `q`'s filter accepts, from [`SHARE_SAMPLE`] rows
 /// spread evenly over the index.
-fn estimate_share(st: &super::live::MapState, channel: usize, q: &crate::model::Query) -> f64 {
-    let ids = st.indices[channel].sample_ids(SHARE_SAMPLE);
+fn estimate_share(st: &super::live::MapState, q: &Resolved) -> f64 {
+    let ids = st.indices[q.channel].sample_ids(SHARE_SAMPLE);
     let accepted =
         ids.iter().filter(|id| st.places.get(id).is_some_and(|m| q.filter.accepts(&m.key(), q.stamp_ns))).count();
     accepted as f64 / ids.len().max(1) as f64
@@ -249,14 +244,13 @@ impl Engine {
         }
         let encode_ms = self.encode_query(&live.schema, &mut query)?;
         let q = query.resolve(&live.schema, &self.config.limits)?;
-        let (channel, _) = live.schema.channel(&q.channel).expect("resolve checked the channel");
-        let wanted = if q.rerank == Rerank::None { q.k } else { q.candidates.max(q.k) };
+        let wanted = q.wanted;
 
         let (hits, reason): (Vec<Hit>, String) = {
             let st = live.read();
             let eligible = |id: u64| st.places.get(&id).is_some_and(|m| q.filter.accepts(&m.key(), q.stamp_ns));
-            let index = &st.indices[channel];
-            let (chosen, why) = plan(&st, channel, &q, wanted);
+            let index = &st.indices[q.channel];
+            let (chosen, why) = plan(&st, &q);
             self.plans[chosen.index()].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             let found = match chosen {
                 Plan::Spatial(ids) | Plan::Robots(ids) => index.search_among(&q.vector, wanted, &ids, &eligible),

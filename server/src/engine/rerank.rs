@@ -5,24 +5,15 @@
 //! pool, scores, re-orders and decides.
 
 use super::{Engine, Result};
-use crate::model::{Hit, Invalid, LocalFeatures, LocalModality, MapSchema, Modality, Place, Query, Rerank, Scoring};
+use crate::model::{Hit, LocalFeatures, LocalModality, MapSchema, Place, Rerank, Resolved, Scoring};
 use crate::store::StoreError;
 use crate::verify::matching::QuerySet;
 use crate::verify::{homography, ransac, rigid, superfeatures, RansacParams};
 use rayon::prelude::*;
 
-/// Built-in defaults where neither the query nor the map sets a value.
-pub const DEFAULT_MIN_MATCHES_VISION: u32 = 10;
-pub const DEFAULT_MIN_MATCHES_LIDAR: u32 = 40;
-pub const DEFAULT_INLIER_THRESHOLD_VISION: f32 = 4.0;
-pub const DEFAULT_INLIER_THRESHOLD_LIDAR: f32 = 0.3;
-pub const DEFAULT_SUPERFEATURE_RATIO: f32 = 0.8;
-
 /// Global-only decision: `score = −global_distance`, a match when `score > θ`.
-pub(super) fn decide_global(mut hits: Vec<Hit>, q: &Query) -> Vec<Hit> {
-    if let Some(t) = q.params.threshold {
-        hits.iter_mut().for_each(|h| h.is_match = h.score > t);
-    }
+pub(super) fn decide_global(mut hits: Vec<Hit>, q: &Resolved) -> Vec<Hit> {
+    hits.iter_mut().for_each(|h| h.is_match = h.score > q.tuning.threshold);
     hits
 }
 
@@ -30,58 +21,6 @@ pub(super) fn decide_global(mut hits: Vec<Hit>, q: &Query) -> Vec<Hit> {
 /// order in which the pool runs candidates (splitmix64 finaliser).
 fn seed_for(seed: u64, place_id: u64, m: LocalModality) -> u64 {
     ransac::mix64(seed ^ place_id.rotate_left(21) ^ (m as u64 + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15))
-}
-
-/// The modalities a query re-ranks with, each checked to exist in the map and the query.
-fn modalities(schema: &MapSchema, q: &Query) -> Result<Vec<LocalModality>> {
-    let needed = |m: LocalModality| match q.rerank {
-        Rerank::Superfeatures => schema.local(m).has_superfeatures(),
-        _ => schema.local(m).has_keypoints(),
-    };
-    let part = if q.rerank == Rerank::Superfeatures { "superfeatures" } else { "keypoints" };
-    let wanted: Vec<LocalModality> = LocalModality::ALL.into_iter().filter(|m| q.modality.includes(*m)).collect();
-    let usable: Vec<LocalModality> = wanted.iter().copied().filter(|m| needed(*m)).collect();
-    if usable.is_empty() {
-        return Err(Invalid::new(
-            "modality",
-            format!("the map keeps no {part} for {:?} re-ranking with modality {:?}", q.rerank, q.modality),
-        )
-        .into());
-    }
-    if q.modality != Modality::Both && usable.len() < wanted.len() {
-        return Err(Invalid::new("modality", format!("the map keeps no {} {part}", wanted[0].name())).into());
-    }
-    for m in &usable {
-        let f = q.local(*m);
-        let missing = match q.rerank {
-            Rerank::Superfeatures => f.superfeatures.is_empty(),
-            _ => f.descriptors.is_empty(),
-        };
-        if missing {
-            return Err(Invalid::new(
-                format!(
-                    "{}.{}",
-                    m.name(),
-                    if q.rerank == Rerank::Superfeatures { "superfeatures" } else { "descriptors" }
-                ),
-                format!(
-                    "the query has no {} {part}, needed for {:?} re-ranking (or choose another modality)",
-                    m.name(),
-                    q.rerank
-                ),
-            )
-            .into());
-        }
-    }
-    match (q.rerank, q.params.scoring_for(q.rerank)) {
-        (Rerank::Ransac, Scoring::Normalized) => {
-            Err(Invalid::new("scoring", "SCORING_NORMALIZED applies to RERANK_SUPERFEATURES").into())
-        }
-        (Rerank::Superfeatures, Scoring::Fused) => {
-            Err(Invalid::new("scoring", "SCORING_FUSED applies to RERANK_RANSAC").into())
-        }
-        _ => Ok(usable),
-    }
 }
 
 fn points<const D: usize>(kp: &[f32], rows: impl Iterator<Item = usize>) -> Vec<[f64; D]> {
@@ -96,23 +35,14 @@ fn add_note(h: &mut Hit, note: String) {
 }
 
 /// Verifies one modality geometrically; returns (inliers, matches) and fills the model.
-fn ransac_one(q: &Query, m: LocalModality, qs: &QuerySet, cand: &LocalFeatures, h: &mut Hit) -> (u32, usize) {
+fn ransac_one(q: &Resolved, m: LocalModality, qs: &QuerySet, cand: &LocalFeatures, h: &mut Hit) -> (u32, usize) {
     if cand.descriptors.is_empty() {
         add_note(h, format!("candidate has no {} keypoints", m.name()));
         return (0, 0);
     }
     let qf = q.local(m);
-    let matches = qs.matches(&cand.descriptors, q.params.ratio_test);
-    let (min, threshold) = match m {
-        LocalModality::Vision => (
-            q.params.min_matches_vision.unwrap_or(DEFAULT_MIN_MATCHES_VISION),
-            q.params.inlier_threshold_vision.unwrap_or(DEFAULT_INLIER_THRESHOLD_VISION),
-        ),
-        LocalModality::Lidar => (
-            q.params.min_matches_lidar.unwrap_or(DEFAULT_MIN_MATCHES_LIDAR),
-            q.params.inlier_threshold_lidar.unwrap_or(DEFAULT_INLIER_THRESHOLD_LIDAR),
-        ),
-    };
+    let matches = qs.matches(&cand.descriptors, q.tuning.ratio_test);
+    let (min, threshold) = q.tuning.ransac(m);
     if matches.len() < min as usize {
         add_note(h, format!("{}: {} matches, fewer than the minimum {min}", m.name(), matches.len()));
         return (0, matches.len());
@@ -145,7 +75,7 @@ fn ransac_one(q: &Query, m: LocalModality, qs: &QuerySet, cand: &LocalFeatures, 
     }
 }
 
-fn score_ransac(schema: &MapSchema, q: &Query, sets: &[(LocalModality, QuerySet)], place: &Place, h: &mut Hit) {
+fn score_ransac(schema: &MapSchema, q: &Resolved, sets: &[(LocalModality, QuerySet)], place: &Place, h: &mut Hit) {
     let mut fused = -(h.global_distance as f64);
     for (m, qs) in sets {
         let m = *m;
@@ -162,15 +92,21 @@ fn score_ransac(schema: &MapSchema, q: &Query, sets: &[(LocalModality, QuerySet)
             }
         }
     }
-    h.score = match q.params.scoring_for(Rerank::Ransac) {
+    h.score = match q.tuning.scoring {
         Scoring::Fused => fused as f32,
         _ => (h.inliers_vision + h.inliers_lidar) as f32,
     };
 }
 
-fn score_superfeatures(schema: &MapSchema, q: &Query, sets: &[(LocalModality, QuerySet)], place: &Place, h: &mut Hit) {
-    let tau = q.params.superfeature_ratio.unwrap_or(DEFAULT_SUPERFEATURE_RATIO);
-    let normalized = q.params.scoring_for(Rerank::Superfeatures) == Scoring::Normalized;
+fn score_superfeatures(
+    schema: &MapSchema,
+    q: &Resolved,
+    sets: &[(LocalModality, QuerySet)],
+    place: &Place,
+    h: &mut Hit,
+) {
+    let tau = q.tuning.superfeature_ratio;
+    let normalized = q.tuning.scoring == Scoring::Normalized;
     let mut score = 0.0f64;
     for (m, qs) in sets {
         let cand = &place.local(*m).superfeatures;
@@ -191,13 +127,13 @@ pub(super) fn rerank(
     engine: &Engine,
     map: &str,
     schema: &MapSchema,
-    q: &Query,
+    q: &Resolved,
     hits: Vec<Hit>,
     stop: &super::Stop,
 ) -> Result<Vec<Hit>> {
-    let mods = modalities(schema, q)?;
     // Each query descriptor set is prepared once and shared by all candidates.
-    let sets: Vec<(LocalModality, QuerySet)> = mods
+    let sets: Vec<(LocalModality, QuerySet)> = q
+        .modalities
         .iter()
         .map(|&m| {
             let (f, s) = (q.local(m), schema.local(m));
@@ -257,9 +193,7 @@ pub(super) fn rerank(
             .then(a.global_distance.total_cmp(&b.global_distance))
             .then(a.place_id.cmp(&b.place_id))
     });
-    if let Some(t) = q.params.threshold {
-        out.iter_mut().for_each(|h| h.is_match = h.score > t);
-    }
+    out.iter_mut().for_each(|h| h.is_match = h.score > q.tuning.threshold);
     out.extend(unreadable);
     Ok(out)
 }

@@ -21,8 +21,6 @@ pub struct Ann {
     linked: AtomicUsize,
     /// A link job is running (at most one per index).
     busy: AtomicBool,
-    /// The channel's default search width.
-    pub ef_search: usize,
 }
 
 impl std::fmt::Debug for Ann {
@@ -37,7 +35,6 @@ impl Ann {
             graph: Graph::new(spec.m as usize, spec.ef_construction as usize, 0x0070_6c61_6365_6462),
             linked: AtomicUsize::new(0),
             busy: AtomicBool::new(false),
-            ef_search: spec.ef_search.max(1) as usize,
         }
     }
 
@@ -59,10 +56,6 @@ impl FlatIndex {
         if let Some(ann) = &mut self.ann {
             ann.graph.push_node();
         }
-    }
-
-    pub fn ann(&self) -> Option<&Ann> {
-        self.ann.as_ref()
     }
 
     /// `(linked rows, all rows)` for an index with a graph.

@@ -2,8 +2,10 @@
 //! the adapters in `api/` convert wire messages into these types, and `store/` has its
 //! own on-disk records.
 
+mod resolved;
 mod validate;
 
+pub use resolved::{Resolved, Tuning};
 pub use validate::{validate_map_name, Invalid, Limits};
 
 use std::collections::BTreeMap;
@@ -386,7 +388,7 @@ impl Filter {
     }
 }
 
-/// A validated query (defaults already applied).
+/// A query as the request gave it (model types, nothing checked yet); [`Query::resolve`] makes it a [`Resolved`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct Query {
     pub channel: String,

@@ -352,7 +352,8 @@ impl RerankParams {
 impl Query {
     /// Applies defaults (`k` 0 → 5, `candidates` 0 → 25, empty `channel` → the map's first,
     /// re-ranking parameters from the map) and checks the query against the schema.
-    pub fn resolve(mut self, schema: &MapSchema, limits: &Limits) -> Result<Query, Invalid> {
+    /// Checks the query against the map and the limits and makes it ready to run.
+    pub fn resolve(mut self, schema: &MapSchema, limits: &Limits) -> Result<Resolved, Invalid> {
         if self.ef_search > MAX_EF {
             return Err(Invalid::new("ef_search", format!("is {}, the limit is {MAX_EF}", self.ef_search)));
         }
@@ -439,7 +440,7 @@ impl Query {
         self.params.validate("query")?;
         self.params = schema.defaults.overridden_by(&self.params);
         self.params.scoring = Some(self.params.scoring_for(self.rerank));
-        Ok(self)
+        super::resolved::finish(self, schema)
     }
 }
 

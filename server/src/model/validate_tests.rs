@@ -210,3 +210,48 @@ fn encoder_declarations_take_onnx_tensor_names_and_refuse_what_cannot_work() {
         assert_eq!(got, Err(field.to_string()));
     }
 }
+
+#[test]
+fn resolve_fixes_every_value_query_over_map_over_built_in() {
+    let mut s = schema();
+    s.channels.push(Channel {
+        index: IndexSpec { kind: IndexKind::Hnsw, ..IndexSpec::default() },
+        ..Channel::new("ann", 4, Metric::Cosine)
+    });
+    s.defaults.min_matches_vision = Some(7);
+    s.defaults.threshold = Some(-0.5);
+    s.validate(&Limits::default()).unwrap();
+    let l = Limits::default();
+    let q = |channel: &str, k: usize, ef_search: usize, params: RerankParams| Query {
+        min_seq: None,
+        exact: false,
+        ef_search,
+        image: Vec::new(),
+        channel: channel.into(),
+        vector: vec![1.0, 0.0, 0.0, 0.0],
+        vision: LocalFeatures::default(),
+        lidar: LocalFeatures::default(),
+        k,
+        candidates: 0,
+        rerank: Rerank::None,
+        modality: Modality::default(),
+        filter: Filter::default(),
+        params,
+        stamp_ns: 0,
+        seed: 0,
+    };
+    // The default channel is the first (exact: no search width); built-in and map defaults.
+    let r = q("", 0, 0, RerankParams::default()).resolve(&s, &l).unwrap();
+    assert_eq!((r.channel, r.k, r.wanted, r.ef_search), (0, 5, 5, 0));
+    assert_eq!((r.tuning.min_matches_vision, r.tuning.min_matches_lidar, r.tuning.threshold), (7, 40, -0.5));
+    // The query wins over the map; an HNSW channel's ef_search (128) unless the query sets one.
+    let mine = RerankParams { min_matches_vision: Some(3), threshold: Some(0.25), ..RerankParams::default() };
+    let r = q("ann", 10, 0, mine).resolve(&s, &l).unwrap();
+    assert_eq!((r.channel, r.ef_search, r.tuning.min_matches_vision, r.tuning.threshold), (1, 128, 3, 0.25));
+    assert_eq!(q("ann", 10, 40, RerankParams::default()).resolve(&s, &l).unwrap().ef_search, 40);
+    // Never narrower than the candidates it must return.
+    assert_eq!(q("ann", 300, 40, RerankParams::default()).resolve(&s, &l).unwrap().ef_search, 300);
+    // No threshold anywhere: never a match.
+    s.defaults.threshold = None;
+    assert_eq!(q("", 0, 0, RerankParams::default()).resolve(&s, &l).unwrap().tuning.threshold, f32::INFINITY);
+}

@@ -1,0 +1,159 @@
+//! A query ready to run: what [`Query::resolve`] makes of a request once it is valid. The
+//! map's defaults and the built-in ones are applied, the channel is its index, the
+//! modalities to re-rank with are checked against the map, and every tuning value is
+//! concrete, so the planner, the scan and the re-ranker take it as it is and never
+//! re-resolve or re-validate.
+
+use super::{Filter, LocalFeatures, LocalModality, Modality, Rerank, Scoring};
+
+/// Built-in defaults where neither the query nor the map sets a value.
+pub const DEFAULT_MIN_MATCHES_VISION: u32 = 10;
+pub const DEFAULT_MIN_MATCHES_LIDAR: u32 = 40;
+pub const DEFAULT_INLIER_THRESHOLD_VISION: f32 = 4.0;
+pub const DEFAULT_INLIER_THRESHOLD_LIDAR: f32 = 0.3;
+pub const DEFAULT_SUPERFEATURE_RATIO: f32 = 0.8;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Resolved {
+    /// The channel's position in the schema (and in the map's indices).
+    pub channel: usize,
+    /// The global descriptor (from the image, where the channel's encoder made it).
+    pub vector: Vec<f32>,
+    pub vision: LocalFeatures,
+    pub lidar: LocalFeatures,
+    /// Hits returned.
+    pub k: usize,
+    /// Candidates the global stage retrieves: `k`, or with re-ranking `max(candidates, k)`.
+    pub wanted: usize,
+    pub rerank: Rerank,
+    /// The modalities re-ranking uses (empty without re-ranking), each one the map keeps
+    /// and the query carries.
+    pub modalities: Vec<LocalModality>,
+    pub modality: Modality,
+    pub filter: Filter,
+    /// "Now" for `exclude_recent`.
+    pub stamp_ns: i64,
+    pub seed: u64,
+    /// Never the ANN index.
+    pub exact: bool,
+    /// The HNSW search width: the query's, else the channel's, at least `wanted`; 0 on
+    /// an exact channel.
+    pub ef_search: usize,
+    pub tuning: Tuning,
+}
+
+impl Resolved {
+    pub fn local(&self, m: LocalModality) -> &LocalFeatures {
+        match m {
+            LocalModality::Vision => &self.vision,
+            LocalModality::Lidar => &self.lidar,
+        }
+    }
+}
+
+/// Re-ranking and decision values, query over map over built-in.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Tuning {
+    /// `is_match = score > threshold`; `+∞` (never a match) when nobody set one.
+    pub threshold: f32,
+    pub min_matches_vision: u32,
+    pub min_matches_lidar: u32,
+    pub inlier_threshold_vision: f32,
+    pub inlier_threshold_lidar: f32,
+    /// Lowe's ratio for descriptor matches; `None` is a real choice: no ratio test.
+    pub ratio_test: Option<f32>,
+    pub superfeature_ratio: f32,
+    /// How this query's re-rank kind is scored.
+    pub scoring: Scoring,
+}
+
+impl Tuning {
+    /// (minimum matches, inlier threshold) of a modality's RANSAC.
+    pub fn ransac(&self, m: LocalModality) -> (u32, f32) {
+        match m {
+            LocalModality::Vision => (self.min_matches_vision, self.inlier_threshold_vision),
+            LocalModality::Lidar => (self.min_matches_lidar, self.inlier_threshold_lidar),
+        }
+    }
+}
+
+/// The last step of [`Query::resolve`]: `q` is valid and has the map's defaults merged
+/// into its params; this checks the re-ranking parts against the map and fixes every value.
+pub(super) fn finish(q: super::Query, schema: &super::MapSchema) -> Result<Resolved, super::Invalid> {
+    let (channel, c) = schema.channel(&q.channel).expect("resolve checked the channel");
+    let modalities = if q.rerank == Rerank::None { Vec::new() } else { rerank_modalities(schema, &q)? };
+    let wanted = if q.rerank == Rerank::None { q.k } else { q.candidates.max(q.k) };
+    let ef_search = match c.index.kind {
+        super::IndexKind::Exact => 0,
+        super::IndexKind::Hnsw => if q.ef_search > 0 { q.ef_search } else { c.index.ef_search as usize }.max(wanted),
+    };
+    let p = &q.params;
+    let tuning = Tuning {
+        threshold: p.threshold.unwrap_or(f32::INFINITY),
+        min_matches_vision: p.min_matches_vision.unwrap_or(DEFAULT_MIN_MATCHES_VISION),
+        min_matches_lidar: p.min_matches_lidar.unwrap_or(DEFAULT_MIN_MATCHES_LIDAR),
+        inlier_threshold_vision: p.inlier_threshold_vision.unwrap_or(DEFAULT_INLIER_THRESHOLD_VISION),
+        inlier_threshold_lidar: p.inlier_threshold_lidar.unwrap_or(DEFAULT_INLIER_THRESHOLD_LIDAR),
+        ratio_test: p.ratio_test,
+        superfeature_ratio: p.superfeature_ratio.unwrap_or(DEFAULT_SUPERFEATURE_RATIO),
+        scoring: p.scoring_for(q.rerank),
+    };
+    Ok(Resolved {
+        channel,
+        vector: q.vector,
+        vision: q.vision,
+        lidar: q.lidar,
+        k: q.k,
+        wanted,
+        rerank: q.rerank,
+        modalities,
+        modality: q.modality,
+        filter: q.filter,
+        stamp_ns: q.stamp_ns,
+        seed: q.seed,
+        exact: q.exact,
+        ef_search,
+        tuning,
+    })
+}
+
+/// The modalities a re-ranking query uses, each checked to exist in the map and the
+/// query, and its scoring mode checked against its re-rank kind.
+fn rerank_modalities(schema: &super::MapSchema, q: &super::Query) -> Result<Vec<LocalModality>, super::Invalid> {
+    use super::Invalid;
+    let sf = q.rerank == Rerank::Superfeatures;
+    let needed =
+        |m: LocalModality| if sf { schema.local(m).has_superfeatures() } else { schema.local(m).has_keypoints() };
+    let part = if sf { "superfeatures" } else { "keypoints" };
+    let asked: Vec<LocalModality> = LocalModality::ALL.into_iter().filter(|m| q.modality.includes(*m)).collect();
+    let usable: Vec<LocalModality> = asked.iter().copied().filter(|m| needed(*m)).collect();
+    if usable.is_empty() {
+        let why = format!("the map keeps no {part} for {:?} re-ranking with modality {:?}", q.rerank, q.modality);
+        return Err(Invalid::new("modality", why));
+    }
+    if q.modality != Modality::Both && usable.len() < asked.len() {
+        return Err(Invalid::new("modality", format!("the map keeps no {} {part}", asked[0].name())));
+    }
+    for m in &usable {
+        let f = q.local(*m);
+        if (sf && f.superfeatures.is_empty()) || (!sf && f.descriptors.is_empty()) {
+            return Err(Invalid::new(
+                format!("{}.{}", m.name(), if sf { "superfeatures" } else { "descriptors" }),
+                format!(
+                    "the query has no {} {part}, needed for {:?} re-ranking (or choose another modality)",
+                    m.name(),
+                    q.rerank
+                ),
+            ));
+        }
+    }
+    match (q.rerank, q.params.scoring_for(q.rerank)) {
+        (Rerank::Ransac, Scoring::Normalized) => {
+            Err(Invalid::new("scoring", "SCORING_NORMALIZED applies to RERANK_SUPERFEATURES"))
+        }
+        (Rerank::Superfeatures, Scoring::Fused) => {
+            Err(Invalid::new("scoring", "SCORING_FUSED applies to RERANK_RANSAC"))
+        }
+        _ => Ok(usable),
+    }
+}
