@@ -237,10 +237,11 @@ impl Graph {
                     break;
                 }
                 self.neighbours(c.1, level, &mut buf);
+                buf.retain(|&n| (n as usize) < self.nodes() && first_visit(n));
+                // Ask for every new neighbour's row before scoring the first: the walk is
+                // bound by memory latency (random 1 KB rows), and the loads then overlap.
+                buf.iter().for_each(|&n| prefetch(s.row(n)));
                 for &n in &buf {
-                    if (n as usize) >= self.nodes() || !first_visit(n) {
-                        continue;
-                    }
                     let d = Cand(s.dist(q, n), n);
                     let worst = best.peek().map_or(f32::INFINITY, |w| w.0);
                     if best.len() < ef || d.0 < worst {
@@ -360,6 +361,20 @@ impl Graph {
         let found = self.search_layer(s, q, &[cur], ef.max(k), 0, &|n| n < limit && ok(n));
         found.into_iter().take(k).map(|c| (c.1, c.0)).collect()
     }
+}
+
+/// A hint to start loading `row` into the cache (a no-op off x86-64).
+#[inline]
+fn prefetch(row: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: prefetching is a hint; it never faults, even on a bad address, and SSE
+    // (which has it) is part of baseline x86-64.
+    unsafe {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().cast());
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = row;
 }
 
 #[cfg(test)]
