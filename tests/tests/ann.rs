@@ -183,7 +183,7 @@ async fn an_hnsw_channel_answers_from_its_graph_and_keeps_filters_deletes_and_re
         assert_eq!(e.code(), Some(Code::InvalidArgument), "{e}");
         assert!(e.to_string().contains(needle), "{e}");
     }
-    // A wider search on this query is at least as good as the exact answer's overlap at 25.
+    // A query's own ef_search replaces the channel's (the plan names the width used).
     let wide = c
         .query(pb::QueryRequest {
             map: MAP.into(),

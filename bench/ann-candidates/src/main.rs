@@ -31,42 +31,12 @@ mod model {
 // `#[path = "."]`: nested file modules resolve from src/ (src/index/ does not exist).
 #[path = "."]
 mod index {
-    //! `dot` and `squared_l2` as in `server/src/index/mod.rs`.
+    //! placedb's kernels and graph, compiled from the server's own files.
 
-    #[inline]
-    pub fn dot(a: &[f32], b: &[f32]) -> f32 {
-        let mut acc = [0.0f32; 8];
-        let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-        let (ra, rb) = (ca.remainder(), cb.remainder());
-        for (x, y) in ca.zip(cb) {
-            for i in 0..8 {
-                acc[i] += x[i] * y[i];
-            }
-        }
-        let mut s: f32 = acc.iter().sum();
-        for (x, y) in ra.iter().zip(rb) {
-            s += x * y;
-        }
-        s
-    }
-
-    #[inline]
-    pub fn squared_l2(a: &[f32], b: &[f32]) -> f32 {
-        let mut acc = [0.0f32; 8];
-        let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-        let (ra, rb) = (ca.remainder(), cb.remainder());
-        for (x, y) in ca.zip(cb) {
-            for i in 0..8 {
-                let d = x[i] - y[i];
-                acc[i] += d * d;
-            }
-        }
-        let mut s: f32 = acc.iter().sum();
-        for (x, y) in ra.iter().zip(rb) {
-            s += (x - y) * (x - y);
-        }
-        s
-    }
+    #[path = "../../../server/src/index/kernels.rs"]
+    #[allow(dead_code)]
+    mod kernels;
+    pub use kernels::{dot, squared_l2};
 
     #[path = "../../../server/src/index/hnsw.rs"]
     #[allow(dead_code)]

@@ -2,9 +2,11 @@
 //! the adapters in `api/` convert wire messages into these types, and `store/` has its
 //! own on-disk records.
 
+mod index;
 mod resolved;
 mod validate;
 
+pub use index::{IndexKind, IndexSpec};
 pub use resolved::{Resolved, Tuning};
 pub use validate::{validate_map_name, Invalid, Limits};
 
@@ -38,29 +40,6 @@ impl Channel {
     pub fn new(name: &str, dim: usize, metric: Metric) -> Self {
         Channel { name: name.to_string(), dim, metric, encoder: String::new(), index: IndexSpec::default() }
     }
-}
-
-/// The proto's `IndexKind`.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum IndexKind {
-    /// Every query scans the rows: exact, linear in the map.
-    #[default]
-    Exact,
-    /// An HNSW graph (`index/hnsw.rs`) answers unfiltered and broadly filtered queries.
-    Hnsw,
-}
-
-/// A channel's index. For HNSW, zeros are filled with the defaults when the map is
-/// created (`MapSchema::validate`), so a stored schema always says what it runs.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct IndexSpec {
-    pub kind: IndexKind,
-    /// Links per node on the upper layers (layer 0 has twice as many).
-    pub m: u32,
-    /// Candidates kept while linking a node: larger builds slower and recalls more.
-    pub ef_construction: u32,
-    /// Candidates a query keeps unless it sets its own `ef_search`.
-    pub ef_search: u32,
 }
 
 /// How an encoder's output becomes a global descriptor (the proto's `Pooling`).
