@@ -38,6 +38,10 @@ mod index {
     mod kernels;
     pub use kernels::{dot, squared_l2};
 
+    #[path = "../../../server/src/index/pages.rs"]
+    #[allow(dead_code)]
+    mod pages;
+
     #[path = "../../../server/src/index/hnsw.rs"]
     #[allow(dead_code)]
     pub mod hnsw;
@@ -73,7 +77,9 @@ fn make_data(n: usize, q: usize) -> (Vec<f32>, Vec<f32>) {
     }
     let lognormal = LogNormal::new(0.0f64, 1.0).unwrap();
     let weights: Vec<f64> = (0..CENTRES).map(|_| lognormal.sample(&mut rng)).collect();
-    let spread: Vec<f32> = (0..CENTRES).map(|_| 0.35 * rng.random_range(0.7f32..1.3)).collect();
+    // SPREAD (default 0.35) sets the noise norm; the 1M bench of scripts/bench-ann uses 0.75.
+    let base_spread = std::env::var("SPREAD").ok().and_then(|v| v.parse().ok()).unwrap_or(0.35f32);
+    let spread: Vec<f32> = (0..CENTRES).map(|_| base_spread * rng.random_range(0.7f32..1.3)).collect();
     let pick = WeightedIndex::new(&weights).unwrap();
     let mut draw = |count: usize| {
         let mut out = vec![0.0f32; count * DIM];

@@ -255,9 +255,9 @@ impl Engine {
             let found = match chosen {
                 Plan::Spatial(ids) | Plan::Robots(ids) => index.search_among(&q.vector, wanted, &ids, &eligible),
                 Plan::Ann(ef) if q.filter.is_empty() => {
-                    index.search_ann(&q.vector, wanted, ef, &|_| true).unwrap_or_default()
+                    index.search_ann(&q.vector, wanted, ef, None).unwrap_or_default()
                 }
-                Plan::Ann(ef) => index.search_ann(&q.vector, wanted, ef, &eligible).unwrap_or_default(),
+                Plan::Ann(ef) => index.search_ann(&q.vector, wanted, ef, Some(&eligible)).unwrap_or_default(),
                 Plan::Scan => self.pool.install(|| index.search(&q.vector, wanted, &|_| true)),
                 Plan::FilteredScan => self.pool.install(|| index.search(&q.vector, wanted, &eligible)),
             };

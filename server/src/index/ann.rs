@@ -52,6 +52,7 @@ impl FlatIndex {
         }
         self.row_of.insert(id, self.ids.len());
         self.ids.push(id);
+        super::pages::reserve(&mut self.data, row.len());
         self.data.extend_from_slice(row);
         if let Some(ann) = &mut self.ann {
             ann.graph.push_node();
@@ -110,8 +111,10 @@ impl FlatIndex {
         query: &[f32],
         k: usize,
         ef: usize,
-        eligible: &(dyn Fn(u64) -> bool + Sync),
+        eligible: Option<&(dyn Fn(u64) -> bool + Sync)>,
     ) -> Option<Vec<Neighbor>> {
+        let unfiltered = eligible.is_none();
+        let eligible = eligible.unwrap_or(&|_| true);
         let a = self.ann.as_ref()?;
         if k == 0 || self.is_empty() {
             return Some(Vec::new());
@@ -123,8 +126,13 @@ impl FlatIndex {
             let id = self.ids[node as usize];
             id != DEAD && eligible(id)
         };
+        // With no dead rows and no filter every node is a result: the walk then need not
+        // read `ids` (another random load per scored node) until it has its answer.
+        let all_live = |node: u32| node < linked as u32;
+        let nothing_dead = self.row_of.len() == self.ids.len();
+        let walk_ok: &dyn Fn(u32) -> bool = if nothing_dead && unfiltered { &all_live } else { &ok };
         let mut top = TopK::new(k);
-        for (node, distance) in a.graph.search(&space, &q, k, ef, linked as u32, &ok) {
+        for (node, distance) in a.graph.search(&space, &q, k, ef, linked as u32, walk_ok) {
             top.push(Neighbor { id: self.ids[node as usize], distance });
         }
         for r in linked..self.ids.len() {

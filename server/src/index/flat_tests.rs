@@ -1,4 +1,4 @@
-//! Unit tests of the exact scan (`mod.rs`) and its f16 path (`half.rs`).
+//! Unit tests of the exact scan (`mod.rs`) and its coded paths (`codes.rs`: int8, f16).
 use super::*;
 use rand::{rngs::StdRng, Rng, SeedableRng};
 
@@ -102,21 +102,23 @@ fn hard_rows(rng: &mut StdRng, n: usize, dim: usize) -> Vec<(u64, Vec<f32>)> {
 }
 
 #[test]
-fn the_f16_scan_answers_exactly_what_the_f32_scan_does() {
-    if !half_enabled() {
-        eprintln!("SKIPPED: this CPU has no AVX2/FMA/F16C, the f16 scan is off");
-        return;
+fn the_coded_scans_answer_exactly_what_the_f32_scan_does() {
+    let mut kinds = vec![CodeKind::I8];
+    if half::supported() {
+        kinds.push(CodeKind::F16);
+    } else {
+        eprintln!("SKIPPED the f16 half: this CPU has no AVX2/FMA/F16C");
     }
     let mut rng = StdRng::seed_from_u64(23);
-    for (n, dim) in [(5000usize, 7usize), (20_000, 64), (12_000, 256)] {
+    for (n, dim, kind) in kinds.iter().flat_map(|&c| [(5000usize, 7usize, c), (20_000, 64, c), (12_000, 256, c)]) {
         let rows = hard_rows(&mut rng, n, dim);
         for metric in [Metric::L2, Metric::Cosine, Metric::InnerProduct] {
-            let mut idx = FlatIndex::new(dim, metric);
+            let mut idx = FlatIndex::with_codes(dim, metric, &IndexSpec::default(), kind);
             rows.iter().for_each(|(id, v)| idx.insert(*id, v));
-            // Replacing and removing keep the f16 copies in step.
+            // Replacing and removing keep the coded copies in step.
             idx.insert(rows[3].0, &rows[4].1);
             idx.remove(rows[10].0);
-            assert!(idx.half.is_some() && idx.len() >= HALF_MIN_ROWS);
+            assert!(idx.coded.is_some() && idx.len() >= CODED_MIN_ROWS);
             for k in [1usize, 25, 300] {
                 let q: Vec<f32> = match k {
                     1 => rows[rng.random_range(0..n)].1.clone(),
@@ -126,7 +128,7 @@ fn the_f16_scan_answers_exactly_what_the_f32_scan_does() {
                 for filter in [&(|_| true) as &(dyn Fn(u64) -> bool + Sync), &odd] {
                     let fast = idx.search(&q, k, filter);
                     let exact = idx.search_f32_only(&q, k, filter);
-                    assert_eq!(fast, exact, "{metric:?} n {n} dim {dim} k {k}");
+                    assert_eq!(fast, exact, "{kind:?} {metric:?} n {n} dim {dim} k {k}");
                 }
             }
         }

@@ -1,9 +1,5 @@
-//! Half-precision copies of an index's rows, for a faster exact scan. The f32 scan is
-//! bound by memory bandwidth (100 000 × 256-d rows are 100 MB per query); f16 rows are
-//! half of that. Each approximate dot product comes with a bound on its error (the row's
-//! rounding error, measured when it is stored, plus the float rounding of both sums), so
-//! the scan can keep every row that could still be in the true top-k and rescore exactly
-//! those in f32: the answer is the f32 scan's, bit for bit.
+//! IEEE binary16 codes for [`super::codes::CodedRows`]: the conversions and the F16C dot
+//! product.
 
 /// f32 → IEEE binary16 bits, rounding to nearest even; past the range → ±inf. (Inputs
 /// here are scaled into [-1, 1].)
@@ -119,87 +115,24 @@ unsafe fn dot_avx2(q: &[f32], h: &[u16]) -> f32 {
     total
 }
 
-/// The f16 rows of an index, parallel to its f32 rows: each row `x` is stored as
-/// `scale · h` with `h = f16(x / scale)`, `scale = max |x_i|`, beside `err = ‖x − scale·h‖`
-/// and `norm = ‖x‖` (both rounded up), which bound the approximation.
-#[derive(Debug, Default)]
-pub struct HalfRows {
-    dim: usize,
-    codes: Vec<u16>,
-    scale: Vec<f32>,
-    err: Vec<f32>,
-    norm: Vec<f32>,
-}
+/// IEEE binary16: `x ≈ scale · h` with `scale = max |x|`, so `h` lies in [−1, 1].
+#[derive(Clone, Copy, Default, Debug, PartialEq)]
+pub struct F16(pub u16);
 
-/// The unit roundoff of f32.
-const U: f32 = 1.0 / 16_777_216.0;
-
-fn encode(row: &[f32]) -> (Vec<u16>, f32, f32, f32) {
-    let scale = row.iter().fold(0f32, |m, x| m.max(x.abs()));
-    if scale == 0.0 {
-        return (vec![0; row.len()], 0.0, 0.0, 0.0);
+impl super::codes::Code for F16 {
+    fn scale(max: f32) -> f32 {
+        max
     }
-    let codes: Vec<u16> = row.iter().map(|x| to_f16(x / scale)).collect();
-    let (mut e2, mut n2) = (0f64, 0f64);
-    for (x, h) in row.iter().zip(&codes) {
-        let back = f64::from(scale) * f64::from(from_f16(*h));
-        e2 += (f64::from(*x) - back).powi(2);
-        n2 += f64::from(*x).powi(2);
+    fn encode(v: f32) -> Self {
+        F16(to_f16(v))
     }
-    // Rounded up, so the bounds they feed stay bounds.
-    let up = |v: f64| (v.sqrt() * (1.0 + 1e-6)) as f32 * (1.0 + 4.0 * U);
-    (codes, scale, up(e2), up(n2))
-}
-
-impl HalfRows {
-    pub fn new(dim: usize) -> Self {
-        HalfRows { dim, ..Default::default() }
+    fn decode(self) -> f32 {
+        from_f16(self.0)
     }
-
-    pub fn push(&mut self, row: &[f32]) {
-        let (codes, scale, err, norm) = encode(row);
-        self.codes.extend_from_slice(&codes);
-        self.scale.push(scale);
-        self.err.push(err);
-        self.norm.push(norm);
-    }
-
-    pub fn set(&mut self, r: usize, row: &[f32]) {
-        let (codes, scale, err, norm) = encode(row);
-        self.codes[r * self.dim..(r + 1) * self.dim].copy_from_slice(&codes);
-        (self.scale[r], self.err[r], self.norm[r]) = (scale, err, norm);
-    }
-
-    /// Moves the last row into `r` and drops the last (the index's swap-remove).
-    pub fn swap_remove(&mut self, r: usize) {
-        let last = self.scale.len() - 1;
-        if r != last {
-            self.codes.copy_within(last * self.dim..(last + 1) * self.dim, r * self.dim);
-        }
-        self.codes.truncate(last * self.dim);
-        self.scale.swap_remove(r);
-        self.err.swap_remove(r);
-        self.norm.swap_remove(r);
-    }
-
-    pub fn bytes(&self) -> usize {
-        self.codes.len() * 2 + self.scale.len() * 12
-    }
-
-    /// `(a, b)`: `a` approximates `⟨q, x_r⟩` and `|⟨q, x_r⟩ − a| ≤ b` holds also against the
-    /// f32 sum the exact scan computes (`q_norm` = ‖q‖, rounded up). The slack term is
-    /// twice the worst-case rounding of an n-term f32 dot product, γ_n·‖q‖·‖x‖.
     #[inline]
-    pub fn dot_bound(&self, r: usize, q: &[f32], q_norm: f32) -> (f32, f32) {
-        let h = &self.codes[r * self.dim..(r + 1) * self.dim];
-        let a = self.scale[r] * dot(q, h);
-        let slack = 2.0 * (self.dim as f32 + 4.0) * U * q_norm * (self.norm[r] + self.err[r]);
-        (a, (q_norm * self.err[r] + slack) * (1.0 + 16.0 * U) + f32::MIN_POSITIVE)
-    }
-
-    /// ‖x_r‖ rounded up.
-    pub fn norm(&self, r: usize) -> f32 {
-        self.norm[r]
+    fn dot(q: &[f32], c: &[Self]) -> f32 {
+        // SAFETY of the cast: `F16` is a one-field struct of `u16`, same layout.
+        dot(q, unsafe { std::slice::from_raw_parts(c.as_ptr().cast::<u16>(), c.len()) })
     }
 }
 
@@ -219,31 +152,5 @@ mod tests {
         assert_eq!(from_f16(to_f16(1.0 + 1.0 / 4096.0)), 1.0, "ties to even");
         assert_eq!(from_f16(to_f16(65_520.0)), f32::INFINITY);
         assert_eq!(from_f16(to_f16(1e-9)), 0.0);
-    }
-
-    #[test]
-    fn the_bound_holds_for_rows_of_every_magnitude() {
-        use rand::{rngs::StdRng, Rng, SeedableRng};
-        if !supported() {
-            return;
-        }
-        let mut rng = StdRng::seed_from_u64(5);
-        for dim in [1usize, 7, 8, 33, 256, 1000] {
-            let mut rows = HalfRows::new(dim);
-            let mut exact = Vec::new();
-            for r in 0..200 {
-                let scale = 10f32.powi(r % 20 - 10);
-                let row: Vec<f32> = (0..dim).map(|_| rng.random_range(-1.0f32..1.0) * scale).collect();
-                rows.push(&row);
-                exact.push(row);
-            }
-            let q: Vec<f32> = (0..dim).map(|_| rng.random_range(-3.0f32..3.0)).collect();
-            let qn = q.iter().map(|x| x * x).sum::<f32>().sqrt() * (1.0 + 1e-5);
-            for (r, row) in exact.iter().enumerate() {
-                let (a, b) = rows.dot_bound(r, &q, qn);
-                let truth = crate::index::dot(&q, row);
-                assert!((truth - a).abs() <= b, "dim {dim} row {r}: |{truth} - {a}| > {b}");
-            }
-        }
     }
 }

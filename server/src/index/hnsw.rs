@@ -69,9 +69,10 @@ impl Ord for Cand {
 }
 
 thread_local! {
-    /// Per thread: a mark per node and the current mark, so a search needs no allocation
-    /// and no clearing (a new search takes the next mark).
-    static VISITED: RefCell<(Vec<u32>, u32)> = const { RefCell::new((Vec::new(), 0)) };
+    /// Per thread: a one-byte mark per node and the current mark, so a search needs no
+    /// allocation and clears the table only every 255th time. One byte, not four: at 1M
+    /// nodes the table is 1 MiB and stays in the core's L2 beside the walk's rows.
+    static VISITED: RefCell<(Vec<u8>, u8)> = const { RefCell::new((Vec::new(), 0)) };
 }
 
 /// Runs `f` with a fresh visited set over `n` nodes.
@@ -84,7 +85,7 @@ fn with_visited<R>(n: usize, f: impl FnOnce(&mut dyn FnMut(u32) -> bool) -> R) -
         }
         *mark = mark.wrapping_add(1);
         if *mark == 0 {
-            marks.iter_mut().for_each(|m| *m = 0);
+            marks.fill(0);
             *mark = 1;
         }
         let m = *mark;
@@ -148,7 +149,9 @@ impl Graph {
     pub fn push_node(&mut self) {
         let node = self.upper.len() as u32;
         let level = self.level_of(node);
-        self.links0.extend((0..self.stride()).map(|_| AtomicU32::new(0)));
+        let stride = self.stride();
+        super::pages::reserve(&mut self.links0, stride);
+        self.links0.extend((0..stride).map(|_| AtomicU32::new(0)));
         self.upper.push((0..level).map(|_| Mutex::new(Vec::new())).collect());
     }
 
@@ -238,10 +241,14 @@ impl Graph {
                 }
                 self.neighbours(c.1, level, &mut buf);
                 buf.retain(|&n| (n as usize) < self.nodes() && first_visit(n));
-                // Ask for every new neighbour's row before scoring the first: the walk is
-                // bound by memory latency (random 1 KB rows), and the loads then overlap.
+                // Ask for every new neighbour's first line before scoring any, and for the
+                // rest of the next row while scoring one: the walk is bound by memory
+                // latency (random 1 KB rows), and the loads then overlap.
                 buf.iter().for_each(|&n| prefetch(s.row(n)));
-                for &n in &buf {
+                for (i, &n) in buf.iter().enumerate() {
+                    if let Some(&next) = buf.get(i + 1) {
+                        prefetch_rest(s.row(next));
+                    }
                     let d = Cand(s.dist(q, n), n);
                     let worst = best.peek().map_or(f32::INFINITY, |w| w.0);
                     if best.len() < ef || d.0 < worst {
@@ -260,11 +267,14 @@ impl Graph {
     }
 
     /// The heuristic of the paper's algorithm 4: take candidates best first, keeping one
-    /// only if it is closer to the base than to every one kept, so links spread out; then
-    /// fill the free slots with the nearest of those passed over (the paper's
-    /// `keepPrunedConnections`: the slots are allocated anyway, and more links recall more
-    /// per unit of `ef`).
-    fn select(&self, s: &Space, sorted: &[Cand], keep: usize) -> Vec<u32> {
+    /// only if it is closer to the base than to every one kept, so links spread out; with
+    /// `refill`, fill the free slots with the nearest of those passed over (the paper's
+    /// `keepPrunedConnections`). A new node's own lists are refilled (more links recall
+    /// more per unit of `ef`); a neighbour's list pruned to take a back-link is not, so it
+    /// has room again and the next back-links are appended without another prune —
+    /// refilling those too made every back-link a full O(m²) prune and the build 3.75×
+    /// slower (100k × 256, m = 32: 89.7 s against 23.9 s) at the same recall.
+    fn select(&self, s: &Space, sorted: &[Cand], keep: usize, refill: bool) -> Vec<u32> {
         let mut kept: Vec<Cand> = Vec::with_capacity(keep);
         let mut passed: Vec<Cand> = Vec::new();
         for &c in sorted {
@@ -278,8 +288,10 @@ impl Graph {
                 passed.push(c);
             }
         }
-        let free = keep - kept.len();
-        kept.extend(passed.into_iter().take(free));
+        if refill {
+            let free = keep - kept.len();
+            kept.extend(passed.into_iter().take(free));
+        }
         kept.into_iter().map(|c| c.1).collect()
     }
 
@@ -306,7 +318,7 @@ impl Graph {
         for l in (0..=level.min(top)).rev() {
             let found = self.search_layer(s, q, &entries, self.ef_construction, l, &|n| n != node);
             let cap = if l == 0 { 2 * self.m } else { self.m };
-            let chosen = self.select(s, &found, cap);
+            let chosen = self.select(s, &found, cap, true);
             {
                 let _g = self.locks[node as usize % STRIPES].lock().unwrap_or_else(|e| e.into_inner());
                 self.set_neighbours(node, l, &chosen);
@@ -322,7 +334,7 @@ impl Graph {
                     let base = s.row(n);
                     let mut c: Vec<Cand> = buf.iter().map(|&x| Cand(s.dist(base, x), x)).collect();
                     c.sort_unstable();
-                    let pruned = self.select(s, &c, cap);
+                    let pruned = self.select(s, &c, cap, false);
                     self.set_neighbours(n, l, &pruned);
                 } else {
                     self.set_neighbours(n, l, &buf);
@@ -360,6 +372,14 @@ impl Graph {
         }
         let found = self.search_layer(s, q, &[cur], ef.max(k), 0, &|n| n < limit && ok(n));
         found.into_iter().take(k).map(|c| (c.1, c.0)).collect()
+    }
+}
+
+/// Prefetches every cache line of `row` after the first.
+#[inline]
+fn prefetch_rest(row: &[f32]) {
+    for c in row.chunks(16).skip(1) {
+        prefetch(c);
     }
 }
 

@@ -123,11 +123,11 @@ fn the_unlinked_tail_is_searched_exactly_so_new_rows_are_found_at_once() {
     // Nothing linked yet: the ANN answer is the exact one.
     let q = &data[5 * dim..6 * dim];
     let exact = ix.search(q, 10, &|_| true);
-    assert_eq!(ix.search_ann(q, 10, 32, &|_| true).unwrap(), exact);
+    assert_eq!(ix.search_ann(q, 10, 32, None).unwrap(), exact);
     assert_eq!(ix.ann_coverage(), Some((0, 3000)));
     link_all(&ix);
     assert_eq!(ix.ann_coverage(), Some((3000, 3000)));
-    let got = ix.search_ann(q, 10, 128, &|_| true).unwrap();
+    let got = ix.search_ann(q, 10, 128, None).unwrap();
     assert_eq!(got[0].id, 6, "a stored row is its own nearest neighbour");
     // The same distances as the exact scan for every row both return.
     for n in &got {
@@ -145,20 +145,20 @@ fn removed_and_replaced_rows_are_never_returned_with_their_old_vectors() {
     data.chunks(dim).enumerate().for_each(|(i, v)| ix.insert(i as u64, v));
     link_all(&ix);
     let q = data[7 * dim..8 * dim].to_vec();
-    assert_eq!(ix.search_ann(&q, 1, 64, &|_| true).unwrap()[0].id, 7);
+    assert_eq!(ix.search_ann(&q, 1, 64, None).unwrap()[0].id, 7);
     assert!(ix.remove(7));
     assert!(!ix.remove(7));
     assert_eq!(ix.len(), 1999);
-    let after = ix.search_ann(&q, 20, 64, &|_| true).unwrap();
+    let after = ix.search_ann(&q, 20, 64, None).unwrap();
     assert!(!ids(&after).contains(&7), "a removed place came back");
     // Place 8 takes place 7's old vector: the graph still holds 8's old row, dead.
     ix.insert(8, &q);
-    let got = ix.search_ann(&q, 3, 64, &|_| true).unwrap();
+    let got = ix.search_ann(&q, 3, 64, None).unwrap();
     assert_eq!(got[0].id, 8);
     assert!(got[0].distance.abs() < 1e-5);
     assert_eq!(ids(&got).iter().filter(|&&id| id == 8).count(), 1, "one answer per place");
     link_all(&ix);
-    let got = ix.search_ann(&q, 3, 64, &|_| true).unwrap();
+    let got = ix.search_ann(&q, 3, 64, None).unwrap();
     assert_eq!((got[0].id, ids(&got).iter().filter(|&&id| id == 8).count()), (8, 1));
     // The exact scan skips the dead rows too.
     assert_eq!(ix.search(&q, 1, &|_| true)[0].id, 8);
@@ -176,7 +176,7 @@ fn a_filtered_ann_query_returns_only_eligible_places() {
     let mut hit = 0;
     for qi in (0..4000).step_by(97) {
         let q = &data[qi * dim..(qi + 1) * dim];
-        let got = ix.search_ann(q, 10, 96, &eligible).unwrap();
+        let got = ix.search_ann(q, 10, 96, Some(&eligible)).unwrap();
         assert!(got.iter().all(|n| eligible(n.id)));
         let exact = ids(&ix.search(q, 10, &eligible));
         hit += got.iter().filter(|n| exact.contains(&n.id)).count();

@@ -7,9 +7,11 @@
 //! [`FlatIndex::search_among`] scans only those.
 
 mod ann;
+pub mod codes;
 pub mod half;
 pub mod hnsw;
 mod kernels;
+mod pages;
 pub mod spatial;
 
 pub use ann::Ann;
@@ -22,17 +24,74 @@ use std::collections::{BinaryHeap, HashMap};
 
 /// Rows scanned per parallel task; below this a single thread is faster than the split.
 const PAR_CHUNK_ROWS: usize = 8192;
-/// Below this many rows the f32 scan is as fast as the f16 one and its rescoring.
-const HALF_MIN_ROWS: usize = 4096;
+/// Below this many rows the f32 scan is as fast as the coded one and its rescoring.
+const CODED_MIN_ROWS: usize = 4096;
 
-/// Whether indices keep f16 rows for the fast exact scan: where the CPU has the kernel,
-/// unless `PLACEDB_EXACT_F16=0` (the A/B switch; answers are the same either way).
-fn half_enabled() -> bool {
-    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *ON.get_or_init(|| half::supported() && std::env::var("PLACEDB_EXACT_F16").map_or(true, |v| v != "0"))
+/// The reduced-precision rows an exact channel keeps for its scan.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum CodeKind {
+    I8,
+    F16,
+    /// None: the scan reads the f32 rows.
+    F32,
 }
 
-/// One chunk's first pass of the f16 scan: its k smallest upper bounds, and the rows
+/// `PLACEDB_EXACT_CODES` = `i8` (the default), `f16` (where the CPU has F16C) or `f32`
+/// (none; `PLACEDB_EXACT_F16=0` says the same): the A/B switch, answers are the same.
+fn code_kind() -> CodeKind {
+    static KIND: std::sync::OnceLock<CodeKind> = std::sync::OnceLock::new();
+    *KIND.get_or_init(|| {
+        let off = std::env::var("PLACEDB_EXACT_F16").is_ok_and(|v| v == "0");
+        match std::env::var("PLACEDB_EXACT_CODES").as_deref() {
+            _ if off => CodeKind::F32,
+            Ok("f32") => CodeKind::F32,
+            Ok("f16") if half::supported() => CodeKind::F16,
+            Ok("f16") => CodeKind::F32,
+            _ => CodeKind::I8,
+        }
+    })
+}
+
+/// An exact channel's coded rows, parallel to its f32 rows.
+#[derive(Debug)]
+enum Coded {
+    I8(codes::CodedRows<codes::I8>),
+    F16(codes::CodedRows<half::F16>),
+}
+
+/// Runs `$body` with `$rows` bound to the coded rows, whichever code they use.
+macro_rules! with_rows {
+    ($coded:expr, $rows:ident => $body:expr) => {
+        match $coded {
+            Coded::I8($rows) => $body,
+            Coded::F16($rows) => $body,
+        }
+    };
+}
+
+impl Coded {
+    fn new(kind: CodeKind, dim: usize) -> Option<Self> {
+        match kind {
+            CodeKind::I8 => Some(Coded::I8(codes::CodedRows::new(dim))),
+            CodeKind::F16 => Some(Coded::F16(codes::CodedRows::new(dim))),
+            CodeKind::F32 => None,
+        }
+    }
+    fn push(&mut self, row: &[f32]) {
+        with_rows!(self, r => r.push(row))
+    }
+    fn set(&mut self, i: usize, row: &[f32]) {
+        with_rows!(self, r => r.set(i, row))
+    }
+    fn swap_remove(&mut self, i: usize) {
+        with_rows!(self, r => r.swap_remove(i))
+    }
+    fn bytes(&self) -> usize {
+        with_rows!(self, r => r.bytes())
+    }
+}
+
+/// One chunk's first pass of the coded scan: its k smallest upper bounds, and the rows
 /// kept with their lower bounds.
 type Pass = (Vec<Bound>, Vec<(usize, f32)>);
 
@@ -59,8 +118,8 @@ pub struct FlatIndex {
     ids: Vec<u64>,
     data: Vec<f32>,
     row_of: HashMap<u64, usize>,
-    /// f16 copies of `data` for the fast exact scan (`half.rs`), when enabled.
-    half: Option<half::HalfRows>,
+    /// Coded copies of `data` for the fast exact scan (`codes.rs`), when enabled.
+    coded: Option<Coded>,
     /// The HNSW graph over the rows (`ann.rs`), for a channel that asked for one. Its
     /// nodes are row numbers, so rows never move: a removed row stays, marked [`DEAD`].
     ann: Option<Ann>,
@@ -132,12 +191,16 @@ impl FlatIndex {
         Self::with_index(dim, metric, &IndexSpec::default())
     }
 
-    /// The index a channel declares. An HNSW channel keeps no f16 rows: its exact scans
+    /// The index a channel declares. An HNSW channel keeps no coded rows: its exact scans
     /// are the filtered fallback, and the graph's memory takes their place.
     pub fn with_index(dim: usize, metric: Metric, spec: &IndexSpec) -> Self {
+        Self::with_codes(dim, metric, spec, code_kind())
+    }
+
+    fn with_codes(dim: usize, metric: Metric, spec: &IndexSpec, kind: CodeKind) -> Self {
         let ann = (spec.kind == IndexKind::Hnsw).then(|| Ann::new(spec));
-        let half = (half_enabled() && ann.is_none()).then(|| half::HalfRows::new(dim));
-        FlatIndex { dim, metric, ids: Vec::new(), data: Vec::new(), row_of: HashMap::new(), half, ann }
+        let coded = if ann.is_some() { None } else { Coded::new(kind, dim) };
+        FlatIndex { dim, metric, ids: Vec::new(), data: Vec::new(), row_of: HashMap::new(), coded, ann }
     }
 
     /// Places indexed.
@@ -162,15 +225,16 @@ impl FlatIndex {
         match self.row_of.get(&id) {
             Some(&r) => {
                 self.data[r * self.dim..(r + 1) * self.dim].copy_from_slice(&row);
-                if let Some(h) = &mut self.half {
+                if let Some(h) = &mut self.coded {
                     h.set(r, &row);
                 }
             }
             None => {
                 self.row_of.insert(id, self.ids.len());
                 self.ids.push(id);
+                pages::reserve(&mut self.data, row.len());
                 self.data.extend_from_slice(&row);
-                if let Some(h) = &mut self.half {
+                if let Some(h) = &mut self.coded {
                     h.push(&row);
                 }
             }
@@ -193,7 +257,7 @@ impl FlatIndex {
         }
         self.ids.pop();
         self.data.truncate(last * self.dim);
-        if let Some(h) = &mut self.half {
+        if let Some(h) = &mut self.coded {
             h.swap_remove(r);
         }
         true
@@ -255,8 +319,8 @@ impl FlatIndex {
             return Vec::new();
         }
         let q = self.prepare(query);
-        if let Some(h) = self.half.as_ref().filter(|_| self.ids.len() >= HALF_MIN_ROWS) {
-            return self.finish(self.search_half(h, &q, k, eligible));
+        if let Some(c) = self.coded.as_ref().filter(|_| self.ids.len() >= CODED_MIN_ROWS) {
+            return self.finish(with_rows!(c, rows => self.search_coded(rows, &q, k, eligible)));
         }
         let scan = |start: usize, end: usize| {
             let mut top = TopK::new(k);
@@ -291,19 +355,26 @@ impl FlatIndex {
         self.ids.iter().step_by(step).copied().filter(|&id| id != DEAD).take(n).collect()
     }
 
-    /// Bytes held by the vectors (for stats and memory reports), f16 copies and the
+    /// Bytes held by the vectors (for stats and memory reports), coded copies and the
     /// graph's links included.
     pub fn vector_bytes(&self) -> usize {
         self.data.len() * std::mem::size_of::<f32>()
-            + self.half.as_ref().map_or(0, half::HalfRows::bytes)
+            + self.coded.as_ref().map_or(0, Coded::bytes)
             + self.ann.as_ref().map_or(0, Ann::bytes)
     }
 
-    /// Bounds `[lo, hi]` on the distance the f32 scan computes for row `r`, from its f16
+    /// Bounds `[lo, hi]` on the distance the f32 scan computes for row `r`, from its coded
     /// copy: the ranking distance is affine in `⟨q, x⟩` (COSINE `1 − ⟨q, x⟩`, INNER_PRODUCT
     /// `−⟨q, x⟩`, L2 `‖q‖² + ‖x‖² − 2⟨q, x⟩`), and `dot_bound` bounds the dot product.
     #[inline]
-    fn distance_bounds(&self, h: &half::HalfRows, r: usize, q: &[f32], q_norm: f32, q_sq: f32) -> (f32, f32) {
+    fn distance_bounds<C: codes::Code>(
+        &self,
+        h: &codes::CodedRows<C>,
+        r: usize,
+        q: &[f32],
+        q_norm: f32,
+        q_sq: f32,
+    ) -> (f32, f32) {
         const U: f32 = 1.0 / 16_777_216.0;
         let (a, b) = h.dot_bound(r, q, q_norm);
         match self.metric {
@@ -325,13 +396,13 @@ impl FlatIndex {
         }
     }
 
-    /// The exact top-k from the f16 rows: pass one keeps each row whose lower bound is
+    /// The exact top-k from the coded rows: pass one keeps each row whose lower bound is
     /// within the k-th smallest upper bound seen (no row of the true top-k can fail that),
     /// pass two rescores the kept rows in f32 with the same `distance` and order as the
     /// f32 scan, so the answer is identical.
-    fn search_half(
+    fn search_coded<C: codes::Code>(
         &self,
-        h: &half::HalfRows,
+        h: &codes::CodedRows<C>,
         q: &[f32],
         k: usize,
         eligible: &(dyn Fn(u64) -> bool + Sync),
@@ -389,7 +460,7 @@ impl FlatIndex {
         top.into_sorted()
     }
 
-    /// The f32 scan even where f16 rows exist (tests compare the two).
+    /// The f32 scan even where coded rows exist (tests compare the two).
     #[cfg(test)]
     fn search_f32_only(&self, query: &[f32], k: usize, eligible: &(dyn Fn(u64) -> bool + Sync)) -> Vec<Neighbor> {
         let ids: Vec<u64> = self.ids.clone();
