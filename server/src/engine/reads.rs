@@ -267,8 +267,9 @@ impl Engine {
                     let m = st.places.get(&nb.id)?;
                     Some(Hit {
                         place_id: nb.id,
-                        robot_id: m.robot_id.to_string(),
-                        session_id: m.session_id.to_string(),
+                        // A plain copy, not `to_string`'s formatting machinery.
+                        robot_id: String::from(&*m.robot_id),
+                        session_id: String::from(&*m.session_id),
                         stamp_ns: m.stamp_ns,
                         pose: m.pose.clone(),
                         global_distance: nb.distance,

@@ -108,6 +108,10 @@ pub struct Graph {
     links0: Vec<AtomicU32>,
     /// Per node, its lists on layers 1..=level (empty for most nodes).
     upper: Vec<Box<[Mutex<Vec<u32>>]>>,
+    /// How many upper-layer lists exist and how many links they hold, kept as they change
+    /// so [`Graph::bytes`] (read by every `/metrics` scrape) need not visit every node.
+    upper_lists: usize,
+    upper_links: std::sync::atomic::AtomicUsize,
     locks: Box<[Mutex<()>]>,
     /// The entry node and its level; `None` until the first node is linked.
     entry: Mutex<Option<(u32, usize)>>,
@@ -121,6 +125,8 @@ impl Graph {
             seed,
             links0: Vec::new(),
             upper: Vec::new(),
+            upper_lists: 0,
+            upper_links: std::sync::atomic::AtomicUsize::new(0),
             locks: (0..STRIPES).map(|_| Mutex::new(())).collect(),
             entry: Mutex::new(None),
         }
@@ -153,19 +159,15 @@ impl Graph {
         super::pages::reserve(&mut self.links0, stride);
         self.links0.extend((0..stride).map(|_| AtomicU32::new(0)));
         self.upper.push((0..level).map(|_| Mutex::new(Vec::new())).collect());
+        self.upper_lists += level;
     }
 
     /// Bytes of links (for memory reports).
     pub fn bytes(&self) -> usize {
-        let upper: usize = self
-            .upper
-            .iter()
-            .map(|u| {
-                u.len() * std::mem::size_of::<Mutex<Vec<u32>>>()
-                    + u.iter().map(|l| l.lock().map_or(0, |v| v.capacity() * 4)).sum::<usize>()
-            })
-            .sum();
-        self.links0.len() * 4 + self.upper.len() * std::mem::size_of::<Box<[Mutex<Vec<u32>>]>>() + upper
+        self.links0.len() * 4
+            + self.upper.len() * std::mem::size_of::<Box<[Mutex<Vec<u32>>]>>()
+            + self.upper_lists * std::mem::size_of::<Mutex<Vec<u32>>>()
+            + self.upper_links.load(Relaxed) * 4
     }
 
     fn neighbours(&self, node: u32, level: usize, out: &mut Vec<u32>) {
@@ -188,7 +190,10 @@ impl Graph {
             }
             self.links0[base].store(list.len().min(2 * self.m) as u32, Relaxed);
         } else if let Some(l) = self.upper[node as usize].get(level - 1) {
-            *l.lock().unwrap_or_else(|e| e.into_inner()) = list.to_vec();
+            let mut held = l.lock().unwrap_or_else(|e| e.into_inner());
+            self.upper_links.fetch_sub(held.len(), Relaxed);
+            self.upper_links.fetch_add(list.len(), Relaxed);
+            *held = list.to_vec();
         }
     }
 
@@ -244,7 +249,7 @@ impl Graph {
                 // Ask for every new neighbour's first line before scoring any, and for the
                 // rest of the next row while scoring one: the walk is bound by memory
                 // latency (random 1 KB rows), and the loads then overlap.
-                buf.iter().for_each(|&n| prefetch(s.row(n)));
+                buf.iter().for_each(|&n| prefetch(s.row(n).as_ptr().cast()));
                 for (i, &n) in buf.iter().enumerate() {
                     if let Some(&next) = buf.get(i + 1) {
                         prefetch_rest(s.row(next));
@@ -378,23 +383,24 @@ impl Graph {
 /// Prefetches every cache line of `row` after the first.
 #[inline]
 fn prefetch_rest(row: &[f32]) {
-    for c in row.chunks(16).skip(1) {
-        prefetch(c);
+    let p = row.as_ptr().cast::<u8>();
+    for off in (64..std::mem::size_of_val(row)).step_by(64) {
+        prefetch(p.wrapping_add(off));
     }
 }
 
-/// A hint to start loading `row` into the cache (a no-op off x86-64).
+/// A hint to start loading the cache line at `p` (a no-op off x86-64).
 #[inline]
-fn prefetch(row: &[f32]) {
+fn prefetch(p: *const u8) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: prefetching is a hint; it never faults, even on a bad address, and SSE
     // (which has it) is part of baseline x86-64.
     unsafe {
         use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().cast());
+        _mm_prefetch::<_MM_HINT_T0>(p.cast());
     }
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = row;
+    let _ = p;
 }
 
 #[cfg(test)]

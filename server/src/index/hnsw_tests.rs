@@ -184,3 +184,19 @@ fn a_filtered_ann_query_returns_only_eligible_places() {
     let total = 10 * (0..4000).step_by(97).count();
     assert!(hit as f64 / total as f64 >= 0.9, "filtered recall {hit}/{total}");
 }
+
+#[test]
+fn the_byte_count_kept_as_links_change_matches_a_full_count() {
+    let dim = 16;
+    let data = clustered(3000, dim, 30, 15);
+    let g = build(&data, dim, true);
+    let lists: usize = g.upper.iter().map(|u| u.len()).sum();
+    let links: usize = g.upper.iter().flat_map(|u| u.iter()).map(|l| l.lock().unwrap().len()).sum();
+    assert!(lists > 0 && links > 0, "3000 nodes at m 12 have upper layers");
+    assert_eq!((g.upper_lists, g.upper_links.load(Relaxed)), (lists, links));
+    let want = g.links0.len() * 4
+        + g.upper.len() * std::mem::size_of::<Box<[Mutex<Vec<u32>>]>>()
+        + lists * std::mem::size_of::<Mutex<Vec<u32>>>()
+        + links * 4;
+    assert_eq!(g.bytes(), want);
+}
