@@ -28,7 +28,7 @@ enum Command {
     /// it gracefully (in-flight requests finish, open streams end with UNAVAILABLE; every
     /// acknowledged write is on disk).
     /// PLACEDB_LOG sets the log filter (e.g. debug); PLACEDB_PORTABLE=1 turns off the
-    /// AVX-512 re-ranking kernels (the start-up log names the ones in use).
+    /// AVX-512 re-ranking and AVX2 distance kernels (the start-up log names those in use).
     Serve {
         /// TOML configuration file (see deploy/placedb.toml).
         #[arg(long, env = "PLACEDB_CONFIG")]

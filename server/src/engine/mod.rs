@@ -188,6 +188,10 @@ impl Engine {
             backend = if crate::verify::avx512() { "avx512" } else { "portable" },
             "re-ranking kernels (PLACEDB_PORTABLE=1 forces the portable ones)"
         );
+        tracing::info!(
+            backend = if crate::index::fma_ok() { "avx2+fma" } else { "portable" },
+            "distance kernels of the scan and the graph (PLACEDB_PORTABLE=1 forces the portable ones)"
+        );
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(config.query_threads.max(1))
             .thread_name(|i| format!("placedb-query-{i}"))

@@ -34,8 +34,8 @@ impl Code for I8 {
     #[inline]
     fn dot(q: &[f32], c: &[Self]) -> f32 {
         #[cfg(target_arch = "x86_64")]
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU has AVX2 and FMA (checked just above).
+        if super::fma_ok() {
+            // SAFETY: `fma_ok` checked that the CPU has AVX2 and FMA.
             return unsafe { dot_i8_avx2(q, c) };
         }
         q.iter().zip(c).map(|(a, b)| a * f32::from(b.0)).sum()

@@ -272,14 +272,15 @@ impl Graph {
     }
 
     /// The heuristic of the paper's algorithm 4: take candidates best first, keeping one
-    /// only if it is closer to the base than to every one kept, so links spread out; with
-    /// `refill`, fill the free slots with the nearest of those passed over (the paper's
-    /// `keepPrunedConnections`). A new node's own lists are refilled (more links recall
-    /// more per unit of `ef`); a neighbour's list pruned to take a back-link is not, so it
-    /// has room again and the next back-links are appended without another prune —
-    /// refilling those too made every back-link a full O(m²) prune and the build 3.75×
-    /// slower (100k × 256, m = 32: 89.7 s against 23.9 s) at the same recall.
-    fn select(&self, s: &Space, sorted: &[Cand], keep: usize, refill: bool) -> Vec<u32> {
+    /// only if it is closer to the base than to every one kept, so links spread out; then
+    /// fill free slots up to `fill_to` with the nearest of those passed over (the paper's
+    /// `keepPrunedConnections`). A new node's own lists are filled to `keep` (more links
+    /// recall more per unit of `ef`); a neighbour's list pruned to take a back-link only to
+    /// 3/4, so the next m/2 back-links are appended without another prune. Filling those
+    /// to `keep` made every back-link a full O(m²) prune and the build 3.75× slower
+    /// (100k × 256, m = 32: 89.7 s against 23.9 s); not filling them at all cost recall at
+    /// small `ef` (0.978 against 0.988 at ef 32) for no build time (`bench/ann-candidates`).
+    fn select(&self, s: &Space, sorted: &[Cand], keep: usize, fill_to: usize) -> Vec<u32> {
         let mut kept: Vec<Cand> = Vec::with_capacity(keep);
         let mut passed: Vec<Cand> = Vec::new();
         for &c in sorted {
@@ -293,10 +294,8 @@ impl Graph {
                 passed.push(c);
             }
         }
-        if refill {
-            let free = keep - kept.len();
-            kept.extend(passed.into_iter().take(free));
-        }
+        let free = fill_to.min(keep).saturating_sub(kept.len());
+        kept.extend(passed.into_iter().take(free));
         kept.into_iter().map(|c| c.1).collect()
     }
 
@@ -323,7 +322,7 @@ impl Graph {
         for l in (0..=level.min(top)).rev() {
             let found = self.search_layer(s, q, &entries, self.ef_construction, l, &|n| n != node);
             let cap = if l == 0 { 2 * self.m } else { self.m };
-            let chosen = self.select(s, &found, cap, true);
+            let chosen = self.select(s, &found, cap, cap);
             {
                 let _g = self.locks[node as usize % STRIPES].lock().unwrap_or_else(|e| e.into_inner());
                 self.set_neighbours(node, l, &chosen);
@@ -339,7 +338,7 @@ impl Graph {
                     let base = s.row(n);
                     let mut c: Vec<Cand> = buf.iter().map(|&x| Cand(s.dist(base, x), x)).collect();
                     c.sort_unstable();
-                    let pruned = self.select(s, &c, cap, false);
+                    let pruned = self.select(s, &c, cap, cap * 3 / 4);
                     self.set_neighbours(n, l, &pruned);
                 } else {
                     self.set_neighbours(n, l, &buf);

@@ -15,42 +15,62 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     dot_portable(a, b)
 }
 
-/// Whether this CPU runs the AVX2 + FMA kernels (std caches the answer).
+/// Whether the AVX2 + FMA kernels run: the CPU has them and `PLACEDB_PORTABLE` is not set
+/// (the switch that also turns off the re-ranking's AVX-512 paths), both read once.
 #[cfg(target_arch = "x86_64")]
 #[inline]
-fn fma_ok() -> bool {
-    std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+pub fn fma_ok() -> bool {
+    static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *ON.get_or_init(|| {
+        std::env::var_os("PLACEDB_PORTABLE").is_none()
+            && std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma")
+    })
+}
+
+/// Off x86-64 the portable loops always run.
+#[cfg(not(target_arch = "x86_64"))]
+pub fn fma_ok() -> bool {
+    false
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn dot_fma(a: &[f32], b: &[f32]) -> f32 {
     use std::arch::x86_64::*;
-    let n = a.len().min(b.len());
-    let (pa, pb) = (a.as_ptr(), b.as_ptr());
-    let mut acc = [_mm256_setzero_ps(); 4];
-    let mut i = 0;
-    while i + 32 <= n {
-        for (j, s) in acc.iter_mut().enumerate() {
-            *s = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i + 8 * j)), _mm256_loadu_ps(pb.add(i + 8 * j)), *s);
-        }
-        i += 32;
-    }
-    while i + 8 <= n {
-        acc[0] = _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i)), _mm256_loadu_ps(pb.add(i)), acc[0]);
-        i += 8;
-    }
-    let mut total = hsum(_mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3])));
-    while i < n {
-        total += *pa.add(i) * *pb.add(i);
-        i += 1;
-    }
-    total
+    fold_fma(a, b, |x, y, s| _mm256_fmadd_ps(x, y, s), |x, y| x * y)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn squared_l2_fma(a: &[f32], b: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    fold_fma(
+        a,
+        b,
+        |x, y, s| {
+            let d = _mm256_sub_ps(x, y);
+            _mm256_fmadd_ps(d, d, s)
+        },
+        |x, y| (x - y) * (x - y),
+    )
+}
+
+/// The loop both kernels share: `step` folds 8 lanes of `a` and `b` into an accumulator,
+/// four accumulators in flight, then `one` takes the last values one by one. Inlined into
+/// its callers, so it runs with their target features.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn fold_fma(
+    a: &[f32],
+    b: &[f32],
+    step: impl Fn(
+        std::arch::x86_64::__m256,
+        std::arch::x86_64::__m256,
+        std::arch::x86_64::__m256,
+    ) -> std::arch::x86_64::__m256,
+    one: impl Fn(f32, f32) -> f32,
+) -> f32 {
     use std::arch::x86_64::*;
     let n = a.len().min(b.len());
     let (pa, pb) = (a.as_ptr(), b.as_ptr());
@@ -58,20 +78,17 @@ unsafe fn squared_l2_fma(a: &[f32], b: &[f32]) -> f32 {
     let mut i = 0;
     while i + 32 <= n {
         for (j, s) in acc.iter_mut().enumerate() {
-            let d = _mm256_sub_ps(_mm256_loadu_ps(pa.add(i + 8 * j)), _mm256_loadu_ps(pb.add(i + 8 * j)));
-            *s = _mm256_fmadd_ps(d, d, *s);
+            *s = step(_mm256_loadu_ps(pa.add(i + 8 * j)), _mm256_loadu_ps(pb.add(i + 8 * j)), *s);
         }
         i += 32;
     }
     while i + 8 <= n {
-        let d = _mm256_sub_ps(_mm256_loadu_ps(pa.add(i)), _mm256_loadu_ps(pb.add(i)));
-        acc[0] = _mm256_fmadd_ps(d, d, acc[0]);
+        acc[0] = step(_mm256_loadu_ps(pa.add(i)), _mm256_loadu_ps(pb.add(i)), acc[0]);
         i += 8;
     }
     let mut total = hsum(_mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3])));
     while i < n {
-        let d = *pa.add(i) - *pb.add(i);
-        total += d * d;
+        total += one(*pa.add(i), *pb.add(i));
         i += 1;
     }
     total
@@ -140,5 +157,28 @@ pub fn normalize(v: &mut [f32]) {
     let n = v.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>().sqrt();
     if n > 0.0 && n.is_finite() {
         v.iter_mut().for_each(|x| *x = (f64::from(*x) / n) as f32);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{rngs::StdRng, Rng, SeedableRng};
+
+    /// Whichever kernel runs (CI runs this with and without `PLACEDB_PORTABLE=1`), it
+    /// agrees with an f64 sum to f32 rounding, at every length around the lane widths.
+    #[test]
+    fn kernels_match_an_f64_sum_at_every_length() {
+        let mut rng = StdRng::seed_from_u64(3);
+        for n in [0usize, 1, 7, 8, 9, 31, 32, 33, 40, 255, 256, 1000] {
+            let a: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let b: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let d: f64 = a.iter().zip(&b).map(|(x, y)| f64::from(*x) * f64::from(*y)).sum();
+            let l: f64 = a.iter().zip(&b).map(|(x, y)| (f64::from(*x) - f64::from(*y)).powi(2)).sum();
+            let tol = 1e-5 * (1.0 + n as f64);
+            assert!((f64::from(dot(&a, &b)) - d).abs() <= tol, "dot n {n}");
+            assert!((f64::from(squared_l2(&a, &b)) - l).abs() <= tol, "l2 n {n}");
+            assert_eq!(dot(&a, &b), dot(&b, &a), "dot is symmetric n {n}");
+        }
     }
 }

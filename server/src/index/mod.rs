@@ -15,7 +15,7 @@ mod pages;
 pub mod spatial;
 
 pub use ann::Ann;
-pub use kernels::{dot, normalize, squared_l2};
+pub use kernels::{dot, fma_ok, normalize, squared_l2};
 
 use crate::model::{IndexKind, IndexSpec, Metric};
 use rayon::prelude::*;
