@@ -275,11 +275,12 @@ impl Graph {
     /// only if it is closer to the base than to every one kept, so links spread out; then
     /// fill free slots up to `fill_to` with the nearest of those passed over (the paper's
     /// `keepPrunedConnections`). A new node's own lists are filled to `keep` (more links
-    /// recall more per unit of `ef`); a neighbour's list pruned to take a back-link only to
-    /// 3/4, so the next m/2 back-links are appended without another prune. Filling those
+    /// recall more per unit of `ef`); a neighbour's list pruned to take a back-link is not
+    /// filled, so the next back-links are appended without another prune. Filling those
     /// to `keep` made every back-link a full O(m²) prune and the build 3.75× slower
-    /// (100k × 256, m = 32: 89.7 s against 23.9 s); not filling them at all cost recall at
-    /// small `ef` (0.978 against 0.988 at ef 32) for no build time (`bench/ann-candidates`).
+    /// (100k × 256, m = 32: 89.7 s against 23.9 s); filling them to 3/4 raised recall at
+    /// small `ef` but lowered it at the `ef` that reach 0.98 (1M: 0.972 against 0.980 at
+    /// ef 128), and made each step slower (`bench/ann-candidates`, `docs/bench/ann.md`).
     fn select(&self, s: &Space, sorted: &[Cand], keep: usize, fill_to: usize) -> Vec<u32> {
         let mut kept: Vec<Cand> = Vec::with_capacity(keep);
         let mut passed: Vec<Cand> = Vec::new();
@@ -338,7 +339,7 @@ impl Graph {
                     let base = s.row(n);
                     let mut c: Vec<Cand> = buf.iter().map(|&x| Cand(s.dist(base, x), x)).collect();
                     c.sort_unstable();
-                    let pruned = self.select(s, &c, cap, cap * 3 / 4);
+                    let pruned = self.select(s, &c, cap, 0);
                     self.set_neighbours(n, l, &pruned);
                 } else {
                     self.set_neighbours(n, l, &buf);
