@@ -103,9 +103,9 @@ impl FlatIndex {
         }
     }
 
-    /// Approximate top-k among the ids `eligible` accepts: the graph's best `ef` linked
-    /// rows plus an exact scan of the tail, with the exact scan's distances and order.
-    /// `None` when the index has no graph.
+    /// Approximate top-k among the ids `eligible` accepts (every id when `None`): the
+    /// graph's best `ef` linked rows plus an exact scan of the tail, with the exact scan's
+    /// distances and order. `None` when the index has no graph.
     pub fn search_ann(
         &self,
         query: &[f32],
