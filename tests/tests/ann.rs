@@ -107,6 +107,9 @@ async fn check(c: &Client, queries: &[Vec<f32>], gone: &HashSet<u64>, stage: &st
         assert!(narrow.plan.starts_with("robots:"), "{}", narrow.plan);
         assert_eq!(ids(&narrow), ids(&query(c, q, true, robots(&["scout"])).await), "{stage}: the 1 % robot filter");
         assert!(narrow.hits.iter().all(|h| h.robot_id == "scout"));
+        // A robot named twice is the same filter: no place comes back twice.
+        let twice = query(c, q, false, robots(&["scout", "scout"])).await;
+        assert_eq!(ids(&twice), ids(&narrow), "{stage}: a robot named twice");
         // 1 % by session: the sample says too few pass for the graph, so the exact
         // filtered scan answers, and equals `exact`.
         let narrow = query(c, q, false, sessions(&["s-scout"])).await;

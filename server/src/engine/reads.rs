@@ -120,13 +120,13 @@ pub(super) fn plan(st: &super::live::MapState, q: &Resolved) -> (Plan, String) {
     }
     if !filter.robots.is_empty() {
         let cap = (rows as f64 * ROBOTS_MAX_SHARE) as usize;
-        let sets: Vec<&std::collections::HashSet<u64>> =
-            filter.robots.iter().filter_map(|r| st.by_robot.get(r.as_str())).collect();
+        // Each robot once, however often the filter names it (its places are one set).
+        let names: std::collections::BTreeSet<&str> = filter.robots.iter().map(String::as_str).collect();
+        let sets: Vec<&std::collections::HashSet<u64>> = names.iter().filter_map(|r| st.by_robot.get(*r)).collect();
         let n: usize = sets.iter().map(|s| s.len()).sum();
         if n <= cap {
             let ids: Vec<u64> = sets.into_iter().flatten().copied().collect();
-            let why =
-                format!("robots: the {n} places of {} robot(s), of {rows} (at most {cap} pays)", filter.robots.len());
+            let why = format!("robots: the {n} places of {} robot(s), of {rows} (at most {cap} pays)", names.len());
             return (Plan::Robots(ids), why);
         }
     }
