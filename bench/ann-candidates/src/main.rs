@@ -36,7 +36,7 @@ mod index {
     #[path = "../../../server/src/index/kernels.rs"]
     #[allow(dead_code)]
     mod kernels;
-    pub use kernels::{dot, squared_l2};
+    pub use kernels::dot;
 
     #[path = "../../../server/src/index/pages.rs"]
     #[allow(dead_code)]

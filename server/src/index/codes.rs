@@ -46,27 +46,15 @@ impl Code for I8 {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn dot_i8_avx2(q: &[f32], c: &[I8]) -> f32 {
     use std::arch::x86_64::*;
-    let n = q.len().min(c.len());
     let (qp, cp) = (q.as_ptr(), c.as_ptr().cast::<i8>());
-    let mut acc = [_mm256_setzero_ps(); 4];
-    let mut i = 0;
-    while i + 32 <= n {
-        for (j, a) in acc.iter_mut().enumerate() {
-            let bytes = _mm_loadl_epi64(cp.add(i + 8 * j).cast());
-            let x = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(bytes));
-            *a = _mm256_fmadd_ps(_mm256_loadu_ps(qp.add(i + 8 * j)), x, *a);
-        }
-        i += 32;
-    }
-    let s = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
-    let mut lanes = [0f32; 8];
-    _mm256_storeu_ps(lanes.as_mut_ptr(), s);
-    let mut total: f32 = lanes.iter().sum();
-    while i < n {
-        total += *qp.add(i) * f32::from(*cp.add(i));
-        i += 1;
-    }
-    total
+    super::kernels::fold8(
+        q.len().min(c.len()),
+        |i, s| {
+            let x = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(cp.add(i).cast())));
+            _mm256_fmadd_ps(_mm256_loadu_ps(qp.add(i)), x, s)
+        },
+        |i| *qp.add(i) * f32::from(*cp.add(i)),
+    )
 }
 
 /// The coded rows of an index, parallel to its f32 rows: each row `x` is stored as

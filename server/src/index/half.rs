@@ -88,31 +88,15 @@ pub fn dot(q: &[f32], h: &[u16]) -> f32 {
 #[target_feature(enable = "avx2,fma,f16c")]
 unsafe fn dot_avx2(q: &[f32], h: &[u16]) -> f32 {
     use std::arch::x86_64::*;
-    let n = q.len().min(h.len());
     let (qp, hp) = (q.as_ptr(), h.as_ptr());
-    let mut acc = [_mm256_setzero_ps(); 4];
-    let mut i = 0;
-    while i + 32 <= n {
-        for (j, a) in acc.iter_mut().enumerate() {
-            let x = _mm256_cvtph_ps(_mm_loadu_si128(hp.add(i + 8 * j) as *const __m128i));
-            *a = _mm256_fmadd_ps(_mm256_loadu_ps(qp.add(i + 8 * j)), x, *a);
-        }
-        i += 32;
-    }
-    while i + 8 <= n {
-        let x = _mm256_cvtph_ps(_mm_loadu_si128(hp.add(i) as *const __m128i));
-        acc[0] = _mm256_fmadd_ps(_mm256_loadu_ps(qp.add(i)), x, acc[0]);
-        i += 8;
-    }
-    let s = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
-    let mut lanes = [0f32; 8];
-    _mm256_storeu_ps(lanes.as_mut_ptr(), s);
-    let mut total: f32 = lanes.iter().sum();
-    while i < n {
-        total += *qp.add(i) * from_f16(*hp.add(i));
-        i += 1;
-    }
-    total
+    super::kernels::fold8(
+        q.len().min(h.len()),
+        |i, s| {
+            let x = _mm256_cvtph_ps(_mm_loadu_si128(hp.add(i).cast()));
+            _mm256_fmadd_ps(_mm256_loadu_ps(qp.add(i)), x, s)
+        },
+        |i| *qp.add(i) * from_f16(*hp.add(i)),
+    )
 }
 
 /// IEEE binary16: `x ≈ scale · h` with `scale = max |x|`, so `h` lies in [−1, 1].

@@ -13,7 +13,6 @@
 //! only those `ok` accepts, so a filtered answer holds eligible places only. With few
 //! eligible nodes the walk grows long; the planner sends such queries to the exact scan.
 
-use super::{dot, squared_l2};
 use crate::model::Metric;
 use std::cell::RefCell;
 use std::cmp::Ordering;
@@ -44,12 +43,7 @@ impl Space<'_> {
     /// The ranking distance (squared for L2), as the exact scan computes it.
     #[inline]
     pub fn dist(&self, q: &[f32], node: u32) -> f32 {
-        let row = self.row(node);
-        match self.metric {
-            Metric::L2 => squared_l2(q, row),
-            Metric::Cosine => 1.0 - dot(q, row),
-            Metric::InnerProduct => -dot(q, row),
-        }
+        super::kernels::distance(self.metric, q, self.row(node))
     }
 }
 
@@ -272,16 +266,16 @@ impl Graph {
     }
 
     /// The heuristic of the paper's algorithm 4: take candidates best first, keeping one
-    /// only if it is closer to the base than to every one kept, so links spread out; then
-    /// fill free slots up to `fill_to` with the nearest of those passed over (the paper's
-    /// `keepPrunedConnections`). A new node's own lists are filled to `keep` (more links
-    /// recall more per unit of `ef`); a neighbour's list pruned to take a back-link is not
-    /// filled, so the next back-links are appended without another prune. Filling those
-    /// to `keep` made every back-link a full O(m²) prune and the build 3.75× slower
-    /// (100k × 256, m = 32: 89.7 s against 23.9 s); filling them to 3/4 raised recall at
-    /// small `ef` but lowered it at the `ef` that reach 0.98 (1M: 0.972 against 0.980 at
-    /// ef 128), and made each step slower (`bench/ann-candidates`, `docs/bench/ann.md`).
-    fn select(&self, s: &Space, sorted: &[Cand], keep: usize, fill_to: usize) -> Vec<u32> {
+    /// only if it is closer to the base than to every one kept, so links spread out; with
+    /// `refill`, fill the free slots with the nearest of those passed over (the paper's
+    /// `keepPrunedConnections`). A new node's own lists are refilled (more links recall
+    /// more per unit of `ef`); a neighbour's list pruned to take a back-link is not, so the
+    /// next back-links are appended without another prune. Refilling those made every
+    /// back-link a full O(m²) prune and the build 3.75× slower (100k × 256, m = 32: 89.7 s
+    /// against 23.9 s); refilling them to 3/4 raised recall at small `ef` but lowered it at
+    /// the `ef` that reach 0.98 (1M: 0.972 against 0.980 at ef 128), and made each step
+    /// slower (`bench/ann-candidates`, `docs/bench/ann.md`).
+    fn select(&self, s: &Space, sorted: &[Cand], keep: usize, refill: bool) -> Vec<u32> {
         let mut kept: Vec<Cand> = Vec::with_capacity(keep);
         let mut passed: Vec<Cand> = Vec::new();
         for &c in sorted {
@@ -295,8 +289,10 @@ impl Graph {
                 passed.push(c);
             }
         }
-        let free = fill_to.min(keep).saturating_sub(kept.len());
-        kept.extend(passed.into_iter().take(free));
+        if refill {
+            let free = keep - kept.len();
+            kept.extend(passed.into_iter().take(free));
+        }
         kept.into_iter().map(|c| c.1).collect()
     }
 
@@ -323,7 +319,7 @@ impl Graph {
         for l in (0..=level.min(top)).rev() {
             let found = self.search_layer(s, q, &entries, self.ef_construction, l, &|n| n != node);
             let cap = if l == 0 { 2 * self.m } else { self.m };
-            let chosen = self.select(s, &found, cap, cap);
+            let chosen = self.select(s, &found, cap, true);
             {
                 let _g = self.locks[node as usize % STRIPES].lock().unwrap_or_else(|e| e.into_inner());
                 self.set_neighbours(node, l, &chosen);
@@ -339,7 +335,7 @@ impl Graph {
                     let base = s.row(n);
                     let mut c: Vec<Cand> = buf.iter().map(|&x| Cand(s.dist(base, x), x)).collect();
                     c.sort_unstable();
-                    let pruned = self.select(s, &c, cap, 0);
+                    let pruned = self.select(s, &c, cap, false);
                     self.set_neighbours(n, l, &pruned);
                 } else {
                     self.set_neighbours(n, l, &buf);

@@ -1,6 +1,19 @@
 //! The distance kernels every index path shares (the scan, the graph, rescoring), in one
 //! file so the HNSW benchmark (`bench/ann-candidates`) compiles these very loops.
 
+use crate::model::Metric;
+
+/// The ranking distance of a stored row to a prepared query (smaller is closer): COSINE
+/// `1 − ⟨q, x⟩` (both unit length), INNER_PRODUCT `−⟨q, x⟩`, L2 `‖q − x‖²`.
+#[inline]
+pub fn distance(metric: Metric, q: &[f32], row: &[f32]) -> f32 {
+    match metric {
+        Metric::L2 => squared_l2(q, row),
+        Metric::Cosine => 1.0 - dot(q, row),
+        Metric::InnerProduct => -dot(q, row),
+    }
+}
+
 /// Dot product. On x86-64 with AVX2 and FMA (checked once, at run time) four 8-lane
 /// accumulators keep the FMA units busy: the portable loop's adds wait on each other
 /// (a ~4-cycle chain per 8 values), which is what a graph walk over cached rows is
@@ -38,57 +51,56 @@ pub fn fma_ok() -> bool {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn dot_fma(a: &[f32], b: &[f32]) -> f32 {
     use std::arch::x86_64::*;
-    fold_fma(a, b, |x, y, s| _mm256_fmadd_ps(x, y, s), |x, y| x * y)
+    let (pa, pb) = (a.as_ptr(), b.as_ptr());
+    fold8(
+        a.len().min(b.len()),
+        |i, s| _mm256_fmadd_ps(_mm256_loadu_ps(pa.add(i)), _mm256_loadu_ps(pb.add(i)), s),
+        |i| *pa.add(i) * *pb.add(i),
+    )
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn squared_l2_fma(a: &[f32], b: &[f32]) -> f32 {
     use std::arch::x86_64::*;
-    fold_fma(
-        a,
-        b,
-        |x, y, s| {
-            let d = _mm256_sub_ps(x, y);
+    let (pa, pb) = (a.as_ptr(), b.as_ptr());
+    fold8(
+        a.len().min(b.len()),
+        |i, s| {
+            let d = _mm256_sub_ps(_mm256_loadu_ps(pa.add(i)), _mm256_loadu_ps(pb.add(i)));
             _mm256_fmadd_ps(d, d, s)
         },
-        |x, y| (x - y) * (x - y),
+        |i| (*pa.add(i) - *pb.add(i)) * (*pa.add(i) - *pb.add(i)),
     )
 }
 
-/// The loop both kernels share: `step` folds 8 lanes of `a` and `b` into an accumulator,
-/// four accumulators in flight, then `one` takes the last values one by one. Inlined into
-/// its callers, so it runs with their target features.
+/// The loop every AVX2 kernel shares (these two, the int8 and the f16 dot products):
+/// `step(i, acc)` folds values `i..i + 8` into an accumulator, four accumulators in
+/// flight, then `one(i)` takes the last values one by one. Inlined into its callers, so
+/// it runs with their target features; they guarantee `i + 8 ≤ n` reads are in bounds.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-unsafe fn fold_fma(
-    a: &[f32],
-    b: &[f32],
-    step: impl Fn(
-        std::arch::x86_64::__m256,
-        std::arch::x86_64::__m256,
-        std::arch::x86_64::__m256,
-    ) -> std::arch::x86_64::__m256,
-    one: impl Fn(f32, f32) -> f32,
+pub(super) unsafe fn fold8(
+    n: usize,
+    step: impl Fn(usize, std::arch::x86_64::__m256) -> std::arch::x86_64::__m256,
+    one: impl Fn(usize) -> f32,
 ) -> f32 {
     use std::arch::x86_64::*;
-    let n = a.len().min(b.len());
-    let (pa, pb) = (a.as_ptr(), b.as_ptr());
     let mut acc = [_mm256_setzero_ps(); 4];
     let mut i = 0;
     while i + 32 <= n {
         for (j, s) in acc.iter_mut().enumerate() {
-            *s = step(_mm256_loadu_ps(pa.add(i + 8 * j)), _mm256_loadu_ps(pb.add(i + 8 * j)), *s);
+            *s = step(i + 8 * j, *s);
         }
         i += 32;
     }
     while i + 8 <= n {
-        acc[0] = step(_mm256_loadu_ps(pa.add(i)), _mm256_loadu_ps(pb.add(i)), acc[0]);
+        acc[0] = step(i, acc[0]);
         i += 8;
     }
     let mut total = hsum(_mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3])));
     while i < n {
-        total += one(*pa.add(i), *pb.add(i));
+        total += one(i);
         i += 1;
     }
     total

@@ -264,11 +264,7 @@ impl FlatIndex {
     }
 
     fn distance(&self, q: &[f32], row: &[f32]) -> f32 {
-        match self.metric {
-            Metric::L2 => squared_l2(q, row),
-            Metric::Cosine => 1.0 - dot(q, row),
-            Metric::InnerProduct => -dot(q, row),
-        }
+        kernels::distance(self.metric, q, row)
     }
 
     /// The query as rows are stored (COSINE: normalised).

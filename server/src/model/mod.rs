@@ -171,10 +171,7 @@ impl MapSchema {
         self.encoders.iter().find(|e| e.name == name)
     }
     pub fn local(&self, modality: LocalModality) -> &LocalSchema {
-        match modality {
-            LocalModality::Vision => &self.vision,
-            LocalModality::Lidar => &self.lidar,
-        }
+        modality.pick(&self.vision, &self.lidar)
     }
 }
 
@@ -191,6 +188,14 @@ impl LocalModality {
         match self {
             LocalModality::Vision => "vision",
             LocalModality::Lidar => "lidar",
+        }
+    }
+
+    /// The one of a (vision, lidar) pair that is this modality's.
+    pub fn pick<'a, T>(self, vision: &'a T, lidar: &'a T) -> &'a T {
+        match self {
+            LocalModality::Vision => vision,
+            LocalModality::Lidar => lidar,
         }
     }
 }
@@ -252,10 +257,7 @@ pub struct Place {
 
 impl Place {
     pub fn local(&self, modality: LocalModality) -> &LocalFeatures {
-        match modality {
-            LocalModality::Vision => &self.vision,
-            LocalModality::Lidar => &self.lidar,
-        }
+        modality.pick(&self.vision, &self.lidar)
     }
 }
 
@@ -394,10 +396,7 @@ pub struct Query {
 
 impl Query {
     pub fn local(&self, modality: LocalModality) -> &LocalFeatures {
-        match modality {
-            LocalModality::Vision => &self.vision,
-            LocalModality::Lidar => &self.lidar,
-        }
+        modality.pick(&self.vision, &self.lidar)
     }
 }
 

@@ -44,10 +44,7 @@ pub struct Resolved {
 
 impl Resolved {
     pub fn local(&self, m: LocalModality) -> &LocalFeatures {
-        match m {
-            LocalModality::Vision => &self.vision,
-            LocalModality::Lidar => &self.lidar,
-        }
+        m.pick(&self.vision, &self.lidar)
     }
 }
 
@@ -77,10 +74,11 @@ impl Tuning {
     }
 }
 
-/// The last step of [`Query::resolve`]: `q` is valid and has the map's defaults merged
-/// into its params; this checks the re-ranking parts against the map and fixes every value.
-pub(super) fn finish(q: super::Query, schema: &super::MapSchema) -> Result<Resolved, super::Invalid> {
-    let (channel, c) = schema.channel(&q.channel).expect("resolve checked the channel");
+/// The last step of [`Query::resolve`]: `q` is valid, names `schema.channels[channel]`
+/// and has the map's defaults merged into its params; this checks the re-ranking parts
+/// against the map and fixes every value.
+pub(super) fn finish(q: super::Query, schema: &super::MapSchema, channel: usize) -> Result<Resolved, super::Invalid> {
+    let c = &schema.channels[channel];
     let modalities = if q.rerank == Rerank::None { Vec::new() } else { rerank_modalities(schema, &q)? };
     let wanted = if q.rerank == Rerank::None { q.k } else { q.candidates.max(q.k) };
     let ef_search = match c.index.kind {

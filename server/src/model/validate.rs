@@ -360,7 +360,7 @@ impl Query {
         if self.channel.is_empty() {
             self.channel = schema.channels[0].name.clone();
         }
-        let Some((_, c)) = schema.channel(&self.channel) else {
+        let Some((channel, c)) = schema.channel(&self.channel) else {
             return Err(Invalid::new(
                 "channel",
                 format!("the map has no channel {:?} (channels: {})", self.channel, schema.channel_names()),
@@ -440,7 +440,7 @@ impl Query {
         self.params.validate("query")?;
         self.params = schema.defaults.overridden_by(&self.params);
         self.params.scoring = Some(self.params.scoring_for(self.rerank));
-        super::resolved::finish(self, schema)
+        super::resolved::finish(self, schema, channel)
     }
 }
 
