@@ -1,5 +1,7 @@
-//! Unit tests of `records.rs`.
+//! Unit tests of `records.rs` and `place_records.rs`.
+use super::place::{features, features_record};
 use super::*;
+use crate::model::{LocalFeatures, Place};
 use prost::Message;
 
 /// The layout these records had before: `repeated float` fields.
