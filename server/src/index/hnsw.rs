@@ -69,8 +69,25 @@ thread_local! {
     static VISITED: RefCell<(Vec<u8>, u8)> = const { RefCell::new((Vec::new(), 0)) };
 }
 
+/// A search's visited set: the thread's marks and this search's mark.
+struct Visited<'a> {
+    marks: &'a mut [u8],
+    mark: u8,
+}
+
+impl Visited<'_> {
+    /// Marks `node`; true the first time this search sees it.
+    #[inline]
+    fn first_visit(&mut self, node: u32) -> bool {
+        let slot = &mut self.marks[node as usize];
+        let new = *slot != self.mark;
+        *slot = self.mark;
+        new
+    }
+}
+
 /// Runs `f` with a fresh visited set over `n` nodes.
-fn with_visited<R>(n: usize, f: impl FnOnce(&mut dyn FnMut(u32) -> bool) -> R) -> R {
+fn with_visited<R>(n: usize, f: impl FnOnce(&mut Visited) -> R) -> R {
     VISITED.with(|cell| {
         let mut guard = cell.borrow_mut();
         let (marks, mark) = &mut *guard;
@@ -82,14 +99,7 @@ fn with_visited<R>(n: usize, f: impl FnOnce(&mut dyn FnMut(u32) -> bool) -> R) -
             marks.fill(0);
             *mark = 1;
         }
-        let m = *mark;
-        let mut first_visit = |node: u32| {
-            let slot = &mut marks[node as usize];
-            let new = *slot != m;
-            *slot = m;
-            new
-        };
-        f(&mut first_visit)
+        f(&mut Visited { marks, mark: *mark })
     })
 }
 
@@ -217,13 +227,13 @@ impl Graph {
         entries: &[Cand],
         ef: usize,
         level: usize,
-        ok: &dyn Fn(u32) -> bool,
+        ok: impl Fn(u32) -> bool,
     ) -> Vec<Cand> {
-        with_visited(self.nodes(), |first_visit| {
+        with_visited(self.nodes(), |visited| {
             let mut frontier: BinaryHeap<std::cmp::Reverse<Cand>> = BinaryHeap::new();
             let mut best: BinaryHeap<Cand> = BinaryHeap::with_capacity(ef + 1);
             for &e in entries {
-                if first_visit(e.1) {
+                if visited.first_visit(e.1) {
                     frontier.push(std::cmp::Reverse(e));
                     if ok(e.1) {
                         best.push(e);
@@ -238,15 +248,21 @@ impl Graph {
                 if best.len() >= ef && best.peek().is_some_and(|w| c.0 > w.0) {
                     break;
                 }
+                // The next node to expand is most likely the frontier's best now: ask for
+                // its links while this one's rows are scored.
+                if let Some(std::cmp::Reverse(next)) = frontier.peek() {
+                    self.prefetch_links(next.1, level);
+                }
                 self.neighbours(c.1, level, &mut buf);
-                buf.retain(|&n| (n as usize) < self.nodes() && first_visit(n));
-                // Ask for every new neighbour's first line before scoring any, and for the
-                // rest of the next row while scoring one: the walk is bound by memory
-                // latency (random 1 KB rows), and the loads then overlap.
+                buf.retain(|&n| (n as usize) < self.nodes() && visited.first_visit(n));
+                // The walk is bound by memory latency (random 1 KB rows): ask for the first
+                // line of every new neighbour, and for whole rows `ROWS_AHEAD` rows before they
+                // are scored, so several rows' loads overlap.
                 buf.iter().for_each(|&n| prefetch(s.row(n).as_ptr().cast()));
+                buf.iter().take(ROWS_AHEAD).for_each(|&n| prefetch_rest(s.row(n)));
                 for (i, &n) in buf.iter().enumerate() {
-                    if let Some(&next) = buf.get(i + 1) {
-                        prefetch_rest(s.row(next));
+                    if let Some(&later) = buf.get(i + ROWS_AHEAD) {
+                        prefetch_rest(s.row(later));
                     }
                     let d = Cand(s.dist(q, n), n);
                     let worst = best.peek().map_or(f32::INFINITY, |w| w.0);
@@ -263,6 +279,20 @@ impl Graph {
             }
             best.into_sorted_vec()
         })
+    }
+
+    /// Asks for the cache lines of a node's list on `level` (layer 0: in `links0`).
+    #[inline]
+    fn prefetch_links(&self, node: u32, level: usize) {
+        if level == 0 {
+            let base = node as usize * self.stride();
+            if let Some(slots) = self.links0.get(base..base + self.stride()) {
+                let p = slots.as_ptr().cast::<u8>();
+                for off in (0..std::mem::size_of_val(slots)).step_by(64) {
+                    prefetch(p.wrapping_add(off));
+                }
+            }
+        }
     }
 
     /// The heuristic of the paper's algorithm 4: take candidates best first, keeping one
@@ -317,7 +347,7 @@ impl Graph {
         }
         let mut entries = vec![cur];
         for l in (0..=level.min(top)).rev() {
-            let found = self.search_layer(s, q, &entries, self.ef_construction, l, &|n| n != node);
+            let found = self.search_layer(s, q, &entries, self.ef_construction, l, |n| n != node);
             let cap = if l == 0 { 2 * self.m } else { self.m };
             let chosen = self.select(s, &found, cap, true);
             {
@@ -371,10 +401,15 @@ impl Graph {
         for l in (1..=top).rev() {
             cur = self.greedy(s, q, cur, l, &mut buf);
         }
-        let found = self.search_layer(s, q, &[cur], ef.max(k), 0, &|n| n < limit && ok(n));
+        let found = self.search_layer(s, q, &[cur], ef.max(k), 0, |n| n < limit && ok(n));
         found.into_iter().take(k).map(|c| (c.1, c.0)).collect()
     }
 }
+
+/// Rows prefetched whole before they are scored. At 1M rows the graph-only bench
+/// (`bench/ann-candidates`) measured ef 128 p50 311–324 µs with 2 against 355 µs with 1
+/// (the next row only) and 369–400 µs with 3.
+const ROWS_AHEAD: usize = 2;
 
 /// Prefetches every cache line of `row` after the first.
 #[inline]
