@@ -34,6 +34,10 @@ impl PlaceMeta {
     }
 }
 
+/// A map keyed by place id. foldhash, not SipHash: ids come from authenticated clients,
+/// and the per-process random seed still keeps them from choosing colliding ids.
+pub(super) type IdMap<V> = HashMap<u64, V, foldhash::fast::RandomState>;
+
 pub(super) struct MapState {
     pub next_id: u64,
     /// Highest seq assigned (staged; possibly not yet durable).
@@ -42,7 +46,7 @@ pub(super) struct MapState {
     pub durable_seq: u64,
     /// Oldest seq still in the event log (older ones were trimmed by retention).
     pub first_seq: u64,
-    pub places: HashMap<u64, PlaceMeta>,
+    pub places: IdMap<PlaceMeta>,
     /// Ids staged by a writer that has not indexed them yet (its sync is in flight):
     /// taken, so a concurrent batch naming one gets ALREADY_EXISTS.
     pub reserved: HashSet<u64>,
@@ -89,7 +93,7 @@ impl LiveMap {
                 last_seq: stored.last_seq,
                 durable_seq: stored.last_seq,
                 first_seq: stored.first_seq,
-                places: HashMap::new(),
+                places: IdMap::default(),
                 reserved: HashSet::new(),
                 by_seq: BTreeMap::new(),
                 by_robot: HashMap::new(),

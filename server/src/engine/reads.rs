@@ -261,11 +261,13 @@ impl Engine {
                 Plan::Scan => self.pool.install(|| index.search(&q.vector, wanted, &|_| true)),
                 Plan::FilteredScan => self.pool.install(|| index.search(&q.vector, wanted, &eligible)),
             };
-            let hits = found
+            // Every lookup first, then the copies: the lookups are independent cache
+            // misses, which overlap when no allocation sits between them.
+            let metas: Vec<_> = found.into_iter().filter_map(|nb| Some((nb, st.places.get(&nb.id)?))).collect();
+            let hits = metas
                 .into_iter()
-                .filter_map(|nb| {
-                    let m = st.places.get(&nb.id)?;
-                    Some(Hit {
+                .map(|(nb, m)| {
+                    Hit {
                         place_id: nb.id,
                         // A plain copy, not `to_string`'s formatting machinery.
                         robot_id: String::from(&*m.robot_id),
@@ -275,7 +277,7 @@ impl Engine {
                         global_distance: nb.distance,
                         score: -nb.distance,
                         ..Hit::default()
-                    })
+                    }
                 })
                 .collect();
             (hits, why)
