@@ -7,11 +7,11 @@
 //!
 //! Env: `N` (default 100000) and `Q` (default 300) shrink the run for a smoke test;
 //! `ONLY` is a comma list of `placedb` (both m), `placedb16`, `placedb32`, `hnsw_rs`,
-//! `hnsw_rs_kernel` and `instant`.
+//! `hnsw_rs_kernel` and `instant`; `DATA`, `SEED`, `BATCH` and `HIST` are in README.md.
 
+use rand::distr::weighted::WeightedIndex;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use rand::distr::weighted::WeightedIndex;
 use rand_distr::{Distribution, LogNormal, Normal};
 use rayon::prelude::*;
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -33,9 +33,8 @@ mod model {
 mod index {
     //! placedb's kernels and graph, compiled from the server's own files.
 
-    #[path = "../../../server/src/index/kernels.rs"]
-    #[allow(dead_code)]
-    mod kernels;
+    #[path = "counted_kernels.rs"]
+    pub mod kernels;
     pub use kernels::dot;
 
     #[path = "../../../server/src/index/pages.rs"]
@@ -47,8 +46,8 @@ mod index {
     pub mod hnsw;
 }
 
-use index::hnsw::{Graph, Space};
 use index::dot;
+use index::hnsw::{Graph, Space};
 use model::Metric;
 
 const DIM: usize = 256;
@@ -59,7 +58,7 @@ const M: usize = 16;
 const M_INSTANT: usize = 32;
 const EF_CONSTRUCTION: usize = 100;
 const K: usize = 25;
-const EFS: [usize; 4] = [32, 64, 128, 256];
+const EFS: [usize; 5] = [16, 32, 64, 128, 256];
 const TIMED_PASSES: usize = 5;
 
 fn env_usize(name: &str, default: usize) -> usize {
@@ -68,6 +67,9 @@ fn env_usize(name: &str, default: usize) -> usize {
 
 /// `n` database vectors and `q` queries, row-major, L2-normalised, clustered.
 fn make_data(n: usize, q: usize) -> (Vec<f32>, Vec<f32>) {
+    if let Ok(dir) = std::env::var("DATA") {
+        return (read_f32(&format!("{dir}/x{n}.f32"), n), read_f32(&format!("{dir}/q{n}.f32"), q));
+    }
     let mut rng = StdRng::seed_from_u64(42);
     let gauss = Normal::new(0.0f32, 1.0).unwrap();
     let mut centres = vec![0.0f32; CENTRES * DIM];
@@ -96,6 +98,14 @@ fn make_data(n: usize, q: usize) -> (Vec<f32>, Vec<f32>) {
     let base = draw(n);
     let queries = draw(q);
     (base, queries)
+}
+
+/// `rows` × DIM little-endian f32 from a file (`DATA`: vectors written by numpy's
+/// `tofile`, e.g. the clustered set of `tools/bench/ann_ab.py`, so FAISS runs on the same).
+fn read_f32(path: &str, rows: usize) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    assert_eq!(bytes.len(), rows * DIM * 4, "{path}: expected {rows} x {DIM} f32");
+    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
 }
 
 fn normalise(v: &mut [f32]) {
@@ -162,11 +172,18 @@ impl Index for Placedb<'_> {
 fn build_placedb(base: &[f32], m: usize) -> Placedb<'_> {
     let n = base.len() / DIM;
     let space = Space { data: base, dim: DIM, metric: Metric::Cosine };
-    let mut g = Graph::new(m, EF_CONSTRUCTION, 42);
+    let mut g = Graph::new(m, EF_CONSTRUCTION, env_usize("SEED", 42) as u64);
     for _ in 0..n {
         g.push_node();
     }
-    (0..n as u32).into_par_iter().for_each(|i| g.insert(&space, i));
+    // BATCH=b links in batches of b consecutive rows, each batch in parallel: the order in
+    // which the server's link job inserts rows as they arrive (`server/src/index/ann.rs`).
+    match env_usize("BATCH", 0) {
+        0 => (0..n as u32).into_par_iter().for_each(|i| g.insert(&space, i)),
+        b => (0..n as u32)
+            .step_by(b)
+            .for_each(|s| (s..(s + b as u32).min(n as u32)).into_par_iter().for_each(|i| g.insert(&space, i))),
+    }
     Placedb { g, space }
 }
 
@@ -227,11 +244,8 @@ fn build_instant(base: &[f32], ef: usize) -> InstantIdx {
     // The registry release, unmodified: `const M = 32`, so 2M = 64 links on layer 0 and M = 32
     // on the upper layers; layer sizes from mL = 1/ln(M) (the default). ef_search is set on
     // the Builder and fixed in the built index.
-    let (h, ids) = instant_distance::Builder::default()
-        .ef_construction(EF_CONSTRUCTION)
-        .ef_search(ef)
-        .seed(42)
-        .build_hnsw(points);
+    let (h, ids) =
+        instant_distance::Builder::default().ef_construction(EF_CONSTRUCTION).ef_search(ef).seed(42).build_hnsw(points);
     let mut row_of = vec![0u32; ids.len()];
     for (row, pid) in ids.iter().enumerate() {
         row_of[pid.into_inner() as usize] = row as u32;
@@ -252,9 +266,27 @@ fn measure(idx: &mut dyn Index, efs: &[usize], queries: &[f32], truth: &[Vec<u32
     efs.iter()
         .map(|&ef| {
             let mut hits = 0usize;
+            let evals_before = index::kernels::EVALS.with(|c| c.get());
+            let mut per_query = Vec::new();
+            let mut first = Vec::new();
             for (q, t) in queries.chunks_exact(DIM).zip(truth) {
+                let t0 = Instant::now();
                 let got = idx.search(q, ef);
-                hits += got.iter().filter(|g| t.contains(g)).count();
+                first.push(t0.elapsed().as_secs_f64() * 1e6);
+                let h = got.iter().filter(|g| t.contains(g)).count();
+                per_query.push(h);
+                hits += h;
+            }
+            if std::env::var("HIST").is_ok() {
+                let mut hist = [0usize; K + 1];
+                per_query.iter().for_each(|&h| hist[h] += 1);
+                eprintln!("  ef {ef:>3}: queries by hits (0..={K}): {hist:?}");
+            }
+            let evals = index::kernels::EVALS.with(|c| c.get()) - evals_before;
+            first.sort_by(f64::total_cmp);
+            eprintln!("  ef {ef:>3}: first pass p50 {:.0} µs", first[first.len() / 2]);
+            if evals > 0 {
+                eprintln!("  ef {ef:>3}: {:.0} distance evaluations per query", evals as f64 / truth.len() as f64);
             }
             let recall = hits as f64 / (truth.len() * K) as f64;
             // Per query the best of TIMED_PASSES runs: the VM is shared, and a preempted
@@ -291,7 +323,11 @@ fn run<'a>(
     let peak = mib(PEAK.load(Relaxed) - before);
     let kept = mib(LIVE.load(Relaxed).saturating_sub(before));
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    eprintln!("{name}: built in {:.1} s, heap peak +{peak:.0} MiB, kept {kept:.0} MiB (loadavg {})", build_time.as_secs_f64(), load.trim());
+    eprintln!(
+        "{name}: built in {:.1} s, heap peak +{peak:.0} MiB, kept {kept:.0} MiB (loadavg {})",
+        build_time.as_secs_f64(),
+        load.trim()
+    );
     let points = measure(idx.as_mut(), efs, queries, truth);
     for p in &points {
         eprintln!("  ef {:>3}: recall {:.4}  p50 {:.0} µs  p99 {:.0} µs", p.0, p.1, p.2, p.3);
@@ -330,12 +366,16 @@ fn main() {
     if want("instant") {
         // One build per ef_search: 0.6.1 takes it on the Builder and keeps it in the index.
         for (i, &ef) in EFS.iter().enumerate() {
-            let name = format!("instant-distance 0.6.1, M = {M_INSTANT} (build {} of {}, ef_search = {ef})", i + 1, EFS.len());
+            let name =
+                format!("instant-distance 0.6.1, M = {M_INSTANT} (build {} of {}, ef_search = {ef})", i + 1, EFS.len());
             rows.push(run(name, &[ef], &queries, &truth, || Box::new(build_instant(&base, ef))));
         }
     }
 
-    println!("\n{n} vectors x {DIM} dims, {q} queries, ef_construction = {EF_CONSTRUCTION}, k = {K}, threads = {}\n", rayon::current_num_threads());
+    println!(
+        "\n{n} vectors x {DIM} dims, {q} queries, ef_construction = {EF_CONSTRUCTION}, k = {K}, threads = {}\n",
+        rayon::current_num_threads()
+    );
     println!("| candidate | build (s) | heap peak during build (MiB) | index heap (MiB) | ef_search | recall@{K} | p50 (µs) | p99 (µs) |");
     println!("|---|---:|---:|---:|---:|---:|---:|---:|");
     for r in &rows {
