@@ -27,8 +27,9 @@ import types
 import numpy as np
 
 import ann_vs_faiss as av
-import faiss_vs_placedb as fb
-from faiss_vs_placedb import faiss, pb
+import bench_common as fb
+from bench_common import faiss
+from placedb import pb
 
 
 def main() -> int:

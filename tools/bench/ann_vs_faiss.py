@@ -30,8 +30,9 @@ from typing import Dict, List
 
 import numpy as np
 
-import faiss_vs_placedb as fb  # noqa: E402  (same folder: data, servers, machine notes)
-from faiss_vs_placedb import faiss, pb
+import bench_common as fb  # noqa: E402  (same folder: data, servers, machine notes)
+from bench_common import faiss
+from placedb import pb
 
 ROBOT_SHARE = 0.01
 

@@ -3,30 +3,28 @@
 from __future__ import annotations
 
 import operator
-import queue
 import threading
-from typing import Any, Dict, Iterable, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 import grpc
 
-from . import _types as t
+from . import _convert as t
 from ._proto import placedb_pb2 as pb
 from ._proto import placedb_pb2_grpc as pb_grpc
 from ._types import (
     ArrayLike,
     Encoder,
     Error,
-    Event,
     FeaturesLike,
     Hits,
     ImageLike,
-    LocalizeResult,
     LocalSchema,
     MapInfo,
     Place,
     PoseLike,
     StoredPlace,
 )
+from ._streams import LocalizeSession, Watch
 
 __all__ = ["Client", "Watch", "LocalizeSession", "MAX_MESSAGE_BYTES"]
 
@@ -489,119 +487,3 @@ _QUERY_OPTIONS = {
     "ratio_test",
     "superfeature_ratio",
 }
-
-
-class Watch(Iterator[Event]):
-    """The iterator ``Client.watch`` returns. Iteration ends (``StopIteration``) after
-    ``cancel()``; the server ending the stream raises :class:`placedb.Error` (for
-    example ``NOT_FOUND`` when the map is deleted, ``OUT_OF_RANGE`` for an
-    ``after_seq`` beyond the map's last seq)."""
-
-    def __init__(self, client: Client, map: str, call: Any) -> None:
-        self._client, self._map, self._call = client, map, call
-        self._cancelled = False
-
-    def __iter__(self) -> "Watch":
-        return self
-
-    def __next__(self) -> Event:
-        try:
-            ev = next(self._call)
-        except StopIteration:
-            raise
-        except grpc.RpcError as e:
-            if self._cancelled and e.code() == grpc.StatusCode.CANCELLED:
-                raise StopIteration from None
-            raise Error._from_rpc(e) from None
-        kind = {pb.EVENT_ADDED: "added", pb.EVENT_DELETED: "deleted"}.get(ev.kind, "unspecified")
-        place = self._client._place_out(self._map, ev.place) if ev.HasField("place") else None
-        return Event(seq=ev.seq, kind=kind, place=place)
-
-    def cancel(self) -> None:
-        """Stops the stream; a blocked ``next()`` returns with ``StopIteration``."""
-        self._cancelled = True
-        self._call.cancel()
-
-    def __enter__(self) -> "Watch":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.cancel()
-
-
-_CLOSE = object()
-
-
-class LocalizeSession:
-    """A ``Localize`` stream (from ``Client.localize``): :meth:`send` one keyframe,
-    get its :class:`LocalizeResult`. A keyframe the server refuses raises
-    :class:`placedb.Error` and ends the session (open a new one)."""
-
-    def __init__(self, client: Client, map: str, template: pb.QueryRequest) -> None:
-        self._client, self._map, self._template = client, map, template
-        self._requests: "queue.Queue[Any]" = queue.Queue()
-        self._closed = False
-        self._error: Optional[Error] = None
-        self._responses = client._stub.Localize(self._request_iter(), metadata=client._metadata)
-
-    def _request_iter(self) -> Iterator[pb.LocalizeRequest]:
-        while True:
-            item = self._requests.get()
-            if item is _CLOSE:
-                return
-            yield item
-
-    def send(
-        self,
-        keyframe: Place,
-        add: bool = False,
-        *,
-        vision: Optional[FeaturesLike] = None,
-        lidar: Optional[FeaturesLike] = None,
-    ) -> LocalizeResult:
-        """Queries with ``keyframe`` (its global descriptor of the session's channel,
-        its local features unless ``vision``/``lidar`` replace them, its stamp), then
-        stores it if ``add``. A keyframe with an ``image`` is encoded by the server
-        once, for both the query and the add. Blocks until the answer arrives."""
-        if self._error is not None:
-            raise self._error
-        if self._closed:
-            raise Error("FAILED_PRECONDITION", "the localize session is closed")
-        query = pb.QueryRequest()
-        query.CopyFrom(self._template)
-        for mod, value in (("vision", vision), ("lidar", lidar)):
-            f = t.features_in(value, f"query.{mod}")
-            if f is not None:
-                getattr(query, mod).CopyFrom(f)
-        req = pb.LocalizeRequest(keyframe=t.place_in(keyframe, "keyframe"), query=query, add=add)
-        self._requests.put(req)
-        try:
-            resp = next(self._responses)
-        except StopIteration:
-            self._error = Error("UNAVAILABLE", "the server ended the localize session")
-            raise self._error from None
-        except grpc.RpcError as e:
-            self._error = Error._from_rpc(e)
-            raise self._error from None
-        timing = t.timing_out(resp.timing) if resp.HasField("timing") else None
-        hits = t.hits_out(resp.hits, resp.timing, resp.plan)
-        return LocalizeResult(hits=hits, place_id=resp.place_id, timing=timing)
-
-    def close(self) -> None:
-        """Ends the session (the request stream is half-closed and the answer stream
-        drained)."""
-        if self._closed:
-            return
-        self._closed = True
-        self._requests.put(_CLOSE)
-        try:
-            for _ in self._responses:
-                pass
-        except grpc.RpcError:
-            pass
-
-    def __enter__(self) -> "LocalizeSession":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()

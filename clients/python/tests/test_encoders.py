@@ -12,7 +12,6 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 from typing import Any, Dict, Iterator
 
 import numpy as np
@@ -20,7 +19,7 @@ import pytest
 from conftest import REPO, Server
 
 import placedb
-from placedb import _types as t
+from placedb import _convert as t
 from placedb import pb
 
 MODELS = REPO / "tests" / "models"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import placedb
-from placedb import _types as t
+from placedb import _convert as t
 from placedb import pb
 
 

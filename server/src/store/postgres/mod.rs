@@ -33,38 +33,20 @@
 
 mod listen;
 mod pool;
+mod reads;
 mod schema;
 mod tls;
 
 use super::records::{EventRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
 use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
-use pool::{be, Conn, Mode, PgResult, Pool, Session, SNAPSHOT};
-use postgres::{Config, Row};
+use pool::{be, Conn, Mode, Pool, SNAPSHOT};
+use postgres::Config;
 use prost::Message;
+use reads::{corrupt, decode, read_place, read_robots, robot_of, stored_map, walk, PostgresView, MAP, MAPS};
 use std::cell::RefCell;
 use std::time::Duration;
 
-/// Places read per round trip when walking a map.
-const PAGE: i64 = 512;
-
-const MAP: &str = "SELECT m.name, m.uid, m.record, m.next_id, m.last_seq, m.importing, \
-     coalesce((SELECT min(e.seq) FROM events e WHERE e.map_uid = m.uid), m.last_seq + 1) \
-     FROM maps m WHERE m.name = $1";
-const MAPS: &str = "SELECT m.name, m.uid, m.record, m.next_id, m.last_seq, m.importing, \
-     coalesce((SELECT min(e.seq) FROM events e WHERE e.map_uid = m.uid), m.last_seq + 1) \
-     FROM maps m ORDER BY m.name COLLATE \"C\"";
-const GET_PLACE: &str = "SELECT p.id, p.record, NULL::bytea FROM places p JOIN maps m ON m.uid = p.map_uid \
-     WHERE m.name = $1 AND p.id = $2";
-const GET_PLACE_LOCAL: &str = "SELECT p.id, p.record, l.record FROM places p JOIN maps m ON m.uid = p.map_uid \
-     LEFT JOIN local_features l ON l.map_uid = p.map_uid AND l.id = p.id WHERE m.name = $1 AND p.id = $2";
-const PAGE_PLACES: &str = "SELECT p.id, p.record, NULL::bytea FROM places p JOIN maps m ON m.uid = p.map_uid \
-     WHERE m.name = $1 AND p.id > $2 ORDER BY p.id LIMIT $3";
-const PAGE_PLACES_LOCAL: &str = "SELECT p.id, p.record, l.record FROM places p JOIN maps m ON m.uid = p.map_uid \
-     LEFT JOIN local_features l ON l.map_uid = p.map_uid AND l.id = p.id \
-     WHERE m.name = $1 AND p.id > $2 ORDER BY p.id LIMIT $3";
-const ROBOTS: &str = "SELECT r.record FROM robots r JOIN maps m ON m.uid = r.map_uid WHERE m.name = $1 \
-     ORDER BY r.robot_id COLLATE \"C\"";
 /// The map row, locked: writers of one map (on any node) go one at a time.
 const LOCK_MAP: &str = "SELECT uid, last_seq, importing FROM maps WHERE name = $1 FOR UPDATE";
 /// An unfinished import older than this (6 h) is taken for one whose node died.
@@ -76,14 +58,6 @@ fn now_ns() -> i64 {
 
 /// The channel a commit notifies (payload: the map's name), for nodes that follow.
 const CHANNEL: &str = "placedb_changes";
-
-fn corrupt(map: &str, key: impl std::fmt::Display, reason: impl std::fmt::Display) -> StoreError {
-    StoreError::Corrupt { map: map.to_string(), key: key.to_string(), reason: reason.to_string() }
-}
-
-fn decode<M: Message + Default>(map: &str, key: impl std::fmt::Display, bytes: &[u8]) -> Result<M> {
-    M::decode(bytes).map_err(|e| corrupt(map, key, e))
-}
 
 fn no_map(map: &str) -> StoreError {
     StoreError::Backend(format!("no map {map:?} in the store"))
@@ -97,71 +71,6 @@ fn sql_u64(v: u64) -> i64 {
 /// Key plus value bytes of a row, for the map's byte count (as the redb store counts).
 fn row_bytes(key: usize, value: &[u8]) -> i64 {
     (key + value.len()) as i64
-}
-
-fn stored_map(row: &Row) -> Result<StoredMap> {
-    let name: String = row.get(0);
-    let rec: MapRecord = decode(&name, "maps.record", row.get::<_, &[u8]>(2))?;
-    let schema = rec.schema().ok_or_else(|| corrupt(&name, "maps.record", "unknown metric in schema"))?;
-    Ok(StoredMap {
-        schema,
-        created_ns: rec.created_ns,
-        uid: row.get::<_, i64>(1) as u64,
-        next_id: row.get::<_, i64>(3) as u64,
-        last_seq: row.get::<_, i64>(4) as u64,
-        first_seq: row.get::<_, i64>(6) as u64,
-        importing: row.get(5),
-        name,
-    })
-}
-
-/// A place from `(id, record, local record or NULL)`.
-fn place_of(map: &str, row: &Row) -> Result<Place> {
-    let id = row.get::<_, i64>(0);
-    let mut place = decode::<PlaceRecord>(map, format_args!("place {id}"), row.get::<_, &[u8]>(1))?.into_place();
-    if let Some(local) = row.get::<_, Option<&[u8]>>(2) {
-        let key = format!("local {id}");
-        decode::<LocalRecord>(map, &key, local)?.fill(&mut place).map_err(|r| corrupt(map, &key, r))?;
-    }
-    Ok(place)
-}
-
-fn robot_of(map: &str, row: &Row) -> Result<StoredRobot> {
-    let rec: RobotRecord = decode(map, "robot", row.get::<_, &[u8]>(0))?;
-    let key = rec.robot_id.clone();
-    rec.into_stored().map_err(|r| corrupt(map, key, r))
-}
-
-fn read_place(s: &mut Session<'_>, map: &str, id: u64, with_local: bool) -> PgResult<Result<Option<Place>>> {
-    let row = s.query_opt(if with_local { GET_PLACE_LOCAL } else { GET_PLACE }, &[&map, &sql_u64(id)])?;
-    Ok(row.map(|r| place_of(map, &r)).transpose())
-}
-
-fn read_robots(s: &mut Session<'_>, map: &str) -> PgResult<Result<Vec<StoredRobot>>> {
-    Ok(s.query(ROBOTS, &[&map])?.iter().map(|r| robot_of(map, r)).collect())
-}
-
-/// Every place of `map` in id order, a page per round trip (inside a snapshot, so the
-/// pages agree with each other).
-fn walk(
-    s: &mut Session<'_>,
-    map: &str,
-    with_local: bool,
-    f: &mut dyn FnMut(u64, Result<Place>) -> Result<()>,
-) -> PgResult<Result<()>> {
-    let mut after = 0i64;
-    loop {
-        let rows = s.query(if with_local { PAGE_PLACES_LOCAL } else { PAGE_PLACES }, &[&map, &after, &PAGE])?;
-        for row in &rows {
-            if let Err(e) = f(row.get::<_, i64>(0) as u64, place_of(map, row)) {
-                return Ok(Err(e));
-            }
-        }
-        match rows.last() {
-            Some(last) if rows.len() as i64 == PAGE => after = last.get(0),
-            _ => return Ok(Ok(())),
-        }
-    }
 }
 
 pub struct PostgresStore {
@@ -495,55 +404,5 @@ impl Store for PostgresStore {
 
     fn wait_for_change(&self, timeout: Duration) {
         self.wait_for_notification(timeout)
-    }
-}
-
-/// A `REPEATABLE READ READ ONLY` transaction on a connection of its own, ended (and
-/// the connection given back) when the view is dropped.
-struct PostgresView<'a> {
-    pool: &'a Pool,
-    conn: RefCell<Option<Conn>>,
-    map: StoredMap,
-}
-
-impl PostgresView<'_> {
-    fn with<T>(&self, f: impl FnOnce(&mut Session<'_>) -> PgResult<Result<T>>) -> Result<T> {
-        let mut conn = self.conn.borrow_mut();
-        let c = conn.as_mut().ok_or_else(|| StoreError::Backend("the view's connection failed".into()))?;
-        match f(&mut c.session()) {
-            Ok(r) => r,
-            Err(e) => {
-                if let Some(c) = conn.take() {
-                    self.pool.discard(c);
-                }
-                Err(be(e))
-            }
-        }
-    }
-}
-
-impl Drop for PostgresView<'_> {
-    fn drop(&mut self) {
-        if let Some(mut c) = self.conn.get_mut().take() {
-            match c.batch("ROLLBACK") {
-                Ok(()) => self.pool.put(c),
-                Err(_) => self.pool.discard(c),
-            }
-        }
-    }
-}
-
-impl MapView for PostgresView<'_> {
-    fn map(&self) -> &StoredMap {
-        &self.map
-    }
-    fn robots(&self) -> Result<Vec<StoredRobot>> {
-        self.with(|s| read_robots(s, &self.map.name))
-    }
-    fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()> {
-        self.with(|s| walk(s, &self.map.name, with_local, &mut |_, p| p.and_then(&mut *f)))
-    }
-    fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
-        self.with(|s| read_place(s, &self.map.name, id, with_local))
     }
 }
