@@ -6,6 +6,7 @@ pub mod auth;
 pub mod config;
 pub mod encode;
 pub mod engine;
+pub mod heap;
 pub mod index;
 pub mod metrics;
 pub mod model;
@@ -96,7 +97,8 @@ pub async fn serve(
             .map_err(|e| ServeError::Runtime(format!("cannot start the follower thread: {e}")))?;
         tracing::info!("shared store: following other nodes' changes");
     }
-    // Age-based log retention runs once a minute (count-based runs with the writes).
+    // Once a minute: age-based log retention (count-based runs with the writes), then
+    // freed heap goes back to the kernel (`heap::trim`).
     let trimmer = {
         let engine = engine.clone();
         tokio::spawn(async move {
@@ -104,7 +106,11 @@ pub async fn serve(
             loop {
                 tick.tick().await;
                 let engine = engine.clone();
-                let _ = tokio::task::spawn_blocking(move || engine.trim_logs()).await;
+                let _ = tokio::task::spawn_blocking(move || {
+                    engine.trim_logs();
+                    heap::trim();
+                })
+                .await;
             }
         })
     };
