@@ -29,9 +29,7 @@ import bench_common as fb
 
 
 def rss_mib(pid: int) -> int:
-    with open(f"/proc/{pid}/status") as fh:
-        line = next(l for l in fh if l.startswith("VmRSS:"))
-    return int(line.split()[1]) >> 10
+    return av.rss_bytes(pid) >> 20
 
 
 def main() -> int:

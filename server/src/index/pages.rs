@@ -25,7 +25,7 @@ pub fn reserve<T>(v: &mut Vec<T>, extra: usize) {
     if v.capacity() - v.len() >= extra {
         return;
     }
-    let want = (v.len() + extra).max(v.capacity() * 2);
+    let want = (v.len() + extra).max(v.capacity().saturating_mul(2));
     if want.saturating_mul(std::mem::size_of::<T>()) < MIN_BYTES {
         v.reserve(extra);
         return;
@@ -95,16 +95,20 @@ mod tests {
         }
         // Rows of 256 f32 up to 60 MiB, inside a 64 MiB capacity: with `reserve` and the
         // advice after it, the 32 MiB moved at the last doubling lost their huge pages.
-        let row = [1.0f32; 256];
+        let rows = (60 << 20) / 1024;
         let mut v: Vec<f32> = Vec::new();
-        for _ in 0..(60 << 20) / 1024 {
-            reserve(&mut v, row.len());
-            v.extend_from_slice(&row);
+        for r in 0..rows {
+            reserve(&mut v, 256);
+            v.extend_from_slice(&[r as f32; 256]);
         }
         let start = v.as_ptr() as usize;
         let (rss, huge) = resident(start, start + v.len() * 4);
         assert!(rss >= 60 << 20, "rows resident: {rss} bytes");
         assert!(huge * 4 >= rss * 3, "only {} of {} MiB on huge pages", huge >> 20, rss >> 20);
-        assert!(v.iter().all(|&x| x == 1.0), "the rows survived the moves");
+        assert_eq!(v.len(), rows * 256);
+        assert!(
+            v.chunks_exact(256).enumerate().all(|(r, row)| row.iter().all(|&x| x == r as f32)),
+            "rows kept in order"
+        );
     }
 }
