@@ -15,6 +15,8 @@
 //! Every method maps one RPC; errors are the server's `tonic::Status` (code + message
 //! naming the offending field), so callers can branch on `status.code()`.
 
+pub mod retry;
+
 use pb::place_db_client::PlaceDbClient;
 pub use placedb_proto::v1 as pb;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
@@ -162,7 +164,7 @@ impl Client {
 
     /// Adds a batch atomically; returns the assigned ids in request order.
     pub async fn add_places(&self, map: &str, places: Vec<pb::Place>) -> Result<pb::AddPlacesResponse, Error> {
-        let req = pb::AddPlacesRequest { map: map.to_string(), places };
+        let req = pb::AddPlacesRequest { map: map.to_string(), places, ..Default::default() };
         Ok(self.raw().add_places(self.request(req)).await?.into_inner())
     }
 

@@ -154,6 +154,8 @@ pub struct FileLimits {
     pub max_local_rows: Option<usize>,
     pub max_rerank_rows: Option<usize>,
     pub max_filter_values: Option<usize>,
+    pub max_batch_places: Option<usize>,
+    pub max_delete_ids: Option<usize>,
 }
 
 /// Flag and environment overrides (clap fills these; `None` = not given). `Debug` prints
@@ -197,7 +199,8 @@ pub struct Overrides {
     /// A client's gRPC deadline can only shorten it [default: 30].
     #[arg(long, env = "PLACEDB_QUERY_TIMEOUT_S")]
     pub query_timeout_s: Option<f64>,
-    /// Open `Watch` streams allowed at once (the next is refused with RESOURCE_EXHAUSTED) [default: 256].
+    /// Open `Watch` streams allowed at once, and as many `Localize` streams (the next is
+    /// refused with RESOURCE_EXHAUSTED) [default: 256].
     #[arg(long, env = "PLACEDB_MAX_WATCH_STREAMS")]
     pub max_watch_streams: Option<usize>,
     /// Admin token; when set, every request must carry `authorization: Bearer <token>`
@@ -405,6 +408,8 @@ impl Config {
                 max_local_rows: fl.max_local_rows.unwrap_or(dl.max_local_rows),
                 max_rerank_rows: fl.max_rerank_rows.unwrap_or(dl.max_rerank_rows),
                 max_filter_values: fl.max_filter_values.unwrap_or(dl.max_filter_values),
+                max_batch_places: fl.max_batch_places.unwrap_or(dl.max_batch_places).max(1),
+                max_delete_ids: fl.max_delete_ids.unwrap_or(dl.max_delete_ids).max(1),
                 ..dl
             },
         };

@@ -108,6 +108,7 @@ pub async fn serve(
                 let engine = engine.clone();
                 let _ = tokio::task::spawn_blocking(move || {
                     engine.trim_logs();
+                    engine.trim_batch_keys();
                     heap::trim();
                 })
                 .await;
@@ -128,6 +129,8 @@ pub async fn serve(
             config.max_concurrent_requests,
             std::time::Duration::from_millis(config.queue_wait_ms),
         ),
+        localize_streams: Arc::new(tokio::sync::Semaphore::new(config.max_watch_streams)),
+        export_streams: Arc::new(tokio::sync::Semaphore::new(api::MAX_EXPORTS)),
     };
     // Read before binding, so a bad file stops the start with its name and nothing listens.
     let tls = config.tls.as_ref().map(tls::load).transpose().map_err(ServeError::Runtime)?;
@@ -205,6 +208,7 @@ pub async fn serve(
         reflection().build_v1alpha().map_err(|e| ServeError::Runtime(format!("reflection: {e}")))?;
 
     let grpc = tonic::transport::Server::builder()
+        .max_concurrent_streams(Some(api::MAX_STREAMS_PER_CONNECTION))
         .layer(tower::util::MapResponseLayer::new(api::grpc::oversize_to_resource_exhausted))
         .layer(api::admission::Layer { gate: shared.gate.clone(), refuse: api::admission::refuse_grpc })
         .add_service(api::grpc::service(shared.clone(), config.max_request_bytes))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import operator
 import threading
+import time
+import uuid
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 import grpc
@@ -241,13 +243,34 @@ class Client:
 
     # -- places --------------------------------------------------------------------
 
-    def add_places(self, map: str, places: Iterable[Place]) -> List[int]:
+    def add_places(self, map: str, places: Iterable[Place], idempotency_key: str = "") -> List[int]:
         """Adds a batch of places, all or nothing, durable before it returns; returns
-        their ids in order (assigned where ``Place.id`` is 0)."""
-        req = pb.AddPlacesRequest(map=map)
+        their ids in order (assigned where ``Place.id`` is 0). With ``idempotency_key``
+        (1..128 bytes) a second call with the same key returns the first one's ids and
+        adds nothing, so it may be retried after an outcome-unknown error."""
+        req = pb.AddPlacesRequest(map=map, idempotency_key=idempotency_key)
         for i, p in enumerate(places):
             req.places.append(t.place_in(p, f"places[{i}]"))
         return list(self._call(self._stub.AddPlaces, req).ids)
+
+    def add_places_retrying(
+        self, map: str, places: Iterable[Place], *, attempts: int = 6, backoff_s: float = 0.1
+    ) -> List[int]:
+        """``add_places`` under a fresh idempotency key, retried with that key (backing
+        off from ``backoff_s``, doubling) while the outcome is unknown (``UNAVAILABLE``,
+        ``DEADLINE_EXCEEDED``, ``INTERNAL``, ``UNKNOWN``) or the server is busy
+        (``RESOURCE_EXHAUSTED``): the batch is stored once. Other errors raise at once."""
+        places = list(places)
+        key = uuid.uuid4().hex
+        retried = {"UNAVAILABLE", "DEADLINE_EXCEEDED", "INTERNAL", "UNKNOWN", "RESOURCE_EXHAUSTED"}
+        for attempt in range(attempts):
+            try:
+                return self.add_places(map, places, idempotency_key=key)
+            except Error as e:
+                if e.code not in retried or attempt + 1 == attempts:
+                    raise
+                time.sleep(backoff_s * (2**attempt))
+        raise AssertionError("unreachable")
 
     def get_place(self, map: str, id: int) -> StoredPlace:
         """One place with its descriptors and local features (``NOT_FOUND`` if absent)."""

@@ -62,7 +62,8 @@ _CLOSE = object()
 class LocalizeSession:
     """A ``Localize`` stream (from ``Client.localize``): :meth:`send` one keyframe,
     get its :class:`LocalizeResult`. A keyframe the server refuses raises
-    :class:`placedb.Error` and ends the session (open a new one)."""
+    :class:`placedb.Error` and ends the session (open a new one), except an overloaded
+    server's ``RESOURCE_EXHAUSTED``: that keyframe was skipped and the session goes on."""
 
     def __init__(self, client: Client, map: str, template: pb.QueryRequest) -> None:
         self._client, self._map, self._template = client, map, template
@@ -110,6 +111,8 @@ class LocalizeSession:
         except grpc.RpcError as e:
             self._error = Error._from_rpc(e)
             raise self._error from None
+        if resp.HasField("refused"):
+            raise Error(grpc.StatusCode.RESOURCE_EXHAUSTED.name if resp.refused.code == 8 else str(resp.refused.code), resp.refused.message)
         timing = t.timing_out(resp.timing) if resp.HasField("timing") else None
         hits = t.hits_out(resp.hits, resp.timing, resp.plan)
         return LocalizeResult(hits=hits, place_id=resp.place_id, timing=timing)

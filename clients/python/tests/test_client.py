@@ -58,6 +58,20 @@ def test_map_lifecycle(client: placedb.Client, map_name: str) -> None:
 # -- places and retrieval -------------------------------------------------------------
 
 
+def test_a_keyed_batch_is_stored_once(client: placedb.Client, map_name: str) -> None:
+    client.create_map(map_name, channels={"g": (4, "l2")})
+    batch = [placedb.Place(robot="r", globals={"g": [1.0, 0.0, 0.0, float(i)]}) for i in range(3)]
+    first = client.add_places(map_name, batch, idempotency_key="batch-1")
+    assert client.add_places(map_name, batch, idempotency_key="batch-1") == first, "a retry gets the first ids"
+    assert client.get_map(map_name).place_count == 3
+    with pytest.raises(placedb.Error) as e:
+        client.add_places(map_name, batch[:1], idempotency_key="batch-1")
+    assert e.value.code == "FAILED_PRECONDITION" and "batch-1" in e.value.message
+    ids = client.add_places_retrying(map_name, batch)
+    assert len(ids) == 3 and not set(ids) & set(first)
+    assert client.get_map(map_name).place_count == 6
+
+
 def test_place_round_trips_with_arrays(client: placedb.Client, map_name: str) -> None:
     rng = np.random.default_rng(11)
     client.create_map(map_name, channels={"g": (DIM, "l2")}, vision=(8, 2, 4, 3), lidar=(4, 3))

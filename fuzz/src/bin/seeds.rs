@@ -126,9 +126,9 @@ fn validate(dir: &Path) {
     write(dir, "create-map", &msg(0, 1, &|| create.encode_to_vec()));
     let mut explicit = seed_place(true, 10);
     explicit.id = 10;
-    let add = pb::AddPlacesRequest { map: "m".into(), places: vec![seed_place(true, 0), explicit] };
+    let add = pb::AddPlacesRequest { map: "m".into(), places: vec![seed_place(true, 0), explicit], ..Default::default() };
     write(dir, "add-places", &msg(1, 1, &|| add.encode_to_vec()));
-    let plain = pb::AddPlacesRequest { map: "m".into(), places: vec![seed_place(false, 0)] };
+    let plain = pb::AddPlacesRequest { map: "m".into(), places: vec![seed_place(false, 0)], ..Default::default() };
     write(dir, "add-places-plain", &msg(1, 0, &|| plain.encode_to_vec()));
     for (name, r) in [("none", pb::Rerank::None), ("ransac", pb::Rerank::Ransac), ("sf", pb::Rerank::Superfeatures)] {
         write(dir, &format!("query-{name}"), &msg(2, 1, &|| query(r).encode_to_vec()));

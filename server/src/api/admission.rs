@@ -7,8 +7,8 @@
 //! must be able to see an overloaded node.
 //!
 //! A permit is held until the handler has produced its response: all of a unary call
-//! and an upload; for a stream (`Watch`, `Localize`, an export) only its opening, since
-//! those have caps of their own.
+//! and an upload; for a stream (`Watch`, `Localize`, an export) its opening, and for
+//! `Localize` each keyframe again (`api/grpc.rs`); open streams have caps of their own.
 
 use std::future::Future;
 use std::pin::Pin;
@@ -51,7 +51,8 @@ impl Gate {
         )
     }
 
-    async fn admit(&self) -> Option<OwnedSemaphorePermit> {
+    /// A permit, or `None` (counted as refused) once `wait` has passed without one.
+    pub(crate) async fn admit(&self) -> Option<OwnedSemaphorePermit> {
         if let Ok(p) = self.permits.clone().try_acquire_owned() {
             return Some(p);
         }

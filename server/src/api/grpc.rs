@@ -161,8 +161,10 @@ impl PlaceDb for GrpcApi {
             who.require_writer(&req.map, &p.robot_id, &format!("places[{i}].robot_id")).map_err(ApiError::from)?;
         }
         self.call("AddPlaces", move |e| {
+            // Before the conversion, which would copy every place once more.
+            e.config().limits.check_batch("places", req.places.len()).map_err(crate::engine::Error::from)?;
             let places = req.places.into_iter().map(convert::place).collect();
-            let added = e.add_places(&req.map, places)?;
+            let added = e.add_places_keyed(&req.map, places, &req.idempotency_key)?;
             Ok(pb::AddPlacesResponse { ids: added.ids, last_seq: added.last_seq })
         })
         .await
@@ -244,10 +246,13 @@ impl PlaceDb for GrpcApi {
         req: Request<Streaming<pb::LocalizeRequest>>,
     ) -> Result<Response<Self::LocalizeStream>, Status> {
         let auth = self.auth(&req).await?;
+        let n = self.shared.max_watch_streams;
+        let slot = Shared::stream_slot(&self.shared.localize_streams, "Localize streams", "max_watch_streams", n)?;
         let mut input = req.into_inner();
         let (tx, out) = tokio::sync::mpsc::channel(16);
         let shared = self.shared.clone();
         tokio::spawn(async move {
+            let _slot = slot;
             loop {
                 let msg = tokio::select! {
                     biased;
@@ -264,6 +269,19 @@ impl PlaceDb for GrpcApi {
                         }
                     },
                 };
+                // A permit per keyframe, like any request: an overloaded server skips
+                // this keyframe, in-band, and keeps the stream for the next one.
+                let Some(permit) = shared.gate.admit().await else {
+                    let refused = pb::KeyframeRefused {
+                        code: tonic::Code::ResourceExhausted as i32,
+                        message: shared.gate.message(),
+                    };
+                    let skipped = pb::LocalizeResponse { refused: Some(refused), ..Default::default() };
+                    if tx.send(Ok(skipped)).await.is_err() {
+                        break;
+                    }
+                    continue;
+                };
                 let auth = auth.clone();
                 let answer = shared
                     .call("grpc", "Localize", move |e| {
@@ -273,6 +291,7 @@ impl PlaceDb for GrpcApi {
                     })
                     .await
                     .map_err(Status::from);
+                drop(permit);
                 let failed = answer.is_err();
                 if tx.send(answer).await.is_err() || failed {
                     break;
@@ -341,9 +360,11 @@ pub(super) async fn export_chunks(
     method: &'static str,
     map: String,
 ) -> Result<Chunks, ApiError> {
+    let slot = Shared::stream_slot(&shared.export_streams, "exports", "exports at once", super::MAX_EXPORTS)?;
     let (tx, mut rx) = tokio::sync::mpsc::channel::<Result<Vec<u8>, ApiError>>(4);
     let s = shared.clone();
     tokio::spawn(async move {
+        let _slot = slot;
         let errors = tx.clone();
         let done = s
             .call(surface, method, move |e| {
@@ -418,5 +439,5 @@ fn localize_one(
     let result = e.query(&map, convert::query(q)?)?;
     let place_id = if msg.add { e.add_places(&map, vec![convert::place(keyframe)])?.ids[0] } else { 0 };
     let resp = convert::query_result_out(result);
-    Ok(pb::LocalizeResponse { hits: resp.hits, place_id, timing: resp.timing, plan: resp.plan })
+    Ok(pb::LocalizeResponse { hits: resp.hits, place_id, timing: resp.timing, plan: resp.plan, refused: None })
 }

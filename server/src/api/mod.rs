@@ -32,6 +32,33 @@ pub struct Shared {
     pub max_watch_streams: usize,
     /// The bound on requests served at once (`max_concurrent_requests`).
     pub gate: admission::Gate,
+    /// One permit per open `Localize` stream (`max_watch_streams` of them too).
+    pub localize_streams: Arc<tokio::sync::Semaphore>,
+    /// One permit per export in progress ([`MAX_EXPORTS`]), gRPC and REST together.
+    pub export_streams: Arc<tokio::sync::Semaphore>,
+}
+
+/// Exports running at once: each reads a whole map from the store.
+pub const MAX_EXPORTS: usize = 4;
+
+/// HTTP/2 streams one gRPC connection may have open at once.
+pub const MAX_STREAMS_PER_CONNECTION: u32 = 1024;
+
+impl Shared {
+    /// A stream slot from `slots`, or RESOURCE_EXHAUSTED naming the limit.
+    pub fn stream_slot(
+        slots: &Arc<tokio::sync::Semaphore>,
+        what: &str,
+        limit: &str,
+        n: usize,
+    ) -> Result<tokio::sync::OwnedSemaphorePermit, ApiError> {
+        slots.clone().try_acquire_owned().map_err(|_| {
+            ApiError::new(
+                Code::ResourceExhausted,
+                format!("{limit}: {n} {what} are open, the most this server allows; close one or retry later"),
+            )
+        })
+    }
 }
 
 /// What authenticated a stream, kept so that every later step can check that it still
@@ -265,7 +292,10 @@ impl Shared {
             ("placedb_images_encoded", "Images run through map encoders since start.", images as f64),
             ("placedb_image_encode_seconds", "Seconds spent decoding and encoding those images, summed.", encode_s),
             ("placedb_process_resident_bytes", "Resident memory of the server process.", resident_bytes()),
-            ("placedb_requests_in_flight", "Requests being served now (max_concurrent_requests).", self.gate.in_flight() as f64),
+            ("placedb_requests_in_flight", "Requests being served now (max_concurrent_requests; a Localize keyframe counts while it runs).", self.gate.in_flight() as f64),
+            ("placedb_watch_streams_open", "Watch and event streams open (max_watch_streams).", (self.max_watch_streams - self.watch_streams.available_permits()) as f64),
+            ("placedb_localize_streams_open", "Localize streams open (max_watch_streams).", (self.max_watch_streams - self.localize_streams.available_permits()) as f64),
+            ("placedb_exports_running", "Snapshot exports in progress, gRPC and REST.", (MAX_EXPORTS - self.export_streams.available_permits()) as f64),
             (
                 "placedb_requests_refused_overload",
                 "Requests refused with RESOURCE_EXHAUSTED / 429 because max_concurrent_requests were in flight, since start.",

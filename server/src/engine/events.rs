@@ -121,7 +121,9 @@ impl Engine {
         let _writer = live.lock_writer();
         let last = live.read().last_seq;
         let keep_from_count = if r.events > 0 { (last + 1).saturating_sub(r.events) } else { 0 };
-        let older_than = if r.max_age_s > 0 { now_ns().saturating_sub(r.max_age_s as i64 * 1_000_000_000) } else { 0 };
+        // Saturating: a huge `--retain-days` must mean "keep all", not wrap into the future.
+        let max_age_ns = i64::try_from(r.max_age_s).unwrap_or(i64::MAX).saturating_mul(1_000_000_000);
+        let older_than = if r.max_age_s > 0 { now_ns().saturating_sub(max_age_ns) } else { 0 };
         let first = self.store.trim_events(&live.name, keep_from_count, older_than)?;
         live.write().first_seq = first;
         Ok(())

@@ -33,7 +33,7 @@ impl Engine {
                 // Deleted (or deleted and created again) by another node.
                 _ => {
                     live.write().deleted = true;
-                    let mut maps = self.maps.write().unwrap_or_else(|e| e.into_inner());
+                    let mut maps = self.catalog_mut();
                     if maps.get(&live.name).is_some_and(|m| Arc::ptr_eq(m, &live)) {
                         maps.remove(&live.name);
                     }
@@ -42,7 +42,7 @@ impl Engine {
         }
         let mut applied = 0;
         for (name, head) in heads {
-            let known = self.maps.read().unwrap_or_else(|e| e.into_inner()).get(&name).cloned();
+            let known = self.catalog().get(&name).cloned();
             match known {
                 Some(live) if head.last_seq > live.read().last_seq => {
                     let _writer = live.lock_writer();
@@ -52,7 +52,7 @@ impl Engine {
                 None => {
                     let live = Arc::new(load_map(&*self.store, &self.config, head)?);
                     tracing::info!(map = name, places = live.read().places.len(), "map created by another node");
-                    self.maps.write().unwrap_or_else(|e| e.into_inner()).entry(name).or_insert(live);
+                    self.catalog_mut().entry(name).or_insert(live);
                 }
             }
         }
@@ -119,7 +119,7 @@ impl Engine {
         let mut st = live.write();
         st.next_id = st.next_id.max(next_id);
         drop(st);
-        live.upkeep(&self.pool);
+        live.upkeep(self.pools.threads());
         Ok(applied)
     }
 

@@ -106,14 +106,17 @@ impl LiveMap {
     }
 
     pub fn read(&self) -> std::sync::RwLockReadGuard<'_, MapState> {
+        super::pool::assert_off_pool("a map's state lock");
         self.state.read().unwrap_or_else(|e| e.into_inner())
     }
 
     pub fn write(&self) -> std::sync::RwLockWriteGuard<'_, MapState> {
+        super::pool::assert_off_pool("a map's state lock");
         self.state.write().unwrap_or_else(|e| e.into_inner())
     }
 
     pub fn lock_writer(&self) -> std::sync::MutexGuard<'_, ()> {
+        super::pool::assert_off_pool("a map's writer lock");
         self.writer.lock().unwrap_or_else(|e| e.into_inner())
     }
 
@@ -131,25 +134,33 @@ impl LiveMap {
 }
 
 impl LiveMap {
-    /// Rebuilds the spatial snapshot on `pool` once enough has changed since the last one:
-    /// the job is cut under the write lock (copying only the changes), built off it, and
-    /// installed under a brief write lock again. Queries meanwhile use the old snapshot + delta.
-    pub fn spatial_upkeep(self: &Arc<Self>, pool: &rayon::ThreadPool) {
+    /// Rebuilds the spatial snapshot once enough has changed since the last one: the job
+    /// is cut under the write lock (copying only the changes), built off it on a thread
+    /// of its own, and installed under a brief write lock again. Queries meanwhile use the
+    /// old snapshot + delta. Never on a query pool: installing waits for the write lock,
+    /// which a scan waiting for that pool may hold (`pool.rs`).
+    pub fn spatial_upkeep(self: &Arc<Self>) {
         let Some(job) = self.write().spatial.rebuild_job() else { return };
         let live = self.clone();
-        pool.spawn(move || {
+        let rebuild = move || {
             let built = job.build();
             let old = live.write().spatial.install(built);
             drop(old); // a whole tree: freed outside the lock
-        });
+        };
+        if let Err(e) = std::thread::Builder::new().name("placedb-spatial".into()).spawn(rebuild) {
+            // The changes stay in the delta; the next write tries again.
+            tracing::warn!(map = %self.name, error = %e, "cannot start a spatial-rebuild thread");
+            self.write().spatial.abandon_rebuild();
+        }
     }
 }
 
 impl LiveMap {
-    /// The background work a write may leave: a spatial rebuild, graph links.
-    pub fn upkeep(self: &Arc<Self>, pool: &rayon::ThreadPool) {
-        self.spatial_upkeep(pool);
-        self.ann_upkeep(pool.current_num_threads());
+    /// The background work a write may leave: a spatial rebuild, graph links (on
+    /// `threads` cores). Called with no engine lock held.
+    pub fn upkeep(self: &Arc<Self>, threads: usize) {
+        self.spatial_upkeep();
+        self.ann_upkeep(threads);
     }
 
     /// Links the unlinked rows of every channel with a graph, on a thread of its own

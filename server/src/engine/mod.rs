@@ -7,10 +7,12 @@
 //! queries only take a read lock on the indices for the duration of the scan, so a query
 //! sees either all of a batch or none of it.
 
+pub mod batches;
 mod events;
 mod follow;
 mod images;
 mod live;
+pub(crate) mod pool;
 mod reads;
 mod rerank;
 mod robots;
@@ -100,7 +102,7 @@ pub struct Engine {
     store: Arc<dyn Store>,
     config: EngineConfig,
     maps: RwLock<HashMap<String, Arc<LiveMap>>>,
-    pool: rayon::ThreadPool,
+    pools: pool::Pools,
     encoders: crate::encode::Encoders,
     /// Queries answered per plan (`reads::Plan::NAMES`), for `/metrics`.
     plans: [std::sync::atomic::AtomicU64; 5],
@@ -192,17 +194,13 @@ impl Engine {
             backend = if crate::index::fma_ok() { "avx2+fma" } else { "portable" },
             "distance kernels of the scan and the graph (PLACEDB_PORTABLE=1 forces the portable ones)"
         );
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(config.query_threads.max(1))
-            .thread_name(|i| format!("placedb-query-{i}"))
-            .build()
-            .map_err(|e| StoreError::Backend(format!("cannot start query threads: {e}")))?;
+        let pools = pool::Pools::new(config.query_threads).map_err(StoreError::Backend)?;
         let encoders = crate::encode::Encoders::new(config.encode.clone()).map_err(StoreError::Backend)?;
         let engine = Engine {
             store,
             config,
             maps: RwLock::new(maps),
-            pool,
+            pools,
             encoders,
             plans: Default::default(),
             // A node of a shared store is not ready until its follower has caught up once.
@@ -210,7 +208,7 @@ impl Engine {
         };
         engine.store_ok.store(!engine.store.shared(), std::sync::atomic::Ordering::SeqCst);
         // Graphs are linked in the background; the exact scan answers until they cover the map.
-        engine.maps.read().unwrap_or_else(|e| e.into_inner()).values().for_each(|m| m.upkeep(&engine.pool));
+        engine.live_maps().iter().for_each(|m| m.upkeep(engine.pools.threads()));
         engine.clear_spool_dir();
         Ok(engine)
     }
@@ -219,13 +217,19 @@ impl Engine {
         &self.config
     }
 
+    /// The catalog of live maps, read. Taken briefly, never on a query pool.
+    fn catalog(&self) -> std::sync::RwLockReadGuard<'_, HashMap<String, Arc<LiveMap>>> {
+        pool::assert_off_pool("the map catalog");
+        self.maps.read().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn catalog_mut(&self) -> std::sync::RwLockWriteGuard<'_, HashMap<String, Arc<LiveMap>>> {
+        pool::assert_off_pool("the map catalog");
+        self.maps.write().unwrap_or_else(|e| e.into_inner())
+    }
+
     fn map(&self, name: &str) -> Result<Arc<LiveMap>> {
-        self.maps
-            .read()
-            .unwrap_or_else(|e| e.into_inner())
-            .get(name)
-            .cloned()
-            .ok_or_else(|| Error::NotFound(format!("map {name:?} does not exist")))
+        self.catalog().get(name).cloned().ok_or_else(|| Error::NotFound(format!("map {name:?} does not exist")))
     }
 
     pub fn get_map(&self, name: &str) -> Result<MapInfo> {
@@ -233,7 +237,7 @@ impl Engine {
     }
 
     fn live_maps(&self) -> Vec<Arc<LiveMap>> {
-        self.maps.read().unwrap_or_else(|e| e.into_inner()).values().cloned().collect()
+        self.catalog().values().cloned().collect()
     }
 
     pub fn list_maps(&self) -> Vec<MapInfo> {

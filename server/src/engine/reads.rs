@@ -239,6 +239,10 @@ impl Engine {
         let server_deadline = started + self.config.query_timeout;
         stop.deadline = Some(stop.deadline.map_or(server_deadline, |d| d.min(server_deadline)));
         let live = self.map(map)?;
+        // An unstamped query is anchored at its receive time, as an unstamped place is.
+        if query.stamp_ns == 0 {
+            query.stamp_ns = super::now_ns();
+        }
         if let Some(seq) = query.min_seq {
             self.wait_applied(&live, seq)?;
         }
@@ -258,8 +262,8 @@ impl Engine {
                     index.search_ann(&q.vector, wanted, ef, None).unwrap_or_default()
                 }
                 Plan::Ann(ef) => index.search_ann(&q.vector, wanted, ef, Some(&eligible)).unwrap_or_default(),
-                Plan::Scan => self.pool.install(|| index.search(&q.vector, wanted, &|_| true)),
-                Plan::FilteredScan => self.pool.install(|| index.search(&q.vector, wanted, &eligible)),
+                Plan::Scan => self.pools.scan(|| index.search(&q.vector, wanted, &|_| true)),
+                Plan::FilteredScan => self.pools.scan(|| index.search(&q.vector, wanted, &eligible)),
             };
             // Every lookup first, then the copies: the lookups are independent cache
             // misses, which overlap when no allocation sits between them.

@@ -144,7 +144,7 @@ pub(super) fn rerank(
             (m, set)
         })
         .collect();
-    let scored: Vec<Result<Scored>> = engine.pool.install(|| {
+    let scored: Vec<Result<Scored>> = engine.pools.rerank(|| {
         hits.into_par_iter()
             .map(|mut h| {
                 stop.check()?;

@@ -170,7 +170,8 @@ fn retention_by_age_drops_old_events() {
     store.create_map(&crate::store::StoredMap::new("m", schema(), 1)).unwrap();
     // A place logged at time 1 ns (long ago), written as an earlier run would have.
     let old = crate::store::Event { seq: 1, kind: EventKind::Added, place_id: 1, robot_id: "r".into(), time_ns: 1 };
-    let commit = crate::store::Commit { adds: &[place(1)], deletes: &[], events: &[old], next_id: 2, last_seq: 1 };
+    let commit =
+        crate::store::Commit { adds: &[place(1)], deletes: &[], events: &[old], next_id: 2, last_seq: 1, batch: None };
     store.commit("m", &commit).unwrap();
     let config =
         EngineConfig { query_threads: 1, retention: Retention { events: 0, max_age_s: 3600 }, ..Default::default() };
@@ -180,6 +181,40 @@ fn retention_by_age_drops_old_events() {
     assert_eq!(seqs(&*store), vec![(2, EventKind::Added, 2)], "the old event goes, the fresh one stays");
     assert!(matches!(engine.replay("m", 0, 10), Err(Error::OutOfRange(_))));
     assert_eq!(engine.replay("m", 1, 10).unwrap().len(), 1);
+}
+
+#[test]
+fn a_retention_age_past_i64_nanoseconds_keeps_the_log() {
+    // 10^12 days: the age in ns overflowed i64, the cutoff landed in the future and every
+    // event was trimmed.
+    let retention = Retention { events: 0, max_age_s: 86_400_000_000_000_000 };
+    let (store, engine) = faulty_with(EngineConfig { query_threads: 1, retention, ..Default::default() });
+    engine.add_places("m", vec![place(1), place(2)]).unwrap();
+    engine.trim_logs();
+    assert_eq!(seqs(&*store).len(), 2, "nothing is old enough to go");
+}
+
+#[test]
+fn a_keyed_batch_is_stored_once_and_a_reused_key_is_refused() {
+    let (store, engine) = faulty();
+    let batch = vec![place(0), place(0)];
+    // The first try's sync fails: its outcome is unknown to the client, which retries.
+    store.faults.sync.store(1, Ordering::SeqCst);
+    assert!(engine.add_places_keyed("m", batch.clone(), "k1").is_err());
+    let retried = engine.add_places_keyed("m", batch.clone(), "k1").unwrap();
+    assert_eq!(engine.get_map("m").unwrap().place_count, 2, "the retry added nothing");
+    assert_eq!(retried.ids.len(), 2);
+    assert_eq!(engine.add_places_keyed("m", batch.clone(), "k1").unwrap(), retried, "and again");
+    let other = vec![place(0)];
+    match engine.add_places_keyed("m", other.clone(), "k1") {
+        Err(Error::FailedPrecondition(m)) => assert!(m.contains("\"k1\""), "{m}"),
+        r => panic!("a reused key: {r:?}"),
+    }
+    // A fresh key adds; keys survive a restart.
+    engine.add_places_keyed("m", other, "k2").unwrap();
+    let engine = reopened(&store);
+    assert_eq!(engine.add_places_keyed("m", batch, "k1").unwrap(), retried);
+    assert_eq!(engine.get_map("m").unwrap().place_count, 3);
 }
 
 /// Runs `f` on another thread and fails the test if it has not finished in 20 s: a
@@ -262,7 +297,14 @@ fn a_stored_vector_of_the_wrong_length_stops_start_up_naming_the_place() {
     store.create_map(&crate::store::StoredMap::new("m", schema(), 1)).unwrap();
     let mut bad = place(9);
     bad.globals.insert("g".into(), vec![1.0, 2.0, 3.0]);
-    let c = crate::store::Commit { adds: &[place(1), bad], deletes: &[], events: &[], next_id: 10, last_seq: 2 };
+    let c = crate::store::Commit {
+        adds: &[place(1), bad],
+        deletes: &[],
+        events: &[],
+        next_id: 10,
+        last_seq: 2,
+        batch: None,
+    };
     store.commit("m", &c).unwrap();
     let err = Engine::open(store, EngineConfig::default()).err().expect("start-up refused");
     let msg = err.to_string();
@@ -274,7 +316,8 @@ fn next_id_is_raised_above_the_largest_stored_id_at_start_up() {
     let store = Arc::new(FaultyStore::new(Arc::new(MemStore::new())));
     store.create_map(&crate::store::StoredMap::new("m", schema(), 1)).unwrap();
     // A counter behind the data (an older version, a hand-edited import): 1 while id 41 exists.
-    let c = crate::store::Commit { adds: &[place(41)], deletes: &[], events: &[], next_id: 1, last_seq: 1 };
+    let c =
+        crate::store::Commit { adds: &[place(41)], deletes: &[], events: &[], next_id: 1, last_seq: 1, batch: None };
     store.commit("m", &c).unwrap();
     let engine = reopened(&store);
     assert_eq!(engine.add_places("m", vec![place(0)]).unwrap().ids, vec![42]);

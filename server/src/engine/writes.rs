@@ -6,7 +6,7 @@
 use super::live::LiveMap;
 use super::{now_ns, Engine, Error, Result};
 use crate::model::{validate_map_name, EventKind, Invalid, MapInfo, MapSchema, Place, PlaceSelector};
-use crate::store::{Commit, Event, StoreError, StoredMap};
+use crate::store::{BatchKey, Commit, Event, StoreError, StoredMap};
 use std::collections::HashSet;
 use std::sync::Arc;
 
@@ -43,7 +43,7 @@ impl Engine {
         schema.validate(&self.config.limits)?;
         self.check_encoders(&schema)?;
         let exists = || Error::AlreadyExists(format!("map {name:?} already exists"));
-        if self.maps.read().unwrap_or_else(|e| e.into_inner()).contains_key(name) {
+        if self.catalog().contains_key(name) {
             return Err(exists());
         }
         let stored = StoredMap::new(name, schema, now_ns());
@@ -60,7 +60,7 @@ impl Engine {
             }
         }
         let live = Arc::new(LiveMap::new(stored));
-        self.maps.write().unwrap_or_else(|e| e.into_inner()).insert(name.to_string(), live.clone());
+        self.catalog_mut().insert(name.to_string(), live.clone());
         Ok(live.info())
     }
 
@@ -74,7 +74,7 @@ impl Engine {
         }
         let gone = || {
             live.write().deleted = true;
-            let mut maps = self.maps.write().unwrap_or_else(|e| e.into_inner());
+            let mut maps = self.catalog_mut();
             if maps.get(name).is_some_and(|m| Arc::ptr_eq(m, &live)) {
                 maps.remove(name);
             }
@@ -96,16 +96,33 @@ impl Engine {
 
     /// Adds a batch: every place is checked first, and either all are stored durably and
     /// indexed, or none is.
-    pub fn add_places(&self, map: &str, mut places: Vec<Place>) -> Result<Added> {
+    pub fn add_places(&self, map: &str, places: Vec<Place>) -> Result<Added> {
+        self.add_places_keyed(map, places, "")
+    }
+
+    /// [`Engine::add_places`] with an idempotency key (empty: none): a batch already
+    /// stored under the key is answered as it was the first time (`batches.rs`).
+    pub fn add_places_keyed(&self, map: &str, mut places: Vec<Place>, key: &str) -> Result<Added> {
+        self.config.limits.check_batch("places", places.len())?;
+        let key = super::batches::check_key(key)?;
+        // Of the batch as sent, before encoders, ids and stamps fill it in.
+        let keyed = key.map(|k| (k, super::batches::digest(&places)));
         let live = self.map(map)?;
         if places.is_empty() {
             return Err(Invalid::new("places", "the batch is empty").into());
         }
-        self.encode_places(&live.schema, "places", &mut places)?;
-        if !self.store.shared() {
-            return self.add_batch(&live, map, places);
+        if let Some((k, digest)) = &keyed {
+            // Before the encoders run: a retry of an image batch costs no inference.
+            if let Some(done) = self.replay_batch(map, k, digest)? {
+                return Ok(done);
+            }
         }
-        self.retrying(&live, || self.add_batch(&live, map, places.clone()))
+        self.encode_places(&live.schema, "places", &mut places)?;
+        let keyed = keyed.as_ref().map(|(k, d)| (*k, d));
+        if !self.store.shared() {
+            return self.add_batch(&live, map, places, keyed);
+        }
+        self.retrying(&live, || self.add_batch(&live, map, places.clone(), keyed))
     }
 
     /// Runs a write again after catching up when another node wrote the map first (a
@@ -122,7 +139,13 @@ impl Engine {
         write()
     }
 
-    fn add_batch(&self, live: &Arc<LiveMap>, map: &str, mut places: Vec<Place>) -> Result<Added> {
+    fn add_batch(
+        &self,
+        live: &Arc<LiveMap>,
+        map: &str,
+        mut places: Vec<Place>,
+        keyed: Option<(&str, &[u8; 32])>,
+    ) -> Result<Added> {
         for (i, p) in places.iter().enumerate() {
             live.schema.validate_place(&format!("places[{i}]"), p, &self.config.limits)?;
         }
@@ -141,6 +164,12 @@ impl Engine {
         }
 
         let writer = live.lock_writer();
+        if let Some((k, digest)) = keyed {
+            // Again under the writer lock: a retry racing its original finds it staged.
+            if let Some(done) = self.replay_batch(map, k, digest)? {
+                return Ok(done);
+            }
+        }
         let (mut next_id, mut seq) = {
             let st = live.read();
             if st.deleted {
@@ -176,6 +205,11 @@ impl Engine {
         let time_ns = now_ns();
         let mut events = Vec::with_capacity(places.len());
         for p in places.iter_mut() {
+            // Unstamped: the server's receive time, so the recent-window exclusion treats
+            // the place by its real age (CONTRACT.md, "Stamps").
+            if p.stamp_ns == 0 {
+                p.stamp_ns = time_ns;
+            }
             if p.id == 0 {
                 p.id = next_id;
                 next_id += 1;
@@ -186,7 +220,16 @@ impl Engine {
             p.seq = seq;
             events.push(Event { seq, kind: EventKind::Added, place_id: p.id, robot_id: p.robot_id.clone(), time_ns });
         }
-        self.store.stage(map, &Commit { adds: &places, deletes: &[], events: &events, next_id, last_seq: seq })?;
+        let batch = keyed.map(|(key, digest)| BatchKey {
+            key: key.to_string(),
+            digest: *digest,
+            ids: places.iter().map(|p| p.id).collect(),
+            last_seq: seq,
+            time_ns,
+        });
+        let commit =
+            Commit { adds: &places, deletes: &[], events: &events, next_id, last_seq: seq, batch: batch.as_ref() };
+        self.store.stage(map, &commit)?;
         {
             let mut st = live.write();
             st.next_id = next_id;
@@ -211,7 +254,7 @@ impl Engine {
                 st.durable_seq = st.durable_seq.max(seq);
             }
         }
-        live.upkeep(&self.pool);
+        live.upkeep(self.pools.threads());
         synced?;
         events.into_iter().for_each(|e| drop(live.events.send(e)));
         self.trim_if_over(live);
@@ -221,6 +264,7 @@ impl Engine {
     /// Deletes the ids that exist (unknown ids are ignored: deleting is idempotent).
     /// With `owner`, every existing id must belong to that robot, or nothing is deleted.
     pub fn delete_places(&self, map: &str, ids: &[u64], owner: Option<&str>) -> Result<Deleted> {
+        self.config.limits.check_delete("ids", ids.len())?;
         let live = self.map(map)?;
         self.retrying(&live, || self.delete_ids(&live, ids, owner))
     }
@@ -307,7 +351,10 @@ impl Engine {
             })
             .collect();
         let ids: Vec<u64> = existing.iter().map(|(id, _)| *id).collect();
-        self.store.stage(&live.name, &Commit { adds: &[], deletes: &ids, events: &events, next_id, last_seq: seq })?;
+        self.store.stage(
+            &live.name,
+            &Commit { adds: &[], deletes: &ids, events: &events, next_id, last_seq: seq, batch: None },
+        )?;
         {
             // Staged is what the store holds from now on, synced or not.
             let mut st = live.write();
@@ -315,7 +362,7 @@ impl Engine {
             st.last_seq = seq;
         }
         drop(writer);
-        live.upkeep(&self.pool);
+        live.upkeep(self.pools.threads());
         self.store.sync()?;
         {
             let mut st = live.write();

@@ -272,6 +272,12 @@ impl SpatialIndex {
         Some(std::mem::replace(&mut self.snap, Arc::new(snap)))
     }
 
+    /// Forgets the job in flight (its thread could not start): the next one is cut afresh.
+    pub fn abandon_rebuild(&mut self) {
+        self.generation += 1;
+        self.building = None;
+    }
+
     /// Rebuilds in place (start-up and imports, before anyone queries), and drops any job in flight.
     pub fn rebuild_now(&mut self) {
         self.generation += 1;

@@ -36,6 +36,11 @@ pub struct Limits {
     /// all modalities) times its candidates. With `max_local_rows` on the stored side it
     /// bounds the matching a query can cause; `query_timeout_s` bounds the time.
     pub max_rerank_rows: usize,
+    /// Places in one AddPlaces (or a REST add): what a single request may make the
+    /// server decode, validate, stage and index at once.
+    pub max_batch_places: usize,
+    /// Ids in one DeletePlaces.
+    pub max_delete_ids: usize,
 }
 
 impl Default for Limits {
@@ -52,7 +57,36 @@ impl Default for Limits {
             max_string_len: 256,
             max_filter_values: 256,
             max_rerank_rows: 100_000,
+            max_batch_places: 10_000,
+            max_delete_ids: 100_000,
         }
+    }
+}
+
+impl Limits {
+    /// Refuses a batch of `n` places past `max_batch_places`, before any work on it.
+    pub fn check_batch(&self, field: &str, n: usize) -> Result<(), Invalid> {
+        if n > self.max_batch_places {
+            return Err(Invalid::new(
+                field,
+                format!(
+                    "has {n} places, the limit is {} (limits.max_batch_places); split the batch",
+                    self.max_batch_places
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Refuses a delete of `n` ids past `max_delete_ids`.
+    pub fn check_delete(&self, field: &str, n: usize) -> Result<(), Invalid> {
+        if n > self.max_delete_ids {
+            return Err(Invalid::new(
+                field,
+                format!("has {n} ids, the limit is {} (limits.max_delete_ids); split the delete", self.max_delete_ids),
+            ));
+        }
+        Ok(())
     }
 }
 

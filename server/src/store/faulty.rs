@@ -124,6 +124,12 @@ impl Store for FaultyStore {
     fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
         self.inner.trim_events(map, below_seq, older_than_ns)
     }
+    fn batch(&self, map: &str, key: &str) -> Result<Option<super::BatchKey>> {
+        self.inner.batch(map, key)
+    }
+    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
+        self.inner.trim_batches(map, older_than_ns, keep)
+    }
     fn bytes_on_disk(&self, map: &str) -> Result<u64> {
         self.inner.bytes_on_disk(map)
     }

@@ -1,7 +1,7 @@
 //! An in-memory store: the engine's unit tests run on it (alone or wrapped in
 //! `faulty::FaultyStore`). It keeps nothing across processes; `placedb serve` never uses it.
 
-use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{BatchKey, Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use std::collections::BTreeMap;
 use std::sync::{Mutex, MutexGuard};
@@ -12,6 +12,7 @@ struct MemMap {
     places: BTreeMap<u64, Place>,
     events: BTreeMap<u64, Event>,
     robots: BTreeMap<String, StoredRobot>,
+    batches: BTreeMap<String, BatchKey>,
 }
 
 #[derive(Default)]
@@ -54,7 +55,13 @@ impl Store for MemStore {
         if maps.contains_key(&map.name) {
             return Ok(false);
         }
-        let m = MemMap { map: map.clone(), places: BTreeMap::new(), events: BTreeMap::new(), robots: BTreeMap::new() };
+        let m = MemMap {
+            map: map.clone(),
+            places: BTreeMap::new(),
+            events: BTreeMap::new(),
+            robots: BTreeMap::new(),
+            batches: BTreeMap::new(),
+        };
         maps.insert(map.name.clone(), m);
         Ok(true)
     }
@@ -88,8 +95,24 @@ impl Store for MemStore {
             for e in c.events {
                 m.events.insert(e.seq, e.clone());
             }
+            if let Some(b) = c.batch {
+                m.batches.insert(b.key.clone(), b.clone());
+            }
             m.map.next_id = c.next_id;
             m.map.last_seq = c.last_seq;
+        })
+    }
+
+    fn batch(&self, map: &str, key: &str) -> Result<Option<BatchKey>> {
+        self.with(map, |m| m.batches.get(key).cloned())
+    }
+
+    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
+        self.with(map, |m| {
+            let keys = m.batches.values().map(|b| (b.time_ns, b.key.clone())).collect();
+            let gone = super::batch_keys_to_drop(keys, older_than_ns, keep);
+            gone.iter().for_each(|k| drop(m.batches.remove(k)));
+            gone.len()
         })
     }
 

@@ -120,6 +120,62 @@ pub struct Commit<'a> {
     pub events: &'a [Event],
     pub next_id: u64,
     pub last_seq: u64,
+    /// The idempotency key the batch came with, stored in the same transaction.
+    pub batch: Option<&'a BatchKey>,
+}
+
+/// An AddPlaces batch sent with an idempotency key: what a retry with that key gets
+/// back, and a digest of the batch as sent, so another batch under the key is refused.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BatchKey {
+    pub key: String,
+    pub digest: [u8; 32],
+    pub ids: Vec<u64>,
+    pub last_seq: u64,
+    /// Server time of the batch, for retention.
+    pub time_ns: i64,
+}
+
+impl BatchKey {
+    /// digest, last_seq, time_ns, then the ids (little-endian); the key is the record's key.
+    pub fn encode(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(48 + 8 * self.ids.len());
+        out.extend_from_slice(&self.digest);
+        out.extend_from_slice(&self.last_seq.to_le_bytes());
+        out.extend_from_slice(&self.time_ns.to_le_bytes());
+        self.ids.iter().for_each(|id| out.extend_from_slice(&id.to_le_bytes()));
+        out
+    }
+
+    pub fn decode(map: &str, key: &str, b: &[u8]) -> Result<BatchKey> {
+        let bad = || StoreError::Corrupt {
+            map: map.to_string(),
+            key: format!("batch key {key:?}"),
+            reason: format!("{} bytes, not 48 + 8 per id", b.len()),
+        };
+        if b.len() < 48 || (b.len() - 48) % 8 != 0 {
+            return Err(bad());
+        }
+        let word = |i: usize| <[u8; 8]>::try_from(&b[i..i + 8]).map_err(|_| bad());
+        Ok(BatchKey {
+            key: key.to_string(),
+            digest: b[..32].try_into().map_err(|_| bad())?,
+            last_seq: u64::from_le_bytes(word(32)?),
+            time_ns: i64::from_le_bytes(word(40)?),
+            ids: (48..b.len()).step_by(8).map(|i| word(i).map(u64::from_le_bytes)).collect::<Result<_>>()?,
+        })
+    }
+}
+
+/// Which batch keys retention drops: those older than `older_than_ns` that are not
+/// among the newest `keep` (by time, then key). `keys` is every (time_ns, key) of a map.
+pub fn batch_keys_to_drop(mut keys: Vec<(i64, String)>, older_than_ns: i64, keep: usize) -> Vec<String> {
+    if keys.len() <= keep {
+        return Vec::new();
+    }
+    keys.sort_unstable();
+    let excess = keys.len() - keep;
+    keys.into_iter().take(excess).filter(|(t, _)| *t < older_than_ns).map(|(_, k)| k).collect()
 }
 
 pub trait Store: Send + Sync {
@@ -152,6 +208,10 @@ pub trait Store: Send + Sync {
     /// Drops the oldest events while `seq < below_seq` or (known) `time_ns < older_than_ns`,
     /// durably; returns the oldest seq kept (`last_seq + 1` if none is).
     fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64>;
+    /// The batch stored under an idempotency key, staged or durable.
+    fn batch(&self, map: &str, key: &str) -> Result<Option<BatchKey>>;
+    /// Drops the batch keys [`batch_keys_to_drop`] names, durably; returns how many.
+    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize>;
     /// Approximate bytes the map occupies on disk (keys plus values).
     fn bytes_on_disk(&self, map: &str) -> Result<u64>;
     /// A read of the map as of now; `None` if there is no such map.

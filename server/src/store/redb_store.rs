@@ -15,10 +15,13 @@
 //! before it durable with one fsync'd commit, shared by every writer waiting on it.
 
 use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
-use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{BatchKey, Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use prost::Message;
-use redb::{Durability, ReadTransaction, ReadableDatabase, ReadableTable, TableDefinition, WriteTransaction};
+use redb::{
+    Durability, ReadTransaction, ReadableDatabase, ReadableTable, ReadableTableMetadata, TableDefinition,
+    WriteTransaction,
+};
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
@@ -42,6 +45,7 @@ struct Names {
     local: String,
     events: String,
     robots: String,
+    batches: String,
 }
 
 impl Names {
@@ -51,6 +55,7 @@ impl Names {
             local: format!("local/{map}"),
             events: format!("events/{map}"),
             robots: format!("robots/{map}"),
+            batches: format!("batches/{map}"),
         }
     }
     fn places(&self) -> Places<'_> {
@@ -64,6 +69,10 @@ impl Names {
     }
     fn robots(&self) -> Robots<'_> {
         TableDefinition::new(&self.robots)
+    }
+    /// Idempotency key → [`BatchKey::encode`]; missing in data directories of older versions.
+    fn batches(&self) -> Robots<'_> {
+        TableDefinition::new(&self.batches)
     }
 }
 
@@ -143,6 +152,7 @@ impl RedbStore {
         tx.delete_table(n.local()).map_err(be)?;
         tx.delete_table(n.events()).map_err(be)?;
         tx.delete_table(n.robots()).map_err(be)?;
+        tx.delete_table(n.batches()).map_err(be)?;
         tx.open_table(HEADERS).map_err(be)?.remove(map).map_err(be)?;
         tx.open_table(CATALOG).map_err(be)?.remove(map).map_err(be)?;
         Ok(())
@@ -282,6 +292,11 @@ impl Store for RedbStore {
                 delta += 8 + rec.len() as i64;
                 events.insert(e.seq, rec.as_slice()).map_err(be)?;
             }
+            if let Some(b) = c.batch {
+                let rec = b.encode();
+                delta += (b.key.len() + rec.len()) as i64;
+                tx.open_table(n.batches()).map_err(be)?.insert(b.key.as_str(), rec.as_slice()).map_err(be)?;
+            }
             for &id in c.deletes {
                 if let Some(v) = places.remove(id).map_err(be)? {
                     delta -= 8 + v.value().len() as i64;
@@ -328,6 +343,49 @@ impl Store for RedbStore {
             out.push(rec.into_event(seq).map_err(|r| corrupt(map, format_args!("event {seq}"), r))?);
         }
         Ok(out)
+    }
+
+    fn batch(&self, map: &str, key: &str) -> Result<Option<BatchKey>> {
+        let tx = self.read()?;
+        let table = match tx.open_table(Names::of(map).batches()) {
+            Ok(t) => t,
+            Err(redb::TableError::TableDoesNotExist(_)) => return Ok(None),
+            Err(e) => return Err(be(e)),
+        };
+        let found = table.get(key).map_err(be)?;
+        found.map(|v| BatchKey::decode(map, key, v.value())).transpose()
+    }
+
+    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
+        let gone = {
+            let tx = self.read()?;
+            let table = match tx.open_table(Names::of(map).batches()) {
+                Ok(t) => t,
+                Err(redb::TableError::TableDoesNotExist(_)) => return Ok(0),
+                Err(e) => return Err(be(e)),
+            };
+            if (table.len().map_err(be)? as usize) <= keep {
+                return Ok(0);
+            }
+            let mut keys = Vec::new();
+            for kv in table.iter().map_err(be)? {
+                let (k, v) = kv.map_err(be)?;
+                keys.push((BatchKey::decode(map, k.value(), v.value())?.time_ns, k.value().to_string()));
+            }
+            super::batch_keys_to_drop(keys, older_than_ns, keep)
+        };
+        if gone.is_empty() {
+            return Ok(0);
+        }
+        let d = self.begin_durable()?;
+        {
+            let mut table = d.tx.open_table(Names::of(map).batches()).map_err(be)?;
+            for k in &gone {
+                table.remove(k.as_str()).map_err(be)?;
+            }
+        }
+        d.commit()?;
+        Ok(gone.len())
     }
 
     fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {

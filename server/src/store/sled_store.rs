@@ -8,7 +8,7 @@
 //! tree, so one `apply_batch` makes it atomic.
 
 use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
-use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{BatchKey, Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use prost::Message;
 use std::path::Path;
@@ -19,6 +19,8 @@ const PLACE: u8 = b'p';
 const LOCAL: u8 = b'l';
 const EVENT: u8 = b'e';
 const ROBOT: u8 = b'r';
+/// `b` + idempotency key → [`BatchKey::encode`].
+const BATCH: u8 = b'b';
 
 pub struct SledStore {
     db: sled::Db,
@@ -36,6 +38,13 @@ fn key(prefix: u8, n: u64) -> [u8; 9] {
     let mut k = [0u8; 9];
     k[0] = prefix;
     k[1..].copy_from_slice(&n.to_be_bytes());
+    k
+}
+
+fn batch_key(key: &str) -> Vec<u8> {
+    let mut k = Vec::with_capacity(1 + key.len());
+    k.push(BATCH);
+    k.extend_from_slice(key.as_bytes());
     k
 }
 
@@ -219,6 +228,9 @@ impl Store for SledStore {
         for e in c.events {
             put(&mut batch, &key(EVENT, e.seq), EventRecord::new(e).encode_to_vec());
         }
+        if let Some(b) = c.batch {
+            put(&mut batch, &batch_key(&b.key), b.encode());
+        }
         for id in c.deletes {
             for k in [key(PLACE, *id), key(LOCAL, *id)] {
                 if counted {
@@ -255,6 +267,30 @@ impl Store for SledStore {
             out.push(rec.into_event(seq).map_err(|r| corrupt(map, &k, r))?);
         }
         Ok(out)
+    }
+
+    fn batch(&self, map: &str, key: &str) -> Result<Option<BatchKey>> {
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(None) };
+        let found = tree.get(batch_key(key)).map_err(backend)?;
+        found.map(|v| BatchKey::decode(map, key, &v)).transpose()
+    }
+
+    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(0) };
+        let mut keys = Vec::new();
+        for kv in tree.scan_prefix([BATCH]) {
+            let (k, v) = kv.map_err(backend)?;
+            let name = String::from_utf8_lossy(&k[1..]).into_owned();
+            keys.push((BatchKey::decode(map, &name, &v)?.time_ns, name));
+        }
+        let gone = super::batch_keys_to_drop(keys, older_than_ns, keep);
+        if !gone.is_empty() {
+            let mut batch = sled::Batch::default();
+            gone.iter().for_each(|k| batch.remove(batch_key(k)));
+            tree.apply_batch(batch).map_err(backend)?;
+            self.flush()?;
+        }
+        Ok(gone.len())
     }
 
     fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {

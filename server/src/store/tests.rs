@@ -142,7 +142,8 @@ fn add(s: &dyn Store, map: &str, places: &[Place], first_seq: u64, time_ns: i64)
         places.iter().enumerate().map(|(i, p)| ev(first_seq + i as u64, EventKind::Added, p.id, time_ns)).collect();
     let last = first_seq + places.len() as u64 - 1;
     let next_id = places.iter().map(|p| p.id + 1).max().unwrap();
-    s.commit(map, &Commit { adds: places, deletes: &[], events: &events, next_id, last_seq: last }).unwrap();
+    s.commit(map, &Commit { adds: places, deletes: &[], events: &events, next_id, last_seq: last, batch: None })
+        .unwrap();
     last
 }
 
@@ -180,7 +181,8 @@ pub fn staged_batches_share_one_sync(f: &dyn Fixture) {
         s.create_map(&stored("m")).unwrap();
         for id in 1..=5u64 {
             let e = [ev(id, EventKind::Added, id, 1)];
-            let c = Commit { adds: &[place(id, 2)], deletes: &[], events: &e, next_id: id + 1, last_seq: id };
+            let c =
+                Commit { adds: &[place(id, 2)], deletes: &[], events: &e, next_id: id + 1, last_seq: id, batch: None };
             s.stage("m", &c).unwrap();
             assert!(s.get_place("m", id, true).unwrap().is_some(), "a staged batch is readable at once");
         }
@@ -199,7 +201,11 @@ pub fn deletes_remove_places_and_features(f: &dyn Fixture) {
     s.create_map(&stored("m")).unwrap();
     add(&*s, "m", &[place(1, 50), place(2, 50), place(3, 50)], 1, 1);
     let e = [ev(4, EventKind::Deleted, 2, 1), ev(5, EventKind::Deleted, 99, 1)];
-    s.commit("m", &Commit { adds: &[place(4, 3)], deletes: &[2, 99], events: &e, next_id: 5, last_seq: 5 }).unwrap();
+    s.commit(
+        "m",
+        &Commit { adds: &[place(4, 3)], deletes: &[2, 99], events: &e, next_id: 5, last_seq: 5, batch: None },
+    )
+    .unwrap();
     drop(s);
     let s = f.open();
     assert!(s.get_place("m", 2, true).unwrap().is_none());
@@ -209,7 +215,8 @@ pub fn deletes_remove_places_and_features(f: &dyn Fixture) {
     assert_eq!(ids, vec![(1, 1), (3, 3), (4, 4)], "the key's id is the place's");
     // A place added again under a deleted id carries only its new features.
     let e = [ev(6, EventKind::Added, 2, 1)];
-    s.commit("m", &Commit { adds: &[place(2, 1)], deletes: &[], events: &e, next_id: 5, last_seq: 6 }).unwrap();
+    s.commit("m", &Commit { adds: &[place(2, 1)], deletes: &[], events: &e, next_id: 5, last_seq: 6, batch: None })
+        .unwrap();
     assert_eq!(s.get_place("m", 2, true).unwrap().unwrap(), place(2, 1));
 }
 
@@ -218,7 +225,7 @@ pub fn events_in_seq_order_with_limits(f: &dyn Fixture) {
     s.create_map(&stored("m")).unwrap();
     add(&*s, "m", &[place(1, 1), place(2, 1), place(3, 1)], 1, 77);
     let e = [ev(4, EventKind::Deleted, 1, 78)];
-    s.commit("m", &Commit { adds: &[], deletes: &[1], events: &e, next_id: 4, last_seq: 4 }).unwrap();
+    s.commit("m", &Commit { adds: &[], deletes: &[1], events: &e, next_id: 4, last_seq: 4, batch: None }).unwrap();
     let all = s.events("m", 0, 100).unwrap();
     assert_eq!(all.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
     assert_eq!(all[3], ev(4, EventKind::Deleted, 1, 78), "kind, place, robot and time round-trip");
@@ -292,7 +299,7 @@ pub fn byte_count_follows_adds_and_deletes(f: &dyn Fixture) {
     let two = s.bytes_on_disk("m").unwrap();
     assert!(two >= empty + 2 * 4 * 128 * 100, "at least the descriptors: {empty} -> {two}");
     let e = [ev(3, EventKind::Deleted, 1, 1)];
-    s.commit("m", &Commit { adds: &[], deletes: &[1], events: &e, next_id: 3, last_seq: 3 }).unwrap();
+    s.commit("m", &Commit { adds: &[], deletes: &[1], events: &e, next_id: 3, last_seq: 3, batch: None }).unwrap();
     let one = s.bytes_on_disk("m").unwrap();
     assert!(one < two - 4 * 128 * 90, "a delete gives its bytes back: {two} -> {one}");
     drop(s);
@@ -325,7 +332,11 @@ pub fn views_read_one_moment(f: &dyn Fixture) {
     assert_eq!((view.map().last_seq, view.map().next_id), (2, 3));
     if s.consistent_views() {
         let e = [ev(3, EventKind::Deleted, 1, 1), ev(4, EventKind::Added, 3, 1)];
-        s.commit("m", &Commit { adds: &[place(3, 1)], deletes: &[1], events: &e, next_id: 4, last_seq: 4 }).unwrap();
+        s.commit(
+            "m",
+            &Commit { adds: &[place(3, 1)], deletes: &[1], events: &e, next_id: 4, last_seq: 4, batch: None },
+        )
+        .unwrap();
     }
     let mut seen = Vec::new();
     view.for_each_place(true, &mut |p| {
@@ -350,7 +361,14 @@ pub fn durable_writes_and_syncs_from_many_threads_finish(f: &dyn Fixture) {
             for i in 0..60u64 {
                 if t < 2 {
                     let id = 1 + t * 1000 + i;
-                    let c = Commit { adds: &[place(id, 1)], deletes: &[], events: &[], next_id: id + 1, last_seq: id };
+                    let c = Commit {
+                        adds: &[place(id, 1)],
+                        deletes: &[],
+                        events: &[],
+                        next_id: id + 1,
+                        last_seq: id,
+                        batch: None,
+                    };
                     s.stage("m", &c).unwrap();
                     s.sync().unwrap();
                 } else {

@@ -307,12 +307,14 @@ class Place(_message.Message):
     def __init__(self, id: _Optional[int] = ..., robot_id: _Optional[str] = ..., session_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_descriptors: _Optional[_Mapping[str, Vector]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ..., seq: _Optional[int] = ..., image: _Optional[bytes] = ...) -> None: ...
 
 class AddPlacesRequest(_message.Message):
-    __slots__ = ("map", "places")
+    __slots__ = ("map", "places", "idempotency_key")
     MAP_FIELD_NUMBER: _ClassVar[int]
     PLACES_FIELD_NUMBER: _ClassVar[int]
+    IDEMPOTENCY_KEY_FIELD_NUMBER: _ClassVar[int]
     map: str
     places: _containers.RepeatedCompositeFieldContainer[Place]
-    def __init__(self, map: _Optional[str] = ..., places: _Optional[_Iterable[_Union[Place, _Mapping]]] = ...) -> None: ...
+    idempotency_key: str
+    def __init__(self, map: _Optional[str] = ..., places: _Optional[_Iterable[_Union[Place, _Mapping]]] = ..., idempotency_key: _Optional[str] = ...) -> None: ...
 
 class AddPlacesResponse(_message.Message):
     __slots__ = ("ids", "last_seq")

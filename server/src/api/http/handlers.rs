@@ -149,8 +149,15 @@ impl Revoked {
     pub const BODY: Body = Body::Json("Revoked", || object(&[("revoked", json!({"const": true}))]));
 }
 
-pub async fn metrics(State(s): State<Shared>) -> impl IntoResponse {
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], s.render_metrics())
+/// On the blocking pool: the figures take each map's read lock, which a tokio worker
+/// must never wait for (a writer queued on one map would stall every task on it).
+pub async fn metrics(State(s): State<Shared>) -> Response {
+    match tokio::task::spawn_blocking(move || s.render_metrics()).await {
+        Ok(text) => ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response(),
+        Err(_) => {
+            (StatusCode::INTERNAL_SERVER_ERROR, "rendering the metrics failed; see the server log").into_response()
+        }
+    }
 }
 
 pub async fn openapi() -> impl IntoResponse {
@@ -288,7 +295,9 @@ pub async fn add_places(
     let added = call(&s, "POST /v1/maps/{map}/places", move |e| {
         let req = req?;
         same_map(&req.map, &map)?;
-        Ok(e.add_places(&map, req.places.into_iter().map(convert::place).collect())?)
+        e.config().limits.check_batch("places", req.places.len())?;
+        let places = req.places.into_iter().map(convert::place).collect();
+        Ok(e.add_places_keyed(&map, places, &req.idempotency_key)?)
     })
     .await?;
     Ok((StatusCode::CREATED, Json(pb::AddPlacesResponse { ids: added.ids, last_seq: added.last_seq })))

@@ -30,6 +30,8 @@ fn shared() -> Shared {
         watch_streams: std::sync::Arc::new(tokio::sync::Semaphore::new(1)),
         max_watch_streams: 1,
         gate: super::super::admission::Gate::new(8, std::time::Duration::from_millis(10)),
+        localize_streams: std::sync::Arc::new(tokio::sync::Semaphore::new(1)),
+        export_streams: std::sync::Arc::new(tokio::sync::Semaphore::new(1)),
     }
 }
 

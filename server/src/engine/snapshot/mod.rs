@@ -106,7 +106,7 @@ impl Engine {
     /// Refuses an import name up front: invalid, or taken.
     pub fn check_import_name(&self, name: &str) -> Result<()> {
         validate_map_name(name, &self.config.limits)?;
-        if self.maps.read().unwrap_or_else(|e| e.into_inner()).contains_key(name) {
+        if self.catalog().contains_key(name) {
             return Err(Error::AlreadyExists(format!("map {name:?} already exists")));
         }
         Ok(())
@@ -156,8 +156,8 @@ impl Engine {
         }
         live.write().spatial.rebuild_now();
         let live = Arc::new(live);
-        self.maps.write().unwrap_or_else(|e| e.into_inner()).insert(name.to_string(), live.clone());
-        live.ann_upkeep(self.pool.current_num_threads());
+        self.catalog_mut().insert(name.to_string(), live.clone());
+        live.ann_upkeep(self.pools.threads());
         tracing::info!(map = name, places = header.place_count, last_seq = header.last_seq, "map imported");
         Ok(live.info())
     }
@@ -175,8 +175,14 @@ impl Engine {
         let mut ids = HashSet::new();
         let mut batch = Vec::with_capacity(IMPORT_BATCH);
         let commit = |batch: &mut Vec<crate::model::Place>| -> Result<()> {
-            let c =
-                Commit { adds: batch, deletes: &[], events: &[], next_id: stored.next_id, last_seq: stored.last_seq };
+            let c = Commit {
+                adds: batch,
+                deletes: &[],
+                events: &[],
+                next_id: stored.next_id,
+                last_seq: stored.last_seq,
+                batch: None,
+            };
             self.store.commit(name, &c)?;
             let mut st = live.write();
             batch.iter().for_each(|p| st.index_place(&live.schema, p));

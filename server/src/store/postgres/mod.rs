@@ -38,7 +38,7 @@ mod schema;
 mod tls;
 
 use super::records::{EventRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
-use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{BatchKey, Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use pool::{be, Conn, Mode, Pool, SNAPSHOT};
 use postgres::Config;
@@ -264,6 +264,14 @@ impl Store for PostgresStore {
                     &[&uid, &ev_seqs, &ev_times, &ev_recs],
                 )?;
             }
+            if let Some(b) = c.batch {
+                // Under the map row's lock, like the seq check: a key another node stored
+                // first is found by the engine's lookup after the Conflict catch-up.
+                s.execute(
+                    "INSERT INTO batches (map_uid, key, time_ns, record) VALUES ($1, $2, $3, $4)",
+                    &[&uid, &b.key, &b.time_ns, &b.encode()],
+                )?;
+            }
             s.execute(
                 "UPDATE maps SET next_id = greatest(next_id, $2), last_seq = $3, bytes = greatest(bytes + $4, 0) WHERE uid = $1",
                 &[&uid, &sql_u64(c.next_id), &sql_u64(c.last_seq), &(delta - freed)],
@@ -320,6 +328,31 @@ impl Store for PostgresStore {
             )?;
             Ok(Ok(keep as u64))
         })
+    }
+
+    fn batch(&self, map: &str, key: &str) -> Result<Option<BatchKey>> {
+        let row = self.pool.run(Mode::Read, |s| {
+            s.query_opt(
+                "SELECT b.record FROM batches b JOIN maps m ON m.uid = b.map_uid WHERE m.name = $1 AND b.key = $2",
+                &[&map, &key],
+            )
+        })?;
+        row.map(|r| BatchKey::decode(map, key, r.get::<_, &[u8]>(0))).transpose()
+    }
+
+    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
+        // The newest `keep` stay: a row goes if it sorts below the keep-th newest (by time,
+        // then key; none when there are fewer) and is older than the cutoff.
+        let offset = keep.saturating_sub(1).min(i64::MAX as usize) as i64;
+        let n = self.pool.run(Mode::Write, |s| {
+            s.execute(
+                "DELETE FROM batches b USING maps m WHERE m.uid = b.map_uid AND m.name = $1 AND b.time_ns < $2 \
+                 AND (b.time_ns, b.key) < (SELECT time_ns, key FROM batches WHERE map_uid = m.uid \
+                 ORDER BY time_ns DESC, key DESC OFFSET $3 LIMIT 1)",
+                &[&map, &older_than_ns, &offset],
+            )
+        })?;
+        Ok(n as usize)
     }
 
     fn bytes_on_disk(&self, map: &str) -> Result<u64> {

@@ -7,7 +7,8 @@ use super::pool::{PgResult, Session};
 const MIGRATION_LOCK: i64 = 0x0070_6c61_6365_6462;
 
 /// Each entry is one schema version; never edit one that shipped, append a new one.
-const MIGRATIONS: &[&str] = &[r#"
+const MIGRATIONS: &[&str] = &[
+    r#"
 CREATE TABLE maps (
     name TEXT PRIMARY KEY,
     uid BIGINT NOT NULL UNIQUE,
@@ -45,7 +46,17 @@ CREATE TABLE robots (
     record BYTEA NOT NULL,
     PRIMARY KEY (map_uid, robot_id)
 );
-"#];
+"#,
+    r#"
+CREATE TABLE batches (
+    map_uid BIGINT NOT NULL REFERENCES maps (uid) ON DELETE CASCADE,
+    key TEXT NOT NULL,
+    time_ns BIGINT NOT NULL,
+    record BYTEA NOT NULL,
+    PRIMARY KEY (map_uid, key)
+);
+"#,
+];
 
 /// Applies the migrations this database lacks; refuses a schema newer than this build.
 pub fn migrate(s: &mut Session<'_>) -> PgResult<Result<()>> {
