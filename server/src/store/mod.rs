@@ -153,7 +153,7 @@ impl BatchKey {
             key: format!("batch key {key:?}"),
             reason: format!("{} bytes, not 48 + 8 per id", b.len()),
         };
-        if b.len() < 48 || (b.len() - 48) % 8 != 0 {
+        if b.len() < 48 || !(b.len() - 48).is_multiple_of(8) {
             return Err(bad());
         }
         let word = |i: usize| <[u8; 8]>::try_from(&b[i..i + 8]).map_err(|_| bad());

@@ -2,7 +2,7 @@
 //! model): each test is a function over a [`Fixture`], and `conformance!` runs all of
 //! them against redb, sled and the in-memory store.
 
-use super::{Commit, Event, MemStore, PostgresStore, RedbStore, SledStore, Store, StoredMap, StoredRobot};
+use super::{BatchKey, Commit, Event, MemStore, PostgresStore, RedbStore, SledStore, Store, StoredMap, StoredRobot};
 use crate::model::{Channel, EventKind, LocalSchema, MapSchema, Metric, Place, RerankParams};
 use std::sync::Arc;
 
@@ -386,6 +386,53 @@ pub fn durable_writes_and_syncs_from_many_threads_finish(f: &dyn Fixture) {
     assert_eq!(s.robots("m").unwrap().len(), 120);
 }
 
+pub fn batch_keys_are_stored_with_the_batch_and_trimmed(f: &dyn Fixture) {
+    let key = |k: &str, ids: Vec<u64>, time_ns: i64| BatchKey {
+        key: k.into(),
+        digest: [k.len() as u8; 32],
+        last_seq: ids.len() as u64,
+        ids,
+        time_ns,
+    };
+    {
+        let s = f.open();
+        s.create_map(&stored("m")).unwrap();
+        assert_eq!(s.batch("m", "k1").unwrap(), None);
+        let mut seq = 0;
+        for (i, (k, t)) in [("k1", 10), ("k2", 20), ("k3", 30), ("k4", 40)].into_iter().enumerate() {
+            let id = i as u64 + 1;
+            seq += 1;
+            let b = key(k, vec![id], t);
+            let e = [ev(seq, EventKind::Added, id, 1)];
+            let c = Commit {
+                adds: &[place(id, 1)],
+                deletes: &[],
+                events: &e,
+                next_id: id + 1,
+                last_seq: seq,
+                batch: Some(&b),
+            };
+            s.stage("m", &c).unwrap();
+            assert_eq!(s.batch("m", k).unwrap(), Some(b), "a staged key is found at once");
+        }
+        s.sync().unwrap();
+    }
+    let s = f.open();
+    assert_eq!(s.batch("m", "k2").unwrap(), Some(key("k2", vec![2], 20)), "keys survive a reopen");
+    // Keep the newest 2, drop only what is older than 25 as well: k1 and k2 go.
+    assert_eq!(s.trim_batches("m", 25, 2).unwrap(), 2);
+    assert_eq!(s.batch("m", "k1").unwrap(), None);
+    assert_eq!(s.batch("m", "k2").unwrap(), None);
+    assert!(s.batch("m", "k3").unwrap().is_some());
+    // Within the count nothing goes, however old.
+    assert_eq!(s.trim_batches("m", i64::MAX, 2).unwrap(), 0);
+    assert!(s.batch("m", "k4").unwrap().is_some());
+    // Keys belong to their map: a new map of the same name starts without them.
+    s.delete_map("m").unwrap();
+    s.create_map(&stored("m")).unwrap();
+    assert_eq!(s.batch("m", "k4").unwrap(), None);
+}
+
 macro_rules! conformance {
     ($backend:ident, $fixture:expr) => {
         mod $backend {
@@ -394,7 +441,8 @@ macro_rules! conformance {
                 deletes_remove_places_and_features, events_in_seq_order_with_limits,
                 trim_drops_the_oldest_events, deleted_map_leaves_nothing_behind, robots_register_once,
                 byte_count_follows_adds_and_deletes, unfinished_import_is_invisible_and_dropped,
-                views_read_one_moment, durable_writes_and_syncs_from_many_threads_finish);
+                views_read_one_moment, durable_writes_and_syncs_from_many_threads_finish,
+                batch_keys_are_stored_with_the_batch_and_trimmed);
         }
     };
     (@each $fixture:expr; $($test:ident),*) => {
