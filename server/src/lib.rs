@@ -51,7 +51,7 @@ pub async fn serve(
         let config = config.clone();
         move || -> Result<Engine, engine::Error> {
             std::fs::create_dir_all(&config.data_dir)
-                .map_err(|e| store::StoreError::Backend(format!("cannot create directory: {e}")))?;
+                .map_err(|e| engine::Error::Internal(format!("cannot create directory: {e}")))?;
             let store = store::open(&config.store, &config.data_dir, config.store_cache_mb << 20)?;
             tracing::info!(store = ?config.store, dir = %config.data_dir.display(), "store opened");
             Engine::open(

@@ -102,7 +102,10 @@ fn check_add(e: &Engine, places: Vec<pb::Place>) -> Result<(), TestCaseError> {
     let mut seen = std::collections::HashSet::new();
     let bad_ids = places.iter().any(|p| p.id != 0 && (p.id >= 1 << 62 || !seen.insert(p.id) || SEEDED.contains(&p.id)));
     let got = e.add_places("m", places.iter().cloned().map(convert::place).collect());
-    prop_assert!(!matches!(got, Err(Error::Store(_))), "a store error for a client's input: {got:?}");
+    prop_assert!(
+        !matches!(got, Err(Error::Storage(_) | Error::Internal(_) | Error::OutcomeUnknown(_))),
+        "a store error for a client's input: {got:?}"
+    );
     count_seen(pure.is_ok());
     match pure {
         Err(why) => prop_assert!(is_invalid(&got), "validation refused ({why}) but add_places answered {got:?}"),
@@ -125,7 +128,10 @@ fn check_query(e: &Engine, req: pb::QueryRequest) -> Result<(), TestCaseError> {
     let Ok(q) = convert::query(req) else { return Ok(()) }; // refused before the engine
     let pure = q.clone().resolve(&model_schema(), &Limits::default());
     let got = e.query("m", q);
-    prop_assert!(!matches!(got, Err(Error::Store(_))), "a store error for a client's input: {got:?}");
+    prop_assert!(
+        !matches!(got, Err(Error::Storage(_) | Error::Internal(_) | Error::OutcomeUnknown(_))),
+        "a store error for a client's input: {got:?}"
+    );
     count_seen(pure.is_ok());
     match pure {
         Err(why) => prop_assert!(is_invalid(&got), "validation refused ({why}) but query answered {got:?}"),
@@ -143,7 +149,10 @@ fn check_create(e: &Engine, req: pb::CreateMapRequest) -> Result<(), TestCaseErr
     let Ok(mut s) = convert::schema(req.schema.clone()) else { return Ok(()) }; // refused before the engine
     let pure = validate_map_name(&req.name, &limits).and_then(|()| s.clone().validate(&limits));
     let got = e.create_map(&req.name, s.clone());
-    prop_assert!(!matches!(got, Err(Error::Store(_))), "a store error for a client's input: {got:?}");
+    prop_assert!(
+        !matches!(got, Err(Error::Storage(_) | Error::Internal(_) | Error::OutcomeUnknown(_))),
+        "a store error for a client's input: {got:?}"
+    );
     count_seen(pure.is_ok());
     match pure {
         Err(why) => prop_assert!(is_invalid(&got), "validation refused ({why}) but create_map answered {got:?}"),

@@ -348,6 +348,9 @@ impl IntoResponse for ApiError {
 }
 
 /// Reads a JSON body into a proto message; size and syntax errors become our JSON errors.
+/// Largest body re-parsed to rewrite integral floats (see [`body`]).
+const REPARSE_MAX_BYTES: usize = 1 << 20;
+
 fn body<T: DeserializeOwned>(body: Result<Bytes, BytesRejection>) -> Result<T, ApiError> {
     let bytes = read(body, |limit| format!("request body is too large: {limit}"))?;
     if bytes.is_empty() {
@@ -355,9 +358,13 @@ fn body<T: DeserializeOwned>(body: Result<Bytes, BytesRejection>) -> Result<T, A
     }
     serde_json::from_slice(&bytes).or_else(|e| {
         // proto3 JSON lets integers be written as integral floats (`5.0`, `1e2`) and
-        // pbjson does not: retry with those rewritten (only on this error path).
-        let retried = serde_json::from_slice::<Value>(&bytes)
-            .ok()
+        // pbjson does not: retry with those rewritten. Only for a value of the wrong type
+        // in a body small enough to hold as a `Value` tree (~10x its size): a syntax error
+        // or a large body is answered from the first parse.
+        let retry = e.classify() == serde_json::error::Category::Data && bytes.len() <= REPARSE_MAX_BYTES;
+        let retried = retry
+            .then(|| serde_json::from_slice::<Value>(&bytes).ok())
+            .flatten()
             .and_then(|mut v| integral_floats_to_integers(&mut v).then(|| serde_json::from_value(v)));
         retried.unwrap_or(Err(e)).map_err(|e| ApiError::new(Code::InvalidArgument, format!("malformed JSON body: {e}")))
     })

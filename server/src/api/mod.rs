@@ -13,7 +13,6 @@ mod watch;
 use crate::auth::{self, AuthError, Identity};
 use crate::engine::{self, Engine};
 use crate::metrics::Metrics;
-use crate::store::StoreError;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -167,20 +166,21 @@ impl From<engine::Error> for ApiError {
             E::ResourceExhausted(_) => Code::ResourceExhausted,
             E::DeadlineExceeded(_) => Code::DeadlineExceeded,
             E::Cancelled => Code::Cancelled,
-            E::Store(StoreError::Unavailable(_)) => Code::Unavailable,
-            E::Store(StoreError::Conflict(_)) => Code::Aborted,
-            E::Store(_) => Code::Internal,
+            E::Unavailable(_) | E::OutcomeUnknown(_) => Code::Unavailable,
+            E::Aborted(_) => Code::Aborted,
+            E::Storage(_) | E::Internal(_) => Code::Internal,
         };
-        if let E::Store(StoreError::Unavailable(_) | StoreError::Conflict(_)) = &e {
+        if let E::Unavailable(_) | E::Aborted(_) | E::OutcomeUnknown(_) = &e {
             tracing::warn!(error = %e, "storage not available for this request");
             return ApiError::new(code, format!("{e}; retry with backoff"));
         }
-        if let E::Store(_) = &e {
+        if let E::Storage(_) | E::Internal(_) = &e {
             // Backend text (paths, SQL, record keys) is for the operator, not the client:
             // the client gets an id to quote, the log has the full error under that id.
             let id = next_error_id();
-            tracing::error!(error_id = id, error = %e, "internal storage error");
-            return ApiError::new(code, format!("internal storage error; see the server log, error id {id}"));
+            let what = if matches!(e, E::Storage(_)) { "internal storage error" } else { "internal error" };
+            tracing::error!(error_id = id, error = %e, "{what}");
+            return ApiError::new(code, format!("{what}; see the server log, error id {id}"));
         }
         if code == Code::Internal {
             tracing::error!(error = %e, "internal error");
@@ -335,21 +335,22 @@ impl Drop for CancelOnDrop {
 #[cfg(test)]
 mod store_error_tests {
     use super::*;
+    use crate::store::StoreError;
 
     #[test]
     fn an_unreachable_shared_store_is_unavailable_and_retryable() {
-        let e = ApiError::from(engine::Error::Store(StoreError::Unavailable("postgres: connection closed".into())));
+        let e = ApiError::from(engine::Error::from(StoreError::Unavailable("postgres: connection closed".into())));
         assert_eq!((e.code, crate::api::http::status(e.code).as_u16()), (Code::Unavailable, 503));
         assert!(e.message.contains("retry"), "{}", e.message);
-        let c = ApiError::from(engine::Error::Store(StoreError::Conflict("m".into())));
+        let c = ApiError::from(engine::Error::from(StoreError::Conflict("m".into())));
         assert_eq!(c.code, Code::Aborted);
     }
 
     #[test]
     fn store_errors_reach_clients_as_a_generic_message_with_an_id() {
         let secret = "/srv/placedb/data.redb: Input/output error (os error 5) at page 4711";
-        let a = ApiError::from(engine::Error::Store(StoreError::Backend(secret.into())));
-        let b = ApiError::from(engine::Error::Store(StoreError::Corrupt {
+        let a = ApiError::from(engine::Error::from(StoreError::Backend(secret.into())));
+        let b = ApiError::from(engine::Error::from(StoreError::Corrupt {
             map: "etna".into(),
             key: "place/7".into(),
             reason: secret.into(),

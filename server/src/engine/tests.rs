@@ -48,7 +48,7 @@ fn seqs(store: &dyn Store) -> Vec<(u64, EventKind, u64)> {
 fn failed_sync_during_add_keeps_memory_and_store_agreeing() {
     let (store, engine) = faulty();
     store.faults.sync.store(1, Ordering::SeqCst);
-    assert!(matches!(engine.add_places("m", vec![place(5)]), Err(Error::Store(_))));
+    assert!(matches!(engine.add_places("m", vec![place(5)]), Err(Error::OutcomeUnknown(_))));
     // The batch is staged whole: memory shows it, and a retry is refused, not doubled.
     assert_eq!(engine.get_map("m").unwrap().place_count, 1);
     assert!(matches!(engine.add_places("m", vec![place(5)]), Err(Error::AlreadyExists(_))));
@@ -63,7 +63,7 @@ fn failed_sync_during_delete_keeps_memory_and_store_agreeing() {
     let (store, engine) = faulty();
     engine.add_places("m", vec![place(1), place(2)]).unwrap();
     store.faults.sync.store(1, Ordering::SeqCst);
-    assert!(matches!(engine.delete_places("m", &[1], None), Err(Error::Store(_))));
+    assert!(matches!(engine.delete_places("m", &[1], None), Err(Error::OutcomeUnknown(_))));
     // The delete is staged: the place is gone from memory as from the store.
     assert_eq!(engine.get_map("m").unwrap().place_count, 1);
     assert!(matches!(engine.get_place("m", 1), Err(Error::NotFound(_))));
@@ -95,7 +95,7 @@ fn failed_stage_changes_nothing() {
 fn create_map_failing_half_way_leaves_the_name_free() {
     let (store, engine) = faulty();
     store.faults.create_after_apply.store(true, Ordering::SeqCst);
-    assert!(matches!(engine.create_map("new", schema()), Err(Error::Store(_))));
+    assert!(matches!(engine.create_map("new", schema()), Err(Error::Storage(_))));
     assert!(matches!(engine.get_map("new"), Err(Error::NotFound(_))));
     assert!(store.maps().unwrap().iter().all(|m| m.name != "new"), "no half-created map for a restart to find");
     store.faults.create_after_apply.store(false, Ordering::SeqCst);
@@ -181,6 +181,17 @@ fn retention_by_age_drops_old_events() {
     assert_eq!(seqs(&*store), vec![(2, EventKind::Added, 2)], "the old event goes, the fresh one stays");
     assert!(matches!(engine.replay("m", 0, 10), Err(Error::OutOfRange(_))));
     assert_eq!(engine.replay("m", 1, 10).unwrap().len(), 1);
+}
+
+#[test]
+fn a_write_to_a_map_gone_from_the_store_is_not_found() {
+    // What a node sees when another deleted the map and it has not caught up yet.
+    let (store, engine) = faulty();
+    store.delete_map("m").unwrap();
+    match engine.add_places("m", vec![place(7)]) {
+        Err(Error::NotFound(m)) => assert!(m.contains("\"m\""), "{m}"),
+        r => panic!("{r:?}"),
+    }
 }
 
 #[test]

@@ -125,6 +125,15 @@ impl Engine {
         self.retrying(&live, || self.add_batch(&live, map, places.clone(), keyed))
     }
 
+    /// A failed `stage`: refused, except a shared store that lost its connection, where
+    /// the commit may have landed before the answer was lost.
+    fn stage_failed(&self, e: StoreError) -> Error {
+        match e {
+            StoreError::Unavailable(_) if self.store.shared() => Error::outcome_unknown(e),
+            e => e.into(),
+        }
+    }
+
     /// Runs a write again after catching up when another node wrote the map first (a
     /// shared store's `Conflict`): ids and seqs are then chosen afresh, and an explicit id
     /// the other node took is refused as ALREADY_EXISTS.
@@ -132,7 +141,7 @@ impl Engine {
         const ATTEMPTS: usize = 16;
         for _ in 1..ATTEMPTS {
             match write() {
-                Err(Error::Store(StoreError::Conflict(_))) => self.catch_up_map(live)?,
+                Err(Error::Aborted(_)) => self.catch_up_map(live)?,
                 done => return done,
             }
         }
@@ -229,7 +238,7 @@ impl Engine {
         });
         let commit =
             Commit { adds: &places, deletes: &[], events: &events, next_id, last_seq: seq, batch: batch.as_ref() };
-        self.store.stage(map, &commit)?;
+        self.store.stage(map, &commit).map_err(|e| self.stage_failed(e))?;
         {
             let mut st = live.write();
             st.next_id = next_id;
@@ -255,7 +264,7 @@ impl Engine {
             }
         }
         live.upkeep(self.pools.threads());
-        synced?;
+        synced.map_err(Error::outcome_unknown)?;
         events.into_iter().for_each(|e| drop(live.events.send(e)));
         self.trim_if_over(live);
         Ok(Added { ids: places.iter().map(|p| p.id).collect(), last_seq: seq })
@@ -351,10 +360,12 @@ impl Engine {
             })
             .collect();
         let ids: Vec<u64> = existing.iter().map(|(id, _)| *id).collect();
-        self.store.stage(
-            &live.name,
-            &Commit { adds: &[], deletes: &ids, events: &events, next_id, last_seq: seq, batch: None },
-        )?;
+        self.store
+            .stage(
+                &live.name,
+                &Commit { adds: &[], deletes: &ids, events: &events, next_id, last_seq: seq, batch: None },
+            )
+            .map_err(|e| self.stage_failed(e))?;
         {
             // Staged is what the store holds from now on, synced or not.
             let mut st = live.write();
@@ -363,7 +374,7 @@ impl Engine {
         }
         drop(writer);
         live.upkeep(self.pools.threads());
-        self.store.sync()?;
+        self.store.sync().map_err(Error::outcome_unknown)?;
         {
             let mut st = live.write();
             st.durable_seq = st.durable_seq.max(seq);

@@ -21,7 +21,7 @@ pub struct MemStore {
 }
 
 fn missing(map: &str) -> StoreError {
-    StoreError::Backend(format!("no map {map:?} in the store"))
+    StoreError::NoMap(map.to_string())
 }
 
 fn without_local(p: &Place) -> Place {

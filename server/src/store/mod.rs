@@ -36,6 +36,9 @@ pub enum StoreError {
     /// Another node wrote the map first (a shared store): catch up and try again.
     #[error("map {0:?} was changed by another node")]
     Conflict(String),
+    /// The map is not in the store (another node deleted it, on a shared store).
+    #[error("map {0:?} does not exist")]
+    NoMap(String),
 }
 
 pub type Result<T> = std::result::Result<T, StoreError>;

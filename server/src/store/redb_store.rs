@@ -126,7 +126,7 @@ impl RedbStore {
         let h = headers.get(map).map_err(be)?;
         match h {
             Some(v) => decode(map, "header", v.value()),
-            None => Err(StoreError::Backend(format!("no map {map:?} in the store"))),
+            None => Err(StoreError::NoMap(map.to_string())),
         }
     }
 

@@ -96,6 +96,17 @@ fn integers_may_be_written_as_integral_floats() {
 }
 
 #[test]
+fn only_small_bodies_are_parsed_twice() {
+    // Past REPARSE_MAX_BYTES a wrong-typed body is answered from the first parse, not
+    // re-read into a `Value` tree ten times its size.
+    let big = format!(r#"{{"k": 5.0, "global_descriptor": [{}1]}}"#, "1,".repeat(REPARSE_MAX_BYTES / 2));
+    let e = body::<pb::QueryRequest>(Ok(Bytes::from(big))).unwrap_err();
+    assert!(e.message.contains("malformed JSON body"), "{}", e.message);
+    let small = r#"{"k": 5.0, "global_descriptor": [1]}"#;
+    assert_eq!(body::<pb::QueryRequest>(Ok(Bytes::from_static(small.as_bytes()))).unwrap().k, 5);
+}
+
+#[test]
 fn infinite_distances_are_proto3_json_strings() {
     let hit = |d: f32| pb::Hit { place_id: 1, global_distance: d, score: -d, ..Default::default() };
     let mut h = hit(f32::INFINITY);

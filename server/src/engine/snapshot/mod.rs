@@ -51,7 +51,7 @@ fn corrupt(reason: impl Into<String>) -> Error {
 }
 
 fn io(what: &str, e: std::io::Error) -> Error {
-    Error::Store(StoreError::Backend(format!("{what}: {e}")))
+    Error::Internal(format!("{what}: {e}"))
 }
 
 impl Engine {

@@ -60,7 +60,7 @@ fn now_ns() -> i64 {
 const CHANNEL: &str = "placedb_changes";
 
 fn no_map(map: &str) -> StoreError {
-    StoreError::Backend(format!("no map {map:?} in the store"))
+    StoreError::NoMap(map.to_string())
 }
 
 /// Ids and seqs stay below 2^63 (the engine refuses larger ids), so BIGINT holds them.
