@@ -44,6 +44,8 @@ pub struct Config {
     pub queue_wait_ms: u64,
     /// Open connections per listener; past it the listener stops accepting.
     pub max_connections: usize,
+    /// Largest snapshot an import may upload; `None`: no limit but the spool's disk.
+    pub max_snapshot_bytes: Option<u64>,
     /// A new connection must send its first bytes (TLS handshake included), and an
     /// HTTP/1 request its whole head, within this many seconds.
     pub request_head_timeout_s: f64,
@@ -90,6 +92,7 @@ impl Default for Config {
             max_concurrent_requests: 64,
             queue_wait_ms: 250,
             max_connections: 8192,
+            max_snapshot_bytes: None,
             request_head_timeout_s: 10.0,
             model_dir: None,
             encode_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
@@ -124,6 +127,7 @@ pub struct FileConfig {
     pub max_concurrent_requests: Option<usize>,
     pub queue_wait_ms: Option<u64>,
     pub max_connections: Option<usize>,
+    pub max_snapshot_bytes: Option<u64>,
     pub request_head_timeout_s: Option<f64>,
     pub model_dir: Option<PathBuf>,
     pub encode_threads: Option<usize>,
@@ -240,6 +244,10 @@ pub struct Overrides {
     /// closes (keep it below the process's open-file limit) [default: 8192].
     #[arg(long, env = "PLACEDB_MAX_CONNECTIONS")]
     pub max_connections: Option<usize>,
+    /// Largest snapshot file `ImportMap` or `POST /v1/maps/{map}/snapshot` accepts, in
+    /// bytes; past it RESOURCE_EXHAUSTED [default: no limit but the spool's free space].
+    #[arg(long, env = "PLACEDB_MAX_SNAPSHOT_BYTES")]
+    pub max_snapshot_bytes: Option<u64>,
     /// Seconds a new connection has to send its first bytes (TLS handshake included), and
     /// an HTTP/1 request its whole head; slower ones are closed [default: 10].
     #[arg(long, env = "PLACEDB_REQUEST_HEAD_TIMEOUT_S")]
@@ -290,6 +298,7 @@ impl std::fmt::Debug for Config {
             .field("max_concurrent_requests", &self.max_concurrent_requests)
             .field("queue_wait_ms", &self.queue_wait_ms)
             .field("max_connections", &self.max_connections)
+            .field("max_snapshot_bytes", &self.max_snapshot_bytes)
             .field("request_head_timeout_s", &self.request_head_timeout_s)
             .field("model_dir", &self.model_dir)
             .field("encode_threads", &self.encode_threads)
@@ -330,6 +339,7 @@ impl std::fmt::Debug for Overrides {
             .field("max_concurrent_requests", &self.max_concurrent_requests)
             .field("queue_wait_ms", &self.queue_wait_ms)
             .field("max_connections", &self.max_connections)
+            .field("max_snapshot_bytes", &self.max_snapshot_bytes)
             .field("request_head_timeout_s", &self.request_head_timeout_s)
             .field("model_dir", &self.model_dir)
             .field("encode_threads", &self.encode_threads)
@@ -390,6 +400,7 @@ impl Config {
                 .unwrap_or(d.max_concurrent_requests),
             queue_wait_ms: over.queue_wait_ms.or(fc.queue_wait_ms).unwrap_or(d.queue_wait_ms),
             max_connections: over.max_connections.or(fc.max_connections).unwrap_or(d.max_connections),
+            max_snapshot_bytes: over.max_snapshot_bytes.or(fc.max_snapshot_bytes).or(d.max_snapshot_bytes),
             request_head_timeout_s: over
                 .request_head_timeout_s
                 .or(fc.request_head_timeout_s)

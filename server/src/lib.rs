@@ -66,6 +66,7 @@ pub async fn serve(
                         max_age_s: (config.retain_days * 86_400.0) as u64,
                     },
                     spool_dir: Some(config.data_dir.join("import-spool")),
+                    max_snapshot_bytes: config.max_snapshot_bytes,
                     quarantine_corrupt: config.quarantine_corrupt,
                     encode: encode::EncodeConfig {
                         model_dir: config.model_dir.clone().unwrap_or_else(|| config.data_dir.join("models")),

@@ -248,3 +248,30 @@ async fn a_rest_export_moves_a_map_to_sled_with_its_robots() {
     let seen: BTreeSet<u64> = listing(&again, "m").await.into_iter().map(|(id, _)| id).collect();
     assert_eq!(seen.len(), 30);
 }
+
+#[tokio::test]
+async fn a_rest_import_streams_past_the_request_limit_and_stops_at_max_snapshot_bytes() {
+    // A snapshot several times the REST body limit: streamed to the spool, not buffered.
+    let s = Server::start_with(&["--admin-token", ADMIN, "--max-request-bytes", "8192"]).await;
+    let (c, _) = populated(&s, 60).await;
+    let file = export_grpc(&c, "m").await;
+    assert!(file.len() > 2 * 8192, "the file is larger than the body limit ({} bytes)", file.len());
+    let (status, v) = post_snapshot(&s, "copy", &file).await;
+    assert_eq!(status, 201, "{v}");
+    assert_eq!(v["place_count"], "59", "proto3 JSON writes uint64 as a string");
+    assert_eq!(listing(&s, "copy").await, listing(&s, "m").await);
+
+    // With --max-snapshot-bytes the same file is refused on both faces, and nothing is made.
+    let limit = (file.len() / 2).to_string();
+    let s = Server::start_with(&["--admin-token", ADMIN, "--max-snapshot-bytes", &limit]).await;
+    let c = admin(&s).await;
+    let (status, v) = post_snapshot(&s, "copy", &file).await;
+    assert_eq!(status, 413, "{v}");
+    assert!(v.to_string().contains("max_snapshot_bytes"), "{v}");
+    let e = import_grpc(&c, "copy", file.clone()).await.unwrap_err();
+    assert_eq!(e.code(), Some(Code::ResourceExhausted), "{e}");
+    assert!(e.to_string().contains("max_snapshot_bytes"), "{e}");
+    assert_eq!(c.get_map("copy").await.unwrap_err().code(), Some(Code::NotFound));
+    let spool: Vec<_> = std::fs::read_dir(s.data_dir.join("import-spool")).unwrap().flatten().collect();
+    assert!(spool.is_empty(), "the refused uploads left nothing in the spool: {spool:?}");
+}

@@ -206,9 +206,13 @@ class _Instrument(ast.NodeTransformer):
     def visit_Assign(self, node: ast.Assign) -> Any:
         if len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
             return self._checked(node) or node
-        if node.end_lineno in self.comments and self.comments[node.end_lineno].lstrip("#").strip().startswith("->"):
-            raise AssertionError(f"line {node.end_lineno}: a claim on an assignment needs one plain name as target")
         return node
+
+    def unread_arrows(self) -> List[int]:
+        """Lines with a ``# -> ...`` comment no claim was made of (e.g. on a statement that
+        is neither an expression nor a one-name assignment)."""
+        claimed = {c.line for c in self.claims}
+        return [row for row, text in self.comments.items() if text.lstrip("#").strip().startswith("->") and row not in claimed]
 
 
 def _equal(actual: Any, expected: Any, approx: bool) -> bool:
@@ -230,6 +234,8 @@ def run_python(block: Block, ns: Dict[str, Any], grpc_addr: str) -> None:
         tree = ast.parse(code, filename=block.label)
         instrument = _Instrument(_trailing_comments(code))
         tree = ast.fix_missing_locations(instrument.visit(tree))
+        unread = instrument.unread_arrows()
+        assert not unread, f"`# -> ...` on lines {unread} of the block is not on an expression or a one-name assignment"
     except (SyntaxError, AssertionError) as e:
         raise AssertionError(f"{block.label}: {e}") from None
     ast.increment_lineno(tree, block.line - 1)  # tracebacks name the markdown line

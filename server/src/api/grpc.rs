@@ -334,7 +334,12 @@ impl PlaceDb for GrpcApi {
 
 /// Appends `data` to the spool on the blocking pool. Without a spool, first refuses
 /// the name `map` if it cannot be imported into, then opens one.
-async fn spool_chunk(shared: &Shared, spool: Option<Spool>, map: &str, data: Vec<u8>) -> Result<Spool, ApiError> {
+pub(super) async fn spool_chunk(
+    shared: &Shared,
+    spool: Option<Spool>,
+    map: &str,
+    data: Vec<u8>,
+) -> Result<Spool, ApiError> {
     let (engine, map) = (shared.engine.clone(), map.to_string());
     tokio::task::spawn_blocking(move || -> Result<Spool, ApiError> {
         let mut spool = match spool {

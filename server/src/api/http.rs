@@ -171,7 +171,7 @@ pub fn routes() -> Vec<Route> {
             M::POST,
             "/v1/maps/{map}/snapshot",
             "importSnapshot",
-            "Creates `map` from a snapshot file (at most max_request_bytes; larger ones over gRPC ImportMap).",
+            "Creates `map` from a snapshot file, streamed to the import spool (at most --max-snapshot-bytes; the spool disk full is 413 RESOURCE_EXHAUSTED).",
             h::import_snapshot,
         )
         .map()

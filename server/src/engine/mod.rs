@@ -112,6 +112,8 @@ pub struct EngineConfig {
     /// Where snapshot uploads are written (and checked) before an import; leftovers of
     /// a crash are removed at start-up. `None`: the system temp directory, not cleaned.
     pub spool_dir: Option<std::path::PathBuf>,
+    /// Largest snapshot an import may upload (`--max-snapshot-bytes`); `None`: the disk's.
+    pub max_snapshot_bytes: Option<u64>,
     /// Start-up sets a corrupt place record aside (not indexed, named in the log and in
     /// `/metrics`, removable with DeletePlaces) instead of refusing to start.
     pub quarantine_corrupt: bool,
@@ -127,6 +129,7 @@ impl Default for EngineConfig {
             exclude_recent_window_ns: 30_000_000_000,
             retention: Retention::default(),
             spool_dir: None,
+            max_snapshot_bytes: None,
             query_timeout: std::time::Duration::from_secs(30),
             quarantine_corrupt: false,
             encode: crate::encode::EncodeConfig::default(),

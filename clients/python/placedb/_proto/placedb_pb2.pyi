@@ -523,16 +523,26 @@ class LocalizeRequest(_message.Message):
     def __init__(self, keyframe: _Optional[_Union[Place, _Mapping]] = ..., query: _Optional[_Union[QueryRequest, _Mapping]] = ..., add: _Optional[bool] = ...) -> None: ...
 
 class LocalizeResponse(_message.Message):
-    __slots__ = ("hits", "place_id", "timing", "plan")
+    __slots__ = ("hits", "place_id", "timing", "plan", "refused")
     HITS_FIELD_NUMBER: _ClassVar[int]
     PLACE_ID_FIELD_NUMBER: _ClassVar[int]
     TIMING_FIELD_NUMBER: _ClassVar[int]
     PLAN_FIELD_NUMBER: _ClassVar[int]
+    REFUSED_FIELD_NUMBER: _ClassVar[int]
     hits: _containers.RepeatedCompositeFieldContainer[Hit]
     place_id: int
     timing: Timing
     plan: str
-    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., place_id: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., plan: _Optional[str] = ...) -> None: ...
+    refused: KeyframeRefused
+    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., place_id: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., plan: _Optional[str] = ..., refused: _Optional[_Union[KeyframeRefused, _Mapping]] = ...) -> None: ...
+
+class KeyframeRefused(_message.Message):
+    __slots__ = ("code", "message")
+    CODE_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    code: int
+    message: str
+    def __init__(self, code: _Optional[int] = ..., message: _Optional[str] = ...) -> None: ...
 
 class ExportMapRequest(_message.Message):
     __slots__ = ("map",)

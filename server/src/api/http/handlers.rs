@@ -1,7 +1,7 @@
 //! The REST handlers, and the few hand-made JSON bodies with their schemas next to them
 //! (every other body is a proto message, described from the descriptor set).
 
-use super::{body, call, query_params, read};
+use super::{body, call, query_params};
 use crate::api::openapi::{self, array, int, nullable, object, reference, string, uint, with_text, Body};
 use crate::api::{convert, ApiError, Code, Shared};
 use axum::body::Bytes;
@@ -390,21 +390,22 @@ pub async fn export_snapshot(State(s): State<Shared>, Path(map): Path<String>) -
     Ok((headers, body).into_response())
 }
 
-/// `POST /v1/maps/{map}/snapshot`: creates `map` from the snapshot file in the body
-/// (at most `max_request_bytes`; larger files go over gRPC `ImportMap`).
+/// `POST /v1/maps/{map}/snapshot`: creates `map` from the snapshot file in the body,
+/// streamed into the import spool as it arrives (as gRPC `ImportMap` does), so its size
+/// is bounded by `--max-snapshot-bytes` and the spool's disk, not by memory.
 pub async fn import_snapshot(
     State(s): State<Shared>,
     Path(map): Path<String>,
-    raw: Result<Bytes, BytesRejection>,
+    body: axum::body::Body,
 ) -> Created<pb::MapInfo> {
-    let bytes =
-        read(raw, |limit| format!("snapshot is larger than the REST body limit ({limit}); use gRPC ImportMap"))?;
-    let info = call(&s, "POST /v1/maps/{map}/snapshot", move |e| {
-        e.check_import_name(&map)?;
-        let mut spool = e.spool()?;
-        spool.write(&bytes)?;
-        Ok(e.import_map(&map, spool.finish()?)?)
-    })
-    .await?;
+    let mut body = body.into_data_stream();
+    // The name is checked (and the spool opened) before the first byte is read.
+    let mut spool = crate::api::grpc::spool_chunk(&s, None, &map, Vec::new()).await?;
+    while let Some(chunk) = tokio_stream::StreamExt::next(&mut body).await {
+        let chunk =
+            chunk.map_err(|e| ApiError::new(Code::InvalidArgument, format!("reading the snapshot body: {e}")))?;
+        spool = crate::api::grpc::spool_chunk(&s, Some(spool), &map, chunk.to_vec()).await?;
+    }
+    let info = call(&s, "POST /v1/maps/{map}/snapshot", move |e| Ok(e.import_map(&map, spool.finish()?)?)).await?;
     Ok((StatusCode::CREATED, Json(convert::map_info_out(info))))
 }

@@ -292,10 +292,8 @@ const SPOOL_PREFIX: &str = ".placedb-import-";
 impl Engine {
     /// A new spool file for an upload, in the configured spool directory.
     pub fn spool(&self) -> Result<Spool> {
-        match &self.config.spool_dir {
-            Some(dir) => Spool::create(dir),
-            None => Spool::create(&std::env::temp_dir()),
-        }
+        let dir = self.config.spool_dir.clone().unwrap_or_else(std::env::temp_dir);
+        Spool::create(&dir, self.config.max_snapshot_bytes)
     }
 
     /// Removes spool files a crashed import left behind.
@@ -314,29 +312,55 @@ pub struct Spool {
     file: std::io::BufWriter<std::fs::File>,
     path: PathBuf,
     pub bytes: u64,
+    limit: Option<u64>,
 }
 
 impl Spool {
-    fn create(dir: &Path) -> Result<Spool> {
+    fn create(dir: &Path, limit: Option<u64>) -> Result<Spool> {
         static N: AtomicU64 = AtomicU64::new(0);
-        std::fs::create_dir_all(dir).map_err(|e| io("creating the import spool directory", e))?;
+        std::fs::create_dir_all(dir).map_err(|e| spool_io(dir, "creating the import spool directory", e))?;
         let n = N.fetch_add(1, Ordering::Relaxed);
         let path = dir.join(format!("{SPOOL_PREFIX}{}-{n}.snapshot", std::process::id()));
-        let file = std::fs::File::create(&path).map_err(|e| io("creating the import spool file", e))?;
-        Ok(Spool { file: std::io::BufWriter::with_capacity(CHUNK_BYTES, file), path, bytes: 0 })
+        let file = std::fs::File::create(&path).map_err(|e| spool_io(dir, "creating the import spool file", e))?;
+        Ok(Spool { file: std::io::BufWriter::with_capacity(CHUNK_BYTES, file), path, bytes: 0, limit })
     }
 
+    /// Appends an upload's next bytes; past `--max-snapshot-bytes`, or on a full disk,
+    /// RESOURCE_EXHAUSTED (the spool file goes when this is dropped).
     pub fn write(&mut self, data: &[u8]) -> Result<()> {
-        self.file.write_all(data).map_err(|e| io("spooling the snapshot", e))?;
-        self.bytes += data.len() as u64;
+        let total = self.bytes.saturating_add(data.len() as u64);
+        if let Some(limit) = self.limit.filter(|l| total > *l) {
+            return Err(Error::ResourceExhausted(format!(
+                "the snapshot is larger than max_snapshot_bytes ({limit} bytes); raise --max-snapshot-bytes"
+            )));
+        }
+        self.file.write_all(data).map_err(|e| self.io(e))?;
+        self.bytes = total;
         Ok(())
     }
 
     /// Flushes what was written; the path to import from.
     pub fn finish(&mut self) -> Result<&Path> {
-        self.file.flush().map_err(|e| io("spooling the snapshot", e))?;
+        self.file.flush().map_err(|e| self.io(e))?;
         Ok(&self.path)
     }
+
+    fn io(&self, e: std::io::Error) -> Error {
+        spool_io(self.path.parent().unwrap_or(Path::new(".")), "spooling the snapshot", e)
+    }
+}
+
+/// A spool I/O error: a full disk is the client's to act on (RESOURCE_EXHAUSTED naming
+/// the spool), anything else the operator's.
+fn spool_io(dir: &Path, what: &str, e: std::io::Error) -> Error {
+    let full = matches!(e.kind(), std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded);
+    if full {
+        return Error::ResourceExhausted(format!(
+            "{what}: the import spool {} has no space left for this snapshot; free space there or import a smaller one",
+            dir.display()
+        ));
+    }
+    io(what, e)
 }
 
 impl Drop for Spool {
