@@ -47,6 +47,8 @@ pub async fn serve(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
     let dir = config.data_dir.display().to_string();
+    // Counted on the wire, before a request is decoded (`placedb_proto::codec`).
+    placedb_proto::codec::set_batch_limits(config.limits.max_batch_places, config.limits.max_delete_ids);
     let engine = tokio::task::spawn_blocking({
         let config = config.clone();
         move || -> Result<Engine, engine::Error> {
