@@ -1,6 +1,7 @@
-//! `placedb-cli soak`: many clients at once for a long time, mixing gRPC adds, RANSAC
-//! queries, deletes and `Watch` streams with REST queries, listings and deletes, against
-//! one running server. It prints throughput, latency percentiles per operation, every
+//! `placedb-cli soak`: many clients at once for a long time, mixing gRPC adds (under
+//! idempotency keys), RANSAC queries, `near` queries, deletes and `Watch` streams with
+//! REST queries, listings and deletes, and `Localize` sessions adding to and querying an
+//! HNSW map that is churned (its oldest keyframes deleted), against one running server. It prints throughput, latency percentiles per operation, every
 //! error that is not the documented overload answer, and the server's resident memory
 //! over the run. It asserts nothing; the figures are the result.
 
@@ -19,8 +20,10 @@ pub struct SoakArgs {
     /// REST address of the same server (REST operations and /metrics).
     #[arg(long)]
     http: String,
-    /// Concurrent clients; client i plays role i mod 4: gRPC writer (adds, deletes),
-    /// gRPC RANSAC querier, REST operator (query, stats, listing, delete), Watch reader.
+    /// Concurrent clients; client i plays role i mod 8: gRPC writer (keyed adds, deletes),
+    /// gRPC RANSAC querier, REST operator (query, stats, listing, delete), Watch reader,
+    /// `near` querier (30 m), Localize session on the HNSW map (adds, deletes its oldest),
+    /// HNSW querier (ANN, half with `near`), plain gRPC writer.
     #[arg(long, default_value_t = 16)]
     clients: usize,
     #[arg(long, default_value_t = 600.0)]
@@ -175,6 +178,12 @@ pub async fn run(client: Client, a: SoakArgs) -> Result<()> {
     }
     bar.finish();
     let revisit = Arc::new(revisit);
+    let graph = format!("{}-graph", a.map);
+    client.create_map(&graph, graph_schema()).await.with_context(|| format!("create map {graph}"))?;
+    for start in (0..GRAPH_PRELOAD).step_by(1000) {
+        let batch = (start..start + 1000).map(|i| graph_place(&mut rng, "preload", i as i64)).collect();
+        client.add_places(&graph, batch).await?;
+    }
     let rss_start = server_gauge(&a.http, "placedb_process_resident_bytes").await?;
     println!(
         "soak: {} clients for {} s on {} preloaded places; server RSS {:.0} MiB",
@@ -189,6 +198,7 @@ pub async fn run(client: Client, a: SoakArgs) -> Result<()> {
     let mut tasks = Vec::new();
     for i in 0..a.clients {
         let (client, a, tallies, revisit) = (client.clone(), a.clone(), tallies.clone(), revisit.clone());
+        let graph = graph.clone();
         tasks.push(tokio::spawn(async move {
             let mut rng = StdRng::seed_from_u64(a.seed.wrapping_mul(1000).wrapping_add(i as u64));
             let robot = format!("soak-{i}");
@@ -196,8 +206,8 @@ pub async fn run(client: Client, a: SoakArgs) -> Result<()> {
             let mut stamp = 0i64;
             while Instant::now() < until {
                 let t = Instant::now();
-                match i % 4 {
-                    0 => {
+                match i % 8 {
+                    0 | 7 => {
                         if own.len() >= 64 && rng.random_bool(0.3) {
                             let ids: Vec<u64> = own.drain(..8).collect();
                             let r = grpc_outcome(client.delete_places(&a.map, ids).await).map(|_| ());
@@ -209,11 +219,20 @@ pub async fn run(client: Client, a: SoakArgs) -> Result<()> {
                                     place(&mut rng, &robot, stamp)
                                 })
                                 .collect();
-                            let r = grpc_outcome(client.add_places(&a.map, batch).await);
+                            let r = if i % 8 == 0 {
+                                grpc_outcome(client.add_places_idempotent(&a.map, batch).await)
+                            } else {
+                                grpc_outcome(client.add_places(&a.map, batch).await)
+                            };
                             if let Ok(resp) = &r {
                                 own.extend(&resp.ids);
                             }
-                            record(&tallies, "grpc add 8", t, r.map(|_| ()));
+                            record(
+                                &tallies,
+                                if i % 8 == 0 { "grpc add 8 (keyed)" } else { "grpc add 8" },
+                                t,
+                                r.map(|_| ()),
+                            );
                         }
                     }
                     1 => {
@@ -256,9 +275,38 @@ pub async fn run(client: Client, a: SoakArgs) -> Result<()> {
                             }
                         }
                     }
-                    _ => {
+                    3 => {
                         let r = watch_once(&client, &a.map, until, &tallies).await;
                         record(&tallies, "watch 200 events", t, r);
+                    }
+                    4 => {
+                        let req = pb::QueryRequest {
+                            map: a.map.clone(),
+                            global_descriptor: values(&mut rng, 256),
+                            k: 10,
+                            filter: Some(near(&mut rng, 30.0)),
+                            ..Default::default()
+                        };
+                        let r = grpc_outcome(client.query(req).await);
+                        record(&tallies, "grpc query near 30 m", t, r.map(|_| ()));
+                    }
+                    5 => {
+                        let r =
+                            localize_session(&client, &graph, &robot, &mut rng, &mut stamp, &mut own, until, &tallies)
+                                .await;
+                        record(&tallies, "localize session", t, r);
+                    }
+                    _ => {
+                        let filter = rng.random_bool(0.5).then(|| near(&mut rng, 100.0));
+                        let req = pb::QueryRequest {
+                            map: graph.clone(),
+                            global_descriptor: values(&mut rng, GRAPH_DIM),
+                            k: 10,
+                            filter,
+                            ..Default::default()
+                        };
+                        let r = grpc_outcome(client.query(req).await);
+                        record(&tallies, "grpc query hnsw", t, r.map(|_| ()));
                     }
                 }
             }
@@ -286,6 +334,88 @@ pub async fn run(client: Client, a: SoakArgs) -> Result<()> {
     let rss_end = server_gauge(&a.http, "placedb_process_resident_bytes").await?;
     let places = server_gauge(&a.http, "placedb_places").await.unwrap_or(f64::NAN);
     report(&tallies, started.elapsed(), &rss, rss_end, places);
+    Ok(())
+}
+
+/// Places preloaded into the HNSW map, and its dimension.
+const GRAPH_PRELOAD: usize = 20_000;
+const GRAPH_DIM: usize = 64;
+/// Keyframes a Localize robot keeps in the HNSW map; older ones are deleted (churn).
+const GRAPH_KEEP: usize = 512;
+
+fn graph_schema() -> pb::MapSchema {
+    let mut ch = placedb_client::channel("g", GRAPH_DIM as u32, pb::Metric::L2);
+    ch.index = Some(pb::Index { kind: pb::IndexKind::IndexHnsw as i32, ..Default::default() });
+    pb::MapSchema { channels: vec![ch], ..Default::default() }
+}
+
+fn graph_place(rng: &mut StdRng, robot: &str, stamp_ns: i64) -> pb::Place {
+    pb::Place {
+        robot_id: robot.to_string(),
+        stamp_ns,
+        pose: Some(pb::Pose {
+            x: rng.random_range(-500.0..500.0),
+            y: rng.random_range(-500.0..500.0),
+            qw: 1.0,
+            ..Default::default()
+        }),
+        global_descriptors: [("g".to_string(), pb::Vector { values: values(rng, GRAPH_DIM) })].into(),
+        ..Default::default()
+    }
+}
+
+fn near(rng: &mut StdRng, radius_m: f64) -> pb::Filter {
+    let center = pb::Pose {
+        x: rng.random_range(-500.0..500.0),
+        y: rng.random_range(-500.0..500.0),
+        qw: 1.0,
+        ..Default::default()
+    };
+    pb::Filter { near: Some(pb::Near { center: Some(center), radius_m }), ..Default::default() }
+}
+
+/// One `Localize` session of 100 keyframes (each queried, then added), then a delete of
+/// the robot's keyframes past the newest [`GRAPH_KEEP`]. A keyframe refused for overload
+/// counts as an overload answer; the session goes on.
+#[allow(clippy::too_many_arguments)]
+async fn localize_session(
+    client: &Client,
+    map: &str,
+    robot: &str,
+    rng: &mut StdRng,
+    stamp: &mut i64,
+    own: &mut std::collections::VecDeque<u64>,
+    until: Instant,
+    tallies: &Tallies,
+) -> Result<(), String> {
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::LocalizeRequest>(1);
+    let mut answers = grpc_outcome(client.localize(tokio_stream::wrappers::ReceiverStream::new(rx)).await)?;
+    for _ in 0..100 {
+        if Instant::now() >= until {
+            break;
+        }
+        *stamp += 100_000_000;
+        let query = pb::QueryRequest { map: map.to_string(), k: 5, ..Default::default() };
+        let kf = pb::LocalizeRequest { keyframe: Some(graph_place(rng, robot, *stamp)), query: Some(query), add: true };
+        let t = Instant::now();
+        tx.send(kf).await.map_err(|_| "the Localize stream closed".to_string())?;
+        let resp = answers.message().await.map_err(|s| format!("{:?}: {}", s.code(), s.message()))?;
+        let resp = resp.ok_or("the Localize stream ended")?;
+        match resp.refused {
+            Some(r) => record(tallies, "localize keyframe", t, Err(format!("RESOURCE_EXHAUSTED {}", r.message))),
+            None => {
+                own.push_back(resp.place_id);
+                record(tallies, "localize keyframe", t, Ok(()));
+            }
+        }
+    }
+    drop(tx);
+    if own.len() > GRAPH_KEEP {
+        let ids: Vec<u64> = own.drain(..own.len() - GRAPH_KEEP).collect();
+        let t = Instant::now();
+        let r = grpc_outcome(client.delete_places(map, ids).await).map(|_| ());
+        record(tallies, "grpc delete (hnsw churn)", t, r);
+    }
     Ok(())
 }
 

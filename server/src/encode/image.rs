@@ -18,20 +18,35 @@ pub const MAX_SIDE: u32 = 8192;
 /// What one decode may allocate.
 pub const MAX_DECODE_BYTES: u64 = 256 << 20;
 
-/// Decodes a PNG or JPEG (sniffed from its first bytes). `Err` says what is wrong in
-/// words a client can act on.
-pub fn decode(bytes: &[u8]) -> Result<Rgb, String> {
+/// A reader of a PNG or JPEG (sniffed from its first bytes); anything else is refused.
+fn reader(bytes: &[u8]) -> Result<image::ImageReader<Cursor<&[u8]>>, String> {
     if bytes.is_empty() {
         return Err("is empty".into());
     }
-    let mut reader = image::ImageReader::new(Cursor::new(bytes))
+    let reader = image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| format!("cannot be read: {e}"))?;
     match reader.format() {
-        Some(image::ImageFormat::Png | image::ImageFormat::Jpeg) => {}
-        Some(f) => return Err(format!("is {f:?}; send PNG or JPEG")),
-        None => return Err("is neither PNG nor JPEG (unrecognised first bytes)".into()),
+        Some(image::ImageFormat::Png | image::ImageFormat::Jpeg) => Ok(reader),
+        Some(f) => Err(format!("is {f:?}; send PNG or JPEG")),
+        None => Err("is neither PNG nor JPEG (unrecognised first bytes)".into()),
     }
+}
+
+/// Width and height from a PNG's or JPEG's header, decoding nothing; refuses what
+/// [`decode`] would (not PNG or JPEG, a side past [`MAX_SIDE`]).
+pub fn dimensions(bytes: &[u8]) -> Result<(u32, u32), String> {
+    let (w, h) = reader(bytes)?.into_dimensions().map_err(|e| format!("cannot be read: {e}"))?;
+    if w > MAX_SIDE || h > MAX_SIDE {
+        return Err(format!("is {w} × {h}; the largest side accepted is {MAX_SIDE}"));
+    }
+    Ok((w, h))
+}
+
+/// Decodes a PNG or JPEG (sniffed from its first bytes). `Err` says what is wrong in
+/// words a client can act on.
+pub fn decode(bytes: &[u8]) -> Result<Rgb, String> {
+    let mut reader = reader(bytes)?;
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_SIDE);
     limits.max_image_height = Some(MAX_SIDE);

@@ -65,6 +65,8 @@ pub struct Encoders {
     models: Mutex<HashMap<PathBuf, Arc<runtime::Model>>>,
     pool: rayon::ThreadPool,
     queued: AtomicUsize,
+    /// Pixels (from the images' headers) of the requests being encoded now.
+    pixels: AtomicU64,
     encoded: AtomicU64,
     encode_ns: AtomicU64,
 }
@@ -90,6 +92,7 @@ impl Encoders {
             models: Mutex::new(HashMap::new()),
             pool,
             queued: AtomicUsize::new(0),
+            pixels: AtomicU64::new(0),
             encoded: AtomicU64::new(0),
             encode_ns: AtomicU64::new(0),
         })
@@ -200,14 +203,26 @@ impl Encoders {
         wanted: &(dyn Fn(&crate::model::Encoder) -> bool + Sync),
     ) -> Result<Vec<Encoded>, EncodeError> {
         use rayon::prelude::*;
+        let pixels = request_pixels(jobs)?;
         let queued = self.queued.fetch_add(jobs.len(), Ordering::SeqCst);
         let _slots = Slots(&self.queued, jobs.len());
+        let in_flight = self.pixels.fetch_add(pixels, Ordering::SeqCst);
+        let _pixels = PixelSlots(&self.pixels, pixels);
         // A batch larger than the queue is taken when nothing else waits, else it could never run.
         if queued > 0 && queued + jobs.len() > self.config.max_queued {
             return Err(EncodeError::Busy(format!(
                 "{queued} images are being encoded and this request brings {} (the queue holds {}); retry with backoff, or send descriptors",
                 jobs.len(),
                 self.config.max_queued
+            )));
+        }
+        // Decoded pixels in total, whatever the core count: ~7 bytes each while decoding.
+        if in_flight > 0 && in_flight + pixels > MAX_PIXELS_IN_FLIGHT {
+            return Err(EncodeError::Busy(format!(
+                "images of {} megapixels are being encoded and this request brings {} (the server takes {} at once); retry with backoff",
+                in_flight / 1_000_000,
+                pixels / 1_000_000,
+                MAX_PIXELS_IN_FLIGHT / 1_000_000
             )));
         }
         self.pool
@@ -250,6 +265,43 @@ impl Encoders {
     }
 }
 
+/// Pixels one request's images may hold together (their headers' width × height):
+/// two 8192 × 4096 images, or ~200 VGA frames.
+pub const MAX_REQUEST_PIXELS: u64 = 64_000_000;
+/// Pixels of all requests being encoded at once (one request past it alone still runs).
+pub const MAX_PIXELS_IN_FLIGHT: u64 = 128_000_000;
+
+/// The request's pixels from each image's header (nothing decoded); refused naming the
+/// image that takes the request past [`MAX_REQUEST_PIXELS`].
+fn request_pixels(jobs: &[(String, &[u8])]) -> Result<u64, EncodeError> {
+    let mut total = 0u64;
+    for (field, bytes) in jobs {
+        let (w, h) = image::dimensions(bytes).map_err(|r| Invalid::new(field.as_str(), r))?;
+        total += u64::from(w) * u64::from(h);
+        if total > MAX_REQUEST_PIXELS {
+            return Err(Invalid::new(
+                field.as_str(),
+                format!(
+                    "brings the request's images to {:.1} megapixels; one request may hold {} (send fewer or smaller images per batch)",
+                    total as f64 / 1e6,
+                    MAX_REQUEST_PIXELS / 1_000_000
+                ),
+            )
+            .into());
+        }
+    }
+    Ok(total)
+}
+
+/// Gives reserved pixels back when the request is done, however it ends.
+struct PixelSlots<'a>(&'a AtomicU64, u64);
+
+impl Drop for PixelSlots<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(self.1, Ordering::SeqCst);
+    }
+}
+
 /// Gives queue slots back when the request is done, however it ends.
 struct Slots<'a>(&'a AtomicUsize, usize);
 
@@ -262,6 +314,47 @@ impl Drop for Slots<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A PNG that is only a header: `w × h` pixels by its IHDR, none of them there.
+    fn png_header(w: u32, h: u32) -> Vec<u8> {
+        fn crc32(bytes: &[u8]) -> u32 {
+            let mut c = !0u32;
+            for &b in bytes {
+                c ^= u32::from(b);
+                for _ in 0..8 {
+                    c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+                }
+            }
+            !c
+        }
+        let mut ihdr = b"IHDR".to_vec();
+        ihdr.extend_from_slice(&w.to_be_bytes());
+        ihdr.extend_from_slice(&h.to_be_bytes());
+        ihdr.extend_from_slice(&[8, 2, 0, 0, 0]); // 8-bit RGB
+        let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+        png.extend_from_slice(&13u32.to_be_bytes());
+        png.extend_from_slice(&ihdr);
+        png.extend_from_slice(&crc32(&ihdr).to_be_bytes());
+        png
+    }
+
+    #[test]
+    fn a_request_is_budgeted_by_its_images_headers() {
+        let (a, b) = (png_header(8000, 4001), png_header(8000, 4001));
+        let one = [("places[0].image".to_string(), a.as_slice())];
+        assert_eq!(request_pixels(&one).unwrap(), 32_008_000);
+        let two = [("places[0].image".to_string(), a.as_slice()), ("places[1].image".to_string(), b.as_slice())];
+        match request_pixels(&two) {
+            Err(EncodeError::Invalid(e)) => {
+                let text = e.to_string();
+                assert!(text.contains("places[1].image") && text.contains("64.0 megapixels"), "{text}")
+            }
+            r => panic!("two 32-megapixel images: {r:?}"),
+        }
+        let huge = png_header(9000, 10);
+        let e = request_pixels(&[("places[0].image".to_string(), huge.as_slice())]).unwrap_err();
+        assert!(e.to_string().contains("8192"), "{e}");
+    }
 
     #[test]
     fn model_names_stay_inside_the_directory() {
