@@ -161,6 +161,31 @@ impl LiveMap {
     pub fn upkeep(self: &Arc<Self>, threads: usize) {
         self.spatial_upkeep();
         self.ann_upkeep(threads);
+        self.compact_upkeep(threads);
+    }
+
+    /// Rebuilds a graph channel from its live rows once its dead rows pass the threshold
+    /// (`index/compact.rs`): cut under the read lock, built on a thread of its own,
+    /// installed under a brief write lock; then the rows added meanwhile get linked.
+    pub fn compact_upkeep(self: &Arc<Self>, threads: usize) {
+        for channel in 0..self.schema.channels.len() {
+            let Some(job) = self.read().indices[channel].compact_job() else { continue };
+            let live = self.clone();
+            let rebuild = move || {
+                let started = std::time::Instant::now();
+                let built = job.build(threads);
+                let old = live.write().indices[channel].install_compacted(built);
+                let freed = old.as_ref().map_or(0, |o| o.dead_rows());
+                drop(old); // a whole index: freed outside the lock
+                tracing::info!(map = %live.name, channel, dead_rows_freed = freed, elapsed_s = started.elapsed().as_secs_f64(), "graph rebuilt from its live rows");
+                live.ann_upkeep(threads);
+            };
+            let spawned = std::thread::Builder::new().name(format!("placedb-compact-{channel}")).spawn(rebuild);
+            if let Err(e) = spawned {
+                tracing::error!(map = %self.name, error = %e, "cannot start a graph rebuild; dead rows stay until the next try");
+                self.write().indices[channel].abandon_compaction();
+            }
+        }
     }
 
     /// Links the unlinked rows of every channel with a graph, on a thread of its own

@@ -4,8 +4,13 @@
 //! exactly by every ANN query, so a new place is found the moment its write returns.
 //!
 //! A removed row stays in the graph, marked dead: it still routes searches but is never
-//! returned, so deletes need no relinking. Its memory comes back when the index is next
-//! built from the store (at start-up).
+//! returned, so deletes need no relinking. Once dead rows pass a share of the index the
+//! live ones are rebuilt into a fresh index off the lock (`compact.rs`), which then takes
+//! the old one's place.
+//!
+//! Linking runs on one persistent pool (`placedb-graph-N`), so its threads and their
+//! visited tables live across batches. Its jobs take no engine lock, so a linking thread
+//! may hold the map's read guard while it waits for them (ARCHITECTURE.md, "Locks and pools").
 
 use super::hnsw::{Graph, Space};
 use super::{FlatIndex, Neighbor, TopK, DEAD};
@@ -15,7 +20,23 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 /// Nodes linked per batch of the job (one read-lock hold, tens of ms at 1M rows).
 const BATCH: usize = 128;
 
+/// The process's graph-linking threads, started on first use with `threads` workers
+/// (`None` if they could not start: the caller links on its own thread then). Its jobs
+/// only insert nodes (HNSW stripe locks, never an engine lock).
+fn link_pool(threads: usize) -> Option<&'static rayon::ThreadPool> {
+    static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
+    POOL.get_or_init(|| {
+        let built = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads.clamp(1, 64))
+            .thread_name(|i| format!("placedb-graph-{i}"))
+            .build();
+        built.map_err(|e| tracing::error!(error = %e, "cannot start graph-linking threads; linking on one")).ok()
+    })
+    .as_ref()
+}
+
 pub struct Ann {
+    pub(super) spec: IndexSpec,
     graph: Graph,
     /// Rows `0..linked` are in the graph; the rest is the tail.
     linked: AtomicUsize,
@@ -32,6 +53,7 @@ impl std::fmt::Debug for Ann {
 impl Ann {
     pub fn new(spec: &IndexSpec) -> Self {
         Ann {
+            spec: *spec,
             graph: Graph::new(spec.m as usize, spec.ef_construction as usize, 0x0070_6c61_6365_6462),
             linked: AtomicUsize::new(0),
             busy: AtomicBool::new(false),
@@ -40,6 +62,11 @@ impl Ann {
 
     pub fn bytes(&self) -> usize {
         self.graph.bytes()
+    }
+
+    /// Holds the link job exactly when `old` does (an index taking `old`'s place).
+    pub(super) fn take_claim_of(&self, old: &Ann) {
+        self.busy.store(old.busy.load(Ordering::Acquire), Ordering::Release);
     }
 }
 
@@ -71,27 +98,21 @@ impl FlatIndex {
             && a.busy.compare_exchange(false, true, Ordering::AcqRel, Ordering::Acquire).is_ok()
     }
 
-    /// Links the next batch of the tail on `threads` scoped threads; returns how many rows
-    /// it linked. Only the claimant calls it (so batches never overlap). Plain threads,
-    /// not rayon: a rayon worker waiting inside a parallel loop runs other pool jobs, and
-    /// one that needs the map's write lock would wait forever on the read lock held here.
+    /// Links the next batch of the tail on the link pool (`threads` workers, fixed by the
+    /// first call); returns how many rows it linked. Only the claimant calls it (so
+    /// batches never overlap).
     pub fn ann_step(&self, threads: usize) -> usize {
+        use rayon::prelude::*;
         let Some(a) = &self.ann else { return 0 };
         let from = a.linked.load(Ordering::Acquire);
         let to = (from + BATCH).min(self.ids.len());
         let space = Space { data: &self.data, dim: self.dim, metric: self.metric };
-        let next = AtomicUsize::new(from);
-        std::thread::scope(|sc| {
-            for _ in 0..threads.clamp(1, 64) {
-                sc.spawn(|| loop {
-                    let r = next.fetch_add(1, Ordering::Relaxed);
-                    if r >= to {
-                        break;
-                    }
-                    a.graph.insert(&space, r as u32);
-                });
-            }
-        });
+        let link = |r: usize| a.graph.insert(&space, r as u32);
+        match link_pool(threads) {
+            // One node per task: each insert is a whole graph search, far above rayon's overhead.
+            Some(pool) => pool.install(|| (from..to).into_par_iter().with_max_len(1).for_each(link)),
+            None => (from..to).for_each(link),
+        }
         a.linked.store(to, Ordering::Release);
         to - from
     }

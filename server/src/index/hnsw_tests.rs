@@ -200,3 +200,51 @@ fn the_byte_count_kept_as_links_change_matches_a_full_count() {
         + links * 4;
     assert_eq!(g.bytes(), want);
 }
+
+#[test]
+fn a_churned_graph_is_rebuilt_from_its_live_rows_with_the_changes_made_meanwhile() {
+    use crate::index::compact::COMPACT_MIN_DEAD;
+    let dim = 16;
+    let n = 12_000u64;
+    let data = clustered(n as usize + 400, dim, 40, 23);
+    let row = |i: u64| &data[i as usize * dim..(i as usize + 1) * dim];
+    let mut ix = hnsw_index(dim);
+    (0..n).for_each(|i| ix.insert(i + 1, row(i)));
+    link_all(&ix);
+    assert!(ix.compact_job().is_none(), "nothing dead yet");
+    // Retire the oldest 5 000 places: past the share and the minimum.
+    (1..=5_000).for_each(|id| assert!(ix.remove(id)));
+    assert!(ix.dead_rows() >= COMPACT_MIN_DEAD);
+    let job = ix.compact_job().expect("a rebuild is due");
+    assert!(ix.compact_job().is_none(), "one rebuild at a time");
+    // While it is built: adds, deletes, and a replaced place.
+    (n..n + 300).for_each(|i| ix.insert(i + 1, row(i)));
+    (5_001..=5_100).for_each(|id| assert!(ix.remove(id)));
+    ix.insert(6_000, row(n + 350));
+    let built = job.build(2);
+    let old = ix.install_compacted(built).expect("the job was in flight");
+    assert!(old.dead_rows() >= 5_100);
+    assert_eq!(ix.len(), (n - 5_100 + 300) as usize);
+    assert_eq!(ix.dead_rows(), 101, "only the places removed or replaced during the rebuild left dead rows");
+    let (linked, all) = ix.ann_coverage().unwrap();
+    assert_eq!((all - linked), 300 + 1, "rows changed meanwhile are the new tail");
+    link_all(&ix);
+    // Every live place is found at its own vector, the replaced one at its new one, and
+    // no retired place comes back.
+    for id in (5_101..=n + 300).step_by(97).chain([6_000]) {
+        let v = if id == 6_000 { row(n + 350) } else { row(id - 1) };
+        let got = ix.search_ann(v, 1, 64, None).unwrap();
+        assert_eq!(got[0].id, id, "place {id}");
+        assert!(got[0].distance.abs() < 1e-5);
+    }
+    let mut hits = 0;
+    for q in 0..50u64 {
+        let v = row(n + 300 + q);
+        let exact = ids(&ix.search(v, 10, &|_| true));
+        let ann = ids(&ix.search_ann(v, 10, 128, None).unwrap());
+        assert!(ann.iter().all(|id| *id > 5_100), "a retired place came back: {ann:?}");
+        hits += ann.iter().filter(|id| exact.contains(id)).count();
+    }
+    assert!(hits as f64 / 500.0 >= 0.9, "recall@10 of the rebuilt graph: {}", hits as f64 / 500.0);
+    assert!(ix.compact_job().is_none());
+}

@@ -8,6 +8,7 @@
 
 mod ann;
 pub mod codes;
+pub mod compact;
 pub mod half;
 pub mod hnsw;
 mod kernels;
@@ -123,6 +124,9 @@ pub struct FlatIndex {
     /// The HNSW graph over the rows (`ann.rs`), for a channel that asked for one. Its
     /// nodes are row numbers, so rows never move: a removed row stays, marked [`DEAD`].
     ann: Option<Ann>,
+    /// Ids changed since a rebuild of the live rows was cut (`compact.rs`); `None` when
+    /// none is in flight.
+    compacting: std::sync::Mutex<Option<Vec<u64>>>,
 }
 
 /// The id of a removed row in an index whose rows must not move (one with a graph).
@@ -200,7 +204,16 @@ impl FlatIndex {
     fn with_codes(dim: usize, metric: Metric, spec: &IndexSpec, kind: CodeKind) -> Self {
         let ann = (spec.kind == IndexKind::Hnsw).then(|| Ann::new(spec));
         let coded = if ann.is_some() { None } else { Coded::new(kind, dim) };
-        FlatIndex { dim, metric, ids: Vec::new(), data: Vec::new(), row_of: HashMap::new(), coded, ann }
+        FlatIndex {
+            dim,
+            metric,
+            ids: Vec::new(),
+            data: Vec::new(),
+            row_of: HashMap::new(),
+            coded,
+            ann,
+            compacting: std::sync::Mutex::new(None),
+        }
     }
 
     /// Places indexed.
@@ -220,6 +233,7 @@ impl FlatIndex {
             normalize(&mut row);
         }
         if self.ann.is_some() {
+            self.log_change(id);
             return self.append_stable(id, &row);
         }
         match self.row_of.get(&id) {
@@ -246,6 +260,7 @@ impl FlatIndex {
         let Some(r) = self.row_of.remove(&id) else { return false };
         if self.ann.is_some() {
             self.ids[r] = DEAD;
+            self.log_change(id);
             return true;
         }
         let last = self.ids.len() - 1;
