@@ -208,7 +208,8 @@ pub async fn run(client: Client, a: SoakArgs) -> Result<()> {
                 let t = Instant::now();
                 match i % 8 {
                     0 | 7 => {
-                        if own.len() >= 64 && rng.random_bool(0.3) {
+                        // As many deletes as adds on average: the map churns at a steady size.
+                        if own.len() >= 64 && rng.random_bool(0.5) {
                             let ids: Vec<u64> = own.drain(..8).collect();
                             let r = grpc_outcome(client.delete_places(&a.map, ids).await).map(|_| ());
                             record(&tallies, "grpc delete 8", t, r);
@@ -294,7 +295,10 @@ pub async fn run(client: Client, a: SoakArgs) -> Result<()> {
                         let r =
                             localize_session(&client, &graph, &robot, &mut rng, &mut stamp, &mut own, until, &tallies)
                                 .await;
-                        record(&tallies, "localize session", t, r);
+                        // Each keyframe is timed on its own; the session counts only if it fails.
+                        if r.is_err() {
+                            record(&tallies, "localize session", t, r);
+                        }
                     }
                     _ => {
                         let filter = rng.random_bool(0.5).then(|| near(&mut rng, 100.0));
@@ -448,19 +452,21 @@ fn report(tallies: &Tallies, elapsed: Duration, rss: &[f64], rss_end: f64, place
     let all = tallies.lock().unwrap_or_else(|e| e.into_inner());
     let secs = elapsed.as_secs_f64();
     println!(
-        "\n{:<26} {:>8} {:>8} {:>10} {:>10} {:>9} {:>7}",
-        "operation", "ok", "ops/s", "p50 ms", "p99 ms", "overload", "errors"
+        "\n{:<26} {:>8} {:>8} {:>10} {:>10} {:>10} {:>5} {:>9} {:>7}",
+        "operation", "ok", "ops/s", "p50 ms", "p99 ms", "max ms", ">5 s", "overload", "errors"
     );
     let (mut ok, mut overload, mut errors) = (0usize, 0u64, 0usize);
     for (op, t) in all.iter() {
         let mut l = t.latencies.clone();
         l.sort();
         println!(
-            "{op:<26} {:>8} {:>8.1} {:>10.2} {:>10.2} {:>9} {:>7}",
+            "{op:<26} {:>8} {:>8.1} {:>10.2} {:>10.2} {:>10.2} {:>5} {:>9} {:>7}",
             l.len(),
             l.len() as f64 / secs,
             percentile(&l, 0.5),
             percentile(&l, 0.99),
+            l.last().map_or(0.0, |d| d.as_secs_f64() * 1e3),
+            l.iter().filter(|d| d.as_secs() >= 5).count(),
             t.overload,
             t.errors.len()
         );

@@ -157,3 +157,31 @@ async fn a_keyed_batch_retried_on_the_other_node_is_stored_once() {
     let info = ca.get_map("m").await.unwrap();
     assert_eq!(info.place_count, 8, "{info:?}");
 }
+
+#[tokio::test]
+async fn open_localize_streams_are_capped_like_watch() {
+    let s = Server::start_with(&["--max-watch-streams", "1"]).await;
+    let c = s.client().await;
+    c.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
+    let (_tx, rx) = tokio::sync::mpsc::channel::<pb::LocalizeRequest>(1);
+    let _open = c.localize(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap();
+    let (_tx2, rx2) = tokio::sync::mpsc::channel::<pb::LocalizeRequest>(1);
+    let e = c.localize(tokio_stream::wrappers::ReceiverStream::new(rx2)).await.unwrap_err();
+    assert_eq!(e.code(), Some(Code::ResourceExhausted), "{e}");
+    assert!(e.to_string().contains("max_watch_streams"), "{e}");
+    drop(_open);
+    // The slot comes back when the stream closes (a bound on a hang, not a timing).
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let (_tx3, rx3) = tokio::sync::mpsc::channel::<pb::LocalizeRequest>(1);
+        match c.localize(tokio_stream::wrappers::ReceiverStream::new(rx3)).await {
+            Ok(_) => break,
+            Err(e) if e.code() == Some(Code::ResourceExhausted) && Instant::now() < deadline => {
+                tokio::time::sleep(Duration::from_millis(20)).await
+            }
+            Err(e) => panic!("{e}"),
+        }
+    }
+    let (_, metrics) = s.http("GET", "/metrics", None).await;
+    assert!(metrics.contains("placedb_localize_streams_open"), "{metrics}");
+}

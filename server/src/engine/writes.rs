@@ -237,7 +237,7 @@ impl Engine {
             time_ns,
         });
         let commit =
-            Commit { adds: &places, deletes: &[], events: &events, next_id, last_seq: seq, batch: batch.as_ref() };
+            Commit { adds: &places, deletes: &[], events: &events, next_id, last_seq: seq, batches: batch.as_slice() };
         self.store.stage(map, &commit).map_err(|e| self.stage_failed(e))?;
         {
             let mut st = live.write();
@@ -363,7 +363,7 @@ impl Engine {
         self.store
             .stage(
                 &live.name,
-                &Commit { adds: &[], deletes: &ids, events: &events, next_id, last_seq: seq, batch: None },
+                &Commit { adds: &[], deletes: &ids, events: &events, next_id, last_seq: seq, batches: &[] },
             )
             .map_err(|e| self.stage_failed(e))?;
         {

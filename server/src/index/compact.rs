@@ -49,7 +49,8 @@ impl FlatIndex {
             return None;
         }
         *log = Some(Vec::new());
-        let (mut ids, mut data) = (Vec::with_capacity(self.row_of.len()), Vec::with_capacity(self.row_of.len() * self.dim));
+        let (mut ids, mut data) =
+            (Vec::with_capacity(self.row_of.len()), Vec::with_capacity(self.row_of.len() * self.dim));
         for (r, &id) in self.ids.iter().enumerate() {
             if id != DEAD {
                 ids.push(id);

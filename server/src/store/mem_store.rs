@@ -95,7 +95,7 @@ impl Store for MemStore {
             for e in c.events {
                 m.events.insert(e.seq, e.clone());
             }
-            if let Some(b) = c.batch {
+            for b in c.batches {
                 m.batches.insert(b.key.clone(), b.clone());
             }
             m.map.next_id = c.next_id;
@@ -186,5 +186,8 @@ impl MapView for MemMap {
     }
     fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
         Ok(self.places.get(&id).map(|p| if with_local { p.clone() } else { without_local(p) }))
+    }
+    fn batches(&self) -> Result<Vec<BatchKey>> {
+        Ok(self.batches.values().cloned().collect())
     }
 }

@@ -112,6 +112,8 @@ pub trait MapView: Send {
     /// Every place, in id order; local features only when asked for.
     fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()>;
     fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>>;
+    /// Every idempotency key of the map.
+    fn batches(&self) -> Result<Vec<BatchKey>>;
 }
 
 /// One atomic change to a map: places to add (ids and seqs already assigned), ids to
@@ -123,8 +125,9 @@ pub struct Commit<'a> {
     pub events: &'a [Event],
     pub next_id: u64,
     pub last_seq: u64,
-    /// The idempotency key the batch came with, stored in the same transaction.
-    pub batch: Option<&'a BatchKey>,
+    /// Idempotency keys stored in the same transaction: the one an AddPlaces came with,
+    /// or those of an imported snapshot.
+    pub batches: &'a [BatchKey],
 }
 
 /// An AddPlaces batch sent with an idempotency key: what a retry with that key gets

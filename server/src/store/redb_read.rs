@@ -4,7 +4,7 @@
 use super::{be, corrupt, decode, Names, HEADERS};
 use crate::model::Place;
 use crate::store::records::{HeaderRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
-use crate::store::{MapView, Result, StoredMap, StoredRobot};
+use crate::store::{BatchKey, MapView, Result, StoredMap, StoredRobot};
 use redb::{ReadTransaction, ReadableTable};
 
 /// The map's catalog entry and counters as of `tx`.
@@ -18,6 +18,21 @@ pub(super) fn stored_map(tx: &ReadTransaction, name: &str, rec: &[u8]) -> Result
     let n = Names::of(name);
     let first_seq = tx.open_table(n.events()).map_err(be)?.first().map_err(be)?.map(|(k, _)| k.value());
     rec.into_stored(&header, first_seq).map_err(|r| corrupt(name, "catalog", r))
+}
+
+/// Every idempotency key of `map` as of `tx` (none in files of older versions).
+pub(super) fn batches_of(tx: &ReadTransaction, map: &str) -> Result<Vec<BatchKey>> {
+    let table = match tx.open_table(Names::of(map).batches()) {
+        Ok(t) => t,
+        Err(redb::TableError::TableDoesNotExist(_)) => return Ok(Vec::new()),
+        Err(e) => return Err(be(e)),
+    };
+    let mut out = Vec::new();
+    for kv in table.iter().map_err(be)? {
+        let (k, v) = kv.map_err(be)?;
+        out.push(BatchKey::decode(map, k.value(), v.value())?);
+    }
+    Ok(out)
 }
 
 pub(super) fn read_place(tx: &ReadTransaction, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
@@ -89,5 +104,8 @@ impl MapView for RedbView {
     }
     fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
         read_place(&self.tx, &self.map.name, id, with_local)
+    }
+    fn batches(&self) -> Result<Vec<BatchKey>> {
+        batches_of(&self.tx, &self.map.name)
     }
 }

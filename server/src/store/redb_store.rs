@@ -292,10 +292,13 @@ impl Store for RedbStore {
                 delta += 8 + rec.len() as i64;
                 events.insert(e.seq, rec.as_slice()).map_err(be)?;
             }
-            if let Some(b) = c.batch {
-                let rec = b.encode();
-                delta += (b.key.len() + rec.len()) as i64;
-                tx.open_table(n.batches()).map_err(be)?.insert(b.key.as_str(), rec.as_slice()).map_err(be)?;
+            if !c.batches.is_empty() {
+                let mut table = tx.open_table(n.batches()).map_err(be)?;
+                for b in c.batches {
+                    let rec = b.encode();
+                    delta += (b.key.len() + rec.len()) as i64;
+                    table.insert(b.key.as_str(), rec.as_slice()).map_err(be)?;
+                }
             }
             for &id in c.deletes {
                 if let Some(v) = places.remove(id).map_err(be)? {
@@ -359,19 +362,12 @@ impl Store for RedbStore {
     fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
         let gone = {
             let tx = self.read()?;
-            let table = match tx.open_table(Names::of(map).batches()) {
-                Ok(t) => t,
-                Err(redb::TableError::TableDoesNotExist(_)) => return Ok(0),
+            match tx.open_table(Names::of(map).batches()) {
+                Ok(t) if t.len().map_err(be)? as usize > keep => {}
+                Ok(_) | Err(redb::TableError::TableDoesNotExist(_)) => return Ok(0),
                 Err(e) => return Err(be(e)),
-            };
-            if (table.len().map_err(be)? as usize) <= keep {
-                return Ok(0);
             }
-            let mut keys = Vec::new();
-            for kv in table.iter().map_err(be)? {
-                let (k, v) = kv.map_err(be)?;
-                keys.push((BatchKey::decode(map, k.value(), v.value())?.time_ns, k.value().to_string()));
-            }
+            let keys = read::batches_of(&tx, map)?.into_iter().map(|b| (b.time_ns, b.key)).collect();
             super::batch_keys_to_drop(keys, older_than_ns, keep)
         };
         if gone.is_empty() {

@@ -117,6 +117,17 @@ impl SledStore {
         self.sizes.lock().unwrap_or_else(|e| e.into_inner()).contains_key(map)
     }
 
+    /// Every idempotency key of `map`.
+    fn batches_of(&self, map: &str) -> Result<Vec<BatchKey>> {
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(Vec::new()) };
+        let mut out = Vec::new();
+        for kv in tree.scan_prefix([BATCH]) {
+            let (k, v) = kv.map_err(backend)?;
+            out.push(BatchKey::decode(map, &String::from_utf8_lossy(&k[1..]), &v)?);
+        }
+        Ok(out)
+    }
+
     fn flush(&self) -> Result<()> {
         self.db.flush().map(|_| ()).map_err(backend)
     }
@@ -228,7 +239,7 @@ impl Store for SledStore {
         for e in c.events {
             put(&mut batch, &key(EVENT, e.seq), EventRecord::new(e).encode_to_vec());
         }
-        if let Some(b) = c.batch {
+        for b in c.batches {
             put(&mut batch, &batch_key(&b.key), b.encode());
         }
         for id in c.deletes {
@@ -277,12 +288,7 @@ impl Store for SledStore {
 
     fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(0) };
-        let mut keys = Vec::new();
-        for kv in tree.scan_prefix([BATCH]) {
-            let (k, v) = kv.map_err(backend)?;
-            let name = String::from_utf8_lossy(&k[1..]).into_owned();
-            keys.push((BatchKey::decode(map, &name, &v)?.time_ns, name));
-        }
+        let keys = self.batches_of(map)?.into_iter().map(|b| (b.time_ns, b.key)).collect();
         let gone = super::batch_keys_to_drop(keys, older_than_ns, keep);
         if !gone.is_empty() {
             let mut batch = sled::Batch::default();
@@ -394,6 +400,9 @@ struct SledView<'a> {
 impl MapView for SledView<'_> {
     fn map(&self) -> &StoredMap {
         &self.map
+    }
+    fn batches(&self) -> Result<Vec<BatchKey>> {
+        self.store.batches_of(&self.map.name)
     }
     fn robots(&self) -> Result<Vec<StoredRobot>> {
         self.store.robots(&self.map.name)

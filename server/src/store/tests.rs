@@ -142,7 +142,7 @@ fn add(s: &dyn Store, map: &str, places: &[Place], first_seq: u64, time_ns: i64)
         places.iter().enumerate().map(|(i, p)| ev(first_seq + i as u64, EventKind::Added, p.id, time_ns)).collect();
     let last = first_seq + places.len() as u64 - 1;
     let next_id = places.iter().map(|p| p.id + 1).max().unwrap();
-    s.commit(map, &Commit { adds: places, deletes: &[], events: &events, next_id, last_seq: last, batch: None })
+    s.commit(map, &Commit { adds: places, deletes: &[], events: &events, next_id, last_seq: last, batches: &[] })
         .unwrap();
     last
 }
@@ -182,7 +182,7 @@ pub fn staged_batches_share_one_sync(f: &dyn Fixture) {
         for id in 1..=5u64 {
             let e = [ev(id, EventKind::Added, id, 1)];
             let c =
-                Commit { adds: &[place(id, 2)], deletes: &[], events: &e, next_id: id + 1, last_seq: id, batch: None };
+                Commit { adds: &[place(id, 2)], deletes: &[], events: &e, next_id: id + 1, last_seq: id, batches: &[] };
             s.stage("m", &c).unwrap();
             assert!(s.get_place("m", id, true).unwrap().is_some(), "a staged batch is readable at once");
         }
@@ -203,7 +203,7 @@ pub fn deletes_remove_places_and_features(f: &dyn Fixture) {
     let e = [ev(4, EventKind::Deleted, 2, 1), ev(5, EventKind::Deleted, 99, 1)];
     s.commit(
         "m",
-        &Commit { adds: &[place(4, 3)], deletes: &[2, 99], events: &e, next_id: 5, last_seq: 5, batch: None },
+        &Commit { adds: &[place(4, 3)], deletes: &[2, 99], events: &e, next_id: 5, last_seq: 5, batches: &[] },
     )
     .unwrap();
     drop(s);
@@ -215,7 +215,7 @@ pub fn deletes_remove_places_and_features(f: &dyn Fixture) {
     assert_eq!(ids, vec![(1, 1), (3, 3), (4, 4)], "the key's id is the place's");
     // A place added again under a deleted id carries only its new features.
     let e = [ev(6, EventKind::Added, 2, 1)];
-    s.commit("m", &Commit { adds: &[place(2, 1)], deletes: &[], events: &e, next_id: 5, last_seq: 6, batch: None })
+    s.commit("m", &Commit { adds: &[place(2, 1)], deletes: &[], events: &e, next_id: 5, last_seq: 6, batches: &[] })
         .unwrap();
     assert_eq!(s.get_place("m", 2, true).unwrap().unwrap(), place(2, 1));
 }
@@ -225,7 +225,7 @@ pub fn events_in_seq_order_with_limits(f: &dyn Fixture) {
     s.create_map(&stored("m")).unwrap();
     add(&*s, "m", &[place(1, 1), place(2, 1), place(3, 1)], 1, 77);
     let e = [ev(4, EventKind::Deleted, 1, 78)];
-    s.commit("m", &Commit { adds: &[], deletes: &[1], events: &e, next_id: 4, last_seq: 4, batch: None }).unwrap();
+    s.commit("m", &Commit { adds: &[], deletes: &[1], events: &e, next_id: 4, last_seq: 4, batches: &[] }).unwrap();
     let all = s.events("m", 0, 100).unwrap();
     assert_eq!(all.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
     assert_eq!(all[3], ev(4, EventKind::Deleted, 1, 78), "kind, place, robot and time round-trip");
@@ -299,7 +299,7 @@ pub fn byte_count_follows_adds_and_deletes(f: &dyn Fixture) {
     let two = s.bytes_on_disk("m").unwrap();
     assert!(two >= empty + 2 * 4 * 128 * 100, "at least the descriptors: {empty} -> {two}");
     let e = [ev(3, EventKind::Deleted, 1, 1)];
-    s.commit("m", &Commit { adds: &[], deletes: &[1], events: &e, next_id: 3, last_seq: 3, batch: None }).unwrap();
+    s.commit("m", &Commit { adds: &[], deletes: &[1], events: &e, next_id: 3, last_seq: 3, batches: &[] }).unwrap();
     let one = s.bytes_on_disk("m").unwrap();
     assert!(one < two - 4 * 128 * 90, "a delete gives its bytes back: {two} -> {one}");
     drop(s);
@@ -334,7 +334,7 @@ pub fn views_read_one_moment(f: &dyn Fixture) {
         let e = [ev(3, EventKind::Deleted, 1, 1), ev(4, EventKind::Added, 3, 1)];
         s.commit(
             "m",
-            &Commit { adds: &[place(3, 1)], deletes: &[1], events: &e, next_id: 4, last_seq: 4, batch: None },
+            &Commit { adds: &[place(3, 1)], deletes: &[1], events: &e, next_id: 4, last_seq: 4, batches: &[] },
         )
         .unwrap();
     }
@@ -367,7 +367,7 @@ pub fn durable_writes_and_syncs_from_many_threads_finish(f: &dyn Fixture) {
                         events: &[],
                         next_id: id + 1,
                         last_seq: id,
-                        batch: None,
+                        batches: &[],
                     };
                     s.stage("m", &c).unwrap();
                     s.sync().unwrap();
@@ -410,7 +410,7 @@ pub fn batch_keys_are_stored_with_the_batch_and_trimmed(f: &dyn Fixture) {
                 events: &e,
                 next_id: id + 1,
                 last_seq: seq,
-                batch: Some(&b),
+                batches: std::slice::from_ref(&b),
             };
             s.stage("m", &c).unwrap();
             assert_eq!(s.batch("m", k).unwrap(), Some(b), "a staged key is found at once");

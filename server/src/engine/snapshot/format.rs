@@ -3,7 +3,8 @@
 //! ```text
 //! magic "PLACEDBS" | version u32 LE
 //! frame*            kind u8 | length u32 LE | prost message
-//!                   (one HEADER, then ROBOT frames, then PLACE frames in seq order)
+//!                   (one HEADER, with the map's idempotency keys, then ROBOT frames,
+//!                   then PLACE frames in seq order)
 //! trailer           0xFF | SHA-256 of every byte before the digest (32 bytes) | EOF
 //! ```
 //!
@@ -43,6 +44,25 @@ pub struct HeaderFrame {
     /// When the export was taken (server clock).
     #[prost(int64, tag = "6")]
     pub exported_ns: i64,
+    /// The map's idempotency keys, so a robot's retry after a restore is still
+    /// answered once (absent in files of older versions; they ignore it).
+    #[prost(message, repeated, tag = "7")]
+    pub batches: Vec<BatchFrame>,
+}
+
+/// One idempotency key (`store::BatchKey`).
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct BatchFrame {
+    #[prost(string, tag = "1")]
+    pub key: String,
+    #[prost(bytes = "vec", tag = "2")]
+    pub digest: Vec<u8>,
+    #[prost(uint64, repeated, tag = "3")]
+    pub ids: Vec<u64>,
+    #[prost(uint64, tag = "4")]
+    pub last_seq: u64,
+    #[prost(int64, tag = "5")]
+    pub time_ns: i64,
 }
 
 /// One place with all its parts.
@@ -331,6 +351,13 @@ mod tests {
                 robot_count: 1,
                 place_count: 1,
                 exported_ns: 12,
+                batches: vec![BatchFrame {
+                    key: "k".into(),
+                    digest: vec![1; 32],
+                    ids: vec![7],
+                    last_seq: 3,
+                    time_ns: 4,
+                }],
             }),
             Frame::Robot(RobotRecord { robot_id: "r".into(), secret_hash: vec![9; 32], created_ns: 5 }),
             Frame::Place(PlaceFrame {

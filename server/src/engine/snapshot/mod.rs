@@ -20,7 +20,7 @@ use super::{now_ns, Engine, Error, Result};
 use crate::model::{validate_map_name, Invalid, MapInfo};
 use crate::store::records::{LocalRecord, PlaceRecord, RobotRecord};
 use crate::store::{Commit, StoreError, StoredMap};
-use format::{FormatError, Frame, HeaderFrame, PlaceFrame, SnapshotReader, SnapshotWriter};
+use format::{BatchFrame, FormatError, Frame, HeaderFrame, PlaceFrame, SnapshotReader, SnapshotWriter};
 use std::collections::HashSet;
 use std::io::{BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -76,6 +76,13 @@ impl Engine {
         })?;
         order.sort_unstable();
         let robots = view.robots()?;
+        let batches = view.batches()?.into_iter().map(|b| BatchFrame {
+            key: b.key,
+            digest: b.digest.to_vec(),
+            ids: b.ids,
+            last_seq: b.last_seq,
+            time_ns: b.time_ns,
+        });
         let aborted = |e: std::io::Error| Error::FailedPrecondition(format!("the snapshot stream was closed: {e}"));
         let mut w = SnapshotWriter::new(out).map_err(aborted)?;
         w.write(&Frame::Header(HeaderFrame {
@@ -85,6 +92,7 @@ impl Engine {
             robot_count: robots.len() as u64,
             place_count: order.len() as u64,
             exported_ns: now_ns(),
+            batches: batches.collect(),
         }))
         .map_err(aborted)?;
         for r in robots {
@@ -181,7 +189,7 @@ impl Engine {
                 events: &[],
                 next_id: stored.next_id,
                 last_seq: stored.last_seq,
-                batch: None,
+                batches: &[],
             };
             self.store.commit(name, &c)?;
             let mut st = live.write();
@@ -242,7 +250,16 @@ impl Engine {
                 header.robot_count, header.place_count
             )));
         }
-        Ok(())
+        let keys = import_keys(&header.batches, stored.last_seq)?;
+        let c = Commit {
+            adds: &[],
+            deletes: &[],
+            events: &[],
+            next_id: stored.next_id,
+            last_seq: stored.last_seq,
+            batches: &keys,
+        };
+        Ok(self.store.commit(name, &c)?)
     }
 }
 
@@ -284,6 +301,32 @@ impl<F: FnMut(Vec<u8>) -> bool> Write for ChunkWriter<F> {
     fn flush(&mut self) -> std::io::Result<()> {
         self.ship()
     }
+}
+
+/// The snapshot's idempotency keys, checked as a client's would be.
+fn import_keys(frames: &[BatchFrame], last_seq: u64) -> Result<Vec<crate::store::BatchKey>> {
+    let mut seen = HashSet::new();
+    frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let field = || format!("file.batches[{i}]");
+            let digest: [u8; 32] =
+                f.digest.as_slice().try_into().map_err(|_| Invalid::new(field(), "digest is not 32 bytes"))?;
+            if super::batches::check_key(&f.key)?.is_none() || !seen.insert(f.key.as_str()) || f.last_seq > last_seq {
+                return Err(
+                    Invalid::new(field(), "an empty, repeated or over-long key, or a seq past the map's").into()
+                );
+            }
+            Ok(crate::store::BatchKey {
+                key: f.key.clone(),
+                digest,
+                ids: f.ids.clone(),
+                last_seq: f.last_seq,
+                time_ns: f.time_ns,
+            })
+        })
+        .collect()
 }
 
 /// Names of spool files start with this, so start-up can remove a crash's leftovers.

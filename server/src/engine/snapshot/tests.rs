@@ -115,3 +115,26 @@ impl SnapshotReaderFrames {
         std::iter::from_fn(|| r.next_frame().unwrap()).collect()
     }
 }
+
+#[test]
+fn idempotency_keys_travel_with_the_snapshot_through_every_backend() {
+    let src = engine(MemStore::new());
+    src.create_map("m", schema()).unwrap();
+    let batch: Vec<Place> = (1..=3).map(place).collect();
+    let first = src.add_places_keyed("m", batch.clone(), "rover-7").unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let sled = engine(SledStore::open(&dir.path().join("sled"), 1 << 20).unwrap());
+    import(&sled, "copy", &export(&src, "m")).unwrap();
+    let redb = engine(RedbStore::open(&dir.path().join("x.redb"), 1 << 20).unwrap());
+    import(&redb, "copy", &export(&sled, "copy")).unwrap();
+    for e in [&sled, &redb] {
+        // A robot retrying against the restored map is answered once, and a reused key
+        // is still told apart.
+        assert_eq!(e.add_places_keyed("copy", batch.clone(), "rover-7").unwrap(), first);
+        assert_eq!(e.get_map("copy").unwrap().place_count, 3);
+        assert!(matches!(
+            e.add_places_keyed("copy", batch[..1].to_vec(), "rover-7"),
+            Err(Error::FailedPrecondition(_))
+        ));
+    }
+}

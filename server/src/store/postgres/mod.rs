@@ -264,9 +264,9 @@ impl Store for PostgresStore {
                     &[&uid, &ev_seqs, &ev_times, &ev_recs],
                 )?;
             }
-            if let Some(b) = c.batch {
-                // Under the map row's lock, like the seq check: a key another node stored
-                // first is found by the engine's lookup after the Conflict catch-up.
+            // Under the map row's lock, like the seq check: a key another node stored
+            // first is found by the engine's lookup after the Conflict catch-up.
+            for b in c.batches {
                 s.execute(
                     "INSERT INTO batches (map_uid, key, time_ns, record) VALUES ($1, $2, $3, $4)",
                     &[&uid, &b.key, &b.time_ns, &b.encode()],

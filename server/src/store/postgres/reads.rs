@@ -6,7 +6,7 @@ use super::pool::{be, Conn, PgResult, Pool, Session};
 use super::sql_u64;
 use crate::model::Place;
 use crate::store::records::{LocalRecord, MapRecord, PlaceRecord, RobotRecord};
-use crate::store::{MapView, Result, StoreError, StoredMap, StoredRobot};
+use crate::store::{BatchKey, MapView, Result, StoreError, StoredMap, StoredRobot};
 use postgres::Row;
 use prost::Message;
 use std::cell::RefCell;
@@ -155,5 +155,15 @@ impl MapView for PostgresView<'_> {
     }
     fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
         self.with(|s| read_place(s, &self.map.name, id, with_local))
+    }
+    fn batches(&self) -> Result<Vec<BatchKey>> {
+        let name = &self.map.name;
+        self.with(|s| {
+            let rows = s.query(
+                "SELECT b.key, b.record FROM batches b JOIN maps m ON m.uid = b.map_uid WHERE m.name = $1",
+                &[name],
+            )?;
+            Ok(rows.iter().map(|r| BatchKey::decode(name, r.get::<_, &str>(0), r.get::<_, &[u8]>(1))).collect())
+        })
     }
 }
