@@ -332,9 +332,15 @@ mod tests {
         ihdr.extend_from_slice(&h.to_be_bytes());
         ihdr.extend_from_slice(&[8, 2, 0, 0, 0]); // 8-bit RGB
         let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
-        png.extend_from_slice(&13u32.to_be_bytes());
-        png.extend_from_slice(&ihdr);
-        png.extend_from_slice(&crc32(&ihdr).to_be_bytes());
+        let mut chunk = |body: &[u8]| {
+            png.extend_from_slice(&(body.len() as u32 - 4).to_be_bytes());
+            png.extend_from_slice(body);
+            png.extend_from_slice(&crc32(body).to_be_bytes());
+        };
+        chunk(&ihdr);
+        // The decoder reads the header up to the first image data.
+        chunk(b"IDAT");
+        chunk(b"IEND");
         png
     }
 
