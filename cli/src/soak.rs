@@ -100,12 +100,7 @@ fn place(rng: &mut StdRng, robot: &str, stamp_ns: i64) -> pb::Place {
         robot_id: robot.to_string(),
         session_id: "soak".into(),
         stamp_ns,
-        pose: Some(pb::Pose {
-            x: rng.random_range(-500.0..500.0),
-            y: rng.random_range(-500.0..500.0),
-            qw: 1.0,
-            ..Default::default()
-        }),
+        pose: Some(pose(rng)),
         global_descriptors: [("umf".to_string(), pb::Vector { values: values(rng, 256) })].into(),
         vision: Some(vision),
         lidar: Some(lidar),
@@ -357,25 +352,19 @@ fn graph_place(rng: &mut StdRng, robot: &str, stamp_ns: i64) -> pb::Place {
     pb::Place {
         robot_id: robot.to_string(),
         stamp_ns,
-        pose: Some(pb::Pose {
-            x: rng.random_range(-500.0..500.0),
-            y: rng.random_range(-500.0..500.0),
-            qw: 1.0,
-            ..Default::default()
-        }),
+        pose: Some(pose(rng)),
         global_descriptors: [("g".to_string(), pb::Vector { values: values(rng, GRAPH_DIM) })].into(),
         ..Default::default()
     }
 }
 
+/// A position in the 1 km square every soak place and `near` ball lies in.
+fn pose(rng: &mut StdRng) -> pb::Pose {
+    pb::Pose { x: rng.random_range(-500.0..500.0), y: rng.random_range(-500.0..500.0), qw: 1.0, ..Default::default() }
+}
+
 fn near(rng: &mut StdRng, radius_m: f64) -> pb::Filter {
-    let center = pb::Pose {
-        x: rng.random_range(-500.0..500.0),
-        y: rng.random_range(-500.0..500.0),
-        qw: 1.0,
-        ..Default::default()
-    };
-    pb::Filter { near: Some(pb::Near { center: Some(center), radius_m }), ..Default::default() }
+    pb::Filter { near: Some(pb::Near { center: Some(pose(rng)), radius_m }), ..Default::default() }
 }
 
 /// One `Localize` session of 100 keyframes (each queried, then added), then a delete of

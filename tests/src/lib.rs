@@ -215,8 +215,10 @@ pub fn random_vec(rng: &mut StdRng, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
 }
 
-/// A random place that fits [`schema`]`(dim, _)`.
+/// A random place that fits [`schema`]`(dim, _)`, stamped `stamp_ns` — at least 1, since
+/// the server stamps an unstamped (0) place with its receive time.
 pub fn random_place(rng: &mut StdRng, dim: usize, robot: &str, stamp_ns: i64) -> pb::Place {
+    let stamp_ns = stamp_ns.max(1);
     let nv = rng.random_range(0..6usize);
     let nl = rng.random_range(0..4usize);
     pb::Place {

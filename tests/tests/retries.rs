@@ -163,13 +163,14 @@ async fn open_localize_streams_are_capped_like_watch() {
     let s = Server::start_with(&["--max-watch-streams", "1"]).await;
     let c = s.client().await;
     c.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
-    let (_tx, rx) = tokio::sync::mpsc::channel::<pb::LocalizeRequest>(1);
-    let _open = c.localize(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::LocalizeRequest>(1);
+    let open = c.localize(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap();
     let (_tx2, rx2) = tokio::sync::mpsc::channel::<pb::LocalizeRequest>(1);
     let e = c.localize(tokio_stream::wrappers::ReceiverStream::new(rx2)).await.unwrap_err();
     assert_eq!(e.code(), Some(Code::ResourceExhausted), "{e}");
     assert!(e.to_string().contains("max_watch_streams"), "{e}");
-    drop(_open);
+    // The robot ends its session: no more keyframes, answers no longer read.
+    drop((tx, open));
     // The slot comes back when the stream closes (a bound on a hang, not a timing).
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {

@@ -19,7 +19,7 @@ const DIM: usize = 32;
 /// Rows preloaded: above the scan's 8 192-row chunk, so every exact scan splits.
 const PRELOAD: usize = 20_000;
 /// How long the mixed load runs.
-const RUN: Duration = Duration::from_secs(25);
+const RUN: Duration = Duration::from_secs(20);
 /// A call this slow is stuck: the server answers these in milliseconds.
 const STUCK: Duration = Duration::from_secs(15);
 

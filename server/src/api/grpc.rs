@@ -260,6 +260,9 @@ impl PlaceDb for GrpcApi {
                         let _ = tx.send(Err(shutting_down())).await;
                         break;
                     }
+                    // The client dropped its end of the answers: the slot goes back now,
+                    // not when its requests end.
+                    _ = tx.closed() => break,
                     msg = input.message() => match msg {
                         Ok(Some(m)) => m,
                         Ok(None) => break,

@@ -176,7 +176,8 @@ impl LiveMap {
                 let built = job.build(threads);
                 let old = live.write().indices[channel].install_compacted(built);
                 let freed = old.as_ref().map_or(0, |o| o.dead_rows());
-                drop(old); // a whole index: freed outside the lock
+                drop(old); // a whole index: freed outside the lock...
+                crate::heap::trim(); // ...and given back to the kernel now, not at the next housekeeping
                 tracing::info!(map = %live.name, channel, dead_rows_freed = freed, elapsed_s = started.elapsed().as_secs_f64(), "graph rebuilt from its live rows");
                 live.ann_upkeep(threads);
             };
