@@ -6,7 +6,8 @@ For each binary: start it on port 0 with a fresh data directory, load --n cluste
 places into an HNSW map (m 16, ef_construction 100), then --rounds times add --churn
 new places and delete the --churn oldest. After the load and after each round: wait
 until the graph has linked every row (the query plan says how many are unlinked), read
-the server's RSS from /metrics, and measure recall@10 of --queries queries (ef 64)
+the server's RSS and its index bytes (rows + graph, `placedb_vector_bytes`) from
+/metrics, and measure recall@10 of --queries queries (ef 64)
 against the exact scan of the same server (`exact: true`). Rows of dead places are kept
 by a graph until the index is rebuilt, so without reclaiming them RSS grows each round.
 
@@ -32,9 +33,10 @@ from placedb._proto import placedb_pb2_grpc as pb_grpc
 
 
 def start(binary: str, data: str) -> tuple[subprocess.Popen, str, str]:
+    # The server's log (graph rebuilds are logged at info) goes beside its data directory.
     p = subprocess.Popen(
         [binary, "serve", "--data-dir", data, "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        stdout=subprocess.PIPE, stderr=open(data + ".log", "w"), text=True,
     )  # fmt: skip
     assert p.stdout is not None
     grpc_addr = http_addr = None
@@ -52,9 +54,7 @@ def start(binary: str, data: str) -> tuple[subprocess.Popen, str, str]:
 
 
 def rss_mib(http_addr: str) -> float:
-    text = urllib.request.urlopen(f"http://{http_addr}/metrics", timeout=30).read().decode()
-    m = re.search(r"^placedb_process_resident_bytes (\S+)$", text, re.M)
-    return float(m.group(1)) / 2**20 if m else float("nan")
+    return gauge(http_addr, "placedb_process_resident_bytes") / 2**20
 
 
 def clustered(rng: np.random.Generator, centres: np.ndarray, n: int) -> np.ndarray:
@@ -73,12 +73,20 @@ def add(stub, x: np.ndarray, first_stamp: int) -> list[int]:
     return ids
 
 
-def settle(stub, q: np.ndarray, limit_s: float = 900) -> None:
-    """Until the plan reports no unlinked rows (a bound on a hang, not a timing)."""
+def gauge(http_addr: str, name: str) -> float:
+    text = urllib.request.urlopen(f"http://{http_addr}/metrics", timeout=30).read().decode()
+    m = re.search(rf"^{name} (\S+)$", text, re.M)
+    return float(m.group(1)) if m else 0.0
+
+
+def settle(stub, http_addr: str, q: np.ndarray, limit_s: float = 900) -> None:
+    """Until no graph rebuild runs and the plan reports no unlinked rows (a bound on a
+    hang, not a timing). Binaries without the rebuild gauge read as 0."""
     deadline = time.time() + limit_s
     while time.time() < deadline:
         plan = stub.Query(pb.QueryRequest(map="m", global_descriptor=q.tolist(), k=1), timeout=60).plan
-        if plan.startswith("ann:") and " + 0 unlinked" in plan:
+        rebuilding = gauge(http_addr, "placedb_graph_rebuilds_running")
+        if plan.startswith("ann:") and " + 0 unlinked" in plan and rebuilding == 0:
             return
         time.sleep(0.5)
     raise RuntimeError("the graph did not finish linking")
@@ -99,6 +107,7 @@ def run(binary: str, a: argparse.Namespace) -> None:
     qs = clustered(rng, centres, a.queries)
     with tempfile.TemporaryDirectory() as d:
         p, addr, http_addr = start(binary, d + "/data")
+        log = d + "/data.log"
         try:
             stub = pb_grpc.PlaceDbStub(grpc.insecure_channel(addr, options=[("grpc.max_send_message_length", 256 << 20)]))
             index = pb.Index(kind=pb.INDEX_HNSW, m=16, ef_construction=100)
@@ -106,10 +115,11 @@ def run(binary: str, a: argparse.Namespace) -> None:
             stub.CreateMap(pb.CreateMapRequest(name="m", schema=pb.MapSchema(channels=[ch])))
             t = time.time()
             ids = add(stub, clustered(rng, centres, a.n), 1)
-            settle(stub, qs[0])
+            settle(stub, http_addr, qs[0])
             print(f"{binary}: loaded {a.n} x {a.dim} in {time.time() - t:.0f} s", flush=True)
-            print(f"  round   places   RSS MiB   recall@10", flush=True)
-            print(f"  {0:5}  {len(ids):7}  {rss_mib(http_addr):8.0f}   {recall(stub, qs):.3f}", flush=True)
+            index_mib = lambda: gauge(http_addr, "placedb_vector_bytes") / 2**20  # noqa: E731
+            print("  round   places   RSS MiB   index MiB   recall@10", flush=True)
+            print(f"  {0:5}  {len(ids):7}  {rss_mib(http_addr):8.0f}   {index_mib():9.0f}   {recall(stub, qs):.3f}", flush=True)
             stamp = a.n + 1
             for r in range(1, a.rounds + 1):
                 ids.extend(add(stub, clustered(rng, centres, a.churn), stamp))
@@ -117,8 +127,11 @@ def run(binary: str, a: argparse.Namespace) -> None:
                 old, ids = ids[: a.churn], ids[a.churn :]
                 for s in range(0, len(old), 10_000):
                     stub.DeletePlaces(pb.DeletePlacesRequest(map="m", ids=old[s : s + 10_000]), timeout=600)
-                settle(stub, qs[0])
-                print(f"  {r:5}  {len(ids):7}  {rss_mib(http_addr):8.0f}   {recall(stub, qs):.3f}", flush=True)
+                settle(stub, http_addr, qs[0])
+                print(f"  {r:5}  {len(ids):7}  {rss_mib(http_addr):8.0f}   {index_mib():9.0f}   {recall(stub, qs):.3f}", flush=True)
+            with open(log) as f:
+                rebuilt = [line.strip()[-160:] for line in f if "graph rebuilt" in line]
+            print(f"  graph rebuilds: {len(rebuilt)}", *rebuilt, sep="\n    ", flush=True)
         finally:
             p.kill()
             p.wait()

@@ -271,6 +271,7 @@ impl Shared {
     pub fn render_metrics(&self) -> String {
         let mem = self.engine.memory_summary();
         let (images, encode_s) = self.engine.encoder_stats();
+        let rebuilds = self.engine.graph_rebuilds();
         let plans: Vec<(String, f64)> = self
             .engine
             .plan_counts()
@@ -295,6 +296,12 @@ impl Shared {
             ("placedb_requests_in_flight", "Requests being served now (max_concurrent_requests; a Localize keyframe counts while it runs).", self.gate.in_flight() as f64),
             ("placedb_watch_streams_open", "Watch and event streams open (max_watch_streams).", (self.max_watch_streams - self.watch_streams.available_permits()) as f64),
             ("placedb_localize_streams_open", "Localize streams open (max_watch_streams).", (self.max_watch_streams - self.localize_streams.available_permits()) as f64),
+            (
+                "placedb_graph_rebuilds_running",
+                "HNSW indices being rebuilt from their live rows (dead rows past 25 %).",
+                (rebuilds.0 - rebuilds.1) as f64,
+            ),
+            ("placedb_graph_rebuilds_total", "HNSW rebuilds from live rows finished since start.", rebuilds.1 as f64),
             ("placedb_exports_running", "Snapshot exports in progress, gRPC and REST.", (MAX_EXPORTS - self.export_streams.available_permits()) as f64),
             (
                 "placedb_requests_refused_overload",

@@ -6,11 +6,15 @@ use crate::index::FlatIndex;
 use crate::model::{MapInfo, MapSchema, Place, PlaceKey, Pose};
 use crate::store::{Event, StoredMap};
 use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
 use tokio::sync::broadcast;
 
 /// Live events buffered per map before a slow subscriber has to catch up from the log.
 const EVENT_CHANNEL: usize = 1024;
+
+/// Graph rebuilds (`compact_upkeep`) started and finished since start, for `/metrics`.
+pub(super) static GRAPH_REBUILDS: [AtomicU64; 2] = [AtomicU64::new(0), AtomicU64::new(0)];
 
 /// What queries and filters need of a place, kept in memory (no descriptors).
 #[derive(Clone, Debug)]
@@ -171,6 +175,7 @@ impl LiveMap {
         for channel in 0..self.schema.channels.len() {
             let Some(job) = self.read().indices[channel].compact_job() else { continue };
             let live = self.clone();
+            GRAPH_REBUILDS[0].fetch_add(1, Ordering::Relaxed);
             let rebuild = move || {
                 let started = std::time::Instant::now();
                 let built = job.build(threads);
@@ -179,12 +184,14 @@ impl LiveMap {
                 drop(old); // a whole index: freed outside the lock...
                 crate::heap::trim(); // ...and given back to the kernel now, not at the next housekeeping
                 tracing::info!(map = %live.name, channel, dead_rows_freed = freed, elapsed_s = started.elapsed().as_secs_f64(), "graph rebuilt from its live rows");
+                GRAPH_REBUILDS[1].fetch_add(1, Ordering::Relaxed);
                 live.ann_upkeep(threads);
             };
             let spawned = std::thread::Builder::new().name(format!("placedb-compact-{channel}")).spawn(rebuild);
             if let Err(e) = spawned {
                 tracing::error!(map = %self.name, error = %e, "cannot start a graph rebuild; dead rows stay until the next try");
                 self.write().indices[channel].abandon_compaction();
+                GRAPH_REBUILDS[1].fetch_add(1, Ordering::Relaxed);
             }
         }
     }

@@ -286,6 +286,12 @@ impl Engine {
     }
 
     /// Queries answered by each plan since start: (name, count).
+    /// Graph rebuilds from live rows (`index/compact.rs`): (started, finished) since start.
+    pub fn graph_rebuilds(&self) -> (u64, u64) {
+        let n = |i: usize| live::GRAPH_REBUILDS[i].load(std::sync::atomic::Ordering::Relaxed);
+        (n(0), n(1))
+    }
+
     pub fn plan_counts(&self) -> Vec<(&'static str, u64)> {
         let n = |i: usize| self.plans[i].load(std::sync::atomic::Ordering::Relaxed);
         reads::Plan::NAMES.iter().enumerate().map(|(i, name)| (*name, n(i))).collect()
