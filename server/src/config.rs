@@ -14,7 +14,7 @@ pub struct Config {
     pub http_addr: SocketAddr,
     /// Largest accepted request, gRPC message or HTTP body.
     pub max_request_bytes: usize,
-    /// Threads for scans and re-ranking, shared by all queries.
+    /// Threads of each query pool (scans; re-ranking) and of graph linking.
     pub query_threads: usize,
     /// Which backend holds the data: redb (default) or sled.
     pub store: crate::store::Backend,
@@ -178,7 +178,8 @@ pub struct Overrides {
     /// Largest accepted request in bytes (gRPC message or HTTP body) [default: 67108864].
     #[arg(long, env = "PLACEDB_MAX_REQUEST_BYTES")]
     pub max_request_bytes: Option<usize>,
-    /// Threads shared by all queries for scans and re-ranking [default: CPU count].
+    /// Threads of each query pool, one for exact scans and one for re-ranking, and of the
+    /// graph-linking pool [default: CPU count].
     #[arg(long, env = "PLACEDB_QUERY_THREADS")]
     pub query_threads: Option<usize>,
     /// Storage backend: `redb` (default; bounded memory), `sled` (for data directories

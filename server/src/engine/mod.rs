@@ -102,7 +102,7 @@ pub type Result<T> = std::result::Result<T, Error>;
 #[derive(Clone, Debug)]
 pub struct EngineConfig {
     pub limits: Limits,
-    /// Threads for scans and re-ranking; bounds how much CPU queries take together.
+    /// Threads of each query pool (scans; re-ranking) and of graph linking; bounds the CPU queries take.
     pub query_threads: usize,
     /// `Localize` skips the robot's own places this recent unless the query says otherwise.
     pub exclude_recent_window_ns: i64,
