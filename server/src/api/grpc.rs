@@ -88,6 +88,9 @@ type SnapshotStream = Pin<Box<dyn Stream<Item = Result<pb::SnapshotChunk, Status
 /// A snapshot file as it is produced, chunk by chunk (shared with the REST face).
 pub(super) type Chunks = Pin<Box<dyn Stream<Item = Result<Vec<u8>, ApiError>> + Send>>;
 
+/// Longest a `Localize` answer waits for a client that is not reading.
+const LOCALIZE_SEND_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
+
 /// How every open stream ends once shutdown has started.
 pub fn shutting_down() -> Status {
     Status::unavailable(
@@ -280,7 +283,8 @@ impl PlaceDb for GrpcApi {
                         message: shared.gate.message(),
                     };
                     let skipped = pb::LocalizeResponse { refused: Some(refused), ..Default::default() };
-                    if tx.send(Ok(skipped)).await.is_err() {
+                    let sent = tokio::time::timeout(LOCALIZE_SEND_TIMEOUT, tx.send(Ok(skipped))).await;
+                    if !matches!(sent, Ok(Ok(()))) {
                         break;
                     }
                     continue;
@@ -296,7 +300,10 @@ impl PlaceDb for GrpcApi {
                     .map_err(Status::from);
                 drop(permit);
                 let failed = answer.is_err();
-                if tx.send(answer).await.is_err() || failed {
+                // A client that stops reading its answers loses the stream (and its slot)
+                // after LOCALIZE_SEND_TIMEOUT, rather than holding it for good.
+                let sent = tokio::time::timeout(LOCALIZE_SEND_TIMEOUT, tx.send(answer)).await;
+                if !matches!(sent, Ok(Ok(()))) || failed {
                     break;
                 }
             }

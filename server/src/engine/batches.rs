@@ -8,9 +8,13 @@
 //! that its write forces on this node. A digest of the batch as sent tells a true retry
 //! from another batch reusing the key.
 
+use super::live::LiveMap;
 use super::{now_ns, Engine, Result};
 use crate::model::{Invalid, LocalFeatures, Place};
+use crate::store::BatchKey;
 use sha2::{Digest, Sha256};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 /// Longest key accepted, in bytes.
 pub const MAX_KEY_BYTES: usize = 128;
@@ -23,6 +27,9 @@ pub const KEEP_AGE_NS: i64 = 24 * 3600 * 1_000_000_000;
 pub fn check_key(key: &str) -> std::result::Result<Option<&str>, Invalid> {
     if key.is_empty() {
         return Ok(None);
+    }
+    if key.chars().any(char::is_control) {
+        return Err(Invalid::new("idempotency_key", "holds a control character; use printable text"));
     }
     if key.len() > MAX_KEY_BYTES {
         return Err(Invalid::new("idempotency_key", format!("is {} bytes, the limit is {MAX_KEY_BYTES}", key.len())));
@@ -94,20 +101,48 @@ impl Engine {
         }
     }
 
-    /// The answer a batch stored under `key` gave, made durable first (the original's
-    /// sync may be the failure the client is retrying after); refused if the key came
-    /// with another batch.
-    pub(super) fn replay_batch(&self, map: &str, key: &str, digest: &[u8; 32]) -> Result<Option<super::Added>> {
-        let Some(found) = self.store.batch(map, key)? else { return Ok(None) };
+    /// The answer the batch stored under a key gave (`found`), once it is as durable,
+    /// indexed and applied here as an answer to the original would be: synced (the
+    /// original's sync may be the failure the client retries after), its places out of
+    /// `reserved`, and on a shared store this node caught up to it. Refused if the key
+    /// came with another batch. Called with no engine lock held.
+    pub(super) fn replay_batch(&self, live: &Arc<LiveMap>, found: BatchKey, digest: &[u8; 32]) -> Result<super::Added> {
         if found.digest != *digest {
             return Err(super::Error::FailedPrecondition(format!(
-                "idempotency_key {key:?} was used for a different batch on map {map:?}; use a fresh key per batch"
+                "idempotency_key {:?} was used for a different batch on map {:?}; use a fresh key per batch",
+                found.key, live.name
             )));
         }
-        self.store.sync()?;
-        Ok(Some(super::Added { ids: found.ids, last_seq: found.last_seq }))
+        self.store.sync().map_err(super::Error::outcome_unknown)?;
+        if self.store.shared() {
+            self.wait_applied(live, found.last_seq)?;
+        }
+        // The original indexes its places right after its own sync: wait for that (a
+        // bound on a stuck original, not a timing).
+        let deadline = Instant::now() + INDEX_WAIT;
+        loop {
+            let indexed = !found.ids.iter().any(|id| live.read().reserved.contains(id));
+            if indexed {
+                let mut st = live.write();
+                if st.last_seq >= found.last_seq {
+                    // Durable: the sync above covers every stage before it.
+                    st.durable_seq = st.durable_seq.max(found.last_seq);
+                }
+                break;
+            }
+            if Instant::now() >= deadline {
+                return Err(super::Error::outcome_unknown(crate::store::StoreError::Unavailable(
+                    "the batch under this key is still being written".into(),
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        Ok(super::Added { ids: found.ids, last_seq: found.last_seq })
     }
 }
+
+/// Longest a retry waits for its original to index the batch.
+const INDEX_WAIT: Duration = Duration::from_secs(30);
 
 #[cfg(test)]
 mod tests {
@@ -138,5 +173,7 @@ mod tests {
         assert!(check_key(&"x".repeat(MAX_KEY_BYTES)).is_ok());
         let e = check_key(&"x".repeat(MAX_KEY_BYTES + 1)).unwrap_err();
         assert!(e.to_string().contains("idempotency_key"), "{e}");
+        // PostgreSQL's TEXT cannot hold NUL: refused alike on every backend.
+        assert!(check_key("a\u{0}b").is_err());
     }
 }

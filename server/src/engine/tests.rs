@@ -215,6 +215,9 @@ fn a_keyed_batch_is_stored_once_and_a_reused_key_is_refused() {
     let retried = engine.add_places_keyed("m", batch.clone(), "k1").unwrap();
     assert_eq!(engine.get_map("m").unwrap().place_count, 2, "the retry added nothing");
     assert_eq!(retried.ids.len(), 2);
+    // The retry's answer is as good as the original's would have been: durable, so a
+    // read-your-writes query (`min_seq`) at its seq is answered.
+    assert!(engine.durable_seq("m").unwrap() >= retried.last_seq);
     assert_eq!(engine.add_places_keyed("m", batch.clone(), "k1").unwrap(), retried, "and again");
     let other = vec![place(0)];
     match engine.add_places_keyed("m", other.clone(), "k1") {

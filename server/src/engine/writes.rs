@@ -112,9 +112,15 @@ impl Engine {
             return Err(Invalid::new("places", "the batch is empty").into());
         }
         if let Some((k, digest)) = &keyed {
-            // Before the encoders run: a retry of an image batch costs no inference.
-            if let Some(done) = self.replay_batch(map, k, digest)? {
-                return Ok(done);
+            // Before the encoders run: a retry of an image batch costs no inference. Looked
+            // up under the writer lock, so an original that has staged has also counted
+            // its stage for the sync that makes the answer durable.
+            let found = {
+                let _writer = live.lock_writer();
+                self.store.batch(map, k)?
+            };
+            if let Some(found) = found {
+                return self.replay_batch(&live, found, digest);
             }
         }
         self.encode_places(&live.schema, "places", &mut places)?;
@@ -175,8 +181,9 @@ impl Engine {
         let writer = live.lock_writer();
         if let Some((k, digest)) = keyed {
             // Again under the writer lock: a retry racing its original finds it staged.
-            if let Some(done) = self.replay_batch(map, k, digest)? {
-                return Ok(done);
+            if let Some(found) = self.store.batch(map, k)? {
+                drop(writer); // the answer's sync runs outside it, like every sync
+                return self.replay_batch(live, found, digest);
             }
         }
         let (mut next_id, mut seq) = {

@@ -344,11 +344,14 @@ impl Store for PostgresStore {
         // The newest `keep` stay: a row goes if it sorts below the keep-th newest (by time,
         // then key; none when there are fewer) and is older than the cutoff.
         let offset = keep.saturating_sub(1).min(i64::MAX as usize) as i64;
+        // The keep-th newest is found once (a CTE, not a subquery per row).
         let n = self.pool.run(Mode::Write, |s| {
             s.execute(
-                "DELETE FROM batches b USING maps m WHERE m.uid = b.map_uid AND m.name = $1 AND b.time_ns < $2 \
-                 AND (b.time_ns, b.key) < (SELECT time_ns, key FROM batches WHERE map_uid = m.uid \
-                 ORDER BY time_ns DESC, key DESC OFFSET $3 LIMIT 1)",
+                "WITH m AS (SELECT uid FROM maps WHERE name = $1), \
+                 edge AS (SELECT b.time_ns, b.key FROM batches b, m WHERE b.map_uid = m.uid \
+                          ORDER BY b.time_ns DESC, b.key DESC OFFSET $3 LIMIT 1) \
+                 DELETE FROM batches b USING m, edge WHERE b.map_uid = m.uid AND b.time_ns < $2 \
+                 AND (b.time_ns, b.key) < (edge.time_ns, edge.key)",
                 &[&map, &older_than_ns, &offset],
             )
         })?;
