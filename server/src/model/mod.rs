@@ -3,12 +3,14 @@
 //! own on-disk records.
 
 mod index;
+mod limits;
 mod resolved;
 mod validate;
 
 pub use index::{IndexKind, IndexSpec};
+pub use limits::Limits;
 pub use resolved::{Resolved, Tuning};
-pub use validate::{validate_map_name, Invalid, Limits};
+pub use validate::{validate_map_name, Invalid};
 
 use std::collections::BTreeMap;
 

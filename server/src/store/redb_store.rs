@@ -1,10 +1,11 @@
 //! The redb backend, the default. One file, `placedb.redb`, in the data directory.
 //!
 //! Layout: table `catalog` maps a map name to its `MapRecord`, `headers` a map name to
-//! its `HeaderRecord` (counters, byte count). Each map has four tables of its own:
+//! its `HeaderRecord` (counters, byte count). Each map has five tables of its own (`redb_tables.rs`):
 //! `places/<map>` id → `PlaceRecord` (metadata and globals: all start-up reads),
 //! `local/<map>` (id, chunk) → a slice of the `LocalRecord`, `events/<map>` seq →
-//! `EventRecord`, `robots/<map>` robot id → `RobotRecord`. A transaction spans tables,
+//! `EventRecord`, `robots/<map>` robot id → `RobotRecord`, `batches/<map>` idempotency key →
+//! `BatchKey`. A transaction spans tables,
 //! so creating or deleting a map, and every commit, is atomic.
 //!
 //! Local features are cut into chunks because redb gives a value bigger than a page a
@@ -18,63 +19,14 @@ use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRec
 use super::{BatchKey, Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use prost::Message;
-use redb::{
-    Durability, ReadTransaction, ReadableDatabase, ReadableTable, ReadableTableMetadata, TableDefinition,
-    WriteTransaction,
-};
+use redb::{Durability, ReadTransaction, ReadableDatabase, ReadableTable, ReadableTableMetadata, WriteTransaction};
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
-const CATALOG: TableDefinition<&str, &[u8]> = TableDefinition::new("catalog");
-const HEADERS: TableDefinition<&str, &[u8]> = TableDefinition::new("headers");
-
-/// Bytes of a local-feature chunk: a 16 KiB leaf (a power-of-two run of four pages)
-/// minus redb's ~84 B of leaf overhead. Measured on 3 000 × 184 KB records: 1.03 ×
-/// the payload allocated, against 1.43 × for whole values and 1.07 × for 64 KiB chunks;
-/// chunks under 8 KiB are as tight but twice the entries and slower.
-pub const LOCAL_CHUNK: usize = 16_300;
-
-type Places<'a> = TableDefinition<'a, u64, &'static [u8]>;
-type Locals<'a> = TableDefinition<'a, (u64, u32), &'static [u8]>;
-type Robots<'a> = TableDefinition<'a, &'static str, &'static [u8]>;
-
-/// The names of one map's tables.
-struct Names {
-    places: String,
-    local: String,
-    events: String,
-    robots: String,
-    batches: String,
-}
-
-impl Names {
-    fn of(map: &str) -> Self {
-        Names {
-            places: format!("places/{map}"),
-            local: format!("local/{map}"),
-            events: format!("events/{map}"),
-            robots: format!("robots/{map}"),
-            batches: format!("batches/{map}"),
-        }
-    }
-    fn places(&self) -> Places<'_> {
-        TableDefinition::new(&self.places)
-    }
-    fn local(&self) -> Locals<'_> {
-        TableDefinition::new(&self.local)
-    }
-    fn events(&self) -> Places<'_> {
-        TableDefinition::new(&self.events)
-    }
-    fn robots(&self) -> Robots<'_> {
-        TableDefinition::new(&self.robots)
-    }
-    /// Idempotency key → [`BatchKey::encode`]; missing in data directories of older versions.
-    fn batches(&self) -> Robots<'_> {
-        TableDefinition::new(&self.batches)
-    }
-}
+#[path = "redb_tables.rs"]
+mod tables;
+use tables::{Names, CATALOG, HEADERS, LOCAL_CHUNK};
 
 pub struct RedbStore {
     db: redb::Database,

@@ -1,0 +1,53 @@
+//! The redb backend's tables: the two shared ones and each map's own, by name.
+
+use redb::TableDefinition;
+
+pub(super) const CATALOG: TableDefinition<&str, &[u8]> = TableDefinition::new("catalog");
+pub(super) const HEADERS: TableDefinition<&str, &[u8]> = TableDefinition::new("headers");
+
+/// Bytes of a local-feature chunk: a 16 KiB leaf (a power-of-two run of four pages)
+/// minus redb's ~84 B of leaf overhead. Measured on 3 000 × 184 KB records: 1.03 ×
+/// the payload allocated, against 1.43 × for whole values and 1.07 × for 64 KiB chunks;
+/// chunks under 8 KiB are as tight but twice the entries and slower.
+pub(crate) const LOCAL_CHUNK: usize = 16_300;
+
+type Places<'a> = TableDefinition<'a, u64, &'static [u8]>;
+type Locals<'a> = TableDefinition<'a, (u64, u32), &'static [u8]>;
+type Robots<'a> = TableDefinition<'a, &'static str, &'static [u8]>;
+
+/// The names of one map's tables.
+pub(super) struct Names {
+    places: String,
+    local: String,
+    events: String,
+    robots: String,
+    batches: String,
+}
+
+impl Names {
+    pub(super) fn of(map: &str) -> Self {
+        Names {
+            places: format!("places/{map}"),
+            local: format!("local/{map}"),
+            events: format!("events/{map}"),
+            robots: format!("robots/{map}"),
+            batches: format!("batches/{map}"),
+        }
+    }
+    pub(super) fn places(&self) -> Places<'_> {
+        TableDefinition::new(&self.places)
+    }
+    pub(super) fn local(&self) -> Locals<'_> {
+        TableDefinition::new(&self.local)
+    }
+    pub(super) fn events(&self) -> Places<'_> {
+        TableDefinition::new(&self.events)
+    }
+    pub(super) fn robots(&self) -> Robots<'_> {
+        TableDefinition::new(&self.robots)
+    }
+    /// Idempotency key → [`BatchKey::encode`]; missing in data directories of older versions.
+    pub(super) fn batches(&self) -> Robots<'_> {
+        TableDefinition::new(&self.batches)
+    }
+}
