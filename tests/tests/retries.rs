@@ -107,7 +107,13 @@ async fn an_overloaded_server_skips_a_localize_keyframe_and_keeps_the_stream() {
         s.http
     );
     tokio::io::AsyncWriteExt::write_all(&mut hold, head.as_bytes()).await.unwrap();
+    // Keyframes start once the upload holds the permit (a keyframe running as its head
+    // arrived would get it refused instead); /metrics never needs a permit.
     let deadline = Instant::now() + Duration::from_secs(20);
+    while !s.http("GET", "/metrics", None).await.1.lines().any(|l| l == "placedb_requests_in_flight 1") {
+        assert!(Instant::now() < deadline, "the upload never took the permit");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
     let refused = loop {
         tx.send(keyframe(&mut rng)).await.unwrap();
         let r = answers.next().await.unwrap().expect("the stream goes on");
@@ -169,6 +175,8 @@ async fn open_localize_streams_are_capped_like_watch() {
     let e = c.localize(tokio_stream::wrappers::ReceiverStream::new(rx2)).await.unwrap_err();
     assert_eq!(e.code(), Some(Code::ResourceExhausted), "{e}");
     assert!(e.to_string().contains("max_watch_streams"), "{e}");
+    let (_, metrics) = s.http("GET", "/metrics", None).await;
+    assert!(metrics.lines().any(|l| l == "placedb_localize_streams_open 1"), "{metrics}");
     // The robot ends its session: no more keyframes, answers no longer read.
     drop((tx, open));
     // The slot comes back when the stream closes (a bound on a hang, not a timing).
@@ -183,6 +191,4 @@ async fn open_localize_streams_are_capped_like_watch() {
             Err(e) => panic!("{e}"),
         }
     }
-    let (_, metrics) = s.http("GET", "/metrics", None).await;
-    assert!(metrics.contains("placedb_localize_streams_open"), "{metrics}");
 }

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import re
-import subprocess
 import tempfile
 import time
 import urllib.request
@@ -30,27 +29,7 @@ import numpy as np
 
 from placedb._proto import placedb_pb2 as pb
 from placedb._proto import placedb_pb2_grpc as pb_grpc
-
-
-def start(binary: str, data: str) -> tuple[subprocess.Popen, str, str]:
-    # The server's log (graph rebuilds are logged at info) goes beside its data directory.
-    p = subprocess.Popen(
-        [binary, "serve", "--data-dir", data, "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"],
-        stdout=subprocess.PIPE, stderr=open(data + ".log", "w"), text=True,
-    )  # fmt: skip
-    assert p.stdout is not None
-    grpc_addr = http_addr = None
-    deadline = time.time() + 120
-    while time.time() < deadline and not (grpc_addr and http_addr):
-        line = p.stdout.readline()
-        if line.startswith("grpc listening on "):
-            grpc_addr = line.split()[-1]
-        elif line.startswith("http listening on "):
-            http_addr = line.split()[-1]
-    if not (grpc_addr and http_addr):
-        p.kill()
-        raise RuntimeError(f"{binary} did not start")
-    return p, grpc_addr, http_addr
+from serve import start
 
 
 def rss_mib(http_addr: str) -> float:

@@ -19,15 +19,14 @@ does not depend on timing, so this may run beside other work.
 from __future__ import annotations
 
 import argparse
-import subprocess
 import tempfile
-import time
 
 import grpc
 import numpy as np
 
 from placedb._proto import placedb_pb2 as pb
 from placedb._proto import placedb_pb2_grpc as pb_grpc
+from serve import start
 
 
 def status_kib(pid: int, field: str) -> int:
@@ -36,21 +35,6 @@ def status_kib(pid: int, field: str) -> int:
             if line.startswith(field + ":"):
                 return int(line.split()[1])
     raise RuntimeError(f"no {field} for {pid}")
-
-
-def start(binary: str, data: str) -> tuple[subprocess.Popen, str]:
-    p = subprocess.Popen(
-        [binary, "serve", "--data-dir", data, "--grpc-addr", "127.0.0.1:0", "--http-addr", "127.0.0.1:0"],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-    )  # fmt: skip
-    assert p.stdout is not None
-    deadline = time.time() + 60
-    while time.time() < deadline:
-        line = p.stdout.readline()
-        if line.startswith("grpc listening on "):
-            return p, line.split()[-1]
-    p.kill()
-    raise RuntimeError(f"{binary} did not start")
 
 
 def request(case: str) -> tuple[int, pb.AddPlacesRequest]:
@@ -66,7 +50,7 @@ def run(binary: str, case: str) -> str:
     dim, req = request(case)
     wire = req.ByteSize()
     with tempfile.TemporaryDirectory() as d:
-        p, addr = start(binary, d + "/data")
+        p, addr, _ = start(binary, d + "/data")
         try:
             ch = grpc.insecure_channel(addr, options=[("grpc.max_send_message_length", 256 << 20)])
             stub = pb_grpc.PlaceDbStub(ch)

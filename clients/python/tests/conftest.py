@@ -28,12 +28,17 @@ REPO = Path(__file__).resolve().parents[3]
 START_TIMEOUT_S = 60.0
 
 
-def binary() -> Path:
-    env = os.environ.get("PLACEDB_BIN")
-    path = Path(env) if env else REPO / "target" / "debug" / "placedb"
+def built(env: str, name: str, package: str) -> Path:
+    """``$env``, else ``target/debug/NAME``; fails the test, saying how to build it, if missing."""
+    value = os.environ.get(env)
+    path = Path(value) if value else REPO / "target" / "debug" / name
     if not path.exists():
-        pytest.fail(f"{path} is missing: run `cargo build -p placedb-server` (or set PLACEDB_BIN)")
+        pytest.fail(f"{path} is missing: run `cargo build -p {package}` (or set {env})")
     return path
+
+
+def binary() -> Path:
+    return built("PLACEDB_BIN", "placedb", "placedb-server")
 
 
 class Server:

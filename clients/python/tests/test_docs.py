@@ -48,7 +48,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
 import pytest
-from conftest import REPO, Server
+from conftest import REPO, Server, built
 
 import placedb
 
@@ -317,11 +317,7 @@ def test_python_example(block: Block, fresh_server: Server) -> None:
 
 
 def _cli_binary() -> Path:
-    env = os.environ.get("PLACEDB_CLI")
-    path = Path(env) if env else REPO / "target" / "debug" / "placedb-cli"
-    if not path.exists():
-        pytest.fail(f"{path} is missing: run `cargo build -p placedb-cli` (or set PLACEDB_CLI)")
-    return path
+    return built("PLACEDB_CLI", "placedb-cli", "placedb-cli")
 
 
 def _substitute(script: str, old: str, new: str, label: str) -> str:

@@ -164,8 +164,6 @@ impl PlaceDb for GrpcApi {
             who.require_writer(&req.map, &p.robot_id, &format!("places[{i}].robot_id")).map_err(ApiError::from)?;
         }
         self.call("AddPlaces", move |e| {
-            // Before the conversion, which would copy every place once more.
-            e.config().limits.check_batch("places", req.places.len()).map_err(crate::engine::Error::from)?;
             let places = req.places.into_iter().map(convert::place).collect();
             let added = e.add_places_keyed(&req.map, places, &req.idempotency_key)?;
             Ok(pb::AddPlacesResponse { ids: added.ids, last_seq: added.last_seq })
