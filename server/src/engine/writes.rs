@@ -111,10 +111,12 @@ impl Engine {
         if places.is_empty() {
             return Err(Invalid::new("places", "the batch is empty").into());
         }
-        if let Some((k, digest)) = &keyed {
-            // Before the encoders run: a retry of an image batch costs no inference. Looked
-            // up under the writer lock, so an original that has staged has also counted
-            // its stage for the sync that makes the answer durable.
+        let images = places.iter().any(|p| !p.image.is_empty());
+        if let Some((k, digest)) = keyed.as_ref().filter(|_| images) {
+            // Before the encoders run: a retry of an image batch costs no inference (other
+            // batches are looked up once, before staging). Looked up under the writer
+            // lock, so an original that has staged has also counted its stage for the
+            // sync that makes the answer durable.
             let found = {
                 let _writer = live.lock_writer();
                 self.store.batch(map, k)?
