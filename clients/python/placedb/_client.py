@@ -323,24 +323,7 @@ class Client:
             f = t.features_in(value, mod)
             if f is not None:
                 getattr(req, mod).CopyFrom(f)
-        flt = pb.Filter(
-            robots=list(robots or ()),
-            exclude_robots=list(exclude_robots or ()),
-            sessions=list(sessions or ()),
-            stamp_min_ns=int(stamp_min_ns),
-            stamp_max_ns=int(stamp_max_ns),
-        )
-        if near is not None:
-            try:
-                center, radius = near
-            except (TypeError, ValueError):
-                raise Error("INVALID_ARGUMENT", "filter.near: expected ((x, y, z), radius_m)") from None
-            flt.near.center.CopyFrom(t.pose_in(center, "filter.near.center") or pb.Pose())
-            flt.near.radius_m = float(radius)
-        if exclude_recent is not None:
-            robot, window_ns = exclude_recent
-            flt.exclude_recent.robot_id = robot
-            flt.exclude_recent.window_ns = int(window_ns)
+        flt = t.filter_in(robots, exclude_robots, sessions, near, stamp_min_ns, stamp_max_ns, exclude_recent)
         if flt.ByteSize():
             req.filter.CopyFrom(flt)
         for name, value in options.items():

@@ -405,3 +405,34 @@ def map_info_out(m: pb.MapInfo) -> MapInfo:
         channel_encoders={c.name: c.encoder for c in m.schema.channels if c.encoder},
         indexes={c.name: index_out(c.index) for c in m.schema.channels},
     )
+
+
+def filter_in(
+    robots: Optional[Sequence[str]],
+    exclude_robots: Optional[Sequence[str]],
+    sessions: Optional[Sequence[str]],
+    near: Optional[Tuple[PoseLike, float]],
+    stamp_min_ns: int,
+    stamp_max_ns: int,
+    exclude_recent: Optional[Tuple[str, int]],
+) -> pb.Filter:
+    """A query's filter from ``Client.query``'s keywords (empty when none is set)."""
+    flt = pb.Filter(
+        robots=list(robots or ()),
+        exclude_robots=list(exclude_robots or ()),
+        sessions=list(sessions or ()),
+        stamp_min_ns=int(stamp_min_ns),
+        stamp_max_ns=int(stamp_max_ns),
+    )
+    if near is not None:
+        try:
+            center, radius = near
+        except (TypeError, ValueError):
+            raise Error("INVALID_ARGUMENT", "filter.near: expected ((x, y, z), radius_m)") from None
+        flt.near.center.CopyFrom(pose_in(center, "filter.near.center") or pb.Pose())
+        flt.near.radius_m = float(radius)
+    if exclude_recent is not None:
+        robot, window_ns = exclude_recent
+        flt.exclude_recent.robot_id = robot
+        flt.exclude_recent.window_ns = int(window_ns)
+    return flt
