@@ -2,6 +2,7 @@
 //! port 0 and a temporary data directory, reads the bound addresses from its stdout, and
 //! offers the real client plus a minimal HTTP/1.1 client for the REST routes.
 
+pub mod history;
 pub mod pg;
 pub mod torture;
 
@@ -115,6 +116,11 @@ impl Server {
         let (status, v) = self.http_as(admin, "POST", &format!("/v1/maps/{map}/robots"), Some(&body)).await;
         assert_eq!(status, 201, "register {robot} on {map}: {v}");
         v["token"].as_str().expect("token in the answer").to_string()
+    }
+
+    /// The server's process id (for SIGSTOP / SIGCONT).
+    pub fn pid(&self) -> u32 {
+        self.child.id().expect("running server has a pid")
     }
 
     /// `kill -9`: no chance to flush or clean up.

@@ -232,6 +232,7 @@ impl PlaceDb for GrpcApi {
             .await?;
         let (tx, out) = tokio::sync::mpsc::channel(WATCH_BUFFER_EVENTS);
         let out = Budgeted { rx: out };
+        let req = pb::WatchRequest { uid: sub.uid, ..req };
         let w = Watcher { shared: self.shared.clone(), req, tx, budget: Arc::new(Semaphore::new(WATCH_BUFFER_BYTES)) };
         tokio::spawn(async move {
             let _slot = slot;
@@ -246,6 +247,8 @@ impl PlaceDb for GrpcApi {
         &self,
         req: Request<Streaming<pb::LocalizeRequest>>,
     ) -> Result<Response<Self::LocalizeStream>, Status> {
+        // Subscribed before the token is checked, as `Watch` does.
+        let revocations = self.shared.engine.revocations();
         let auth = self.auth(&req).await?;
         let n = self.shared.max_watch_streams;
         let slot = Shared::stream_slot(&self.shared.localize_streams, "Localize streams", "max_watch_streams", n)?;
@@ -254,11 +257,18 @@ impl PlaceDb for GrpcApi {
         let shared = self.shared.clone();
         tokio::spawn(async move {
             let _slot = slot;
+            // A revocation on any node ends the stream at once, even between keyframes.
+            let revoked = super::watch::revoked(&shared, &auth, revocations);
+            tokio::pin!(revoked);
             loop {
                 let msg = tokio::select! {
                     biased;
                     _ = shared.shutting_down() => {
                         let _ = tx.send(Err(shutting_down())).await;
+                        break;
+                    }
+                    status = &mut revoked => {
+                        let _ = tokio::time::timeout(LOCALIZE_SEND_TIMEOUT, tx.send(Err(status))).await;
                         break;
                     }
                     // The client dropped its end of the answers: the slot goes back now,

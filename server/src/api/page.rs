@@ -90,7 +90,7 @@ async fn events(
         })
         .await?;
     let (tx, rx) = tokio::sync::mpsc::channel(EVENTS_BUFFER);
-    let req = pb::WatchRequest { map, after_seq, omit_local_features: true, robots: vec![], uid: 0 };
+    let req = pb::WatchRequest { map, after_seq, omit_local_features: true, robots: vec![], uid: sub.uid };
     let w = Watcher { shared: s.clone(), req, tx, budget: Arc::new(Semaphore::new(WATCH_BUFFER_BYTES)) };
     tokio::spawn(async move {
         let _slot = slot;

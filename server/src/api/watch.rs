@@ -86,8 +86,10 @@ impl Watcher {
         loop {
             // Catch up from the log to `target`.
             while next < target {
-                let map = req.map.clone();
-                let batch = match shared.call("grpc", "Watch.replay", move |e| Ok(e.replay(&map, next, 256)?)).await {
+                let (map, uid) = (req.map.clone(), req.uid);
+                // Of the subscribed incarnation only (a map created again refuses it).
+                let replay = move |e: &crate::engine::Engine| Ok(e.resume(&map, next, uid, 256)?);
+                let batch = match shared.call("grpc", "Watch.replay", replay).await {
                     Ok(b) => b,
                     Err(err) => return Some(err.into()),
                 };
@@ -133,7 +135,7 @@ impl Watcher {
         if !req.robots.is_empty() && !req.robots.contains(&ev.robot_id) {
             return Ok(());
         }
-        let (map, with_local) = (req.map.clone(), !req.omit_local_features);
+        let (map, uid, with_local) = (req.map.clone(), req.uid, !req.omit_local_features);
         let seq = ev.seq;
         let kind = match ev.kind {
             crate::model::EventKind::Added => pb::EventKind::EventAdded,
@@ -141,7 +143,7 @@ impl Watcher {
         };
         let place = self
             .shared
-            .call("grpc", "Watch.event", move |e| Ok(e.event_place(&map, &ev, with_local)?))
+            .call("grpc", "Watch.event", move |e| Ok(e.event_place(&map, uid, &ev, with_local)?))
             .await
             .map_err(|e| Some(e.into()))?;
         let msg = pb::MapEvent { seq, kind: kind as i32, place: Some(convert::place_out(place)) };
@@ -153,7 +155,11 @@ impl Watcher {
 
 /// Resolves with the status to end a stream with once the caller's token no longer
 /// stands; never for the admin or with auth off.
-async fn revoked(shared: &Shared, auth: &StreamAuth, mut revocations: tokio::sync::watch::Receiver<u64>) -> Status {
+pub(super) async fn revoked(
+    shared: &Shared,
+    auth: &StreamAuth,
+    mut revocations: tokio::sync::watch::Receiver<u64>,
+) -> Status {
     if auth.secret_hash.is_none() {
         return std::future::pending().await;
     }

@@ -93,7 +93,7 @@ impl Engine {
     pub fn trim_batch_keys(&self) {
         let cutoff = now_ns().saturating_sub(KEEP_AGE_NS);
         for live in self.live_maps() {
-            match self.store.trim_batches(&live.name, cutoff, KEEP_KEYS) {
+            match self.store.trim_batches(live.at(), cutoff, KEEP_KEYS) {
                 Ok(0) => {}
                 Ok(n) => tracing::debug!(map = live.name, dropped = n, "idempotency keys past retention dropped"),
                 Err(e) => tracing::warn!(map = live.name, error = %e, "idempotency key retention failed; will retry"),
@@ -115,7 +115,7 @@ impl Engine {
         }
         self.store.sync().map_err(super::Error::outcome_unknown)?;
         if self.store.shared() {
-            self.wait_applied(live, found.last_seq)?;
+            self.wait_applied(live, found.last_seq, None)?;
         }
         // The original indexes its places right after its own sync: wait for that (a
         // bound on a stuck original, not a timing).

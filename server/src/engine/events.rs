@@ -5,7 +5,7 @@
 use super::live::LiveMap;
 use super::{now_ns, Engine, Error, Result};
 use crate::model::{EventKind, Place};
-use crate::store::Event;
+use crate::store::{Event, MapRef};
 use tokio::sync::broadcast;
 
 /// A live-event receiver and the map's durable seq at the moment of subscribing: every
@@ -13,6 +13,8 @@ use tokio::sync::broadcast;
 pub struct Subscription {
     pub events: broadcast::Receiver<Event>,
     pub durable_seq: u64,
+    /// The incarnation subscribed to: the stream reads the log and places of this one only.
+    pub uid: u64,
 }
 
 /// How much of each map's event log is kept.
@@ -35,7 +37,7 @@ impl Engine {
         let live = self.map(map)?;
         let events = live.events.subscribe();
         let durable_seq = live.read().durable_seq;
-        Ok(Subscription { events, durable_seq })
+        Ok(Subscription { events, durable_seq, uid: live.uid })
     }
 
     /// The highest seq of the map known to be on disk.
@@ -74,7 +76,7 @@ impl Engine {
                 first - 1
             )));
         }
-        Ok(self.store.events(&live.name, after_seq, limit)?)
+        Ok(self.store.events(live.at(), after_seq, limit)?)
     }
 
     /// The place an event is about: the stored place for an addition if it is still the
@@ -82,9 +84,9 @@ impl Engine {
     /// checked by seq: an id deleted and added again holds a newer place (a later seq),
     /// which must not be passed off as the old event's — that one is "added, since
     /// deleted".
-    pub fn event_place(&self, map: &str, e: &Event, with_local: bool) -> Result<Place> {
+    pub fn event_place(&self, map: &str, uid: u64, e: &Event, with_local: bool) -> Result<Place> {
         if e.kind == EventKind::Added {
-            if let Some(p) = self.store.get_place(map, e.place_id, with_local)? {
+            if let Some(p) = self.store.get_place(MapRef { name: map, uid }, e.place_id, with_local)? {
                 if p.seq == e.seq {
                     return Ok(p);
                 }
@@ -124,7 +126,7 @@ impl Engine {
         // Saturating: a huge `--retain-days` must mean "keep all", not wrap into the future.
         let max_age_ns = i64::try_from(r.max_age_s).unwrap_or(i64::MAX).saturating_mul(1_000_000_000);
         let older_than = if r.max_age_s > 0 { now_ns().saturating_sub(max_age_ns) } else { 0 };
-        let first = self.store.trim_events(&live.name, keep_from_count, older_than)?;
+        let first = self.store.trim_events(live.at(), keep_from_count, older_than)?;
         live.write().first_seq = first;
         Ok(())
     }

@@ -2,18 +2,28 @@
 //! the others' changes from the maps' event logs, woken by the store's notifications and
 //! reading by seq, so a lost notification only delays a change (the next wake-up, at most
 //! a second later, reads it). Maps created, deleted or created again elsewhere are picked
-//! up from the catalog. Applied changes are published like local ones, so `Watch` on any
-//! node streams every node's changes in seq order.
+//! up from the catalog, and robots registered or revoked elsewhere from each map's robot
+//! generation. Applied changes are published like local ones, so `Watch` on any node
+//! streams every node's changes in seq order.
+//!
+//! A backlog is applied a page at a time, the page's places read in one query, and the
+//! map's writer lock is taken per page only: a local writer waits for at most one page
+//! (its own stage then meets `Conflict` until this node has caught up, and it helps
+//! apply the rest page by page, as the follower does).
 
 use super::live::LiveMap;
-use super::{load_map, Engine, Result};
-use crate::model::EventKind;
+use super::{check_stored, load_map, Engine, Error, Result};
+use crate::model::{EventKind, Place};
 use std::collections::HashMap;
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-/// Events read per round trip while catching up.
+/// Events read per round trip while catching up (and per hold of the writer lock).
 const PAGE: usize = 1024;
+/// How long a `min_seq` read waits for this node to apply a write made on another,
+/// when the request names no deadline of its own.
+pub(super) const MIN_SEQ_WAIT: Duration = Duration::from_secs(5);
 
 impl Engine {
     /// Whether other nodes may write the same store (see [`Engine::follow`]).
@@ -22,16 +32,21 @@ impl Engine {
     }
 
     /// Brings this node up to the store: maps new elsewhere loaded, maps gone elsewhere
-    /// dropped, and every other node's changes applied in seq order. Returns how many
-    /// changes it applied.
+    /// dropped, robot changes made elsewhere announced to open streams, and every other
+    /// node's changes applied in seq order. Returns how many changes it applied.
     pub fn catch_up(&self) -> Result<u64> {
         let heads: HashMap<String, crate::store::StoredMap> =
             self.store.heads()?.into_iter().map(|m| (m.name.clone(), m)).collect();
         for live in self.live_maps() {
             match heads.get(&live.name) {
                 Some(h) if h.uid == live.uid => {}
-                // Deleted (or deleted and created again) by another node.
+                // Deleted (or deleted and created again) by another node, or created here
+                // after `heads` was read: only an incarnation the store no longer holds
+                // is dropped (checked now, after the catalog entry was made).
                 _ => {
+                    if self.store.view(live.at())?.is_some() {
+                        continue;
+                    }
                     live.write().deleted = true;
                     let mut maps = self.catalog_mut();
                     if maps.get(&live.name).is_some_and(|m| Arc::ptr_eq(m, &live)) {
@@ -44,10 +59,17 @@ impl Engine {
         for (name, head) in heads {
             let known = self.catalog().get(&name).cloned();
             match known {
-                Some(live) if head.last_seq > live.read().last_seq => {
-                    let _writer = live.lock_writer();
-                    applied += self.apply_remote(&live, head.next_id)?;
+                Some(live) if live.uid == head.uid => {
+                    if live.robots_gen.swap(head.robots_gen, Ordering::SeqCst) != head.robots_gen {
+                        // A robot registered or revoked on another node: open robot
+                        // streams re-read their robot now.
+                        super::robots::announce_revocation();
+                    }
+                    if head.last_seq > live.read().last_seq {
+                        applied += self.apply_remote(&live, head.next_id)?;
+                    }
                 }
+                // Another incarnation: the old one is dropped above once the store confirms.
                 Some(_) => {}
                 None => {
                     let live = Arc::new(load_map(&*self.store, &self.config, head)?);
@@ -59,62 +81,58 @@ impl Engine {
         Ok(applied)
     }
 
-    /// Returns once `live` has applied `seq`: at once if it has, after a catch-up from
-    /// the shared store otherwise (an acknowledged write on any node is there).
-    pub(super) fn wait_applied(&self, live: &Arc<LiveMap>, seq: u64) -> Result<()> {
-        if live.read().durable_seq >= seq {
-            return Ok(());
-        }
-        if self.store.shared() {
-            self.catch_up_map(live)?;
-        }
+    /// Returns once `live` has applied `seq`: at once if it has; if the store holds it
+    /// (an acknowledged write on another node), once this node's follower has applied
+    /// it, waiting at most until `deadline` (default [`MIN_SEQ_WAIT`]) and never for a
+    /// writer lock, so a read-only client cannot hold writers up.
+    pub(super) fn wait_applied(&self, live: &Arc<LiveMap>, seq: u64, deadline: Option<Instant>) -> Result<()> {
         let have = live.read().durable_seq;
         if have >= seq {
             return Ok(());
         }
-        Err(super::Error::OutOfRange(format!(
-            "min_seq: map {:?} has no seq {seq} yet (its last durable seq is {have})",
-            live.name
+        let beyond = || {
+            Error::OutOfRange(format!(
+                "min_seq: map {:?} has no seq {seq} yet (its last durable seq is {have})",
+                live.name
+            ))
+        };
+        if !self.store.shared() {
+            return Err(beyond());
+        }
+        match self.store.last_seq(live.at())? {
+            Some(stored) if stored >= seq => {}
+            _ => return Err(beyond()),
+        }
+        let deadline = deadline.unwrap_or_else(|| Instant::now() + MIN_SEQ_WAIT);
+        if live.wait_durable(seq, deadline) {
+            return Ok(());
+        }
+        Err(Error::Unavailable(format!(
+            "min_seq: seq {seq} of map {:?} is stored but this node has not applied it before the deadline (it is at {}); retry, or ask another node",
+            live.name,
+            live.read().durable_seq
         )))
     }
 
     /// Catches one map up (a writer whose stage met `Conflict` calls this, then retries).
+    /// Called with no engine lock held.
     pub(super) fn catch_up_map(&self, live: &Arc<LiveMap>) -> Result<()> {
-        let _writer = live.lock_writer();
         // The log names every id added, so it alone raises `next_id` past them.
         self.apply_remote(live, 0)?;
         Ok(())
     }
 
-    /// Applies the log after this node's last seq; the caller holds the writer lock, so
-    /// no local write interleaves.
+    /// Applies the log after this node's last seq, a page at a time, each page under
+    /// the writer lock (so no local write interleaves within it) and released between
+    /// pages. Called with no engine lock held.
     fn apply_remote(&self, live: &Arc<LiveMap>, next_id: u64) -> Result<u64> {
         let mut applied = 0u64;
         loop {
-            let after = live.read().last_seq;
-            let events = self.store.events(&live.name, after, PAGE)?;
-            if events.is_empty() {
+            let n = self.apply_page(live)?;
+            if n == 0 {
                 break;
             }
-            for e in events {
-                let place = match e.kind {
-                    EventKind::Added => self.store.get_place(&live.name, e.place_id, false)?,
-                    EventKind::Deleted => None,
-                };
-                {
-                    let mut st = live.write();
-                    st.unindex_place(e.place_id);
-                    // A place deleted again later is gone from the store: nothing to index.
-                    if let Some(p) = place.filter(|p| p.seq == e.seq) {
-                        st.index_place(&live.schema, &p);
-                    }
-                    st.next_id = st.next_id.max(e.place_id + 1);
-                    st.last_seq = e.seq;
-                    st.durable_seq = e.seq;
-                }
-                drop(live.events.send(e));
-                applied += 1;
-            }
+            applied += n;
         }
         let mut st = live.write();
         st.next_id = st.next_id.max(next_id);
@@ -123,10 +141,53 @@ impl Engine {
         Ok(applied)
     }
 
+    /// One page of the log: its events, and the places they added in one read.
+    fn apply_page(&self, live: &Arc<LiveMap>) -> Result<u64> {
+        let _writer = live.lock_writer();
+        if live.read().deleted {
+            return Ok(0);
+        }
+        let after = live.read().last_seq;
+        let events = self.store.events(live.at(), after, PAGE)?;
+        if events.is_empty() {
+            return Ok(0);
+        }
+        let added: Vec<u64> = events.iter().filter(|e| e.kind == EventKind::Added).map(|e| e.place_id).collect();
+        let mut places: HashMap<u64, Place> =
+            self.store.get_places(live.at(), &added)?.into_iter().map(|p| (p.id, p)).collect();
+        {
+            let mut st = live.write();
+            for e in &events {
+                st.unindex_place(e.place_id);
+                // A local writer that staged this id and has not indexed it yet must not
+                // index it after this delete (or a later add) of another node.
+                st.reserved.remove(&e.place_id);
+                // A place deleted again later is gone from the store: nothing to index.
+                if let Some(p) = places.remove(&e.place_id).filter(|p| p.seq == e.seq) {
+                    // Checked like a record read at start-up: a row the schema does not
+                    // fit would misalign the index, so it is quarantined instead.
+                    match check_stored(&live.schema, &p) {
+                        Ok(()) => st.index_place(&live.schema, &p),
+                        Err(reason) => {
+                            tracing::error!(map = live.name, place = p.id, reason, "followed place quarantined");
+                            st.quarantined.insert(p.id);
+                        }
+                    }
+                }
+                st.next_id = st.next_id.max(e.place_id + 1);
+                st.last_seq = e.seq;
+                st.durable_seq = e.seq;
+            }
+        }
+        live.note_applied();
+        let n = events.len() as u64;
+        events.into_iter().for_each(|e| drop(live.events.send(e)));
+        Ok(n)
+    }
+
     /// Follows the other nodes until the process ends: waits for a notification (at most
     /// `poll`), then catches up. Errors are logged and retried; they never stop it.
     pub fn follow(self: Arc<Self>, poll: Duration) {
-        use std::sync::atomic::Ordering;
         let mut first = true;
         loop {
             // The first round runs at once: what other nodes wrote while this one loaded.
@@ -151,6 +212,6 @@ impl Engine {
 
     /// Whether the last catch-up reached the store (always, for an embedded one).
     pub fn store_reachable(&self) -> bool {
-        self.store_ok.load(std::sync::atomic::Ordering::SeqCst)
+        self.store_ok.load(Ordering::SeqCst)
     }
 }

@@ -4,7 +4,7 @@
 use crate::index::spatial::SpatialIndex;
 use crate::index::FlatIndex;
 use crate::model::{MapInfo, MapSchema, Place, PlaceKey, Pose};
-use crate::store::{Event, StoredMap};
+use crate::store::{Event, MapRef, StoredMap};
 use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, RwLock};
@@ -80,6 +80,13 @@ pub(super) struct LiveMap {
     /// Serialises writers; held across persist + index so seqs are assigned in order.
     pub writer: Mutex<()>,
     pub state: RwLock<MapState>,
+    /// The store's robot generation last seen (shared stores): a change means a robot
+    /// was registered or revoked on another node.
+    pub robots_gen: AtomicU64,
+    /// Signalled after `durable_seq` rises, for `min_seq` readers ([`LiveMap::wait_durable`]).
+    /// Lock order: `applied_lock`, then `state`; the signaller takes it after `state`.
+    applied: std::sync::Condvar,
+    applied_lock: Mutex<()>,
 }
 
 impl LiveMap {
@@ -92,6 +99,9 @@ impl LiveMap {
             uid: stored.uid,
             events: broadcast::channel(EVENT_CHANNEL).0,
             writer: Mutex::new(()),
+            robots_gen: AtomicU64::new(stored.robots_gen),
+            applied: std::sync::Condvar::new(),
+            applied_lock: Mutex::new(()),
             state: RwLock::new(MapState {
                 next_id: stored.next_id,
                 last_seq: stored.last_seq,
@@ -109,6 +119,11 @@ impl LiveMap {
         }
     }
 
+    /// The incarnation every store call about this map names.
+    pub fn at(&self) -> MapRef<'_> {
+        MapRef { name: &self.name, uid: self.uid }
+    }
+
     pub fn read(&self) -> std::sync::RwLockReadGuard<'_, MapState> {
         super::pool::assert_off_pool("a map's state lock");
         self.state.read().unwrap_or_else(|e| e.into_inner())
@@ -117,6 +132,30 @@ impl LiveMap {
     pub fn write(&self) -> std::sync::RwLockWriteGuard<'_, MapState> {
         super::pool::assert_off_pool("a map's state lock");
         self.state.write().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Wakes the readers waiting in [`LiveMap::wait_durable`]; call after raising
+    /// `durable_seq`, with no lock held.
+    pub fn note_applied(&self) {
+        let _g = self.applied_lock.lock().unwrap_or_else(|e| e.into_inner());
+        self.applied.notify_all();
+    }
+
+    /// Whether `durable_seq` reached `seq` by `deadline`. Waits without any engine lock:
+    /// the writer and state locks stay free for the writers and the follower.
+    pub fn wait_durable(&self, seq: u64, deadline: std::time::Instant) -> bool {
+        super::pool::assert_off_pool("a map's applied signal");
+        let mut g = self.applied_lock.lock().unwrap_or_else(|e| e.into_inner());
+        loop {
+            if self.read().durable_seq >= seq {
+                return true;
+            }
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            if left.is_zero() {
+                return false;
+            }
+            g = self.applied.wait_timeout(g, left).unwrap_or_else(|e| e.into_inner()).0;
+        }
     }
 
     pub fn lock_writer(&self) -> std::sync::MutexGuard<'_, ()> {

@@ -10,6 +10,9 @@
 pub mod batches;
 mod events;
 mod follow;
+#[cfg(test)]
+#[path = "follow_tests.rs"]
+mod follow_tests;
 mod images;
 mod live;
 pub(crate) mod pool;
@@ -174,7 +177,7 @@ fn load_map(store: &dyn Store, config: &EngineConfig, stored: crate::store::Stor
     {
         let mut st = live.write();
         let mut bad = None;
-        store.for_each_place(&live.name, &mut |id, p| {
+        store.for_each_place(live.at(), &mut |id, p| {
             let checked = p.and_then(|p| match check_stored(&live.schema, &p) {
                 Ok(()) => Ok(p),
                 Err(reason) => {

@@ -179,7 +179,7 @@ impl Engine {
     pub fn get_place(&self, map: &str, id: u64) -> Result<Place> {
         let live = self.map(map)?;
         self.store
-            .get_place(&live.name, id, true)?
+            .get_place(live.at(), id, true)?
             .ok_or_else(|| Error::NotFound(format!("place {id} does not exist in map {map:?}")))
     }
 
@@ -223,7 +223,7 @@ impl Engine {
             }
             s
         };
-        stats.bytes_on_disk = self.store.bytes_on_disk(&live.name)?;
+        stats.bytes_on_disk = self.store.bytes_on_disk(live.at())?;
         Ok(stats)
     }
 
@@ -244,7 +244,7 @@ impl Engine {
             query.stamp_ns = super::now_ns();
         }
         if let Some(seq) = query.min_seq {
-            self.wait_applied(&live, seq)?;
+            self.wait_applied(&live, seq, stop.deadline)?;
         }
         let encode_ms = self.encode_query(&live.schema, &mut query)?;
         let q = query.resolve(&live.schema, &self.config.limits)?;
@@ -292,7 +292,7 @@ impl Engine {
             Rerank::None => rerank::decide_global(hits, &q),
             _ => {
                 stop.check()?;
-                rerank::rerank(self, &live.name, &live.schema, &q, hits, &stop)?
+                rerank::rerank(self, live.at(), &live.schema, &q, hits, &stop)?
             }
         };
         hits.truncate(q.k);

@@ -6,7 +6,7 @@
 
 use super::{Engine, Result};
 use crate::model::{Hit, LocalFeatures, LocalModality, MapSchema, Place, Rerank, Resolved, Scoring};
-use crate::store::StoreError;
+use crate::store::{MapRef, StoreError};
 use crate::verify::matching::QuerySet;
 use crate::verify::{homography, ransac, rigid, superfeatures, RansacParams};
 use rayon::prelude::*;
@@ -125,7 +125,7 @@ fn score_superfeatures(
 /// distance, then id) and decides `is_match = score > θ` where θ is set.
 pub(super) fn rerank(
     engine: &Engine,
-    map: &str,
+    at: MapRef<'_>,
     schema: &MapSchema,
     q: &Resolved,
     hits: Vec<Hit>,
@@ -148,14 +148,14 @@ pub(super) fn rerank(
         hits.into_par_iter()
             .map(|mut h| {
                 stop.check()?;
-                let place = match engine.store.get_place(map, h.place_id, true) {
+                let place = match engine.store.get_place(at, h.place_id, true) {
                     Ok(Some(place)) => place,
                     // A candidate deleted since the global stage simply drops out.
                     Ok(None) => return Ok(Scored::Gone),
                     // One unreadable record must not fail the query: it goes last, unscored.
                     Err(StoreError::Corrupt { key, reason, .. }) => {
                         tracing::error!(
-                            map,
+                            map = at.name,
                             place = h.place_id,
                             key,
                             reason,

@@ -11,6 +11,12 @@ use tokio::sync::watch;
 /// store read); revocations are rare.
 static REVOCATIONS: LazyLock<watch::Sender<u64>> = LazyLock::new(|| watch::Sender::new(0));
 
+/// Makes every open robot stream of this process re-check its token: after a local
+/// revocation, or when the follower sees a map's robots change on another node.
+pub(super) fn announce_revocation() {
+    REVOCATIONS.send_modify(|n| *n += 1);
+}
+
 impl Engine {
     /// Registers a robot on a map with the hash of its token's secret.
     pub fn register_robot(&self, map: &str, robot_id: &str, secret_hash: [u8; 32]) -> Result<i64> {
@@ -21,7 +27,7 @@ impl Engine {
             );
         }
         let robot = crate::store::StoredRobot { robot_id: robot_id.to_string(), secret_hash, created_ns: now_ns() };
-        if !self.store.put_robot(&live.name, &robot)? {
+        if !self.store.put_robot(live.at(), &robot)? {
             return Err(Error::AlreadyExists(format!(
                 "robot {robot_id:?} is already registered on map {map:?}; revoke it first to issue a new token"
             )));
@@ -32,15 +38,15 @@ impl Engine {
     /// Registered robots of a map: (robot id, registration time).
     pub fn robots(&self, map: &str) -> Result<Vec<(String, i64)>> {
         let live = self.map(map)?;
-        Ok(self.store.robots(&live.name)?.into_iter().map(|r| (r.robot_id, r.created_ns)).collect())
+        Ok(self.store.robots(live.at())?.into_iter().map(|r| (r.robot_id, r.created_ns)).collect())
     }
 
     pub fn revoke_robot(&self, map: &str, robot_id: &str) -> Result<()> {
         let live = self.map(map)?;
-        if !self.store.delete_robot(&live.name, robot_id)? {
+        if !self.store.delete_robot(live.at(), robot_id)? {
             return Err(Error::NotFound(format!("robot {robot_id:?} is not registered on map {map:?}")));
         }
-        REVOCATIONS.send_modify(|n| *n += 1);
+        announce_revocation();
         Ok(())
     }
 
@@ -53,6 +59,6 @@ impl Engine {
     /// The stored secret hash of a registered robot.
     pub fn robot_secret_hash(&self, map: &str, robot_id: &str) -> Result<Option<[u8; 32]>> {
         let live = self.map(map)?;
-        Ok(self.store.get_robot(&live.name, robot_id)?.map(|r| r.secret_hash))
+        Ok(self.store.get_robot(live.at(), robot_id)?.map(|r| r.secret_hash))
     }
 }

@@ -40,8 +40,13 @@ fn reopened(store: &Arc<FaultyStore>) -> Engine {
     Engine::open(store.clone(), EngineConfig { query_threads: 1, ..EngineConfig::default() }).unwrap()
 }
 
+/// The map as the store holds it now (its incarnation, for store calls).
+fn stored(store: &dyn Store, name: &str) -> crate::store::StoredMap {
+    store.maps().unwrap().into_iter().find(|m| m.name == name).expect("the map is stored")
+}
+
 fn seqs(store: &dyn Store) -> Vec<(u64, EventKind, u64)> {
-    store.events("m", 0, 1000).unwrap().into_iter().map(|e| (e.seq, e.kind, e.place_id)).collect()
+    store.events(stored(&*store, "m").at(), 0, 1000).unwrap().into_iter().map(|e| (e.seq, e.kind, e.place_id)).collect()
 }
 
 #[test]
@@ -152,7 +157,7 @@ fn retention_refuses_a_resume_from_before_the_kept_log() {
     for id in 1..=40 {
         engine.add_places("m", vec![place(id)]).unwrap();
     }
-    let kept = store.events("m", 0, 1000).unwrap();
+    let kept = store.events(stored(&*store, "m").at(), 0, 1000).unwrap();
     assert!(kept.len() <= 11, "log trimmed to about 10 (1 % slack), kept {}", kept.len());
     let first = kept[0].seq;
     assert!(matches!(engine.replay("m", 0, 10), Err(Error::OutOfRange(m)) if m.contains("snapshot")));
@@ -172,7 +177,7 @@ fn retention_by_age_drops_old_events() {
     let old = crate::store::Event { seq: 1, kind: EventKind::Added, place_id: 1, robot_id: "r".into(), time_ns: 1 };
     let commit =
         crate::store::Commit { adds: &[place(1)], deletes: &[], events: &[old], next_id: 2, last_seq: 1, batches: &[] };
-    store.commit("m", &commit).unwrap();
+    store.commit(stored(&*store, "m").at(), &commit).unwrap();
     let config =
         EngineConfig { query_threads: 1, retention: Retention { events: 0, max_age_s: 3600 }, ..Default::default() };
     let engine = Engine::open(store.clone(), config).unwrap();
@@ -187,7 +192,7 @@ fn retention_by_age_drops_old_events() {
 fn a_write_to_a_map_gone_from_the_store_is_not_found() {
     // What a node sees when another deleted the map and it has not caught up yet.
     let (store, engine) = faulty();
-    store.delete_map("m").unwrap();
+    store.delete_map(stored(&*store, "m").at()).unwrap();
     match engine.add_places("m", vec![place(7)]) {
         Err(Error::NotFound(m)) => assert!(m.contains("\"m\""), "{m}"),
         r => panic!("{r:?}"),
@@ -319,7 +324,7 @@ fn a_stored_vector_of_the_wrong_length_stops_start_up_naming_the_place() {
         last_seq: 2,
         batches: &[],
     };
-    store.commit("m", &c).unwrap();
+    store.commit(stored(&*store, "m").at(), &c).unwrap();
     let err = Engine::open(store, EngineConfig::default()).err().expect("start-up refused");
     let msg = err.to_string();
     assert!(msg.contains("place 9") && msg.contains("3 values"), "{msg}");
@@ -332,7 +337,7 @@ fn next_id_is_raised_above_the_largest_stored_id_at_start_up() {
     // A counter behind the data (an older version, a hand-edited import): 1 while id 41 exists.
     let c =
         crate::store::Commit { adds: &[place(41)], deletes: &[], events: &[], next_id: 1, last_seq: 1, batches: &[] };
-    store.commit("m", &c).unwrap();
+    store.commit(stored(&*store, "m").at(), &c).unwrap();
     let engine = reopened(&store);
     assert_eq!(engine.add_places("m", vec![place(0)]).unwrap().ids, vec![42]);
 }

@@ -53,7 +53,7 @@ impl Engine {
             Err(e) => {
                 // Half a creation may be on disk; take it back so the name stays free
                 // and a restart does not bring up a map the client was told failed.
-                if let Err(undo) = self.store.delete_map(name) {
+                if let Err(undo) = self.store.delete_map(stored.at()) {
                     tracing::error!(map = name, error = %undo, "could not undo a failed CreateMap");
                 }
                 return Err(e.into());
@@ -79,12 +79,12 @@ impl Engine {
                 maps.remove(name);
             }
         };
-        if let Err(e) = self.store.delete_map(name) {
+        if let Err(e) = self.store.delete_map(live.at()) {
             // The store may have got as far as dropping the catalog entry, after which a
             // restart would not load the map: then it is gone now too, so no write is
             // acknowledged that a restart would lose.
             // `view` only reads; `maps()` would also drop unfinished imports under a running one.
-            let still_there = self.store.view(name).map(|v| v.is_some()).unwrap_or(true);
+            let still_there = self.store.view(live.at()).map(|v| v.is_some()).unwrap_or(true);
             if !still_there {
                 gone();
             }
@@ -119,7 +119,7 @@ impl Engine {
             // sync that makes the answer durable.
             let found = {
                 let _writer = live.lock_writer();
-                self.store.batch(map, k)?
+                self.store.batch(live.at(), k)?
             };
             if let Some(found) = found {
                 return self.replay_batch(&live, found, digest);
@@ -183,7 +183,7 @@ impl Engine {
         let writer = live.lock_writer();
         if let Some((k, digest)) = keyed {
             // Again under the writer lock: a retry racing its original finds it staged.
-            if let Some(found) = self.store.batch(map, k)? {
+            if let Some(found) = self.store.batch(live.at(), k)? {
                 drop(writer); // the answer's sync runs outside it, like every sync
                 return self.replay_batch(live, found, digest);
             }
@@ -247,7 +247,7 @@ impl Engine {
         });
         let commit =
             Commit { adds: &places, deletes: &[], events: &events, next_id, last_seq: seq, batches: batch.as_slice() };
-        self.store.stage(map, &commit).map_err(|e| self.stage_failed(e))?;
+        self.store.stage(live.at(), &commit).map_err(|e| self.stage_failed(e))?;
         {
             let mut st = live.write();
             st.next_id = next_id;
@@ -264,14 +264,18 @@ impl Engine {
             // The client gets the error and a retry with the same ids gets ALREADY_EXISTS.
             let mut st = live.write();
             for p in &places {
-                st.reserved.remove(&p.id);
-                st.index_place(&live.schema, p);
+                // Still reserved unless another node deleted (or re-added) the id after
+                // our stage, and the follower applied that first: then it is not ours to index.
+                if st.reserved.remove(&p.id) {
+                    st.index_place(&live.schema, p);
+                }
             }
             if synced.is_ok() {
                 // A sync covers everything staged before it, so every seq up to ours is durable.
                 st.durable_seq = st.durable_seq.max(seq);
             }
         }
+        live.note_applied();
         live.upkeep(self.pools.threads());
         synced.map_err(Error::outcome_unknown)?;
         events.into_iter().for_each(|e| drop(live.events.send(e)));
@@ -371,7 +375,7 @@ impl Engine {
         let ids: Vec<u64> = existing.iter().map(|(id, _)| *id).collect();
         self.store
             .stage(
-                &live.name,
+                live.at(),
                 &Commit { adds: &[], deletes: &ids, events: &events, next_id, last_seq: seq, batches: &[] },
             )
             .map_err(|e| self.stage_failed(e))?;

@@ -372,7 +372,7 @@ impl Filter {
 }
 
 /// A query as the request gave it (model types, nothing checked yet); [`Query::resolve`] makes it a [`Resolved`].
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct Query {
     pub channel: String,
     pub vector: Vec<f32>,

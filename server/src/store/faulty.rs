@@ -2,7 +2,7 @@
 //! paths no end-to-end test can: a sync that fails after the batch was staged, a
 //! CreateMap or DeleteMap that fails half-way, a sync that blocks mid-write.
 
-use super::{Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, Sender};
@@ -23,6 +23,8 @@ pub struct Faults {
     pub delete_before_apply: AtomicBool,
     /// Reading this place's local features reports a corrupt record (0: none).
     pub corrupt_local: std::sync::atomic::AtomicU64,
+    /// `heads` answers this list, as read before some change (a follower's stale view).
+    pub frozen_heads: Mutex<Option<Vec<StoredMap>>>,
 }
 
 /// The next call of `op` ("sync", "create_map" or "delete_map") says so on `entered`,
@@ -81,10 +83,10 @@ impl Store for FaultyStore {
         }
         Ok(created)
     }
-    fn finish_import(&self, name: &str) -> Result<()> {
+    fn finish_import(&self, name: MapRef<'_>) -> Result<()> {
         self.inner.finish_import(name)
     }
-    fn delete_map(&self, name: &str) -> Result<bool> {
+    fn delete_map(&self, name: MapRef<'_>) -> Result<bool> {
         self.pass("delete_map");
         if self.faults.delete_before_apply.load(Ordering::SeqCst) {
             return Err(injected("delete_map before applying"));
@@ -95,17 +97,17 @@ impl Store for FaultyStore {
         }
         Ok(deleted)
     }
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
+    fn for_each_place(&self, map: MapRef<'_>, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
         self.inner.for_each_place(map, f)
     }
-    fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+    fn get_place(&self, map: MapRef<'_>, id: u64, with_local: bool) -> Result<Option<Place>> {
         if with_local && id != 0 && self.faults.corrupt_local.load(Ordering::SeqCst) == id {
-            let (map, key) = (map.to_string(), format!("local {id}"));
+            let (map, key) = (map.name.to_string(), format!("local {id}"));
             return Err(StoreError::Corrupt { map, key, reason: "injected: invalid wire type".into() });
         }
         self.inner.get_place(map, id, with_local)
     }
-    fn stage(&self, map: &str, commit: &Commit<'_>) -> Result<()> {
+    fn stage(&self, map: MapRef<'_>, commit: &Commit<'_>) -> Result<()> {
         if take(&self.faults.stage) {
             return Err(injected("stage"));
         }
@@ -118,37 +120,55 @@ impl Store for FaultyStore {
         }
         self.inner.sync()
     }
-    fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+    fn events(&self, map: MapRef<'_>, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
         self.inner.events(map, after_seq, limit)
     }
-    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+    fn trim_events(&self, map: MapRef<'_>, below_seq: u64, older_than_ns: i64) -> Result<u64> {
         self.inner.trim_events(map, below_seq, older_than_ns)
     }
-    fn batch(&self, map: &str, key: &str) -> Result<Option<super::BatchKey>> {
+    fn batch(&self, map: MapRef<'_>, key: &str) -> Result<Option<super::BatchKey>> {
         self.inner.batch(map, key)
     }
-    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
+    fn trim_batches(&self, map: MapRef<'_>, older_than_ns: i64, keep: usize) -> Result<usize> {
         self.inner.trim_batches(map, older_than_ns, keep)
     }
-    fn bytes_on_disk(&self, map: &str) -> Result<u64> {
+    fn bytes_on_disk(&self, map: MapRef<'_>) -> Result<u64> {
         self.inner.bytes_on_disk(map)
     }
-    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>> {
+    fn view(&self, map: MapRef<'_>) -> Result<Option<Box<dyn MapView + '_>>> {
         self.inner.view(map)
     }
     fn consistent_views(&self) -> bool {
         self.inner.consistent_views()
     }
-    fn put_robot(&self, map: &str, robot: &StoredRobot) -> Result<bool> {
+    fn put_robot(&self, map: MapRef<'_>, robot: &StoredRobot) -> Result<bool> {
         self.inner.put_robot(map, robot)
     }
-    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>> {
+    fn get_robot(&self, map: MapRef<'_>, robot_id: &str) -> Result<Option<StoredRobot>> {
         self.inner.get_robot(map, robot_id)
     }
-    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>> {
+    fn robots(&self, map: MapRef<'_>) -> Result<Vec<StoredRobot>> {
         self.inner.robots(map)
     }
-    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
+    fn delete_robot(&self, map: MapRef<'_>, robot_id: &str) -> Result<bool> {
         self.inner.delete_robot(map, robot_id)
+    }
+    fn get_places(&self, map: MapRef<'_>, ids: &[u64]) -> Result<Vec<Place>> {
+        self.inner.get_places(map, ids)
+    }
+    fn shared(&self) -> bool {
+        self.inner.shared()
+    }
+    fn heads(&self) -> Result<Vec<StoredMap>> {
+        match self.faults.frozen_heads.lock().unwrap_or_else(|e| e.into_inner()).clone() {
+            Some(heads) => Ok(heads),
+            None => self.inner.heads(),
+        }
+    }
+    fn last_seq(&self, map: MapRef<'_>) -> Result<Option<u64>> {
+        self.inner.last_seq(map)
+    }
+    fn wait_for_change(&self, timeout: std::time::Duration) {
+        self.inner.wait_for_change(timeout)
     }
 }

@@ -1,7 +1,7 @@
 //! An in-memory store: the engine's unit tests run on it (alone or wrapped in
 //! `faulty::FaultyStore`). It keeps nothing across processes; `placedb serve` never uses it.
 
-use super::{BatchKey, Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{BatchKey, Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use std::collections::BTreeMap;
 use std::sync::{Mutex, MutexGuard};
@@ -37,8 +37,9 @@ impl MemStore {
         self.maps.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    fn with<T>(&self, map: &str, f: impl FnOnce(&mut MemMap) -> T) -> Result<T> {
-        self.lock().get_mut(map).map(f).ok_or_else(|| missing(map))
+    /// Runs `f` on that incarnation of the map; `NoMap` if it is gone.
+    fn with<T>(&self, map: MapRef<'_>, f: impl FnOnce(&mut MemMap) -> T) -> Result<T> {
+        self.lock().get_mut(map.name).filter(|m| m.map.uid == map.uid).map(f).ok_or_else(|| missing(map.name))
     }
 }
 
@@ -66,25 +67,30 @@ impl Store for MemStore {
         Ok(true)
     }
 
-    fn finish_import(&self, name: &str) -> Result<()> {
-        self.with(name, |m| m.map.importing = false)
+    fn finish_import(&self, map: MapRef<'_>) -> Result<()> {
+        self.with(map, |m| m.map.importing = false)
     }
 
-    fn delete_map(&self, name: &str) -> Result<bool> {
-        Ok(self.lock().remove(name).is_some())
+    fn delete_map(&self, map: MapRef<'_>) -> Result<bool> {
+        let mut maps = self.lock();
+        if maps.get(map.name).is_some_and(|m| m.map.uid == map.uid) {
+            maps.remove(map.name);
+            return Ok(true);
+        }
+        Ok(false)
     }
 
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
+    fn for_each_place(&self, map: MapRef<'_>, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
         let places: Vec<Place> = self.with(map, |m| m.places.values().map(without_local).collect())?;
         places.into_iter().for_each(|p| f(p.id, Ok(p)));
         Ok(())
     }
 
-    fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+    fn get_place(&self, map: MapRef<'_>, id: u64, with_local: bool) -> Result<Option<Place>> {
         self.with(map, |m| m.places.get(&id).map(|p| if with_local { p.clone() } else { without_local(p) }))
     }
 
-    fn stage(&self, map: &str, c: &Commit<'_>) -> Result<()> {
+    fn stage(&self, map: MapRef<'_>, c: &Commit<'_>) -> Result<()> {
         self.with(map, |m| {
             for p in c.adds {
                 m.places.insert(p.id, p.clone());
@@ -103,11 +109,11 @@ impl Store for MemStore {
         })
     }
 
-    fn batch(&self, map: &str, key: &str) -> Result<Option<BatchKey>> {
+    fn batch(&self, map: MapRef<'_>, key: &str) -> Result<Option<BatchKey>> {
         self.with(map, |m| m.batches.get(key).cloned())
     }
 
-    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
+    fn trim_batches(&self, map: MapRef<'_>, older_than_ns: i64, keep: usize) -> Result<usize> {
         self.with(map, |m| {
             let keys = m.batches.values().map(|b| (b.time_ns, b.key.clone())).collect();
             let gone = super::batch_keys_to_drop(keys, older_than_ns, keep);
@@ -120,11 +126,11 @@ impl Store for MemStore {
         Ok(())
     }
 
-    fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+    fn events(&self, map: MapRef<'_>, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
         self.with(map, |m| m.events.range(after_seq.saturating_add(1)..).take(limit).map(|(_, e)| e.clone()).collect())
     }
 
-    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+    fn trim_events(&self, map: MapRef<'_>, below_seq: u64, older_than_ns: i64) -> Result<u64> {
         self.with(map, |m| {
             while let Some(e) = m.events.first_key_value().map(|(_, e)| e.clone()) {
                 if e.seq < below_seq || (e.time_ns != 0 && e.time_ns < older_than_ns) {
@@ -137,40 +143,47 @@ impl Store for MemStore {
         })
     }
 
-    fn bytes_on_disk(&self, map: &str) -> Result<u64> {
+    fn bytes_on_disk(&self, map: MapRef<'_>) -> Result<u64> {
         self.with(map, |m| {
             m.places.values().map(|p| 64 + 4 * (p.vision.descriptors.len() + p.lidar.descriptors.len()) as u64).sum()
         })
     }
 
-    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>> {
-        Ok(self.lock().get(map).cloned().map(|m| Box::new(m) as Box<dyn MapView>))
+    fn view(&self, map: MapRef<'_>) -> Result<Option<Box<dyn MapView + '_>>> {
+        let maps = self.lock();
+        let m = maps.get(map.name).filter(|m| m.map.uid == map.uid);
+        Ok(m.cloned().map(|m| Box::new(m) as Box<dyn MapView>))
     }
 
     fn consistent_views(&self) -> bool {
         true
     }
 
-    fn put_robot(&self, map: &str, robot: &StoredRobot) -> Result<bool> {
+    fn put_robot(&self, map: MapRef<'_>, robot: &StoredRobot) -> Result<bool> {
         self.with(map, |m| {
             if m.robots.contains_key(&robot.robot_id) {
                 return false;
             }
             m.robots.insert(robot.robot_id.clone(), robot.clone());
+            m.map.robots_gen += 1;
             true
         })
     }
 
-    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>> {
+    fn get_robot(&self, map: MapRef<'_>, robot_id: &str) -> Result<Option<StoredRobot>> {
         self.with(map, |m| m.robots.get(robot_id).cloned())
     }
 
-    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>> {
+    fn robots(&self, map: MapRef<'_>) -> Result<Vec<StoredRobot>> {
         self.with(map, |m| m.robots.values().cloned().collect())
     }
 
-    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
-        self.with(map, |m| m.robots.remove(robot_id).is_some())
+    fn delete_robot(&self, map: MapRef<'_>, robot_id: &str) -> Result<bool> {
+        self.with(map, |m| {
+            let gone = m.robots.remove(robot_id).is_some();
+            m.map.robots_gen += u64::from(gone);
+            gone
+        })
     }
 }
 

@@ -15,7 +15,7 @@ pub(crate) mod records;
 mod redb_store;
 mod sled_store;
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;
 
 pub use mem_store::MemStore;
 pub use postgres::PostgresStore;
@@ -43,6 +43,16 @@ pub enum StoreError {
 
 pub type Result<T> = std::result::Result<T, StoreError>;
 
+/// One incarnation of a map, as every per-map [`Store`] call names it: a map deleted and
+/// created again under the same name is another incarnation, so a node (or a thread)
+/// that still holds the old one cannot read or write the new one by mistake. A call
+/// naming an incarnation that is gone answers `NoMap` (writes) or nothing (reads).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MapRef<'a> {
+    pub name: &'a str,
+    pub uid: u64,
+}
+
 /// A map as stored: the immutable catalog part and the counters.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StoredMap {
@@ -58,9 +68,16 @@ pub struct StoredMap {
     /// Being imported from a snapshot: invisible until `finish_import`, and dropped at
     /// start-up if the import never finished.
     pub importing: bool,
+    /// Changes whenever a robot of the map is registered or revoked, so that a node
+    /// following others re-checks its open robot streams (0 where nobody follows).
+    pub robots_gen: u64,
 }
 
 impl StoredMap {
+    pub fn at(&self) -> MapRef<'_> {
+        MapRef { name: &self.name, uid: self.uid }
+    }
+
     /// A new, empty map.
     pub fn new(name: &str, schema: MapSchema, created_ns: i64) -> Self {
         StoredMap {
@@ -72,6 +89,7 @@ impl StoredMap {
             last_seq: 0,
             first_seq: 1,
             importing: false,
+            robots_gen: 0,
         }
     }
 }
@@ -190,47 +208,52 @@ pub trait Store: Send + Sync {
     /// Creates a map durably; `false` if the name is taken (nothing is changed then).
     fn create_map(&self, map: &StoredMap) -> Result<bool>;
     /// Makes a map created with `importing` visible, durably.
-    fn finish_import(&self, name: &str) -> Result<()>;
-    /// Removes a map and all it holds; `false` if there was none.
-    fn delete_map(&self, name: &str) -> Result<bool>;
+    fn finish_import(&self, map: MapRef<'_>) -> Result<()>;
+    /// Removes a map and all it holds; `false` if that incarnation is not there.
+    fn delete_map(&self, map: MapRef<'_>) -> Result<bool>;
     /// Calls `f` with every place of the map (without local features, in id order): its
     /// id and the place, or why its record does not decode. Start-up decides what a
     /// corrupt record means (refuse, or quarantine it); other errors end the walk.
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()>;
+    fn for_each_place(&self, map: MapRef<'_>, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()>;
     /// One place; local features are read only when asked for.
-    fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>>;
+    fn get_place(&self, map: MapRef<'_>, id: u64, with_local: bool) -> Result<Option<Place>>;
+    /// The places of `ids` that exist (without local features), in one read where the
+    /// backend can: a node catching up reads a page of others' adds at a time.
+    fn get_places(&self, map: MapRef<'_>, ids: &[u64]) -> Result<Vec<Place>> {
+        ids.iter().filter_map(|&id| self.get_place(map, id, false).transpose()).collect()
+    }
     /// Applies a change atomically (all of it or none), not yet durably.
-    fn stage(&self, map: &str, commit: &Commit<'_>) -> Result<()>;
+    fn stage(&self, map: MapRef<'_>, commit: &Commit<'_>) -> Result<()>;
     /// Makes every staged change durable. Concurrent writers stage under their map's
     /// lock and sync outside it, so one sync can cover several writers' changes.
     fn sync(&self) -> Result<()>;
     /// Applies a change atomically and durably.
-    fn commit(&self, map: &str, commit: &Commit<'_>) -> Result<()> {
+    fn commit(&self, map: MapRef<'_>, commit: &Commit<'_>) -> Result<()> {
         self.stage(map, commit)?;
         self.sync()
     }
     /// Log entries with `seq > after_seq`, in seq order, at most `limit`.
-    fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>>;
+    fn events(&self, map: MapRef<'_>, after_seq: u64, limit: usize) -> Result<Vec<Event>>;
     /// Drops the oldest events while `seq < below_seq` or (known) `time_ns < older_than_ns`,
     /// durably; returns the oldest seq kept (`last_seq + 1` if none is).
-    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64>;
+    fn trim_events(&self, map: MapRef<'_>, below_seq: u64, older_than_ns: i64) -> Result<u64>;
     /// The batch stored under an idempotency key, staged or durable.
-    fn batch(&self, map: &str, key: &str) -> Result<Option<BatchKey>>;
+    fn batch(&self, map: MapRef<'_>, key: &str) -> Result<Option<BatchKey>>;
     /// Drops the batch keys [`batch_keys_to_drop`] names, durably; returns how many.
-    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize>;
+    fn trim_batches(&self, map: MapRef<'_>, older_than_ns: i64, keep: usize) -> Result<usize>;
     /// Approximate bytes the map occupies on disk (keys plus values).
-    fn bytes_on_disk(&self, map: &str) -> Result<u64>;
+    fn bytes_on_disk(&self, map: MapRef<'_>) -> Result<u64>;
     /// A read of the map as of now; `None` if there is no such map.
-    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>>;
+    fn view(&self, map: MapRef<'_>) -> Result<Option<Box<dyn MapView + '_>>>;
     /// Whether a [`MapView`] is isolated from later writes (otherwise the caller must
     /// hold writers off while it reads).
     fn consistent_views(&self) -> bool;
     /// Registers a robot durably; `false` if it is already registered.
-    fn put_robot(&self, map: &str, robot: &StoredRobot) -> Result<bool>;
-    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>>;
-    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>>;
+    fn put_robot(&self, map: MapRef<'_>, robot: &StoredRobot) -> Result<bool>;
+    fn get_robot(&self, map: MapRef<'_>, robot_id: &str) -> Result<Option<StoredRobot>>;
+    fn robots(&self, map: MapRef<'_>) -> Result<Vec<StoredRobot>>;
     /// Revokes a robot durably; `false` if there was none.
-    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool>;
+    fn delete_robot(&self, map: MapRef<'_>, robot_id: &str) -> Result<bool>;
     /// Whether other processes write this store too (several nodes on one PostgreSQL):
     /// the engine then follows their changes, and `stage` answers `Conflict` when the
     /// map's log moved on since this node last looked.
@@ -241,6 +264,11 @@ pub trait Store: Send + Sync {
     /// it never drops an unfinished import: another node may be running it).
     fn heads(&self) -> Result<Vec<StoredMap>> {
         self.maps()
+    }
+    /// The stored last seq of that incarnation (`None`: it is gone), read without
+    /// locking it: a `min_seq` reader asks whether a write exists before waiting for it.
+    fn last_seq(&self, map: MapRef<'_>) -> Result<Option<u64>> {
+        Ok(self.heads()?.into_iter().find(|m| m.at() == map).map(|m| m.last_seq))
     }
     /// Returns when another node may have changed something, or after `timeout`.
     fn wait_for_change(&self, timeout: std::time::Duration) {

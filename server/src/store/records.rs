@@ -295,6 +295,7 @@ impl MapRecord {
             last_seq: header.last_seq,
             first_seq: first_seq.unwrap_or(header.last_seq + 1),
             importing: self.importing,
+            robots_gen: 0,
         })
     }
 

@@ -16,7 +16,7 @@
 //! before it durable with one fsync'd commit, shared by every writer waiting on it.
 
 use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
-use super::{BatchKey, Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{BatchKey, Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use prost::Message;
 use redb::{Durability, ReadTransaction, ReadableDatabase, ReadableTable, ReadableTableMetadata, WriteTransaction};
@@ -82,6 +82,17 @@ impl RedbStore {
         }
     }
 
+    /// `NoMap` unless the catalog holds that incarnation of the map: every write checks
+    /// it inside its own transaction.
+    fn check_uid(tx: &WriteTransaction, at: MapRef<'_>) -> Result<()> {
+        let catalog = tx.open_table(CATALOG).map_err(be)?;
+        let rec = catalog.get(at.name).map_err(be)?;
+        match rec.map(|v| decode::<MapRecord>(at.name, "catalog", v.value())).transpose()? {
+            Some(r) if r.uid() == at.uid => Ok(()),
+            _ => Err(StoreError::NoMap(at.name.to_string())),
+        }
+    }
+
     fn put_header(tx: &WriteTransaction, map: &str, h: &HeaderRecord) -> Result<()> {
         tx.open_table(HEADERS).map_err(be)?.insert(map, h.encode_to_vec().as_slice()).map_err(be)?;
         Ok(())
@@ -139,16 +150,16 @@ impl Store for RedbStore {
             let (k, v) = kv.map_err(be)?;
             let map = stored_map(&tx, k.value(), v.value())?;
             if map.importing {
-                unfinished.push(map.name);
+                unfinished.push(map);
             } else {
                 out.push(map);
             }
         }
         drop((catalog, tx));
-        for name in unfinished {
+        for map in unfinished {
             // An import that never finished was never visible, so it goes.
-            tracing::warn!(map = name, "dropping a map whose snapshot import did not finish");
-            self.delete_map(&name)?;
+            tracing::warn!(map = map.name, "dropping a map whose snapshot import did not finish");
+            self.delete_map(map.at())?;
         }
         Ok(out)
     }
@@ -178,14 +189,16 @@ impl Store for RedbStore {
         Ok(true)
     }
 
-    fn finish_import(&self, name: &str) -> Result<()> {
+    fn finish_import(&self, at: MapRef<'_>) -> Result<()> {
+        let name = at.name;
         let d = self.begin_durable()?;
         let tx = &d.tx;
         {
             let mut catalog = tx.open_table(CATALOG).map_err(be)?;
-            let mut rec: MapRecord = match catalog.get(name).map_err(be)? {
-                Some(v) => decode(name, "catalog", v.value())?,
-                None => return Err(StoreError::Backend(format!("map {name:?} vanished during import"))),
+            let rec = catalog.get(name).map_err(be)?;
+            let mut rec: MapRecord = match rec.map(|v| decode::<MapRecord>(name, "catalog", v.value())).transpose()? {
+                Some(r) if r.uid() == at.uid => r,
+                _ => return Err(StoreError::Backend(format!("map {name:?} vanished during import"))),
             };
             rec.importing = false;
             catalog.insert(name, rec.encode_to_vec().as_slice()).map_err(be)?;
@@ -193,10 +206,11 @@ impl Store for RedbStore {
         d.commit()
     }
 
-    fn delete_map(&self, name: &str) -> Result<bool> {
+    fn delete_map(&self, at: MapRef<'_>) -> Result<bool> {
+        let name = at.name;
         let d = self.begin_durable()?;
         let tx = &d.tx;
-        if tx.open_table(CATALOG).map_err(be)?.get(name).map_err(be)?.is_none() {
+        if Self::check_uid(tx, at).is_err() {
             return Ok(false);
         }
         Self::delete_tables(tx, name)?;
@@ -204,7 +218,8 @@ impl Store for RedbStore {
         Ok(true)
     }
 
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
+    fn for_each_place(&self, at: MapRef<'_>, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
+        let map = at.name;
         let tx = self.read()?;
         let n = Names::of(map);
         for kv in tx.open_table(n.places()).map_err(be)?.iter().map_err(be)? {
@@ -215,12 +230,15 @@ impl Store for RedbStore {
         Ok(())
     }
 
-    fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+    fn get_place(&self, at: MapRef<'_>, id: u64, with_local: bool) -> Result<Option<Place>> {
+        let map = at.name;
         read_place(&self.read()?, map, id, with_local)
     }
 
-    fn stage(&self, map: &str, c: &Commit<'_>) -> Result<()> {
+    fn stage(&self, at: MapRef<'_>, c: &Commit<'_>) -> Result<()> {
+        let map = at.name;
         let tx = self.begin(Durability::None)?;
+        Self::check_uid(&tx, at)?;
         let mut header = Self::header(&tx, map)?;
         let mut delta: i64 = 0;
         {
@@ -286,7 +304,8 @@ impl Store for RedbStore {
         Ok(())
     }
 
-    fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+    fn events(&self, at: MapRef<'_>, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+        let map = at.name;
         let tx = self.read()?;
         let n = Names::of(map);
         let table = tx.open_table(n.events()).map_err(be)?;
@@ -300,7 +319,8 @@ impl Store for RedbStore {
         Ok(out)
     }
 
-    fn batch(&self, map: &str, key: &str) -> Result<Option<BatchKey>> {
+    fn batch(&self, at: MapRef<'_>, key: &str) -> Result<Option<BatchKey>> {
+        let map = at.name;
         let tx = self.read()?;
         let table = match tx.open_table(Names::of(map).batches()) {
             Ok(t) => t,
@@ -311,7 +331,8 @@ impl Store for RedbStore {
         found.map(|v| BatchKey::decode(map, key, v.value())).transpose()
     }
 
-    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
+    fn trim_batches(&self, at: MapRef<'_>, older_than_ns: i64, keep: usize) -> Result<usize> {
+        let map = at.name;
         let gone = {
             let tx = self.read()?;
             match tx.open_table(Names::of(map).batches()) {
@@ -326,6 +347,7 @@ impl Store for RedbStore {
             return Ok(0);
         }
         let d = self.begin_durable()?;
+        Self::check_uid(&d.tx, at)?;
         {
             let mut table = d.tx.open_table(Names::of(map).batches()).map_err(be)?;
             for k in &gone {
@@ -336,7 +358,8 @@ impl Store for RedbStore {
         Ok(gone.len())
     }
 
-    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+    fn trim_events(&self, at: MapRef<'_>, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+        let map = at.name;
         let drop_it = |seq: u64, time_ns: i64| seq < below_seq || (time_ns != 0 && time_ns < older_than_ns);
         {
             // The once-a-minute age check mostly finds nothing to drop: answer that from a
@@ -365,6 +388,7 @@ impl Store for RedbStore {
         }
         let d = self.begin_durable()?;
         let tx = &d.tx;
+        Self::check_uid(tx, at)?;
         let mut header = Self::header(tx, map)?;
         let mut first = None;
         {
@@ -397,7 +421,8 @@ impl Store for RedbStore {
         Ok(first.unwrap_or(header.last_seq.saturating_add(1)))
     }
 
-    fn bytes_on_disk(&self, map: &str) -> Result<u64> {
+    fn bytes_on_disk(&self, at: MapRef<'_>) -> Result<u64> {
+        let map = at.name;
         let tx = self.read()?;
         let headers = tx.open_table(HEADERS).map_err(be)?;
         let h = headers.get(map).map_err(be)?;
@@ -407,7 +432,8 @@ impl Store for RedbStore {
         }
     }
 
-    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>> {
+    fn view(&self, at: MapRef<'_>) -> Result<Option<Box<dyn MapView + '_>>> {
+        let map = at.name;
         let tx = self.read()?;
         let rec = {
             let catalog = tx.open_table(CATALOG).map_err(be)?;
@@ -416,6 +442,9 @@ impl Store for RedbStore {
         };
         let Some(rec) = rec else { return Ok(None) };
         let map = stored_map(&tx, map, &rec)?;
+        if map.uid != at.uid {
+            return Ok(None);
+        }
         Ok(Some(Box::new(RedbView { tx, map })))
     }
 
@@ -423,9 +452,11 @@ impl Store for RedbStore {
         true
     }
 
-    fn put_robot(&self, map: &str, r: &StoredRobot) -> Result<bool> {
+    fn put_robot(&self, at: MapRef<'_>, r: &StoredRobot) -> Result<bool> {
+        let map = at.name;
         let d = self.begin_durable()?;
         let tx = &d.tx;
+        Self::check_uid(tx, at)?;
         {
             let n = Names::of(map);
             let mut robots = tx.open_table(n.robots()).map_err(be)?;
@@ -439,7 +470,8 @@ impl Store for RedbStore {
         Ok(true)
     }
 
-    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>> {
+    fn get_robot(&self, at: MapRef<'_>, robot_id: &str) -> Result<Option<StoredRobot>> {
+        let map = at.name;
         let tx = self.read()?;
         let n = Names::of(map);
         let table = tx.open_table(n.robots()).map_err(be)?;
@@ -447,13 +479,18 @@ impl Store for RedbStore {
         v.map(|v| robot(map, v.value())).transpose()
     }
 
-    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>> {
+    fn robots(&self, at: MapRef<'_>) -> Result<Vec<StoredRobot>> {
+        let map = at.name;
         robots_of(&self.read()?, map)
     }
 
-    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
+    fn delete_robot(&self, at: MapRef<'_>, robot_id: &str) -> Result<bool> {
+        let map = at.name;
         let d = self.begin_durable()?;
         let tx = &d.tx;
+        if Self::check_uid(tx, at).is_err() {
+            return Ok(false);
+        }
         let existed = tx.open_table(Names::of(map).robots()).map_err(be)?.remove(robot_id).map_err(be)?.is_some();
         d.commit()?;
         Ok(existed)

@@ -3,12 +3,11 @@
 //! Layout: tree `catalog` maps a map name to its `MapRecord`. Each map has its own tree
 //! `map/<name>` holding, under one-byte prefixes, `h` → `HeaderRecord` (counters),
 //! `p<id>` → `PlaceRecord`, `l<id>` → `LocalRecord`, `e<seq>` → `EventRecord`,
-//! `r<robot id bytes>` → `RobotRecord`, with
-//! big-endian integers so keys sort numerically. A commit touches only the map's own
-//! tree, so one `apply_batch` makes it atomic.
+//! `r<robot id bytes>` → `RobotRecord`, with big-endian integers so keys sort
+//! numerically. A commit touches only the map's own tree, so one `apply_batch` makes it atomic.
 
 use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
-use super::{BatchKey, Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{BatchKey, Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use prost::Message;
 use std::path::Path;
@@ -128,6 +127,16 @@ impl SledStore {
         Ok(out)
     }
 
+    /// `NoMap` unless the catalog holds that incarnation: every write checks it first
+    /// (one process writes a sled store, under the engine's per-map writer lock).
+    fn check_uid(&self, at: MapRef<'_>) -> Result<()> {
+        let rec = self.catalog.get(at.name.as_bytes()).map_err(backend)?;
+        match rec.map(|v| decode::<MapRecord>(at.name, at.name.as_bytes(), &v)).transpose()? {
+            Some(r) if r.uid() == at.uid => Ok(()),
+            _ => Err(StoreError::NoMap(at.name.to_string())),
+        }
+    }
+
     fn flush(&self) -> Result<()> {
         self.db.flush().map(|_| ()).map_err(backend)
     }
@@ -143,7 +152,7 @@ impl Store for SledStore {
             if map.importing {
                 // An import that never finished: it was never visible, so it goes.
                 tracing::warn!(map = name, "dropping a map whose snapshot import did not finish");
-                self.delete_map(&name)?;
+                self.delete_map(map.at())?;
                 continue;
             }
             out.push(map);
@@ -172,7 +181,9 @@ impl Store for SledStore {
         Ok(true)
     }
 
-    fn finish_import(&self, name: &str) -> Result<()> {
+    fn finish_import(&self, at: MapRef<'_>) -> Result<()> {
+        let name = at.name;
+        self.check_uid(at)?;
         let v = self
             .catalog
             .get(name.as_bytes())
@@ -184,7 +195,11 @@ impl Store for SledStore {
         self.flush()
     }
 
-    fn delete_map(&self, name: &str) -> Result<bool> {
+    fn delete_map(&self, at: MapRef<'_>) -> Result<bool> {
+        let name = at.name;
+        if self.check_uid(at).is_err() {
+            return Ok(false);
+        }
         self.sizes.lock().unwrap_or_else(|e| e.into_inner()).remove(name);
         let existed = self.catalog.remove(name.as_bytes()).map_err(backend)?.is_some();
         // The catalog entry goes first and durably: once it is gone the map is gone, and
@@ -197,7 +212,8 @@ impl Store for SledStore {
         Ok(existed)
     }
 
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
+    fn for_each_place(&self, at: MapRef<'_>, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
+        let map = at.name;
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(()) };
         for kv in tree.scan_prefix([PLACE]) {
             let (k, v) = kv.map_err(backend)?;
@@ -207,7 +223,8 @@ impl Store for SledStore {
         Ok(())
     }
 
-    fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+    fn get_place(&self, at: MapRef<'_>, id: u64, with_local: bool) -> Result<Option<Place>> {
+        let map = at.name;
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(None) };
         let pk = key(PLACE, id);
         let Some(v) = tree.get(pk).map_err(backend)? else { return Ok(None) };
@@ -221,7 +238,9 @@ impl Store for SledStore {
         Ok(Some(place))
     }
 
-    fn stage(&self, map: &str, c: &Commit<'_>) -> Result<()> {
+    fn stage(&self, at: MapRef<'_>, c: &Commit<'_>) -> Result<()> {
+        let map = at.name;
+        self.check_uid(at)?;
         let tree = self.tree(map)?;
         let counted = self.counted(map);
         let mut delta: i64 = 0;
@@ -268,7 +287,8 @@ impl Store for SledStore {
         self.flush()
     }
 
-    fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+    fn events(&self, at: MapRef<'_>, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+        let map = at.name;
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(Vec::new()) };
         let mut out = Vec::new();
         for kv in tree.range(key(EVENT, after_seq.saturating_add(1))..=key(EVENT, u64::MAX)).take(limit) {
@@ -280,13 +300,16 @@ impl Store for SledStore {
         Ok(out)
     }
 
-    fn batch(&self, map: &str, key: &str) -> Result<Option<BatchKey>> {
+    fn batch(&self, at: MapRef<'_>, key: &str) -> Result<Option<BatchKey>> {
+        let map = at.name;
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(None) };
         let found = tree.get(batch_key(key)).map_err(backend)?;
         found.map(|v| BatchKey::decode(map, key, &v)).transpose()
     }
 
-    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
+    fn trim_batches(&self, at: MapRef<'_>, older_than_ns: i64, keep: usize) -> Result<usize> {
+        let map = at.name;
+        self.check_uid(at)?;
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(0) };
         let keys = self.batches_of(map)?.into_iter().map(|b| (b.time_ns, b.key)).collect();
         let gone = super::batch_keys_to_drop(keys, older_than_ns, keep);
@@ -299,7 +322,9 @@ impl Store for SledStore {
         Ok(gone.len())
     }
 
-    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+    fn trim_events(&self, at: MapRef<'_>, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+        let map = at.name;
+        self.check_uid(at)?;
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(1) };
         let mut batch = sled::Batch::default();
         let mut delta = 0i64;
@@ -325,17 +350,20 @@ impl Store for SledStore {
         }
     }
 
-    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>> {
+    fn view(&self, at: MapRef<'_>) -> Result<Option<Box<dyn MapView + '_>>> {
+        let map = at.name;
         let Some(v) = self.catalog.get(map.as_bytes()).map_err(backend)? else { return Ok(None) };
         let stored = self.stored_map(map, &v)?;
-        Ok(Some(Box::new(SledView { store: self, map: stored })))
+        Ok((stored.uid == at.uid).then(|| Box::new(SledView { store: self, map: stored }) as Box<dyn MapView>))
     }
 
     fn consistent_views(&self) -> bool {
         false
     }
 
-    fn put_robot(&self, map: &str, robot: &StoredRobot) -> Result<bool> {
+    fn put_robot(&self, at: MapRef<'_>, robot: &StoredRobot) -> Result<bool> {
+        let map = at.name;
+        self.check_uid(at)?;
         let k = Self::robot_key(&robot.robot_id);
         let swapped = self
             .tree(map)?
@@ -348,7 +376,8 @@ impl Store for SledStore {
         Ok(true)
     }
 
-    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>> {
+    fn get_robot(&self, at: MapRef<'_>, robot_id: &str) -> Result<Option<StoredRobot>> {
+        let map = at.name;
         let k = Self::robot_key(robot_id);
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(None) };
         match tree.get(&k).map_err(backend)? {
@@ -357,7 +386,8 @@ impl Store for SledStore {
         }
     }
 
-    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>> {
+    fn robots(&self, at: MapRef<'_>) -> Result<Vec<StoredRobot>> {
+        let map = at.name;
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(Vec::new()) };
         let mut out = Vec::new();
         for kv in tree.scan_prefix([ROBOT]) {
@@ -367,14 +397,19 @@ impl Store for SledStore {
         Ok(out)
     }
 
-    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
+    fn delete_robot(&self, at: MapRef<'_>, robot_id: &str) -> Result<bool> {
+        let map = at.name;
+        if self.check_uid(at).is_err() {
+            return Ok(false);
+        }
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(false) };
         let existed = tree.remove(Self::robot_key(robot_id)).map_err(backend)?.is_some();
         self.flush()?;
         Ok(existed)
     }
 
-    fn bytes_on_disk(&self, map: &str) -> Result<u64> {
+    fn bytes_on_disk(&self, at: MapRef<'_>) -> Result<u64> {
+        let map = at.name;
         if let Some(n) = self.sizes.lock().unwrap_or_else(|e| e.into_inner()).get(map) {
             return Ok(*n);
         }
@@ -405,7 +440,7 @@ impl MapView for SledView<'_> {
         self.store.batches_of(&self.map.name)
     }
     fn robots(&self) -> Result<Vec<StoredRobot>> {
-        self.store.robots(&self.map.name)
+        self.store.robots(self.map.at())
     }
     fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()> {
         let name = &self.map.name;
@@ -424,7 +459,7 @@ impl MapView for SledView<'_> {
         Ok(())
     }
     fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
-        self.store.get_place(&self.map.name, id, with_local)
+        self.store.get_place(self.map.at(), id, with_local)
     }
 }
 
@@ -462,40 +497,5 @@ impl SledStore {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::model::{Channel, MapSchema, Metric};
-
-    fn map_trees(store: &SledStore) -> Vec<String> {
-        let names = store.db.tree_names().into_iter().map(|n| String::from_utf8_lossy(&n).into_owned());
-        names.filter(|n| n.starts_with("map/")).collect()
-    }
-
-    #[test]
-    fn reads_through_a_deleted_map_name_create_no_tree() {
-        let dir = tempfile::tempdir().unwrap();
-        let store = SledStore::open(dir.path(), 1 << 20).unwrap();
-        let schema = MapSchema {
-            encoders: Vec::new(),
-            channels: vec![Channel::new("g", 2, Metric::L2)],
-            vision: Default::default(),
-            lidar: Default::default(),
-            defaults: Default::default(),
-        };
-        assert!(store.create_map(&StoredMap::new("gone", schema, 1)).unwrap());
-        assert_eq!(map_trees(&store), ["map/gone"]);
-        assert!(store.delete_map("gone").unwrap());
-        assert!(map_trees(&store).is_empty());
-
-        assert_eq!(store.get_place("gone", 1, true).unwrap(), None);
-        assert!(store.events("gone", 0, 10).unwrap().is_empty());
-        assert!(store.robots("gone").unwrap().is_empty());
-        assert_eq!(store.get_robot("gone", "r").unwrap(), None);
-        assert!(!store.delete_robot("gone", "r").unwrap());
-        let mut n = 0;
-        store.for_each_place("gone", &mut |_, _| n += 1).unwrap();
-        assert_eq!((n, store.bytes_on_disk("gone").unwrap()), (0, 0));
-        assert!(store.view("gone").unwrap().is_none());
-        assert!(map_trees(&store).is_empty(), "{:?}", map_trees(&store));
-    }
-}
+#[path = "sled_tests.rs"]
+mod tests;

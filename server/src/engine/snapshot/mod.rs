@@ -60,7 +60,8 @@ impl Engine {
     pub fn export_map(&self, name: &str, out: &mut dyn Write) -> Result<Exported> {
         let live = self.map(name)?;
         let writer = live.lock_writer();
-        let view = self.store.view(name)?.ok_or_else(|| Error::NotFound(format!("map {name:?} does not exist")))?;
+        let view =
+            self.store.view(live.at())?.ok_or_else(|| Error::NotFound(format!("map {name:?} does not exist")))?;
         // Isolated views need no lock beyond this point; sled's keep writers off.
         let _writer = if self.store.consistent_views() {
             drop(writer);
@@ -149,15 +150,17 @@ impl Engine {
             last_seq: header.last_seq,
             first_seq: header.last_seq + 1,
             importing: true,
+            robots_gen: 0,
         };
         if !self.store.create_map(&stored)? {
             return Err(Error::AlreadyExists(format!("map {name:?} already exists")));
         }
         let live = LiveMap::new(StoredMap { importing: false, ..stored.clone() });
-        let filled =
-            self.fill_import(&live, &stored, &header, &mut r).and_then(|()| Ok(self.store.finish_import(name)?));
+        let filled = self
+            .fill_import(&live, &stored, &header, &mut r)
+            .and_then(|()| Ok(self.store.finish_import(stored.at())?));
         if let Err(e) = filled {
-            if let Err(undo) = self.store.delete_map(name) {
+            if let Err(undo) = self.store.delete_map(stored.at()) {
                 tracing::error!(map = name, error = %undo, "could not remove a failed import");
             }
             return Err(e);
@@ -178,7 +181,7 @@ impl Engine {
         header: &HeaderFrame,
         r: &mut SnapshotReader<BufReader<std::fs::File>>,
     ) -> Result<()> {
-        let (name, limits) = (stored.name.as_str(), &self.config.limits);
+        let limits = &self.config.limits;
         let (mut robots, mut places, mut last_seq) = (0u64, 0u64, 0u64);
         let mut ids = HashSet::new();
         let mut batch = Vec::with_capacity(IMPORT_BATCH);
@@ -191,7 +194,7 @@ impl Engine {
                 last_seq: stored.last_seq,
                 batches: &[],
             };
-            self.store.commit(name, &c)?;
+            self.store.commit(stored.at(), &c)?;
             let mut st = live.write();
             batch.iter().for_each(|p| st.index_place(&live.schema, p));
             batch.clear();
@@ -206,7 +209,7 @@ impl Engine {
                         return Err(Invalid::new(field, "robot_id must be 1 to max_string_len bytes").into());
                     }
                     let robot = rr.into_stored().map_err(|r| Invalid::new(field.clone(), r))?;
-                    if !self.store.put_robot(name, &robot)? {
+                    if !self.store.put_robot(stored.at(), &robot)? {
                         return Err(Invalid::new(field, format!("robot {:?} appears twice", robot.robot_id)).into());
                     }
                     robots += 1;
@@ -259,7 +262,7 @@ impl Engine {
             last_seq: stored.last_seq,
             batches: &keys,
         };
-        Ok(self.store.commit(name, &c)?)
+        Ok(self.store.commit(stored.at(), &c)?)
     }
 }
 

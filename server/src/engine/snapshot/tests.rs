@@ -36,6 +36,16 @@ fn export(e: &Engine, map: &str) -> Vec<u8> {
     out
 }
 
+/// Whether the store holds nothing under `name`, not even an unfinished import.
+fn name_free(e: &Engine, name: &str) -> bool {
+    let probe = crate::store::StoredMap::new(name, schema(), 1);
+    let free = e.store.create_map(&probe).unwrap();
+    if free {
+        e.store.delete_map(probe.at()).unwrap();
+    }
+    free
+}
+
 fn import(e: &Engine, map: &str, bytes: &[u8]) -> crate::engine::Result<crate::model::MapInfo> {
     let mut spool = e.spool().unwrap();
     spool.write(bytes).unwrap();
@@ -93,7 +103,7 @@ fn a_damaged_file_creates_nothing() {
         let e = import(&dst, "n", bad).unwrap_err();
         assert!(e.to_string().contains(&expect), "{e}");
         assert!(dst.get_map("n").is_err());
-        assert!(dst.store.maps().unwrap().is_empty() && dst.store.view("n").unwrap().is_none());
+        assert!(dst.store.maps().unwrap().is_empty() && name_free(&dst, "n"));
     }
     // A whole file that breaks a rule (here: a place the schema refuses) is removed again.
     let mut w = format::SnapshotWriter::new(Vec::new()).unwrap();
@@ -104,7 +114,7 @@ fn a_damaged_file_creates_nothing() {
     r.iter().for_each(|f| w.write(f).unwrap());
     let e = import(&dst, "n", &w.finish().unwrap().0).unwrap_err();
     assert!(e.to_string().contains("file.places[0]"), "{e}");
-    assert!(dst.store.view("n").unwrap().is_none(), "the half-imported map is gone");
+    assert!(name_free(&dst, "n"), "the half-imported map is gone");
 }
 
 struct SnapshotReaderFrames;

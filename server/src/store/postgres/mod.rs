@@ -38,17 +38,20 @@ mod schema;
 mod tls;
 
 use super::records::{EventRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
-use super::{BatchKey, Commit, Event, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{BatchKey, Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use pool::{be, Conn, Mode, Pool, SNAPSHOT};
 use postgres::Config;
 use prost::Message;
-use reads::{corrupt, decode, read_place, read_robots, robot_of, stored_map, walk, PostgresView, MAP, MAPS};
+use reads::{
+    corrupt, decode, place_of, read_place, read_robots, robot_of, stored_map, uid, walk, PostgresView, MAP, MAPS,
+};
 use std::cell::RefCell;
 use std::time::Duration;
 
-/// The map row, locked: writers of one map (on any node) go one at a time.
-const LOCK_MAP: &str = "SELECT uid, last_seq, importing FROM maps WHERE name = $1 FOR UPDATE";
+/// The incarnation's map row, locked: writers of one map (on any node) go one at a time,
+/// and a writer holding an incarnation that was deleted (or replaced) finds no row.
+const LOCK_MAP: &str = "SELECT last_seq, importing FROM maps WHERE uid = $1 AND name = $2 FOR UPDATE";
 /// An unfinished import older than this (6 h) is taken for one whose node died.
 const STALE_IMPORT_S: f64 = 6.0 * 3600.0;
 
@@ -56,8 +59,11 @@ fn now_ns() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64)
 }
 
-/// The channel a commit notifies (payload: the map's name), for nodes that follow.
+/// The channel every change notifies (payload: the map's name), for nodes that follow:
+/// commits, map creation, import and deletion, robot registration and revocation.
 const CHANNEL: &str = "placedb_changes";
+/// Delivered when the transaction that runs it commits.
+const NOTIFY: &str = "SELECT pg_notify($1, $2)";
 
 fn no_map(map: &str) -> StoreError {
     StoreError::NoMap(map.to_string())
@@ -118,6 +124,16 @@ impl PostgresStore {
     }
 }
 
+/// After `n` robot rows changed: the map's robot generation moves on and the others are
+/// told, in the same transaction, so that every node re-checks its open robot streams.
+fn robots_changed(s: &mut pool::Session<'_>, at: MapRef<'_>, n: u64) -> pool::PgResult<()> {
+    if n > 0 {
+        s.execute("UPDATE maps SET robots_gen = robots_gen + 1 WHERE uid = $1", &[&uid(at)])?;
+        s.execute(NOTIFY, &[&CHANNEL, &at.name])?;
+    }
+    Ok(())
+}
+
 impl Store for PostgresStore {
     fn maps(&self) -> Result<Vec<StoredMap>> {
         let rows = self.pool.run(Mode::Read, |s| s.query(MAPS, &[]))?;
@@ -131,7 +147,7 @@ impl Store for PostgresStore {
                 let age_s = (now_ns() - map.created_ns) as f64 / 1e9;
                 if age_s > STALE_IMPORT_S {
                     tracing::warn!(map = map.name, age_s, "dropping a snapshot import that did not finish");
-                    self.delete_map(&map.name)?;
+                    self.delete_map(map.at())?;
                 }
             } else {
                 out.push(map);
@@ -144,30 +160,41 @@ impl Store for PostgresStore {
         let rec = MapRecord { uid: map.uid, ..MapRecord::new(&map.name, &map.schema, map.created_ns) };
         let rec = rec.encode_to_vec();
         let n = self.pool.run(Mode::Write, |s| {
-            s.execute(
+            let n = s.execute(
                 "INSERT INTO maps (name, uid, record, next_id, last_seq, importing) VALUES ($1, $2, $3, $4, $5, $6) \
                  ON CONFLICT (name) DO NOTHING",
                 &[&map.name, &(map.uid as i64), &rec, &sql_u64(map.next_id), &sql_u64(map.last_seq), &map.importing],
-            )
+            )?;
+            s.execute(NOTIFY, &[&CHANNEL, &map.name])?;
+            Ok(n)
         })?;
         Ok(n == 1)
     }
 
-    fn finish_import(&self, name: &str) -> Result<()> {
-        let n =
-            self.pool.run(Mode::Write, |s| s.execute("UPDATE maps SET importing = false WHERE name = $1", &[&name]))?;
+    fn finish_import(&self, at: MapRef<'_>) -> Result<()> {
+        let n = self.pool.run(Mode::Write, |s| {
+            let n =
+                s.execute("UPDATE maps SET importing = false WHERE uid = $1 AND name = $2", &[&uid(at), &at.name])?;
+            s.execute(NOTIFY, &[&CHANNEL, &at.name])?;
+            Ok(n)
+        })?;
         if n == 0 {
-            return Err(StoreError::Backend(format!("map {name:?} vanished during import")));
+            return Err(StoreError::Backend(format!("map {:?} vanished during import", at.name)));
         }
         Ok(())
     }
 
-    fn delete_map(&self, name: &str) -> Result<bool> {
+    fn delete_map(&self, at: MapRef<'_>) -> Result<bool> {
         // Every per-map row goes with it (ON DELETE CASCADE), in the same transaction.
-        Ok(self.pool.run(Mode::Write, |s| s.execute("DELETE FROM maps WHERE name = $1", &[&name]))? == 1)
+        let n = self.pool.run(Mode::Write, |s| {
+            let n = s.execute("DELETE FROM maps WHERE uid = $1 AND name = $2", &[&uid(at), &at.name])?;
+            s.execute(NOTIFY, &[&CHANNEL, &at.name])?;
+            Ok(n)
+        })?;
+        Ok(n == 1)
     }
 
-    fn for_each_place(&self, map: &str, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
+    fn for_each_place(&self, map: MapRef<'_>, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()> {
         let mut conn = self.snapshot()?;
         let walked = walk(&mut conn.session(), map, false, &mut |id, p| {
             f(id, p);
@@ -185,11 +212,18 @@ impl Store for PostgresStore {
         }
     }
 
-    fn get_place(&self, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
+    fn get_place(&self, map: MapRef<'_>, id: u64, with_local: bool) -> Result<Option<Place>> {
         self.pool.run_r(Mode::Read, |s| read_place(s, map, id, with_local))
     }
 
-    fn stage(&self, map: &str, c: &Commit<'_>) -> Result<()> {
+    fn get_places(&self, map: MapRef<'_>, ids: &[u64]) -> Result<Vec<Place>> {
+        let ids: Vec<i64> = ids.iter().map(|&id| sql_u64(id)).collect();
+        let rows = self.pool.run(Mode::Read, |s| s.query(reads::GET_PLACES, &[&uid(map), &ids]))?;
+        rows.iter().map(|r| place_of(map.name, r)).collect()
+    }
+
+    fn stage(&self, at: MapRef<'_>, c: &Commit<'_>) -> Result<()> {
+        let map = at.name;
         // Encoded once, outside the transaction (a retry after a failed BEGIN reuses it).
         let ids: Vec<i64> = c.adds.iter().map(|p| p.id as i64).collect();
         let seqs: Vec<i64> = c.adds.iter().map(|p| p.seq as i64).collect();
@@ -212,11 +246,11 @@ impl Store for PostgresStore {
             + locals.iter().map(|r| row_bytes(16, r)).sum::<i64>()
             + ev_recs.iter().map(|r| row_bytes(16, r)).sum::<i64>();
         self.pool.run_r(Mode::Write, |s| {
-            let Some(row) = s.query_opt(LOCK_MAP, &[&map])? else { return Ok(Err(no_map(map))) };
-            let uid: i64 = row.get(0);
+            let uid = uid(at);
+            let Some(row) = s.query_opt(LOCK_MAP, &[&uid, &map])? else { return Ok(Err(no_map(map))) };
             // Under the row lock: the log must continue where this node saw it end, or
             // another node wrote in between (its ids and seqs may be the ones we chose).
-            let (stored_seq, importing): (i64, bool) = (row.get(1), row.get(2));
+            let (stored_seq, importing): (i64, bool) = (row.get(0), row.get(1));
             if let Some(first) = c.events.first() {
                 if !importing && stored_seq as u64 + 1 != first.seq {
                     return Ok(Err(StoreError::Conflict(map.to_string())));
@@ -277,7 +311,7 @@ impl Store for PostgresStore {
                 &[&uid, &sql_u64(c.next_id), &sql_u64(c.last_seq), &(delta - freed)],
             )?;
             // Delivered at commit, to every node listening.
-            s.execute("SELECT pg_notify($1, $2)", &[&CHANNEL, &map])?;
+            s.execute(NOTIFY, &[&CHANNEL, &map])?;
             Ok(Ok(()))
         })
     }
@@ -287,12 +321,12 @@ impl Store for PostgresStore {
         Ok(())
     }
 
-    fn events(&self, map: &str, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+    fn events(&self, at: MapRef<'_>, after_seq: u64, limit: usize) -> Result<Vec<Event>> {
+        let map = at.name;
         let rows = self.pool.run(Mode::Read, |s| {
             s.query(
-                "SELECT e.seq, e.record FROM events e JOIN maps m ON m.uid = e.map_uid \
-                 WHERE m.name = $1 AND e.seq > $2 ORDER BY e.seq LIMIT $3",
-                &[&map, &sql_u64(after_seq), &(limit.min(i64::MAX as usize) as i64)],
+                "SELECT e.seq, e.record FROM events e WHERE e.map_uid = $1 AND e.seq > $2 ORDER BY e.seq LIMIT $3",
+                &[&uid(at), &sql_u64(after_seq), &(limit.min(i64::MAX as usize) as i64)],
             )
         })?;
         rows.iter()
@@ -304,12 +338,11 @@ impl Store for PostgresStore {
             .collect()
     }
 
-    fn trim_events(&self, map: &str, below_seq: u64, older_than_ns: i64) -> Result<u64> {
+    fn trim_events(&self, at: MapRef<'_>, below_seq: u64, older_than_ns: i64) -> Result<u64> {
         self.pool.run_r(Mode::Write, |s| {
-            let Some(row) = s.query_opt("SELECT uid, last_seq FROM maps WHERE name = $1 FOR UPDATE", &[&map])? else {
-                return Ok(Err(no_map(map)));
-            };
-            let (uid, last_seq): (i64, i64) = (row.get(0), row.get(1));
+            let uid = uid(at);
+            let Some(row) = s.query_opt(LOCK_MAP, &[&uid, &at.name])? else { return Ok(Err(no_map(at.name))) };
+            let last_seq: i64 = row.get(0);
             // The oldest event kept: the first neither below the count bound nor known old.
             let keep = s.query_opt(
                 "SELECT seq FROM events WHERE map_uid = $1 AND seq >= $2 AND (time_ns = 0 OR time_ns >= $3) \
@@ -330,43 +363,39 @@ impl Store for PostgresStore {
         })
     }
 
-    fn batch(&self, map: &str, key: &str) -> Result<Option<BatchKey>> {
+    fn batch(&self, at: MapRef<'_>, key: &str) -> Result<Option<BatchKey>> {
         let row = self.pool.run(Mode::Read, |s| {
-            s.query_opt(
-                "SELECT b.record FROM batches b JOIN maps m ON m.uid = b.map_uid WHERE m.name = $1 AND b.key = $2",
-                &[&map, &key],
-            )
+            s.query_opt("SELECT b.record FROM batches b WHERE b.map_uid = $1 AND b.key = $2", &[&uid(at), &key])
         })?;
-        row.map(|r| BatchKey::decode(map, key, r.get::<_, &[u8]>(0))).transpose()
+        row.map(|r| BatchKey::decode(at.name, key, r.get::<_, &[u8]>(0))).transpose()
     }
 
-    fn trim_batches(&self, map: &str, older_than_ns: i64, keep: usize) -> Result<usize> {
+    fn trim_batches(&self, at: MapRef<'_>, older_than_ns: i64, keep: usize) -> Result<usize> {
         // The newest `keep` stay: a row goes if it sorts below the keep-th newest (by time,
         // then key; none when there are fewer) and is older than the cutoff.
         let offset = keep.saturating_sub(1).min(i64::MAX as usize) as i64;
         // The keep-th newest is found once (a CTE, not a subquery per row).
         let n = self.pool.run(Mode::Write, |s| {
             s.execute(
-                "WITH m AS (SELECT uid FROM maps WHERE name = $1), \
-                 edge AS (SELECT b.time_ns, b.key FROM batches b, m WHERE b.map_uid = m.uid \
+                "WITH edge AS (SELECT b.time_ns, b.key FROM batches b WHERE b.map_uid = $1 \
                           ORDER BY b.time_ns DESC, b.key DESC OFFSET $3 LIMIT 1) \
-                 DELETE FROM batches b USING m, edge WHERE b.map_uid = m.uid AND b.time_ns < $2 \
+                 DELETE FROM batches b USING edge WHERE b.map_uid = $1 AND b.time_ns < $2 \
                  AND (b.time_ns, b.key) < (edge.time_ns, edge.key)",
-                &[&map, &older_than_ns, &offset],
+                &[&uid(at), &older_than_ns, &offset],
             )
         })?;
         Ok(n as usize)
     }
 
-    fn bytes_on_disk(&self, map: &str) -> Result<u64> {
-        let row = self.pool.run(Mode::Read, |s| s.query_opt("SELECT bytes FROM maps WHERE name = $1", &[&map]))?;
+    fn bytes_on_disk(&self, at: MapRef<'_>) -> Result<u64> {
+        let row = self.pool.run(Mode::Read, |s| s.query_opt("SELECT bytes FROM maps WHERE uid = $1", &[&uid(at)]))?;
         Ok(row.map_or(0, |r| r.get::<_, i64>(0) as u64))
     }
 
-    fn view(&self, map: &str) -> Result<Option<Box<dyn MapView + '_>>> {
+    fn view(&self, at: MapRef<'_>) -> Result<Option<Box<dyn MapView + '_>>> {
         let mut conn = self.snapshot()?;
         // The first read fixes the snapshot: the view sees the map as of now.
-        let row = conn.session().query_opt(MAP, &[&map]);
+        let row = conn.session().query_opt(MAP, &[&at.name, &uid(at)]);
         match row {
             Ok(Some(row)) => match stored_map(&row) {
                 Ok(m) => Ok(Some(Box::new(PostgresView { pool: &self.pool, conn: RefCell::new(Some(conn)), map: m }))),
@@ -392,38 +421,41 @@ impl Store for PostgresStore {
         true
     }
 
-    fn put_robot(&self, map: &str, r: &StoredRobot) -> Result<bool> {
+    fn put_robot(&self, at: MapRef<'_>, r: &StoredRobot) -> Result<bool> {
         let rec = RobotRecord::new(r).encode_to_vec();
-        let n = self.pool.run(Mode::Write, |s| {
-            s.execute(
-                "INSERT INTO robots (map_uid, robot_id, record) SELECT uid, $2, $3 FROM maps WHERE name = $1 \
-                 ON CONFLICT (map_uid, robot_id) DO NOTHING",
-                &[&map, &r.robot_id, &rec],
-            )
-        })?;
-        Ok(n == 1)
+        self.pool.run_r(Mode::Write, |s| {
+            let uid = uid(at);
+            if s.query_opt(LOCK_MAP, &[&uid, &at.name])?.is_none() {
+                return Ok(Err(no_map(at.name)));
+            }
+            let n = s.execute(
+                "INSERT INTO robots (map_uid, robot_id, record) VALUES ($1, $2, $3) ON CONFLICT (map_uid, robot_id) DO NOTHING",
+                &[&uid, &r.robot_id, &rec],
+            )?;
+            robots_changed(s, at, n)?;
+            Ok(Ok(n == 1))
+        })
     }
 
-    fn get_robot(&self, map: &str, robot_id: &str) -> Result<Option<StoredRobot>> {
+    fn get_robot(&self, at: MapRef<'_>, robot_id: &str) -> Result<Option<StoredRobot>> {
         let row = self.pool.run(Mode::Read, |s| {
             s.query_opt(
-                "SELECT r.record FROM robots r JOIN maps m ON m.uid = r.map_uid WHERE m.name = $1 AND r.robot_id = $2",
-                &[&map, &robot_id],
+                "SELECT r.record FROM robots r WHERE r.map_uid = $1 AND r.robot_id = $2",
+                &[&uid(at), &robot_id],
             )
         })?;
-        row.map(|r| robot_of(map, &r)).transpose()
+        row.map(|r| robot_of(at.name, &r)).transpose()
     }
 
-    fn robots(&self, map: &str) -> Result<Vec<StoredRobot>> {
+    fn robots(&self, map: MapRef<'_>) -> Result<Vec<StoredRobot>> {
         self.pool.run_r(Mode::Read, |s| read_robots(s, map))
     }
 
-    fn delete_robot(&self, map: &str, robot_id: &str) -> Result<bool> {
+    fn delete_robot(&self, at: MapRef<'_>, robot_id: &str) -> Result<bool> {
         let n = self.pool.run(Mode::Write, |s| {
-            s.execute(
-                "DELETE FROM robots r USING maps m WHERE m.uid = r.map_uid AND m.name = $1 AND r.robot_id = $2",
-                &[&map, &robot_id],
-            )
+            let n = s.execute("DELETE FROM robots WHERE map_uid = $1 AND robot_id = $2", &[&uid(at), &robot_id])?;
+            robots_changed(s, at, n)?;
+            Ok(n)
         })?;
         Ok(n == 1)
     }
@@ -436,6 +468,12 @@ impl Store for PostgresStore {
         let rows = self.pool.run(Mode::Read, |s| s.query(MAPS, &[]))?;
         let maps = rows.iter().map(stored_map).collect::<Result<Vec<_>>>()?;
         Ok(maps.into_iter().filter(|m| !m.importing).collect())
+    }
+
+    fn last_seq(&self, at: MapRef<'_>) -> Result<Option<u64>> {
+        let row =
+            self.pool.run(Mode::Read, |s| s.query_opt("SELECT last_seq FROM maps WHERE uid = $1", &[&uid(at)]))?;
+        Ok(row.map(|r| r.get::<_, i64>(0) as u64))
     }
 
     fn wait_for_change(&self, timeout: Duration) {

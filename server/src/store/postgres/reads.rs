@@ -6,7 +6,7 @@ use super::pool::{be, Conn, PgResult, Pool, Session};
 use super::sql_u64;
 use crate::model::Place;
 use crate::store::records::{LocalRecord, MapRecord, PlaceRecord, RobotRecord};
-use crate::store::{BatchKey, MapView, Result, StoreError, StoredMap, StoredRobot};
+use crate::store::{BatchKey, MapRef, MapView, Result, StoreError, StoredMap, StoredRobot};
 use postgres::Row;
 use prost::Message;
 use std::cell::RefCell;
@@ -14,26 +14,32 @@ use std::cell::RefCell;
 /// Places read per round trip when walking a map.
 pub(super) const PAGE: i64 = 512;
 
-pub(super) const MAP: &str = "SELECT m.name, m.uid, m.record, m.next_id, m.last_seq, m.importing, \
-     coalesce((SELECT min(e.seq) FROM events e WHERE e.map_uid = m.uid), m.last_seq + 1) \
-     FROM maps m WHERE m.name = $1";
-pub(super) const MAPS: &str = "SELECT m.name, m.uid, m.record, m.next_id, m.last_seq, m.importing, \
-     coalesce((SELECT min(e.seq) FROM events e WHERE e.map_uid = m.uid), m.last_seq + 1) \
-     FROM maps m ORDER BY m.name COLLATE \"C\"";
-pub(super) const GET_PLACE: &str = "SELECT p.id, p.record, NULL::bytea FROM places p JOIN maps m ON m.uid = p.map_uid \
-     WHERE m.name = $1 AND p.id = $2";
-pub(super) const GET_PLACE_LOCAL: &str =
-    "SELECT p.id, p.record, l.record FROM places p JOIN maps m ON m.uid = p.map_uid \
-     LEFT JOIN local_features l ON l.map_uid = p.map_uid AND l.id = p.id WHERE m.name = $1 AND p.id = $2";
-pub(super) const PAGE_PLACES: &str =
-    "SELECT p.id, p.record, NULL::bytea FROM places p JOIN maps m ON m.uid = p.map_uid \
-     WHERE m.name = $1 AND p.id > $2 ORDER BY p.id LIMIT $3";
-pub(super) const PAGE_PLACES_LOCAL: &str =
-    "SELECT p.id, p.record, l.record FROM places p JOIN maps m ON m.uid = p.map_uid \
+macro_rules! map_columns {
+    () => {
+        "SELECT m.name, m.uid, m.record, m.next_id, m.last_seq, m.importing, \
+         coalesce((SELECT min(e.seq) FROM events e WHERE e.map_uid = m.uid), m.last_seq + 1), m.robots_gen FROM maps m"
+    };
+}
+pub(super) const MAP: &str = concat!(map_columns!(), " WHERE m.name = $1 AND m.uid = $2");
+pub(super) const MAPS: &str = concat!(map_columns!(), " ORDER BY m.name COLLATE \"C\"");
+// Per-map rows are keyed by the incarnation's uid: one that is gone has none left.
+pub(super) const GET_PLACE: &str =
+    "SELECT p.id, p.record, NULL::bytea FROM places p WHERE p.map_uid = $1 AND p.id = $2";
+pub(super) const GET_PLACE_LOCAL: &str = "SELECT p.id, p.record, l.record FROM places p \
+     LEFT JOIN local_features l ON l.map_uid = p.map_uid AND l.id = p.id WHERE p.map_uid = $1 AND p.id = $2";
+pub(super) const GET_PLACES: &str =
+    "SELECT p.id, p.record, NULL::bytea FROM places p WHERE p.map_uid = $1 AND p.id = ANY($2::int8[]) ORDER BY p.id";
+pub(super) const PAGE_PLACES: &str = "SELECT p.id, p.record, NULL::bytea FROM places p \
+     WHERE p.map_uid = $1 AND p.id > $2 ORDER BY p.id LIMIT $3";
+pub(super) const PAGE_PLACES_LOCAL: &str = "SELECT p.id, p.record, l.record FROM places p \
      LEFT JOIN local_features l ON l.map_uid = p.map_uid AND l.id = p.id \
-     WHERE m.name = $1 AND p.id > $2 ORDER BY p.id LIMIT $3";
-pub(super) const ROBOTS: &str = "SELECT r.record FROM robots r JOIN maps m ON m.uid = r.map_uid WHERE m.name = $1 \
-     ORDER BY r.robot_id COLLATE \"C\"";
+     WHERE p.map_uid = $1 AND p.id > $2 ORDER BY p.id LIMIT $3";
+pub(super) const ROBOTS: &str = "SELECT r.record FROM robots r WHERE r.map_uid = $1 ORDER BY r.robot_id COLLATE \"C\"";
+
+/// The uid as its BIGINT column holds it.
+pub(super) fn uid(at: MapRef<'_>) -> i64 {
+    at.uid as i64
+}
 
 pub(super) fn corrupt(map: &str, key: impl std::fmt::Display, reason: impl std::fmt::Display) -> StoreError {
     StoreError::Corrupt { map: map.to_string(), key: key.to_string(), reason: reason.to_string() }
@@ -55,6 +61,7 @@ pub(super) fn stored_map(row: &Row) -> Result<StoredMap> {
         last_seq: row.get::<_, i64>(4) as u64,
         first_seq: row.get::<_, i64>(6) as u64,
         importing: row.get(5),
+        robots_gen: row.get::<_, i64>(7) as u64,
         name,
     })
 }
@@ -76,28 +83,33 @@ pub(super) fn robot_of(map: &str, row: &Row) -> Result<StoredRobot> {
     rec.into_stored().map_err(|r| corrupt(map, key, r))
 }
 
-pub(super) fn read_place(s: &mut Session<'_>, map: &str, id: u64, with_local: bool) -> PgResult<Result<Option<Place>>> {
-    let row = s.query_opt(if with_local { GET_PLACE_LOCAL } else { GET_PLACE }, &[&map, &sql_u64(id)])?;
-    Ok(row.map(|r| place_of(map, &r)).transpose())
+pub(super) fn read_place(
+    s: &mut Session<'_>,
+    at: MapRef<'_>,
+    id: u64,
+    with_local: bool,
+) -> PgResult<Result<Option<Place>>> {
+    let row = s.query_opt(if with_local { GET_PLACE_LOCAL } else { GET_PLACE }, &[&uid(at), &sql_u64(id)])?;
+    Ok(row.map(|r| place_of(at.name, &r)).transpose())
 }
 
-pub(super) fn read_robots(s: &mut Session<'_>, map: &str) -> PgResult<Result<Vec<StoredRobot>>> {
-    Ok(s.query(ROBOTS, &[&map])?.iter().map(|r| robot_of(map, r)).collect())
+pub(super) fn read_robots(s: &mut Session<'_>, at: MapRef<'_>) -> PgResult<Result<Vec<StoredRobot>>> {
+    Ok(s.query(ROBOTS, &[&uid(at)])?.iter().map(|r| robot_of(at.name, r)).collect())
 }
 
 /// Every place of `map` in id order, a page per round trip (inside a snapshot, so the
 /// pages agree with each other).
 pub(super) fn walk(
     s: &mut Session<'_>,
-    map: &str,
+    at: MapRef<'_>,
     with_local: bool,
     f: &mut dyn FnMut(u64, Result<Place>) -> Result<()>,
 ) -> PgResult<Result<()>> {
     let mut after = 0i64;
     loop {
-        let rows = s.query(if with_local { PAGE_PLACES_LOCAL } else { PAGE_PLACES }, &[&map, &after, &PAGE])?;
+        let rows = s.query(if with_local { PAGE_PLACES_LOCAL } else { PAGE_PLACES }, &[&uid(at), &after, &PAGE])?;
         for row in &rows {
-            if let Err(e) = f(row.get::<_, i64>(0) as u64, place_of(map, row)) {
+            if let Err(e) = f(row.get::<_, i64>(0) as u64, place_of(at.name, row)) {
                 return Ok(Err(e));
             }
         }
@@ -148,21 +160,18 @@ impl MapView for PostgresView<'_> {
         &self.map
     }
     fn robots(&self) -> Result<Vec<StoredRobot>> {
-        self.with(|s| read_robots(s, &self.map.name))
+        self.with(|s| read_robots(s, self.map.at()))
     }
     fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()> {
-        self.with(|s| walk(s, &self.map.name, with_local, &mut |_, p| p.and_then(&mut *f)))
+        self.with(|s| walk(s, self.map.at(), with_local, &mut |_, p| p.and_then(&mut *f)))
     }
     fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
-        self.with(|s| read_place(s, &self.map.name, id, with_local))
+        self.with(|s| read_place(s, self.map.at(), id, with_local))
     }
     fn batches(&self) -> Result<Vec<BatchKey>> {
         let name = &self.map.name;
         self.with(|s| {
-            let rows = s.query(
-                "SELECT b.key, b.record FROM batches b JOIN maps m ON m.uid = b.map_uid WHERE m.name = $1",
-                &[name],
-            )?;
+            let rows = s.query("SELECT b.key, b.record FROM batches b WHERE b.map_uid = $1", &[&uid(self.map.at())])?;
             Ok(rows.iter().map(|r| BatchKey::decode(name, r.get::<_, &str>(0), r.get::<_, &[u8]>(1))).collect())
         })
     }

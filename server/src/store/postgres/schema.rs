@@ -56,6 +56,11 @@ CREATE TABLE batches (
     PRIMARY KEY (map_uid, key)
 );
 "#,
+    // Bumped by every robot registration and revocation, so that following nodes see
+    // a change of robots in the map heads they already poll.
+    r#"
+ALTER TABLE maps ADD COLUMN robots_gen BIGINT NOT NULL DEFAULT 0;
+"#,
 ];
 
 /// Applies the migrations this database lacks; refuses a schema newer than this build.

@@ -1,0 +1,158 @@
+//! Several nodes on one store, as engines (no follower threads: each test calls
+//! `catch_up` where a follower would have run): the orders of events that real
+//! processes reach only by chance, made deterministic. The PostgreSQL ones skip (with a
+//! line) unless `PLACEDB_TEST_POSTGRES` is set.
+
+use super::{Engine, EngineConfig, Error, Stop};
+use crate::model::Query;
+use crate::model::{Channel, MapSchema, Metric, Place};
+use crate::store::faulty::{FaultyStore, Gate};
+use crate::store::tests::{Fixture, Postgres};
+use crate::store::{Commit, Event, MemStore};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+fn schema(dim: usize) -> MapSchema {
+    MapSchema {
+        encoders: Vec::new(),
+        channels: vec![Channel::new("g", dim, Metric::L2)],
+        vision: Default::default(),
+        lidar: Default::default(),
+        defaults: Default::default(),
+    }
+}
+
+fn place(id: u64, dim: usize) -> Place {
+    let mut p = Place { id, robot_id: "r".into(), session_id: "s".into(), stamp_ns: 1, ..Place::default() };
+    p.globals.insert("g".into(), (0..dim).map(|i| (id + i as u64) as f32).collect());
+    p
+}
+
+fn config() -> EngineConfig {
+    EngineConfig { query_threads: 1, ..EngineConfig::default() }
+}
+
+/// Two nodes' engines on one fresh PostgreSQL database; B's store can be gated.
+fn two_nodes() -> Option<(Postgres, Arc<Engine>, Arc<Engine>, Arc<FaultyStore>)> {
+    let db = Postgres::new()?;
+    let a = Engine::open(db.open(), config()).unwrap();
+    let b_store = Arc::new(FaultyStore::new(db.open()));
+    let b = Engine::open(b_store.clone(), config()).unwrap();
+    Some((db, Arc::new(a), Arc::new(b), b_store))
+}
+
+fn query(v: Vec<f32>, min_seq: Option<u64>) -> Query {
+    Query { vector: v, k: 1, candidates: 1, min_seq, ..Query::default() }
+}
+
+#[test]
+fn a_node_that_missed_a_delete_and_create_cannot_write_into_the_new_map() {
+    let Some((_db, a, b, _)) = two_nodes() else { return };
+    a.create_map("m", schema(2)).unwrap();
+    b.catch_up().unwrap();
+    // B deletes the map and creates it again with another schema; A has not caught up.
+    b.delete_map("m").unwrap();
+    b.create_map("m", schema(3)).unwrap();
+    match a.add_places("m", vec![place(7, 2)]) {
+        Err(Error::NotFound(m)) => assert!(m.contains("\"m\""), "{m}"),
+        other => panic!("a write validated against the old incarnation landed: {other:?}"),
+    }
+    b.catch_up().unwrap();
+    assert_eq!(b.get_map("m").unwrap().place_count, 0, "the new map holds nothing of the old schema");
+    // Once caught up, A writes into the new incarnation with its schema.
+    a.catch_up().unwrap();
+    a.add_places("m", vec![place(8, 3)]).unwrap();
+}
+
+#[test]
+fn a_followed_record_that_does_not_fit_the_schema_is_quarantined_not_indexed() {
+    let Some((db, a, b, _)) = two_nodes() else { return };
+    a.create_map("m", schema(2)).unwrap();
+    a.add_places("m", vec![place(1, 2)]).unwrap();
+    b.catch_up().unwrap();
+    // A row written by something that skipped validation (a bug, an older build).
+    let store = db.open();
+    let stored = store.maps().unwrap().remove(0);
+    let bad = Place { seq: 2, ..place(2, 3) };
+    let ev = Event { seq: 2, kind: crate::model::EventKind::Added, place_id: 2, robot_id: "r".into(), time_ns: 1 };
+    let c = Commit { adds: &[bad], deletes: &[], events: &[ev], next_id: 3, last_seq: 2, batches: &[] };
+    store.commit(stored.at(), &c).unwrap();
+    assert_eq!(b.catch_up().unwrap(), 1);
+    assert_eq!(b.get_map("m").unwrap().place_count, 1, "the bad row is not indexed");
+    assert_eq!(b.map("m").unwrap().read().quarantined.len(), 1);
+    let hit = &b.query("m", query(vec![1.0, 2.0], None)).unwrap().hits[0];
+    assert_eq!((hit.place_id, hit.global_distance), (1, 0.0), "the index is not misaligned");
+}
+
+#[test]
+fn catch_up_keeps_a_map_created_here_after_it_read_the_heads() {
+    let store = Arc::new(FaultyStore::new(Arc::new(MemStore::new())));
+    let engine = Engine::open(store.clone(), config()).unwrap();
+    // The follower read the catalog (no maps) just before this node created one.
+    *store.faults.frozen_heads.lock().unwrap() = Some(Vec::new());
+    engine.create_map("m", schema(2)).unwrap();
+    engine.catch_up().unwrap();
+    engine.add_places("m", vec![place(1, 2)]).expect("the new map is still there");
+    // A map really gone from the store is dropped.
+    let stored = store.inner.maps().unwrap().remove(0);
+    store.inner.delete_map(stored.at()).unwrap();
+    engine.catch_up().unwrap();
+    assert!(matches!(engine.get_map("m"), Err(Error::NotFound(_))));
+}
+
+#[test]
+fn a_min_seq_read_waits_without_the_writer_lock_and_within_its_deadline() {
+    let Some((_db, a, b, _)) = two_nodes() else { return };
+    a.create_map("m", schema(2)).unwrap();
+    b.catch_up().unwrap();
+    let seq = a.add_places("m", vec![place(1, 2)]).unwrap().last_seq;
+    // A writer of B holds the map's writer lock (here: the test) while a reader asks
+    // for A's write on B.
+    let live = b.map("m").unwrap();
+    let writer = live.lock_writer();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn({
+        let b = b.clone();
+        move || {
+            let stop = Stop { deadline: Some(Instant::now() + Duration::from_millis(300)), cancelled: None };
+            tx.send(b.query_until("m", query(vec![1.0, 2.0], Some(seq)), stop)).unwrap();
+        }
+    });
+    let answer = rx.recv_timeout(Duration::from_secs(20)).expect("the reader waited on the writer lock");
+    assert!(matches!(answer, Err(Error::Unavailable(ref m)) if m.contains("min_seq")), "{answer:?}");
+    drop(writer);
+    // A reader waiting when the follower applies the write is answered then.
+    let waiting = std::thread::spawn({
+        let b = b.clone();
+        move || {
+            let stop = Stop { deadline: Some(Instant::now() + Duration::from_secs(20)), cancelled: None };
+            b.query_until("m", query(vec![1.0, 2.0], Some(seq)), stop)
+        }
+    });
+    b.catch_up().unwrap();
+    assert_eq!(waiting.join().unwrap().unwrap().hits[0].place_id, 1);
+}
+
+#[test]
+fn a_delete_followed_between_a_local_stage_and_its_index_is_not_undone() {
+    let Some((_db, a, b, b_store)) = two_nodes() else { return };
+    a.create_map("m", schema(2)).unwrap();
+    b.catch_up().unwrap();
+    // B's add is staged (committed in the database) and waits before indexing.
+    let (entered_tx, entered) = std::sync::mpsc::channel();
+    let (release, release_rx) = std::sync::mpsc::channel();
+    *b_store.gate.lock().unwrap() = Some(Gate { op: "sync", entered: entered_tx, release: release_rx });
+    let adding = std::thread::spawn({
+        let b = b.clone();
+        move || b.add_places("m", vec![place(7, 2)])
+    });
+    entered.recv().unwrap();
+    // A sees the place and deletes it; B's follower applies the delete first.
+    a.catch_up().unwrap();
+    assert_eq!(a.delete_places("m", &[7], None).unwrap().deleted, 1);
+    b.catch_up().unwrap();
+    release.send(()).unwrap();
+    adding.join().unwrap().unwrap();
+    assert!(matches!(b.get_place("m", 7), Err(Error::NotFound(_))), "the deleted place came back on B");
+    assert_eq!(b.get_map("m").unwrap().place_count, 0);
+}
