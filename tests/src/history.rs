@@ -110,7 +110,7 @@ pub fn check(history: &[Entry], incarnations: &[Incarnation], revocation_bound: 
     for e in history {
         if let Op::Refused { robot, node, what, after } = &e.op {
             if *after > revocation_bound {
-                bad.push(format!("{robot} was refused by node {node} ({what}) only {after:?} after its revocation"));
+                bad.push(format!("{robot} was refused by node {node} ({what}) {after:?} after its revocation, past {revocation_bound:?}"));
             }
         }
     }

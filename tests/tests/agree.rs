@@ -107,8 +107,7 @@ async fn a_map_created_again_on_one_node_is_a_new_incarnation_on_the_other() {
     ca.create_map("m", schema(4, pb::Metric::L2)).await.unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
     let new = loop {
-        let info = cb.get_map("m").await;
-        if let Ok(info) = info.filter(|i| i.uid != old.uid) {
+        if let Some(info) = cb.get_map("m").await.ok().filter(|i| i.uid != old.uid) {
             break info;
         }
         assert!(Instant::now() < deadline, "B did not see the new incarnation within 30 s");

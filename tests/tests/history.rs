@@ -55,6 +55,8 @@ struct Run {
     /// Watches of this phase: (node, events so far).
     watches: Mutex<Vec<(usize, Arc<Mutex<Vec<LogEvent>>>)>>,
     uid: AtomicU64,
+    /// Bumped when a node's process is replaced (its old streams stop resuming).
+    generations: Mutex<Vec<u64>>,
 }
 
 impl Run {
@@ -110,7 +112,8 @@ async fn worker(run: Arc<Run>, seed: u64, stop: Arc<AtomicBool>) {
         } else if r < 0.65 {
             let picked = {
                 let mut acked = run.acked.lock().unwrap();
-                (!acked.is_empty()).then(|| acked.swap_remove(rng.random_range(0..acked.len())))
+                let n = acked.len();
+                (n > 0).then(|| acked.swap_remove(rng.random_range(0..n)))
             };
             let Some((_, id, _, _)) = picked else { continue };
             let invoked = run.tick();
@@ -208,19 +211,29 @@ async fn add(run: &Run, rng: &mut StdRng, first_node: usize) {
     }
 }
 
-/// A Watch of the current incarnation on `node`, recorded until it ends.
+/// A Watch of the current incarnation on `node`, recorded; when the stream breaks (a
+/// database restart ends it with UNAVAILABLE) it resumes after the last seq it got, as a
+/// client should, until the node's process is replaced or the phase ends.
 fn watch(run: &Arc<Run>, node: usize) {
     let Some(c) = run.client(node) else { return };
+    let generation = run.generations.lock().unwrap()[node];
     let events = Arc::new(Mutex::new(Vec::new()));
     run.watches.lock().unwrap().push((node, events.clone()));
     let uid = run.uid.load(Ordering::SeqCst);
+    let run = run.clone();
     tokio::spawn(async move {
-        let Ok(mut s) = c.watch(pb::WatchRequest { map: "h".into(), uid, ..Default::default() }).await else { return };
-        while let Some(Ok(e)) = s.next().await {
-            let place = e.place.unwrap_or_default();
-            let tag = tag_of(&place.robot_id).unwrap_or(u64::MAX);
-            let added = e.kind == pb::EventKind::EventAdded as i32;
-            events.lock().unwrap().push(LogEvent { seq: e.seq, added, id: place.id, tag });
+        while run.generations.lock().unwrap()[node] == generation && run.uid.load(Ordering::SeqCst) == uid {
+            let after_seq = events.lock().unwrap().last().map_or(0, |e: &LogEvent| e.seq);
+            let req = pb::WatchRequest { map: "h".into(), uid, after_seq, ..Default::default() };
+            if let Ok(mut s) = c.watch(req).await {
+                while let Some(Ok(e)) = s.next().await {
+                    let place = e.place.unwrap_or_default();
+                    let tag = tag_of(&place.robot_id).unwrap_or(u64::MAX);
+                    let added = e.kind == pb::EventKind::EventAdded as i32;
+                    events.lock().unwrap().push(LogEvent { seq: e.seq, added, id: place.id, tag });
+                }
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
         }
     });
 }
@@ -307,10 +320,12 @@ async fn a_recorded_history_under_faults_shows_no_anomaly() {
         next_tag: AtomicU64::new(0),
         watches: Mutex::new(Vec::new()),
         uid: AtomicU64::new(0),
+        generations: Mutex::new(vec![0; NODES]),
     });
     let mut rng = StdRng::seed_from_u64(seed);
     let mut incarnations = Vec::new();
     let mut faults = Vec::new();
+    let mut refused_creates: Vec<String> = Vec::new();
     let started = Instant::now();
     let c0 = run.client(0).unwrap();
     let uid = c0.create_map("h", schema(DIM as u32, pb::Metric::L2)).await.unwrap().uid;
@@ -331,6 +346,7 @@ async fn a_recorded_history_under_faults_shows_no_anomaly() {
             let what = match fault {
                 Fault::Kill => {
                     run.clients.lock().unwrap()[victim] = None;
+                    run.generations.lock().unwrap()[victim] += 1;
                     servers[victim].take().unwrap().kill9().await;
                     tokio::time::sleep(Duration::from_millis(300)).await;
                     let s = start_node(&run.db).await;
@@ -369,16 +385,29 @@ async fn a_recorded_history_under_faults_shows_no_anomaly() {
             // A new incarnation: deleted through one node, created through another.
             let by = run.client((phase + 1) % NODES).unwrap();
             by.delete_map("h").await.unwrap();
-            let uid =
-                run.client((phase + 2) % NODES).unwrap().create_map("h", schema(DIM as u32, pb::Metric::L2)).await;
-            let uid = uid.unwrap().uid;
+            let creator = run.client((phase + 2) % NODES).unwrap();
+            let deadline = Instant::now() + Duration::from_secs(30);
+            let uid = loop {
+                match creator.create_map("h", schema(DIM as u32, pb::Metric::L2)).await {
+                    Ok(info) => break info.uid,
+                    Err(e) => {
+                        // The name was freed on another node a moment ago: this one must
+                        // ask the database rather than its own (stale) list.
+                        refused_creates
+                            .push(format!("phase {phase}: CreateMap right after DeleteMap on another node: {e}"));
+                        assert!(Instant::now() < deadline, "CreateMap still refused after 30 s: {e}");
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                    }
+                }
+            };
             run.uid.store(uid, Ordering::SeqCst);
             run.acked.lock().unwrap().clear();
             converge(&run, uid, 0).await;
         }
     }
     let history = run.history.lock().unwrap().clone();
-    let anomalies = history::check(&history, &incarnations, REVOKED_WITHIN);
+    let mut anomalies = history::check(&history, &incarnations, REVOKED_WITHIN);
+    anomalies.extend(refused_creates.into_iter().take(1));
     let count = |f: &dyn Fn(&Entry) -> bool| history.iter().filter(|e| f(e)).count();
     eprintln!(
         "history: {} operations ({} adds: {} ok / {} unknown / {} failed; {} deletes; {} min_seq reads; {} revocation checks), \
@@ -471,10 +500,10 @@ async fn revocation_round(run: &Arc<Run>, phase: usize, servers: &[Option<Server
             }
             let after = revoked.elapsed();
             run.record(node, Outcome::Ok, Op::Refused { robot: robot.clone(), node, what: "call", after }, invoked);
-            let ended =
-                tokio::time::timeout(Duration::from_secs(30), async { while let Some(Ok(_)) = stream.next().await {} })
+            // Still open after 10 s is recorded as such (the checker reports it).
+            let _ =
+                tokio::time::timeout(Duration::from_secs(10), async { while let Some(Ok(_)) = stream.next().await {} })
                     .await;
-            assert!(ended.is_ok(), "node {node} kept a revoked robot's Watch open for 30 s");
             let after = revoked.elapsed();
             run.record(node, Outcome::Ok, Op::Refused { robot, node, what: "watch", after }, invoked);
         }));

@@ -47,11 +47,7 @@ impl Engine {
                     if self.store.view(live.at())?.is_some() {
                         continue;
                     }
-                    live.write().deleted = true;
-                    let mut maps = self.catalog_mut();
-                    if maps.get(&live.name).is_some_and(|m| Arc::ptr_eq(m, &live)) {
-                        maps.remove(&live.name);
-                    }
+                    self.forget_map(&live);
                 }
             }
         }

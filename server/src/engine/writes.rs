@@ -43,8 +43,15 @@ impl Engine {
         schema.validate(&self.config.limits)?;
         self.check_encoders(&schema)?;
         let exists = || Error::AlreadyExists(format!("map {name:?} already exists"));
-        if self.catalog().contains_key(name) {
-            return Err(exists());
+        let known = self.catalog().get(name).cloned();
+        if let Some(old) = known {
+            // On a shared store the name may have been freed by another node a moment
+            // ago: the store decides, and a map it no longer holds is dropped here now
+            // rather than at the follower's next round.
+            if !self.store.shared() || self.store.view(old.at())?.is_some() {
+                return Err(exists());
+            }
+            self.forget_map(&old);
         }
         let stored = StoredMap::new(name, schema, now_ns());
         match self.store.create_map(&stored) {
@@ -72,13 +79,7 @@ impl Engine {
         if live.read().deleted {
             return Err(Error::NotFound(format!("map {name:?} does not exist")));
         }
-        let gone = || {
-            live.write().deleted = true;
-            let mut maps = self.catalog_mut();
-            if maps.get(name).is_some_and(|m| Arc::ptr_eq(m, &live)) {
-                maps.remove(name);
-            }
-        };
+        let gone = || self.forget_map(&live);
         if let Err(e) = self.store.delete_map(live.at()) {
             // The store may have got as far as dropping the catalog entry, after which a
             // restart would not load the map: then it is gone now too, so no write is
@@ -92,6 +93,16 @@ impl Engine {
         }
         gone();
         Ok(())
+    }
+
+    /// Drops a map from this node (deleted here, or gone from a shared store): writers
+    /// queued on it give up, and the catalog forgets this incarnation (not a newer one).
+    pub(super) fn forget_map(&self, live: &Arc<LiveMap>) {
+        live.write().deleted = true;
+        let mut maps = self.catalog_mut();
+        if maps.get(&live.name).is_some_and(|m| Arc::ptr_eq(m, live)) {
+            maps.remove(&live.name);
+        }
     }
 
     /// Adds a batch: every place is checked first, and either all are stored durably and
