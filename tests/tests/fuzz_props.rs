@@ -326,9 +326,9 @@ fn a_stored_map_at_the_largest_seq_reopens_without_a_panic() {
     use placedb_server::store::{RedbStore, Store, StoreError, StoredMap};
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("placedb.redb");
+    let map = StoredMap { last_seq: u64::MAX, ..StoredMap::new("m", model_schema(), 1) };
     {
         let store = RedbStore::open(&path, 1 << 20).unwrap();
-        let map = StoredMap { last_seq: u64::MAX, ..StoredMap::new("m", model_schema(), 1) };
         assert!(store.create_map(&map).unwrap());
     }
     let store = RedbStore::open(&path, 1 << 20).unwrap();
@@ -336,6 +336,6 @@ fn a_stored_map_at_the_largest_seq_reopens_without_a_panic() {
         Ok(maps) => assert_eq!(maps.iter().map(|m| m.last_seq).collect::<Vec<_>>(), [u64::MAX]),
         Err(e) => assert!(matches!(e, StoreError::Corrupt { .. }), "{e}"),
     }
-    let trimmed = store.trim_events("m", 0, 0);
+    let trimmed = store.trim_events(map.at(), 0, 0);
     assert!(trimmed.is_ok() || matches!(trimmed, Err(StoreError::Corrupt { .. })), "{trimmed:?}");
 }

@@ -42,6 +42,11 @@ enum Fault {
     DropListen,
 }
 
+/// An acknowledged add: (tag, id, last seq, global descriptor).
+type Acked = (u64, u64, u64, Vec<f32>);
+/// What one Watch stream has delivered so far.
+type Recorded = Arc<Mutex<Vec<LogEvent>>>;
+
 /// The shared state of one run: node clients (None while a node is down), the record.
 struct Run {
     db: Db,
@@ -50,10 +55,10 @@ struct Run {
     clock: AtomicU64,
     phase: AtomicU64,
     /// Acknowledged adds not yet chosen for a delete: (tag, id, last_seq, vector).
-    acked: Mutex<Vec<(u64, u64, u64, Vec<f32>)>>,
+    acked: Mutex<Vec<Acked>>,
     next_tag: AtomicU64,
     /// Watches of this phase: (node, events so far).
-    watches: Mutex<Vec<(usize, Arc<Mutex<Vec<LogEvent>>>)>>,
+    watches: Mutex<Vec<(usize, Recorded)>>,
     uid: AtomicU64,
     /// Bumped when a node's process is replaced (its old streams stop resuming).
     generations: Mutex<Vec<u64>>,
@@ -453,7 +458,7 @@ async fn end_phase(run: &Arc<Run>, phase: usize, servers: &[Option<Server>]) -> 
         log.push(LogEvent { seq: e.seq, added: e.kind == pb::EventKind::EventAdded as i32, id: place.id, tag });
     }
     // Every watch of a node that is still up reaches the head (those of killed nodes ended).
-    let watches: Vec<(usize, Arc<Mutex<Vec<LogEvent>>>)> = std::mem::take(&mut *run.watches.lock().unwrap());
+    let watches: Vec<(usize, Recorded)> = std::mem::take(&mut *run.watches.lock().unwrap());
     let deadline = Instant::now() + Duration::from_secs(30);
     let mut recorded = Vec::new();
     for (i, (node, events)) in watches.iter().enumerate() {

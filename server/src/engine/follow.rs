@@ -13,7 +13,7 @@
 
 use super::live::LiveMap;
 use super::{check_stored, load_map, Engine, Error, Result};
-use crate::model::{EventKind, Place};
+use crate::model::Place;
 use std::collections::HashMap;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -148,9 +148,9 @@ impl Engine {
         if events.is_empty() {
             return Ok(0);
         }
-        let added: Vec<u64> = events.iter().filter(|e| e.kind == EventKind::Added).map(|e| e.place_id).collect();
+        let upto = events.last().map_or(after, |e| e.seq);
         let mut places: HashMap<u64, Place> =
-            self.store.get_places(live.at(), &added)?.into_iter().map(|p| (p.id, p)).collect();
+            self.store.places_between(live.at(), after, upto)?.into_iter().map(|p| (p.id, p)).collect();
         {
             let mut st = live.write();
             for e in &events {

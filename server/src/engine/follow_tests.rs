@@ -32,8 +32,11 @@ fn config() -> EngineConfig {
     EngineConfig { query_threads: 1, ..EngineConfig::default() }
 }
 
-/// Two nodes' engines on one fresh PostgreSQL database; B's store can be gated.
-fn two_nodes() -> Option<(Postgres, Arc<Engine>, Arc<Engine>, Arc<FaultyStore>)> {
+/// The database (dropped with it), node A, node B, and B's store (which can be gated).
+type Nodes = (Postgres, Arc<Engine>, Arc<Engine>, Arc<FaultyStore>);
+
+/// Two nodes' engines on one fresh PostgreSQL database.
+fn two_nodes() -> Option<Nodes> {
     let db = Postgres::new()?;
     let a = Engine::open(db.open(), config()).unwrap();
     let b_store = Arc::new(FaultyStore::new(db.open()));

@@ -46,7 +46,7 @@ fn stored(store: &dyn Store, name: &str) -> crate::store::StoredMap {
 }
 
 fn seqs(store: &dyn Store) -> Vec<(u64, EventKind, u64)> {
-    store.events(stored(&*store, "m").at(), 0, 1000).unwrap().into_iter().map(|e| (e.seq, e.kind, e.place_id)).collect()
+    store.events(stored(store, "m").at(), 0, 1000).unwrap().into_iter().map(|e| (e.seq, e.kind, e.place_id)).collect()
 }
 
 #[test]

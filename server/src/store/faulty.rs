@@ -153,8 +153,8 @@ impl Store for FaultyStore {
     fn delete_robot(&self, map: MapRef<'_>, robot_id: &str) -> Result<bool> {
         self.inner.delete_robot(map, robot_id)
     }
-    fn get_places(&self, map: MapRef<'_>, ids: &[u64]) -> Result<Vec<Place>> {
-        self.inner.get_places(map, ids)
+    fn places_between(&self, map: MapRef<'_>, after_seq: u64, upto_seq: u64) -> Result<Vec<Place>> {
+        self.inner.places_between(map, after_seq, upto_seq)
     }
     fn shared(&self) -> bool {
         self.inner.shared()

@@ -217,10 +217,17 @@ pub trait Store: Send + Sync {
     fn for_each_place(&self, map: MapRef<'_>, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()>;
     /// One place; local features are read only when asked for.
     fn get_place(&self, map: MapRef<'_>, id: u64, with_local: bool) -> Result<Option<Place>>;
-    /// The places of `ids` that exist (without local features), in one read where the
-    /// backend can: a node catching up reads a page of others' adds at a time.
-    fn get_places(&self, map: MapRef<'_>, ids: &[u64]) -> Result<Vec<Place>> {
-        ids.iter().filter_map(|&id| self.get_place(map, id, false).transpose()).collect()
+    /// The places stored with a seq in `(after_seq, upto_seq]` (without local features),
+    /// in one read where the backend can: a node catching up reads the places of a page
+    /// of the log at once (a place added in that page and not replaced since).
+    fn places_between(&self, map: MapRef<'_>, after_seq: u64, upto_seq: u64) -> Result<Vec<Place>> {
+        let mut out = Vec::new();
+        for e in self.events(map, after_seq, (upto_seq - after_seq) as usize)? {
+            if let Some(p) = self.get_place(map, e.place_id, false)?.filter(|p| p.seq == e.seq) {
+                out.push(p);
+            }
+        }
+        Ok(out)
     }
     /// Applies a change atomically (all of it or none), not yet durably.
     fn stage(&self, map: MapRef<'_>, commit: &Commit<'_>) -> Result<()>;

@@ -216,9 +216,10 @@ impl Store for PostgresStore {
         self.pool.run_r(Mode::Read, |s| read_place(s, map, id, with_local))
     }
 
-    fn get_places(&self, map: MapRef<'_>, ids: &[u64]) -> Result<Vec<Place>> {
-        let ids: Vec<i64> = ids.iter().map(|&id| sql_u64(id)).collect();
-        let rows = self.pool.run(Mode::Read, |s| s.query(reads::GET_PLACES, &[&uid(map), &ids]))?;
+    fn places_between(&self, map: MapRef<'_>, after_seq: u64, upto_seq: u64) -> Result<Vec<Place>> {
+        // A range of the (map_uid, seq) index: one read, however large the table.
+        let (after, upto) = (sql_u64(after_seq), sql_u64(upto_seq));
+        let rows = self.pool.run(Mode::Read, |s| s.query(reads::PLACES_BETWEEN, &[&uid(map), &after, &upto]))?;
         rows.iter().map(|r| place_of(map.name, r)).collect()
     }
 

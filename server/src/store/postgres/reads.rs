@@ -27,8 +27,8 @@ pub(super) const GET_PLACE: &str =
     "SELECT p.id, p.record, NULL::bytea FROM places p WHERE p.map_uid = $1 AND p.id = $2";
 pub(super) const GET_PLACE_LOCAL: &str = "SELECT p.id, p.record, l.record FROM places p \
      LEFT JOIN local_features l ON l.map_uid = p.map_uid AND l.id = p.id WHERE p.map_uid = $1 AND p.id = $2";
-pub(super) const GET_PLACES: &str =
-    "SELECT p.id, p.record, NULL::bytea FROM places p WHERE p.map_uid = $1 AND p.id = ANY($2::int8[]) ORDER BY p.id";
+pub(super) const PLACES_BETWEEN: &str =
+    "SELECT p.id, p.record, NULL::bytea FROM places p WHERE p.map_uid = $1 AND p.seq > $2 AND p.seq <= $3 ORDER BY p.seq";
 pub(super) const PAGE_PLACES: &str = "SELECT p.id, p.record, NULL::bytea FROM places p \
      WHERE p.map_uid = $1 AND p.id > $2 ORDER BY p.id LIMIT $3";
 pub(super) const PAGE_PLACES_LOCAL: &str = "SELECT p.id, p.record, l.record FROM places p \
