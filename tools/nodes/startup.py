@@ -8,8 +8,9 @@ one after the other in the same run, so the two figures share the machine's stat
 The map is filled through the server (batches of 1 000; not timed). Each start is timed
 from the process's launch to its "grpc listening" line, which it prints only after every
 map is loaded (and, on PostgreSQL, after the node has caught up once); the median of
-`--runs` starts is reported. With `--old-bin` the same data is started by that binary
-too, interleaved, as an A/B on one machine. Needs the Python client and numpy.
+`--runs` starts is reported. With `--old-bin` that binary fills and starts the same data
+of its own (a database schema is never downgraded), interleaved with the new one, as an
+A/B on one machine. Needs the Python client and numpy.
 """
 import argparse, os, statistics, subprocess, sys, tempfile, threading, time, uuid
 
@@ -62,29 +63,34 @@ def main():
     a = ap.parse_args()
     tmp = tempfile.mkdtemp()
     log = os.path.join(tmp, "node.log")
-    db = "placedb_start_" + uuid.uuid4().hex[:12]
-    psql(a.pg, f"CREATE DATABASE {db}")
-    url = a.pg.rsplit("/", 1)[0] + "/" + db
-    stores = {"postgres": (["--store", url], tempfile.mkdtemp(dir=tmp)), "redb": ([], tempfile.mkdtemp(dir=tmp))}
+    bins = [("new", a.bin)] + ([("old", a.old_bin)] if a.old_bin else [])
+    dbs = []
+    stores = {}  # (binary label, store) -> (args, data dir); each binary fills its own (schemas differ)
     try:
-        for name, (args, data) in stores.items():
-            p, addr, _ = start(a.bin, args, data, log)
-            n = fill(addr, a.places, a.dim, np.random.default_rng(1))
-            stop(p)
-            print(f"{name}: filled with {n} places of {a.dim}-d globals", flush=True)
-        bins = [("new", a.bin)] + ([("old", a.old_bin)] if a.old_bin else [])
-        times = {(b, s): [] for b, _ in bins for s in stores}
+        for b, binary in bins:
+            db = "placedb_start_" + uuid.uuid4().hex[:12]
+            psql(a.pg, f"CREATE DATABASE {db}")
+            dbs.append(db)
+            url = a.pg.rsplit("/", 1)[0] + "/" + db
+            for s, args in [("postgres", ["--store", url]), ("redb", [])]:
+                data = tempfile.mkdtemp(dir=tmp)
+                p, addr, _ = start(binary, args, data, log)
+                n = fill(addr, a.places, a.dim, np.random.default_rng(1))
+                stop(p)
+                stores[(b, s)] = (args, data)
+                print(f"{b} binary, {s}: filled with {n} places of {a.dim}-d globals", flush=True)
+        times = {k: [] for k in stores}
         for _ in range(a.runs):
-            for b, binary in bins:
-                for s, (args, data) in stores.items():
-                    p, _, t = start(binary, args, data, log)
-                    stop(p)
-                    times[(b, s)].append(t)
+            for (b, s), (args, data) in stores.items():
+                p, _, t = start(dict(bins)[b], args, data, log)
+                stop(p)
+                times[(b, s)].append(t)
         for (b, s), ts in times.items():
             print(f"{b} binary, {s}: exec to listening median {statistics.median(ts):.2f} s "
                   f"(runs: {', '.join(f'{t:.2f}' for t in ts)})")
     finally:
-        psql(a.pg, f"DROP DATABASE IF EXISTS {db} WITH (FORCE)")
+        for db in dbs:
+            psql(a.pg, f"DROP DATABASE IF EXISTS {db} WITH (FORCE)")
 
 
 if __name__ == "__main__":

@@ -121,13 +121,15 @@ impl Engine {
         // bound on a stuck original, not a timing).
         let deadline = Instant::now() + INDEX_WAIT;
         loop {
-            let indexed = !found.ids.iter().any(|id| live.read().reserved.contains(id));
+            let indexed = !found.ids.iter().any(|id| live.read().reserved.contains_key(id));
             if indexed {
                 let mut st = live.write();
                 if st.last_seq >= found.last_seq {
                     // Durable: the sync above covers every stage before it.
-                    st.durable_seq = st.durable_seq.max(found.last_seq);
+                    st.raise_durable(found.last_seq);
                 }
+                drop(st);
+                live.note_applied();
                 break;
             }
             if Instant::now() >= deadline {

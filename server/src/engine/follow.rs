@@ -97,7 +97,8 @@ impl Engine {
         }
         match self.store.last_seq(live.at())? {
             Some(stored) if stored >= seq => {}
-            _ => return Err(beyond()),
+            Some(_) => return Err(beyond()),
+            None => return Err(Error::NotFound(format!("map {:?} does not exist", live.name))),
         }
         let deadline = deadline.unwrap_or_else(|| Instant::now() + MIN_SEQ_WAIT);
         if live.wait_durable(seq, deadline) {
@@ -149,8 +150,9 @@ impl Engine {
             return Ok(0);
         }
         let upto = events.last().map_or(after, |e| e.seq);
+        // By seq: one id may be added, deleted and added again within a page.
         let mut places: HashMap<u64, Place> =
-            self.store.places_between(live.at(), after, upto)?.into_iter().map(|p| (p.id, p)).collect();
+            self.store.places_between(live.at(), after, upto)?.into_iter().map(|p| (p.seq, p)).collect();
         {
             let mut st = live.write();
             for e in &events {
@@ -159,7 +161,7 @@ impl Engine {
                 // index it after this delete (or a later add) of another node.
                 st.reserved.remove(&e.place_id);
                 // A place deleted again later is gone from the store: nothing to index.
-                if let Some(p) = places.remove(&e.place_id).filter(|p| p.seq == e.seq) {
+                if let Some(p) = places.remove(&e.seq).filter(|p| p.id == e.place_id) {
                     // Checked like a record read at start-up: a row the schema does not
                     // fit would misalign the index, so it is quarantined instead.
                     match check_stored(&live.schema, &p) {
@@ -172,7 +174,8 @@ impl Engine {
                 }
                 st.next_id = st.next_id.max(e.place_id + 1);
                 st.last_seq = e.seq;
-                st.durable_seq = e.seq;
+                st.applied_seq = e.seq;
+                st.raise_durable(e.seq);
             }
         }
         live.note_applied();

@@ -159,3 +159,59 @@ fn a_delete_followed_between_a_local_stage_and_its_index_is_not_undone() {
     assert!(matches!(b.get_place("m", 7), Err(Error::NotFound(_))), "the deleted place came back on B");
     assert_eq!(b.get_map("m").unwrap().place_count, 0);
 }
+
+#[test]
+fn a_place_deleted_and_added_again_within_one_page_is_followed() {
+    let Some((_db, a, b, _)) = two_nodes() else { return };
+    a.create_map("m", schema(2)).unwrap();
+    b.catch_up().unwrap();
+    a.add_places("m", vec![place(5, 2)]).unwrap();
+    a.delete_places("m", &[5], None).unwrap();
+    let again = Place { labels: [("again".to_string(), "yes".to_string())].into(), ..place(5, 2) };
+    a.add_places("m", vec![again]).unwrap();
+    assert_eq!(b.catch_up().unwrap(), 3, "one page: added, deleted, added again");
+    let p = b.get_place("m", 5).expect("the re-added place is indexed on B");
+    assert_eq!(p.labels["again"], "yes");
+    assert!(matches!(b.add_places("m", vec![place(5, 2)]), Err(Error::AlreadyExists(_))));
+}
+
+#[test]
+fn a_stale_node_deleting_a_map_created_again_elsewhere_gets_not_found() {
+    let Some((_db, a, b, _)) = two_nodes() else { return };
+    a.create_map("m", schema(2)).unwrap();
+    b.catch_up().unwrap();
+    a.delete_map("m").unwrap();
+    a.create_map("m", schema(2)).unwrap();
+    a.add_places("m", vec![place(1, 2)]).unwrap();
+    // B still holds the first incarnation: its delete must not remove the second.
+    assert!(matches!(b.delete_map("m"), Err(Error::NotFound(_))));
+    assert_eq!(a.get_map("m").unwrap().place_count, 1);
+    b.catch_up().unwrap();
+    assert_eq!(b.get_map("m").unwrap().place_count, 1);
+}
+
+#[test]
+fn a_min_seq_read_waits_for_an_earlier_local_write_still_being_indexed() {
+    let Some((_db, a, b, b_store)) = two_nodes() else { return };
+    a.create_map("m", schema(2)).unwrap();
+    b.catch_up().unwrap();
+    // B's add of place 1 (seq 1) is committed and waits before indexing...
+    let (entered_tx, entered) = std::sync::mpsc::channel();
+    let (release, release_rx) = std::sync::mpsc::channel();
+    *b_store.gate.lock().unwrap() = Some(Gate { op: "sync", entered: entered_tx, release: release_rx });
+    let adding = std::thread::spawn({
+        let b = b.clone();
+        move || b.add_places("m", vec![place(1, 2)])
+    });
+    entered.recv().unwrap();
+    // ...while A adds place 2 (seq 2) and B's follower applies it.
+    let seq = a.add_places("m", vec![place(2, 2)]).unwrap().last_seq;
+    b.catch_up().unwrap();
+    let stop = || Stop { deadline: Some(Instant::now() + Duration::from_millis(200)), cancelled: None };
+    let early = b.query_until("m", Query { k: 2, candidates: 2, ..query(vec![1.0, 2.0], Some(seq)) }, stop());
+    assert!(matches!(early, Err(Error::Unavailable(_))), "answered seq {seq} without seq 1: {early:?}");
+    release.send(()).unwrap();
+    adding.join().unwrap().unwrap();
+    let q = Query { k: 2, candidates: 2, ..query(vec![1.0, 2.0], Some(seq)) };
+    assert_eq!(b.query_until("m", q, stop()).unwrap().hits.len(), 2);
+}

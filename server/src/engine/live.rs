@@ -51,9 +51,15 @@ pub(super) struct MapState {
     /// Oldest seq still in the event log (older ones were trimmed by retention).
     pub first_seq: u64,
     pub places: IdMap<PlaceMeta>,
-    /// Ids staged by a writer that has not indexed them yet (its sync is in flight):
-    /// taken, so a concurrent batch naming one gets ALREADY_EXISTS.
-    pub reserved: HashSet<u64>,
+    /// Ids staged by a writer that has not indexed them yet (its sync is in flight),
+    /// with the seq that staged each: taken, so a concurrent batch naming one gets
+    /// ALREADY_EXISTS; a writer indexes only the entries still carrying its own seq.
+    pub reserved: HashMap<u64, u64>,
+    /// Seqs staged here and not yet indexed: `durable_seq` stays below the first of them,
+    /// so a `min_seq` read never answers without a change it covers (see [`MapState::cap`]).
+    pub unindexed: BTreeSet<u64>,
+    /// The highest seq the follower applied (shared stores; 0 elsewhere).
+    pub applied_seq: u64,
     /// Place ids by the seq that added them, for paged listings.
     pub by_seq: BTreeMap<u64, u64>,
     /// Place ids by robot, so a query for a few robots scores only their places.
@@ -108,7 +114,9 @@ impl LiveMap {
                 durable_seq: stored.last_seq,
                 first_seq: stored.first_seq,
                 places: IdMap::default(),
-                reserved: HashSet::new(),
+                reserved: HashMap::new(),
+                unindexed: BTreeSet::new(),
+                applied_seq: 0,
                 by_seq: BTreeMap::new(),
                 by_robot: HashMap::new(),
                 indices,
@@ -320,6 +328,13 @@ impl MapState {
 
     /// Taken by a stored place or by a batch still syncing.
     pub fn id_taken(&self, id: u64) -> bool {
-        self.places.contains_key(&id) || self.reserved.contains(&id) || self.quarantined.contains(&id)
+        self.places.contains_key(&id) || self.reserved.contains_key(&id) || self.quarantined.contains(&id)
+    }
+
+    /// Raises `durable_seq` towards `seq`, but never to or past a seq staged here and
+    /// not yet indexed.
+    pub fn raise_durable(&mut self, seq: u64) {
+        let cap = self.unindexed.first().map_or(seq, |&s| seq.min(s - 1));
+        self.durable_seq = self.durable_seq.max(cap);
     }
 }

@@ -67,7 +67,15 @@ impl Engine {
             }
         }
         let live = Arc::new(LiveMap::new(stored));
-        self.catalog_mut().insert(name.to_string(), live.clone());
+        // The follower may have loaded this very incarnation already: keep its copy.
+        let live = match self.catalog_mut().entry(name.to_string()) {
+            std::collections::hash_map::Entry::Occupied(e) if e.get().uid == live.uid => e.get().clone(),
+            std::collections::hash_map::Entry::Occupied(mut e) => {
+                e.insert(live.clone());
+                live
+            }
+            std::collections::hash_map::Entry::Vacant(e) => e.insert(live).clone(),
+        };
         Ok(live.info())
     }
 
@@ -80,7 +88,14 @@ impl Engine {
             return Err(Error::NotFound(format!("map {name:?} does not exist")));
         }
         let gone = || self.forget_map(&live);
-        if let Err(e) = self.store.delete_map(live.at()) {
+        let deleted = self.store.delete_map(live.at());
+        if let Ok(false) = deleted {
+            // Another node deleted this incarnation first (and may have created the name
+            // again): nothing of it is left to delete.
+            self.forget_map(&live);
+            return Err(Error::NotFound(format!("map {name:?} does not exist")));
+        }
+        if let Err(e) = deleted {
             // The store may have got as far as dropping the catalog entry, after which a
             // restart would not load the map: then it is gone now too, so no write is
             // acknowledged that a restart would lose.
@@ -263,7 +278,8 @@ impl Engine {
             let mut st = live.write();
             st.next_id = next_id;
             st.last_seq = seq;
-            st.reserved.extend(places.iter().map(|p| p.id));
+            st.reserved.extend(places.iter().map(|p| (p.id, p.seq)));
+            st.unindexed.extend(places.iter().map(|p| p.seq));
         }
         drop(writer);
         // Durable outside the writer lock, so concurrent writers share syncs (group
@@ -275,15 +291,19 @@ impl Engine {
             // The client gets the error and a retry with the same ids gets ALREADY_EXISTS.
             let mut st = live.write();
             for p in &places {
-                // Still reserved unless another node deleted (or re-added) the id after
-                // our stage, and the follower applied that first: then it is not ours to index.
-                if st.reserved.remove(&p.id) {
+                st.unindexed.remove(&p.seq);
+                // Still ours unless another node deleted (or re-added) the id after our
+                // stage and the follower applied that first: then it is not ours to index.
+                if st.reserved.get(&p.id) == Some(&p.seq) {
+                    st.reserved.remove(&p.id);
                     st.index_place(&live.schema, p);
                 }
             }
             if synced.is_ok() {
-                // A sync covers everything staged before it, so every seq up to ours is durable.
-                st.durable_seq = st.durable_seq.max(seq);
+                // A sync covers everything staged before it, so every seq up to ours is
+                // durable (and up to what the follower applied meanwhile).
+                let upto = seq.max(st.applied_seq);
+                st.raise_durable(upto);
             }
         }
         live.note_applied();
@@ -401,8 +421,10 @@ impl Engine {
         self.store.sync().map_err(Error::outcome_unknown)?;
         {
             let mut st = live.write();
-            st.durable_seq = st.durable_seq.max(seq);
+            let upto = seq.max(st.applied_seq);
+            st.raise_durable(upto);
         }
+        live.note_applied();
         events.into_iter().for_each(|e| drop(live.events.send(e)));
         self.trim_if_over(live);
         Ok(Deleted { deleted: ids.len() as u64, last_seq: seq })
