@@ -43,3 +43,18 @@ pub fn sql(url: &str, stmt: String) {
     .join()
     .unwrap();
 }
+
+/// Waits until `node` knows map `map` with at least `seq` applied (a bound on a hang,
+/// not a timing: how fresh a follower is depends on the machine).
+pub async fn applied(node: &placedb_client::Client, map: &str, seq: u64) -> placedb_client::pb::MapInfo {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    loop {
+        if let Ok(info) = node.get_map(map).await {
+            if info.last_seq >= seq {
+                return info;
+            }
+        }
+        assert!(std::time::Instant::now() < deadline, "the node did not apply seq {seq} of {map} within 30 s");
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+}

@@ -5,8 +5,8 @@
 //! Runs when `PLACEDB_TEST_POSTGRES` is set (a fresh database per test); says SKIPPED
 //! otherwise. Waits poll with a deadline (a bound on a hang, not a timing).
 
-use placedb_client::{pb, Client};
-use placedb_tests::pg::Db;
+use placedb_client::pb;
+use placedb_tests::pg::{applied, Db};
 use placedb_tests::{random_place, schema, Server};
 use rand::{rngs::StdRng, SeedableRng};
 use std::time::{Duration, Instant};
@@ -16,20 +16,6 @@ const ADMIN: &str = "admin-token-for-tests-0123456789";
 
 async fn node(db: &Db) -> Server {
     Server::start_with(&["--store", &db.url, "--admin-token", ADMIN]).await
-}
-
-/// Waits until `node` knows map `m` with at least `seq` applied.
-async fn applied(node: &Client, seq: u64) -> pb::MapInfo {
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        if let Ok(info) = node.get_map("m").await {
-            if info.last_seq >= seq {
-                return info;
-            }
-        }
-        assert!(Instant::now() < deadline, "the node did not apply seq {seq} of m within 30 s");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
 }
 
 /// The status a stream ends with, and how long after `since` it came; panics past `bound`.
@@ -56,7 +42,7 @@ async fn a_robot_revoked_on_one_node_loses_its_streams_on_the_other_at_once() {
     let admin_a = a.client().await.with_token(ADMIN).unwrap();
     admin_a.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
     let admin_b = b.client().await.with_token(ADMIN).unwrap();
-    let info = applied(&admin_b, 0).await;
+    let info = applied(&admin_b, "m", 0).await;
     let token = a.register_robot(ADMIN, "m", "rover").await;
     let robot_b = b.client().await.with_token(&token).unwrap();
     // The robot's Watch on B sees a change first (the stream is live), and an idle
@@ -97,7 +83,7 @@ async fn a_map_created_again_on_one_node_is_a_new_incarnation_on_the_other() {
     let (a, b) = (node(&db).await, node(&db).await);
     let (ca, cb) = (a.client().await.with_token(ADMIN).unwrap(), b.client().await.with_token(ADMIN).unwrap());
     ca.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
-    let old = applied(&cb, 0).await;
+    let old = applied(&cb, "m", 0).await;
     let mut rng = StdRng::seed_from_u64(5);
     ca.add_places("m", vec![random_place(&mut rng, 8, "r", 1)]).await.unwrap();
     let mut watch_b = cb.watch(pb::WatchRequest { map: "m".into(), uid: old.uid, ..Default::default() }).await.unwrap();
@@ -126,6 +112,6 @@ async fn a_map_created_again_on_one_node_is_a_new_incarnation_on_the_other() {
         Err(placedb_client::Error::Status(s)) => assert_eq!(s.code(), tonic::Code::InvalidArgument, "{}", s.message()),
         other => panic!("a place of the old schema was stored: {other:?}"),
     }
-    let info = applied(&ca, 2).await;
+    let info = applied(&ca, "m", 2).await;
     assert_eq!((info.uid, info.place_count), (new.uid, 2));
 }

@@ -16,26 +16,12 @@ use rand::{rngs::StdRng, SeedableRng};
 use std::time::{Duration, Instant};
 use tokio_stream::StreamExt;
 
-use placedb_tests::pg::Db;
+use placedb_tests::pg::{applied, Db};
 
 async fn two_nodes(db: &Db) -> (Server, Server) {
     let a = Server::start_with(&["--store", &db.url]).await;
     let b = Server::start_with(&["--store", &db.url]).await;
     (a, b)
-}
-
-/// Waits until `node` has applied `seq` of map `m` (and knows the map).
-async fn applied(node: &Client, seq: u64) -> pb::MapInfo {
-    let deadline = Instant::now() + Duration::from_secs(30);
-    loop {
-        if let Ok(info) = node.get_map("m").await {
-            if info.last_seq >= seq {
-                return info;
-            }
-        }
-        assert!(Instant::now() < deadline, "the other node did not apply seq {seq} within 30 s");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
 }
 
 #[tokio::test]
@@ -44,7 +30,7 @@ async fn a_place_added_on_one_node_is_found_and_watched_on_the_other() {
     let (a, b) = two_nodes(&db).await;
     let (ca, cb) = (a.client().await, b.client().await);
     ca.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
-    let info = applied(&cb, 0).await;
+    let info = applied(&cb, "m", 0).await;
     let mut watch_b =
         cb.watch(pb::WatchRequest { map: "m".into(), uid: info.uid, ..Default::default() }).await.unwrap();
 
@@ -79,7 +65,7 @@ async fn a_place_added_on_one_node_is_found_and_watched_on_the_other() {
     assert_eq!(cb.delete_places("m", vec![r.ids[0]]).await.unwrap(), 1);
     let last = last + 2;
     // B finds what A added, by its descriptor.
-    applied(&cb, last).await;
+    applied(&cb, "m", last).await;
     for (id, p) in added.iter().filter(|(_, p)| p.robot_id == "on-a") {
         let q = pb::QueryRequest {
             map: "m".into(),
@@ -121,7 +107,7 @@ async fn a_place_added_on_one_node_is_found_and_watched_on_the_other() {
     assert_eq!(rest, want[6..].to_vec());
     // A delete on B reaches A.
     assert_eq!(cb.delete_places("m", vec![added[0].0]).await.unwrap(), 1);
-    assert_eq!(applied(&ca, last + 1).await.place_count, 9);
+    assert_eq!(applied(&ca, "m", last + 1).await.place_count, 9);
 }
 
 #[tokio::test]
@@ -130,7 +116,7 @@ async fn the_same_explicit_id_added_on_two_nodes_at_once_is_taken_once() {
     let (a, b) = two_nodes(&db).await;
     let (ca, cb) = (a.client().await, b.client().await);
     ca.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
-    applied(&cb, 0).await;
+    applied(&cb, "m", 0).await;
     let mut rng = StdRng::seed_from_u64(9);
     let rounds = 40u64;
     for round in 0..rounds {
@@ -148,8 +134,8 @@ async fn the_same_explicit_id_added_on_two_nodes_at_once_is_taken_once() {
         // Both nodes agree on whose place it is.
         let winner = if ra.is_ok() { "a" } else { "b" };
         let seq = ra.as_ref().or(rb.as_ref()).unwrap().last_seq;
-        applied(&ca, seq).await;
-        applied(&cb, seq).await;
+        applied(&ca, "m", seq).await;
+        applied(&cb, "m", seq).await;
         assert_eq!(ca.get_place("m", id).await.unwrap().robot_id, winner);
         assert_eq!(cb.get_place("m", id).await.unwrap().robot_id, winner);
     }
@@ -181,7 +167,7 @@ async fn killing_a_node_mid_write_loses_nothing_acknowledged_and_the_other_keeps
     for cycle in 0..cycles {
         let victim = Server::start_with(&["--store", &db.url]).await;
         let cv = victim.client().await;
-        applied(&cv, 0).await;
+        applied(&cv, "m", 0).await;
         let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<Vec<pb::Place>>();
         let writer = tokio::spawn(async move {
             let mut rng = StdRng::seed_from_u64(cycle);
@@ -249,7 +235,7 @@ async fn robots_tokens_and_maps_are_the_same_on_every_node() {
     let b = Server::start_with(&["--store", &db.url, "--admin-token", ADMIN]).await;
     let (admin_a, admin_b) = (a.client().await.with_token(ADMIN).unwrap(), b.client().await.with_token(ADMIN).unwrap());
     admin_a.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
-    applied(&admin_b, 0).await;
+    applied(&admin_b, "m", 0).await;
     // Both nodes are SERVING once their followers caught up (NOT_SERVING before, and while
     // the database is unreachable: tools/nodes/pg_restart.py).
     for node in [&a, &b] {
@@ -286,7 +272,7 @@ async fn robots_tokens_and_maps_are_the_same_on_every_node() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     admin_b.create_map("m", schema(8, pb::Metric::L2)).await.unwrap();
-    let info = applied(&admin_a, 0).await;
+    let info = applied(&admin_a, "m", 0).await;
     assert_ne!(info.uid, old);
     assert_eq!(info.place_count, 0);
 }

@@ -44,6 +44,24 @@ fn two_nodes() -> Option<Nodes> {
     Some((db, Arc::new(a), Arc::new(b), b_store))
 }
 
+/// B adds place `id` on a thread of its own; returns once the add is committed in the
+/// database and waits (in its sync) before indexing, with the handle and the release.
+fn add_held_before_indexing(
+    b: &Arc<Engine>,
+    b_store: &FaultyStore,
+    id: u64,
+) -> (std::thread::JoinHandle<super::Result<super::Added>>, std::sync::mpsc::Sender<()>) {
+    let (entered_tx, entered) = std::sync::mpsc::channel();
+    let (release, release_rx) = std::sync::mpsc::channel();
+    *b_store.gate.lock().unwrap() = Some(Gate { op: "sync", entered: entered_tx, release: release_rx });
+    let adding = std::thread::spawn({
+        let b = b.clone();
+        move || b.add_places("m", vec![place(id, 2)])
+    });
+    entered.recv().unwrap();
+    (adding, release)
+}
+
 fn query(v: Vec<f32>, min_seq: Option<u64>) -> Query {
     Query { vector: v, k: 1, candidates: 1, min_seq, ..Query::default() }
 }
@@ -142,14 +160,7 @@ fn a_delete_followed_between_a_local_stage_and_its_index_is_not_undone() {
     a.create_map("m", schema(2)).unwrap();
     b.catch_up().unwrap();
     // B's add is staged (committed in the database) and waits before indexing.
-    let (entered_tx, entered) = std::sync::mpsc::channel();
-    let (release, release_rx) = std::sync::mpsc::channel();
-    *b_store.gate.lock().unwrap() = Some(Gate { op: "sync", entered: entered_tx, release: release_rx });
-    let adding = std::thread::spawn({
-        let b = b.clone();
-        move || b.add_places("m", vec![place(7, 2)])
-    });
-    entered.recv().unwrap();
+    let (adding, release) = add_held_before_indexing(&b, &b_store, 7);
     // A sees the place and deletes it; B's follower applies the delete first.
     a.catch_up().unwrap();
     assert_eq!(a.delete_places("m", &[7], None).unwrap().deleted, 1);
@@ -196,14 +207,7 @@ fn a_min_seq_read_waits_for_an_earlier_local_write_still_being_indexed() {
     a.create_map("m", schema(2)).unwrap();
     b.catch_up().unwrap();
     // B's add of place 1 (seq 1) is committed and waits before indexing...
-    let (entered_tx, entered) = std::sync::mpsc::channel();
-    let (release, release_rx) = std::sync::mpsc::channel();
-    *b_store.gate.lock().unwrap() = Some(Gate { op: "sync", entered: entered_tx, release: release_rx });
-    let adding = std::thread::spawn({
-        let b = b.clone();
-        move || b.add_places("m", vec![place(1, 2)])
-    });
-    entered.recv().unwrap();
+    let (adding, release) = add_held_before_indexing(&b, &b_store, 1);
     // ...while A adds place 2 (seq 2) and B's follower applies it.
     let seq = a.add_places("m", vec![place(2, 2)]).unwrap().last_seq;
     b.catch_up().unwrap();
