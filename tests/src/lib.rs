@@ -123,6 +123,12 @@ impl Server {
         self.child.id().expect("running server has a pid")
     }
 
+    /// Sends a signal (`-STOP`, `-CONT`, …) to the server process.
+    pub fn signal(&self, sig: &str) {
+        let ok = std::process::Command::new("kill").arg(sig).arg(self.pid().to_string()).status().expect("run kill");
+        assert!(ok.success(), "kill {sig}");
+    }
+
     /// `kill -9`: no chance to flush or clean up.
     pub async fn kill9(mut self) {
         self.child.kill().await.expect("SIGKILL placedb");

@@ -27,6 +27,38 @@ impl Db {
     }
 }
 
+impl Db {
+    /// Restarts the PostgreSQL server (`pg_ctlcluster 15 main restart`) where that works,
+    /// unless `$env` is `sim`; otherwise terminates every connection to this database,
+    /// which is what its clients see of a restart. Says which it did.
+    pub fn restart_server(&self, env: &str) -> &'static str {
+        if std::env::var(env).map_or(true, |v| v != "sim") {
+            let restarted = std::process::Command::new("pg_ctlcluster").args(["15", "main", "restart"]).status();
+            if restarted.is_ok_and(|s| s.success()) {
+                return "PostgreSQL restarted";
+            }
+        }
+        let stmt = format!(
+            "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{}' AND pid <> pg_backend_pid()",
+            self.name
+        );
+        sql(&self.admin, stmt);
+        "every PostgreSQL connection terminated"
+    }
+
+    /// A map's last seq as the database holds it.
+    pub fn map_last_seq(&self, map: &str) -> u64 {
+        let (url, map) = (self.url.clone(), map.to_string());
+        std::thread::spawn(move || {
+            let mut c = postgres::Client::connect(&url, postgres::NoTls).expect("connect");
+            let row = c.query_one("SELECT last_seq FROM maps WHERE name = $1", &[&map]).expect("the map's head");
+            row.get::<_, i64>(0) as u64
+        })
+        .join()
+        .unwrap()
+    }
+}
+
 impl Drop for Db {
     fn drop(&mut self) {
         sql(&self.admin, format!("DROP DATABASE IF EXISTS {} WITH (FORCE)", self.name));

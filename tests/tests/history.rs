@@ -247,39 +247,6 @@ async fn start_node(db: &Db) -> Server {
     Server::start_with(&["--store", &db.url, "--admin-token", ADMIN]).await
 }
 
-fn signal(server: &Server, sig: &str) {
-    let ok = std::process::Command::new("kill").arg(sig).arg(server.pid().to_string()).status().unwrap();
-    assert!(ok.success(), "kill {sig}");
-}
-
-fn pg_restart(db: &Db) -> &'static str {
-    let real = std::env::var("PLACEDB_HISTORY_PG_RESTART").map_or(true, |v| v != "sim");
-    if real {
-        let restarted = std::process::Command::new("pg_ctlcluster").args(["15", "main", "restart"]).status();
-        if restarted.is_ok_and(|s| s.success()) {
-            return "PostgreSQL restarted";
-        }
-    }
-    let stmt = format!(
-        "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{}' AND pid <> pg_backend_pid()",
-        db.name
-    );
-    sql(&db.admin, stmt);
-    "every PostgreSQL connection terminated"
-}
-
-/// The map's last seq as the database holds it.
-fn stored_head(db: &Db) -> u64 {
-    let url = db.url.clone();
-    std::thread::spawn(move || {
-        let mut c = postgres::Client::connect(&url, postgres::NoTls).expect("connect");
-        let row = c.query_one("SELECT last_seq FROM maps WHERE name = 'h'", &[]).expect("head");
-        row.get::<_, i64>(0) as u64
-    })
-    .join()
-    .unwrap()
-}
-
 /// Waits (bounded) until every node has applied `seq` of incarnation `uid`.
 async fn converge(run: &Run, uid: u64, seq: u64) -> Vec<(usize, u64, u64)> {
     let deadline = Instant::now() + Duration::from_secs(60);
@@ -362,12 +329,12 @@ async fn a_recorded_history_under_faults_shows_no_anomaly() {
                 }
                 Fault::Stop => {
                     let s = servers[victim].as_ref().unwrap();
-                    signal(s, "-STOP");
+                    s.signal("-STOP");
                     tokio::time::sleep(STOPPED).await;
-                    signal(s, "-CONT");
+                    s.signal("-CONT");
                     format!("SIGSTOP of node {victim} for {STOPPED:?}")
                 }
-                Fault::PgRestart => pg_restart(&run.db).to_string(),
+                Fault::PgRestart => run.db.restart_server("PLACEDB_HISTORY_PG_RESTART").to_string(),
                 Fault::DropListen => {
                     let stmt = format!(
                         "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{}' AND query LIKE 'LISTEN%'",
@@ -444,7 +411,7 @@ async fn a_recorded_history_under_faults_shows_no_anomaly() {
 /// streams, then registers and revokes a robot to time its refusal on every node.
 async fn end_phase(run: &Arc<Run>, phase: usize, servers: &[Option<Server>]) -> Incarnation {
     let uid = run.uid.load(Ordering::SeqCst);
-    let last = stored_head(&run.db);
+    let last = run.db.map_last_seq("h");
     let heads = converge(run, uid, last).await;
     // The log as node 0 streams it from the start.
     let c = run.client(0).unwrap();

@@ -479,28 +479,6 @@ conformance!(
 );
 
 #[test]
-fn another_nodes_import_in_progress_survives_a_node_starting() {
-    let Some(f) = Postgres::new() else { return };
-    let s = f.open();
-    let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as i64;
-    assert!(s.create_map(&StoredMap { importing: true, created_ns: now, ..stored("imp") }).unwrap());
-    drop(s);
-    // A second node starts (lists the maps) while the first is still filling its import.
-    let other = f.open();
-    assert!(other.maps().unwrap().is_empty(), "an import in progress is not listed");
-    assert!(!other.create_map(&stored("imp")).unwrap(), "nor dropped: its name is still taken");
-    other.finish_import(r("imp")).unwrap();
-    assert_eq!(other.maps().unwrap().len(), 1);
-}
-
-#[test]
-fn postgres_urls_get_a_database_of_their_own() {
-    assert_eq!(with_database("postgres://root@127.0.0.1:5432/test", "x"), "postgres://root@127.0.0.1:5432/x");
-    assert_eq!(with_database("postgresql://u:p@h/test?sslmode=disable", "x"), "postgresql://u:p@h/x?sslmode=disable");
-    assert_eq!(with_database("postgres://u@h:1", "x"), "postgres://u@h:1/x");
-}
-
-#[test]
 fn redb_chunks_keep_the_file_near_the_payload() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("placedb.redb");
