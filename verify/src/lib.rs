@@ -2,10 +2,12 @@
 //! Super-feature matching. Functions take slices and return numbers; nothing here knows
 //! about storage, transport or the engine. Randomness is seeded by the caller.
 
+pub mod fpfh;
 pub mod homography;
 pub mod matching;
 pub mod ransac;
 pub mod rigid;
+pub mod scan_context;
 pub mod superfeatures;
 pub mod svd;
 
