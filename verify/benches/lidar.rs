@@ -53,7 +53,12 @@ fn main() {
     let p = scan_context::ScanContextParams::default();
     let sc = median_ms(|| drop(black_box(scan_context::descriptor(&a, &p))), 21);
     let (da, db) = (scan_context::descriptor(&a, &p), scan_context::descriptor(&b, &p));
-    let dist = median_ms(|| drop(black_box(scan_context::distance(&da, &db, &p))), 21);
+    let dist = median_ms(
+        || {
+            black_box(scan_context::distance(&da, &db, &p));
+        },
+        21,
+    );
     let f = fpfh::FpfhParams::default();
     let (kp, _) = fpfh::keypoints_and_descriptors(&a, &f);
     let fp = median_ms(|| drop(black_box(fpfh::keypoints_and_descriptors(&a, &f))), 5);
