@@ -8,9 +8,9 @@ import subprocess
 
 import yaml
 
-from conftest import binary
+from conftest import REPO, binary
 
-DEPLOY = Path(__file__).resolve().parents[3] / "deploy"
+DEPLOY = REPO / "deploy"
 
 
 def load_all(path: Path):
