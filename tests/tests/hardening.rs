@@ -150,11 +150,12 @@ async fn a_revoked_robot_loses_its_open_watch_and_localize_streams() {
     let w = within("Watch after revocation", watch.next()).await.expect("the stream ends with a status").unwrap_err();
     assert_eq!(w.code(), Code::Unauthenticated, "{w}");
     assert!(w.message().contains("revoked") && w.message().contains("rover"), "{w}");
-    // The next keyframe is refused and not added.
-    frames.send(localize(&mut rng, "m", "rover", 2)).await.unwrap();
+    // The Localize session ends at the revocation too, without waiting for a keyframe;
+    // one sent after it (the stream may be gone already) is not added.
     let l = within("Localize after revocation", answers.next()).await.unwrap().unwrap_err();
     assert_eq!(l.code(), Code::Unauthenticated, "{l}");
     assert!(l.message().contains("revoked"), "{l}");
+    let _ = frames.send(localize(&mut rng, "m", "rover", 2)).await;
     assert_eq!(admin.get_map("m").await.unwrap().place_count, 1);
 }
 

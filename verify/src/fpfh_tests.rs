@@ -1,3 +1,6 @@
+//! FPFH against its invariants: unchanged under a rigid motion, and matched across two
+//! scans well enough for the rigid RANSAC to give the motion back.
+
 use super::*;
 use crate::{matching, rigid, RansacParams};
 use rand::{rngs::StdRng, Rng, SeedableRng};
