@@ -44,7 +44,7 @@ impl Engine {
                 // after `heads` was read: only an incarnation the store no longer holds
                 // is dropped (checked now, after the catalog entry was made).
                 _ => {
-                    if self.store.view(live.at())?.is_some() {
+                    if self.store.last_seq(live.at())?.is_some() {
                         continue;
                     }
                     self.forget_map(&live);

@@ -62,15 +62,21 @@ fn add_held_before_indexing(
     (adding, release)
 }
 
+/// [`two_nodes`] with map `m` (2-d) created on A and known to B.
+fn two_nodes_with_map() -> Option<Nodes> {
+    let nodes = two_nodes()?;
+    nodes.1.create_map("m", schema(2)).unwrap();
+    nodes.2.catch_up().unwrap();
+    Some(nodes)
+}
+
 fn query(v: Vec<f32>, min_seq: Option<u64>) -> Query {
     Query { vector: v, k: 1, candidates: 1, min_seq, ..Query::default() }
 }
 
 #[test]
 fn a_node_that_missed_a_delete_and_create_cannot_write_into_the_new_map() {
-    let Some((_db, a, b, _)) = two_nodes() else { return };
-    a.create_map("m", schema(2)).unwrap();
-    b.catch_up().unwrap();
+    let Some((_db, a, b, _)) = two_nodes_with_map() else { return };
     // B deletes the map and creates it again with another schema; A has not caught up.
     b.delete_map("m").unwrap();
     b.create_map("m", schema(3)).unwrap();
@@ -123,9 +129,7 @@ fn catch_up_keeps_a_map_created_here_after_it_read_the_heads() {
 
 #[test]
 fn a_min_seq_read_waits_without_the_writer_lock_and_within_its_deadline() {
-    let Some((_db, a, b, _)) = two_nodes() else { return };
-    a.create_map("m", schema(2)).unwrap();
-    b.catch_up().unwrap();
+    let Some((_db, a, b, _)) = two_nodes_with_map() else { return };
     let seq = a.add_places("m", vec![place(1, 2)]).unwrap().last_seq;
     // A writer of B holds the map's writer lock (here: the test) while a reader asks
     // for A's write on B.
@@ -156,9 +160,7 @@ fn a_min_seq_read_waits_without_the_writer_lock_and_within_its_deadline() {
 
 #[test]
 fn a_delete_followed_between_a_local_stage_and_its_index_is_not_undone() {
-    let Some((_db, a, b, b_store)) = two_nodes() else { return };
-    a.create_map("m", schema(2)).unwrap();
-    b.catch_up().unwrap();
+    let Some((_db, a, b, b_store)) = two_nodes_with_map() else { return };
     // B's add is staged (committed in the database) and waits before indexing.
     let (adding, release) = add_held_before_indexing(&b, &b_store, 7);
     // A sees the place and deletes it; B's follower applies the delete first.
@@ -173,9 +175,7 @@ fn a_delete_followed_between_a_local_stage_and_its_index_is_not_undone() {
 
 #[test]
 fn a_place_deleted_and_added_again_within_one_page_is_followed() {
-    let Some((_db, a, b, _)) = two_nodes() else { return };
-    a.create_map("m", schema(2)).unwrap();
-    b.catch_up().unwrap();
+    let Some((_db, a, b, _)) = two_nodes_with_map() else { return };
     a.add_places("m", vec![place(5, 2)]).unwrap();
     a.delete_places("m", &[5], None).unwrap();
     let again = Place { labels: [("again".to_string(), "yes".to_string())].into(), ..place(5, 2) };
@@ -188,9 +188,7 @@ fn a_place_deleted_and_added_again_within_one_page_is_followed() {
 
 #[test]
 fn a_stale_node_deleting_a_map_created_again_elsewhere_gets_not_found() {
-    let Some((_db, a, b, _)) = two_nodes() else { return };
-    a.create_map("m", schema(2)).unwrap();
-    b.catch_up().unwrap();
+    let Some((_db, a, b, _)) = two_nodes_with_map() else { return };
     a.delete_map("m").unwrap();
     a.create_map("m", schema(2)).unwrap();
     a.add_places("m", vec![place(1, 2)]).unwrap();
@@ -203,9 +201,7 @@ fn a_stale_node_deleting_a_map_created_again_elsewhere_gets_not_found() {
 
 #[test]
 fn a_min_seq_read_waits_for_an_earlier_local_write_still_being_indexed() {
-    let Some((_db, a, b, b_store)) = two_nodes() else { return };
-    a.create_map("m", schema(2)).unwrap();
-    b.catch_up().unwrap();
+    let Some((_db, a, b, b_store)) = two_nodes_with_map() else { return };
     // B's add of place 1 (seq 1) is committed and waits before indexing...
     let (adding, release) = add_held_before_indexing(&b, &b_store, 1);
     // ...while A adds place 2 (seq 2) and B's follower applies it.

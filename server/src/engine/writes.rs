@@ -48,7 +48,7 @@ impl Engine {
             // On a shared store the name may have been freed by another node a moment
             // ago: the store decides, and a map it no longer holds is dropped here now
             // rather than at the follower's next round.
-            if !self.store.shared() || self.store.view(old.at())?.is_some() {
+            if !self.store.shared() || self.store.last_seq(old.at())?.is_some() {
                 return Err(exists());
             }
             self.forget_map(&old);

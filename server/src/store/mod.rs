@@ -273,7 +273,9 @@ pub trait Store: Send + Sync {
         self.maps()
     }
     /// The stored last seq of that incarnation (`None`: it is gone), read without
-    /// locking it: a `min_seq` reader asks whether a write exists before waiting for it.
+    /// locking it: a `min_seq` reader asks whether a write exists before waiting for it,
+    /// and a follower whether a map it holds is still there. For shared stores (the
+    /// default reads `heads`).
     fn last_seq(&self, map: MapRef<'_>) -> Result<Option<u64>> {
         Ok(self.heads()?.into_iter().find(|m| m.at() == map).map(|m| m.last_seq))
     }
