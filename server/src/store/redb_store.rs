@@ -5,8 +5,7 @@
 //! `places/<map>` id → `PlaceRecord` (metadata and globals: all start-up reads),
 //! `local/<map>` (id, chunk) → a slice of the `LocalRecord`, `events/<map>` seq →
 //! `EventRecord`, `robots/<map>` robot id → `RobotRecord`, `batches/<map>` idempotency key →
-//! `BatchKey`. A transaction spans tables,
-//! so creating or deleting a map, and every commit, is atomic.
+//! `BatchKey`. A transaction spans tables, so creating or deleting a map, and every commit, is atomic.
 //!
 //! Local features are cut into chunks because redb gives a value bigger than a page a
 //! power-of-two run of 4 KiB pages: a 184 KB record whole would take 256 KiB. Chunks a
@@ -82,15 +81,18 @@ impl RedbStore {
         }
     }
 
-    /// `NoMap` unless the catalog holds that incarnation of the map: every write checks
-    /// it inside its own transaction.
-    fn check_uid(tx: &WriteTransaction, at: MapRef<'_>) -> Result<()> {
+    /// Whether the catalog holds that incarnation (a failed read is an error, not "gone").
+    fn holds(tx: &WriteTransaction, at: MapRef<'_>) -> Result<bool> {
         let catalog = tx.open_table(CATALOG).map_err(be)?;
         let rec = catalog.get(at.name).map_err(be)?;
-        match rec.map(|v| decode::<MapRecord>(at.name, "catalog", v.value())).transpose()? {
-            Some(r) if r.uid() == at.uid => Ok(()),
-            _ => Err(StoreError::NoMap(at.name.to_string())),
-        }
+        let rec = rec.map(|v| decode::<MapRecord>(at.name, "catalog", v.value())).transpose()?;
+        Ok(rec.is_some_and(|r| r.uid() == at.uid))
+    }
+
+    /// `NoMap` unless the catalog holds that incarnation: every write checks it inside
+    /// its own transaction.
+    fn check_uid(tx: &WriteTransaction, at: MapRef<'_>) -> Result<()> {
+        Self::holds(tx, at)?.then_some(()).ok_or_else(|| StoreError::NoMap(at.name.to_string()))
     }
 
     fn put_header(tx: &WriteTransaction, map: &str, h: &HeaderRecord) -> Result<()> {
@@ -210,7 +212,7 @@ impl Store for RedbStore {
         let name = at.name;
         let d = self.begin_durable()?;
         let tx = &d.tx;
-        if Self::check_uid(tx, at).is_err() {
+        if !Self::holds(tx, at)? {
             return Ok(false);
         }
         Self::delete_tables(tx, name)?;
@@ -488,7 +490,7 @@ impl Store for RedbStore {
         let map = at.name;
         let d = self.begin_durable()?;
         let tx = &d.tx;
-        if Self::check_uid(tx, at).is_err() {
+        if !Self::holds(tx, at)? {
             return Ok(false);
         }
         let existed = tx.open_table(Names::of(map).robots()).map_err(be)?.remove(robot_id).map_err(be)?.is_some();

@@ -127,14 +127,17 @@ impl SledStore {
         Ok(out)
     }
 
+    /// Whether the catalog holds that incarnation (a failed read is an error, not "gone").
+    fn holds(&self, at: MapRef<'_>) -> Result<bool> {
+        let rec = self.catalog.get(at.name.as_bytes()).map_err(backend)?;
+        let rec = rec.map(|v| decode::<MapRecord>(at.name, at.name.as_bytes(), &v)).transpose()?;
+        Ok(rec.is_some_and(|r| r.uid() == at.uid))
+    }
+
     /// `NoMap` unless the catalog holds that incarnation: every write checks it first
     /// (one process writes a sled store, under the engine's per-map writer lock).
     fn check_uid(&self, at: MapRef<'_>) -> Result<()> {
-        let rec = self.catalog.get(at.name.as_bytes()).map_err(backend)?;
-        match rec.map(|v| decode::<MapRecord>(at.name, at.name.as_bytes(), &v)).transpose()? {
-            Some(r) if r.uid() == at.uid => Ok(()),
-            _ => Err(StoreError::NoMap(at.name.to_string())),
-        }
+        self.holds(at)?.then_some(()).ok_or_else(|| StoreError::NoMap(at.name.to_string()))
     }
 
     fn flush(&self) -> Result<()> {
@@ -197,7 +200,7 @@ impl Store for SledStore {
 
     fn delete_map(&self, at: MapRef<'_>) -> Result<bool> {
         let name = at.name;
-        if self.check_uid(at).is_err() {
+        if !self.holds(at)? {
             return Ok(false);
         }
         self.sizes.lock().unwrap_or_else(|e| e.into_inner()).remove(name);
@@ -399,7 +402,7 @@ impl Store for SledStore {
 
     fn delete_robot(&self, at: MapRef<'_>, robot_id: &str) -> Result<bool> {
         let map = at.name;
-        if self.check_uid(at).is_err() {
+        if !self.holds(at)? {
             return Ok(false);
         }
         let Some(tree) = self.tree_if_exists(map)? else { return Ok(false) };
