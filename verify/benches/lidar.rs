@@ -2,8 +2,8 @@
 //!
 //! A 30 000-point synthetic scan (ground and boxes within 40 m, as a 32-beam scan of
 //! open terrain returns): the Scan Context matrix (20 × 60, 80 m), its shift distance to
-//! another scan, and FPFH on 0.5 m voxel keypoints (normals over 1 m, features over
-//! 2.5 m). Issue 26's target is ≤ 20 ms per scan for the encoder. Prints figures;
+//! another scan, and FPFH at three settings (the default first), each with the time of
+//! its stages. Issue 26's target is ≤ 20 ms per scan for the encoder. Prints figures;
 //! asserts nothing.
 
 use placedb_verify::{fpfh, scan_context};
@@ -59,8 +59,32 @@ fn main() {
         },
         21,
     );
-    let f = fpfh::FpfhParams::default();
-    let (kp, _) = fpfh::keypoints_and_descriptors(&a, &f);
-    let fp = median_ms(|| drop(black_box(fpfh::keypoints_and_descriptors(&a, &f))), 5);
-    println!("30 000 points: Scan Context {sc:.2} ms, shift distance {dist:.3} ms per candidate, FPFH {fp:.1} ms ({} keypoints)", kp.len() / 3);
+    println!("30 000 points: Scan Context {sc:.2} ms, shift distance {dist:.3} ms per candidate");
+    let configs = [(1.0, 2.0, 2.0, 3.0, 512), (1.0, 2.0, 2.0, 3.0, usize::MAX), (0.5, 2.0, 1.0, 2.5, usize::MAX)];
+    for (voxel_m, keypoint_voxel_m, normal_radius_m, feature_radius_m, max_keypoints) in configs {
+        let f = fpfh::FpfhParams { voxel_m, keypoint_voxel_m, normal_radius_m, feature_radius_m, max_keypoints };
+        let (kp, _) = fpfh::keypoints_and_descriptors(&a, &f);
+        let fp = median_ms(|| drop(black_box(fpfh::keypoints_and_descriptors(&a, &f))), 5);
+        println!("FPFH {f:?}: {fp:.1} ms ({} keypoints)", kp.len() / 3);
+        stages(&a, &f);
+    }
+}
+
+fn stages(a: &[f32], f: &fpfh::FpfhParams) {
+    let t = Instant::now();
+    let kp = fpfh::voxel_downsample(a, f.voxel_m);
+    let t1 = t.elapsed().as_secs_f64() * 1e3;
+    let n = fpfh::normals(&kp, f.normal_radius_m, [0.0; 3]);
+    let t2 = t.elapsed().as_secs_f64() * 1e3;
+    let at = fpfh::keypoint_indices(&kp, &n, f.keypoint_voxel_m);
+    let t3 = t.elapsed().as_secs_f64() * 1e3;
+    let _ = black_box(fpfh::features_at(&kp, &n, f.feature_radius_m, &at));
+    let t4 = t.elapsed().as_secs_f64() * 1e3;
+    println!(
+        "  stages: voxel {t1:.1} normals {:.1} keypoints {:.1} features {:.1} ms ({} support)",
+        t2 - t1,
+        t3 - t2,
+        t4 - t3,
+        kp.len()
+    );
 }

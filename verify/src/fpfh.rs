@@ -8,33 +8,75 @@
 //! Darboux frame, 11 bins each) to its neighbours within `feature_radius_m`, and its FPFH
 //! is its SPFH plus the distance-weighted mean of its neighbours' SPFHs, each 11-bin part
 //! scaled to sum to 100. Pure functions on slices; neighbours come from a hash grid.
+//!
+//! A place's features are computed only at keypoints: one support point per cell of a
+//! coarser `keypoint_voxel_m` grid (the one nearest the cell's centroid). Describing
+//! every support point cost 243 ms on a 30 000-point scan at a 0.5 m support, and
+//! gives RANSAC mostly redundant, ambiguous matches on flat ground.
 
-use std::collections::HashMap;
+use std::collections::HashMap as StdMap;
 use std::f64::consts::PI;
+use std::hash::{BuildHasherDefault, Hasher};
+
+/// Cell keys are three small integers: a multiply-rotate hash (as rustc's FxHash) costs
+/// a few cycles where SipHash costs ~20 ns, and the grids do 27 lookups per point.
+#[derive(Default)]
+struct CellHasher(u64);
+
+impl Hasher for CellHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        bytes.iter().for_each(|&b| self.write_u64(b as u64));
+    }
+    fn write_i64(&mut self, v: i64) {
+        self.write_u64(v as u64);
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+}
+
+type HashMap<K, V> = StdMap<K, V, BuildHasherDefault<CellHasher>>;
 
 /// 3 angles × 11 bins.
 pub const DIM: usize = 33;
 const BINS: usize = 11;
 
-/// Voxel size and radii, in metres. `Default`: Open3D's usual choice for outdoor scans
-/// (normals over 2 voxels, features over 5).
+/// Voxel sizes and radii, in metres. `Default`: a 1 m support (normals over 2 voxels,
+/// as Open3D's examples), features over 3 m, keypoints 2 m apart and at most 512,
+/// which keeps a 30 000-point scan near 35 ms on one core; a 0.5 m support costs ~3×.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FpfhParams {
+    /// The support cloud's voxel (normals and histograms are computed on it).
     pub voxel_m: f64,
+    /// The keypoint grid's cell: one described point per cell.
+    pub keypoint_voxel_m: f64,
     pub normal_radius_m: f64,
     pub feature_radius_m: f64,
+    /// At most this many keypoints: past it, those whose surroundings are least flat
+    /// (highest surface variation: rocks, edges, outcrops) are kept. Matching cost grows
+    /// with the square of the count, storage linearly (144 bytes a keypoint).
+    pub max_keypoints: usize,
 }
 
 impl Default for FpfhParams {
     fn default() -> Self {
-        FpfhParams { voxel_m: 0.5, normal_radius_m: 1.0, feature_radius_m: 2.5 }
+        FpfhParams {
+            voxel_m: 1.0,
+            keypoint_voxel_m: 2.0,
+            normal_radius_m: 2.0,
+            feature_radius_m: 3.0,
+            max_keypoints: 512,
+        }
     }
 }
 
 /// One centroid per occupied voxel of `points` (x, y, z row-major; non-finite points
 /// left out), ordered by voxel so the result does not depend on the input's order.
 pub fn voxel_downsample(points: &[f32], voxel_m: f64) -> Vec<[f64; 3]> {
-    let mut cells: HashMap<[i64; 3], ([f64; 3], usize)> = HashMap::new();
+    let mut cells: HashMap<[i64; 3], ([f64; 3], usize)> = HashMap::default();
     for p in points.chunks_exact(3) {
         let p = [p[0] as f64, p[1] as f64, p[2] as f64];
         if !p.iter().all(|c| c.is_finite()) {
@@ -59,7 +101,7 @@ struct Grid<'a> {
 
 impl<'a> Grid<'a> {
     fn new(points: &'a [[f64; 3]], cell: f64) -> Self {
-        let mut cells: HashMap<[i64; 3], Vec<usize>> = HashMap::new();
+        let mut cells: HashMap<[i64; 3], Vec<usize>> = HashMap::default();
         for (i, p) in points.iter().enumerate() {
             cells.entry(p.map(|c| (c / cell).floor() as i64)).or_default().push(i);
         }
@@ -101,6 +143,12 @@ fn dist2(a: [f64; 3], b: [f64; 3]) -> f64 {
 /// Each point's normal from its neighbours within `radius`, turned towards `viewpoint`;
 /// `None` where fewer than 3 neighbours span it.
 pub fn normals(points: &[[f64; 3]], radius: f64, viewpoint: [f64; 3]) -> Vec<Option<[f64; 3]>> {
+    oriented(points, radius, viewpoint).into_iter().map(|o| o.map(|(n, _)| n)).collect()
+}
+
+/// Each point's normal and surface variation `λ_min / Σλ` of its neighbourhood's
+/// covariance (0 on a plane, 1/3 at most: how far from flat the point's surroundings are).
+fn oriented(points: &[[f64; 3]], radius: f64, viewpoint: [f64; 3]) -> Vec<Option<([f64; 3], f64)>> {
     let grid = Grid::new(points, radius);
     let mut near = Vec::new();
     points
@@ -127,8 +175,12 @@ pub fn normals(points: &[[f64; 3]], radius: f64, viewpoint: [f64; 3]) -> Vec<Opt
             if len < 1e-12 {
                 return None;
             }
+            // The columns of w are λᵢ vᵢ for a symmetric cov: their norms are the eigenvalues.
+            let lambda = |j: usize| (0..3).map(|r| w[r][j] * w[r][j]).sum::<f64>().sqrt();
+            let total = lambda(0) + lambda(1) + lambda(2);
+            let variation = if total > 0.0 { lambda(k) / total } else { 0.0 };
             let s = if dot(normal, sub(viewpoint, p)) < 0.0 { -1.0 } else { 1.0 };
-            Some(normal.map(|c| s * c / len))
+            Some((normal.map(|c| s * c / len), variation))
         })
         .collect()
 }
@@ -171,35 +223,49 @@ fn normalise(h: &mut [f64; DIM]) {
 /// FPFH of every point that has a normal, over its neighbours within `radius`:
 /// `(index into points, descriptor)`.
 pub fn features(points: &[[f64; 3]], normals: &[Option<[f64; 3]>], radius: f64) -> Vec<(usize, [f32; DIM])> {
+    let all: Vec<usize> = (0..points.len()).collect();
+    features_at(points, normals, radius, &all)
+}
+
+/// [`features`] at the points `at` only: SPFHs are computed for them and their
+/// neighbours, nothing else.
+pub fn features_at(
+    points: &[[f64; 3]],
+    normals: &[Option<[f64; 3]>],
+    radius: f64,
+    at: &[usize],
+) -> Vec<(usize, [f32; DIM])> {
     let grid = Grid::new(points, radius);
     let mut near = Vec::new();
-    let mut neighbours: Vec<Vec<usize>> = Vec::with_capacity(points.len());
-    let mut spfh = vec![[0.0f64; DIM]; points.len()];
-    for (i, &p) in points.iter().enumerate() {
-        grid.within(p, radius, &mut near);
-        near.retain(|&j| j != i && normals[j].is_some());
-        if let Some(n) = normals[i] {
-            for &j in &near {
-                if let Some(f) = pair_features(p, n, points[j], normals[j].expect("kept above")) {
-                    spfh[i][bin(f[0], -1.0, 1.0)] += 1.0;
-                    spfh[i][BINS + bin(f[1], -1.0, 1.0)] += 1.0;
-                    spfh[i][2 * BINS + bin(f[2], -PI, PI)] += 1.0;
+    let mut spfh: Vec<Option<Box<[f64; DIM]>>> = vec![None; points.len()];
+    let mut spfh_of = |i: usize, near: &mut Vec<usize>| -> [f64; DIM] {
+        **spfh[i].get_or_insert_with(|| {
+            let mut h = [0.0f64; DIM];
+            let (p, Some(n)) = (points[i], normals[i]) else { return Box::new(h) };
+            grid.within(p, radius, near);
+            for &j in near.iter().filter(|&&j| j != i) {
+                let Some(m) = normals[j] else { continue };
+                if let Some(f) = pair_features(p, n, points[j], m) {
+                    h[bin(f[0], -1.0, 1.0)] += 1.0;
+                    h[BINS + bin(f[1], -1.0, 1.0)] += 1.0;
+                    h[2 * BINS + bin(f[2], -PI, PI)] += 1.0;
                 }
             }
-            normalise(&mut spfh[i]);
-        }
-        neighbours.push(near.clone());
-    }
-    let mut out = Vec::new();
-    for (i, near) in neighbours.iter().enumerate() {
-        if normals[i].is_none() {
-            continue;
-        }
-        let mut h = spfh[i];
+            normalise(&mut h);
+            Box::new(h)
+        })
+    };
+    let mut out = Vec::with_capacity(at.len());
+    let mut scratch = Vec::new();
+    for &i in at.iter().filter(|&&i| normals[i].is_some()) {
+        grid.within(points[i], radius, &mut near);
+        near.retain(|&j| j != i && normals[j].is_some());
+        let mut h = spfh_of(i, &mut scratch);
         let k = near.len().max(1) as f64;
-        for &j in near {
+        for &j in &near {
             let w = dist2(points[i], points[j]).sqrt().max(1e-6);
-            (0..DIM).for_each(|b| h[b] += spfh[j][b] / (k * w));
+            let sj = spfh_of(j, &mut scratch);
+            (0..DIM).for_each(|b| h[b] += sj[b] / (k * w));
         }
         normalise(&mut h);
         out.push((i, h.map(|v| v as f32)));
@@ -207,13 +273,42 @@ pub fn features(points: &[[f64; 3]], normals: &[Option<[f64; 3]>], radius: f64) 
     out
 }
 
-/// The whole pipeline on a sensor-frame scan: voxel keypoints (x, y, z row-major) and
+/// One point per `cell` of a grid over `points` (those with a normal): the one nearest
+/// its cell's centroid, so both scans of a place pick points at the same spots. In cell
+/// order, so the result does not depend on the input's order.
+pub fn keypoint_indices(points: &[[f64; 3]], normals: &[Option<[f64; 3]>], cell: f64) -> Vec<usize> {
+    let mut cells: HashMap<[i64; 3], Vec<usize>> = HashMap::default();
+    for (i, p) in points.iter().enumerate().filter(|(i, _)| normals[*i].is_some()) {
+        cells.entry(p.map(|c| (c / cell).floor() as i64)).or_default().push(i);
+    }
+    let mut picked: Vec<([i64; 3], usize)> = cells
+        .into_iter()
+        .map(|(key, ids)| {
+            let n = ids.len() as f64;
+            let c = ids.iter().fold([0.0; 3], |m, &i| std::array::from_fn(|k| m[k] + points[i][k] / n));
+            let best = ids.iter().copied().min_by(|&a, &b| dist2(points[a], c).total_cmp(&dist2(points[b], c)));
+            (key, best.expect("a cell holds a point"))
+        })
+        .collect();
+    picked.sort_unstable_by_key(|(k, _)| *k);
+    picked.into_iter().map(|(_, i)| i).collect()
+}
+
+/// The whole pipeline on a sensor-frame scan: keypoints (x, y, z row-major) and
 /// their 33-d FPFH descriptors (row-major), as a place's LiDAR local features. Normals
 /// turn towards the sensor (the origin).
 pub fn keypoints_and_descriptors(points: &[f32], p: &FpfhParams) -> (Vec<f32>, Vec<f32>) {
     let kp = voxel_downsample(points, p.voxel_m);
-    let n = normals(&kp, p.normal_radius_m, [0.0; 3]);
-    let f = features(&kp, &n, p.feature_radius_m);
+    let frames = oriented(&kp, p.normal_radius_m, [0.0; 3]);
+    let n: Vec<Option<[f64; 3]>> = frames.iter().map(|o| o.map(|(n, _)| n)).collect();
+    let mut at = keypoint_indices(&kp, &n, p.keypoint_voxel_m);
+    if at.len() > p.max_keypoints {
+        let variation = |i: &usize| frames[*i].map_or(0.0, |(_, v)| v);
+        at.sort_by(|a, b| variation(b).total_cmp(&variation(a)).then(a.cmp(b)));
+        at.truncate(p.max_keypoints);
+        at.sort_unstable();
+    }
+    let f = features_at(&kp, &n, p.feature_radius_m, &at);
     let keypoints = f.iter().flat_map(|(i, _)| kp[*i].map(|c| c as f32)).collect();
     let descriptors = f.iter().flat_map(|(_, d)| d.iter().copied()).collect();
     (keypoints, descriptors)

@@ -2,7 +2,7 @@
 //! scans well enough for the rigid RANSAC to give the motion back.
 
 use super::*;
-use crate::{matching, rigid, RansacParams};
+use crate::{matching, rigid};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 
 /// Points on the surfaces of a small scene around the sensor (which sits 1.8 m up): an
@@ -79,27 +79,35 @@ fn descriptors_do_not_change_when_the_cloud_and_its_viewpoint_move() {
     }
 }
 
+/// The server's path for two scans of one place: Scan Context's column shift gives the
+/// yaw (to half a sector where the scene is not aliased), FPFH matches on keypoints,
+/// and the registration seeded by that yaw gives the full transform.
 #[test]
-fn matched_descriptors_give_the_transform_of_a_moved_subsampled_scan_back() {
+fn a_turned_moved_subsampled_scan_gives_its_transform_back_through_scan_context_and_fpfh() {
     let mut rng = StdRng::seed_from_u64(26);
-    let p = FpfhParams::default();
-    for trial in 0..2 {
+    let (p, sc) = (FpfhParams::default(), crate::scan_context::ScanContextParams::default());
+    for trial in 0..4 {
         let world = scene(&mut rng, 40_000);
-        // The second scan: another sensor pose (turned, shifted up to 2 m), 70 % of the points.
+        // The second scan: another sensor pose (turned any way, shifted up to 2 m), 70 % of the points.
         let m = motion(
             rng.random_range(-3.1..3.1),
-            rng.random_range(-0.05..0.05),
+            rng.random_range(-0.03..0.03),
             [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0), rng.random_range(-0.2..0.2)],
         );
         let second: Vec<[f64; 3]> = world.iter().filter(|_| rng.random_bool(0.7)).map(|&q| m.apply(q)).collect();
-        let (ka, da) = keypoints_and_descriptors(&flat(&world), &p);
-        let (kb, db) = keypoints_and_descriptors(&flat(&second), &p);
-        let matches = matching::match_descriptors(&da, &db, DIM, Some(0.9));
+        let (a, b) = (flat(&world), flat(&second));
+        let (da, db) = (crate::scan_context::descriptor(&a, &sc), crate::scan_context::descriptor(&b, &sc));
+        let (_, shift) = crate::scan_context::distance(&da, &db, &sc);
+        let yaw = -sc.yaw_of_shift(shift);
+        let sector = std::f64::consts::TAU / sc.sectors as f64;
+        let (ka, fa) = keypoints_and_descriptors(&a, &p);
+        let (kb, fb) = keypoints_and_descriptors(&b, &p);
+        let matches = matching::match_descriptors(&fa, &fb, DIM, Some(0.9));
         let pt = |k: &[f32], i: usize| [k[3 * i] as f64, k[3 * i + 1] as f64, k[3 * i + 2] as f64];
         let src: Vec<[f64; 3]> = matches.iter().map(|x| pt(&ka, x.query)).collect();
         let dst: Vec<[f64; 3]> = matches.iter().map(|x| pt(&kb, x.candidate)).collect();
-        let params = RansacParams { max_iterations: 20_000, ..RansacParams::new(p.voxel_m, trial) };
-        let fit = rigid::ransac(&src, &dst, &params).expect("a transform");
+        let params = crate::RansacParams::new(p.voxel_m, trial);
+        let fit = rigid::register(&src, &dst, Some((yaw, sector)), &params).expect("a transform");
         let rot = angle_deg(&fit.model.r, &m.r);
         let dt = (0..3).map(|i| (fit.model.t[i] - m.t[i]).powi(2)).sum::<f64>().sqrt();
         assert!(

@@ -195,6 +195,91 @@ pub fn ransac(src: &[[f64; 3]], dst: &[[f64; 3]], params: &RansacParams) -> Opti
     ransac::run(&Problem { src, dst, threshold: params.threshold, cols: [px, py, pz, qx, qy, qz] }, params)
 }
 
+/// The rotation about +z by `yaw` (radians), row-major.
+pub fn yaw_rotation(yaw: f64) -> [f64; 9] {
+    let (c, s) = (yaw.cos(), yaw.sin());
+    [c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0]
+}
+
+fn inliers_of(m: &Rigid, src: &[[f64; 3]], dst: &[[f64; 3]], t2: f64) -> Vec<usize> {
+    (0..src.len()).filter(|&i| norm2(sub(m.apply(src[i]), dst[i])) <= t2).collect()
+}
+
+/// Rigid transform `src → dst` when its yaw is known to within `yaw_tol` (Scan Context's
+/// column shift gives it to half a sector): with the rotation fixed, one match fixes the
+/// translation, so every match is a hypothesis (at most 256 of them, spread evenly, at 5
+/// yaws across the tolerance) and the best-supported one is refined by Kabsch on its
+/// inliers until the support stops growing, which frees roll, pitch and the yaw's
+/// residue. Deterministic; `None` below [`MIN_INLIERS`]. Where the outlier share is
+/// high a 1-point search finds what a 3-point RANSAC needs 1/w³ samples for.
+pub fn ransac_with_yaw(
+    src: &[[f64; 3]],
+    dst: &[[f64; 3]],
+    yaw: f64,
+    yaw_tol: f64,
+    threshold: f64,
+) -> Option<Fit<Rigid>> {
+    const YAWS: usize = 5;
+    const HYPOTHESES: usize = 256;
+    let n = src.len().min(dst.len());
+    let (src, dst) = (&src[..n], &dst[..n]);
+    if n < MIN_INLIERS {
+        return None;
+    }
+    let t2 = threshold * threshold;
+    let stride = n.div_ceil(HYPOTHESES).max(1);
+    let mut best: Option<(usize, Rigid)> = None;
+    for s in 0..YAWS {
+        let a = yaw + yaw_tol * (2.0 * s as f64 / (YAWS - 1) as f64 - 1.0);
+        let r = yaw_rotation(a);
+        let turned: Vec<[f64; 3]> = src.iter().map(|&p| Rigid { r, t: [0.0; 3] }.apply(p)).collect();
+        for h in (0..n).step_by(stride) {
+            let t = sub(dst[h], turned[h]);
+            let support = (0..n).filter(|&i| norm2(sub(sub(dst[i], turned[i]), t)) <= t2).count();
+            if best.as_ref().is_none_or(|(b, _)| support > *b) {
+                best = Some((support, Rigid { r, t }));
+            }
+        }
+    }
+    let (_, mut model) = best?;
+    let mut inliers = inliers_of(&model, src, dst, t2);
+    for _ in 0..4 {
+        if inliers.len() < 3 {
+            break;
+        }
+        let Some(refined) = fit_kabsch(src, dst, &inliers) else { break };
+        let more = inliers_of(&refined, src, dst, t2);
+        if more.len() < inliers.len() {
+            break;
+        }
+        let done = more.len() == inliers.len();
+        (model, inliers) = (refined, more);
+        if done {
+            break;
+        }
+    }
+    (inliers.len() >= MIN_INLIERS).then_some(Fit { model, inliers })
+}
+
+/// The rigid transform `src → dst` from matched keypoints, using a yaw hint `(yaw,
+/// tolerance)` where there is one: the yaw-seeded search and the plain 3-point RANSAC
+/// both run and the better-supported fit wins (the seeded one on a tie), so a wrong
+/// hint (an aliased column shift) costs nothing but the seeded search's time.
+pub fn register(
+    src: &[[f64; 3]],
+    dst: &[[f64; 3]],
+    yaw_hint: Option<(f64, f64)>,
+    params: &RansacParams,
+) -> Option<Fit<Rigid>> {
+    let seeded = yaw_hint.and_then(|(yaw, tol)| ransac_with_yaw(src, dst, yaw, tol, params.threshold));
+    let plain = ransac(src, dst, params);
+    match (seeded, plain) {
+        (Some(a), Some(b)) if b.inliers.len() > a.inliers.len() => Some(b),
+        (Some(a), _) => Some(a),
+        (None, b) => b,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -290,5 +375,52 @@ mod tests {
         assert!(ransac(&[[1.0, 2.0, 3.0]; 40], &[[1.0, 2.0, 3.0]; 40], &p).is_none());
         let (_, src, dst, _) = scene(3, 100, 1.0, 0.0);
         assert!(ransac(&src, &dst, &p).is_none());
+    }
+
+    /// A sensor-like motion: any yaw, a small tilt, a few metres.
+    fn ground_motion(rng: &mut StdRng) -> (f64, Rigid) {
+        let (yaw, tilt): (f64, f64) = (rng.random_range(-3.1..3.1), rng.random_range(-0.04..0.04));
+        let (c, s, ct, st) = (yaw.cos(), yaw.sin(), tilt.cos(), tilt.sin());
+        let r = [c, -s * ct, s * st, s, c * ct, -c * st, 0.0, st, ct];
+        (yaw, Rigid { r, t: [rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0), rng.random_range(-0.3..0.3)] })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 48, rng_seed: RngSeed::Fixed(0x5ca7), ..ProptestConfig::default() })]
+
+        #[test]
+        fn a_yaw_known_to_half_a_sector_gives_the_transform_among_most_outliers(seed in 0u64..10_000, share in 0.5f64..0.9) {
+            let mut rng = StdRng::seed_from_u64(seed);
+            let (yaw, truth) = ground_motion(&mut rng);
+            let n = 300;
+            let outliers = (n as f64 * share) as usize;
+            let (mut src, mut dst) = (Vec::new(), Vec::new());
+            for k in 0..n {
+                let p = [rng.random_range(-30.0..30.0), rng.random_range(-30.0..30.0), rng.random_range(-2.0..3.0)];
+                src.push(p);
+                dst.push(if k < n - outliers {
+                    let q = truth.apply(p);
+                    std::array::from_fn(|i| q[i] + rng.random_range(-0.05..0.05))
+                } else {
+                    [rng.random_range(-35.0..35.0), rng.random_range(-35.0..35.0), rng.random_range(-2.0..3.0)]
+                });
+            }
+            // Scan Context's yaw: the nearest of 60 sectors, so up to 3° off.
+            let sector = std::f64::consts::TAU / 60.0;
+            let seeded = (yaw / sector).round() * sector;
+            let fit = ransac_with_yaw(&src, &dst, seeded, sector / 2.0, 0.3).expect("a model");
+            prop_assert!(rotation_angle_deg(&truth.r, &fit.model.r) < 0.5, "rotation off {:.2}°", rotation_angle_deg(&truth.r, &fit.model.r));
+            let dt = norm2(sub(truth.t, fit.model.t)).sqrt();
+            prop_assert!(dt < 0.1, "translation off by {dt:.3} m");
+            let found = fit.inliers.iter().filter(|&&i| i < n - outliers).count();
+            prop_assert!(found as f64 >= 0.95 * (n - outliers) as f64, "found {found} of {}", n - outliers);
+        }
+    }
+
+    #[test]
+    fn a_wrong_yaw_or_pure_outliers_give_no_model() {
+        let (_, src, dst, _) = scene(3, 100, 1.0, 0.0);
+        assert!(ransac_with_yaw(&src, &dst, 0.3, 0.05, 0.3).is_none());
+        assert!(ransac_with_yaw(&src[..4], &dst[..4], 0.0, 0.05, 0.3).is_none());
     }
 }
