@@ -176,6 +176,7 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
         vision: Some(pb::LocalSchema { descriptor_dim: a.vision_dim as u32, ..Default::default() }),
         lidar: Some(pb::LocalSchema { descriptor_dim: a.lidar_dim as u32, ..Default::default() }),
         defaults: None,
+        lidar_encoders: Vec::new(),
     };
     let mut have = 0usize;
     if a.reuse {

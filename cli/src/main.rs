@@ -289,6 +289,7 @@ async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
                             superfeature_count: lc,
                         }),
                         defaults: Some(pb::RerankDefaults { threshold, ..Default::default() }),
+                        lidar_encoders: Vec::new(),
                     }
                 }
             };

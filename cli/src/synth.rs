@@ -228,6 +228,7 @@ pub fn schema() -> pb::MapSchema {
             superfeature_count: SUPERFEATURES as u32,
         }),
         defaults: None,
+        lidar_encoders: Vec::new(),
     }
 }
 

@@ -160,6 +160,7 @@ pub struct FileLimits {
     pub max_filter_values: Option<usize>,
     pub max_batch_places: Option<usize>,
     pub max_delete_ids: Option<usize>,
+    pub max_cloud_points: Option<usize>,
 }
 
 /// Flag and environment overrides (clap fills these; `None` = not given). `Debug` prints
@@ -422,6 +423,7 @@ impl Config {
                 max_filter_values: fl.max_filter_values.unwrap_or(dl.max_filter_values),
                 max_batch_places: fl.max_batch_places.unwrap_or(dl.max_batch_places).max(1),
                 max_delete_ids: fl.max_delete_ids.unwrap_or(dl.max_delete_ids).max(1),
+                max_cloud_points: fl.max_cloud_points.unwrap_or(dl.max_cloud_points),
                 ..dl
             },
         };

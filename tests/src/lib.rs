@@ -220,6 +220,7 @@ pub fn schema(dim: u32, metric: pb::Metric) -> pb::MapSchema {
         lidar: Some(pb::LocalSchema { descriptor_dim: 4, keypoint_dim: 3, ..Default::default() }),
         defaults: None,
         encoders: Vec::new(),
+        lidar_encoders: Vec::new(),
     }
 }
 

@@ -28,6 +28,7 @@ fn map_schema() -> pb::MapSchema {
             superfeature_count: SF as u32,
         }),
         defaults: Some(pb::RerankDefaults { threshold: Some(20.0), ..Default::default() }),
+        lidar_encoders: Vec::new(),
     }
 }
 

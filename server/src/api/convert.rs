@@ -4,6 +4,9 @@
 use crate::model::{self as m, Invalid};
 use placedb_proto::v1 as pb;
 
+#[path = "convert_lidar.rs"]
+mod lidar;
+
 pub fn metric(field: &str, v: i32) -> Result<m::Metric, Invalid> {
     match pb::Metric::try_from(v) {
         Ok(pb::Metric::L2) => Ok(m::Metric::L2),
@@ -157,6 +160,7 @@ pub fn schema(s: Option<pb::MapSchema>) -> Result<m::MapSchema, Invalid> {
         lidar: local_schema(s.lidar),
         defaults: defaults(s.defaults)?,
         encoders,
+        lidar_encoders: lidar::lidar_encoders(s.lidar_encoders)?,
     })
 }
 
@@ -214,6 +218,7 @@ pub fn schema_out(s: &m::MapSchema) -> pb::MapSchema {
                 local_features: e.local_features,
             })
             .collect(),
+        lidar_encoders: lidar::lidar_encoders_out(&s.lidar_encoders),
         vision: Some(local_schema_out(&s.vision)),
         lidar: Some(local_schema_out(&s.lidar)),
         defaults: Some(pb::RerankDefaults {
@@ -291,6 +296,7 @@ pub fn place(p: pb::Place) -> m::Place {
         // The server assigns seqs; whatever a client sent is ignored.
         seq: 0,
         image: p.image,
+        cloud: lidar::cloud(p.cloud),
     }
 }
 
@@ -307,6 +313,7 @@ pub fn place_out(p: m::Place) -> pb::Place {
         labels: p.labels.into_iter().collect(),
         seq: p.seq,
         image: Vec::new(),
+        cloud: None,
     }
 }
 
@@ -379,6 +386,7 @@ pub fn query(q: pb::QueryRequest) -> Result<m::Query, Invalid> {
         stamp_ns: q.stamp_ns,
         seed: q.seed.unwrap_or(0),
         image: q.image,
+        cloud: lidar::cloud(q.cloud),
         min_seq: q.min_seq,
         exact: q.exact,
         ef_search: match q.ef_search {
@@ -408,6 +416,7 @@ pub fn query_result_out(r: m::QueryResult) -> pb::QueryResponse {
                 rigid_transform: h.rigid_transform.map(|a| a.to_vec()).unwrap_or_default(),
                 is_match: h.is_match,
                 note: h.note,
+                yaw_rad: h.yaw_rad,
             })
             .collect(),
         timing: Some(pb::Timing {

@@ -427,7 +427,7 @@ fn localize_one(
     if msg.add {
         who.require_writer(&map, &keyframe.robot_id, "keyframe.robot_id")?;
     }
-    if !keyframe.image.is_empty() {
+    if !keyframe.image.is_empty() || keyframe.cloud.is_some() {
         // Encoded once: the descriptors serve both the query and the add.
         let mut kf = convert::place(keyframe);
         e.encode_keyframe(&map, &mut kf)?;
@@ -435,7 +435,15 @@ fn localize_one(
     }
     if q.global_descriptor.is_empty() {
         let info = e.get_map(&map)?;
-        let channel = if q.channel.is_empty() { info.schema.channels[0].name.clone() } else { q.channel.clone() };
+        // Default: the first channel the keyframe fills (a cloud-only keyframe on a map
+        // whose first channel is the camera's queries its LiDAR channel).
+        let channel = if q.channel.is_empty() {
+            let mut names = info.schema.channels.iter().map(|c| &c.name);
+            let first = names.clone().find(|n| keyframe.global_descriptors.contains_key(*n));
+            first.or(names.next()).cloned().unwrap_or_default()
+        } else {
+            q.channel.clone()
+        };
         q.global_descriptor = keyframe.global_descriptors.get(&channel).map(|v| v.values.clone()).ok_or_else(|| {
             ApiError::new(
                 Code::InvalidArgument,

@@ -271,6 +271,7 @@ impl Shared {
     pub fn render_metrics(&self) -> String {
         let mem = self.engine.memory_summary();
         let (images, encode_s) = self.engine.encoder_stats();
+        let (clouds, cloud_s) = self.engine.cloud_stats();
         let rebuilds = self.engine.graph_rebuilds();
         let plans: Vec<(String, f64)> = self
             .engine
@@ -292,6 +293,8 @@ impl Shared {
             ),
             ("placedb_images_encoded", "Images run through map encoders since start.", images as f64),
             ("placedb_image_encode_seconds", "Seconds spent decoding and encoding those images, summed.", encode_s),
+            ("placedb_clouds_encoded", "LiDAR clouds run through map LiDAR encoders since start.", clouds as f64),
+            ("placedb_cloud_encode_seconds", "Seconds spent encoding those clouds (Scan Context, FPFH), summed.", cloud_s),
             ("placedb_process_resident_bytes", "Resident memory of the server process.", resident_bytes()),
             ("placedb_requests_in_flight", "Requests being served now (max_concurrent_requests; a Localize keyframe counts while it runs).", self.gate.in_flight() as f64),
             ("placedb_watch_streams_open", "Watch and event streams open (max_watch_streams).", (self.max_watch_streams - self.watch_streams.available_permits()) as f64),

@@ -4,7 +4,9 @@
 //! only file that touches ONNX Runtime) → pooling and patch features (`pooling.rs`).
 //! Images run on a pool of their own with a bounded queue, so a burst of image
 //! requests is answered RESOURCE_EXHAUSTED instead of starving descriptor queries.
+//! LiDAR clouds (`cloud.rs`, no model) share that pool and queue.
 
+pub mod cloud;
 pub mod image;
 pub mod pooling;
 pub mod runtime;
@@ -50,12 +52,13 @@ pub enum EncodeError {
     Busy(String),
 }
 
-/// What one image gave: a vector per encoded channel, and vision features if an
-/// encoder has `local_features`.
+/// What one image (or cloud) gave: a vector per encoded channel, and vision (LiDAR)
+/// features if an encoder has `local_features`.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Encoded {
     pub globals: BTreeMap<String, Vec<f32>>,
     pub vision: Option<LocalFeatures>,
+    pub lidar: Option<LocalFeatures>,
 }
 
 /// The encoders of every map: opened models (shared by maps naming the same file), the
@@ -69,6 +72,8 @@ pub struct Encoders {
     pixels: AtomicU64,
     encoded: AtomicU64,
     encode_ns: AtomicU64,
+    clouds: AtomicU64,
+    cloud_ns: AtomicU64,
 }
 
 /// `model` as a path inside `dir`; `Err` when it would leave it.
@@ -95,6 +100,8 @@ impl Encoders {
             pixels: AtomicU64::new(0),
             encoded: AtomicU64::new(0),
             encode_ns: AtomicU64::new(0),
+            clouds: AtomicU64::new(0),
+            cloud_ns: AtomicU64::new(0),
         })
     }
 

@@ -84,6 +84,13 @@ pub fn digest(places: &[Place]) -> [u8; 32] {
         }
         bytes(&mut h, &p.image);
     }
+    // Clouds after every place, so a batch without any hashes as it always did (keys
+    // stored before clouds existed still match their retries).
+    for (i, p) in places.iter().enumerate().filter(|(_, p)| !p.cloud.is_empty()) {
+        h.update((i as u64).to_le_bytes());
+        floats(&mut h, &p.cloud.points);
+        floats(&mut h, &p.cloud.intensity);
+    }
     h.finalize().into()
 }
 
@@ -166,6 +173,19 @@ mod tests {
         let mut c = place("a", 1.0);
         c.session_id = "bc".into();
         assert_ne!(digest(&[b]), digest(&[c]));
+        // A cloud counts; a batch without one hashes as before clouds existed.
+        let mut d = place("r", 1.0);
+        d.cloud.points = vec![1.0, 2.0, 3.0];
+        assert_ne!(digest(&[d.clone()]), digest(&[place("r", 1.0)]));
+        d.cloud.points[2] = 3.5;
+        assert_ne!(
+            digest(&[d.clone()]),
+            digest(&[{
+                let mut e = d.clone();
+                e.cloud.points[2] = 3.0;
+                e
+            }])
+        );
     }
 
     #[test]

@@ -19,6 +19,7 @@ fn schema(dim: usize) -> MapSchema {
         vision: Default::default(),
         lidar: Default::default(),
         defaults: Default::default(),
+        lidar_encoders: Vec::new(),
     }
 }
 

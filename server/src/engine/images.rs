@@ -24,7 +24,7 @@ fn check_no_overlap(schema: &MapSchema, field: &str, p: &Place) -> std::result::
             "this map has no encoders (schema.encoders); send global_descriptors instead",
         ));
     }
-    for c in schema.channels.iter().filter(|c| !c.encoder.is_empty()) {
+    for c in schema.channels.iter().filter(|c| schema.encoder(&c.encoder).is_some()) {
         if p.globals.contains_key(&c.name) {
             return Err(Invalid::new(
                 format!("{field}.global_descriptors[{:?}]", c.name),
@@ -63,9 +63,14 @@ impl Engine {
         Ok(self.encoders.check(schema)?)
     }
 
-    /// Encodes the places that carry an image; `field` names the list (`places`, or
-    /// `keyframe` for a single place).
+    /// Encodes the places that carry an image or a cloud; `field` names the list
+    /// (`places`, or `keyframe` for a single place).
     pub(super) fn encode_places(&self, schema: &MapSchema, field: &str, places: &mut [Place]) -> Result<()> {
+        self.encode_place_images(schema, field, places)?;
+        self.encode_place_clouds(schema, field, places)
+    }
+
+    fn encode_place_images(&self, schema: &MapSchema, field: &str, places: &mut [Place]) -> Result<()> {
         let name = |i: usize| if field == "keyframe" { field.to_string() } else { format!("{field}[{i}]") };
         let mut jobs = Vec::new();
         for (i, p) in places.iter().enumerate().filter(|(_, p)| !p.image.is_empty()) {
@@ -83,14 +88,18 @@ impl Engine {
         Ok(())
     }
 
-    /// A `Localize` keyframe with an image, encoded once for both its query and its add.
+    /// A `Localize` keyframe with an image or a cloud, encoded once for both its query and its add.
     pub fn encode_keyframe(&self, map: &str, keyframe: &mut Place) -> Result<()> {
         let live = self.map(map)?;
         self.encode_places(&live.schema, "keyframe", std::slice::from_mut(keyframe))
     }
 
-    /// Fills a query's vector (and vision features) from its image; the milliseconds it took.
+    /// Fills a query's vector (and local features) from its image or cloud; the
+    /// milliseconds it took.
     pub(super) fn encode_query(&self, schema: &MapSchema, q: &mut Query) -> Result<f64> {
+        if !q.cloud.is_empty() {
+            return self.encode_query_cloud(schema, q);
+        }
         if q.image.is_empty() {
             return Ok(0.0);
         }
@@ -99,14 +108,14 @@ impl Engine {
             return Err(Invalid::new("image", "and global_descriptor are both set; send one or the other").into());
         }
         let channel = if q.channel.is_empty() {
-            schema.channels.iter().find(|c| !c.encoder.is_empty()).ok_or_else(|| {
+            schema.channels.iter().find(|c| schema.encoder(&c.encoder).is_some()).ok_or_else(|| {
                 Invalid::new("image", "this map has no channel with an encoder; send global_descriptor instead")
             })?
         } else {
             let (_, c) = schema
                 .channel(&q.channel)
                 .ok_or_else(|| Invalid::new("channel", format!("the map has no channel {:?}", q.channel)))?;
-            if c.encoder.is_empty() {
+            if schema.encoder(&c.encoder).is_none() {
                 return Err(Invalid::new(
                     "image",
                     format!("channel {:?} has no encoder; send global_descriptor", c.name),

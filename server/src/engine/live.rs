@@ -97,7 +97,10 @@ pub(super) struct LiveMap {
 
 impl LiveMap {
     pub fn new(stored: StoredMap) -> Self {
-        let indices = stored.schema.channels.iter().map(|c| FlatIndex::with_index(c.dim, c.metric, &c.index)).collect();
+        let schema = &stored.schema;
+        let indices = (schema.channels.iter().enumerate())
+            .map(|(i, c)| FlatIndex::with_index(schema.index_dim(i), c.metric, &c.index))
+            .collect();
         LiveMap {
             name: stored.name,
             schema: stored.schema,
@@ -276,7 +279,7 @@ impl MapState {
     pub fn index_place(&mut self, schema: &MapSchema, p: &Place) {
         for (name, v) in &p.globals {
             if let Some((i, _)) = schema.channel(name) {
-                self.indices[i].insert(p.id, v);
+                self.indices[i].insert(p.id, &schema.index_key(i, v));
             }
         }
         match &p.pose {

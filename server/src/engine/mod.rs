@@ -8,12 +8,16 @@
 //! sees either all of a batch or none of it.
 
 pub mod batches;
+mod clouds;
 mod events;
 mod follow;
 #[cfg(test)]
 #[path = "follow_tests.rs"]
 mod follow_tests;
 mod images;
+#[cfg(test)]
+#[path = "lidar_tests.rs"]
+mod lidar_tests;
 mod live;
 pub(crate) mod pool;
 mod reads;

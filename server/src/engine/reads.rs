@@ -256,14 +256,14 @@ impl Engine {
             let index = &st.indices[q.channel];
             let (chosen, why) = plan(&st, &q);
             self.plans[chosen.index()].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            // What the index holds: the vector, or a Scan Context's ring key.
+            let key = live.schema.index_key(q.channel, &q.vector);
             let found = match chosen {
-                Plan::Spatial(ids) | Plan::Robots(ids) => index.search_among(&q.vector, wanted, &ids, &eligible),
-                Plan::Ann(ef) if q.filter.is_empty() => {
-                    index.search_ann(&q.vector, wanted, ef, None).unwrap_or_default()
-                }
-                Plan::Ann(ef) => index.search_ann(&q.vector, wanted, ef, Some(&eligible)).unwrap_or_default(),
-                Plan::Scan => self.pools.scan(|| index.search(&q.vector, wanted, &|_| true)),
-                Plan::FilteredScan => self.pools.scan(|| index.search(&q.vector, wanted, &eligible)),
+                Plan::Spatial(ids) | Plan::Robots(ids) => index.search_among(&key, wanted, &ids, &eligible),
+                Plan::Ann(ef) if q.filter.is_empty() => index.search_ann(&key, wanted, ef, None).unwrap_or_default(),
+                Plan::Ann(ef) => index.search_ann(&key, wanted, ef, Some(&eligible)).unwrap_or_default(),
+                Plan::Scan => self.pools.scan(|| index.search(&key, wanted, &|_| true)),
+                Plan::FilteredScan => self.pools.scan(|| index.search(&key, wanted, &eligible)),
             };
             // Every lookup first, then the copies: the lookups are independent cache
             // misses, which overlap when no allocation sits between them.
@@ -289,7 +289,7 @@ impl Engine {
         let retrieved = Instant::now();
 
         let mut hits = match q.rerank {
-            Rerank::None => rerank::decide_global(hits, &q),
+            Rerank::None if q.scan_context.is_none() => rerank::decide_global(hits, &q),
             _ => {
                 stop.check()?;
                 rerank::rerank(self, live.at(), &live.schema, &q, hits, &stop)?

@@ -1,5 +1,7 @@
 //! Re-ranking of the global stage's candidates by local features: RANSAC geometric
 //! verification (vision homography, LiDAR rigid transform) or Super-feature matching.
+//! On a Scan Context channel the candidates (found by ring key) are first re-ranked by
+//! the column-shift distance, whose shift seeds the LiDAR registration with a yaw.
 //! The algorithms live in `verify`; this file picks the parts, fetches the candidates'
 //! local features from the store, runs candidates in parallel on the engine's bounded
 //! pool, scores, re-orders and decides.
@@ -8,7 +10,7 @@ use super::{Engine, Result};
 use crate::model::{Hit, LocalFeatures, LocalModality, MapSchema, Place, Rerank, Resolved, Scoring};
 use crate::store::{MapRef, StoreError};
 use crate::verify::matching::QuerySet;
-use crate::verify::{homography, ransac, rigid, superfeatures, RansacParams};
+use crate::verify::{homography, ransac, rigid, scan_context, superfeatures, RansacParams};
 use rayon::prelude::*;
 
 /// Global-only decision: `score = −global_distance`, a match when `score > θ`.
@@ -60,7 +62,9 @@ fn ransac_one(q: &Resolved, m: LocalModality, qs: &QuerySet, cand: &LocalFeature
         LocalModality::Lidar => {
             let src = points::<3>(&qf.keypoints, matches.iter().map(|c| c.query));
             let dst = points::<3>(&cand.keypoints, matches.iter().map(|c| c.candidate));
-            rigid::ransac(&src, &dst, &params).map(|fit| {
+            // Scan Context's shift is the yaw to the nearest sector: half a sector either way.
+            let hint = h.yaw_rad.zip(q.scan_context).map(|(y, p)| (y, std::f64::consts::PI / p.sectors as f64));
+            rigid::register(&src, &dst, hint, &params).map(|fit| {
                 h.rigid_transform = Some(fit.model.matrix());
                 fit.inliers.len()
             })
@@ -121,8 +125,23 @@ fn score_superfeatures(
     h.score = score as f32;
 }
 
-/// Re-scores the candidates by local features, re-orders them (score, then global
-/// distance, then id) and decides `is_match = score > θ` where θ is set.
+/// The Scan Context stage: the candidate's matrix against the query's over every
+/// column shift; the distance replaces the ring key's, the shift gives the yaw.
+fn shift_distance(schema: &MapSchema, q: &Resolved, p: &scan_context::ScanContextParams, place: &Place, h: &mut Hit) {
+    let Some(v) = place.globals.get(&schema.channels[q.channel].name) else {
+        add_note(h, "candidate has no Scan Context".into());
+        return;
+    };
+    let (d, shift) = scan_context::distance(&q.vector, v, p);
+    h.global_distance = d as f32;
+    // `distance` finds the query as the candidate turned by the shift's yaw; the
+    // transform from the query's frame to the place's turns back.
+    h.yaw_rad = Some(-p.yaw_of_shift(shift));
+}
+
+/// Re-scores the candidates (Scan Context shift distance, then local features as the
+/// query asks), re-orders them (score, then global distance, then id) and decides
+/// `is_match = score > θ` where θ is set.
 pub(super) fn rerank(
     engine: &Engine,
     at: MapRef<'_>,
@@ -148,7 +167,8 @@ pub(super) fn rerank(
         hits.into_par_iter()
             .map(|mut h| {
                 stop.check()?;
-                let place = match engine.store.get_place(at, h.place_id, true) {
+                let locals = q.rerank != Rerank::None;
+                let place = match engine.store.get_place(at, h.place_id, locals) {
                     Ok(Some(place)) => place,
                     // A candidate deleted since the global stage simply drops out.
                     Ok(None) => return Ok(Scored::Gone),
@@ -170,10 +190,14 @@ pub(super) fn rerank(
                     }
                     Err(e) => return Err(e.into()),
                 };
+                if let Some(p) = &q.scan_context {
+                    shift_distance(schema, q, p, &place, &mut h);
+                }
                 h.score = 0.0;
                 match q.rerank {
+                    Rerank::None => h.score = -h.global_distance,
                     Rerank::Superfeatures => score_superfeatures(schema, q, &sets, &place, &mut h),
-                    _ => score_ransac(schema, q, &sets, &place, &mut h),
+                    Rerank::Ransac => score_ransac(schema, q, &sets, &place, &mut h),
                 }
                 Ok(Scored::Hit(h))
             })

@@ -11,6 +11,7 @@ use std::sync::Arc;
 fn schema() -> MapSchema {
     MapSchema {
         encoders: Vec::new(),
+        lidar_encoders: Vec::new(),
         channels: vec![Channel::new("g", 2, Metric::L2)],
         vision: LocalSchema::default(),
         lidar: LocalSchema::default(),
@@ -366,6 +367,7 @@ fn a_corrupt_candidate_is_left_out_of_re_ranking_with_a_note() {
         exact: false,
         ef_search: 0,
         image: Vec::new(),
+        cloud: Default::default(),
         channel: String::new(),
         vector: vec![1.0, 1.0],
         vision: feats(0.5),
@@ -402,6 +404,7 @@ fn a_re_ranked_query_stops_when_cancelled_or_past_its_deadline() {
         exact: false,
         ef_search: 0,
         image: Vec::new(),
+        cloud: Default::default(),
         channel: String::new(),
         vector: vec![1.0, 1.0],
         vision: feats,

@@ -137,7 +137,7 @@ impl Engine {
         if places.is_empty() {
             return Err(Invalid::new("places", "the batch is empty").into());
         }
-        let images = places.iter().any(|p| !p.image.is_empty());
+        let images = places.iter().any(|p| !p.image.is_empty() || !p.cloud.is_empty());
         if let Some((k, digest)) = keyed.as_ref().filter(|_| images) {
             // Before the encoders run: a retry of an image batch costs no inference (other
             // batches are looked up once, before staging). Looked up under the writer

@@ -26,6 +26,8 @@ pub struct Limits {
     pub max_batch_places: usize,
     /// Ids in one DeletePlaces.
     pub max_delete_ids: usize,
+    /// Points in one `PointCloud` (a 128-beam spinning LiDAR returns ~260 000 a sweep).
+    pub max_cloud_points: usize,
 }
 
 impl Default for Limits {
@@ -44,6 +46,7 @@ impl Default for Limits {
             max_rerank_rows: 100_000,
             max_batch_places: 10_000,
             max_delete_ids: 100_000,
+            max_cloud_points: 300_000,
         }
     }
 }
@@ -58,6 +61,34 @@ impl Limits {
                     "has {n} places, the limit is {} (limits.max_batch_places); split the batch",
                     self.max_batch_places
                 ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Refuses a cloud that is not whole points, has more than `max_cloud_points` or
+    /// intensities that do not match its points. Non-finite points are allowed (drivers
+    /// mark missing returns so); the encoders skip them.
+    pub fn check_cloud(&self, field: &str, c: &super::PointCloud) -> Result<(), Invalid> {
+        if c.points.len() % 3 != 0 {
+            let n = c.points.len();
+            return Err(Invalid::new(
+                format!("{field}.points"),
+                format!("has {n} values, not a multiple of 3 (x, y, z)"),
+            ));
+        }
+        let n = c.points.len() / 3;
+        if n > self.max_cloud_points {
+            return Err(Invalid::new(
+                format!("{field}.points"),
+                format!("has {n} points, the limit is {} (limits.max_cloud_points)", self.max_cloud_points),
+            ));
+        }
+        if !c.intensity.is_empty() && c.intensity.len() != n {
+            let m = c.intensity.len();
+            return Err(Invalid::new(
+                format!("{field}.intensity"),
+                format!("has {m} values for {n} points (one each, or none)"),
             ));
         }
         Ok(())

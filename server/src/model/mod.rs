@@ -3,12 +3,14 @@
 //! own on-disk records.
 
 mod index;
+mod lidar;
 mod limits;
 mod query;
 mod resolved;
 mod validate;
 
 pub use index::{IndexKind, IndexSpec};
+pub use lidar::{LidarEncoder, LidarEncoderKind, PointCloud};
 pub use limits::Limits;
 pub use query::{ExcludeRecent, Filter, Hit, Modality, Near, PlaceKey, Query, QueryResult, Rerank, Timing};
 pub use resolved::{Resolved, Tuning};
@@ -165,6 +167,7 @@ pub struct MapSchema {
     pub lidar: LocalSchema,
     pub defaults: RerankParams,
     pub encoders: Vec<Encoder>,
+    pub lidar_encoders: Vec<LidarEncoder>,
 }
 
 impl MapSchema {
@@ -257,6 +260,8 @@ pub struct Place {
     pub seq: u64,
     /// PNG or JPEG for the map's encoders; emptied once encoded, never stored.
     pub image: Vec<u8>,
+    /// A LiDAR scan for the map's LiDAR encoders; emptied once encoded, never stored.
+    pub cloud: PointCloud,
 }
 
 impl Place {

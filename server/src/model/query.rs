@@ -128,6 +128,8 @@ pub struct Query {
     pub seed: u64,
     /// PNG or JPEG instead of `vector` (and `vision`), for the channel's encoder.
     pub image: Vec<u8>,
+    /// A LiDAR scan instead of `vector` (and `lidar`), for the channel's LiDAR encoder.
+    pub cloud: super::PointCloud,
     /// Answer only once this node has applied this seq (read-your-writes across nodes).
     pub min_seq: Option<u64>,
     /// Skip the channel's ANN index: always the exact plan.
@@ -161,6 +163,8 @@ pub struct Hit {
     pub rigid_transform: Option<[f64; 16]>,
     pub is_match: bool,
     pub note: String,
+    /// On a Scan Context channel: the yaw (query → place frame) of the best column shift.
+    pub yaw_rad: Option<f64>,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

@@ -23,8 +23,12 @@ pub struct Resolved {
     pub lidar: LocalFeatures,
     /// Hits returned.
     pub k: usize,
-    /// Candidates the global stage retrieves: `k`, or with re-ranking `max(candidates, k)`.
+    /// Candidates the global stage retrieves: `k`, or with re-ranking (or a Scan Context
+    /// channel's shift re-rank) `max(candidates, k)`.
     pub wanted: usize,
+    /// The channel's Scan Context shape, where a LiDAR encoder fills it: its candidates
+    /// are re-ranked by the column-shift distance before anything else.
+    pub scan_context: Option<crate::verify::scan_context::ScanContextParams>,
     pub rerank: Rerank,
     /// The modalities re-ranking uses (empty without re-ranking), each one the map keeps
     /// and the query carries.
@@ -80,7 +84,8 @@ impl Tuning {
 pub(super) fn finish(q: super::Query, schema: &super::MapSchema, channel: usize) -> Result<Resolved, super::Invalid> {
     let c = &schema.channels[channel];
     let modalities = if q.rerank == Rerank::None { Vec::new() } else { rerank_modalities(schema, &q)? };
-    let wanted = if q.rerank == Rerank::None { q.k } else { q.candidates.max(q.k) };
+    let scan_context = schema.scan_context(channel);
+    let wanted = if q.rerank == Rerank::None && scan_context.is_none() { q.k } else { q.candidates.max(q.k) };
     let ef_search = match c.index.kind {
         super::IndexKind::Exact => 0,
         super::IndexKind::Hnsw => if q.ef_search > 0 { q.ef_search } else { c.index.ef_search as usize }.max(wanted),
@@ -103,6 +108,7 @@ pub(super) fn finish(q: super::Query, schema: &super::MapSchema, channel: usize)
         lidar: q.lidar,
         k: q.k,
         wanted,
+        scan_context,
         rerank: q.rerank,
         modalities,
         modality: q.modality,

@@ -4,6 +4,7 @@ use super::*;
 fn schema() -> MapSchema {
     MapSchema {
         encoders: Vec::new(),
+        lidar_encoders: Vec::new(),
         channels: vec![Channel::new("umf", 4, Metric::Cosine)],
         vision: LocalSchema { descriptor_dim: 3, keypoint_dim: 0, superfeature_dim: 2, superfeature_count: 2 },
         lidar: LocalSchema::default(),
@@ -106,6 +107,7 @@ fn unbounded_strings_and_filter_lists_are_refused_naming_the_field() {
         exact: false,
         ef_search: 0,
         image: Vec::new(),
+        cloud: Default::default(),
         channel: String::new(),
         vector: vec![1.0, 0.0, 0.0, 0.0],
         vision: LocalFeatures::default(),
@@ -142,6 +144,7 @@ fn re_ranking_work_is_bounded_up_front() {
         exact: false,
         ef_search: 0,
         image: Vec::new(),
+        cloud: Default::default(),
         channel: String::new(),
         vector: vec![1.0, 0.0, 0.0, 0.0],
         vision: LocalFeatures {
@@ -227,6 +230,7 @@ fn resolve_fixes_every_value_query_over_map_over_built_in() {
         exact: false,
         ef_search,
         image: Vec::new(),
+        cloud: Default::default(),
         channel: channel.into(),
         vector: vec![1.0, 0.0, 0.0, 0.0],
         vision: LocalFeatures::default(),

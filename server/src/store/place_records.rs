@@ -175,6 +175,7 @@ impl PlaceRecord {
             labels: self.labels,
             seq: self.seq,
             image: Vec::new(),
+            cloud: Default::default(),
         }
     }
 }

@@ -183,6 +183,80 @@ pub struct MapRecord {
     pub uid: u64,
     #[prost(message, repeated, tag = "9")]
     pub encoders: Vec<EncoderRecord>,
+    #[prost(message, repeated, tag = "10")]
+    pub lidar_encoders: Vec<LidarEncoderRecord>,
+}
+
+/// `model::LidarEncoder`, stored with its defaults filled in; kind 1 Scan Context (as the proto).
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct LidarEncoderRecord {
+    #[prost(string, tag = "1")]
+    pub name: String,
+    #[prost(uint32, tag = "2")]
+    pub kind: u32,
+    #[prost(uint32, tag = "3")]
+    pub rings: u32,
+    #[prost(uint32, tag = "4")]
+    pub sectors: u32,
+    #[prost(double, tag = "5")]
+    pub max_range_m: f64,
+    #[prost(bool, tag = "6")]
+    pub local_features: bool,
+    #[prost(double, tag = "7")]
+    pub sensor_height_m: f64,
+    #[prost(double, tag = "8")]
+    pub voxel_m: f64,
+    #[prost(double, tag = "9")]
+    pub keypoint_voxel_m: f64,
+    #[prost(double, tag = "10")]
+    pub normal_radius_m: f64,
+    #[prost(double, tag = "11")]
+    pub feature_radius_m: f64,
+    #[prost(uint32, tag = "12")]
+    pub max_keypoints: u32,
+}
+
+impl LidarEncoderRecord {
+    fn of(e: &model::LidarEncoder) -> Self {
+        LidarEncoderRecord {
+            name: e.name.clone(),
+            kind: match e.kind {
+                model::LidarEncoderKind::ScanContext => 1,
+            },
+            rings: e.rings as u32,
+            sectors: e.sectors as u32,
+            max_range_m: e.max_range_m,
+            local_features: e.local_features,
+            sensor_height_m: e.sensor_height_m,
+            voxel_m: e.voxel_m,
+            keypoint_voxel_m: e.keypoint_voxel_m,
+            normal_radius_m: e.normal_radius_m,
+            feature_radius_m: e.feature_radius_m,
+            max_keypoints: e.max_keypoints as u32,
+        }
+    }
+
+    /// `None` for a kind this build does not know.
+    fn encoder(&self) -> Option<model::LidarEncoder> {
+        let kind = match self.kind {
+            1 => model::LidarEncoderKind::ScanContext,
+            _ => return None,
+        };
+        Some(model::LidarEncoder {
+            name: self.name.clone(),
+            kind,
+            rings: self.rings as usize,
+            sectors: self.sectors as usize,
+            max_range_m: self.max_range_m,
+            local_features: self.local_features,
+            sensor_height_m: self.sensor_height_m,
+            voxel_m: self.voxel_m,
+            keypoint_voxel_m: self.keypoint_voxel_m,
+            normal_radius_m: self.normal_radius_m,
+            feature_radius_m: self.feature_radius_m,
+            max_keypoints: self.max_keypoints as usize,
+        })
+    }
 }
 
 /// A map's counters, rewritten atomically with every change.
@@ -272,6 +346,7 @@ impl MapRecord {
             importing: false,
             uid: 0,
             encoders: s.encoders.iter().map(EncoderRecord::of).collect(),
+            lidar_encoders: s.lidar_encoders.iter().map(LidarEncoderRecord::of).collect(),
         }
     }
 
@@ -332,10 +407,12 @@ impl MapRecord {
             })
             .collect::<Option<Vec<_>>>()?;
         let encoders = self.encoders.iter().map(EncoderRecord::encoder).collect::<Option<Vec<_>>>()?;
+        let lidar_encoders = self.lidar_encoders.iter().map(LidarEncoderRecord::encoder).collect::<Option<Vec<_>>>()?;
         let d = self.defaults.clone().unwrap_or_default();
         Some(MapSchema {
             channels,
             encoders,
+            lidar_encoders,
             vision: local_schema(self.vision.clone()),
             lidar: local_schema(self.lidar.clone()),
             defaults: model::RerankParams {

@@ -85,6 +85,7 @@ fn a_map_stored_with_the_one_for_both_scoring_reads_it_for_the_kind_it_fits() {
         vision: LocalSchema::default(),
         lidar: LocalSchema::default(),
         defaults: RerankParams::default(),
+        lidar_encoders: Vec::new(),
     };
     let mut rec = MapRecord::new("m", &schema, 0);
     let both = |code| DefaultsRecord { scoring: Some(code), ..DefaultsRecord::default() };

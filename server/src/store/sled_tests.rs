@@ -18,6 +18,7 @@ fn reads_through_a_deleted_map_name_create_no_tree() {
         vision: Default::default(),
         lidar: Default::default(),
         defaults: Default::default(),
+        lidar_encoders: Vec::new(),
     };
     let gone = StoredMap::new("gone", schema, 1);
     let at = gone.at();

@@ -105,6 +105,7 @@ fn schema() -> MapSchema {
         vision: LocalSchema { descriptor_dim: 128, keypoint_dim: 2, ..Default::default() },
         lidar: LocalSchema { descriptor_dim: 32, keypoint_dim: 3, ..Default::default() },
         defaults: RerankParams { threshold: Some(3.5), ..Default::default() },
+        lidar_encoders: Vec::new(),
     }
 }
 

@@ -102,6 +102,7 @@ pub(super) fn place() -> impl Strategy<Value = pb::Place> {
     let what = (globals, features(2, 8, 12), features(3, 4, 0)).boxed();
     (who, what).prop_map(|((id, robot_id, session_id, stamp_ns, pose, labels), (g, vision, lidar))| pb::Place {
         image: Vec::new(),
+        cloud: None,
         id,
         robot_id,
         session_id,
@@ -193,6 +194,7 @@ pub(super) fn query() -> impl Strategy<Value = pb::QueryRequest> {
             ef_search: seed.map(|s| (s % 6000) as u32),
             min_seq: None,
             image: Vec::new(),
+            cloud: None,
             map: "m".into(),
             channel,
             global_descriptor,
@@ -266,7 +268,14 @@ pub(super) fn schema_request() -> impl Strategy<Value = pb::CreateMapRequest> {
     (map_name, prop::collection::vec(channel, 1..3), local_schema(2), local_schema(3), defaults).prop_map(
         |(name, channels, vision, lidar, defaults)| pb::CreateMapRequest {
             name,
-            schema: Some(pb::MapSchema { encoders: Vec::new(), channels, vision, lidar, defaults }),
+            schema: Some(pb::MapSchema {
+                encoders: Vec::new(),
+                lidar_encoders: Vec::new(),
+                channels,
+                vision,
+                lidar,
+                defaults,
+            }),
         },
     )
 }

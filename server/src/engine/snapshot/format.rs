@@ -339,6 +339,7 @@ mod tests {
             vision: Default::default(),
             lidar: Default::default(),
             defaults: Default::default(),
+            lidar_encoders: Vec::new(),
         };
         let mut place = Place { id: 7, seq: 3, robot_id: "r".into(), ..Default::default() };
         place.globals.insert("g".into(), vec![0.5, -1.0]);

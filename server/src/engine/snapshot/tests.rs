@@ -13,6 +13,7 @@ fn schema() -> MapSchema {
         vision: LocalSchema { descriptor_dim: 2, keypoint_dim: 2, ..Default::default() },
         lidar: LocalSchema::default(),
         defaults: Default::default(),
+        lidar_encoders: Vec::new(),
     }
 }
 
