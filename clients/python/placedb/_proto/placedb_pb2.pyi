@@ -26,6 +26,11 @@ class Pooling(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     POOLING_MEAN: _ClassVar[Pooling]
     POOLING_GEM: _ClassVar[Pooling]
 
+class LidarEncoderKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    LIDAR_ENCODER_KIND_UNSPECIFIED: _ClassVar[LidarEncoderKind]
+    LIDAR_SCAN_CONTEXT: _ClassVar[LidarEncoderKind]
+
 class Scoring(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     SCORING_DEFAULT: _ClassVar[Scoring]
@@ -60,6 +65,8 @@ POOLING_NONE: Pooling
 POOLING_CLS: Pooling
 POOLING_MEAN: Pooling
 POOLING_GEM: Pooling
+LIDAR_ENCODER_KIND_UNSPECIFIED: LidarEncoderKind
+LIDAR_SCAN_CONTEXT: LidarEncoderKind
 SCORING_DEFAULT: Scoring
 SCORING_FUSED: Scoring
 SCORING_NORMALIZED: Scoring
@@ -126,6 +133,42 @@ class Encoder(_message.Message):
     local_features: bool
     def __init__(self, name: _Optional[str] = ..., model: _Optional[str] = ..., input: _Optional[str] = ..., output: _Optional[str] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., mean: _Optional[_Iterable[float]] = ..., std: _Optional[_Iterable[float]] = ..., pooling: _Optional[_Union[Pooling, str]] = ..., normalize: _Optional[bool] = ..., local_features: _Optional[bool] = ...) -> None: ...
 
+class LidarEncoder(_message.Message):
+    __slots__ = ("name", "kind", "rings", "sectors", "max_range_m", "local_features", "sensor_height_m", "voxel_m", "keypoint_voxel_m", "normal_radius_m", "feature_radius_m", "max_keypoints")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    RINGS_FIELD_NUMBER: _ClassVar[int]
+    SECTORS_FIELD_NUMBER: _ClassVar[int]
+    MAX_RANGE_M_FIELD_NUMBER: _ClassVar[int]
+    LOCAL_FEATURES_FIELD_NUMBER: _ClassVar[int]
+    SENSOR_HEIGHT_M_FIELD_NUMBER: _ClassVar[int]
+    VOXEL_M_FIELD_NUMBER: _ClassVar[int]
+    KEYPOINT_VOXEL_M_FIELD_NUMBER: _ClassVar[int]
+    NORMAL_RADIUS_M_FIELD_NUMBER: _ClassVar[int]
+    FEATURE_RADIUS_M_FIELD_NUMBER: _ClassVar[int]
+    MAX_KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    kind: LidarEncoderKind
+    rings: int
+    sectors: int
+    max_range_m: float
+    local_features: bool
+    sensor_height_m: float
+    voxel_m: float
+    keypoint_voxel_m: float
+    normal_radius_m: float
+    feature_radius_m: float
+    max_keypoints: int
+    def __init__(self, name: _Optional[str] = ..., kind: _Optional[_Union[LidarEncoderKind, str]] = ..., rings: _Optional[int] = ..., sectors: _Optional[int] = ..., max_range_m: _Optional[float] = ..., local_features: _Optional[bool] = ..., sensor_height_m: _Optional[float] = ..., voxel_m: _Optional[float] = ..., keypoint_voxel_m: _Optional[float] = ..., normal_radius_m: _Optional[float] = ..., feature_radius_m: _Optional[float] = ..., max_keypoints: _Optional[int] = ...) -> None: ...
+
+class PointCloud(_message.Message):
+    __slots__ = ("points", "intensity")
+    POINTS_FIELD_NUMBER: _ClassVar[int]
+    INTENSITY_FIELD_NUMBER: _ClassVar[int]
+    points: _containers.RepeatedScalarFieldContainer[float]
+    intensity: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, points: _Optional[_Iterable[float]] = ..., intensity: _Optional[_Iterable[float]] = ...) -> None: ...
+
 class LocalSchema(_message.Message):
     __slots__ = ("descriptor_dim", "keypoint_dim", "superfeature_dim", "superfeature_count")
     DESCRIPTOR_DIM_FIELD_NUMBER: _ClassVar[int]
@@ -163,18 +206,20 @@ class RerankDefaults(_message.Message):
     def __init__(self, threshold: _Optional[float] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., scoring_ransac: _Optional[_Union[Scoring, str]] = ..., scoring_superfeatures: _Optional[_Union[Scoring, str]] = ...) -> None: ...
 
 class MapSchema(_message.Message):
-    __slots__ = ("channels", "vision", "lidar", "defaults", "encoders")
+    __slots__ = ("channels", "vision", "lidar", "defaults", "encoders", "lidar_encoders")
     CHANNELS_FIELD_NUMBER: _ClassVar[int]
     VISION_FIELD_NUMBER: _ClassVar[int]
     LIDAR_FIELD_NUMBER: _ClassVar[int]
     DEFAULTS_FIELD_NUMBER: _ClassVar[int]
     ENCODERS_FIELD_NUMBER: _ClassVar[int]
+    LIDAR_ENCODERS_FIELD_NUMBER: _ClassVar[int]
     channels: _containers.RepeatedCompositeFieldContainer[DescriptorChannel]
     vision: LocalSchema
     lidar: LocalSchema
     defaults: RerankDefaults
     encoders: _containers.RepeatedCompositeFieldContainer[Encoder]
-    def __init__(self, channels: _Optional[_Iterable[_Union[DescriptorChannel, _Mapping]]] = ..., vision: _Optional[_Union[LocalSchema, _Mapping]] = ..., lidar: _Optional[_Union[LocalSchema, _Mapping]] = ..., defaults: _Optional[_Union[RerankDefaults, _Mapping]] = ..., encoders: _Optional[_Iterable[_Union[Encoder, _Mapping]]] = ...) -> None: ...
+    lidar_encoders: _containers.RepeatedCompositeFieldContainer[LidarEncoder]
+    def __init__(self, channels: _Optional[_Iterable[_Union[DescriptorChannel, _Mapping]]] = ..., vision: _Optional[_Union[LocalSchema, _Mapping]] = ..., lidar: _Optional[_Union[LocalSchema, _Mapping]] = ..., defaults: _Optional[_Union[RerankDefaults, _Mapping]] = ..., encoders: _Optional[_Iterable[_Union[Encoder, _Mapping]]] = ..., lidar_encoders: _Optional[_Iterable[_Union[LidarEncoder, _Mapping]]] = ...) -> None: ...
 
 class MapInfo(_message.Message):
     __slots__ = ("name", "schema", "place_count", "last_seq", "created_ns", "uid")
@@ -267,7 +312,7 @@ class LocalFeatures(_message.Message):
     def __init__(self, keypoints: _Optional[_Iterable[float]] = ..., descriptors: _Optional[_Iterable[float]] = ..., scores: _Optional[_Iterable[float]] = ..., superfeatures: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Place(_message.Message):
-    __slots__ = ("id", "robot_id", "session_id", "stamp_ns", "pose", "global_descriptors", "vision", "lidar", "labels", "seq", "image")
+    __slots__ = ("id", "robot_id", "session_id", "stamp_ns", "pose", "global_descriptors", "vision", "lidar", "labels", "seq", "image", "cloud")
     class GlobalDescriptorsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -293,6 +338,7 @@ class Place(_message.Message):
     LABELS_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
     IMAGE_FIELD_NUMBER: _ClassVar[int]
+    CLOUD_FIELD_NUMBER: _ClassVar[int]
     id: int
     robot_id: str
     session_id: str
@@ -304,7 +350,8 @@ class Place(_message.Message):
     labels: _containers.ScalarMap[str, str]
     seq: int
     image: bytes
-    def __init__(self, id: _Optional[int] = ..., robot_id: _Optional[str] = ..., session_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_descriptors: _Optional[_Mapping[str, Vector]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ..., seq: _Optional[int] = ..., image: _Optional[bytes] = ...) -> None: ...
+    cloud: PointCloud
+    def __init__(self, id: _Optional[int] = ..., robot_id: _Optional[str] = ..., session_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_descriptors: _Optional[_Mapping[str, Vector]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ..., seq: _Optional[int] = ..., image: _Optional[bytes] = ..., cloud: _Optional[_Union[PointCloud, _Mapping]] = ...) -> None: ...
 
 class AddPlacesRequest(_message.Message):
     __slots__ = ("map", "places", "idempotency_key")
@@ -383,7 +430,7 @@ class Filter(_message.Message):
     def __init__(self, robots: _Optional[_Iterable[str]] = ..., exclude_robots: _Optional[_Iterable[str]] = ..., sessions: _Optional[_Iterable[str]] = ..., stamp_min_ns: _Optional[int] = ..., stamp_max_ns: _Optional[int] = ..., exclude_recent: _Optional[_Union[ExcludeRecent, _Mapping]] = ..., near: _Optional[_Union[Near, _Mapping]] = ...) -> None: ...
 
 class QueryRequest(_message.Message):
-    __slots__ = ("map", "channel", "global_descriptor", "vision", "lidar", "k", "candidates", "rerank", "modality", "filter", "threshold", "stamp_ns", "seed", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring", "image", "min_seq", "exact", "ef_search")
+    __slots__ = ("map", "channel", "global_descriptor", "vision", "lidar", "k", "candidates", "rerank", "modality", "filter", "threshold", "stamp_ns", "seed", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring", "image", "min_seq", "exact", "ef_search", "cloud")
     MAP_FIELD_NUMBER: _ClassVar[int]
     CHANNEL_FIELD_NUMBER: _ClassVar[int]
     GLOBAL_DESCRIPTOR_FIELD_NUMBER: _ClassVar[int]
@@ -408,6 +455,7 @@ class QueryRequest(_message.Message):
     MIN_SEQ_FIELD_NUMBER: _ClassVar[int]
     EXACT_FIELD_NUMBER: _ClassVar[int]
     EF_SEARCH_FIELD_NUMBER: _ClassVar[int]
+    CLOUD_FIELD_NUMBER: _ClassVar[int]
     map: str
     channel: str
     global_descriptor: _containers.RepeatedScalarFieldContainer[float]
@@ -432,10 +480,11 @@ class QueryRequest(_message.Message):
     min_seq: int
     exact: bool
     ef_search: int
-    def __init__(self, map: _Optional[str] = ..., channel: _Optional[str] = ..., global_descriptor: _Optional[_Iterable[float]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., k: _Optional[int] = ..., candidates: _Optional[int] = ..., rerank: _Optional[_Union[Rerank, str]] = ..., modality: _Optional[_Union[Modality, str]] = ..., filter: _Optional[_Union[Filter, _Mapping]] = ..., threshold: _Optional[float] = ..., stamp_ns: _Optional[int] = ..., seed: _Optional[int] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., image: _Optional[bytes] = ..., min_seq: _Optional[int] = ..., exact: _Optional[bool] = ..., ef_search: _Optional[int] = ...) -> None: ...
+    cloud: PointCloud
+    def __init__(self, map: _Optional[str] = ..., channel: _Optional[str] = ..., global_descriptor: _Optional[_Iterable[float]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., k: _Optional[int] = ..., candidates: _Optional[int] = ..., rerank: _Optional[_Union[Rerank, str]] = ..., modality: _Optional[_Union[Modality, str]] = ..., filter: _Optional[_Union[Filter, _Mapping]] = ..., threshold: _Optional[float] = ..., stamp_ns: _Optional[int] = ..., seed: _Optional[int] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., image: _Optional[bytes] = ..., min_seq: _Optional[int] = ..., exact: _Optional[bool] = ..., ef_search: _Optional[int] = ..., cloud: _Optional[_Union[PointCloud, _Mapping]] = ...) -> None: ...
 
 class Hit(_message.Message):
-    __slots__ = ("place_id", "robot_id", "stamp_ns", "pose", "global_distance", "score", "inliers_vision", "inliers_lidar", "superfeature_matches", "homography", "rigid_transform", "is_match", "session_id", "note")
+    __slots__ = ("place_id", "robot_id", "stamp_ns", "pose", "global_distance", "score", "inliers_vision", "inliers_lidar", "superfeature_matches", "homography", "rigid_transform", "is_match", "session_id", "note", "yaw_rad")
     PLACE_ID_FIELD_NUMBER: _ClassVar[int]
     ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
     STAMP_NS_FIELD_NUMBER: _ClassVar[int]
@@ -450,6 +499,7 @@ class Hit(_message.Message):
     IS_MATCH_FIELD_NUMBER: _ClassVar[int]
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     NOTE_FIELD_NUMBER: _ClassVar[int]
+    YAW_RAD_FIELD_NUMBER: _ClassVar[int]
     place_id: int
     robot_id: str
     stamp_ns: int
@@ -464,7 +514,8 @@ class Hit(_message.Message):
     is_match: bool
     session_id: str
     note: str
-    def __init__(self, place_id: _Optional[int] = ..., robot_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_distance: _Optional[float] = ..., score: _Optional[float] = ..., inliers_vision: _Optional[int] = ..., inliers_lidar: _Optional[int] = ..., superfeature_matches: _Optional[int] = ..., homography: _Optional[_Iterable[float]] = ..., rigid_transform: _Optional[_Iterable[float]] = ..., is_match: _Optional[bool] = ..., session_id: _Optional[str] = ..., note: _Optional[str] = ...) -> None: ...
+    yaw_rad: float
+    def __init__(self, place_id: _Optional[int] = ..., robot_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_distance: _Optional[float] = ..., score: _Optional[float] = ..., inliers_vision: _Optional[int] = ..., inliers_lidar: _Optional[int] = ..., superfeature_matches: _Optional[int] = ..., homography: _Optional[_Iterable[float]] = ..., rigid_transform: _Optional[_Iterable[float]] = ..., is_match: _Optional[bool] = ..., session_id: _Optional[str] = ..., note: _Optional[str] = ..., yaw_rad: _Optional[float] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("retrieve_ms", "rerank_ms", "total_ms", "encode_ms")
