@@ -2,6 +2,7 @@
 
 mod bench;
 mod eval;
+mod lidar;
 mod recall;
 mod soak;
 mod synth;
@@ -106,8 +107,12 @@ enum MapCmd {
         /// Default same-place threshold θ for this map's queries.
         #[arg(long)]
         threshold: Option<f32>,
+        /// A channel NAME that the server fills from LiDAR clouds (Scan Context, 20 x 60,
+        /// 80 m), with FPFH as the LiDAR features; leave --lidar-dim at 0.
+        #[arg(long, value_name = "NAME")]
+        scan_context: Option<String>,
         /// A MapSchema as JSON (replaces all the schema flags).
-        #[arg(long, conflicts_with_all = ["channels", "vision_dim", "lidar_dim"])]
+        #[arg(long, conflicts_with_all = ["channels", "vision_dim", "lidar_dim", "scan_context"])]
         schema: Option<PathBuf>,
     },
     /// List maps with their place counts.
@@ -135,6 +140,22 @@ enum PlaceCmd {
         file: PathBuf,
         /// Places per AddPlaces request.
         #[arg(long, default_value_t = 64)]
+        batch: usize,
+    },
+    /// Add one place per LiDAR cloud file (.npy, .pcd, .ply or .las), for a map with a
+    /// LiDAR encoder (map create --scan-context); prints each file's place id.
+    ///
+    /// Example: placedb-cli place add-cloud moon scans/*.pcd --robot rover1
+    AddCloud {
+        map: String,
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        #[arg(long)]
+        robot: String,
+        #[arg(long, default_value = "")]
+        session: String,
+        /// Clouds per AddPlaces request.
+        #[arg(long, default_value_t = 8)]
         batch: usize,
     },
     /// Print one place (with its descriptors) as JSON.
@@ -170,6 +191,10 @@ struct QueryArgs {
     /// The global descriptor as comma-separated numbers.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     vector: Option<Vec<f32>>,
+    /// A LiDAR cloud file (.npy, .pcd, .ply, .las) instead of --vector, for a map with a
+    /// LiDAR encoder: hits carry yaw_rad, and with --rerank ransac a rigid_transform.
+    #[arg(long, conflicts_with = "vector")]
+    cloud: Option<PathBuf>,
     /// Channel to search (default: the map's first).
     #[arg(long)]
     channel: Option<String>,
@@ -263,17 +288,18 @@ async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
             vision_superfeatures,
             lidar_superfeatures,
             threshold,
+            scan_context,
             schema,
         } => {
             let schema = match schema {
                 Some(path) => read_json::<pb::MapSchema>(&path)?,
                 None => {
-                    if channels.is_empty() {
-                        bail!("give at least one --channel NAME:DIM:METRIC (or --schema FILE)");
+                    if channels.is_empty() && scan_context.is_none() {
+                        bail!("give at least one --channel NAME:DIM:METRIC or --scan-context NAME (or --schema FILE)");
                     }
                     let (vc, vd) = parse_superfeatures("--vision-superfeatures", &vision_superfeatures)?;
                     let (lc, ld) = parse_superfeatures("--lidar-superfeatures", &lidar_superfeatures)?;
-                    pb::MapSchema {
+                    let mut s = pb::MapSchema {
                         encoders: Vec::new(),
                         channels: channels.iter().map(|c| parse_channel(c)).collect::<Result<_>>()?,
                         vision: Some(pb::LocalSchema {
@@ -290,7 +316,11 @@ async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
                         }),
                         defaults: Some(pb::RerankDefaults { threshold, ..Default::default() }),
                         lidar_encoders: Vec::new(),
+                    };
+                    if let Some(name) = &scan_context {
+                        lidar::scan_context(&mut s, name);
                     }
+                    s
                 }
             };
             print_json(&client.create_map(&name, schema).await?)
@@ -378,6 +408,9 @@ async fn import_map(client: &Client, name: &str, file: &std::path::Path) -> Resu
 async fn place_cmd(client: &Client, cmd: PlaceCmd) -> Result<()> {
     match cmd {
         PlaceCmd::Add { map, file, batch } => add_file(client, &map, &file, batch.max(1)).await,
+        PlaceCmd::AddCloud { map, files, robot, session, batch } => {
+            lidar::add(client, &map, &files, &robot, &session, batch).await
+        }
         PlaceCmd::Get { map, id } => print_json(&client.get_place(&map, id).await?),
         PlaceCmd::Delete { map, ids } => {
             let n = client.delete_places(&map, ids).await?;
@@ -447,8 +480,11 @@ async fn query_cmd(client: &Client, a: QueryArgs) -> Result<()> {
     if let Some(v) = a.vector {
         req.global_descriptor = v;
     }
-    if req.global_descriptor.is_empty() {
-        bail!("give the global descriptor with --vector 0.1,0.2,... or in --file");
+    if let Some(path) = &a.cloud {
+        req.cloud = Some(lidar::read(path)?);
+    }
+    if req.global_descriptor.is_empty() && req.cloud.is_none() && req.image.is_empty() {
+        bail!("give the global descriptor with --vector 0.1,0.2,... (or a --cloud FILE, or either in --file)");
     }
     if let Some(c) = a.channel {
         req.channel = c;

@@ -15,6 +15,7 @@
 //! Every method maps one RPC; errors are the server's `tonic::Status` (code + message
 //! naming the offending field), so callers can branch on `status.code()`.
 
+pub mod clouds;
 pub mod retry;
 
 use pb::place_db_client::PlaceDbClient;

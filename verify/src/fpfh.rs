@@ -14,31 +14,8 @@
 //! every support point cost 243 ms on a 30 000-point scan at a 0.5 m support, and
 //! gives RANSAC mostly redundant, ambiguous matches on flat ground.
 
-use std::collections::HashMap as StdMap;
+use crate::grid::{Grid, HashMap};
 use std::f64::consts::PI;
-use std::hash::{BuildHasherDefault, Hasher};
-
-/// Cell keys are three small integers: a multiply-rotate hash (as rustc's FxHash) costs
-/// a few cycles where SipHash costs ~20 ns, and the grids do 27 lookups per point.
-#[derive(Default)]
-struct CellHasher(u64);
-
-impl Hasher for CellHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-    fn write(&mut self, bytes: &[u8]) {
-        bytes.iter().for_each(|&b| self.write_u64(b as u64));
-    }
-    fn write_i64(&mut self, v: i64) {
-        self.write_u64(v as u64);
-    }
-    fn write_u64(&mut self, v: u64) {
-        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
-    }
-}
-
-type HashMap<K, V> = StdMap<K, V, BuildHasherDefault<CellHasher>>;
 
 /// 3 angles × 11 bins.
 pub const DIM: usize = 33;
@@ -90,37 +67,6 @@ pub fn voxel_downsample(points: &[f32], voxel_m: f64) -> Vec<[f64; 3]> {
     let mut v: Vec<([i64; 3], [f64; 3])> = cells.into_iter().map(|(k, (s, n))| (k, s.map(|c| c / n as f64))).collect();
     v.sort_unstable_by_key(|(k, _)| *k);
     v.into_iter().map(|(_, p)| p).collect()
-}
-
-/// Points hashed into cubes of one radius, for radius queries.
-struct Grid<'a> {
-    points: &'a [[f64; 3]],
-    cell: f64,
-    cells: HashMap<[i64; 3], Vec<usize>>,
-}
-
-impl<'a> Grid<'a> {
-    fn new(points: &'a [[f64; 3]], cell: f64) -> Self {
-        let mut cells: HashMap<[i64; 3], Vec<usize>> = HashMap::default();
-        for (i, p) in points.iter().enumerate() {
-            cells.entry(p.map(|c| (c / cell).floor() as i64)).or_default().push(i);
-        }
-        Grid { points, cell, cells }
-    }
-
-    /// Indices of the points within `radius` (≤ the cell size) of `q`, `q` itself included.
-    fn within(&self, q: [f64; 3], radius: f64, out: &mut Vec<usize>) {
-        out.clear();
-        let c = q.map(|v| (v / self.cell).floor() as i64);
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    let Some(ids) = self.cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else { continue };
-                    out.extend(ids.iter().copied().filter(|&i| dist2(self.points[i], q) <= radius * radius));
-                }
-            }
-        }
-    }
 }
 
 fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
@@ -294,10 +240,21 @@ pub fn keypoint_indices(points: &[[f64; 3]], normals: &[Option<[f64; 3]>], cell:
     picked.into_iter().map(|(_, i)| i).collect()
 }
 
-/// The whole pipeline on a sensor-frame scan: keypoints (x, y, z row-major) and
-/// their 33-d FPFH descriptors (row-major), as a place's LiDAR local features. Normals
-/// turn towards the sensor (the origin).
-pub fn keypoints_and_descriptors(points: &[f32], p: &FpfhParams) -> (Vec<f32>, Vec<f32>) {
+/// What [`describe`] gives for one scan.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Described {
+    /// Keypoints (x, y, z row-major) and their 33-d descriptors (row-major): a place's
+    /// LiDAR local features.
+    pub keypoints: Vec<f32>,
+    pub descriptors: Vec<f32>,
+    /// The support points that have a normal, and those normals: the dense surface a
+    /// query's transform is refined against (`icp.rs`).
+    pub surface: Vec<[f64; 3]>,
+    pub normals: Vec<[f64; 3]>,
+}
+
+/// The whole pipeline on a sensor-frame scan; normals turn towards the sensor (the origin).
+pub fn describe(points: &[f32], p: &FpfhParams) -> Described {
     let kp = voxel_downsample(points, p.voxel_m);
     let frames = oriented(&kp, p.normal_radius_m, [0.0; 3]);
     let n: Vec<Option<[f64; 3]>> = frames.iter().map(|o| o.map(|(n, _)| n)).collect();
@@ -309,9 +266,19 @@ pub fn keypoints_and_descriptors(points: &[f32], p: &FpfhParams) -> (Vec<f32>, V
         at.sort_unstable();
     }
     let f = features_at(&kp, &n, p.feature_radius_m, &at);
-    let keypoints = f.iter().flat_map(|(i, _)| kp[*i].map(|c| c as f32)).collect();
-    let descriptors = f.iter().flat_map(|(_, d)| d.iter().copied()).collect();
-    (keypoints, descriptors)
+    let (surface, normals) = kp.iter().zip(&n).filter_map(|(p, n)| Some((*p, (*n)?))).unzip();
+    Described {
+        keypoints: f.iter().flat_map(|(i, _)| kp[*i].map(|c| c as f32)).collect(),
+        descriptors: f.iter().flat_map(|(_, d)| d.iter().copied()).collect(),
+        surface,
+        normals,
+    }
+}
+
+/// [`describe`]'s keypoints and descriptors.
+pub fn keypoints_and_descriptors(points: &[f32], p: &FpfhParams) -> (Vec<f32>, Vec<f32>) {
+    let d = describe(points, p);
+    (d.keypoints, d.descriptors)
 }
 
 #[cfg(test)]

@@ -3,11 +3,14 @@
 //! about storage, transport or the engine. Randomness is seeded by the caller.
 
 pub mod fpfh;
+pub mod grid;
 pub mod homography;
+pub mod icp;
 pub mod matching;
 pub mod ransac;
 pub mod rigid;
 pub mod scan_context;
+pub mod sim;
 pub mod superfeatures;
 pub mod svd;
 

@@ -387,6 +387,7 @@ pub fn query(q: pb::QueryRequest) -> Result<m::Query, Invalid> {
         seed: q.seed.unwrap_or(0),
         image: q.image,
         cloud: lidar::cloud(q.cloud),
+        lidar_surface: None,
         min_seq: q.min_seq,
         exact: q.exact,
         ef_search: match q.ef_search {

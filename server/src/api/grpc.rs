@@ -427,10 +427,11 @@ fn localize_one(
     if msg.add {
         who.require_writer(&map, &keyframe.robot_id, "keyframe.robot_id")?;
     }
+    let mut surface = None;
     if !keyframe.image.is_empty() || keyframe.cloud.is_some() {
         // Encoded once: the descriptors serve both the query and the add.
         let mut kf = convert::place(keyframe);
-        e.encode_keyframe(&map, &mut kf)?;
+        surface = e.encode_keyframe(&map, &mut kf)?;
         keyframe = convert::place_out(kf);
     }
     if q.global_descriptor.is_empty() {
@@ -467,7 +468,9 @@ fn localize_one(
             window_ns: e.config().exclude_recent_window_ns,
         });
     }
-    let result = e.query(&map, convert::query(q)?)?;
+    let mut query = convert::query(q)?;
+    query.lidar_surface = surface;
+    let result = e.query(&map, query)?;
     let place_id = if msg.add { e.add_places(&map, vec![convert::place(keyframe)])?.ids[0] } else { 0 };
     let resp = convert::query_result_out(result);
     Ok(pb::LocalizeResponse { hits: resp.hits, place_id, timing: resp.timing, plan: resp.plan, refused: None })

@@ -4,7 +4,7 @@
 //! where clouds and images share one bounded queue.
 
 use super::{EncodeError, Encoded, Encoders, Slots};
-use crate::model::{LidarEncoder, LocalFeatures, MapSchema, PointCloud};
+use crate::model::{LidarEncoder, LidarSurface, LocalFeatures, MapSchema, PointCloud};
 use crate::verify::{fpfh, scan_context};
 use std::sync::atomic::Ordering;
 use std::time::Instant;
@@ -18,8 +18,10 @@ pub fn encode_cloud(schema: &MapSchema, cloud: &PointCloud, wanted: &dyn Fn(&Lid
             out.globals.insert(c.name.clone(), sc.clone());
         }
         if enc.local_features {
-            let (keypoints, descriptors) = fpfh::keypoints_and_descriptors(&cloud.points, &enc.fpfh());
-            out.lidar = Some(LocalFeatures { keypoints, descriptors, ..LocalFeatures::default() });
+            let d = fpfh::describe(&cloud.points, &enc.fpfh());
+            out.lidar =
+                Some(LocalFeatures { keypoints: d.keypoints, descriptors: d.descriptors, ..LocalFeatures::default() });
+            out.surface = Some(LidarSurface { points: d.surface, normals: d.normals });
         }
     }
     out

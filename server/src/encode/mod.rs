@@ -59,6 +59,8 @@ pub struct Encoded {
     pub globals: BTreeMap<String, Vec<f32>>,
     pub vision: Option<LocalFeatures>,
     pub lidar: Option<LocalFeatures>,
+    /// A cloud's dense surface (with `lidar`), which a query keeps for refinement.
+    pub surface: Option<crate::model::LidarSurface>,
 }
 
 /// The encoders of every map: opened models (shared by maps naming the same file), the

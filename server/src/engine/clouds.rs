@@ -5,7 +5,7 @@
 
 use super::{Engine, Result};
 use crate::encode::Encoded;
-use crate::model::{Invalid, MapSchema, Place, Query};
+use crate::model::{Invalid, LidarSurface, MapSchema, Place, Query};
 
 /// Refuses a place whose cloud would fill something it also carries.
 fn check_no_overlap(schema: &MapSchema, field: &str, p: &Place) -> std::result::Result<(), Invalid> {
@@ -32,12 +32,14 @@ fn check_no_overlap(schema: &MapSchema, field: &str, p: &Place) -> std::result::
     Ok(())
 }
 
-fn fill(p: &mut Place, e: Encoded) {
+/// The place's channels and features from `e`; its surface, for a keyframe's query.
+fn fill(p: &mut Place, e: Encoded) -> Option<LidarSurface> {
     p.globals.extend(e.globals);
     if let Some(l) = e.lidar {
         p.lidar = l;
     }
     p.cloud = Default::default();
+    e.surface
 }
 
 impl Engine {
@@ -47,7 +49,13 @@ impl Engine {
     }
 
     /// Encodes the places that carry a cloud; `field` names the list as in `encode_places`.
-    pub(super) fn encode_place_clouds(&self, schema: &MapSchema, field: &str, places: &mut [Place]) -> Result<()> {
+    /// The first cloud's surface is returned (a `Localize` keyframe's query keeps it).
+    pub(super) fn encode_place_clouds(
+        &self,
+        schema: &MapSchema,
+        field: &str,
+        places: &mut [Place],
+    ) -> Result<Option<LidarSurface>> {
         let name = |i: usize| if field == "keyframe" { field.to_string() } else { format!("{field}[{i}]") };
         let mut jobs = Vec::new();
         for (i, p) in places.iter().enumerate().filter(|(_, p)| !p.cloud.is_empty()) {
@@ -57,15 +65,17 @@ impl Engine {
             jobs.push((i, f));
         }
         if jobs.is_empty() {
-            return Ok(());
+            return Ok(None);
         }
         let work: Vec<(String, &crate::model::PointCloud)> =
             jobs.iter().map(|(i, f)| (f.clone(), &places[*i].cloud)).collect();
         let encoded = self.encoders.encode_clouds(schema, &work, &|_| true)?;
+        let mut first = None;
         for ((i, _), e) in jobs.into_iter().zip(encoded) {
-            fill(&mut places[i], e);
+            let surface = fill(&mut places[i], e);
+            first = first.or(surface);
         }
-        Ok(())
+        Ok(first)
     }
 
     /// Fills a query's vector (and LiDAR features) from its cloud; the milliseconds it took.
@@ -109,6 +119,7 @@ impl Engine {
         if let Some(l) = e.lidar {
             q.lidar = l;
         }
+        q.lidar_surface = e.surface.map(std::sync::Arc::new);
         q.cloud = Default::default();
         Ok(started.elapsed().as_secs_f64() * 1e3)
     }

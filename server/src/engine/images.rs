@@ -67,7 +67,7 @@ impl Engine {
     /// (`places`, or `keyframe` for a single place).
     pub(super) fn encode_places(&self, schema: &MapSchema, field: &str, places: &mut [Place]) -> Result<()> {
         self.encode_place_images(schema, field, places)?;
-        self.encode_place_clouds(schema, field, places)
+        self.encode_place_clouds(schema, field, places).map(drop)
     }
 
     fn encode_place_images(&self, schema: &MapSchema, field: &str, places: &mut [Place]) -> Result<()> {
@@ -88,10 +88,17 @@ impl Engine {
         Ok(())
     }
 
-    /// A `Localize` keyframe with an image or a cloud, encoded once for both its query and its add.
-    pub fn encode_keyframe(&self, map: &str, keyframe: &mut Place) -> Result<()> {
+    /// A `Localize` keyframe with an image or a cloud, encoded once for both its query and
+    /// its add; a cloud's surface is returned for the query (`Query::lidar_surface`).
+    pub fn encode_keyframe(
+        &self,
+        map: &str,
+        keyframe: &mut Place,
+    ) -> Result<Option<std::sync::Arc<crate::model::LidarSurface>>> {
         let live = self.map(map)?;
-        self.encode_places(&live.schema, "keyframe", std::slice::from_mut(keyframe))
+        let one = std::slice::from_mut(keyframe);
+        self.encode_place_images(&live.schema, "keyframe", one)?;
+        Ok(self.encode_place_clouds(&live.schema, "keyframe", one)?.map(std::sync::Arc::new))
     }
 
     /// Fills a query's vector (and local features) from its image or cloud; the

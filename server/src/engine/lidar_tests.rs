@@ -5,7 +5,7 @@
 use super::{Engine, EngineConfig, Error};
 use crate::model::{Channel, Hit, LidarEncoder, LocalSchema, MapSchema, Metric, Place, PointCloud, Query, Rerank};
 use crate::store::MemStore;
-use rand::{rngs::StdRng, Rng, SeedableRng};
+use crate::verify::sim::{relative, wrap, Rng, Terrain};
 use std::sync::Arc;
 
 fn schema() -> MapSchema {
@@ -19,46 +19,6 @@ fn schema() -> MapSchema {
     }
 }
 
-/// Terrain as a height field in world coordinates: gentle ground and flat-topped rocks.
-struct Terrain(Vec<[f64; 4]>);
-
-impl Terrain {
-    fn new(rng: &mut StdRng) -> Self {
-        Terrain(
-            (0..400)
-                .map(|_| {
-                    let (x, y) = (rng.random_range(-150.0..150.0), rng.random_range(-60.0..60.0));
-                    [x, y, rng.random_range(0.5..3.0), rng.random_range(0.3..3.5)]
-                })
-                .collect(),
-        )
-    }
-
-    fn height(&self, x: f64, y: f64) -> f64 {
-        let ground = 0.4 * (0.11 * x).sin() * (0.07 * y).cos();
-        self.0.iter().filter(|r| (x - r[0]).abs() < r[2] && (y - r[1]).abs() < r[2]).fold(ground, |h, r| h.max(r[3]))
-    }
-
-    /// A scan from a sensor 1.8 m up at `(x, y)` heading `yaw`: `n` surface points within
-    /// 40 m, denser near the sensor as a spinning LiDAR's are, in the sensor's frame.
-    fn scan(&self, rng: &mut StdRng, at: [f64; 3], n: usize) -> PointCloud {
-        let [x0, y0, yaw] = at;
-        let z0 = self.height(x0, y0) + 1.8;
-        let (c, s) = (yaw.cos(), yaw.sin());
-        let mut points = Vec::with_capacity(3 * n);
-        for _ in 0..n {
-            let (r, a): (f64, f64) = (
-                rng.random_range(1.0f64..40.0).powf(1.3) / 40f64.powf(0.3),
-                rng.random_range(0.0..std::f64::consts::TAU),
-            );
-            let (wx, wy) = (x0 + r * a.cos(), y0 + r * a.sin());
-            let (dx, dy, dz) = (wx - x0, wy - y0, self.height(wx, wy) - z0);
-            points.extend([(c * dx + s * dy) as f32, (-s * dx + c * dy) as f32, dz as f32]);
-        }
-        PointCloud { points, intensity: Vec::new() }
-    }
-}
-
 fn engine() -> Engine {
     let engine =
         Engine::open(Arc::new(MemStore::new()), EngineConfig { query_threads: 1, ..EngineConfig::default() }).unwrap();
@@ -66,8 +26,8 @@ fn engine() -> Engine {
     engine
 }
 
-fn angle(a: f64) -> f64 {
-    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+fn cloud(points: Vec<f32>) -> PointCloud {
+    PointCloud { points, intensity: Vec::new() }
 }
 
 fn query(cloud: PointCloud, rerank: Rerank) -> Query {
@@ -76,7 +36,7 @@ fn query(cloud: PointCloud, rerank: Rerank) -> Query {
 
 #[test]
 fn a_revisit_at_another_heading_finds_its_place_with_the_yaw_and_the_transform() {
-    let mut rng = StdRng::seed_from_u64(26);
+    let mut rng = Rng::new(26);
     let terrain = Terrain::new(&mut rng);
     let engine = engine();
     let poses: Vec<[f64; 3]> = (0..8).map(|i| [-105.0 + 30.0 * i as f64, 0.0, 0.3 * i as f64]).collect();
@@ -86,7 +46,7 @@ fn a_revisit_at_another_heading_finds_its_place_with_the_yaw_and_the_transform()
         .map(|(i, &at)| Place {
             id: i as u64 + 1,
             robot_id: "a".into(),
-            cloud: terrain.scan(&mut rng, at, 12_000),
+            cloud: cloud(terrain.scan(&mut rng, at, 12_000)),
             ..Place::default()
         })
         .collect();
@@ -102,15 +62,15 @@ fn a_revisit_at_another_heading_finds_its_place_with_the_yaw_and_the_transform()
 
     for (trial, target) in [2usize, 5].into_iter().enumerate() {
         let p = poses[target];
-        let (dx, dy, turn) = (rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5), rng.random_range(-3.0..3.0));
-        let q = [p[0] + dx, p[1] + dy, p[2] + turn];
-        let cloud = terrain.scan(&mut rng, q, 10_000);
+        let q = [p[0] + rng.uniform(-1.5, 1.5), p[1] + rng.uniform(-1.5, 1.5), p[2] + rng.uniform(-3.0, 3.0)];
+        let (turn, truth) = relative(p, q);
+        let cloud = cloud(terrain.scan(&mut rng, q, 10_000));
         // The global stage alone: the right place first, the yaw to a sector.
         let hits = engine.query("m", query(cloud.clone(), Rerank::None)).unwrap().hits;
         assert_eq!(hits[0].place_id, target as u64 + 1, "trial {trial}: {hits:?}");
         let yaw = hits[0].yaw_rad.expect("a Scan Context hit carries its yaw");
         let sector = std::f64::consts::TAU / 60.0;
-        assert!(angle(yaw - turn).abs() <= sector, "trial {trial}: yaw {yaw:.3}, truth {turn:.3}");
+        assert!(wrap(yaw - turn).abs() <= sector, "trial {trial}: yaw {yaw:.3}, truth {turn:.3}");
         assert!(hits.windows(2).all(|w| w[0].global_distance <= w[1].global_distance), "sorted by shift distance");
         // Verified: the transform query -> place from the FPFH matches.
         let hits: Vec<Hit> = engine.query("m", query(cloud, Rerank::Ransac)).unwrap().hits;
@@ -118,22 +78,16 @@ fn a_revisit_at_another_heading_finds_its_place_with_the_yaw_and_the_transform()
         assert_eq!(top.place_id, target as u64 + 1, "trial {trial}: {hits:?}");
         let m = top.rigid_transform.expect("a verified transform");
         let found_yaw = m[4].atan2(m[0]);
-        assert!(
-            angle(found_yaw - turn).abs() < 2f64.to_radians(),
-            "trial {trial}: yaw {found_yaw:.3}, truth {turn:.3}"
-        );
-        // The query sensor's position in the place's frame: R_pᵀ (t_q − t_p).
-        let (c, s) = (p[2].cos(), p[2].sin());
-        let truth = [c * dx + s * dy, -s * dx + c * dy];
+        assert!(wrap(found_yaw - turn).abs() < 2f64.to_radians(), "trial {trial}: yaw {found_yaw:.3}, truth {turn:.3}");
         let err = ((m[3] - truth[0]).powi(2) + (m[7] - truth[1]).powi(2)).sqrt();
-        assert!(err < 0.5, "trial {trial}: translation off by {err:.2} m ({} inliers)", top.inliers_lidar);
+        assert!(err < 0.25, "trial {trial}: translation off by {err:.2} m ({} inliers)", top.inliers_lidar);
     }
 }
 
 #[test]
 fn clouds_that_cannot_be_encoded_or_that_clash_are_refused_naming_the_field() {
     let engine = engine();
-    let cloud = |n: usize| PointCloud { points: vec![1.0; n], intensity: Vec::new() };
+    let cloud = |n: usize| cloud(vec![1.0; n]);
     let add = |p: Place| match engine.add_places("m", vec![p]) {
         Err(Error::Invalid(i)) => i.field,
         r => panic!("{r:?}"),

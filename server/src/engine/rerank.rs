@@ -1,7 +1,8 @@
 //! Re-ranking of the global stage's candidates by local features: RANSAC geometric
 //! verification (vision homography, LiDAR rigid transform) or Super-feature matching.
 //! On a Scan Context channel the candidates (found by ring key) are first re-ranked by
-//! the column-shift distance, whose shift seeds the LiDAR registration with a yaw.
+//! the column-shift distance, whose shift seeds the LiDAR registration with a yaw; a
+//! query that came as a cloud has its LiDAR transforms refined on its dense surface.
 //! The algorithms live in `verify`; this file picks the parts, fetches the candidates'
 //! local features from the store, runs candidates in parallel on the engine's bounded
 //! pool, scores, re-orders and decides.
@@ -10,7 +11,7 @@ use super::{Engine, Result};
 use crate::model::{Hit, LocalFeatures, LocalModality, MapSchema, Place, Rerank, Resolved, Scoring};
 use crate::store::{MapRef, StoreError};
 use crate::verify::matching::QuerySet;
-use crate::verify::{homography, ransac, rigid, scan_context, superfeatures, RansacParams};
+use crate::verify::{grid, homography, icp, ransac, rigid, scan_context, superfeatures, RansacParams};
 use rayon::prelude::*;
 
 /// Global-only decision: `score = −global_distance`, a match when `score > θ`.
@@ -37,7 +38,34 @@ fn add_note(h: &mut Hit, note: String) {
 }
 
 /// Verifies one modality geometrically; returns (inliers, matches) and fills the model.
-fn ransac_one(q: &Resolved, m: LocalModality, qs: &QuerySet, cand: &LocalFeatures, h: &mut Hit) -> (u32, usize) {
+/// The query scan's surface gridded for ICP, and its normals.
+type Surface<'a> = Option<(grid::Grid<'a>, &'a [[f64; 3]])>;
+
+/// Refines a LiDAR fit (query → place) by pulling the candidate's keypoints onto the
+/// query's surface; kept only if it stays within a gate of the fit (ICP that wanders
+/// off is worse than no ICP).
+fn refine(fit: rigid::Rigid, cand: &[f32], surface: &Surface<'_>, gate: f64) -> rigid::Rigid {
+    let Some((grid, normals)) = surface else { return fit };
+    let src = points::<3>(cand, 0..cand.len() / 3);
+    let Some(back) = icp::point_to_plane(&src, grid, normals, icp::inverse(&fit), gate) else { return fit };
+    let refined = icp::inverse(&back);
+    let moved = (0..3).map(|i| (refined.t[i] - fit.t[i]).powi(2)).sum::<f64>().sqrt();
+    let cos = ((0..9).map(|i| refined.r[i] * fit.r[i]).sum::<f64>() - 1.0) / 2.0;
+    if moved <= 2.0 * gate && cos >= 5f64.to_radians().cos() {
+        refined
+    } else {
+        fit
+    }
+}
+
+fn ransac_one(
+    q: &Resolved,
+    m: LocalModality,
+    qs: &QuerySet,
+    cand: &LocalFeatures,
+    surface: &Surface<'_>,
+    h: &mut Hit,
+) -> (u32, usize) {
     if cand.descriptors.is_empty() {
         add_note(h, format!("candidate has no {} keypoints", m.name()));
         return (0, 0);
@@ -65,7 +93,7 @@ fn ransac_one(q: &Resolved, m: LocalModality, qs: &QuerySet, cand: &LocalFeature
             // Scan Context's shift is the yaw to the nearest sector: half a sector either way.
             let hint = h.yaw_rad.zip(q.scan_context).map(|(y, p)| (y, std::f64::consts::PI / p.sectors as f64));
             rigid::register(&src, &dst, hint, &params).map(|fit| {
-                h.rigid_transform = Some(fit.model.matrix());
+                h.rigid_transform = Some(refine(fit.model, &cand.keypoints, surface, threshold as f64).matrix());
                 fit.inliers.len()
             })
         }
@@ -79,11 +107,18 @@ fn ransac_one(q: &Resolved, m: LocalModality, qs: &QuerySet, cand: &LocalFeature
     }
 }
 
-fn score_ransac(schema: &MapSchema, q: &Resolved, sets: &[(LocalModality, QuerySet)], place: &Place, h: &mut Hit) {
+fn score_ransac(
+    schema: &MapSchema,
+    q: &Resolved,
+    sets: &[(LocalModality, QuerySet)],
+    surface: &Surface<'_>,
+    place: &Place,
+    h: &mut Hit,
+) {
     let mut fused = -(h.global_distance as f64);
     for (m, qs) in sets {
         let m = *m;
-        let (inliers, matches) = ransac_one(q, m, qs, place.local(m), h);
+        let (inliers, matches) = ransac_one(q, m, qs, place.local(m), surface, h);
         match m {
             LocalModality::Vision => {
                 h.inliers_vision = inliers;
@@ -163,6 +198,13 @@ pub(super) fn rerank(
             (m, set)
         })
         .collect();
+    // Gridded once per query, shared by every candidate's refinement.
+    let gate = q.tuning.ransac(LocalModality::Lidar).1 as f64;
+    let surface: Surface<'_> = q
+        .lidar_surface
+        .as_ref()
+        .filter(|_| q.rerank == Rerank::Ransac && q.modalities.contains(&LocalModality::Lidar))
+        .map(|s| (grid::Grid::new(&s.points, gate), s.normals.as_slice()));
     let scored: Vec<Result<Scored>> = engine.pools.rerank(|| {
         hits.into_par_iter()
             .map(|mut h| {
@@ -197,7 +239,7 @@ pub(super) fn rerank(
                 match q.rerank {
                     Rerank::None => h.score = -h.global_distance,
                     Rerank::Superfeatures => score_superfeatures(schema, q, &sets, &place, &mut h),
-                    Rerank::Ransac => score_ransac(schema, q, &sets, &place, &mut h),
+                    Rerank::Ransac => score_ransac(schema, q, &sets, &surface, &place, &mut h),
                 }
                 Ok(Scored::Hit(h))
             })

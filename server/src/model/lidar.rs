@@ -81,6 +81,14 @@ pub struct PointCloud {
     pub intensity: Vec<f32>,
 }
 
+/// A query scan's dense surface (FPFH's support points with their normals, sensor
+/// frame): verified LiDAR transforms are refined against it (`verify::icp`).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct LidarSurface {
+    pub points: Vec<[f64; 3]>,
+    pub normals: Vec<[f64; 3]>,
+}
+
 impl PointCloud {
     pub fn is_empty(&self) -> bool {
         self.points.is_empty() && self.intensity.is_empty()

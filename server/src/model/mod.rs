@@ -10,7 +10,7 @@ mod resolved;
 mod validate;
 
 pub use index::{IndexKind, IndexSpec};
-pub use lidar::{LidarEncoder, LidarEncoderKind, PointCloud};
+pub use lidar::{LidarEncoder, LidarEncoderKind, LidarSurface, PointCloud};
 pub use limits::Limits;
 pub use query::{ExcludeRecent, Filter, Hit, Modality, Near, PlaceKey, Query, QueryResult, Rerank, Timing};
 pub use resolved::{Resolved, Tuning};

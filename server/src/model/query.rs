@@ -130,6 +130,9 @@ pub struct Query {
     pub image: Vec<u8>,
     /// A LiDAR scan instead of `vector` (and `lidar`), for the channel's LiDAR encoder.
     pub cloud: super::PointCloud,
+    /// Set by the engine from `cloud` (or a Localize keyframe's): the surface verified
+    /// LiDAR transforms are refined against.
+    pub lidar_surface: Option<std::sync::Arc<super::LidarSurface>>,
     /// Answer only once this node has applied this seq (read-your-writes across nodes).
     pub min_seq: Option<u64>,
     /// Skip the channel's ANN index: always the exact plan.

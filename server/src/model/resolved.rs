@@ -29,6 +29,8 @@ pub struct Resolved {
     /// The channel's Scan Context shape, where a LiDAR encoder fills it: its candidates
     /// are re-ranked by the column-shift distance before anything else.
     pub scan_context: Option<crate::verify::scan_context::ScanContextParams>,
+    /// The query scan's surface, where it came as a cloud: LiDAR fits are refined on it.
+    pub lidar_surface: Option<std::sync::Arc<super::LidarSurface>>,
     pub rerank: Rerank,
     /// The modalities re-ranking uses (empty without re-ranking), each one the map keeps
     /// and the query carries.
@@ -109,6 +111,7 @@ pub(super) fn finish(q: super::Query, schema: &super::MapSchema, channel: usize)
         k: q.k,
         wanted,
         scan_context,
+        lidar_surface: q.lidar_surface,
         rerank: q.rerank,
         modalities,
         modality: q.modality,

@@ -108,6 +108,7 @@ fn unbounded_strings_and_filter_lists_are_refused_naming_the_field() {
         ef_search: 0,
         image: Vec::new(),
         cloud: Default::default(),
+        lidar_surface: None,
         channel: String::new(),
         vector: vec![1.0, 0.0, 0.0, 0.0],
         vision: LocalFeatures::default(),
@@ -145,6 +146,7 @@ fn re_ranking_work_is_bounded_up_front() {
         ef_search: 0,
         image: Vec::new(),
         cloud: Default::default(),
+        lidar_surface: None,
         channel: String::new(),
         vector: vec![1.0, 0.0, 0.0, 0.0],
         vision: LocalFeatures {
@@ -231,6 +233,7 @@ fn resolve_fixes_every_value_query_over_map_over_built_in() {
         ef_search,
         image: Vec::new(),
         cloud: Default::default(),
+        lidar_surface: None,
         channel: channel.into(),
         vector: vec![1.0, 0.0, 0.0, 0.0],
         vision: LocalFeatures::default(),
