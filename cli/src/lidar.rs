@@ -4,7 +4,7 @@
 
 use anyhow::{bail, Context, Result};
 use placedb_client::{pb, Client};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Channel `name` (dim 0: the encoder's 20 × 60) filled by Scan Context encoder `name`,
 /// which also fills the LiDAR features (FPFH; a LiDAR schema left at 0 / 0 the server
@@ -21,7 +21,7 @@ pub fn scan_context(schema: &mut pb::MapSchema, name: &str) {
     });
 }
 
-pub fn read(path: &PathBuf) -> Result<pb::PointCloud> {
+pub fn read(path: &Path) -> Result<pb::PointCloud> {
     placedb_client::clouds::read(path).map_err(anyhow::Error::msg)
 }
 

@@ -33,7 +33,7 @@ fn from_rows(rows: &[f32], cols: usize) -> pb::PointCloud {
     c
 }
 
-fn take<'a>(b: &'a [u8], at: usize, n: usize) -> Result<&'a [u8], String> {
+fn take(b: &[u8], at: usize, n: usize) -> Result<&[u8], String> {
     b.get(at..at + n).ok_or_else(|| "the file ends early (truncated?)".to_string())
 }
 

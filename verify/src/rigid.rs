@@ -206,8 +206,8 @@ fn inliers_of(m: &Rigid, src: &[[f64; 3]], dst: &[[f64; 3]], t2: f64) -> Vec<usi
 }
 
 /// Rigid transform `src → dst` when its yaw is known to within `yaw_tol` (Scan Context's
-/// column shift gives it to half a sector): with the rotation fixed, one match fixes the
-/// translation, so every match is a hypothesis (at most 256 of them, spread evenly, at 5
+/// column shift gives it to about a sector): with the rotation fixed, one match fixes the
+/// translation, so every match is a hypothesis (at most 256 of them, spread evenly, at 9
 /// yaws across the tolerance) and the best-supported one is refined by Kabsch on its
 /// inliers until the support stops growing, which frees roll, pitch and the yaw's
 /// residue. Deterministic; `None` below [`MIN_INLIERS`]. Where the outlier share is
@@ -219,7 +219,7 @@ pub fn ransac_with_yaw(
     yaw_tol: f64,
     threshold: f64,
 ) -> Option<Fit<Rigid>> {
-    const YAWS: usize = 5;
+    const YAWS: usize = 9;
     const HYPOTHESES: usize = 256;
     let n = src.len().min(dst.len());
     let (src, dst) = (&src[..n], &dst[..n]);

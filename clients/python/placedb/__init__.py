@@ -16,10 +16,13 @@ returns NumPy arrays::
 Every failure raises :class:`placedb.Error` (``.code`` is the gRPC status name,
 ``.message`` the server's text naming the field). ``placedb.pb`` is the generated
 message module, ``Client.stub`` the raw stub, for what this layer does not cover.
+LiDAR scans go in as ``Place(cloud=...)`` / ``query(cloud=...)`` on maps with
+``lidar_encoders``; :func:`read_cloud` reads ``.npy``, ``.pcd``, ``.ply`` and ``.las``.
 See docs/python.md in the repository.
 """
 
 from ._client import MAX_MESSAGE_BYTES, Client, LocalizeSession, Watch
+from ._clouds import read_cloud
 from ._proto import placedb_pb2 as pb
 from ._types import (
     Encoder,
@@ -28,6 +31,7 @@ from ._types import (
     Features,
     Hit,
     Hits,
+    LidarEncoder,
     LocalizeResult,
     LocalSchema,
     MapInfo,
@@ -47,6 +51,7 @@ __all__ = [
     "Features",
     "Hit",
     "Hits",
+    "LidarEncoder",
     "LocalizeResult",
     "LocalizeSession",
     "LocalSchema",
@@ -54,6 +59,7 @@ __all__ = [
     "MAX_MESSAGE_BYTES",
     "Place",
     "Pose",
+    "read_cloud",
     "StoredPlace",
     "Timing",
     "Watch",

@@ -15,11 +15,13 @@ from ._proto import placedb_pb2 as pb
 from ._proto import placedb_pb2_grpc as pb_grpc
 from ._types import (
     ArrayLike,
+    CloudLike,
     Encoder,
     Error,
     FeaturesLike,
     Hits,
     ImageLike,
+    LidarEncoder,
     LocalSchema,
     MapInfo,
     Place,
@@ -160,15 +162,22 @@ class Client:
         defaults: Optional[Mapping[str, Any]] = None,
         encoders: Sequence[Union[Encoder, Mapping[str, Any]]] = (),
         index: Optional[Mapping[str, Union[str, Mapping[str, int]]]] = None,
+        lidar_encoders: Sequence[Union[LidarEncoder, Mapping[str, Any]]] = (),
     ) -> MapInfo:
         """Creates map ``name``.
 
         ``channels`` maps each global-descriptor channel to ``(dim, metric)``, metric
         ``"l2"``, ``"cosine"`` or ``"inner_product"`` (the first channel is the default
         for queries), or to ``(dim, metric, encoder)`` for a channel the server fills
-        from images with that encoder. ``encoders`` declares the encoders: each an
-        :class:`Encoder` (or a dict of its fields) naming a model in the server's
-        ``--model-dir``.
+        from images or point clouds with that encoder. ``encoders`` declares the image
+        encoders: each an :class:`Encoder` (or a dict of its fields) naming a model in
+        the server's ``--model-dir``. ``lidar_encoders`` declares the LiDAR encoders,
+        each a :class:`LidarEncoder` (or a dict of its fields; zero fields get the
+        server's defaults, echoed in ``MapInfo.lidar_encoders``): a channel filled by one
+        is metric ``"l2"`` and may declare dim 0 for its ``rings * sectors`` (1200 by
+        default), e.g. ``channels={"scan": (0, "l2", "sc")}``, and with
+        ``local_features`` the ``lidar`` schema may be left out (the server fills
+        ``(33, 3)``, FPFH).
         ``vision`` / ``lidar`` give the local parts the map keeps as
         ``(descriptor_dim, keypoint_dim)`` or ``(descriptor_dim, keypoint_dim,
         superfeature_dim, superfeature_count)`` — keypoints are 2-D for vision, 3-D for
@@ -209,6 +218,8 @@ class Client:
                 schema.channels[i].index.CopyFrom(t.index_in(index[ch], f"schema.channels[{i}].index"))
         for i, e in enumerate(encoders):
             schema.encoders.append(t.encoder_in(e, f"schema.encoders[{i}]"))
+        for i, le in enumerate(lidar_encoders):
+            schema.lidar_encoders.append(t.lidar_encoder_in(le, f"schema.lidar_encoders[{i}]"))
         for mod, value in (("vision", vision), ("lidar", lidar)):
             s = t.local_schema_in(value, f"schema.{mod}")
             if s is not None:
@@ -289,6 +300,7 @@ class Client:
         v: Optional[ArrayLike],
         *,
         image: Optional[ImageLike] = None,
+        cloud: Optional[CloudLike] = None,
         k: int,
         channel: str,
         rerank: Optional[str],
@@ -319,6 +331,8 @@ class Client:
             req.global_descriptor.extend(t.vector(v, "global_descriptor"))
         if image is not None:
             req.image = t.image_in(image, "image")
+        if cloud is not None:
+            req.cloud.CopyFrom(t.cloud_in(cloud, "cloud"))
         for mod, value in (("vision", vision), ("lidar", lidar)):
             f = t.features_in(value, mod)
             if f is not None:
@@ -354,6 +368,7 @@ class Client:
         k: int = 5,
         *,
         image: Optional[ImageLike] = None,
+        cloud: Optional[CloudLike] = None,
         channel: str = "",
         rerank: Optional[str] = None,
         vision: Optional[FeaturesLike] = None,
@@ -383,9 +398,13 @@ class Client:
         """The ``k`` places nearest to global descriptor ``v``, best first.
 
         Instead of ``v``, ``image`` (PNG or JPEG bytes, or a path) has the server encode
-        the query with the encoder of ``channel`` ("" = the first channel that has one);
-        give one of the two. ``channel`` picks the descriptor channel ("" = the map's
-        first). ``rerank`` is
+        the query with the encoder of ``channel`` ("" = the first channel that has one),
+        and ``cloud`` (a LiDAR scan in the sensor frame: anything :func:`placedb.read_cloud`
+        accepts) with the LiDAR encoder of ``channel`` ("" = the first channel that has
+        one; with ``local_features`` it also fills ``lidar``, so leave that out); give
+        exactly one of the three. On a Scan Context channel each hit carries
+        ``yaw_rad``. ``channel`` picks the descriptor channel ("" = the map's first).
+        ``rerank`` is
         None, ``"ransac"`` (verifies the ``candidates`` nearest by matching ``vision``
         and/or ``lidar`` local features: a homography per vision hit, a rigid transform
         per LiDAR hit) or ``"superfeatures"``; ``modality`` (``"vision"``/``"lidar"``,
@@ -398,16 +417,13 @@ class Client:
         :class:`Hit` with ``.timing`` and ``.plan``, the server's search plan, e.g.
         ``"ann: HNSW ef_search 128 over N rows + 0 unlinked ..."`` or ``"scan: ..."``).
         """
-        if (v is None) == (image is None):
-            raise Error(
-                "INVALID_ARGUMENT",
-                "global_descriptor: give the query's descriptor v or an image, not both"
-                if v is not None
-                else "global_descriptor: give the query's descriptor v or an image",
-            )
+        given = [name for name, value in (("v", v), ("image", image), ("cloud", cloud)) if value is not None]
+        if len(given) != 1:
+            what = "global_descriptor: give one of the query's descriptor v, an image or a cloud"
+            raise Error("INVALID_ARGUMENT", f"{what}, not {' and '.join(given)}" if given else what)
         req = self._query_request(
-            map, v, image=image, k=k, channel=channel, rerank=rerank, vision=vision, lidar=lidar, robots=robots,
-            exclude_robots=exclude_robots, sessions=sessions, near=near, stamp_min_ns=stamp_min_ns,
+            map, v, image=image, cloud=cloud, k=k, channel=channel, rerank=rerank, vision=vision, lidar=lidar,
+            robots=robots, exclude_robots=exclude_robots, sessions=sessions, near=near, stamp_min_ns=stamp_min_ns,
             stamp_max_ns=stamp_max_ns, exclude_recent=exclude_recent, candidates=candidates, modality=modality,
             stamp_ns=stamp_ns,
             options=dict(
@@ -471,8 +487,9 @@ class Client:
     ) -> "LocalizeSession":
         """Opens a SLAM frontend's session on ``map``: ``send`` keyframes one by one;
         each is queried (with these options, as in :meth:`query`; its descriptor of
-        ``channel`` and its local features are the query) and, if sent with
-        ``add=True``, stored. Unless ``exclude_recent`` is given, the robot's own places
+        ``channel`` and its local features are the query; a keyframe with an ``image``
+        or a ``cloud`` is encoded by the server, and ``channel`` "" then queries the
+        first channel it fills) and, if sent with ``add=True``, stored. Unless ``exclude_recent`` is given, the robot's own places
         of the server's recent window are skipped. Close it (or use ``with``) when done.
         """
         template = self._query_request(

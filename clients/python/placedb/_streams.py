@@ -89,8 +89,10 @@ class LocalizeSession:
     ) -> LocalizeResult:
         """Queries with ``keyframe`` (its global descriptor of the session's channel,
         its local features unless ``vision``/``lidar`` replace them, its stamp), then
-        stores it if ``add``. A keyframe with an ``image`` is encoded by the server
-        once, for both the query and the add. Blocks until the answer arrives."""
+        stores it if ``add``. A keyframe with an ``image`` or a ``cloud`` (a LiDAR scan,
+        anything :func:`placedb.read_cloud` accepts) is encoded by the server once, for
+        both the query and the add: the channel it fills is the query's, and a LiDAR
+        encoder's local features its ``lidar``. Blocks until the answer arrives."""
         if self._error is not None:
             raise self._error
         if self._closed:

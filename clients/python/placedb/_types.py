@@ -5,7 +5,9 @@ Arrays go in as anything :func:`numpy.asarray` accepts and come out as ``float32
 (descriptors, keypoints) or ``float64`` (poses, homographies, rigid transforms) NumPy
 arrays. Local features travel flattened row-major on the wire (``LocalFeatures``); here
 they are 2-D arrays with one row per keypoint. Images (``Place.image``, ``query(image=...)``)
-are PNG or JPEG file contents: ``bytes`` (or a path, which is read).
+are PNG or JPEG file contents: ``bytes`` (or a path, which is read). LiDAR clouds
+(``Place.cloud``, ``query(cloud=...)``) are anything :func:`placedb.read_cloud` reads: an
+``(N, 3)`` / ``(N, 4)`` array or a ``.npy``, ``.pcd``, ``.ply``, ``.las`` or ``.laz`` path.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ __all__ = [
     "Features",
     "LocalSchema",
     "Encoder",
+    "LidarEncoder",
     "Place",
     "StoredPlace",
     "Hit",
@@ -154,6 +157,41 @@ class Encoder(NamedTuple):
 ImageLike = Union[bytes, bytearray, memoryview, str, "os.PathLike[str]"]
 
 
+class LidarEncoder(NamedTuple):
+    """A weight-free encoder the server runs on point clouds (``MapSchema.lidar_encoders``;
+    see ``create_map``). ``kind`` is ``"scan_context"`` (Scan Context, Kim & Kim 2018: a
+    ``rings`` x ``sectors`` matrix of the highest point's z + ``sensor_height_m`` per
+    polar cell out to ``max_range_m``; its channel is metric ``"l2"`` and may declare dim
+    0 for ``rings * sectors``). ``local_features`` also fills the place's LiDAR local
+    features with FPFH (33-d) at keypoints, what ``rerank="ransac"`` verifies; the
+    map's ``lidar`` schema may then be left out (the server fills ``(33, 3)``).
+    ``voxel_m``, ``keypoint_voxel_m``, ``normal_radius_m``, ``feature_radius_m`` and
+    ``max_keypoints`` tune FPFH. Zero fields get the server's defaults (20 rings, 60
+    sectors, 80 m, 2 m sensor height; voxel 1 m, keypoint cell 2 m, radii 2 m and 3 m,
+    512 keypoints), which ``MapInfo.lidar_encoders`` shows.
+    """
+
+    name: str
+    kind: str = "scan_context"
+    rings: int = 0
+    sectors: int = 0
+    max_range_m: float = 0.0
+    local_features: bool = False
+    sensor_height_m: float = 0.0
+    voxel_m: float = 0.0
+    keypoint_voxel_m: float = 0.0
+    normal_radius_m: float = 0.0
+    feature_radius_m: float = 0.0
+    max_keypoints: int = 0
+
+
+#: A point cloud as a caller may give it: an ``(N, 3)`` array of x, y, z (metres, sensor
+#: frame), ``(N, 4)`` with intensity, a ``(points, intensity)`` pair as
+#: :func:`placedb.read_cloud` returns, or the path of a ``.npy``, ``.pcd``, ``.ply``,
+#: ``.las`` or ``.laz`` file.
+CloudLike = Union[ArrayLike, Tuple[ArrayLike, Optional[ArrayLike]], str, "os.PathLike[str]"]
+
+
 class Timing(NamedTuple):
     """Server-side time spent on a query, in milliseconds; ``encode_ms`` (part of
     ``total_ms``) is the time spent encoding the query's image, 0 without one."""
@@ -172,7 +210,10 @@ class Place:
     ``lidar`` are local features (``(keypoints, descriptors)`` or :class:`Features`).
     ``image`` (PNG or JPEG bytes, or a path) has the server run the map's encoders: it
     fills every channel that has an encoder (and ``vision`` if one has local_features),
-    so leave those out; the image itself is not stored.
+    so leave those out; the image itself is not stored. ``cloud`` (a LiDAR scan in the
+    sensor frame, anything :func:`placedb.read_cloud` accepts) does the same with the
+    map's LiDAR encoders: it fills their channels (and ``lidar`` if one has
+    local_features); it is not stored either.
     ``id`` 0 asks the server to assign one on add; ``seq`` is set by the server.
     Places read back (``get_place``, ``watch``) are :class:`StoredPlace`.
     """
@@ -188,6 +229,7 @@ class Place:
     id: int = 0
     seq: int = 0
     image: Optional[ImageLike] = None
+    cloud: Optional[CloudLike] = None
 
 
 @dataclass
@@ -195,8 +237,8 @@ class StoredPlace(Place):
     """A place as the server returns it (``get_place``, ``watch``): the same fields as
     :class:`Place`, always in their normalised types — a :class:`Pose`, ``float32``
     descriptor arrays, :class:`Features` with 2-D arrays (None for a modality without
-    features), and ``id`` and ``seq`` set; ``image`` is always None (the server keeps
-    what its encoders made of an image, not the image)."""
+    features), and ``id`` and ``seq`` set; ``image`` and ``cloud`` are always None (the
+    server keeps what its encoders made of an image or a cloud, not the input)."""
 
     pose: Optional[Pose] = None
     globals: Dict[str, npt.NDArray[np.float32]] = field(default_factory=dict)
@@ -214,8 +256,10 @@ class Hit:
     and ``is_match`` whether it exceeds the threshold (the query's or the map's
     default; always False when neither is set). ``homography`` (3 × 3,
     query pixels → place pixels) and ``rigid_transform`` (4 × 4, query frame → place
-    frame) are set when RANSAC verified that modality, else None. ``note`` says why a
-    part scored 0.
+    frame) are set when RANSAC verified that modality, else None. ``yaw_rad`` is set on
+    a Scan Context channel: the yaw (radians, about +z, query frame → place frame) of
+    the column shift that best aligns the two matrices: a whole number of sectors (6° at
+    60), so within about a sector of the truth; None elsewhere. ``note`` says why a part scored 0.
     """
 
     place_id: int
@@ -232,6 +276,7 @@ class Hit:
     inliers_lidar: int = 0
     superfeature_matches: int = 0
     note: str = ""
+    yaw_rad: Optional[float] = None
 
 
 class Hits(List[Hit]):
@@ -251,11 +296,12 @@ class MapInfo:
     ``channels`` maps each global-descriptor channel to ``(dim, metric)`` with metric
     one of ``"l2"``, ``"cosine"``, ``"inner_product"``; ``vision``/``lidar`` are None
     when the map keeps no such local part. ``encoders`` maps each encoder's name to its
-    :class:`Encoder` and ``channel_encoders`` each channel filled by one to the encoder's
-    name. ``indexes`` maps each channel to its retrieval index as the server echoes
-    it, ``{"kind": "exact" | "hnsw", "m": ..., "ef_construction": ..., "ef_search":
-    ...}`` (the HNSW defaults filled in; all 0 for ``"exact"``), the form
-    ``create_map(index=...)`` takes. ``raw`` is the ``placedb.v1.MapInfo`` message.
+    :class:`Encoder`, ``lidar_encoders`` each LiDAR encoder's to its :class:`LidarEncoder`
+    (with the defaults the server filled in), and ``channel_encoders`` each channel
+    filled by one (of either kind) to the encoder's name. ``indexes`` maps each channel
+    to its retrieval index as the server echoes it, ``{"kind": "exact" | "hnsw", "m":
+    ..., "ef_construction": ..., "ef_search": ...}`` (the HNSW defaults filled in; all 0
+    for ``"exact"``), the form ``create_map(index=...)`` takes. ``raw`` is the ``placedb.v1.MapInfo`` message.
     """
 
     name: str
@@ -270,6 +316,7 @@ class MapInfo:
     encoders: Dict[str, Encoder] = field(default_factory=dict)
     channel_encoders: Dict[str, str] = field(default_factory=dict)
     indexes: Dict[str, Dict[str, Any]] = field(default_factory=dict)
+    lidar_encoders: Dict[str, LidarEncoder] = field(default_factory=dict)
 
 
 @dataclass

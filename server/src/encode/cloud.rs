@@ -4,16 +4,33 @@
 //! where clouds and images share one bounded queue.
 
 use super::{EncodeError, Encoded, Encoders, Slots};
-use crate::model::{LidarEncoder, LidarSurface, LocalFeatures, MapSchema, PointCloud};
+use crate::model::{Invalid, LidarEncoder, LidarSurface, LocalFeatures, MapSchema, PointCloud};
 use crate::verify::{fpfh, scan_context};
 use std::sync::atomic::Ordering;
 use std::time::Instant;
 
-/// What one cloud gives for `schema`'s LiDAR encoders that `wanted` accepts.
-pub fn encode_cloud(schema: &MapSchema, cloud: &PointCloud, wanted: &dyn Fn(&LidarEncoder) -> bool) -> Encoded {
+/// What one cloud (`field` in errors) gives for `schema`'s LiDAR encoders that `wanted`
+/// accepts. A cloud with no finite point in an encoder's range is refused: its matrix
+/// would be all zeros, at distance 1 from everything, and match nothing.
+pub fn encode_cloud(
+    schema: &MapSchema,
+    field: &str,
+    cloud: &PointCloud,
+    wanted: &dyn Fn(&LidarEncoder) -> bool,
+) -> Result<Encoded, EncodeError> {
     let mut out = Encoded::default();
     for enc in schema.lidar_encoders.iter().filter(|e| wanted(e)) {
         let sc = scan_context::descriptor(&cloud.points, &enc.scan_context());
+        if sc.iter().all(|v| *v == 0.0) {
+            return Err(Invalid::new(
+                format!("{field}.points"),
+                format!(
+                    "has no finite point within {} m of the sensor (encoder {:?}'s max_range_m); a cloud is in the sensor frame, in metres",
+                    enc.max_range_m, enc.name
+                ),
+            )
+            .into());
+        }
         for c in schema.channels.iter().filter(|c| c.encoder == enc.name) {
             out.globals.insert(c.name.clone(), sc.clone());
         }
@@ -24,7 +41,7 @@ pub fn encode_cloud(schema: &MapSchema, cloud: &PointCloud, wanted: &dyn Fn(&Lid
             out.surface = Some(LidarSurface { points: d.surface, normals: d.normals });
         }
     }
-    out
+    Ok(out)
 }
 
 impl Encoders {
@@ -46,17 +63,17 @@ impl Encoders {
                 self.config.max_queued
             )));
         }
-        Ok(self.pool.install(|| {
+        self.pool.install(|| {
             jobs.par_iter()
-                .map(|(_, cloud)| {
+                .map(|(field, cloud)| {
                     let started = Instant::now();
-                    let out = encode_cloud(schema, cloud, wanted);
+                    let out = encode_cloud(schema, field, cloud, wanted);
                     self.clouds.fetch_add(1, Ordering::Relaxed);
                     self.cloud_ns.fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
                     out
                 })
                 .collect()
-        }))
+        })
     }
 
     /// (clouds encoded, seconds spent on them) since start, for `/metrics`.

@@ -104,6 +104,16 @@ fn clouds_that_cannot_be_encoded_or_that_clash_are_refused_naming_the_field() {
     let mut with_lidar = Place { cloud: cloud(30), ..Place::default() };
     with_lidar.lidar.keypoints = vec![0.0; 3];
     assert_eq!(add(with_lidar), "places[0].lidar");
+    // Nothing usable in range (drivers' NaN for no return; coordinates not in the sensor frame).
+    assert_eq!(add(Place { cloud: self::cloud(vec![f32::NAN; 30]), ..Place::default() }), "places[0].cloud.points");
+    let far = Place { cloud: self::cloud([1.0e6, 2.0e6, 3.0].repeat(10)), ..Place::default() };
+    let ok = Place { cloud: self::cloud([5.0, 1.0, -1.0].repeat(10)), ..Place::default() };
+    match engine.add_places("m", vec![ok, far]) {
+        Err(Error::Invalid(i)) => {
+            assert!(i.field == "places[1].cloud.points" && i.reason.contains("sensor frame"), "{i:?}")
+        }
+        r => panic!("{r:?}"),
+    }
     assert_eq!(engine.get_map("m").unwrap().place_count, 0, "nothing was added");
     let q = Query { vector: vec![0.0; 1200], ..query(cloud(30), Rerank::None) };
     assert!(matches!(engine.query("m", q), Err(Error::Invalid(i)) if i.field == "cloud"));

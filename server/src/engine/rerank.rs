@@ -90,8 +90,9 @@ fn ransac_one(
         LocalModality::Lidar => {
             let src = points::<3>(&qf.keypoints, matches.iter().map(|c| c.query));
             let dst = points::<3>(&cand.keypoints, matches.iter().map(|c| c.candidate));
-            // Scan Context's shift is the yaw to the nearest sector: half a sector either way.
-            let hint = h.yaw_rad.zip(q.scan_context).map(|(y, p)| (y, std::f64::consts::PI / p.sectors as f64));
+            // Scan Context's shift is the yaw to a sector, and an offset between the scans
+            // can move it one more: search a sector either way.
+            let hint = h.yaw_rad.zip(q.scan_context).map(|(y, p)| (y, std::f64::consts::TAU / p.sectors as f64));
             rigid::register(&src, &dst, hint, &params).map(|fit| {
                 h.rigid_transform = Some(refine(fit.model, &cand.keypoints, surface, threshold as f64).matrix());
                 fit.inliers.len()

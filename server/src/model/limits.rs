@@ -70,7 +70,7 @@ impl Limits {
     /// intensities that do not match its points. Non-finite points are allowed (drivers
     /// mark missing returns so); the encoders skip them.
     pub fn check_cloud(&self, field: &str, c: &super::PointCloud) -> Result<(), Invalid> {
-        if c.points.len() % 3 != 0 {
+        if !c.points.len().is_multiple_of(3) {
             let n = c.points.len();
             return Err(Invalid::new(
                 format!("{field}.points"),
