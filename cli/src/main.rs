@@ -3,12 +3,13 @@
 mod bench;
 mod eval;
 mod lidar;
+mod query;
 mod recall;
 mod soak;
 mod synth;
 
 use anyhow::{bail, Context, Result};
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use placedb_client::{pb, Client};
 use std::io::BufRead;
@@ -69,7 +70,7 @@ enum Command {
     #[command(subcommand)]
     Place(PlaceCmd),
     /// Query a map with a global descriptor (and local features for re-ranking).
-    Query(QueryArgs),
+    Query(query::QueryArgs),
     /// Measure ingest and query speed against a running server with synthetic places.
     Bench(bench::BenchArgs),
     /// Many clients for a long time (gRPC adds, RANSAC queries, deletes, Watch; REST
@@ -168,54 +169,6 @@ enum PlaceCmd {
     },
 }
 
-#[derive(Clone, Copy, ValueEnum)]
-enum RerankArg {
-    None,
-    Ransac,
-    Superfeatures,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum ModalityArg {
-    Both,
-    Vision,
-    Lidar,
-}
-
-#[derive(clap::Args)]
-struct QueryArgs {
-    map: String,
-    /// A QueryRequest as JSON (flags below override its fields).
-    #[arg(long)]
-    file: Option<PathBuf>,
-    /// The global descriptor as comma-separated numbers.
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
-    vector: Option<Vec<f32>>,
-    /// A LiDAR cloud file (.npy, .pcd, .ply, .las) instead of --vector, for a map with a
-    /// LiDAR encoder: hits carry yaw_rad, and with --rerank ransac a rigid_transform.
-    #[arg(long, conflicts_with = "vector")]
-    cloud: Option<PathBuf>,
-    /// Channel to search (default: the map's first).
-    #[arg(long)]
-    channel: Option<String>,
-    /// Results to return [server default: 5].
-    #[arg(long)]
-    k: Option<u32>,
-    /// Global-stage candidates to re-rank [server default: 25].
-    #[arg(long)]
-    candidates: Option<u32>,
-    #[arg(long, value_enum)]
-    rerank: Option<RerankArg>,
-    #[arg(long, value_enum)]
-    modality: Option<ModalityArg>,
-    /// Same-place threshold θ (overrides the map's).
-    #[arg(long, allow_hyphen_values = true)]
-    threshold: Option<f32>,
-    /// Only places of these robots (repeatable).
-    #[arg(long = "robot")]
-    robots: Vec<String>,
-}
-
 fn parse_channel(s: &str) -> Result<pb::DescriptorChannel> {
     let parts: Vec<&str> = s.split(':').collect();
     let [name, dim, metric] = parts[..] else {
@@ -272,7 +225,7 @@ async fn main() -> Result<()> {
     match cli.command {
         Command::Map(cmd) => map_cmd(&client, cmd).await,
         Command::Place(cmd) => place_cmd(&client, cmd).await,
-        Command::Query(args) => query_cmd(&client, args).await,
+        Command::Query(args) => query::run(&client, args).await,
         Command::Eval(args) => eval::run(&client, args).await,
         Command::Bench(_) | Command::Soak(_) | Command::Synth(_) => unreachable!("handled above"),
     }
@@ -469,51 +422,4 @@ async fn send_batch(client: &Client, map: &str, pending: &mut Vec<pb::Place>, fi
         format!("the batch starting at line {first_line} was refused (places[i] counts from that line); nothing of it was stored")
     })?;
     Ok(n)
-}
-
-async fn query_cmd(client: &Client, a: QueryArgs) -> Result<()> {
-    let mut req: pb::QueryRequest = match &a.file {
-        Some(path) => read_json(path)?,
-        None => pb::QueryRequest::default(),
-    };
-    req.map = a.map;
-    if let Some(v) = a.vector {
-        req.global_descriptor = v;
-    }
-    if let Some(path) = &a.cloud {
-        req.cloud = Some(lidar::read(path)?);
-    }
-    if req.global_descriptor.is_empty() && req.cloud.is_none() && req.image.is_empty() {
-        bail!("give the global descriptor with --vector 0.1,0.2,... (or a --cloud FILE, or either in --file)");
-    }
-    if let Some(c) = a.channel {
-        req.channel = c;
-    }
-    if let Some(k) = a.k {
-        req.k = k;
-    }
-    if let Some(c) = a.candidates {
-        req.candidates = c;
-    }
-    if let Some(r) = a.rerank {
-        req.rerank = match r {
-            RerankArg::None => pb::Rerank::None,
-            RerankArg::Ransac => pb::Rerank::Ransac,
-            RerankArg::Superfeatures => pb::Rerank::Superfeatures,
-        } as i32;
-    }
-    if let Some(m) = a.modality {
-        req.modality = match m {
-            ModalityArg::Both => pb::Modality::Both,
-            ModalityArg::Vision => pb::Modality::Vision,
-            ModalityArg::Lidar => pb::Modality::Lidar,
-        } as i32;
-    }
-    if a.threshold.is_some() {
-        req.threshold = a.threshold;
-    }
-    if !a.robots.is_empty() {
-        req.filter.get_or_insert_with(Default::default).robots = a.robots;
-    }
-    print_json(&client.query(req).await?)
 }

@@ -34,7 +34,12 @@ fn from_rows(rows: &[f32], cols: usize) -> pb::PointCloud {
 }
 
 fn take(b: &[u8], at: usize, n: usize) -> Result<&[u8], String> {
-    b.get(at..at + n).ok_or_else(|| "the file ends early (truncated?)".to_string())
+    at.checked_add(n).and_then(|end| b.get(at..end)).ok_or_else(|| "the file ends early (truncated?)".to_string())
+}
+
+/// `a × b × c` bytes, or an error for a header whose counts cannot be right.
+fn bytes_of(a: usize, b: usize, c: usize) -> Result<usize, String> {
+    a.checked_mul(b).and_then(|x| x.checked_mul(c)).ok_or_else(|| format!("a header count of {b} cannot be right"))
 }
 
 fn npy(b: &[u8]) -> Result<pb::PointCloud, String> {
@@ -59,10 +64,11 @@ fn npy(b: &[u8]) -> Result<pb::PointCloud, String> {
     }
     let data = &b[start + len..];
     let values: Vec<f32> = match descr {
-        "<f4" => {
-            take(data, 0, 4 * n * cols)?.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
-        }
-        "<f8" => take(data, 0, 8 * n * cols)?
+        "<f4" => take(data, 0, bytes_of(4, n, cols)?)?
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect(),
+        "<f8" => take(data, 0, bytes_of(8, n, cols)?)?
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
             .collect(),
@@ -122,9 +128,8 @@ fn pcd(b: &[u8]) -> Result<pb::PointCloud, String> {
             _ => {}
         }
     };
-    if counts.is_empty() {
-        counts = vec![1; names.len()];
-    }
+    // COUNT may be left out (or short): 1 each.
+    counts.resize(names.len(), 1);
     let (xyz, inten) = xyz_columns(&names, &["intensity", "i"])?;
     let mut cloud = pb::PointCloud::default();
     match data.as_str() {
@@ -149,8 +154,11 @@ fn pcd(b: &[u8]) -> Result<pb::PointCloud, String> {
             for i in 0..names.len() {
                 let (size, kind) =
                     (*sizes.get(i).ok_or("SIZE has fewer entries than FIELDS")?, *kinds.get(i).unwrap_or(&b'f'));
+                if ![1, 2, 4, 8].contains(&size) {
+                    return Err(format!("field {:?} has SIZE {size}; 1, 2, 4 or 8 bytes are read", names[i]));
+                }
                 fields.push(Field { offset, size, kind });
-                offset += size * counts.get(i).copied().unwrap_or(1);
+                offset = bytes_of(size, counts[i], 1)?.checked_add(offset).ok_or("a record size cannot be right")?;
             }
             for rec in b[at..].chunks(offset.max(1)).take(points) {
                 for &c in &xyz {
@@ -234,7 +242,7 @@ fn ply(b: &[u8]) -> Result<pb::PointCloud, String> {
         }
         "binary_little_endian" | "binary_big_endian" => {
             let big = format == "binary_big_endian";
-            let body = b.get(data..data + n * offset).ok_or("the file ends early (truncated?)")?;
+            let body = take(b, data, bytes_of(n, offset, 1)?)?;
             for rec in body.chunks_exact(offset.max(1)) {
                 for &c in &xyz {
                     cloud.points.push(read_field(rec, fields[c], big)?);
@@ -273,7 +281,7 @@ fn las(b: &[u8]) -> Result<pb::PointCloud, String> {
     }
     let scale = [f64_at(131)?, f64_at(139)?, f64_at(147)?];
     let origin = [f64_at(155)?, f64_at(163)?, f64_at(171)?];
-    let body = b.get(offset..offset + n as usize * record).ok_or("the file ends early (truncated?)")?;
+    let body = take(b, offset, bytes_of(n as usize, record, 1)?)?;
     let mut cloud = pb::PointCloud::default();
     for rec in body.chunks_exact(record) {
         for k in 0..3 {

@@ -73,6 +73,13 @@ fn pcd_ascii_and_binary() {
     assert!(e.contains("c.pcd") && e.contains("truncated"), "{e}");
     let e = read(&write("d.pcd", head("binary_compressed").as_bytes())).unwrap_err();
     assert!(e.contains("binary_compressed") && e.contains("d.pcd"), "{e}");
+    // Headers that do not add up are errors, not panics.
+    let short_count = ascii.replace("COUNT 1 1 1 1", "COUNT 1");
+    check(&read(&write("e.pcd", short_count.as_bytes())).unwrap(), true);
+    let wide = String::from_utf8_lossy(&bin).replace("SIZE 4 4 4 4", "SIZE 16 4 4 4").into_bytes();
+    assert!(read(&write("f.pcd", &wide)).unwrap_err().contains("SIZE 16"));
+    let huge = head("binary").replace("COUNT 1 1 1 1", "COUNT 1 1 1 4611686018427387904");
+    assert!(read(&write("g.pcd", huge.as_bytes())).unwrap_err().contains("cannot be right"));
 }
 
 #[test]

@@ -171,3 +171,27 @@ async fn bad_clouds_are_refused_naming_the_field_over_grpc_and_rest() {
     assert_eq!(status, 400, "{resp}");
     assert!(resp["error"]["message"].as_str().unwrap().contains("places[0].cloud.points"), "{resp}");
 }
+
+/// A map whose first channel is a camera's: a Localize keyframe that is only a cloud
+/// queries the LiDAR channel it fills, not the first one.
+#[tokio::test]
+async fn a_cloud_keyframe_queries_the_lidar_channel_of_a_map_with_a_camera_first() {
+    let server = Server::start().await;
+    let client = server.client().await;
+    let mut s = schema();
+    s.channels.insert(0, placedb_client::channel("cam", 4, pb::Metric::L2));
+    client.create_map("m", s).await.unwrap();
+    let mut rng = Rng::new(11);
+    let (terrain, poses) = mapped(&client, &mut rng).await;
+    let (tx, rx) = tokio::sync::mpsc::channel(2);
+    let mut stream = client.localize(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap();
+    let q = [poses[2][0] + 0.5, poses[2][1], poses[2][2] + 1.0];
+    let keyframe =
+        pb::Place { robot_id: "b".into(), cloud: cloud(terrain.scan(&mut rng, q, 10_000)), ..Default::default() };
+    let query = pb::QueryRequest { map: "m".into(), k: 1, ..Default::default() };
+    tx.send(pb::LocalizeRequest { keyframe: Some(keyframe), query: Some(query), add: false }).await.unwrap();
+    let resp = stream.message().await.unwrap().unwrap();
+    assert!(resp.refused.is_none(), "{resp:?}");
+    assert_eq!(resp.hits[0].place_id, 3, "{resp:?}");
+    assert!(resp.hits[0].yaw_rad.is_some(), "answered from the Scan Context channel: {resp:?}");
+}

@@ -48,6 +48,34 @@ import terrain  # noqa: E402
 import placedb  # noqa: E402
 
 
+def distractors(data: Path, meta: list[dict], n: int, seed: int = 26) -> list[np.ndarray]:
+    """``n`` scans of the same world at seeded random poses at least 15 m from every route
+    keyframe (so never a true match), cached in ``data``/distractors: they grow the
+    database so the ring-key phase has something to narrow."""
+    out = data / "distractors"
+    files = [out / f"{i:04d}.npy" for i in range(n)]
+    if all(f.exists() for f in files):
+        return [np.load(f) for f in files]
+    out.mkdir(exist_ok=True)
+    world, _, _ = terrain.build_world(seed)
+    lidar = terrain.Lidar.with_beams(32)
+    rng = np.random.default_rng([seed, 2])
+    keyframes = np.array([(m["x"], m["y"]) for m in meta])
+    scans = []
+    while len(scans) < n:
+        x, y = rng.uniform(20, world.extent_m - 20, 2)
+        if np.min(np.hypot(*(keyframes - (x, y)).T)) < 15:
+            continue
+        pts = terrain.scan(world, x, y, rng.uniform(-np.pi, np.pi), lidar, rng)
+        if len(pts) < 10_000:  # inside a rock
+            continue
+        np.save(files[len(scans)], pts)
+        scans.append(pts)
+        print(f"\rdistractors: {len(scans)}/{n}", end="", flush=True)
+    print()
+    return scans
+
+
 def start_server(binary: Path, data_dir: Path, log: Path) -> tuple[subprocess.Popen, str, str]:
     """The server on port 0; its gRPC and HTTP addresses from its start-up lines."""
     proc = subprocess.Popen(
@@ -93,6 +121,8 @@ def main() -> None:
     ap.add_argument("--radius", type=float, default=5.0, help="same place: sensors within this (m)")
     ap.add_argument("--skip-map-closures", action="store_true")
     ap.add_argument("--skip-open3d", action="store_true")
+    ap.add_argument("--distractors", type=int, default=0,
+                    help="add this many scans from elsewhere on the terrain to the database")
     args = ap.parse_args()
 
     scans, meta = terrain.load(args.data)
@@ -102,9 +132,11 @@ def main() -> None:
     print(f"dataset {args.data}: {len(db)} database scans (A), {len(qs)} queries (B, C), "
           f"{np.mean([len(s) for s in scans]):.0f} points a scan")
 
+    extra = distractors(Path(args.data), meta, args.distractors) if args.distractors else []
+    out_extra = len(extra)
     work = Path(tempfile.mkdtemp(prefix="placedb-lidar-"))
     proc, grpc, http = start_server(Path(args.bin), work / "data", work / "server.log")
-    out: dict = {"dataset": args.data, "n_db": len(db), "n_q": len(qs)}
+    out: dict = {"dataset": args.data, "n_db": len(db), "n_q": len(qs), "distractors": out_extra}
     try:
         client = placedb.Client(grpc)
         client.wait_ready()
@@ -119,6 +151,10 @@ def main() -> None:
                       for i in batch]
             for i, pid in zip(batch, client.add_places("moon", places)):
                 id_of[pid] = db.index(i)
+        for start in range(0, len(extra), 8):
+            places = [placedb.Place(robot="Z", cloud=p) for p in extra[start:start + 8]]
+            for k, pid in enumerate(client.add_places("moon", places)):
+                id_of[pid] = len(db) + start + k  # never a true match
         add_s = time.perf_counter() - t
         clouds, cloud_s = metric(http, "placedb_clouds_encoded"), metric(http, "placedb_cloud_encode_seconds")
 
@@ -163,32 +199,39 @@ def main() -> None:
         proc.terminate()
         proc.wait(10)
 
-    # The NumPy reference on the same scans (database = A).
-    e = sc.evaluate(scans, meta)
+    # The NumPy reference on the same database (A and any distractors) and queries.
+    t = time.perf_counter()
+    descs = np.stack([sc.descriptor(p) for p in scans])
+    ddesc = np.stack([sc.descriptor(p) for p in extra]) if extra else np.zeros((0, *descs.shape[1:]), descs.dtype)
+    desc_s = (time.perf_counter() - t) / (len(scans) + len(extra))
+    db_descs = np.concatenate([descs[db], ddesc])
+    t = time.perf_counter()
+    ridx, rdist, rshift = sc.search(db_descs, descs[qs], candidates=25, top=5)
+    search_s = (time.perf_counter() - t) / len(qs)
     for r in (args.radius, 2 * args.radius):
         m = terrain.truth(meta_db, meta_q, r)
-        p = sc.pr_curve(idx[:, 0], dist[:, 0], m)
-        out[f"server@{r:g}m"] = dict(R1=sc.recall_at_k(idx, m, 1), R5=sc.recall_at_k(idx, m, 5),
-                                     f1_max=p["f1_max"], ap=p["ap"], recall_at_p1=p["recall_at_p1"],
-                                     positives=sum(len(x) > 0 for x in m))
-        pr = e[f"pr@{r:g}m"]
-        out[f"numpy@{r:g}m"] = dict(R1=e[f"R@1@{r:g}m"], R5=e[f"R@5@{r:g}m"], f1_max=pr["f1_max"],
-                                    ap=pr["ap"], recall_at_p1=pr["recall_at_p1"])
-        if r == args.radius:
-            out["pr_server"], out["pr_numpy"] = p, pr
+        for name, (i_, d_) in (("server", (idx, dist)), ("numpy", (ridx, rdist))):
+            p = sc.pr_curve(i_[:, 0], d_[:, 0], m)
+            out[f"{name}@{r:g}m"] = dict(R1=sc.recall_at_k(i_, m, 1), R5=sc.recall_at_k(i_, m, 5),
+                                         f1_max=p["f1_max"], ap=p["ap"], recall_at_p1=p["recall_at_p1"],
+                                         positives=sum(len(x) > 0 for x in m))
+            if r == args.radius:
+                out[f"pr_{name}"] = p
     # The ring-key phase's cost: the shift distance over the whole database instead.
-    descs = np.stack([sc.descriptor(p) for p in scans])
-    full, _, _ = sc.search(descs[db], descs[qs], candidates=len(db), top=5)
+    full, _, _ = sc.search(db_descs, descs[qs], candidates=len(db_descs), top=5)
     out["numpy_exhaustive@5m"] = dict(R1=sc.recall_at_k(full, m5, 1), R5=sc.recall_at_k(full, m5, 5))
     yerr = [abs(math.degrees(math.atan2(math.sin(yaw[n] - (meta_q[n]["yaw"] - meta_db[idx[n, 0]]["yaw"])),
                                         math.cos(yaw[n] - (meta_q[n]["yaw"] - meta_db[idx[n, 0]]["yaw"])))))
             for n in range(len(qs)) if len(m5[n]) and idx[n, 0] in m5[n]]
+    ryaw = [abs(math.degrees(math.atan2(math.sin(e_), math.cos(e_))))
+            for n in range(len(qs)) if len(m5[n]) and ridx[n, 0] in m5[n]
+            for e_ in [-sc.yaw_of_shift(rshift[n, 0]) - (meta_q[n]["yaw"] - meta_db[ridx[n, 0]]["yaw"])]]
     out["yaw_err_deg"] = dict(server_median=pct(yerr, 50), server_p95=pct(yerr, 95),
-                              numpy_median=pct(e["yaw_err_deg"], 50), numpy_p95=pct(e["yaw_err_deg"], 95))
+                              numpy_median=pct(ryaw, 50), numpy_p95=pct(ryaw, 95))
     out["time_ms"] = dict(server_encode_per_cloud=1e3 * cloud_s / max(clouds, 1),
                           server_query_encode_median=pct(enc_ms, 50),
-                          server_retrieve_median=pct(ret_ms, 50), numpy_descriptor=1e3 * e["desc_s"],
-                          numpy_search=1e3 * e["query_s"], server_add_per_place=1e3 * add_s / len(db))
+                          server_retrieve_median=pct(ret_ms, 50), numpy_descriptor=1e3 * desc_s,
+                          numpy_search=1e3 * search_s, server_add_per_place=1e3 * add_s / (len(db) + len(extra)))
     ok = [v for v in ver if v["verified"]]
     out["server_ransac_failures"] = [v for v in ver if not v["verified"]]
     out["server_ransac"] = dict(pairs=len(ver), verified=len(ok), verified_within_radius=sum(v["within_radius"] for v in ok),
@@ -222,7 +265,8 @@ def main() -> None:
 
 def report(o: dict) -> None:
     r = "5m"
-    print(f"\nretrieval ({o['n_q']} queries, {o[f'server@{r}']['positives']} with a true match within {r}):")
+    print(f"\nretrieval ({o['n_q']} queries, {o[f'server@{r}']['positives']} with a true match within {r}; "
+          f"database {o['n_db']} scans + {o['distractors']} distractors):")
     print(f"{'':28} {'R@1':>6} {'R@5':>6} {'maxF1':>6} {'AP':>6} {'R@P=1':>6}")
     for name, key in (("placedb (server)", f"server@{r}"), ("NumPy reference", f"numpy@{r}"),
                       ("placedb @10 m", "server@10m"), ("NumPy reference @10 m", "numpy@10m")):

@@ -255,7 +255,12 @@ pub struct Described {
 
 /// The whole pipeline on a sensor-frame scan; normals turn towards the sensor (the origin).
 pub fn describe(points: &[f32], p: &FpfhParams) -> Described {
-    let kp = voxel_downsample(points, p.voxel_m);
+    describe_support(voxel_downsample(points, p.voxel_m), p)
+}
+
+/// [`describe`] from the voxel support (`voxel_downsample`'s output), so a caller can
+/// bound its size before the costly part.
+pub fn describe_support(kp: Vec<[f64; 3]>, p: &FpfhParams) -> Described {
     let frames = oriented(&kp, p.normal_radius_m, [0.0; 3]);
     let n: Vec<Option<[f64; 3]>> = frames.iter().map(|o| o.map(|(n, _)| n)).collect();
     let mut at = keypoint_indices(&kp, &n, p.keypoint_voxel_m);

@@ -30,6 +30,11 @@ fn dist2(a: [f64; 3], b: [f64; 3]) -> f64 {
     (0..3).map(|i| (a[i] - b[i]) * (a[i] - b[i])).sum()
 }
 
+/// The cell next to `c`; wrapping, so a saturated key (a point at 1e20 m) cannot overflow.
+fn neighbour(c: [i64; 3], dx: i64, dy: i64, dz: i64) -> [i64; 3] {
+    [c[0].wrapping_add(dx), c[1].wrapping_add(dy), c[2].wrapping_add(dz)]
+}
+
 /// `points` hashed into cubes of side `cell`; queries reach one cell around theirs, so a
 /// radius must be at most `cell`.
 pub struct Grid<'a> {
@@ -58,7 +63,7 @@ impl<'a> Grid<'a> {
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    let Some(ids) = self.cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else { continue };
+                    let Some(ids) = self.cells.get(&neighbour(c, dx, dy, dz)) else { continue };
                     out.extend(ids.iter().copied().filter(|&i| dist2(self.points[i], q) <= radius * radius));
                 }
             }
@@ -72,7 +77,7 @@ impl<'a> Grid<'a> {
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    let Some(ids) = self.cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) else { continue };
+                    let Some(ids) = self.cells.get(&neighbour(c, dx, dy, dz)) else { continue };
                     for &i in ids {
                         let d = dist2(self.points[i], q);
                         if d <= radius * radius && best.is_none_or(|(b, _)| d < b) {

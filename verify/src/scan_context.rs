@@ -60,7 +60,8 @@ pub fn descriptor(points: &[f32], p: &ScanContextParams) -> Vec<f32> {
             continue;
         }
         let range = x.hypot(y);
-        if range >= p.max_range_m || range <= 1e-9 {
+        // Heights past the range are strays (and would overflow the ring key's sums).
+        if range >= p.max_range_m || range <= 1e-9 || z.abs() > p.max_range_m {
             continue;
         }
         let ring = ((range / p.max_range_m) * p.rings as f64) as usize;
@@ -76,7 +77,10 @@ pub fn descriptor(points: &[f32], p: &ScanContextParams) -> Vec<f32> {
 /// Each ring's mean height: invariant to the column shift, the vector ring-key
 /// retrieval indexes.
 pub fn ring_key(sc: &[f32], p: &ScanContextParams) -> Vec<f32> {
-    sc.chunks_exact(p.sectors).map(|ring| ring.iter().sum::<f32>() / p.sectors as f32).collect()
+    // Summed in f64: a client-sent matrix of huge finite values must not give inf.
+    sc.chunks_exact(p.sectors)
+        .map(|ring| (ring.iter().map(|&v| v as f64).sum::<f64>() / p.sectors as f64) as f32)
+        .collect()
 }
 
 /// The paper's distance between two Scan Contexts and the shift that attains it: over

@@ -11,6 +11,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 import grpc
 
 from . import _convert as t
+from . import _lidar
 from ._proto import placedb_pb2 as pb
 from ._proto import placedb_pb2_grpc as pb_grpc
 from ._types import (
@@ -219,7 +220,7 @@ class Client:
         for i, e in enumerate(encoders):
             schema.encoders.append(t.encoder_in(e, f"schema.encoders[{i}]"))
         for i, le in enumerate(lidar_encoders):
-            schema.lidar_encoders.append(t.lidar_encoder_in(le, f"schema.lidar_encoders[{i}]"))
+            schema.lidar_encoders.append(_lidar.lidar_encoder_in(le, f"schema.lidar_encoders[{i}]"))
         for mod, value in (("vision", vision), ("lidar", lidar)):
             s = t.local_schema_in(value, f"schema.{mod}")
             if s is not None:
@@ -332,7 +333,7 @@ class Client:
         if image is not None:
             req.image = t.image_in(image, "image")
         if cloud is not None:
-            req.cloud.CopyFrom(t.cloud_in(cloud, "cloud"))
+            req.cloud.CopyFrom(_lidar.cloud_in(cloud, "cloud"))
         for mod, value in (("vision", vision), ("lidar", lidar)):
             f = t.features_in(value, mod)
             if f is not None:
@@ -397,14 +398,11 @@ class Client:
     ) -> Hits:
         """The ``k`` places nearest to global descriptor ``v``, best first.
 
-        Instead of ``v``, ``image`` (PNG or JPEG bytes, or a path) has the server encode
-        the query with the encoder of ``channel`` ("" = the first channel that has one),
-        and ``cloud`` (a LiDAR scan in the sensor frame: anything :func:`placedb.read_cloud`
-        accepts) with the LiDAR encoder of ``channel`` ("" = the first channel that has
-        one; with ``local_features`` it also fills ``lidar``, so leave that out); give
-        exactly one of the three. On a Scan Context channel each hit carries
-        ``yaw_rad``. ``channel`` picks the descriptor channel ("" = the map's first).
-        ``rerank`` is
+        Instead of ``v``, ``image`` (PNG or JPEG bytes, or a path) or ``cloud`` (a LiDAR
+        scan in the sensor frame, anything :func:`placedb.read_cloud` takes) has the server
+        encode the query with the (LiDAR) encoder of ``channel`` ("" = the first channel
+        that has one; a cloud also fills ``lidar``); give one of the three. On a Scan
+        Context channel hits carry ``yaw_rad``. ``channel`` "" is the map's first. ``rerank`` is
         None, ``"ransac"`` (verifies the ``candidates`` nearest by matching ``vision``
         and/or ``lidar`` local features: a homography per vision hit, a rigid transform
         per LiDAR hit) or ``"superfeatures"``; ``modality`` (``"vision"``/``"lidar"``,

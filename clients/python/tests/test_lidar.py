@@ -18,6 +18,7 @@ from conftest import Server
 
 import placedb
 from placedb import _convert as t
+from placedb import _lidar
 from placedb import pb
 
 Arr = npt.NDArray[np.float32]
@@ -198,10 +199,10 @@ def test_unreadable_clouds_raise_naming_the_file_or_field(cloud: Tuple[Arr, Arr]
 
 def test_lidar_encoder_declarations_convert_both_ways() -> None:
     sc = placedb.LidarEncoder(name="sc", local_features=True, rings=10, voxel_m=0.5)
-    msg = t.lidar_encoder_in(sc, "schema.lidar_encoders[0]")
+    msg = _lidar.lidar_encoder_in(sc, "schema.lidar_encoders[0]")
     assert msg.kind == pb.LIDAR_SCAN_CONTEXT and msg.rings == 10 and msg.voxel_m == 0.5 and msg.local_features
-    assert t.lidar_encoder_out(msg) == sc
-    assert t.lidar_encoder_in({"name": "x", "kind": "LIDAR_SCAN_CONTEXT"}, "e").kind == pb.LIDAR_SCAN_CONTEXT
+    assert _lidar.lidar_encoder_out(msg) == sc
+    assert _lidar.lidar_encoder_in({"name": "x", "kind": "LIDAR_SCAN_CONTEXT"}, "e").kind == pb.LIDAR_SCAN_CONTEXT
     for bad, words in [
         ({"name": "x", "kind": "m2dp"}, "kind"),
         ({"rings": 3}, "name is missing"),
@@ -209,7 +210,7 @@ def test_lidar_encoder_declarations_convert_both_ways() -> None:
         ({"name": "x", "rings": -1}, "rings"),
     ]:
         with pytest.raises(placedb.Error) as e:
-            t.lidar_encoder_in(bad, "schema.lidar_encoders[1]")
+            _lidar.lidar_encoder_in(bad, "schema.lidar_encoders[1]")
         assert e.value.code == "INVALID_ARGUMENT" and "schema.lidar_encoders[1]" in e.value.message
         assert words in e.value.message
 

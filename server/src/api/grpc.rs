@@ -445,6 +445,7 @@ fn localize_one(
         } else {
             q.channel.clone()
         };
+        q.channel = channel.clone();
         q.global_descriptor = keyframe.global_descriptors.get(&channel).map(|v| v.values.clone()).ok_or_else(|| {
             ApiError::new(
                 Code::InvalidArgument,

@@ -9,33 +9,53 @@ use crate::verify::{fpfh, scan_context};
 use std::sync::atomic::Ordering;
 use std::time::Instant;
 
+/// Voxels a cloud's FPFH support may have: the normals and histograms cost grows with
+/// it (a 32-beam scan at the default 1 m voxel has ~6 000; at 0.25 m ~25 000).
+pub const MAX_SUPPORT: usize = 60_000;
+
 /// What one cloud (`field` in errors) gives for `schema`'s LiDAR encoders that `wanted`
-/// accepts. A cloud with no finite point in an encoder's range is refused: its matrix
-/// would be all zeros, at distance 1 from everything, and match nothing.
+/// accepts; FPFH (a `local_features` encoder's) only when `locals`. A cloud with no point
+/// binned by an encoder is refused: its matrix would be all zeros, at distance 1 from
+/// everything, and match nothing.
 pub fn encode_cloud(
     schema: &MapSchema,
     field: &str,
     cloud: &PointCloud,
+    locals: bool,
     wanted: &dyn Fn(&LidarEncoder) -> bool,
 ) -> Result<Encoded, EncodeError> {
     let mut out = Encoded::default();
     for enc in schema.lidar_encoders.iter().filter(|e| wanted(e)) {
         let sc = scan_context::descriptor(&cloud.points, &enc.scan_context());
         if sc.iter().all(|v| *v == 0.0) {
-            return Err(Invalid::new(
-                format!("{field}.points"),
-                format!(
-                    "has no finite point within {} m of the sensor (encoder {:?}'s max_range_m); a cloud is in the sensor frame, in metres",
-                    enc.max_range_m, enc.name
-                ),
-            )
-            .into());
+            let msg = format!(
+                "has no finite point within {} m of the sensor and above {} m below it (encoder {:?}'s max_range_m, sensor_height_m); a cloud is in the sensor frame, in metres",
+                enc.max_range_m, enc.sensor_height_m, enc.name
+            );
+            return Err(Invalid::new(format!("{field}.points"), msg).into());
         }
         for c in schema.channels.iter().filter(|c| c.encoder == enc.name) {
             out.globals.insert(c.name.clone(), sc.clone());
         }
-        if enc.local_features {
-            let d = fpfh::describe(&cloud.points, &enc.fpfh());
+        if enc.local_features && locals {
+            // Within the encoder's range only: far or stray points would only grow the grids.
+            let r2 = (enc.max_range_m * enc.max_range_m) as f32;
+            let near: Vec<f32> = (cloud.points.chunks_exact(3))
+                .filter(|p| p.iter().all(|c| c.is_finite()) && p[0] * p[0] + p[1] * p[1] + p[2] * p[2] <= r2)
+                .flatten()
+                .copied()
+                .collect();
+            let support = fpfh::voxel_downsample(&near, enc.voxel_m);
+            if support.len() > MAX_SUPPORT {
+                let msg = format!(
+                    "has {} voxels of {} m within range, more than the {MAX_SUPPORT} FPFH takes; raise encoder {:?}'s voxel_m",
+                    support.len(),
+                    enc.voxel_m,
+                    enc.name
+                );
+                return Err(Invalid::new(format!("{field}.points"), msg).into());
+            }
+            let d = fpfh::describe_support(support, &enc.fpfh());
             out.lidar =
                 Some(LocalFeatures { keypoints: d.keypoints, descriptors: d.descriptors, ..LocalFeatures::default() });
             out.surface = Some(LidarSurface { points: d.surface, normals: d.normals });
@@ -51,6 +71,7 @@ impl Encoders {
         &self,
         schema: &MapSchema,
         jobs: &[(String, &PointCloud)],
+        locals: bool,
         wanted: &(dyn Fn(&LidarEncoder) -> bool + Sync),
     ) -> Result<Vec<Encoded>, EncodeError> {
         use rayon::prelude::*;
@@ -67,7 +88,7 @@ impl Encoders {
             jobs.par_iter()
                 .map(|(field, cloud)| {
                     let started = Instant::now();
-                    let out = encode_cloud(schema, field, cloud, wanted);
+                    let out = encode_cloud(schema, field, cloud, locals, wanted);
                     self.clouds.fetch_add(1, Ordering::Relaxed);
                     self.cloud_ns.fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
                     out

@@ -69,7 +69,7 @@ impl Engine {
         }
         let work: Vec<(String, &crate::model::PointCloud)> =
             jobs.iter().map(|(i, f)| (f.clone(), &places[*i].cloud)).collect();
-        let encoded = self.encoders.encode_clouds(schema, &work, &|_| true)?;
+        let encoded = self.encoders.encode_clouds(schema, &work, true, &|_| true)?;
         let mut first = None;
         for ((i, _), e) in jobs.into_iter().zip(encoded) {
             let surface = fill(&mut places[i], e);
@@ -112,8 +112,11 @@ impl Engine {
             )
             .into());
         }
-        let wanted = |e: &crate::model::LidarEncoder| e.name == channel.encoder || e.local_features;
-        let e = self.encoders.encode_clouds(schema, &[("cloud".to_string(), &q.cloud)], &wanted)?.remove(0);
+        // FPFH only where the query will re-rank with it.
+        let locals = q.rerank != crate::model::Rerank::None;
+        let wanted = |e: &crate::model::LidarEncoder| e.name == channel.encoder || (locals && e.local_features);
+        let job = [("cloud".to_string(), &q.cloud)];
+        let e = self.encoders.encode_clouds(schema, &job, locals, &wanted)?.remove(0);
         q.vector = e.globals.get(&channel.name).cloned().unwrap_or_default();
         q.channel = channel.name.clone();
         if let Some(l) = e.lidar {

@@ -142,7 +142,10 @@ fn lidar_encoder_declarations_get_their_defaults_or_a_clear_refusal() {
     assert_eq!(refused(&|s| s.channels[0].dim = 100), "schema.channels[0].dim");
     assert_eq!(refused(&|s| s.channels[0].metric = Metric::Cosine), "schema.channels[0].metric");
     assert_eq!(refused(&|s| s.lidar_encoders[0].max_range_m = -1.0), "schema.lidar_encoders[0].max_range_m");
-    assert_eq!(refused(&|s| s.lidar_encoders[0].voxel_m = 0.01), "schema.lidar_encoders[0].voxel_m");
+    assert_eq!(refused(&|s| s.lidar_encoders[0].voxel_m = 0.05), "schema.lidar_encoders[0].voxel_m");
+    assert_eq!(refused(&|s| s.lidar_encoders[0].feature_radius_m = 6.0), "schema.lidar_encoders[0].feature_radius_m");
+    assert_eq!(refused(&|s| s.lidar_encoders[0].rings = 100), "schema.lidar_encoders[0].sectors");
+    assert_eq!(refused(&|s| s.lidar_encoders[0].max_keypoints = 20_000), "schema.lidar_encoders[0].max_keypoints");
     assert_eq!(refused(&|s| s.lidar.descriptor_dim = 8), "schema.lidar_encoders[0].local_features");
     let unknown = |s: &mut MapSchema| {
         s.channels[0].encoder = "nope".into();

@@ -37,7 +37,6 @@ fn add_note(h: &mut Hit, note: String) {
     h.note.push_str(&note);
 }
 
-/// Verifies one modality geometrically; returns (inliers, matches) and fills the model.
 /// The query scan's surface gridded for ICP, and its normals.
 type Surface<'a> = Option<(grid::Grid<'a>, &'a [[f64; 3]])>;
 
@@ -58,6 +57,7 @@ fn refine(fit: rigid::Rigid, cand: &[f32], surface: &Surface<'_>, gate: f64) -> 
     }
 }
 
+/// Verifies one modality geometrically; returns (inliers, matches) and fills the model.
 fn ransac_one(
     q: &Resolved,
     m: LocalModality,
@@ -170,9 +170,13 @@ fn shift_distance(schema: &MapSchema, q: &Resolved, p: &scan_context::ScanContex
     };
     let (d, shift) = scan_context::distance(&q.vector, v, p);
     h.global_distance = d as f32;
+    if d >= 1.0 {
+        add_note(h, "no Scan Context column of the candidate pairs with the query's".into());
+        return;
+    }
     // `distance` finds the query as the candidate turned by the shift's yaw; the
-    // transform from the query's frame to the place's turns back.
-    h.yaw_rad = Some(-p.yaw_of_shift(shift));
+    // transform from the query's frame to the place's turns back (0.0, not −0.0).
+    h.yaw_rad = Some(-p.yaw_of_shift(shift) + 0.0);
 }
 
 /// Re-scores the candidates (Scan Context shift distance, then local features as the
@@ -200,7 +204,8 @@ pub(super) fn rerank(
         })
         .collect();
     // Gridded once per query, shared by every candidate's refinement.
-    let gate = q.tuning.ransac(LocalModality::Lidar).1 as f64;
+    // At least 5 cm: a query's tiny inlier threshold must not make a grid of 1e-30 m cells.
+    let gate = (q.tuning.ransac(LocalModality::Lidar).1 as f64).max(0.05);
     let surface: Surface<'_> = q
         .lidar_surface
         .as_ref()

@@ -69,7 +69,7 @@ impl MapSchema {
     /// Checks the schema and fills what has one sensible value: a modality with local
     /// descriptors but `keypoint_dim` 0 gets its natural keypoint dim (2 vision, 3 LiDAR).
     pub fn validate(&mut self, limits: &Limits) -> Result<(), Invalid> {
-        self.fill_lidar_defaults();
+        self.fill_lidar_defaults(limits)?;
         if self.channels.is_empty() {
             return Err(Invalid::new("schema.channels", "a map needs at least one global-descriptor channel"));
         }

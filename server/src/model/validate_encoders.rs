@@ -83,8 +83,21 @@ impl MapSchema {
 
     /// Zero fields of the LiDAR encoders get their defaults, their channels' dim 0 the
     /// matrix's size, and with `local_features` an unset LiDAR schema FPFH's 33 / 3.
-    pub(super) fn fill_lidar_defaults(&mut self) {
+    /// Refuses a matrix past `limits.max_dim` here, naming the encoder, before its channel's
+    /// dim is derived from it.
+    pub(super) fn fill_lidar_defaults(&mut self, limits: &Limits) -> Result<(), Invalid> {
         self.lidar_encoders = std::mem::take(&mut self.lidar_encoders).into_iter().map(|e| e.with_defaults()).collect();
+        for (i, e) in self.lidar_encoders.iter().enumerate() {
+            let (r, s) = (e.rings, e.sectors);
+            if r.saturating_mul(s) > limits.max_dim {
+                let msg = format!(
+                    "{r} rings x {s} sectors = {} values, past limits.max_dim {}",
+                    r.saturating_mul(s),
+                    limits.max_dim
+                );
+                return Err(Invalid::new(format!("schema.lidar_encoders[{i}].sectors"), msg));
+            }
+        }
         for i in 0..self.channels.len() {
             if let Some(p) = self.scan_context(i) {
                 let c = &mut self.channels[i];
@@ -104,6 +117,7 @@ impl MapSchema {
             d.inlier_threshold_lidar = d.inlier_threshold_lidar.or(Some(e.voxel_m as f32));
             d.min_matches_lidar = d.min_matches_lidar.or(Some(FPFH_MIN_MATCHES));
         }
+        Ok(())
     }
 
     fn validate_lidar_encoders(&self, limits: &Limits) -> Result<(), Invalid> {
@@ -118,13 +132,15 @@ impl MapSchema {
             if self.lidar_encoders[..i].iter().any(|o| o.name == e.name) || self.encoder(&e.name).is_some() {
                 return Err(Invalid::new(f("name"), format!("encoder {:?} is declared twice", e.name)));
             }
+            let rows = limits.max_local_rows;
             for (name, v, max) in
-                [("rings", e.rings, 256), ("sectors", e.sectors, 1024), ("max_keypoints", e.max_keypoints, 16_384)]
+                [("rings", e.rings, 128), ("sectors", e.sectors, 360), ("max_keypoints", e.max_keypoints, rows)]
             {
                 if v > max {
                     return Err(Invalid::new(f(name), format!("is {v}; must be in 1..={max} (0: the default)")));
                 }
             }
+
             for (name, v) in [
                 ("max_range_m", e.max_range_m),
                 ("sensor_height_m", e.sensor_height_m),
@@ -137,12 +153,13 @@ impl MapSchema {
                     return Err(Invalid::new(f(name), format!("is {v}; must be in (0, 1000] metres (0: the default)")));
                 }
             }
-            if e.voxel_m < 0.05 {
-                return Err(Invalid::new(f("voxel_m"), "must be at least 0.05 m (finer supports cost without bound)"));
+            if e.voxel_m < 0.1 {
+                return Err(Invalid::new(f("voxel_m"), "must be at least 0.1 m (finer supports cost without bound)"));
             }
+            // Bounds the work one cloud can cause: neighbourhoods of at most 5 voxels' radius.
             for (name, v) in [("normal_radius_m", e.normal_radius_m), ("feature_radius_m", e.feature_radius_m)] {
-                if v > 10.0 * e.voxel_m {
-                    return Err(Invalid::new(f(name), format!("is {v} m; at most 10 voxels ({} m)", 10.0 * e.voxel_m)));
+                if v > 5.0 * e.voxel_m {
+                    return Err(Invalid::new(f(name), format!("is {v} m; at most 5 voxels ({} m)", 5.0 * e.voxel_m)));
                 }
             }
             if !self.channels.iter().any(|c| c.encoder == e.name) && !e.local_features {

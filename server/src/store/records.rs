@@ -354,7 +354,7 @@ impl MapRecord {
     /// the oldest logged seq (`header.last_seq + 1` for an empty log). `Err` says why the
     /// record is unusable.
     pub fn into_stored(self, header: &HeaderRecord, first_seq: Option<u64>) -> Result<super::StoredMap, String> {
-        let schema = self.schema().ok_or("unknown metric, pooling or index kind in schema")?;
+        let schema = self.schema().ok_or("unknown metric, pooling, index or LiDAR encoder kind in schema")?;
         if header.last_seq >= super::MAX_COUNTER || header.next_id >= 2 * super::MAX_COUNTER {
             return Err(format!(
                 "counters past what any write could follow (last_seq {}, next_id {})",

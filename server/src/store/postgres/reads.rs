@@ -52,7 +52,9 @@ pub(super) fn decode<M: Message + Default>(map: &str, key: impl std::fmt::Displa
 pub(super) fn stored_map(row: &Row) -> Result<StoredMap> {
     let name: String = row.get(0);
     let rec: MapRecord = decode(&name, "maps.record", row.get::<_, &[u8]>(2))?;
-    let schema = rec.schema().ok_or_else(|| corrupt(&name, "maps.record", "unknown metric in schema"))?;
+    let schema = rec.schema().ok_or_else(|| {
+        corrupt(&name, "maps.record", "unknown metric, pooling, index or LiDAR encoder kind in schema")
+    })?;
     Ok(StoredMap {
         schema,
         created_ns: rec.created_ns,
