@@ -77,6 +77,22 @@ fn npy(b: &[u8]) -> Result<pb::PointCloud, String> {
     Ok(from_rows(&values, cols))
 }
 
+/// Appends one point: columns `xyz` (and `inten`) of a row, read by `get`.
+fn push(
+    cloud: &mut pb::PointCloud,
+    xyz: &[usize],
+    inten: Option<usize>,
+    get: impl Fn(usize) -> Result<f32, String>,
+) -> Result<(), String> {
+    for &c in xyz {
+        cloud.points.push(get(c)?);
+    }
+    if let Some(c) = inten {
+        cloud.intensity.push(get(c)?);
+    }
+    Ok(())
+}
+
 /// One numeric field of a binary record: its offset, size and kind (`f` float, `i`, `u`).
 #[derive(Clone, Copy)]
 struct Field {
@@ -140,12 +156,7 @@ fn pcd(b: &[u8]) -> Result<pb::PointCloud, String> {
             for line in text.lines().filter(|l| !l.trim().is_empty()).take(points) {
                 let v: Vec<f32> = line.split_whitespace().map(|s| s.parse().unwrap_or(f32::NAN)).collect();
                 let get = |i: usize| v.get(start[i]).copied().ok_or(format!("a data line has {} values", v.len()));
-                for &c in &xyz {
-                    cloud.points.push(get(c)?);
-                }
-                if let Some(c) = inten {
-                    cloud.intensity.push(get(c)?);
-                }
+                push(&mut cloud, &xyz, inten, get)?;
             }
         }
         "binary" => {
@@ -161,12 +172,7 @@ fn pcd(b: &[u8]) -> Result<pb::PointCloud, String> {
                 offset = bytes_of(size, counts[i], 1)?.checked_add(offset).ok_or("a record size cannot be right")?;
             }
             for rec in b[at..].chunks(offset.max(1)).take(points) {
-                for &c in &xyz {
-                    cloud.points.push(read_field(rec, fields[c], false)?);
-                }
-                if let Some(c) = inten {
-                    cloud.intensity.push(read_field(rec, fields[c], false)?);
-                }
+                push(&mut cloud, &xyz, inten, |c| read_field(rec, fields[c], false))?;
             }
         }
         other => {
@@ -232,24 +238,14 @@ fn ply(b: &[u8]) -> Result<pb::PointCloud, String> {
             for line in text.lines().filter(|l| !l.trim().is_empty()).take(n) {
                 let v: Vec<f32> = line.split_whitespace().map(|s| s.parse().unwrap_or(f32::NAN)).collect();
                 let get = |i: usize| v.get(i).copied().ok_or(format!("a vertex line has {} values", v.len()));
-                for &c in &xyz {
-                    cloud.points.push(get(c)?);
-                }
-                if let Some(c) = inten {
-                    cloud.intensity.push(get(c)?);
-                }
+                push(&mut cloud, &xyz, inten, get)?;
             }
         }
         "binary_little_endian" | "binary_big_endian" => {
             let big = format == "binary_big_endian";
             let body = take(b, data, bytes_of(n, offset, 1)?)?;
             for rec in body.chunks_exact(offset.max(1)) {
-                for &c in &xyz {
-                    cloud.points.push(read_field(rec, fields[c], big)?);
-                }
-                if let Some(c) = inten {
-                    cloud.intensity.push(read_field(rec, fields[c], big)?);
-                }
+                push(&mut cloud, &xyz, inten, |c| read_field(rec, fields[c], big))?;
             }
         }
         f => return Err(format!("format {f:?}: expected ascii, binary_little_endian or binary_big_endian")),
