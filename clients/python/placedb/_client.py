@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import operator
 import threading
 import time
 import uuid
@@ -26,9 +25,9 @@ from ._types import (
     LocalSchema,
     MapInfo,
     Place,
-    PoseLike,
     StoredPlace,
 )
+from ._requests import Near, query_request
 from ._streams import LocalizeSession, Watch
 
 __all__ = ["Client", "Watch", "LocalizeSession", "MAX_MESSAGE_BYTES"]
@@ -37,8 +36,6 @@ __all__ = ["Client", "Watch", "LocalizeSession", "MAX_MESSAGE_BYTES"]
 #: gRPC's 4 MiB default); the same bound as the Rust client's.
 MAX_MESSAGE_BYTES = 256 * 1024 * 1024
 
-#: ``near=((x, y, z), radius_m)``
-Near = Tuple[PoseLike, float]
 
 
 class Client:
@@ -295,73 +292,6 @@ class Client:
 
     # -- queries -------------------------------------------------------------------
 
-    def _query_request(
-        self,
-        map: str,
-        v: Optional[ArrayLike],
-        *,
-        image: Optional[ImageLike] = None,
-        cloud: Optional[CloudLike] = None,
-        k: int,
-        channel: str,
-        rerank: Optional[str],
-        vision: Optional[FeaturesLike],
-        lidar: Optional[FeaturesLike],
-        robots: Optional[Sequence[str]],
-        exclude_robots: Optional[Sequence[str]],
-        sessions: Optional[Sequence[str]],
-        near: Optional[Near],
-        stamp_min_ns: int,
-        stamp_max_ns: int,
-        exclude_recent: Optional[Tuple[str, int]],
-        candidates: int,
-        modality: Optional[str],
-        stamp_ns: int,
-        options: Mapping[str, Any],
-    ) -> pb.QueryRequest:
-        req = pb.QueryRequest(
-            map=map,
-            channel=channel,
-            k=int(k),
-            candidates=int(candidates),
-            rerank=t.rerank_of(rerank),
-            modality=t.modality_of(modality),
-            stamp_ns=int(stamp_ns),
-        )
-        if v is not None:
-            req.global_descriptor.extend(t.vector(v, "global_descriptor"))
-        if image is not None:
-            req.image = t.image_in(image, "image")
-        if cloud is not None:
-            req.cloud.CopyFrom(_lidar.cloud_in(cloud, "cloud"))
-        for mod, value in (("vision", vision), ("lidar", lidar)):
-            f = t.features_in(value, mod)
-            if f is not None:
-                getattr(req, mod).CopyFrom(f)
-        flt = t.filter_in(robots, exclude_robots, sessions, near, stamp_min_ns, stamp_max_ns, exclude_recent)
-        if flt.ByteSize():
-            req.filter.CopyFrom(flt)
-        for name, value in options.items():
-            if value is None:
-                continue
-            if name == "scoring":
-                req.scoring = t.scoring_of(value)
-            elif name == "exact":
-                req.exact = bool(value)
-            elif name == "ef_search":
-                try:
-                    n = operator.index(value) if not isinstance(value, bool) else -1
-                except TypeError:
-                    n = -1
-                if not 0 <= n < 2**32:  # the range itself (1..4096) is the server's to check
-                    raise Error("INVALID_ARGUMENT", f"ef_search: is {value!r}; expected an integer in 1..4096")
-                req.ef_search = n
-            elif name in _QUERY_OPTIONS:
-                setattr(req, name, value)
-            else:
-                raise TypeError(f"query() got an unexpected keyword argument {name!r}")
-        return req
-
     def query(
         self,
         map: str,
@@ -419,7 +349,7 @@ class Client:
         if len(given) != 1:
             what = "global_descriptor: give one of the query's descriptor v, an image or a cloud"
             raise Error("INVALID_ARGUMENT", f"{what}, not {' and '.join(given)}" if given else what)
-        req = self._query_request(
+        req = query_request(
             map, v, image=image, cloud=cloud, k=k, channel=channel, rerank=rerank, vision=vision, lidar=lidar,
             robots=robots, exclude_robots=exclude_robots, sessions=sessions, near=near, stamp_min_ns=stamp_min_ns,
             stamp_max_ns=stamp_max_ns, exclude_recent=exclude_recent, candidates=candidates, modality=modality,
@@ -490,21 +420,9 @@ class Client:
         first channel it fills) and, if sent with ``add=True``, stored. Unless ``exclude_recent`` is given, the robot's own places
         of the server's recent window are skipped. Close it (or use ``with``) when done.
         """
-        template = self._query_request(
+        template = query_request(
             map, None, k=k, channel=channel, rerank=rerank, vision=None, lidar=None, robots=robots,
             exclude_robots=exclude_robots, sessions=sessions, near=near, stamp_min_ns=0, stamp_max_ns=0,
             exclude_recent=exclude_recent, candidates=candidates, modality=modality, stamp_ns=0, options=options,
         )  # fmt: skip
         return LocalizeSession(self, map, template)
-
-
-_QUERY_OPTIONS = {
-    "threshold",
-    "seed",
-    "min_matches_vision",
-    "min_matches_lidar",
-    "inlier_threshold_vision",
-    "inlier_threshold_lidar",
-    "ratio_test",
-    "superfeature_ratio",
-}
