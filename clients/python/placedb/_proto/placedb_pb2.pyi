@@ -55,6 +55,21 @@ class EventKind(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     EVENT_UNSPECIFIED: _ClassVar[EventKind]
     EVENT_ADDED: _ClassVar[EventKind]
     EVENT_DELETED: _ClassVar[EventKind]
+
+class ClosureState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    CLOSURE_STATE_UNSPECIFIED: _ClassVar[ClosureState]
+    CLOSURE_PENDING: _ClassVar[ClosureState]
+    CLOSURE_ACCEPTED: _ClassVar[ClosureState]
+    CLOSURE_REJECTED: _ClassVar[ClosureState]
+    CLOSURE_REVOKED: _ClassVar[ClosureState]
+
+class AlignmentState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    ALIGNMENT_STATE_UNSPECIFIED: _ClassVar[AlignmentState]
+    ALIGNMENT_UNALIGNED: _ClassVar[AlignmentState]
+    ALIGNMENT_ALIGNED: _ClassVar[AlignmentState]
+    ALIGNMENT_AMBIGUOUS: _ClassVar[AlignmentState]
 METRIC_UNSPECIFIED: Metric
 METRIC_L2: Metric
 METRIC_COSINE: Metric
@@ -80,6 +95,15 @@ MODALITY_LIDAR: Modality
 EVENT_UNSPECIFIED: EventKind
 EVENT_ADDED: EventKind
 EVENT_DELETED: EventKind
+CLOSURE_STATE_UNSPECIFIED: ClosureState
+CLOSURE_PENDING: ClosureState
+CLOSURE_ACCEPTED: ClosureState
+CLOSURE_REJECTED: ClosureState
+CLOSURE_REVOKED: ClosureState
+ALIGNMENT_STATE_UNSPECIFIED: AlignmentState
+ALIGNMENT_UNALIGNED: AlignmentState
+ALIGNMENT_ALIGNED: AlignmentState
+ALIGNMENT_AMBIGUOUS: AlignmentState
 
 class DescriptorChannel(_message.Message):
     __slots__ = ("name", "dim", "metric", "encoder", "index")
@@ -206,20 +230,22 @@ class RerankDefaults(_message.Message):
     def __init__(self, threshold: _Optional[float] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., scoring_ransac: _Optional[_Union[Scoring, str]] = ..., scoring_superfeatures: _Optional[_Union[Scoring, str]] = ...) -> None: ...
 
 class MapSchema(_message.Message):
-    __slots__ = ("channels", "vision", "lidar", "defaults", "encoders", "lidar_encoders")
+    __slots__ = ("channels", "vision", "lidar", "defaults", "encoders", "lidar_encoders", "closures")
     CHANNELS_FIELD_NUMBER: _ClassVar[int]
     VISION_FIELD_NUMBER: _ClassVar[int]
     LIDAR_FIELD_NUMBER: _ClassVar[int]
     DEFAULTS_FIELD_NUMBER: _ClassVar[int]
     ENCODERS_FIELD_NUMBER: _ClassVar[int]
     LIDAR_ENCODERS_FIELD_NUMBER: _ClassVar[int]
+    CLOSURES_FIELD_NUMBER: _ClassVar[int]
     channels: _containers.RepeatedCompositeFieldContainer[DescriptorChannel]
     vision: LocalSchema
     lidar: LocalSchema
     defaults: RerankDefaults
     encoders: _containers.RepeatedCompositeFieldContainer[Encoder]
     lidar_encoders: _containers.RepeatedCompositeFieldContainer[LidarEncoder]
-    def __init__(self, channels: _Optional[_Iterable[_Union[DescriptorChannel, _Mapping]]] = ..., vision: _Optional[_Union[LocalSchema, _Mapping]] = ..., lidar: _Optional[_Union[LocalSchema, _Mapping]] = ..., defaults: _Optional[_Union[RerankDefaults, _Mapping]] = ..., encoders: _Optional[_Iterable[_Union[Encoder, _Mapping]]] = ..., lidar_encoders: _Optional[_Iterable[_Union[LidarEncoder, _Mapping]]] = ...) -> None: ...
+    closures: ClosureConfig
+    def __init__(self, channels: _Optional[_Iterable[_Union[DescriptorChannel, _Mapping]]] = ..., vision: _Optional[_Union[LocalSchema, _Mapping]] = ..., lidar: _Optional[_Union[LocalSchema, _Mapping]] = ..., defaults: _Optional[_Union[RerankDefaults, _Mapping]] = ..., encoders: _Optional[_Iterable[_Union[Encoder, _Mapping]]] = ..., lidar_encoders: _Optional[_Iterable[_Union[LidarEncoder, _Mapping]]] = ..., closures: _Optional[_Union[ClosureConfig, _Mapping]] = ...) -> None: ...
 
 class MapInfo(_message.Message):
     __slots__ = ("name", "schema", "place_count", "last_seq", "created_ns", "uid")
@@ -430,7 +456,7 @@ class Filter(_message.Message):
     def __init__(self, robots: _Optional[_Iterable[str]] = ..., exclude_robots: _Optional[_Iterable[str]] = ..., sessions: _Optional[_Iterable[str]] = ..., stamp_min_ns: _Optional[int] = ..., stamp_max_ns: _Optional[int] = ..., exclude_recent: _Optional[_Union[ExcludeRecent, _Mapping]] = ..., near: _Optional[_Union[Near, _Mapping]] = ...) -> None: ...
 
 class QueryRequest(_message.Message):
-    __slots__ = ("map", "channel", "global_descriptor", "vision", "lidar", "k", "candidates", "rerank", "modality", "filter", "threshold", "stamp_ns", "seed", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring", "image", "min_seq", "exact", "ef_search", "cloud")
+    __slots__ = ("map", "channel", "global_descriptor", "vision", "lidar", "k", "candidates", "rerank", "modality", "filter", "threshold", "stamp_ns", "seed", "min_matches_vision", "min_matches_lidar", "inlier_threshold_vision", "inlier_threshold_lidar", "ratio_test", "superfeature_ratio", "scoring", "image", "min_seq", "exact", "ef_search", "cloud", "record_closures", "from_place")
     MAP_FIELD_NUMBER: _ClassVar[int]
     CHANNEL_FIELD_NUMBER: _ClassVar[int]
     GLOBAL_DESCRIPTOR_FIELD_NUMBER: _ClassVar[int]
@@ -456,6 +482,8 @@ class QueryRequest(_message.Message):
     EXACT_FIELD_NUMBER: _ClassVar[int]
     EF_SEARCH_FIELD_NUMBER: _ClassVar[int]
     CLOUD_FIELD_NUMBER: _ClassVar[int]
+    RECORD_CLOSURES_FIELD_NUMBER: _ClassVar[int]
+    FROM_PLACE_FIELD_NUMBER: _ClassVar[int]
     map: str
     channel: str
     global_descriptor: _containers.RepeatedScalarFieldContainer[float]
@@ -481,7 +509,9 @@ class QueryRequest(_message.Message):
     exact: bool
     ef_search: int
     cloud: PointCloud
-    def __init__(self, map: _Optional[str] = ..., channel: _Optional[str] = ..., global_descriptor: _Optional[_Iterable[float]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., k: _Optional[int] = ..., candidates: _Optional[int] = ..., rerank: _Optional[_Union[Rerank, str]] = ..., modality: _Optional[_Union[Modality, str]] = ..., filter: _Optional[_Union[Filter, _Mapping]] = ..., threshold: _Optional[float] = ..., stamp_ns: _Optional[int] = ..., seed: _Optional[int] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., image: _Optional[bytes] = ..., min_seq: _Optional[int] = ..., exact: _Optional[bool] = ..., ef_search: _Optional[int] = ..., cloud: _Optional[_Union[PointCloud, _Mapping]] = ...) -> None: ...
+    record_closures: bool
+    from_place: int
+    def __init__(self, map: _Optional[str] = ..., channel: _Optional[str] = ..., global_descriptor: _Optional[_Iterable[float]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., k: _Optional[int] = ..., candidates: _Optional[int] = ..., rerank: _Optional[_Union[Rerank, str]] = ..., modality: _Optional[_Union[Modality, str]] = ..., filter: _Optional[_Union[Filter, _Mapping]] = ..., threshold: _Optional[float] = ..., stamp_ns: _Optional[int] = ..., seed: _Optional[int] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., image: _Optional[bytes] = ..., min_seq: _Optional[int] = ..., exact: _Optional[bool] = ..., ef_search: _Optional[int] = ..., cloud: _Optional[_Union[PointCloud, _Mapping]] = ..., record_closures: _Optional[bool] = ..., from_place: _Optional[int] = ...) -> None: ...
 
 class Hit(_message.Message):
     __slots__ = ("place_id", "robot_id", "stamp_ns", "pose", "global_distance", "score", "inliers_vision", "inliers_lidar", "superfeature_matches", "homography", "rigid_transform", "is_match", "session_id", "note", "yaw_rad")
@@ -574,18 +604,20 @@ class LocalizeRequest(_message.Message):
     def __init__(self, keyframe: _Optional[_Union[Place, _Mapping]] = ..., query: _Optional[_Union[QueryRequest, _Mapping]] = ..., add: _Optional[bool] = ...) -> None: ...
 
 class LocalizeResponse(_message.Message):
-    __slots__ = ("hits", "place_id", "timing", "plan", "refused")
+    __slots__ = ("hits", "place_id", "timing", "plan", "refused", "closures")
     HITS_FIELD_NUMBER: _ClassVar[int]
     PLACE_ID_FIELD_NUMBER: _ClassVar[int]
     TIMING_FIELD_NUMBER: _ClassVar[int]
     PLAN_FIELD_NUMBER: _ClassVar[int]
     REFUSED_FIELD_NUMBER: _ClassVar[int]
+    CLOSURES_FIELD_NUMBER: _ClassVar[int]
     hits: _containers.RepeatedCompositeFieldContainer[Hit]
     place_id: int
     timing: Timing
     plan: str
     refused: KeyframeRefused
-    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., place_id: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., plan: _Optional[str] = ..., refused: _Optional[_Union[KeyframeRefused, _Mapping]] = ...) -> None: ...
+    closures: _containers.RepeatedCompositeFieldContainer[Closure]
+    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., place_id: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., plan: _Optional[str] = ..., refused: _Optional[_Union[KeyframeRefused, _Mapping]] = ..., closures: _Optional[_Iterable[_Union[Closure, _Mapping]]] = ...) -> None: ...
 
 class KeyframeRefused(_message.Message):
     __slots__ = ("code", "message")
@@ -614,3 +646,151 @@ class ImportMapRequest(_message.Message):
     map: str
     data: bytes
     def __init__(self, map: _Optional[str] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class Closure(_message.Message):
+    __slots__ = ("id", "from_place", "to_place", "transform", "covariance", "inliers", "state", "reason", "seq", "source")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    FROM_PLACE_FIELD_NUMBER: _ClassVar[int]
+    TO_PLACE_FIELD_NUMBER: _ClassVar[int]
+    TRANSFORM_FIELD_NUMBER: _ClassVar[int]
+    COVARIANCE_FIELD_NUMBER: _ClassVar[int]
+    INLIERS_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    SEQ_FIELD_NUMBER: _ClassVar[int]
+    SOURCE_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    from_place: int
+    to_place: int
+    transform: _containers.RepeatedScalarFieldContainer[float]
+    covariance: _containers.RepeatedScalarFieldContainer[float]
+    inliers: int
+    state: ClosureState
+    reason: str
+    seq: int
+    source: str
+    def __init__(self, id: _Optional[int] = ..., from_place: _Optional[int] = ..., to_place: _Optional[int] = ..., transform: _Optional[_Iterable[float]] = ..., covariance: _Optional[_Iterable[float]] = ..., inliers: _Optional[int] = ..., state: _Optional[_Union[ClosureState, str]] = ..., reason: _Optional[str] = ..., seq: _Optional[int] = ..., source: _Optional[str] = ...) -> None: ...
+
+class RobotDrift(_message.Message):
+    __slots__ = ("robot_id", "rotation_drift_rad", "translation_drift_m")
+    ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    ROTATION_DRIFT_RAD_FIELD_NUMBER: _ClassVar[int]
+    TRANSLATION_DRIFT_M_FIELD_NUMBER: _ClassVar[int]
+    robot_id: str
+    rotation_drift_rad: float
+    translation_drift_m: float
+    def __init__(self, robot_id: _Optional[str] = ..., rotation_drift_rad: _Optional[float] = ..., translation_drift_m: _Optional[float] = ...) -> None: ...
+
+class ClosureConfig(_message.Message):
+    __slots__ = ("rotation_drift_rad", "translation_drift_m", "confidence", "min_group", "temporal_k", "ambiguity_ratio", "anchor_robot_id", "anchor_session_id", "closure_rotation_sigma_rad", "closure_translation_sigma_m", "fixed_drift", "robot_drift")
+    ROTATION_DRIFT_RAD_FIELD_NUMBER: _ClassVar[int]
+    TRANSLATION_DRIFT_M_FIELD_NUMBER: _ClassVar[int]
+    CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    MIN_GROUP_FIELD_NUMBER: _ClassVar[int]
+    TEMPORAL_K_FIELD_NUMBER: _ClassVar[int]
+    AMBIGUITY_RATIO_FIELD_NUMBER: _ClassVar[int]
+    ANCHOR_ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    ANCHOR_SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    CLOSURE_ROTATION_SIGMA_RAD_FIELD_NUMBER: _ClassVar[int]
+    CLOSURE_TRANSLATION_SIGMA_M_FIELD_NUMBER: _ClassVar[int]
+    FIXED_DRIFT_FIELD_NUMBER: _ClassVar[int]
+    ROBOT_DRIFT_FIELD_NUMBER: _ClassVar[int]
+    rotation_drift_rad: float
+    translation_drift_m: float
+    confidence: float
+    min_group: int
+    temporal_k: int
+    ambiguity_ratio: float
+    anchor_robot_id: str
+    anchor_session_id: str
+    closure_rotation_sigma_rad: float
+    closure_translation_sigma_m: float
+    fixed_drift: bool
+    robot_drift: _containers.RepeatedCompositeFieldContainer[RobotDrift]
+    def __init__(self, rotation_drift_rad: _Optional[float] = ..., translation_drift_m: _Optional[float] = ..., confidence: _Optional[float] = ..., min_group: _Optional[int] = ..., temporal_k: _Optional[int] = ..., ambiguity_ratio: _Optional[float] = ..., anchor_robot_id: _Optional[str] = ..., anchor_session_id: _Optional[str] = ..., closure_rotation_sigma_rad: _Optional[float] = ..., closure_translation_sigma_m: _Optional[float] = ..., fixed_drift: _Optional[bool] = ..., robot_drift: _Optional[_Iterable[_Union[RobotDrift, _Mapping]]] = ...) -> None: ...
+
+class AddClosuresRequest(_message.Message):
+    __slots__ = ("map", "closures")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    CLOSURES_FIELD_NUMBER: _ClassVar[int]
+    map: str
+    closures: _containers.RepeatedCompositeFieldContainer[Closure]
+    def __init__(self, map: _Optional[str] = ..., closures: _Optional[_Iterable[_Union[Closure, _Mapping]]] = ...) -> None: ...
+
+class AddClosuresResponse(_message.Message):
+    __slots__ = ("ids", "states")
+    IDS_FIELD_NUMBER: _ClassVar[int]
+    STATES_FIELD_NUMBER: _ClassVar[int]
+    ids: _containers.RepeatedScalarFieldContainer[int]
+    states: _containers.RepeatedScalarFieldContainer[ClosureState]
+    def __init__(self, ids: _Optional[_Iterable[int]] = ..., states: _Optional[_Iterable[_Union[ClosureState, str]]] = ...) -> None: ...
+
+class ListClosuresRequest(_message.Message):
+    __slots__ = ("map", "robot_id", "state", "after_seq", "limit")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    AFTER_SEQ_FIELD_NUMBER: _ClassVar[int]
+    LIMIT_FIELD_NUMBER: _ClassVar[int]
+    map: str
+    robot_id: str
+    state: ClosureState
+    after_seq: int
+    limit: int
+    def __init__(self, map: _Optional[str] = ..., robot_id: _Optional[str] = ..., state: _Optional[_Union[ClosureState, str]] = ..., after_seq: _Optional[int] = ..., limit: _Optional[int] = ...) -> None: ...
+
+class ListClosuresResponse(_message.Message):
+    __slots__ = ("closures",)
+    CLOSURES_FIELD_NUMBER: _ClassVar[int]
+    closures: _containers.RepeatedCompositeFieldContainer[Closure]
+    def __init__(self, closures: _Optional[_Iterable[_Union[Closure, _Mapping]]] = ...) -> None: ...
+
+class WatchClosuresRequest(_message.Message):
+    __slots__ = ("map", "after_seq")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    AFTER_SEQ_FIELD_NUMBER: _ClassVar[int]
+    map: str
+    after_seq: int
+    def __init__(self, map: _Optional[str] = ..., after_seq: _Optional[int] = ...) -> None: ...
+
+class ClosureEvent(_message.Message):
+    __slots__ = ("seq", "closure")
+    SEQ_FIELD_NUMBER: _ClassVar[int]
+    CLOSURE_FIELD_NUMBER: _ClassVar[int]
+    seq: int
+    closure: Closure
+    def __init__(self, seq: _Optional[int] = ..., closure: _Optional[_Union[Closure, _Mapping]] = ...) -> None: ...
+
+class GetAlignmentRequest(_message.Message):
+    __slots__ = ("map", "robot_id", "session_id", "near_place")
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    NEAR_PLACE_FIELD_NUMBER: _ClassVar[int]
+    map: str
+    robot_id: str
+    session_id: str
+    near_place: int
+    def __init__(self, map: _Optional[str] = ..., robot_id: _Optional[str] = ..., session_id: _Optional[str] = ..., near_place: _Optional[int] = ...) -> None: ...
+
+class Alignment(_message.Message):
+    __slots__ = ("robot_id", "session_id", "anchor_robot_id", "anchor_session_id", "transform", "covariance", "closures", "state", "seq")
+    ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    ANCHOR_ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    ANCHOR_SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    TRANSFORM_FIELD_NUMBER: _ClassVar[int]
+    COVARIANCE_FIELD_NUMBER: _ClassVar[int]
+    CLOSURES_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    SEQ_FIELD_NUMBER: _ClassVar[int]
+    robot_id: str
+    session_id: str
+    anchor_robot_id: str
+    anchor_session_id: str
+    transform: _containers.RepeatedScalarFieldContainer[float]
+    covariance: _containers.RepeatedScalarFieldContainer[float]
+    closures: int
+    state: AlignmentState
+    seq: int
+    def __init__(self, robot_id: _Optional[str] = ..., session_id: _Optional[str] = ..., anchor_robot_id: _Optional[str] = ..., anchor_session_id: _Optional[str] = ..., transform: _Optional[_Iterable[float]] = ..., covariance: _Optional[_Iterable[float]] = ..., closures: _Optional[int] = ..., state: _Optional[_Union[AlignmentState, str]] = ..., seq: _Optional[int] = ...) -> None: ...

@@ -94,6 +94,26 @@ class PlaceDbStub:
                 request_serializer=placedb_dot_v1_dot_placedb__pb2.ImportMapRequest.SerializeToString,
                 response_deserializer=placedb_dot_v1_dot_placedb__pb2.MapInfo.FromString,
                 _registered_method=True)
+        self.AddClosures = channel.unary_unary(
+                '/placedb.v1.PlaceDb/AddClosures',
+                request_serializer=placedb_dot_v1_dot_placedb__pb2.AddClosuresRequest.SerializeToString,
+                response_deserializer=placedb_dot_v1_dot_placedb__pb2.AddClosuresResponse.FromString,
+                _registered_method=True)
+        self.ListClosures = channel.unary_unary(
+                '/placedb.v1.PlaceDb/ListClosures',
+                request_serializer=placedb_dot_v1_dot_placedb__pb2.ListClosuresRequest.SerializeToString,
+                response_deserializer=placedb_dot_v1_dot_placedb__pb2.ListClosuresResponse.FromString,
+                _registered_method=True)
+        self.WatchClosures = channel.unary_stream(
+                '/placedb.v1.PlaceDb/WatchClosures',
+                request_serializer=placedb_dot_v1_dot_placedb__pb2.WatchClosuresRequest.SerializeToString,
+                response_deserializer=placedb_dot_v1_dot_placedb__pb2.ClosureEvent.FromString,
+                _registered_method=True)
+        self.GetAlignment = channel.unary_unary(
+                '/placedb.v1.PlaceDb/GetAlignment',
+                request_serializer=placedb_dot_v1_dot_placedb__pb2.GetAlignmentRequest.SerializeToString,
+                response_deserializer=placedb_dot_v1_dot_placedb__pb2.Alignment.FromString,
+                _registered_method=True)
 
 
 class PlaceDbServicer:
@@ -182,6 +202,36 @@ class PlaceDbServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def AddClosures(self, request, context):
+        """Loop closures (docs/closures.md): a back end's own closures in (e.g. PnP results);
+        each is checked against the robots' trajectories and the other closures, and its
+        state comes back. A robot token may add closures from its own places only.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ListClosures(self, request, context):
+        """The map's closures ordered by seq (the seq of each one's latest change).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def WatchClosures(self, request, context):
+        """Every closure change after `after_seq`, then live ones: gapless, resumable like Watch.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def GetAlignment(self, request, context):
+        """How a robot's trajectory frame sits in the map frame, from its accepted closures.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_PlaceDbServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -244,6 +294,26 @@ def add_PlaceDbServicer_to_server(servicer, server):
                     servicer.ImportMap,
                     request_deserializer=placedb_dot_v1_dot_placedb__pb2.ImportMapRequest.FromString,
                     response_serializer=placedb_dot_v1_dot_placedb__pb2.MapInfo.SerializeToString,
+            ),
+            'AddClosures': grpc.unary_unary_rpc_method_handler(
+                    servicer.AddClosures,
+                    request_deserializer=placedb_dot_v1_dot_placedb__pb2.AddClosuresRequest.FromString,
+                    response_serializer=placedb_dot_v1_dot_placedb__pb2.AddClosuresResponse.SerializeToString,
+            ),
+            'ListClosures': grpc.unary_unary_rpc_method_handler(
+                    servicer.ListClosures,
+                    request_deserializer=placedb_dot_v1_dot_placedb__pb2.ListClosuresRequest.FromString,
+                    response_serializer=placedb_dot_v1_dot_placedb__pb2.ListClosuresResponse.SerializeToString,
+            ),
+            'WatchClosures': grpc.unary_stream_rpc_method_handler(
+                    servicer.WatchClosures,
+                    request_deserializer=placedb_dot_v1_dot_placedb__pb2.WatchClosuresRequest.FromString,
+                    response_serializer=placedb_dot_v1_dot_placedb__pb2.ClosureEvent.SerializeToString,
+            ),
+            'GetAlignment': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetAlignment,
+                    request_deserializer=placedb_dot_v1_dot_placedb__pb2.GetAlignmentRequest.FromString,
+                    response_serializer=placedb_dot_v1_dot_placedb__pb2.Alignment.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -570,6 +640,114 @@ class PlaceDb:
             '/placedb.v1.PlaceDb/ImportMap',
             placedb_dot_v1_dot_placedb__pb2.ImportMapRequest.SerializeToString,
             placedb_dot_v1_dot_placedb__pb2.MapInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def AddClosures(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/placedb.v1.PlaceDb/AddClosures',
+            placedb_dot_v1_dot_placedb__pb2.AddClosuresRequest.SerializeToString,
+            placedb_dot_v1_dot_placedb__pb2.AddClosuresResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ListClosures(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/placedb.v1.PlaceDb/ListClosures',
+            placedb_dot_v1_dot_placedb__pb2.ListClosuresRequest.SerializeToString,
+            placedb_dot_v1_dot_placedb__pb2.ListClosuresResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def WatchClosures(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_stream(
+            request,
+            target,
+            '/placedb.v1.PlaceDb/WatchClosures',
+            placedb_dot_v1_dot_placedb__pb2.WatchClosuresRequest.SerializeToString,
+            placedb_dot_v1_dot_placedb__pb2.ClosureEvent.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetAlignment(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/placedb.v1.PlaceDb/GetAlignment',
+            placedb_dot_v1_dot_placedb__pb2.GetAlignmentRequest.SerializeToString,
+            placedb_dot_v1_dot_placedb__pb2.Alignment.FromString,
             options,
             channel_credentials,
             insecure,
