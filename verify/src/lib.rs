@@ -2,14 +2,21 @@
 //! Super-feature matching. Functions take slices and return numbers; nothing here knows
 //! about storage, transport or the engine. Randomness is seeded by the caller.
 
+pub mod alignment;
+pub mod clique;
+pub mod decide;
 pub mod fpfh;
 pub mod grid;
 pub mod homography;
 pub mod icp;
+pub mod loop_sim;
+pub mod loops;
 pub mod matching;
+pub mod pcm;
 pub mod ransac;
 pub mod rigid;
 pub mod scan_context;
+pub mod se3;
 pub mod sim;
 pub mod superfeatures;
 pub mod svd;

@@ -1,0 +1,140 @@
+//! Each trajectory's alignment to the map frame: a path of settled trajectory pairs
+//! from the anchor (a spanning tree that prefers confirmed, larger pairs), their frames
+//! composed with their covariances. Never a confident wrong answer: a trajectory only
+//! an ambiguous pair reaches is AMBIGUOUS, not aligned.
+
+use crate::decide::{average, Decision, PairState};
+use crate::loops::{Graph, Traj};
+use crate::pcm::{self, Uncertain};
+use crate::se3::{self, Iso};
+use std::collections::{BTreeMap, VecDeque};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AlignState {
+    Unaligned,
+    Aligned,
+    Ambiguous,
+}
+
+#[derive(Clone, Debug)]
+pub struct Aligned {
+    pub state: AlignState,
+    /// Trajectory frame → anchor frame.
+    pub frames: Uncertain,
+    /// The closures it rests on (every accepted closure of the pairs on its path).
+    pub closures: Vec<u64>,
+}
+
+/// Where a `near` alignment is asked for: how far along the trajectory the place is
+/// and its pose in the trajectory's frame.
+#[derive(Clone, Copy, Debug)]
+pub struct Near {
+    pub along: f64,
+    pub pose: Iso,
+}
+
+pub fn align(graph: &Graph, decision: &Decision, traj: Traj, anchor: Traj, near: Option<Near>) -> Aligned {
+    let none = |state| Aligned { state, frames: Uncertain { t: Iso::IDENTITY, cov: [0.0; 36] }, closures: Vec::new() };
+    if traj == anchor {
+        return Aligned { state: AlignState::Aligned, ..none(AlignState::Aligned) };
+    }
+    let parent = tree(decision, anchor);
+    if !parent.contains_key(&traj) {
+        let ambiguous = decision
+            .pairs
+            .iter()
+            .any(|(&(a, b), p)| (a == traj || b == traj) && a != b && p.state == PairState::Ambiguous);
+        return none(if ambiguous { AlignState::Ambiguous } else { AlignState::Unaligned });
+    }
+    // Edges from the trajectory up to the anchor, then composed anchor-first.
+    let mut edges = Vec::new();
+    let mut at = traj;
+    while at != anchor {
+        let up = parent[&at];
+        edges.push((at, up));
+        at = up;
+    }
+    let mut factors = Vec::new();
+    let mut closures = Vec::new();
+    for (i, &(x, y)) in edges.iter().enumerate().rev() {
+        let key = (x.min(y), x.max(y));
+        let pair = &decision.pairs[&key];
+        let h = pair.accepted().expect("tree edges are settled pairs");
+        let g = &graph.groups[&key];
+        closures.extend(h.members.iter().map(|&v| g.members[v].input.id));
+        let frames = match (i, near) {
+            // The edge that touches the trajectory, weighted towards the place asked about.
+            (0, Some(n)) => {
+                let local = average(g, &h.members, Some((x == key.1, n.along)));
+                with_drift(local, g, &h.members, x == key.1, n)
+            }
+            _ => h.frames,
+        };
+        // `frames` maps the lower trajectory's frame to the higher's; the edge maps x → y.
+        factors.push(if x == key.0 { frames } else { frames.inverse() });
+    }
+    closures.sort_unstable();
+    Aligned { state: AlignState::Aligned, frames: pcm::chain(&factors), closures }
+}
+
+/// Adds the drift between the place asked about and the nearest closure on its side,
+/// moved into the alignment's tangent through the place's pose.
+fn with_drift(local: Uncertain, g: &crate::loops::Group, set: &[usize], hi: bool, n: Near) -> Uncertain {
+    let (mut gap, mut drift) = (f64::INFINITY, None);
+    for &v in set {
+        let e = if hi { g.members[v].c.to } else { g.members[v].c.from };
+        if (e.along - n.along).abs() < gap {
+            gap = (e.along - n.along).abs();
+            drift = Some(e.drift);
+        }
+    }
+    let Some(d) = drift else { return local };
+    let moved = se3::sandwich(&n.pose.adjoint(), &d.over(gap));
+    Uncertain { t: local.t, cov: se3::add(&local.cov, &moved) }
+}
+
+/// Parent pointers of a spanning tree of the settled pairs, rooted at the anchor:
+/// Kruskal over pairs ordered confirmed first, then by size, then by key.
+fn tree(decision: &Decision, anchor: Traj) -> BTreeMap<Traj, Traj> {
+    let mut edges: Vec<((Traj, Traj), bool, usize)> = decision
+        .pairs
+        .iter()
+        .filter(|(k, _)| k.0 != k.1)
+        .filter_map(|(&k, p)| match (&p.state, p.accepted()) {
+            (PairState::Settled { confirmed }, Some(h)) => Some((k, *confirmed, h.members.len())),
+            _ => None,
+        })
+        .collect();
+    edges.sort_by_key(|&(k, confirmed, n)| (std::cmp::Reverse(confirmed), std::cmp::Reverse(n), k));
+    let mut root: BTreeMap<Traj, Traj> = BTreeMap::new();
+    fn find(root: &mut BTreeMap<Traj, Traj>, x: Traj) -> Traj {
+        let p = *root.entry(x).or_insert(x);
+        if p == x {
+            return x;
+        }
+        let r = find(root, p);
+        root.insert(x, r);
+        r
+    }
+    let mut adj: BTreeMap<Traj, Vec<Traj>> = BTreeMap::new();
+    for ((a, b), _, _) in edges {
+        let (ra, rb) = (find(&mut root, a), find(&mut root, b));
+        if ra != rb {
+            root.insert(ra, rb);
+            adj.entry(a).or_default().push(b);
+            adj.entry(b).or_default().push(a);
+        }
+    }
+    let mut parent = BTreeMap::new();
+    let mut queue = VecDeque::from([anchor]);
+    parent.insert(anchor, anchor);
+    while let Some(x) = queue.pop_front() {
+        for &y in adj.get(&x).into_iter().flatten() {
+            if let std::collections::btree_map::Entry::Vacant(e) = parent.entry(y) {
+                e.insert(x);
+                queue.push_back(y);
+            }
+        }
+    }
+    parent
+}

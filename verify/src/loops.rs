@@ -1,0 +1,275 @@
+//! The closure graph: closures grouped by trajectory pair, each group's consistency
+//! graph and its largest consistent sets kept up to date as closures arrive, and the
+//! self-calibration of the drift model. Everything is a function of the closures in the
+//! order they were added (no clocks, no randomness), so every node that replays the
+//! same closures builds the same graph. `decide.rs` turns the graph into states and
+//! alignments.
+
+use crate::clique::{self, Bits};
+use crate::pcm::{self, Oriented};
+
+/// A trajectory (a robot's session), numbered by the caller.
+pub type Traj = u32;
+
+/// How the check runs; built by the engine from the map's `ClosureConfig`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Config {
+    /// χ²₆ quantile the squared Mahalanobis distance of a cycle must stay under.
+    pub threshold: f64,
+    pub min_group: usize,
+    pub temporal_k: usize,
+    pub ambiguity_ratio: f64,
+    /// Estimate the drift model's scale from the closures (off: the model as given).
+    pub calibrate: bool,
+    /// Branch-and-bound nodes one clique search may visit.
+    pub budget: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            threshold: pcm::chi2_6(0.99),
+            min_group: 3,
+            temporal_k: 3,
+            ambiguity_ratio: 0.5,
+            calibrate: true,
+            budget: 200_000,
+        }
+    }
+}
+
+/// One closure as the graph takes it: ids, trajectories and stamps of both places, the
+/// constraint, and whether it waits for later keyframes (Localize's own).
+#[derive(Clone, Copy, Debug)]
+pub struct Input {
+    pub id: u64,
+    pub from_traj: Traj,
+    pub to_traj: Traj,
+    pub from_place: u64,
+    pub to_place: u64,
+    pub from_stamp: i64,
+    pub to_stamp: i64,
+    pub c: Oriented,
+    pub temporal: bool,
+}
+
+/// A closure inside its group, oriented from the lower trajectory to the higher.
+#[derive(Clone, Copy, Debug)]
+pub struct Member {
+    pub input: Input,
+    pub c: Oriented,
+}
+
+impl Member {
+    /// The place and stamp on the side of the keyframe that made it (its `from`).
+    pub fn keyframe(&self) -> (u64, i64) {
+        (self.input.from_place, self.input.from_stamp)
+    }
+}
+
+/// The squared distance of consistency-graph edges kept for the loose search, relative
+/// to the threshold: the self-calibration looks for the true set at 16× the variance.
+const LOOSE: f64 = 16.0;
+/// The calibration factor's range and the pairs of each loose set it samples.
+const SCALE_MIN: f64 = 1.0;
+const SCALE_MAX: f64 = 16.0;
+const SAMPLE_STEPS: usize = 3;
+
+/// One trajectory pair's closures and the consistency among them.
+#[derive(Clone, Debug, Default)]
+pub struct Group {
+    pub members: Vec<Member>,
+    pub alive: Bits,
+    /// Squared distances at scale 1, lower triangle: pair (i, j), i < j, at j(j−1)/2 + i.
+    d2: Vec<f32>,
+    strict: Vec<Bits>,
+    loose: Vec<Bits>,
+    /// The largest consistent set at the current scale, the largest one disjoint from
+    /// it, and the largest at the loose threshold (member indices, sorted).
+    pub best: Vec<usize>,
+    pub second: Vec<usize>,
+    loose_best: Vec<usize>,
+    /// `second` is recomputed from scratch (never grown), so that it is a function of
+    /// `best` and the graph alone; stale until [`Graph::refresh`].
+    stale: bool,
+}
+
+impl Group {
+    fn d2(&self, i: usize, j: usize) -> f32 {
+        let (i, j) = if i < j { (i, j) } else { (j, i) };
+        self.d2[j * (j - 1) / 2 + i]
+    }
+
+    fn push(&mut self, m: Member, cfg: &Config, scale: f64) {
+        let v = self.members.len();
+        let mut strict = Bits::with_len(v + 1);
+        let mut loose = Bits::with_len(v + 1);
+        for (u, other) in self.members.iter().enumerate() {
+            let d = if self.alive.has(u) { pcm::distance2(&other.c, &m.c, 1.0) } else { f64::INFINITY };
+            self.d2.push(d as f32);
+            if d < cfg.threshold * scale {
+                strict.set(u);
+                self.strict[u].set(v);
+            }
+            if d < cfg.threshold * LOOSE {
+                loose.set(u);
+                self.loose[u].set(v);
+            }
+        }
+        self.members.push(m);
+        self.strict.push(strict);
+        self.loose.push(loose);
+        self.alive.set(v);
+        self.grow(v, cfg);
+    }
+
+    /// Takes vertex `v` into the kept sets: a set through `v` replaces one only when larger.
+    fn grow(&mut self, v: usize, cfg: &Config) {
+        grow(&self.strict, &self.alive, &mut self.best, v, cfg.budget);
+        grow(&self.loose, &self.alive, &mut self.loose_best, v, cfg.budget);
+        self.stale = true;
+    }
+
+    fn refresh(&mut self, cfg: &Config) {
+        if self.stale {
+            let mut rest = self.alive.clone();
+            self.best.iter().for_each(|&b| rest.clear(b));
+            self.second = clique::max_clique(&self.strict, &rest, cfg.budget);
+            self.stale = false;
+        }
+    }
+
+    /// Rebuilds the kept sets from nothing, taking the live members in order: what a
+    /// node that had seen them arrive one by one would hold.
+    fn replay(&mut self, cfg: &Config, scale: f64) {
+        let n = self.members.len();
+        for i in 0..n {
+            self.strict[i] = Bits::with_len(n);
+            for j in 0..n {
+                if i != j && (self.d2(i, j) as f64) < cfg.threshold * scale {
+                    self.strict[i].set(j);
+                }
+            }
+        }
+        self.best.clear();
+        self.second.clear();
+        self.loose_best.clear();
+        let alive: Vec<usize> = self.alive.iter().collect();
+        let all = std::mem::replace(&mut self.alive, Bits::with_len(n));
+        for v in alive {
+            self.alive.set(v);
+            self.grow(v, cfg);
+        }
+        debug_assert_eq!(self.alive, all);
+    }
+
+    /// Squared distances sampled within the loose set, for the calibration.
+    fn loose_sample(&self, out: &mut Vec<f64>) {
+        let c = &self.loose_best;
+        if c.len() < 6 {
+            return;
+        }
+        for i in 0..c.len() {
+            for step in 1..=SAMPLE_STEPS.min(c.len() - 1) {
+                out.push(self.d2(c[i], c[(i + step) % c.len()]) as f64);
+            }
+        }
+    }
+
+    pub fn is_consistent(&self, i: usize, j: usize) -> bool {
+        self.strict[i].has(j)
+    }
+}
+
+/// `best` grown by vertex `v` if the largest set through `v` among `alive` is larger.
+fn grow(adj: &[Bits], alive: &Bits, best: &mut Vec<usize>, v: usize, budget: u64) {
+    let nb = adj[v].and(alive);
+    if nb.count() + 1 > best.len() {
+        if let Some(c) = clique::max_clique_above(adj, &[v], &nb, best.len(), budget) {
+            *best = c;
+        }
+    }
+}
+
+/// Every group, keyed by (lower, higher) trajectory, and the calibration factor.
+#[derive(Clone, Debug, Default)]
+pub struct Graph {
+    pub cfg: Config,
+    pub groups: std::collections::BTreeMap<(Traj, Traj), Group>,
+    /// Where each closure is: its group and member index.
+    pub index: std::collections::HashMap<u64, ((Traj, Traj), usize)>,
+    /// The factor the drift model's variance is multiplied by (1 as configured).
+    pub scale: f64,
+}
+
+impl Graph {
+    pub fn new(cfg: Config) -> Graph {
+        Graph { cfg, scale: 1.0, ..Graph::default() }
+    }
+
+    pub fn add(&mut self, input: Input) {
+        let key = (input.from_traj.min(input.to_traj), input.from_traj.max(input.to_traj));
+        let c = if input.from_traj <= input.to_traj { input.c } else { input.c.flipped() };
+        let g = self.groups.entry(key).or_default();
+        self.index.insert(input.id, (key, g.members.len()));
+        g.push(Member { input, c }, &self.cfg, self.scale);
+        if self.cfg.calibrate {
+            self.calibrate();
+        }
+    }
+
+    /// Takes a closure out (one of its places was deleted): the group's sets are rebuilt.
+    pub fn remove(&mut self, id: u64) -> bool {
+        let Some((key, v)) = self.index.remove(&id) else { return false };
+        if let Some(g) = self.groups.get_mut(&key) {
+            g.alive.clear(v);
+            for row in g.strict.iter_mut().chain(g.loose.iter_mut()) {
+                row.clear(v);
+            }
+            g.replay(&self.cfg, self.scale);
+        }
+        if self.cfg.calibrate {
+            self.calibrate();
+        }
+        true
+    }
+
+    /// Re-estimates the drift model's scale from the loose sets: their squared
+    /// distances should follow χ²₆ once the model is right, so their 90th percentile
+    /// should be 10.6. Only an optimistic model is corrected (a pessimistic one already
+    /// passes the true closures; tightening it lost recall where it is pessimistic in
+    /// some directions and right in others). The factor moves
+    /// in powers of two and only when the estimate is clearly off (hysteresis), and then
+    /// every group is rebuilt at the new threshold.
+    fn calibrate(&mut self) {
+        let mut sample = Vec::new();
+        self.groups.values().for_each(|g| g.loose_sample(&mut sample));
+        if sample.len() < 30 {
+            return;
+        }
+        let at = sample.len() * 9 / 10;
+        let q90 = *sample.select_nth_unstable_by(at, f64::total_cmp).1;
+        let raw = (q90 / pcm::chi2_6(0.9)).clamp(SCALE_MIN, SCALE_MAX);
+        if (raw.log2() - self.scale.log2()).abs() <= 0.75 {
+            return;
+        }
+        self.scale = 2f64.powi(raw.log2().round() as i32);
+        let (cfg, scale) = (self.cfg.clone(), self.scale);
+        self.groups.values_mut().for_each(|g| g.replay(&cfg, scale));
+    }
+
+    /// Brings every group's second set up to date; call before deciding.
+    pub fn refresh(&mut self) {
+        let cfg = self.cfg.clone();
+        self.groups.values_mut().for_each(|g| g.refresh(&cfg));
+    }
+
+    pub fn member(&self, id: u64) -> Option<&Member> {
+        let (key, v) = self.index.get(&id)?;
+        self.groups.get(key).map(|g| &g.members[*v])
+    }
+}
+
+#[cfg(test)]
+#[path = "loops_tests.rs"]
+mod tests;
