@@ -119,7 +119,13 @@ impl Search<'_> {
 /// be adjacent to all of `within`), larger than `at_least` vertices, if the search finds
 /// one within `budget` nodes. `adj[v]` is v's neighbours (symmetric, no self-loops).
 /// The answer is sorted.
-pub fn max_clique_above(adj: &[Bits], seed: &[usize], within: &Bits, at_least: usize, budget: u64) -> Option<Vec<usize>> {
+pub fn max_clique_above(
+    adj: &[Bits],
+    seed: &[usize],
+    within: &Bits,
+    at_least: usize,
+    budget: u64,
+) -> Option<Vec<usize>> {
     let mut s = Search { adj, budget, best: Vec::new() };
     // Anything of `at_least` vertices or fewer is not an answer: stand in a bound of that size.
     s.best = vec![usize::MAX; at_least];

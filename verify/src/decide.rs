@@ -183,7 +183,10 @@ fn states_of(g: &Group, pair: &Pair, temporal_k: usize, out: &mut BTreeMap<u64, 
         let state = if chosen.contains(&v) {
             let later = later_support(g, chosen, m);
             if m.input.temporal && later < temporal_k {
-                (State::Pending, format!("waiting for {temporal_k} later keyframes with consistent closures (has {later})"))
+                (
+                    State::Pending,
+                    format!("waiting for {temporal_k} later keyframes with consistent closures (has {later})"),
+                )
             } else {
                 (State::Accepted, format!("consistent with {} closures of this trajectory pair", chosen.len() - 1))
             }
@@ -232,7 +235,9 @@ pub fn average(g: &Group, set: &[usize], near: Option<(bool, f64)>) -> Uncertain
         .iter()
         .map(|&v| {
             let c = &g.members[v].c;
-            near.map_or(1.0, |(hi, a)| 1.0 / (1.0 + (((if hi { c.to.along } else { c.from.along }) - a) / 20.0).powi(2)))
+            near.map_or(1.0, |(hi, a)| {
+                1.0 / (1.0 + (((if hi { c.to.along } else { c.from.along }) - a) / 20.0).powi(2))
+            })
         })
         .collect();
     let own = set.iter().fold([0.0; 36], |acc, &v| se3::add(&acc, &g.members[v].c.z.cov));
@@ -245,7 +250,9 @@ pub fn average(g: &Group, set: &[usize], near: Option<(bool, f64)>) -> Uncertain
         let mut total = 0.0;
         for (k, s) in samples.iter().enumerate() {
             let r = se3::log(&mean.between(s));
-            let norm = ((r[0] * r[0] + r[1] * r[1] + r[2] * r[2]) / (sr * sr) + (r[3] * r[3] + r[4] * r[4] + r[5] * r[5]) / (st * st)).sqrt();
+            let norm = ((r[0] * r[0] + r[1] * r[1] + r[2] * r[2]) / (sr * sr)
+                + (r[3] * r[3] + r[4] * r[4] + r[5] * r[5]) / (st * st))
+                .sqrt();
             w[k] = prior[k] / norm.max(1e-3);
             total += w[k];
             for i in 0..6 {

@@ -105,7 +105,8 @@ impl World {
             if i == j {
                 continue;
             }
-            let z = se3::exp(&[0.0, 0.0, rng.uniform(-3.1, 3.1), rng.uniform(-10.0, 10.0), rng.uniform(-10.0, 10.0), 0.0]);
+            let z =
+                se3::exp(&[0.0, 0.0, rng.uniform(-3.1, 3.1), rng.uniform(-10.0, 10.0), rng.uniform(-10.0, 10.0), 0.0]);
             self.closures.push((i, j, z, false));
         }
     }

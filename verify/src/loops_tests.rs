@@ -119,4 +119,3 @@ fn replaying_the_closures_in_order_builds_the_same_graph() {
     without.refresh();
     assert_eq!(decide(&live).states, decide(&without).states);
 }
-

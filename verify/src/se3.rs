@@ -308,7 +308,8 @@ mod tests {
     use super::*;
 
     fn close(a: &Iso, b: &Iso) -> bool {
-        a.r.iter().zip(&b.r).all(|(x, y)| (x - y).abs() < 1e-9) && a.t.iter().zip(&b.t).all(|(x, y)| (x - y).abs() < 1e-9)
+        a.r.iter().zip(&b.r).all(|(x, y)| (x - y).abs() < 1e-9)
+            && a.t.iter().zip(&b.t).all(|(x, y)| (x - y).abs() < 1e-9)
     }
 
     #[test]

@@ -18,12 +18,16 @@ Every failure raises :class:`placedb.Error` (``.code`` is the gRPC status name,
 message module, ``Client.stub`` the raw stub, for what this layer does not cover.
 LiDAR scans go in as ``Place(cloud=...)`` / ``query(cloud=...)`` on maps with
 ``lidar_encoders``; :func:`read_cloud` reads ``.npy``, ``.pcd``, ``.ply`` and ``.las``.
-See docs/python.md in the repository.
+Loop closures (:class:`Closure`) go in with ``add_closures`` and come back from
+``closures`` / ``watch_closures``; ``alignment`` says where a robot's trajectory sits in
+the map frame. See docs/python.md in the repository.
 """
 
 from ._client import MAX_MESSAGE_BYTES, Client, LocalizeSession, Watch
+from ._closures import Alignment, Closure, ClosureConfig, ClosureEvent
 from ._clouds import read_cloud
 from ._proto import placedb_pb2 as pb
+from ._streams import ClosureWatch
 from ._types import (
     Encoder,
     Error,
@@ -44,7 +48,12 @@ from ._types import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "Alignment",
     "Client",
+    "Closure",
+    "ClosureConfig",
+    "ClosureEvent",
+    "ClosureWatch",
     "Encoder",
     "Error",
     "Event",

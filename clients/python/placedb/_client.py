@@ -11,6 +11,8 @@ import grpc
 
 from . import _convert as t
 from . import _lidar
+from ._closure_calls import ClosureCalls
+from ._closures import ClosureConfig, closure_config_in
 from ._proto import placedb_pb2 as pb
 from ._proto import placedb_pb2_grpc as pb_grpc
 from ._types import (
@@ -38,7 +40,7 @@ MAX_MESSAGE_BYTES = 256 * 1024 * 1024
 
 
 
-class Client:
+class Client(ClosureCalls):
     """A connection to a placedb server's gRPC face.
 
     >>> import numpy as np, placedb
@@ -52,7 +54,9 @@ class Client:
     certificates). ``token`` (the admin token or a robot's) is sent with every call as
     ``authorization: Bearer <token>``. ``timeout`` (seconds) bounds each unary call.
     Every method raises :class:`placedb.Error` on failure. A client is safe to share
-    between threads; ``close()`` it (or use ``with``) when done.
+    between threads; ``close()`` it (or use ``with``) when done. The loop-closure calls
+    (``add_closures``, ``closures``, ``all_closures``, ``watch_closures``,
+    ``alignment``) are in ``_closure_calls``.
     """
 
     def __init__(
@@ -161,6 +165,7 @@ class Client:
         encoders: Sequence[Union[Encoder, Mapping[str, Any]]] = (),
         index: Optional[Mapping[str, Union[str, Mapping[str, int]]]] = None,
         lidar_encoders: Sequence[Union[LidarEncoder, Mapping[str, Any]]] = (),
+        closures: Optional[Union[ClosureConfig, Mapping[str, Any]]] = None,
     ) -> MapInfo:
         """Creates map ``name``.
 
@@ -186,8 +191,11 @@ class Client:
         ``"hnsw"`` (an HNSW graph the server links in the background after writes), or a
         dict ``{"kind": "hnsw", "m": 16, "ef_construction": 100, "ef_search": 128}``
         (kind defaults to ``"hnsw"``; numbers left out or 0 get the server's defaults,
-        echoed in ``MapInfo.indexes``; ``"exact"`` takes none). ``ALREADY_EXISTS`` if
-        taken.
+        echoed in ``MapInfo.indexes``; ``"exact"`` takes none). ``closures`` (a
+        :class:`ClosureConfig` or a dict of its fields; zero fields get the server's
+        defaults) sets how loop closures are checked, and makes ``localize`` record its
+        verified LiDAR hits as closures by default; without it ``add_closures`` still
+        works, with the defaults. ``ALREADY_EXISTS`` if taken.
         """
         index = dict(index or {})
         for ch in index:
@@ -222,6 +230,9 @@ class Client:
             s = t.local_schema_in(value, f"schema.{mod}")
             if s is not None:
                 getattr(schema, mod).CopyFrom(s)
+        if closures is not None:
+            schema.closures.SetInParent()
+            schema.closures.CopyFrom(closure_config_in(closures, "schema.closures"))
         if defaults:
             d = dict(defaults)
             if "scoring" in d:
@@ -325,6 +336,8 @@ class Client:
         scoring: Optional[str] = None,
         exact: bool = False,
         ef_search: Optional[int] = None,
+        record_closures: Optional[bool] = None,
+        from_place: int = 0,
     ) -> Hits:
         """The ``k`` places nearest to global descriptor ``v``, best first.
 
@@ -341,8 +354,11 @@ class Client:
         ``exclude_recent=(robot_id, window_ns)`` relative to ``stamp_ns``. The rest
         override the map's re-ranking defaults. On a channel with an HNSW index,
         ``exact=True`` forces the exact scan and ``ef_search`` (1..4096) overrides the
-        channel's search breadth for this query. Returns :class:`Hits` (a list of
-        :class:`Hit` with ``.timing`` and ``.plan``, the server's search plan, e.g.
+        channel's search breadth for this query. ``record_closures=True`` with
+        ``from_place`` (the stored place this query describes) makes each verified hit
+        with a rigid transform a closure from that place (see ``closures``). Returns
+        :class:`Hits` (a list of :class:`Hit` with ``.timing`` and ``.plan``, the
+        server's search plan, e.g.
         ``"ann: HNSW ef_search 128 over N rows + 0 unlinked ..."`` or ``"scan: ..."``).
         """
         given = [name for name, value in (("v", v), ("image", image), ("cloud", cloud)) if value is not None]
@@ -359,7 +375,7 @@ class Client:
                 min_matches_lidar=min_matches_lidar, inlier_threshold_vision=inlier_threshold_vision,
                 inlier_threshold_lidar=inlier_threshold_lidar, ratio_test=ratio_test,
                 superfeature_ratio=superfeature_ratio, scoring=scoring, exact=exact or None,
-                ef_search=ef_search,
+                ef_search=ef_search, record_closures=record_closures, from_place=from_place or None,
             ),
         )  # fmt: skip
         resp = self._call(self._stub.Query, req)
@@ -418,7 +434,9 @@ class Client:
         ``channel`` and its local features are the query; a keyframe with an ``image``
         or a ``cloud`` is encoded by the server, and ``channel`` "" then queries the
         first channel it fills) and, if sent with ``add=True``, stored. Unless ``exclude_recent`` is given, the robot's own places
-        of the server's recent window are skipped. Close it (or use ``with``) when done.
+        of the server's recent window are skipped. ``record_closures`` (default: on for a
+        map whose schema sets ``closures``) makes the verified hits of an added keyframe
+        closures from it (``LocalizeResult.closures``). Close it (or use ``with``) when done.
         """
         template = query_request(
             map, None, k=k, channel=channel, rerank=rerank, vision=None, lidar=None, robots=robots,

@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ._checks import _bad, _choice
+from ._closures import closure_config_out
 from ._lidar import cloud_in, lidar_encoder_out
 from ._proto import placedb_pb2 as pb
 from ._types import (
@@ -398,6 +399,7 @@ def map_info_out(m: pb.MapInfo) -> MapInfo:
         channel_encoders={c.name: c.encoder for c in m.schema.channels if c.encoder},
         indexes={c.name: index_out(c.index) for c in m.schema.channels},
         lidar_encoders={e.name: lidar_encoder_out(e) for e in m.schema.lidar_encoders},
+        closures=closure_config_out(m.schema.closures) if m.schema.HasField("closures") else None,
     )
 
 

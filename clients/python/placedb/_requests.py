@@ -8,6 +8,7 @@ from typing import Any, Mapping, Optional, Sequence, Tuple
 
 from . import _convert as t
 from . import _lidar
+from ._closures import uint_of
 from ._proto import placedb_pb2 as pb
 from ._types import ArrayLike, CloudLike, Error, FeaturesLike, ImageLike, PoseLike
 
@@ -78,6 +79,10 @@ def query_request(
             req.scoring = t.scoring_of(value)
         elif name == "exact":
             req.exact = bool(value)
+        elif name == "record_closures":
+            req.record_closures = bool(value)
+        elif name == "from_place":
+            req.from_place = uint_of(value, "from_place")
         elif name == "ef_search":
             try:
                 n = operator.index(value) if not isinstance(value, bool) else -1

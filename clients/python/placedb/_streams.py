@@ -1,59 +1,85 @@
-"""The two streams of ``placedb.Client``: ``Watch`` (a map's change feed) and
-``LocalizeSession`` (one keyframe in, its answer out, on one ``Localize`` call)."""
+"""The streams of ``placedb.Client``: ``Watch`` (a map's change feed), ``ClosureWatch``
+(its closure changes) and ``LocalizeSession`` (one keyframe in, its answer out, on one
+``Localize`` call)."""
 
 from __future__ import annotations
 
 import queue
-from typing import TYPE_CHECKING, Any, Iterator, Optional
+from typing import TYPE_CHECKING, Any, Iterator, Optional, TypeVar
 
 import grpc
 
 from . import _convert as t
+from ._closures import ClosureEvent, closure_out
 from ._proto import placedb_pb2 as pb
 from ._types import Error, Event, FeaturesLike, LocalizeResult, Place
 
 if TYPE_CHECKING:
     from ._client import Client
 
-__all__ = ["Watch", "LocalizeSession"]
+__all__ = ["Watch", "ClosureWatch", "LocalizeSession"]
+
+_T = TypeVar("_T")
+_S = TypeVar("_S", bound="_Feed[Any]")
 
 
-class Watch(Iterator[Event]):
-    """The iterator ``Client.watch`` returns. Iteration ends (``StopIteration``) after
-    ``cancel()``; the server ending the stream raises :class:`placedb.Error` (for
-    example ``NOT_FOUND`` when the map is deleted, ``OUT_OF_RANGE`` for an
-    ``after_seq`` beyond the map's last seq)."""
+class _Feed(Iterator[_T]):
+    """A server stream read as an iterator that ``cancel()`` (or leaving ``with``) ends."""
 
-    def __init__(self, client: Client, map: str, call: Any) -> None:
-        self._client, self._map, self._call = client, map, call
+    def __init__(self, call: Any) -> None:
+        self._call = call
         self._cancelled = False
 
-    def __iter__(self) -> "Watch":
+    def __iter__(self: _S) -> _S:
         return self
 
-    def __next__(self) -> Event:
+    def _message(self) -> Any:
+        """The next message; ``StopIteration`` at the end or after ``cancel()``."""
         try:
-            ev = next(self._call)
+            return next(self._call)
         except StopIteration:
             raise
         except grpc.RpcError as e:
             if self._cancelled and e.code() == grpc.StatusCode.CANCELLED:
                 raise StopIteration from None
             raise Error._from_rpc(e) from None
-        kind = {pb.EVENT_ADDED: "added", pb.EVENT_DELETED: "deleted"}.get(ev.kind, "unspecified")
-        place = self._client._place_out(self._map, ev.place) if ev.HasField("place") else None
-        return Event(seq=ev.seq, kind=kind, place=place)
 
     def cancel(self) -> None:
         """Stops the stream; a blocked ``next()`` returns with ``StopIteration``."""
         self._cancelled = True
         self._call.cancel()
 
-    def __enter__(self) -> "Watch":
+    def __enter__(self: _S) -> _S:
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.cancel()
+
+
+class Watch(_Feed[Event]):
+    """The iterator ``Client.watch`` returns. Iteration ends (``StopIteration``) after
+    ``cancel()``; the server ending the stream raises :class:`placedb.Error` (for
+    example ``NOT_FOUND`` when the map is deleted, ``OUT_OF_RANGE`` for an
+    ``after_seq`` beyond the map's last seq)."""
+
+    def __init__(self, client: Client, map: str, call: Any) -> None:
+        super().__init__(call)
+        self._client, self._map = client, map
+
+    def __next__(self) -> Event:
+        ev = self._message()
+        kind = {pb.EVENT_ADDED: "added", pb.EVENT_DELETED: "deleted"}.get(ev.kind, "unspecified")
+        place = self._client._place_out(self._map, ev.place) if ev.HasField("place") else None
+        return Event(seq=ev.seq, kind=kind, place=place)
+
+
+class ClosureWatch(_Feed[ClosureEvent]):
+    """The iterator ``Client.watch_closures`` returns: :class:`ClosureEvent` ``(seq,
+    closure)`` in seq order. Ends and fails as :class:`Watch` does."""
+
+    def __next__(self) -> ClosureEvent:
+        ev = self._message()
+        return ClosureEvent(seq=ev.seq, closure=closure_out(ev.closure))
 
 
 _CLOSE = object()
@@ -117,7 +143,8 @@ class LocalizeSession:
             raise Error(grpc.StatusCode.RESOURCE_EXHAUSTED.name if resp.refused.code == 8 else str(resp.refused.code), resp.refused.message)
         timing = t.timing_out(resp.timing) if resp.HasField("timing") else None
         hits = t.hits_out(resp.hits, resp.timing, resp.plan)
-        return LocalizeResult(hits=hits, place_id=resp.place_id, timing=timing)
+        closures = [closure_out(c) for c in resp.closures]
+        return LocalizeResult(hits=hits, place_id=resp.place_id, timing=timing, closures=closures)
 
     def close(self) -> None:
         """Ends the session (the request stream is half-closed and the answer stream

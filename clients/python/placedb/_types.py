@@ -14,12 +14,15 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
+from typing import TYPE_CHECKING, Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import numpy.typing as npt
 
 from ._proto import placedb_pb2 as pb
+
+if TYPE_CHECKING:
+    from ._closures import Closure, ClosureConfig
 
 __all__ = [
     "Error",
@@ -301,7 +304,9 @@ class MapInfo:
     filled by one (of either kind) to the encoder's name. ``indexes`` maps each channel
     to its retrieval index as the server echoes it, ``{"kind": "exact" | "hnsw", "m":
     ..., "ef_construction": ..., "ef_search": ...}`` (the HNSW defaults filled in; all 0
-    for ``"exact"``), the form ``create_map(index=...)`` takes. ``raw`` is the ``placedb.v1.MapInfo`` message.
+    for ``"exact"``), the form ``create_map(index=...)`` takes. ``closures`` is the
+    map's :class:`ClosureConfig` as stored (None when its schema sets none). ``raw`` is
+    the ``placedb.v1.MapInfo`` message.
     """
 
     name: str
@@ -317,6 +322,7 @@ class MapInfo:
     channel_encoders: Dict[str, str] = field(default_factory=dict)
     indexes: Dict[str, Dict[str, Any]] = field(default_factory=dict)
     lidar_encoders: Dict[str, LidarEncoder] = field(default_factory=dict)
+    closures: Optional[ClosureConfig] = None
 
 
 @dataclass
@@ -331,8 +337,11 @@ class Event:
 @dataclass
 class LocalizeResult:
     """The answer to one keyframe of a ``localize`` session; ``place_id`` is the id the
-    keyframe was stored under (0 unless it was sent with ``add=True``)."""
+    keyframe was stored under (0 unless it was sent with ``add=True``); ``closures`` lists
+    the :class:`Closure` objects its verified hits became, with their states now (a new
+    one is usually ``"pending"``)."""
 
     hits: Hits
     place_id: int
     timing: Optional[Timing] = None
+    closures: List[Closure] = field(default_factory=list)

@@ -161,6 +161,7 @@ pub fn schema(s: Option<pb::MapSchema>) -> Result<m::MapSchema, Invalid> {
         defaults: defaults(s.defaults)?,
         encoders,
         lidar_encoders: lidar::lidar_encoders(s.lidar_encoders)?,
+        closures: s.closures.map(super::convert_closures::config),
     })
 }
 
@@ -219,6 +220,7 @@ pub fn schema_out(s: &m::MapSchema) -> pb::MapSchema {
             })
             .collect(),
         lidar_encoders: lidar::lidar_encoders_out(&s.lidar_encoders),
+        closures: s.closures.as_ref().map(super::convert_closures::config_out),
         vision: Some(local_schema_out(&s.vision)),
         lidar: Some(local_schema_out(&s.lidar)),
         defaults: Some(pb::RerankDefaults {

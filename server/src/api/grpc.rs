@@ -1,5 +1,8 @@
 //! The gRPC face (`placedb.v1.PlaceDb`), for SLAM frontends and fleet tools.
 
+#[path = "grpc_closures.rs"]
+mod closures;
+
 use super::watch::{Budgeted, Watcher, WATCH_BUFFER_BYTES, WATCH_BUFFER_EVENTS};
 use super::{convert, ApiError, Code, Shared, StreamAuth};
 use crate::auth::Identity;
@@ -121,6 +124,33 @@ impl GrpcApi {
 
 #[tonic::async_trait]
 impl PlaceDb for GrpcApi {
+    async fn add_closures(
+        &self,
+        req: Request<pb::AddClosuresRequest>,
+    ) -> Result<Response<pb::AddClosuresResponse>, Status> {
+        self.add_closures_rpc(req).await
+    }
+
+    async fn list_closures(
+        &self,
+        req: Request<pb::ListClosuresRequest>,
+    ) -> Result<Response<pb::ListClosuresResponse>, Status> {
+        self.list_closures_rpc(req).await
+    }
+
+    type WatchClosuresStream = closures::ClosureStream;
+
+    async fn watch_closures(
+        &self,
+        req: Request<pb::WatchClosuresRequest>,
+    ) -> Result<Response<Self::WatchClosuresStream>, Status> {
+        self.watch_closures_rpc(req).await
+    }
+
+    async fn get_alignment(&self, req: Request<pb::GetAlignmentRequest>) -> Result<Response<pb::Alignment>, Status> {
+        self.get_alignment_rpc(req).await
+    }
+
     async fn create_map(&self, req: Request<pb::CreateMapRequest>) -> Result<Response<pb::MapInfo>, Status> {
         self.who(&req).await?.require_admin().map_err(ApiError::from)?;
         let req = req.into_inner();
@@ -199,8 +229,13 @@ impl PlaceDb for GrpcApi {
         who.require_map(&req.map).map_err(ApiError::from)?;
         self.call("Query", move |e| {
             let map = req.map.clone();
+            let (record, from) = (req.record_closures == Some(true), req.from_place);
             let q = convert::query(req)?;
-            Ok(convert::query_result_out(e.query_until(&map, q, stop)?))
+            let result = e.query_until(&map, q, stop)?;
+            if record {
+                closures::record(e, &map, from, &result, who.owner())?;
+            }
+            Ok(convert::query_result_out(result))
         })
         .await
     }
@@ -231,9 +266,10 @@ impl PlaceDb for GrpcApi {
             })
             .await?;
         let (tx, out) = tokio::sync::mpsc::channel(WATCH_BUFFER_EVENTS);
-        let out = Budgeted { rx: out };
+        let out = Budgeted::<pb::MapEvent>::new(out);
         let req = pb::WatchRequest { uid: sub.uid, ..req };
-        let w = Watcher { shared: self.shared.clone(), req, tx, budget: Arc::new(Semaphore::new(WATCH_BUFFER_BYTES)) };
+        let budget = Arc::new(Semaphore::new(WATCH_BUFFER_BYTES));
+        let w = Watcher { shared: self.shared.clone(), req, tx, budget, closures: false };
         tokio::spawn(async move {
             let _slot = slot;
             w.run(sub.events, sub.durable_seq, auth, revocations).await;
@@ -469,10 +505,25 @@ fn localize_one(
             window_ns: e.config().exclude_recent_window_ns,
         });
     }
+    let record = q.record_closures;
     let mut query = convert::query(q)?;
     query.lidar_surface = surface;
     let result = e.query(&map, query)?;
     let place_id = if msg.add { e.add_places(&map, vec![convert::place(keyframe)])?.ids[0] } else { 0 };
+    let closures = if place_id != 0 && record.unwrap_or_else(|| e.map_records_closures(&map)) {
+        let owner = who.owner();
+        e.record_hits(&map, place_id, &result.hits, "localize", owner)?
+    } else {
+        Vec::new()
+    };
     let resp = convert::query_result_out(result);
-    Ok(pb::LocalizeResponse { hits: resp.hits, place_id, timing: resp.timing, plan: resp.plan, refused: None })
+    let closures = closures.into_iter().map(super::convert_closures::closure_out).collect();
+    Ok(pb::LocalizeResponse {
+        hits: resp.hits,
+        place_id,
+        timing: resp.timing,
+        plan: resp.plan,
+        refused: None,
+        closures,
+    })
 }

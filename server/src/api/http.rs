@@ -3,6 +3,7 @@
 //! statuses. The router is built from it, and so is the OpenAPI document
 //! (`GET /openapi.json`, see `openapi.rs`), so neither can name a route the other lacks.
 
+mod closures;
 mod handlers;
 
 use super::openapi::{self, Body, In, Operation, Param};
@@ -131,6 +132,35 @@ pub fn routes() -> Vec<Route> {
         .example(json!({"global_descriptor": [1, 0, 0, 0], "k": 2, "filter": {"robots": ["rover-b"]}}))
         .ok(200, "The hits, best first", Body::proto::<pb::QueryResponse>())
         .errors(&[504]),
+        route(M::GET, "/v1/maps/{map}/closures", "listClosures", "The map's loop closures by seq (gRPC ListClosures).", closures::list_closures)
+            .map()
+            .query::<closures::ClosureParams>(vec![
+                query("robot", openapi::string(), "Only closures with a place of this robot."),
+                query("state", openapi::string(), "pending, accepted, rejected or revoked."),
+                query("after_seq", openapi::uint(), "Only closures whose latest change is after this seq."),
+                query("limit", openapi::uint(), "Page size (default and most: 1000)."),
+            ])
+            .ok(200, "One page", Body::proto::<pb::ListClosuresResponse>()),
+        route(
+            M::POST,
+            "/v1/maps/{map}/closures",
+            "addClosures",
+            "Adds loop closures (gRPC AddClosures in JSON); each is checked and comes back with its state.",
+            closures::add_closures,
+        )
+        .map()
+        .body(Body::proto::<pb::AddClosuresRequest>())
+        .example(json!({"closures": [{"from_place": 1, "to_place": 2, "transform": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1], "source": "pnp"}]}))
+        .ok(201, "The ids and states, in order", Body::proto::<pb::AddClosuresResponse>())
+        .errors(&[404]),
+        route(M::GET, "/v1/maps/{map}/alignment", "getAlignment", "A robot's trajectory frame in the map frame (gRPC GetAlignment).", closures::alignment)
+            .map()
+            .query::<closures::AlignmentParams>(vec![
+                query("robot", openapi::string(), "The robot."),
+                query("session", openapi::string(), "Its session (default: its first)."),
+                query("near_place", openapi::uint(), "The alignment local to this place of the trajectory."),
+            ])
+            .ok(200, "The alignment", Body::proto::<pb::Alignment>()),
         route(M::GET, "/v1/maps/{map}/robots", "listRobots", "The robots registered on a map.", h::list_robots)
             .map()
             .ok(200, "The robots", h::RobotList::BODY),

@@ -4,6 +4,7 @@
 
 pub mod admission;
 pub mod convert;
+pub mod convert_closures;
 pub mod grpc;
 pub mod http;
 pub mod openapi;

@@ -91,16 +91,17 @@ async fn events(
         .await?;
     let (tx, rx) = tokio::sync::mpsc::channel(EVENTS_BUFFER);
     let req = pb::WatchRequest { map, after_seq, omit_local_features: true, robots: vec![], uid: sub.uid };
-    let w = Watcher { shared: s.clone(), req, tx, budget: Arc::new(Semaphore::new(WATCH_BUFFER_BYTES)) };
+    let w =
+        Watcher { shared: s.clone(), req, tx, budget: Arc::new(Semaphore::new(WATCH_BUFFER_BYTES)), closures: false };
     tokio::spawn(async move {
         let _slot = slot;
         w.run(sub.events, sub.durable_seq, auth, revocations).await;
     });
-    Ok(Sse::new(sse_events(Budgeted { rx })).keep_alive(KeepAlive::default()).into_response())
+    Ok(Sse::new(sse_events(Budgeted::new(rx))).keep_alive(KeepAlive::default()).into_response())
 }
 
 /// The watcher's events as SSE events; its closing status becomes an `error` event.
-fn sse_events(events: Budgeted) -> impl Stream<Item = Result<Event, Infallible>> {
+fn sse_events(events: Budgeted<pb::MapEvent>) -> impl Stream<Item = Result<Event, Infallible>> {
     events.map(|item| {
         Ok(match item {
             Ok(mut ev) => {

@@ -18,20 +18,63 @@ use tonic::Status;
 pub const WATCH_BUFFER_EVENTS: usize = 8;
 pub const WATCH_BUFFER_BYTES: usize = 8 << 20;
 
-/// An event on its way to a `Watch` client with its share of the stream's byte budget.
-pub(super) type Queued = (Result<pb::MapEvent, Status>, Option<OwnedSemaphorePermit>);
-
-/// The client's end of a `Watch`: hands the events to tonic, releasing each one's share
-/// of the byte budget as it goes.
-pub(super) struct Budgeted {
-    pub(super) rx: tokio::sync::mpsc::Receiver<Queued>,
+/// What a stream of the log sends: place changes (`Watch`) or closure changes
+/// (`WatchClosures`), one kind per stream.
+pub(super) enum Out {
+    Place(pb::MapEvent),
+    Closure(pb::ClosureEvent),
 }
 
-impl Stream for Budgeted {
-    type Item = Result<pb::MapEvent, Status>;
+/// An event on its way to a client with its share of the stream's byte budget.
+pub(super) type Queued = (Result<Out, Status>, Option<OwnedSemaphorePermit>);
+
+/// The message type of one kind of stream.
+pub(super) trait Pick: Sized {
+    fn pick(o: Out) -> Option<Self>;
+}
+
+impl Pick for pb::MapEvent {
+    fn pick(o: Out) -> Option<Self> {
+        if let Out::Place(e) = o {
+            Some(e)
+        } else {
+            None
+        }
+    }
+}
+
+impl Pick for pb::ClosureEvent {
+    fn pick(o: Out) -> Option<Self> {
+        if let Out::Closure(e) = o {
+            Some(e)
+        } else {
+            None
+        }
+    }
+}
+
+/// The client's end of a stream: hands the events to tonic, releasing each one's share
+/// of the byte budget as it goes.
+pub(super) struct Budgeted<T> {
+    pub(super) rx: tokio::sync::mpsc::Receiver<Queued>,
+    pub(super) kind: std::marker::PhantomData<T>,
+}
+
+impl<T: Pick> Budgeted<T> {
+    pub(super) fn new(rx: tokio::sync::mpsc::Receiver<Queued>) -> Self {
+        Budgeted { rx, kind: std::marker::PhantomData }
+    }
+}
+
+impl<T: Pick + Unpin> Stream for Budgeted<T> {
+    type Item = Result<T, Status>;
 
     fn poll_next(mut self: Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> std::task::Poll<Option<Self::Item>> {
-        self.rx.poll_recv(cx).map(|q| q.map(|(item, _share)| item))
+        self.rx.poll_recv(cx).map(|q| {
+            q.map(|(item, _share)| {
+                item.and_then(|o| T::pick(o).ok_or_else(|| Status::internal("an event of the other stream kind")))
+            })
+        })
     }
 }
 
@@ -42,6 +85,8 @@ pub(super) struct Watcher {
     pub(super) tx: tokio::sync::mpsc::Sender<Queued>,
     /// [`WATCH_BUFFER_BYTES`] permits, one per queued byte.
     pub(super) budget: Arc<Semaphore>,
+    /// A `WatchClosures` stream: closure events only (a `Watch` skips them).
+    pub(super) closures: bool,
 }
 
 impl Watcher {
@@ -132,6 +177,9 @@ impl Watcher {
     /// for it. `Err(None)` when the client has gone, `Err(status)` to end the stream.
     async fn send_event(&self, ev: crate::engine::Event) -> Result<(), Option<Status>> {
         let req = &self.req;
+        if self.closures || ev.kind == crate::model::EventKind::Closure {
+            return self.send_closure(ev).await;
+        }
         if !req.robots.is_empty() && !req.robots.contains(&ev.robot_id) {
             return Ok(());
         }
@@ -140,6 +188,7 @@ impl Watcher {
         let kind = match ev.kind {
             crate::model::EventKind::Added => pb::EventKind::EventAdded,
             crate::model::EventKind::Deleted => pb::EventKind::EventDeleted,
+            crate::model::EventKind::Closure => return Ok(()),
         };
         let place = self
             .shared
@@ -149,7 +198,14 @@ impl Watcher {
         let msg = pb::MapEvent { seq, kind: kind as i32, place: Some(convert::place_out(place)) };
         let bytes = prost::Message::encoded_len(&msg).clamp(1, WATCH_BUFFER_BYTES) as u32;
         let share = self.budget.clone().acquire_many_owned(bytes).await.map_err(|_| None)?;
-        self.tx.send((Ok(msg), Some(share))).await.map_err(|_| None)
+        self.tx.send((Ok(Out::Place(msg)), Some(share))).await.map_err(|_| None)
+    }
+
+    /// A closure event on a `WatchClosures` stream (a `Watch` skips them).
+    async fn send_closure(&self, ev: crate::engine::Event) -> Result<(), Option<Status>> {
+        let (true, Some(c)) = (self.closures, ev.closure) else { return Ok(()) };
+        let msg = pb::ClosureEvent { seq: ev.seq, closure: Some(super::convert_closures::closure_out(*c)) };
+        self.tx.send((Ok(Out::Closure(msg)), None)).await.map_err(|_| None)
     }
 }
 

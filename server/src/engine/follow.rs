@@ -154,8 +154,19 @@ impl Engine {
         let mut places: HashMap<u64, Place> =
             self.store.places_between(live.at(), after, upto)?.into_iter().map(|p| (p.seq, p)).collect();
         {
+            // Closures as the writing node decided them (lock order: closures, then state).
+            let mut book = live.closures();
+            events.iter().filter_map(|e| e.closure.as_deref()).for_each(|c| book.apply(c.clone()));
+        }
+        {
             let mut st = live.write();
             for e in &events {
+                if e.kind == crate::model::EventKind::Closure {
+                    st.last_seq = e.seq;
+                    st.applied_seq = e.seq;
+                    st.raise_durable(e.seq);
+                    continue;
+                }
                 st.unindex_place(e.place_id);
                 // A local writer that staged this id and has not indexed it yet must not
                 // index it after this delete (or a later add) of another node.

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 
 fn schema(dim: usize) -> MapSchema {
     MapSchema {
+        closures: None,
         encoders: Vec::new(),
         channels: vec![Channel::new("g", dim, Metric::L2)],
         vision: Default::default(),
@@ -102,8 +103,15 @@ fn a_followed_record_that_does_not_fit_the_schema_is_quarantined_not_indexed() {
     let store = db.open();
     let stored = store.maps().unwrap().remove(0);
     let bad = Place { seq: 2, ..place(2, 3) };
-    let ev = Event { seq: 2, kind: crate::model::EventKind::Added, place_id: 2, robot_id: "r".into(), time_ns: 1 };
-    let c = Commit { adds: &[bad], deletes: &[], events: &[ev], next_id: 3, last_seq: 2, batches: &[] };
+    let ev = Event {
+        seq: 2,
+        kind: crate::model::EventKind::Added,
+        place_id: 2,
+        robot_id: "r".into(),
+        time_ns: 1,
+        closure: None,
+    };
+    let c = Commit { adds: &[bad], deletes: &[], events: &[ev], next_id: 3, last_seq: 2, batches: &[], closures: &[] };
     store.commit(stored.at(), &c).unwrap();
     assert_eq!(b.catch_up().unwrap(), 1);
     assert_eq!(b.get_map("m").unwrap().place_count, 1, "the bad row is not indexed");

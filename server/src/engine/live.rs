@@ -93,6 +93,8 @@ pub(super) struct LiveMap {
     /// Lock order: `applied_lock`, then `state`; the signaller takes it after `state`.
     applied: std::sync::Condvar,
     applied_lock: Mutex<()>,
+    /// The map's closures (`closures.rs`). Lock order: after `writer`, before `state`.
+    closures: Mutex<super::closures::ClosureBook>,
 }
 
 impl LiveMap {
@@ -111,6 +113,7 @@ impl LiveMap {
             robots_gen: AtomicU64::new(stored.robots_gen),
             applied: std::sync::Condvar::new(),
             applied_lock: Mutex::new(()),
+            closures: Mutex::new(Default::default()),
             state: RwLock::new(MapState {
                 next_id: stored.next_id,
                 last_seq: stored.last_seq,
@@ -133,6 +136,11 @@ impl LiveMap {
     /// The incarnation every store call about this map names.
     pub fn at(&self) -> MapRef<'_> {
         MapRef { name: &self.name, uid: self.uid }
+    }
+
+    pub fn closures(&self) -> std::sync::MutexGuard<'_, super::closures::ClosureBook> {
+        super::pool::assert_off_pool("a map's closures lock");
+        self.closures.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     pub fn read(&self) -> std::sync::RwLockReadGuard<'_, MapState> {

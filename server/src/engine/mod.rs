@@ -8,6 +8,7 @@
 //! sees either all of a batch or none of it.
 
 pub mod batches;
+mod closures;
 mod clouds;
 mod events;
 mod follow;
@@ -212,6 +213,7 @@ fn load_map(store: &dyn Store, config: &EngineConfig, stored: crate::store::Stor
         }
         st.spatial.rebuild_now();
     }
+    *live.closures() = closures::ClosureBook::load(store.closures(live.at())?);
     Ok(live)
 }
 

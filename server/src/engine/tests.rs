@@ -10,6 +10,7 @@ use std::sync::Arc;
 
 fn schema() -> MapSchema {
     MapSchema {
+        closures: None,
         encoders: Vec::new(),
         lidar_encoders: Vec::new(),
         channels: vec![Channel::new("g", 2, Metric::L2)],
@@ -175,9 +176,23 @@ fn retention_by_age_drops_old_events() {
     let store = Arc::new(FaultyStore::new(Arc::new(MemStore::new())));
     store.create_map(&crate::store::StoredMap::new("m", schema(), 1)).unwrap();
     // A place logged at time 1 ns (long ago), written as an earlier run would have.
-    let old = crate::store::Event { seq: 1, kind: EventKind::Added, place_id: 1, robot_id: "r".into(), time_ns: 1 };
-    let commit =
-        crate::store::Commit { adds: &[place(1)], deletes: &[], events: &[old], next_id: 2, last_seq: 1, batches: &[] };
+    let old = crate::store::Event {
+        seq: 1,
+        kind: EventKind::Added,
+        place_id: 1,
+        robot_id: "r".into(),
+        time_ns: 1,
+        closure: None,
+    };
+    let commit = crate::store::Commit {
+        adds: &[place(1)],
+        deletes: &[],
+        events: &[old],
+        next_id: 2,
+        last_seq: 1,
+        batches: &[],
+        closures: &[],
+    };
     store.commit(stored(&*store, "m").at(), &commit).unwrap();
     let config =
         EngineConfig { query_threads: 1, retention: Retention { events: 0, max_age_s: 3600 }, ..Default::default() };
@@ -324,6 +339,7 @@ fn a_stored_vector_of_the_wrong_length_stops_start_up_naming_the_place() {
         next_id: 10,
         last_seq: 2,
         batches: &[],
+        closures: &[],
     };
     store.commit(stored(&*store, "m").at(), &c).unwrap();
     let err = Engine::open(store, EngineConfig::default()).err().expect("start-up refused");
@@ -336,8 +352,15 @@ fn next_id_is_raised_above_the_largest_stored_id_at_start_up() {
     let store = Arc::new(FaultyStore::new(Arc::new(MemStore::new())));
     store.create_map(&crate::store::StoredMap::new("m", schema(), 1)).unwrap();
     // A counter behind the data (an older version, a hand-edited import): 1 while id 41 exists.
-    let c =
-        crate::store::Commit { adds: &[place(41)], deletes: &[], events: &[], next_id: 1, last_seq: 1, batches: &[] };
+    let c = crate::store::Commit {
+        adds: &[place(41)],
+        deletes: &[],
+        events: &[],
+        next_id: 1,
+        last_seq: 1,
+        batches: &[],
+        closures: &[],
+    };
     store.commit(stored(&*store, "m").at(), &c).unwrap();
     let engine = reopened(&store);
     assert_eq!(engine.add_places("m", vec![place(0)]).unwrap().ids, vec![42]);

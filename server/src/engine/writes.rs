@@ -41,6 +41,10 @@ impl Engine {
     pub fn create_map(&self, name: &str, mut schema: MapSchema) -> Result<MapInfo> {
         validate_map_name(name, &self.config.limits)?;
         schema.validate(&self.config.limits)?;
+        if let Some(c) = &mut schema.closures {
+            c.validate("schema.closures")?;
+            *c = c.with_defaults();
+        }
         self.check_encoders(&schema)?;
         let exists = || Error::AlreadyExists(format!("map {name:?} already exists"));
         let known = self.catalog().get(name).cloned();
@@ -161,7 +165,7 @@ impl Engine {
 
     /// A failed `stage`: refused, except a shared store that lost its connection, where
     /// the commit may have landed before the answer was lost.
-    fn stage_failed(&self, e: StoreError) -> Error {
+    pub(super) fn stage_failed(&self, e: StoreError) -> Error {
         match e {
             StoreError::Unavailable(_) if self.store.shared() => Error::outcome_unknown(e),
             e => e.into(),
@@ -171,7 +175,7 @@ impl Engine {
     /// Runs a write again after catching up when another node wrote the map first (a
     /// shared store's `Conflict`): ids and seqs are then chosen afresh, and an explicit id
     /// the other node took is refused as ALREADY_EXISTS.
-    fn retrying<T>(&self, live: &Arc<LiveMap>, mut write: impl FnMut() -> Result<T>) -> Result<T> {
+    pub(super) fn retrying<T>(&self, live: &Arc<LiveMap>, mut write: impl FnMut() -> Result<T>) -> Result<T> {
         const ATTEMPTS: usize = 16;
         for _ in 1..ATTEMPTS {
             match write() {
@@ -262,7 +266,14 @@ impl Engine {
             }
             seq += 1;
             p.seq = seq;
-            events.push(Event { seq, kind: EventKind::Added, place_id: p.id, robot_id: p.robot_id.clone(), time_ns });
+            events.push(Event {
+                seq,
+                kind: EventKind::Added,
+                place_id: p.id,
+                robot_id: p.robot_id.clone(),
+                time_ns,
+                closure: None,
+            });
         }
         let batch = keyed.map(|(key, digest)| BatchKey {
             key: key.to_string(),
@@ -271,8 +282,15 @@ impl Engine {
             last_seq: seq,
             time_ns,
         });
-        let commit =
-            Commit { adds: &places, deletes: &[], events: &events, next_id, last_seq: seq, batches: batch.as_slice() };
+        let commit = Commit {
+            adds: &places,
+            deletes: &[],
+            events: &events,
+            next_id,
+            last_seq: seq,
+            batches: batch.as_slice(),
+            closures: &[],
+        };
         self.store.stage(live.at(), &commit).map_err(|e| self.stage_failed(e))?;
         {
             let mut st = live.write();
@@ -400,16 +418,29 @@ impl Engine {
             .iter()
             .map(|(id, robot)| {
                 seq += 1;
-                Event { seq, kind: EventKind::Deleted, place_id: *id, robot_id: robot.clone(), time_ns }
+                Event { seq, kind: EventKind::Deleted, place_id: *id, robot_id: robot.clone(), time_ns, closure: None }
             })
             .collect();
         let ids: Vec<u64> = existing.iter().map(|(id, _)| *id).collect();
+        let mut events = events;
+        // The closures of deleted places are revoked in the same commit.
+        let revoked = self.revoke_for(live, &ids, &mut seq, time_ns);
+        events.extend(revoked.events.iter().cloned());
         self.store
             .stage(
                 live.at(),
-                &Commit { adds: &[], deletes: &ids, events: &events, next_id, last_seq: seq, batches: &[] },
+                &Commit {
+                    adds: &[],
+                    deletes: &ids,
+                    events: &events,
+                    next_id,
+                    last_seq: seq,
+                    batches: &[],
+                    closures: &revoked.closures,
+                },
             )
             .map_err(|e| self.stage_failed(e))?;
+        self.revoked(live, &revoked);
         {
             // Staged is what the store holds from now on, synced or not.
             let mut st = live.write();

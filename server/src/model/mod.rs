@@ -2,6 +2,7 @@
 //! the adapters in `api/` convert wire messages into these types, and `store/` has its
 //! own on-disk records.
 
+mod closure;
 mod index;
 mod lidar;
 mod limits;
@@ -9,6 +10,7 @@ mod query;
 mod resolved;
 mod validate;
 
+pub use closure::{Alignment, AlignmentState, Closure, ClosureConfig, ClosureState, RobotDrift, MAX_CLOSURES_PER_CALL};
 pub use index::{IndexKind, IndexSpec};
 pub use lidar::{LidarEncoder, LidarEncoderKind, LidarSurface, PointCloud};
 pub use limits::Limits;
@@ -168,9 +170,17 @@ pub struct MapSchema {
     pub defaults: RerankParams,
     pub encoders: Vec<Encoder>,
     pub lidar_encoders: Vec<LidarEncoder>,
+    /// Set: Localize records closures by default; either way AddClosures checks with it
+    /// (defaults filled in at CreateMap).
+    pub closures: Option<ClosureConfig>,
 }
 
 impl MapSchema {
+    /// The closure check's settings: the map's, or the defaults.
+    pub fn closure_config(&self) -> ClosureConfig {
+        self.closures.clone().unwrap_or_default().with_defaults()
+    }
+
     pub fn channel(&self, name: &str) -> Option<(usize, &Channel)> {
         self.channels.iter().enumerate().find(|(_, c)| c.name == name)
     }
@@ -286,6 +296,8 @@ pub struct MapInfo {
 pub enum EventKind {
     Added,
     Deleted,
+    /// A closure was added or changed state (the event carries it).
+    Closure,
 }
 
 /// Place metadata without descriptors, for listings.

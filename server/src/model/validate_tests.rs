@@ -3,6 +3,7 @@ use super::*;
 
 fn schema() -> MapSchema {
     MapSchema {
+        closures: None,
         encoders: Vec::new(),
         lidar_encoders: Vec::new(),
         channels: vec![Channel::new("umf", 4, Metric::Cosine)],

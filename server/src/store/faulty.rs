@@ -129,6 +129,9 @@ impl Store for FaultyStore {
     fn batch(&self, map: MapRef<'_>, key: &str) -> Result<Option<super::BatchKey>> {
         self.inner.batch(map, key)
     }
+    fn closures(&self, map: MapRef<'_>) -> Result<Vec<crate::model::Closure>> {
+        self.inner.closures(map)
+    }
     fn trim_batches(&self, map: MapRef<'_>, older_than_ns: i64, keep: usize) -> Result<usize> {
         self.inner.trim_batches(map, older_than_ns, keep)
     }

@@ -16,7 +16,8 @@ pub fn a_stale_incarnation_cannot_write_the_new_one(f: &dyn Fixture) {
     s.create_map(&new).unwrap();
     let stale = MapRef { name: "m", uid: old.uid };
     let e = [ev(1, EventKind::Added, 1, 1)];
-    let c = Commit { adds: &[place(1, 2)], deletes: &[], events: &e, next_id: 2, last_seq: 1, batches: &[] };
+    let c =
+        Commit { adds: &[place(1, 2)], deletes: &[], events: &e, next_id: 2, last_seq: 1, batches: &[], closures: &[] };
     assert!(matches!(s.stage(stale, &c), Err(StoreError::NoMap(m)) if m == "m"), "the old handle's commit is refused");
     let robot = StoredRobot { robot_id: "r".into(), secret_hash: [1; 32], created_ns: 1 };
     assert!(matches!(s.put_robot(stale, &robot), Err(StoreError::NoMap(_))));

@@ -13,6 +13,7 @@ struct MemMap {
     events: BTreeMap<u64, Event>,
     robots: BTreeMap<String, StoredRobot>,
     batches: BTreeMap<String, BatchKey>,
+    closures: BTreeMap<u64, crate::model::Closure>,
 }
 
 #[derive(Default)]
@@ -62,6 +63,7 @@ impl Store for MemStore {
             events: BTreeMap::new(),
             robots: BTreeMap::new(),
             batches: BTreeMap::new(),
+            closures: BTreeMap::new(),
         };
         maps.insert(map.name.clone(), m);
         Ok(true)
@@ -104,6 +106,9 @@ impl Store for MemStore {
             for b in c.batches {
                 m.batches.insert(b.key.clone(), b.clone());
             }
+            for cl in c.closures {
+                m.closures.insert(cl.id, cl.clone());
+            }
             m.map.next_id = c.next_id;
             m.map.last_seq = c.last_seq;
         })
@@ -111,6 +116,10 @@ impl Store for MemStore {
 
     fn batch(&self, map: MapRef<'_>, key: &str) -> Result<Option<BatchKey>> {
         self.with(map, |m| m.batches.get(key).cloned())
+    }
+
+    fn closures(&self, map: MapRef<'_>) -> Result<Vec<crate::model::Closure>> {
+        self.with(map, |m| m.closures.values().cloned().collect())
     }
 
     fn trim_batches(&self, map: MapRef<'_>, older_than_ns: i64, keep: usize) -> Result<usize> {
@@ -202,5 +211,8 @@ impl MapView for MemMap {
     }
     fn batches(&self) -> Result<Vec<BatchKey>> {
         Ok(self.batches.values().cloned().collect())
+    }
+    fn closures(&self) -> Result<Vec<crate::model::Closure>> {
+        Ok(self.closures.values().cloned().collect())
     }
 }

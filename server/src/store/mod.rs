@@ -7,6 +7,7 @@
 //! Every write is one atomic batch (`stage`) made durable by `sync`; the engine
 //! acknowledges a client only after both have come back.
 
+pub(crate) mod closure_records;
 #[cfg(test)]
 pub mod faulty;
 mod mem_store;
@@ -120,6 +121,8 @@ pub struct Event {
     pub robot_id: String,
     /// Server time of the change, for age-based log retention (0: unknown, older data).
     pub time_ns: i64,
+    /// [`EventKind::Closure`]: the closure as of this change (`place_id` is its id).
+    pub closure: Option<Box<crate::model::Closure>>,
 }
 
 /// A consistent read of one map, for snapshots: everything it returns is as of one
@@ -132,6 +135,8 @@ pub trait MapView: Send {
     fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>>;
     /// Every idempotency key of the map.
     fn batches(&self) -> Result<Vec<BatchKey>>;
+    /// Every closure of the map, in id order.
+    fn closures(&self) -> Result<Vec<crate::model::Closure>>;
 }
 
 /// One atomic change to a map: places to add (ids and seqs already assigned), ids to
@@ -146,6 +151,8 @@ pub struct Commit<'a> {
     /// Idempotency keys stored in the same transaction: the one an AddPlaces came with,
     /// or those of an imported snapshot.
     pub batches: &'a [BatchKey],
+    /// Closures to write (each replaces any stored under its id).
+    pub closures: &'a [crate::model::Closure],
 }
 
 /// An AddPlaces batch sent with an idempotency key: what a retry with that key gets
@@ -246,6 +253,8 @@ pub trait Store: Send + Sync {
     fn trim_events(&self, map: MapRef<'_>, below_seq: u64, older_than_ns: i64) -> Result<u64>;
     /// The batch stored under an idempotency key, staged or durable.
     fn batch(&self, map: MapRef<'_>, key: &str) -> Result<Option<BatchKey>>;
+    /// Every closure of the map, in id order.
+    fn closures(&self, map: MapRef<'_>) -> Result<Vec<crate::model::Closure>>;
     /// Drops the batch keys [`batch_keys_to_drop`] names, durably; returns how many.
     fn trim_batches(&self, map: MapRef<'_>, older_than_ns: i64, keep: usize) -> Result<usize>;
     /// Approximate bytes the map occupies on disk (keys plus values).

@@ -108,6 +108,9 @@ pub struct EventRecord {
     /// Server time of the change (0 in logs written before retention existed).
     #[prost(int64, tag = "4")]
     pub time_ns: i64,
+    /// Kind 3: the closure as of this change.
+    #[prost(message, optional, tag = "5")]
+    pub closure: Option<crate::store::closure_records::ClosureRecord>,
 }
 
 pub(super) fn features_record(f: &LocalFeatures) -> Option<FeaturesRecord> {
@@ -200,6 +203,7 @@ impl EventRecord {
         match self.kind {
             1 => Some(EventKind::Added),
             2 => Some(EventKind::Deleted),
+            3 => Some(EventKind::Closure),
             _ => None,
         }
     }
@@ -207,14 +211,21 @@ impl EventRecord {
         let kind = match e.kind {
             EventKind::Added => 1,
             EventKind::Deleted => 2,
+            EventKind::Closure => 3,
         };
-        EventRecord { kind, place_id: e.place_id, robot_id: e.robot_id.clone(), time_ns: e.time_ns }
+        let closure = e.closure.as_deref().map(crate::store::closure_records::ClosureRecord::of);
+        EventRecord { kind, place_id: e.place_id, robot_id: e.robot_id.clone(), time_ns: e.time_ns, closure }
     }
 
     /// The event at `seq`; `Err` says what is corrupt.
     pub fn into_event(self, seq: u64) -> Result<Event, String> {
         let kind = self.kind().ok_or_else(|| format!("unknown event kind {}", self.kind))?;
-        Ok(Event { seq, kind, place_id: self.place_id, robot_id: self.robot_id, time_ns: self.time_ns })
+        let closure = match (kind, self.closure) {
+            (EventKind::Closure, Some(c)) => Some(Box::new(c.closure()?)),
+            (EventKind::Closure, None) => return Err("closure event without its closure".into()),
+            _ => None,
+        };
+        Ok(Event { seq, kind, place_id: self.place_id, robot_id: self.robot_id, time_ns: self.time_ns, closure })
     }
 }
 

@@ -185,6 +185,8 @@ pub struct MapRecord {
     pub encoders: Vec<EncoderRecord>,
     #[prost(message, repeated, tag = "10")]
     pub lidar_encoders: Vec<LidarEncoderRecord>,
+    #[prost(message, optional, tag = "11")]
+    pub closures: Option<super::closure_records::ClosureConfigRecord>,
 }
 
 /// `model::LidarEncoder`, stored with its defaults filled in; kind 1 Scan Context (as the proto).
@@ -347,6 +349,7 @@ impl MapRecord {
             uid: 0,
             encoders: s.encoders.iter().map(EncoderRecord::of).collect(),
             lidar_encoders: s.lidar_encoders.iter().map(LidarEncoderRecord::of).collect(),
+            closures: s.closures.as_ref().map(super::closure_records::ClosureConfigRecord::of),
         }
     }
 
@@ -413,6 +416,7 @@ impl MapRecord {
             channels,
             encoders,
             lidar_encoders,
+            closures: self.closures.as_ref().map(super::closure_records::ClosureConfigRecord::config),
             vision: local_schema(self.vision.clone()),
             lidar: local_schema(self.lidar.clone()),
             defaults: model::RerankParams {

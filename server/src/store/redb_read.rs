@@ -35,6 +35,23 @@ pub(super) fn batches_of(tx: &ReadTransaction, map: &str) -> Result<Vec<BatchKey
     Ok(out)
 }
 
+/// Every closure of `map` as of `tx`, in id order (none in files of older versions).
+pub(super) fn closures_of(tx: &ReadTransaction, map: &str) -> Result<Vec<crate::model::Closure>> {
+    let table = match tx.open_table(Names::of(map).closures()) {
+        Ok(t) => t,
+        Err(redb::TableError::TableDoesNotExist(_)) => return Ok(Vec::new()),
+        Err(e) => return Err(be(e)),
+    };
+    let mut out = Vec::new();
+    for kv in table.iter().map_err(be)? {
+        let (k, v) = kv.map_err(be)?;
+        let what = format_args!("closure {}", k.value());
+        let rec: crate::store::closure_records::ClosureRecord = decode(map, what, v.value())?;
+        out.push(rec.closure().map_err(|r| corrupt(map, format_args!("closure {}", k.value()), r))?);
+    }
+    Ok(out)
+}
+
 pub(super) fn read_place(tx: &ReadTransaction, map: &str, id: u64, with_local: bool) -> Result<Option<Place>> {
     let n = Names::of(map);
     let places = tx.open_table(n.places()).map_err(be)?;
@@ -107,5 +124,8 @@ impl MapView for RedbView {
     }
     fn batches(&self) -> Result<Vec<BatchKey>> {
         batches_of(&self.tx, &self.map.name)
+    }
+    fn closures(&self) -> Result<Vec<crate::model::Closure>> {
+        closures_of(&self.tx, &self.map.name)
     }
 }

@@ -14,6 +14,7 @@
 //! `stage` commits without fsync (`Durability::None`); `sync` makes everything staged
 //! before it durable with one fsync'd commit, shared by every writer waiting on it.
 
+use super::closure_records::ClosureRecord;
 use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
 use super::{BatchKey, Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
@@ -118,6 +119,7 @@ impl RedbStore {
         tx.delete_table(n.events()).map_err(be)?;
         tx.delete_table(n.robots()).map_err(be)?;
         tx.delete_table(n.batches()).map_err(be)?;
+        tx.delete_table(n.closures()).map_err(be)?;
         tx.open_table(HEADERS).map_err(be)?.remove(map).map_err(be)?;
         tx.open_table(CATALOG).map_err(be)?.remove(map).map_err(be)?;
         Ok(())
@@ -272,6 +274,14 @@ impl Store for RedbStore {
                     table.insert(b.key.as_str(), rec.as_slice()).map_err(be)?;
                 }
             }
+            if !c.closures.is_empty() {
+                let mut table = tx.open_table(n.closures()).map_err(be)?;
+                for cl in c.closures {
+                    let rec = ClosureRecord::of(cl).encode_to_vec();
+                    let old = table.insert(cl.id, rec.as_slice()).map_err(be)?;
+                    delta += rec.len() as i64 + 8 - old.map_or(0, |v| v.value().len() as i64 + 8);
+                }
+            }
             for &id in c.deletes {
                 if let Some(v) = places.remove(id).map_err(be)? {
                     delta -= 8 + v.value().len() as i64;
@@ -319,6 +329,11 @@ impl Store for RedbStore {
             out.push(rec.into_event(seq).map_err(|r| corrupt(map, format_args!("event {seq}"), r))?);
         }
         Ok(out)
+    }
+
+    fn closures(&self, at: MapRef<'_>) -> Result<Vec<crate::model::Closure>> {
+        let tx = self.read()?;
+        read::closures_of(&tx, at.name)
     }
 
     fn batch(&self, at: MapRef<'_>, key: &str) -> Result<Option<BatchKey>> {

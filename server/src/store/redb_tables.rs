@@ -22,6 +22,7 @@ pub(super) struct Names {
     events: String,
     robots: String,
     batches: String,
+    closures: String,
 }
 
 impl Names {
@@ -32,6 +33,7 @@ impl Names {
             events: format!("events/{map}"),
             robots: format!("robots/{map}"),
             batches: format!("batches/{map}"),
+            closures: format!("closures/{map}"),
         }
     }
     pub(super) fn places(&self) -> Places<'_> {
@@ -49,5 +51,9 @@ impl Names {
     /// Idempotency key → [`BatchKey::encode`]; missing in data directories of older versions.
     pub(super) fn batches(&self) -> Robots<'_> {
         TableDefinition::new(&self.batches)
+    }
+    /// Closure id → `ClosureRecord`; missing in data directories of older versions.
+    pub(super) fn closures(&self) -> Places<'_> {
+        TableDefinition::new(&self.closures)
     }
 }

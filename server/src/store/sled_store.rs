@@ -20,6 +20,8 @@ const EVENT: u8 = b'e';
 const ROBOT: u8 = b'r';
 /// `b` + idempotency key → [`BatchKey::encode`].
 const BATCH: u8 = b'b';
+/// `c` + closure id → `ClosureRecord`.
+const CLOSURE: u8 = b'c';
 
 pub struct SledStore {
     db: sled::Db,
@@ -123,6 +125,17 @@ impl SledStore {
         for kv in tree.scan_prefix([BATCH]) {
             let (k, v) = kv.map_err(backend)?;
             out.push(BatchKey::decode(map, &String::from_utf8_lossy(&k[1..]), &v)?);
+        }
+        Ok(out)
+    }
+
+    pub(super) fn closures_of(&self, map: &str) -> Result<Vec<crate::model::Closure>> {
+        let Some(tree) = self.tree_if_exists(map)? else { return Ok(Vec::new()) };
+        let mut out = Vec::new();
+        for kv in tree.scan_prefix([CLOSURE]) {
+            let (k, v) = kv.map_err(backend)?;
+            let rec = decode::<super::closure_records::ClosureRecord>(map, &k, &v)?;
+            out.push(rec.closure().map_err(|r| corrupt(map, &k, r))?);
         }
         Ok(out)
     }
@@ -264,6 +277,10 @@ impl Store for SledStore {
         for b in c.batches {
             put(&mut batch, &batch_key(&b.key), b.encode());
         }
+        for cl in c.closures {
+            // A closure written again is counted again: sizes are an estimate here.
+            put(&mut batch, &key(CLOSURE, cl.id), super::closure_records::ClosureRecord::of(cl).encode_to_vec());
+        }
         for id in c.deletes {
             for k in [key(PLACE, *id), key(LOCAL, *id)] {
                 if counted {
@@ -301,6 +318,10 @@ impl Store for SledStore {
             out.push(rec.into_event(seq).map_err(|r| corrupt(map, &k, r))?);
         }
         Ok(out)
+    }
+
+    fn closures(&self, at: MapRef<'_>) -> Result<Vec<crate::model::Closure>> {
+        self.closures_of(at.name)
     }
 
     fn batch(&self, at: MapRef<'_>, key: &str) -> Result<Option<BatchKey>> {

@@ -13,6 +13,7 @@ fn reads_through_a_deleted_map_name_create_no_tree() {
     let dir = tempfile::tempdir().unwrap();
     let store = SledStore::open(dir.path(), 1 << 20).unwrap();
     let schema = MapSchema {
+        closures: None,
         encoders: Vec::new(),
         channels: vec![Channel::new("g", 2, Metric::L2)],
         vision: Default::default(),

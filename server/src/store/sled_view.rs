@@ -19,6 +19,9 @@ impl MapView for SledView<'_> {
     fn batches(&self) -> Result<Vec<BatchKey>> {
         self.store.batches_of(&self.map.name)
     }
+    fn closures(&self) -> Result<Vec<crate::model::Closure>> {
+        self.store.closures_of(&self.map.name)
+    }
     fn robots(&self) -> Result<Vec<StoredRobot>> {
         self.store.robots(self.map.at())
     }

@@ -100,6 +100,7 @@ impl Fixture for Mem {
 
 fn schema() -> MapSchema {
     MapSchema {
+        closures: None,
         encoders: Vec::new(),
         channels: vec![Channel::new("g", 2, Metric::L2)],
         vision: LocalSchema { descriptor_dim: 128, keypoint_dim: 2, ..Default::default() },
@@ -147,7 +148,7 @@ fn meta(p: &Place) -> Place {
 }
 
 fn ev(seq: u64, kind: EventKind, id: u64, time_ns: i64) -> Event {
-    Event { seq, kind, place_id: id, robot_id: format!("r{}", id % 3), time_ns }
+    Event { seq, kind, place_id: id, robot_id: format!("r{}", id % 3), time_ns, closure: None }
 }
 
 fn add(s: &dyn Store, map: &str, places: &[Place], first_seq: u64, time_ns: i64) -> u64 {
@@ -155,8 +156,11 @@ fn add(s: &dyn Store, map: &str, places: &[Place], first_seq: u64, time_ns: i64)
         places.iter().enumerate().map(|(i, p)| ev(first_seq + i as u64, EventKind::Added, p.id, time_ns)).collect();
     let last = first_seq + places.len() as u64 - 1;
     let next_id = places.iter().map(|p| p.id + 1).max().unwrap();
-    s.commit(r(map), &Commit { adds: places, deletes: &[], events: &events, next_id, last_seq: last, batches: &[] })
-        .unwrap();
+    s.commit(
+        r(map),
+        &Commit { adds: places, deletes: &[], events: &events, next_id, last_seq: last, batches: &[], closures: &[] },
+    )
+    .unwrap();
     last
 }
 
@@ -194,8 +198,15 @@ pub fn staged_batches_share_one_sync(f: &dyn Fixture) {
         s.create_map(&stored("m")).unwrap();
         for id in 1..=5u64 {
             let e = [ev(id, EventKind::Added, id, 1)];
-            let c =
-                Commit { adds: &[place(id, 2)], deletes: &[], events: &e, next_id: id + 1, last_seq: id, batches: &[] };
+            let c = Commit {
+                adds: &[place(id, 2)],
+                deletes: &[],
+                events: &e,
+                next_id: id + 1,
+                last_seq: id,
+                batches: &[],
+                closures: &[],
+            };
             s.stage(r("m"), &c).unwrap();
             assert!(s.get_place(r("m"), id, true).unwrap().is_some(), "a staged batch is readable at once");
         }
@@ -216,7 +227,15 @@ pub fn deletes_remove_places_and_features(f: &dyn Fixture) {
     let e = [ev(4, EventKind::Deleted, 2, 1), ev(5, EventKind::Deleted, 99, 1)];
     s.commit(
         r("m"),
-        &Commit { adds: &[place(4, 3)], deletes: &[2, 99], events: &e, next_id: 5, last_seq: 5, batches: &[] },
+        &Commit {
+            adds: &[place(4, 3)],
+            deletes: &[2, 99],
+            events: &e,
+            next_id: 5,
+            last_seq: 5,
+            batches: &[],
+            closures: &[],
+        },
     )
     .unwrap();
     drop(s);
@@ -228,8 +247,19 @@ pub fn deletes_remove_places_and_features(f: &dyn Fixture) {
     assert_eq!(ids, vec![(1, 1), (3, 3), (4, 4)], "the key's id is the place's");
     // A place added again under a deleted id carries only its new features.
     let e = [ev(6, EventKind::Added, 2, 1)];
-    s.commit(r("m"), &Commit { adds: &[place(2, 1)], deletes: &[], events: &e, next_id: 5, last_seq: 6, batches: &[] })
-        .unwrap();
+    s.commit(
+        r("m"),
+        &Commit {
+            adds: &[place(2, 1)],
+            deletes: &[],
+            events: &e,
+            next_id: 5,
+            last_seq: 6,
+            batches: &[],
+            closures: &[],
+        },
+    )
+    .unwrap();
     assert_eq!(s.get_place(r("m"), 2, true).unwrap().unwrap(), place(2, 1));
 }
 
@@ -238,7 +268,11 @@ pub fn events_in_seq_order_with_limits(f: &dyn Fixture) {
     s.create_map(&stored("m")).unwrap();
     add(&*s, "m", &[place(1, 1), place(2, 1), place(3, 1)], 1, 77);
     let e = [ev(4, EventKind::Deleted, 1, 78)];
-    s.commit(r("m"), &Commit { adds: &[], deletes: &[1], events: &e, next_id: 4, last_seq: 4, batches: &[] }).unwrap();
+    s.commit(
+        r("m"),
+        &Commit { adds: &[], deletes: &[1], events: &e, next_id: 4, last_seq: 4, batches: &[], closures: &[] },
+    )
+    .unwrap();
     let all = s.events(r("m"), 0, 100).unwrap();
     assert_eq!(all.iter().map(|e| e.seq).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
     assert_eq!(all[3], ev(4, EventKind::Deleted, 1, 78), "kind, place, robot and time round-trip");
@@ -312,7 +346,11 @@ pub fn byte_count_follows_adds_and_deletes(f: &dyn Fixture) {
     let two = s.bytes_on_disk(r("m")).unwrap();
     assert!(two >= empty + 2 * 4 * 128 * 100, "at least the descriptors: {empty} -> {two}");
     let e = [ev(3, EventKind::Deleted, 1, 1)];
-    s.commit(r("m"), &Commit { adds: &[], deletes: &[1], events: &e, next_id: 3, last_seq: 3, batches: &[] }).unwrap();
+    s.commit(
+        r("m"),
+        &Commit { adds: &[], deletes: &[1], events: &e, next_id: 3, last_seq: 3, batches: &[], closures: &[] },
+    )
+    .unwrap();
     let one = s.bytes_on_disk(r("m")).unwrap();
     assert!(one < two - 4 * 128 * 90, "a delete gives its bytes back: {two} -> {one}");
     drop(s);
@@ -347,7 +385,15 @@ pub fn views_read_one_moment(f: &dyn Fixture) {
         let e = [ev(3, EventKind::Deleted, 1, 1), ev(4, EventKind::Added, 3, 1)];
         s.commit(
             r("m"),
-            &Commit { adds: &[place(3, 1)], deletes: &[1], events: &e, next_id: 4, last_seq: 4, batches: &[] },
+            &Commit {
+                adds: &[place(3, 1)],
+                deletes: &[1],
+                events: &e,
+                next_id: 4,
+                last_seq: 4,
+                batches: &[],
+                closures: &[],
+            },
         )
         .unwrap();
     }
@@ -381,6 +427,7 @@ pub fn durable_writes_and_syncs_from_many_threads_finish(f: &dyn Fixture) {
                         next_id: id + 1,
                         last_seq: id,
                         batches: &[],
+                        closures: &[],
                     };
                     s.stage(r("m"), &c).unwrap();
                     s.sync().unwrap();
@@ -424,6 +471,7 @@ pub fn batch_keys_are_stored_with_the_batch_and_trimmed(f: &dyn Fixture) {
                 next_id: id + 1,
                 last_seq: seq,
                 batches: std::slice::from_ref(&b),
+                closures: &[],
             };
             s.stage(r("m"), &c).unwrap();
             assert_eq!(s.batch(r("m"), k).unwrap(), Some(b), "a staged key is found at once");

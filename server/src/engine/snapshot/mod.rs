@@ -193,6 +193,7 @@ impl Engine {
                 next_id: stored.next_id,
                 last_seq: stored.last_seq,
                 batches: &[],
+                closures: &[],
             };
             self.store.commit(stored.at(), &c)?;
             let mut st = live.write();
@@ -261,6 +262,7 @@ impl Engine {
             next_id: stored.next_id,
             last_seq: stored.last_seq,
             batches: &keys,
+            closures: &[],
         };
         Ok(self.store.commit(stored.at(), &c)?)
     }

@@ -243,6 +243,9 @@ impl Store for PostgresStore {
         let ev_times: Vec<i64> = c.events.iter().map(|e| e.time_ns).collect();
         let ev_recs: Vec<Vec<u8>> = c.events.iter().map(|e| EventRecord::new(e).encode_to_vec()).collect();
         let deletes: Vec<i64> = c.deletes.iter().map(|&id| sql_u64(id)).collect();
+        let cl_ids: Vec<i64> = c.closures.iter().map(|cl| sql_u64(cl.id)).collect();
+        let cl_recs: Vec<Vec<u8>> =
+            c.closures.iter().map(|cl| super::closure_records::ClosureRecord::of(cl).encode_to_vec()).collect();
         let delta: i64 = recs.iter().map(|r| row_bytes(16, r)).sum::<i64>()
             + locals.iter().map(|r| row_bytes(16, r)).sum::<i64>()
             + ev_recs.iter().map(|r| row_bytes(16, r)).sum::<i64>();
@@ -297,6 +300,13 @@ impl Store for PostgresStore {
                 s.execute(
                     "INSERT INTO events (map_uid, seq, time_ns, record) SELECT $1::int8, * FROM unnest($2::int8[], $3::int8[], $4::bytea[])",
                     &[&uid, &ev_seqs, &ev_times, &ev_recs],
+                )?;
+            }
+            if !cl_ids.is_empty() {
+                s.execute(
+                    "INSERT INTO closures (map_uid, id, record) SELECT $1::int8, * FROM unnest($2::int8[], $3::bytea[]) \
+                     ON CONFLICT (map_uid, id) DO UPDATE SET record = excluded.record",
+                    &[&uid, &cl_ids, &cl_recs],
                 )?;
             }
             // Under the map row's lock, like the seq check: a key another node stored
@@ -362,6 +372,10 @@ impl Store for PostgresStore {
             )?;
             Ok(Ok(keep as u64))
         })
+    }
+
+    fn closures(&self, at: MapRef<'_>) -> Result<Vec<crate::model::Closure>> {
+        self.pool.run_r(Mode::Read, |s| reads::read_closures(s, at))
     }
 
     fn batch(&self, at: MapRef<'_>, key: &str) -> Result<Option<BatchKey>> {

@@ -95,6 +95,19 @@ pub(super) fn read_place(
     Ok(row.map(|r| place_of(at.name, &r)).transpose())
 }
 
+/// Every closure of the map, in id order.
+pub(super) fn read_closures(s: &mut Session<'_>, at: MapRef<'_>) -> PgResult<Result<Vec<crate::model::Closure>>> {
+    let rows = s.query("SELECT c.id, c.record FROM closures c WHERE c.map_uid = $1 ORDER BY c.id", &[&uid(at)])?;
+    Ok(rows
+        .iter()
+        .map(|r| {
+            let key = format!("closure {}", r.get::<_, i64>(0));
+            let rec: crate::store::closure_records::ClosureRecord = decode(at.name, &key, r.get::<_, &[u8]>(1))?;
+            rec.closure().map_err(|e| corrupt(at.name, &key, e))
+        })
+        .collect())
+}
+
 pub(super) fn read_robots(s: &mut Session<'_>, at: MapRef<'_>) -> PgResult<Result<Vec<StoredRobot>>> {
     Ok(s.query(ROBOTS, &[&uid(at)])?.iter().map(|r| robot_of(at.name, r)).collect())
 }
@@ -169,6 +182,9 @@ impl MapView for PostgresView<'_> {
     }
     fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
         self.with(|s| read_place(s, self.map.at(), id, with_local))
+    }
+    fn closures(&self) -> Result<Vec<crate::model::Closure>> {
+        self.with(|s| read_closures(s, self.map.at()))
     }
     fn batches(&self) -> Result<Vec<BatchKey>> {
         let name = &self.map.name;

@@ -61,6 +61,15 @@ CREATE TABLE batches (
     r#"
 ALTER TABLE maps ADD COLUMN robots_gen BIGINT NOT NULL DEFAULT 0;
 "#,
+    // Loop closures, each as of its latest change (its history is in the event log).
+    r#"
+CREATE TABLE closures (
+    map_uid BIGINT NOT NULL REFERENCES maps (uid) ON DELETE CASCADE,
+    id BIGINT NOT NULL,
+    record BYTEA NOT NULL,
+    PRIMARY KEY (map_uid, id)
+);
+"#,
 ];
 
 /// Applies the migrations this database lacks; refuses a schema newer than this build.

@@ -1,0 +1,516 @@
+//! Loop closures in the engine: each map's closures with their states (`ClosureBook`,
+//! behind `LiveMap::closures`), the write path that adds closures and re-decides every
+//! state under the map's writer lock, and the reads (lists, alignments).
+//!
+//! **Who decides:** the node that writes. It holds the writer lock, so on a shared store
+//! its stage meets `Conflict` unless it has applied the whole log (then it catches up
+//! and decides again); the states it decides are stored with the closures and carried
+//! by their log entries, and every other node applies them as they are. The graph a
+//! node decides with is rebuilt from the stored closures in id order whenever it did
+//! not decide the latest change itself, and the graph is a function of that order, so
+//! any node deciding next decides the same.
+
+use super::live::{LiveMap, MapState};
+use super::{now_ns, Engine, Error, Result};
+use crate::model::{Closure, ClosureConfig, ClosureState, EventKind, Invalid, MAX_CLOSURES_PER_CALL};
+use crate::store::{Commit, Event};
+use crate::verify::alignment::{self, AlignState, Aligned};
+use crate::verify::decide::{self, Decision, State};
+use crate::verify::loops::{Graph, Input, Traj};
+use crate::verify::pcm::{End, Oriented, Uncertain};
+use crate::verify::se3::Iso;
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
+
+/// A map's closures and, when current, the graph and decision they were decided with.
+#[derive(Default)]
+pub(super) struct ClosureBook {
+    pub closures: BTreeMap<u64, Closure>,
+    /// Closure ids by the seq of their latest change.
+    pub by_seq: BTreeMap<u64, u64>,
+    /// `None`: stale (after a restart, a followed change or a failed stage).
+    current: Option<(Graph, Decision, Trajs)>,
+}
+
+/// Trajectories numbered in the order closures first name them (so a rebuild numbers
+/// them as the live graph did).
+#[derive(Default, Clone)]
+pub(super) struct Trajs {
+    ids: HashMap<(Arc<str>, Arc<str>), Traj>,
+    names: Vec<(Arc<str>, Arc<str>)>,
+}
+
+impl Trajs {
+    fn of(&mut self, robot: &Arc<str>, session: &Arc<str>) -> Traj {
+        let key = (robot.clone(), session.clone());
+        if let Some(&t) = self.ids.get(&key) {
+            return t;
+        }
+        let t = self.names.len() as Traj;
+        self.names.push(key.clone());
+        self.ids.insert(key, t);
+        t
+    }
+    fn find(&self, robot: &str, session: &str) -> Option<Traj> {
+        self.ids.get(&(Arc::from(robot), Arc::from(session))).copied()
+    }
+}
+
+impl ClosureBook {
+    pub fn load(closures: Vec<Closure>) -> ClosureBook {
+        let by_seq = closures.iter().map(|c| (c.seq, c.id)).collect();
+        ClosureBook { closures: closures.into_iter().map(|c| (c.id, c)).collect(), by_seq, current: None }
+    }
+
+    /// Takes a closure as another node stored it.
+    pub fn apply(&mut self, c: Closure) {
+        if let Some(old) = self.closures.get(&c.id) {
+            self.by_seq.remove(&old.seq);
+        }
+        self.by_seq.insert(c.seq, c.id);
+        self.closures.insert(c.id, c);
+        self.current = None;
+    }
+
+    fn put(&mut self, c: Closure) {
+        let current = self.current.take();
+        self.apply(c);
+        self.current = current;
+    }
+}
+
+/// How far along its trajectory each place is (metres over its stored poses, by stamp).
+#[derive(Default)]
+struct Tracks(HashMap<(Arc<str>, Arc<str>), HashMap<u64, f64>>);
+
+impl Tracks {
+    fn along(&mut self, st: &MapState, id: u64) -> Option<f64> {
+        let m = st.places.get(&id)?;
+        let key = (m.robot_id.clone(), m.session_id.clone());
+        let track = self.0.entry(key).or_insert_with(|| {
+            let mut ps: Vec<(i64, u64, [f64; 3])> = st
+                .by_robot
+                .get(&m.robot_id)
+                .into_iter()
+                .flatten()
+                .filter_map(|pid| st.places.get(pid).map(|p| (pid, p)))
+                .filter(|(_, p)| p.session_id == m.session_id)
+                .filter_map(|(pid, p)| p.pose.as_ref().map(|pose| (p.stamp_ns, *pid, pose.position())))
+                .collect();
+            ps.sort_by_key(|&(stamp, pid, _)| (stamp, pid));
+            let mut along = 0.0;
+            let mut out = HashMap::with_capacity(ps.len());
+            for (i, (_, pid, pos)) in ps.iter().enumerate() {
+                if i > 0 {
+                    let prev = ps[i - 1].2;
+                    along += (0..3).map(|k| (pos[k] - prev[k]).powi(2)).sum::<f64>().sqrt();
+                }
+                out.insert(*pid, along);
+            }
+            out
+        });
+        track.get(&id).copied()
+    }
+}
+
+fn pose_of(st: &MapState, id: u64) -> Option<Iso> {
+    let p = st.places.get(&id)?.pose.as_ref()?;
+    Some(Iso::from_pose([p.x, p.y, p.z], [p.qw, p.qx, p.qy, p.qz]))
+}
+
+/// The graph's view of a closure, or why it cannot be checked.
+fn input(st: &MapState, cfg: &ClosureConfig, trajs: &mut Trajs, tracks: &mut Tracks, c: &Closure) -> Option<Input> {
+    let (f, t) = (st.places.get(&c.from_place)?, st.places.get(&c.to_place)?);
+    let end = |tracks: &mut Tracks, id: u64, robot: &str| -> Option<End> {
+        Some(End { pose: pose_of(st, id)?, along: tracks.along(st, id)?, drift: cfg.drift(robot) })
+    };
+    let (from, to) = (end(tracks, c.from_place, &f.robot_id)?, end(tracks, c.to_place, &t.robot_id)?);
+    let z = Uncertain { t: Iso::from_matrix(&c.transform)?, cov: cfg.covariance(c) };
+    Some(Input {
+        id: c.id,
+        from_traj: trajs.of(&f.robot_id, &f.session_id),
+        to_traj: trajs.of(&t.robot_id, &t.session_id),
+        from_place: c.from_place,
+        to_place: c.to_place,
+        from_stamp: f.stamp_ns,
+        to_stamp: t.stamp_ns,
+        c: Oriented { from, to, z },
+        temporal: c.source == "localize",
+    })
+}
+
+/// The graph of every live closure, replayed in id order.
+fn rebuild(st: &MapState, cfg: &ClosureConfig, book: &ClosureBook) -> (Graph, Trajs) {
+    let mut graph = Graph::new(cfg.graph());
+    let (mut trajs, mut tracks) = (Trajs::default(), Tracks::default());
+    for c in book.closures.values().filter(|c| !c.gone) {
+        if let Some(i) = input(st, cfg, &mut trajs, &mut tracks, c) {
+            graph.add(i);
+        }
+    }
+    (graph, trajs)
+}
+
+fn state_of(s: State) -> ClosureState {
+    match s {
+        State::Pending => ClosureState::Pending,
+        State::Accepted => ClosureState::Accepted,
+        State::Rejected => ClosureState::Rejected,
+    }
+}
+
+/// A closure's new state and reason: what the decision says, except that one accepted
+/// before and not now is REVOKED (until it is accepted again).
+fn next_state(old: &Closure, d: &Decision) -> (ClosureState, String) {
+    let Some((s, why)) = d.states.get(&old.id) else {
+        return (old.state, old.reason.clone());
+    };
+    let s = state_of(*s);
+    let was = matches!(old.state, ClosureState::Accepted | ClosureState::Revoked);
+    if was && s != ClosureState::Accepted && old.state != ClosureState::Pending {
+        let why = if old.state == ClosureState::Revoked { old.reason.clone() } else { format!("revoked: {why}") };
+        return (ClosureState::Revoked, why);
+    }
+    (s, why.clone())
+}
+
+/// What a write of closures hands the store and the callers.
+pub(super) struct Staged {
+    pub closures: Vec<Closure>,
+    pub events: Vec<Event>,
+}
+
+impl Engine {
+    /// Adds closures and returns them with their states. `owner`: a robot's token, which
+    /// may add closures only from its own places.
+    pub fn add_closures(&self, map: &str, closures: Vec<Closure>, owner: Option<&str>) -> Result<Vec<Closure>> {
+        if closures.len() > MAX_CLOSURES_PER_CALL {
+            return Err(Invalid::new(
+                "closures",
+                format!("at most {MAX_CLOSURES_PER_CALL} per call (got {})", closures.len()),
+            )
+            .into());
+        }
+        for (i, c) in closures.iter().enumerate() {
+            c.validate(&format!("closures[{i}]"))?;
+        }
+        let live = self.map(map)?;
+        self.retrying(&live, || self.add_closures_once(&live, &closures, owner))
+    }
+
+    fn add_closures_once(&self, live: &Arc<LiveMap>, new: &[Closure], owner: Option<&str>) -> Result<Vec<Closure>> {
+        let writer = live.lock_writer();
+        let cfg = live.schema.closure_config();
+        let mut book = live.closures();
+        let st = live.read();
+        if st.deleted {
+            return Err(Error::NotFound(format!("map {:?} does not exist", live.name)));
+        }
+        for (i, c) in new.iter().enumerate() {
+            for (field, id) in [("from_place", c.from_place), ("to_place", c.to_place)] {
+                let Some(m) = st.places.get(&id) else {
+                    return Err(Error::NotFound(format!(
+                        "closures[{i}].{field}: place {id} is not in map {:?}",
+                        live.name
+                    )));
+                };
+                if m.pose.is_none() {
+                    return Err(Invalid::new(
+                        format!("closures[{i}].{field}"),
+                        format!("place {id} has no pose; a closure needs both places' poses"),
+                    )
+                    .into());
+                }
+                if field == "from_place" && owner.is_some_and(|o| *m.robot_id != *o) {
+                    return Err(Error::PermissionDenied(format!(
+                        "closures[{i}].from_place: place {id} belongs to robot {:?}; a robot adds closures from its own places only",
+                        m.robot_id
+                    )));
+                }
+            }
+        }
+        let (mut graph, _, mut trajs) = match book.current.take() {
+            Some(c) => c,
+            None => {
+                let (g, t) = rebuild(&st, &cfg, &book);
+                (g, Decision::default(), t)
+            }
+        };
+        let mut seq = st.last_seq;
+        let time_ns = now_ns();
+        let mut tracks = Tracks::default();
+        let mut added = Vec::with_capacity(new.len());
+        for c in new {
+            seq += 1;
+            let c =
+                Closure { id: seq, seq, state: ClosureState::Pending, reason: String::new(), gone: false, ..c.clone() };
+            if let Some(i) = input(&st, &cfg, &mut trajs, &mut tracks, &c) {
+                graph.add(i);
+            }
+            added.push(c);
+        }
+        graph.refresh();
+        let decision = decide::decide(&graph);
+        let mut changed: Vec<Closure> = Vec::new();
+        for c in book.closures.values().filter(|c| !c.gone) {
+            let (s, why) = next_state(c, &decision);
+            if s != c.state || why != c.reason {
+                seq += 1;
+                changed.push(Closure { state: s, reason: why, seq, ..c.clone() });
+            }
+        }
+        for c in added.iter_mut() {
+            let (s, why) = next_state(c, &decision);
+            (c.state, c.reason) = (s, why);
+        }
+        let robot_of = |id: u64| st.places.get(&id).map_or(String::new(), |m| m.robot_id.to_string());
+        let all: Vec<Closure> = added.iter().chain(&changed).cloned().collect();
+        let events = closure_events(&all, &robot_of, time_ns);
+        let next_id = st.next_id;
+        drop(st);
+        let commit =
+            Commit { adds: &[], deletes: &[], events: &events, next_id, last_seq: seq, batches: &[], closures: &all };
+        self.store.stage(live.at(), &commit).map_err(|e| self.stage_failed(e))?;
+        for c in &all {
+            book.put(c.clone());
+        }
+        book.current = Some((graph, decision, trajs));
+        drop(book);
+        live.write().last_seq = seq;
+        drop(writer);
+        self.finish_write(live, seq, events)?;
+        Ok(added)
+    }
+
+    /// Durable, visible, published: the tail every closure write shares with deletes.
+    fn finish_write(&self, live: &Arc<LiveMap>, seq: u64, events: Vec<Event>) -> Result<()> {
+        self.store.sync().map_err(Error::outcome_unknown)?;
+        {
+            let mut st = live.write();
+            let upto = seq.max(st.applied_seq);
+            st.raise_durable(upto);
+        }
+        live.note_applied();
+        events.into_iter().for_each(|e| drop(live.events.send(e)));
+        self.trim_if_over(live);
+        Ok(())
+    }
+
+    /// The closures that deleting `ids` revokes, and every state that changes with them,
+    /// as events after `seq` (called under the writer lock, before the delete is staged).
+    pub(super) fn revoke_for(&self, live: &LiveMap, ids: &[u64], seq: &mut u64, time_ns: i64) -> Staged {
+        let mut book = live.closures();
+        let gone: std::collections::HashSet<u64> = ids.iter().copied().collect();
+        let hit: Vec<u64> = book
+            .closures
+            .values()
+            .filter(|c| !c.gone && (gone.contains(&c.from_place) || gone.contains(&c.to_place)))
+            .map(|c| c.id)
+            .collect();
+        if hit.is_empty() {
+            return Staged { closures: Vec::new(), events: Vec::new() };
+        }
+        let cfg = live.schema.closure_config();
+        let st = live.read();
+        let robot_of = |id: u64| st.places.get(&id).map_or(String::new(), |m| m.robot_id.to_string());
+        let mut out = Vec::new();
+        for id in &hit {
+            *seq += 1;
+            let c = &book.closures[id];
+            out.push(Closure {
+                state: ClosureState::Revoked,
+                reason: "revoked: one of its places was deleted".into(),
+                gone: true,
+                seq: *seq,
+                ..c.clone()
+            });
+        }
+        // The others, decided again without them (from a graph rebuilt on what remains).
+        let mut rest = ClosureBook::load(book.closures.values().cloned().collect());
+        out.iter().for_each(|c| rest.apply(c.clone()));
+        let (mut graph, _) = rebuild(&st, &cfg, &rest);
+        graph.refresh();
+        let decision = decide::decide(&graph);
+        for c in rest.closures.values().filter(|c| !c.gone) {
+            let (s, why) = next_state(c, &decision);
+            if s != c.state || why != c.reason {
+                *seq += 1;
+                out.push(Closure { state: s, reason: why, seq: *seq, ..c.clone() });
+            }
+        }
+        let events = closure_events(&out, &robot_of, time_ns);
+        drop(st);
+        // Stale: the places go only once the delete is staged; the next write rebuilds.
+        book.current = None;
+        Staged { closures: out, events }
+    }
+
+    /// Applies what [`Engine::revoke_for`] staged.
+    pub(super) fn revoked(&self, live: &LiveMap, staged: &Staged) {
+        let mut book = live.closures();
+        staged.closures.iter().for_each(|c| book.apply(c.clone()));
+    }
+
+    /// One page of closures by seq, filtered.
+    pub fn list_closures(
+        &self,
+        map: &str,
+        robot: &str,
+        state: Option<ClosureState>,
+        after_seq: u64,
+        limit: usize,
+    ) -> Result<Vec<Closure>> {
+        let live = self.map(map)?;
+        let limit = if limit == 0 { 1000 } else { limit.min(1000) };
+        let book = live.closures();
+        let st = live.read();
+        let robot_ok = |c: &Closure| {
+            robot.is_empty()
+                || [c.from_place, c.to_place].iter().any(|p| st.places.get(p).is_some_and(|m| &*m.robot_id == robot))
+        };
+        Ok(book
+            .by_seq
+            .range(after_seq.saturating_add(1)..)
+            .map(|(_, id)| &book.closures[id])
+            .filter(|c| state.is_none_or(|s| c.state == s) && robot_ok(c))
+            .take(limit)
+            .cloned()
+            .collect())
+    }
+
+    /// A trajectory's alignment to the map frame.
+    pub fn alignment(&self, map: &str, robot: &str, session: &str, near_place: u64) -> Result<crate::model::Alignment> {
+        let live = self.map(map)?;
+        let cfg = live.schema.closure_config();
+        let mut book = live.closures();
+        let st = live.read();
+        let session = match session {
+            "" => first_session(&st, robot)
+                .ok_or_else(|| Error::NotFound(format!("robot {robot:?} has no places in map {map:?}")))?,
+            s => s.to_string(),
+        };
+        let (anchor_robot, anchor_session) = anchor(&st, &cfg).unwrap_or_default();
+        if book.current.is_none() {
+            let (mut graph, trajs) = rebuild(&st, &cfg, &book);
+            graph.refresh();
+            let decision = decide::decide(&graph);
+            book.current = Some((graph, decision, trajs));
+        }
+        let (graph, decision, trajs) = book.current.as_ref().expect("just built");
+        let near = match near_place {
+            0 => None,
+            id => {
+                let m = st
+                    .places
+                    .get(&id)
+                    .ok_or_else(|| Error::NotFound(format!("near_place: place {id} is not in map {map:?}")))?;
+                if *m.robot_id != *robot || *m.session_id != *session {
+                    return Err(Invalid::new(
+                        "near_place",
+                        format!("place {id} is not on robot {robot:?}'s session {session:?}"),
+                    )
+                    .into());
+                }
+                let mut tracks = Tracks::default();
+                let along = tracks.along(&st, id);
+                match (along, pose_of(&st, id)) {
+                    (Some(along), Some(pose)) => Some(alignment::Near { along, pose }),
+                    _ => return Err(Invalid::new("near_place", format!("place {id} has no pose")).into()),
+                }
+            }
+        };
+        let same = robot == anchor_robot && session == anchor_session;
+        let found = match (same, trajs.find(robot, &session), trajs.find(&anchor_robot, &anchor_session)) {
+            (true, _, _) => Some(Aligned {
+                state: AlignState::Aligned,
+                frames: Uncertain { t: Iso::IDENTITY, cov: [0.0; 36] },
+                closures: Vec::new(),
+            }),
+            (false, Some(t), Some(a)) => Some(alignment::align(graph, decision, t, a, near)),
+            _ => None,
+        };
+        let seq = found
+            .as_ref()
+            .map_or(0, |f| f.closures.iter().filter_map(|id| book.closures.get(id)).map(|c| c.seq).max().unwrap_or(0));
+        Ok(crate::model::Alignment::from_aligned(robot, &session, &anchor_robot, &anchor_session, found, seq))
+    }
+}
+
+impl Engine {
+    /// Whether Localize records closures on this map by default (its schema sets them).
+    pub fn map_records_closures(&self, map: &str) -> bool {
+        self.map(map).is_ok_and(|live| live.schema.closures.is_some())
+    }
+
+    /// Verified hits with a rigid transform become closures from `from_place` (the
+    /// place the query describes); `source` "localize" makes them wait for later keyframes.
+    pub fn record_hits(
+        &self,
+        map: &str,
+        from_place: u64,
+        hits: &[crate::model::Hit],
+        source: &str,
+        owner: Option<&str>,
+    ) -> Result<Vec<Closure>> {
+        let closures: Vec<Closure> = hits
+            .iter()
+            .filter(|h| h.is_match && h.place_id != from_place)
+            .filter_map(|h| {
+                let t = h.rigid_transform?;
+                Some(Closure {
+                    from_place,
+                    to_place: h.place_id,
+                    transform: t.to_vec(),
+                    inliers: h.inliers_lidar,
+                    source: source.into(),
+                    ..Closure::default()
+                })
+            })
+            .collect();
+        if closures.is_empty() {
+            return Ok(Vec::new());
+        }
+        self.add_closures(map, closures, owner)
+    }
+}
+
+fn closure_events(cs: &[Closure], robot_of: &dyn Fn(u64) -> String, time_ns: i64) -> Vec<Event> {
+    cs.iter()
+        .map(|c| Event {
+            seq: c.seq,
+            kind: EventKind::Closure,
+            place_id: c.id,
+            robot_id: robot_of(c.from_place),
+            time_ns,
+            closure: Some(Box::new(c.clone())),
+        })
+        .collect()
+}
+
+/// The robot's session of its earliest place.
+fn first_session(st: &MapState, robot: &str) -> Option<String> {
+    st.by_robot
+        .get(robot)?
+        .iter()
+        .filter_map(|id| st.places.get(id).map(|m| (m.seq, m.session_id.to_string())))
+        .min()
+        .map(|(_, s)| s)
+}
+
+/// The map frame's trajectory: the configured anchor, or that of the map's first place.
+fn anchor(st: &MapState, cfg: &ClosureConfig) -> Option<(String, String)> {
+    if !cfg.anchor_robot_id.is_empty() {
+        let session = match cfg.anchor_session_id.as_str() {
+            "" => first_session(st, &cfg.anchor_robot_id).unwrap_or_default(),
+            s => s.to_string(),
+        };
+        return Some((cfg.anchor_robot_id.clone(), session));
+    }
+    let (_, id) = st.by_seq.first_key_value()?;
+    let m = st.places.get(id)?;
+    Some((m.robot_id.to_string(), m.session_id.to_string()))
+}
+
+#[cfg(test)]
+#[path = "closures_tests.rs"]
+mod tests;
