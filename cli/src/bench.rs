@@ -177,6 +177,7 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
         lidar: Some(pb::LocalSchema { descriptor_dim: a.lidar_dim as u32, ..Default::default() }),
         defaults: None,
         lidar_encoders: Vec::new(),
+        closures: None,
     };
     let mut have = 0usize;
     if a.reuse {

@@ -269,6 +269,7 @@ async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
                         }),
                         defaults: Some(pb::RerankDefaults { threshold, ..Default::default() }),
                         lidar_encoders: Vec::new(),
+                        closures: None,
                     };
                     if let Some(name) = &scan_context {
                         lidar::scan_context(&mut s, name);

@@ -78,6 +78,7 @@ fn schema() -> pb::MapSchema {
         lidar: Some(pb::LocalSchema { descriptor_dim: 32, keypoint_dim: 3, ..Default::default() }),
         defaults: Some(pb::RerankDefaults { threshold: Some(20.0), ..Default::default() }),
         lidar_encoders: Vec::new(),
+        closures: None,
     }
 }
 

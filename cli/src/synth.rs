@@ -229,6 +229,7 @@ pub fn schema() -> pb::MapSchema {
         }),
         defaults: None,
         lidar_encoders: Vec::new(),
+        closures: None,
     }
 }
 

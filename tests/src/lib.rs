@@ -221,6 +221,7 @@ pub fn schema(dim: u32, metric: pb::Metric) -> pb::MapSchema {
         defaults: None,
         encoders: Vec::new(),
         lidar_encoders: Vec::new(),
+        closures: None,
     }
 }
 

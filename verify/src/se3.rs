@@ -261,7 +261,7 @@ pub fn cholesky(s: &Cov) -> Option<Cov> {
                 acc -= l[i * 6 + k] * l[j * 6 + k];
             }
             if i == j {
-                if !(acc > 0.0) {
+                if acc.is_nan() || acc <= 0.0 {
                     return None;
                 }
                 l[i * 7] = acc.sqrt();

@@ -21,7 +21,7 @@ pub const WATCH_BUFFER_BYTES: usize = 8 << 20;
 /// What a stream of the log sends: place changes (`Watch`) or closure changes
 /// (`WatchClosures`), one kind per stream.
 pub(super) enum Out {
-    Place(pb::MapEvent),
+    Place(Box<pb::MapEvent>),
     Closure(pb::ClosureEvent),
 }
 
@@ -36,7 +36,7 @@ pub(super) trait Pick: Sized {
 impl Pick for pb::MapEvent {
     fn pick(o: Out) -> Option<Self> {
         if let Out::Place(e) = o {
-            Some(e)
+            Some(*e)
         } else {
             None
         }
@@ -198,7 +198,7 @@ impl Watcher {
         let msg = pb::MapEvent { seq, kind: kind as i32, place: Some(convert::place_out(place)) };
         let bytes = prost::Message::encoded_len(&msg).clamp(1, WATCH_BUFFER_BYTES) as u32;
         let share = self.budget.clone().acquire_many_owned(bytes).await.map_err(|_| None)?;
-        self.tx.send((Ok(Out::Place(msg)), Some(share))).await.map_err(|_| None)
+        self.tx.send((Ok(Out::Place(Box::new(msg))), Some(share))).await.map_err(|_| None)
     }
 
     /// A closure event on a `WatchClosures` stream (a `Watch` skips them).

@@ -195,6 +195,8 @@ pub(super) fn query() -> impl Strategy<Value = pb::QueryRequest> {
             min_seq: None,
             image: Vec::new(),
             cloud: None,
+            record_closures: None,
+            from_place: 0,
             map: "m".into(),
             channel,
             global_descriptor,
@@ -271,6 +273,7 @@ pub(super) fn schema_request() -> impl Strategy<Value = pb::CreateMapRequest> {
             schema: Some(pb::MapSchema {
                 encoders: Vec::new(),
                 lidar_encoders: Vec::new(),
+                closures: None,
                 channels,
                 vision,
                 lidar,
