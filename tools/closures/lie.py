@@ -1,10 +1,12 @@
 """SE(3) helpers shared by the closure harness, batched over leading axes.
 
-Conventions (the same as the server's, docs/closures.md):
+Conventions:
 - a pose is a 4x4 body -> world (or body -> odometry-frame) matrix;
-- a tangent vector is 6-d with the ROTATION FIRST: xi = (omega, v);
-- a covariance "in frame F" is a left perturbation: T_noisy = Exp(xi) @ T, xi ~ N(0, S), where
-  F is the frame T maps INTO (for a closure F -> T, the to-place's frame);
+- a tangent vector is 6-d with the ROTATION FIRST: xi = (omega, v), as gtsam's Pose3;
+- a closure's covariance (in a case, and as sent to the server: docs/closures.md,
+  verify/src/pcm.rs) is a RIGHT perturbation: T_noisy = T @ Exp(xi), xi ~ N(0, S);
+- inside PCM a covariance is carried as a LEFT perturbation, T_noisy = Exp(xi) @ T (in the
+  frame T maps into): ``transport(T, S_right)`` gives it;
 - Ad(X) moves a left perturbation through X: X @ Exp(xi) = Exp(Ad(X) @ xi) @ X, so
   Ad(X) = [[R, 0], [hat(t) R, R]] in this ordering.
 """
@@ -182,7 +184,7 @@ def trans_err(Ta: np.ndarray, Tb: np.ndarray) -> np.ndarray:
     return np.linalg.norm(Ta[..., :3, 3] - Tb[..., :3, 3], axis=-1)
 
 
-def nees(T_est: np.ndarray, T_true: np.ndarray, S: np.ndarray, frame: str = "left") -> float:
+def nees(T_est: np.ndarray, T_true: np.ndarray, S: np.ndarray, frame: str = "right") -> float:
     """Squared Mahalanobis distance of the estimate's error against its covariance: "left"
     takes xi = Log(T_est T_true^-1) (in the output frame, as closures' covariances are),
     "right" xi = Log(T_true^-1 T_est) (gtsam's Pose3 convention)."""

@@ -91,7 +91,7 @@ def noise_stats(true: np.ndarray, steps: np.ndarray, closures: list) -> dict:
     e_odo = lie.se3_log(lie.inv(g) @ steps)  # right perturbation, as the generator's
     a, b = np.array([c[0] for c in closures]), np.array([c[1] for c in closures])
     z = np.array([c[2] for c in closures])
-    e_cl = lie.se3_log(z @ lie.inv(lie.inv(true[a]) @ true[b]))  # left, in the to-frame
+    e_cl = lie.se3_log(lie.inv(lie.inv(true[a]) @ true[b]) @ z)  # right, as a case's covariances
     return dict(odo_sigma=np.sqrt(np.mean(e_odo**2, 0)), closure_sigma=np.sqrt(np.mean(e_cl**2, 0)),
                 closure_err=e_cl, step_m=float(np.mean(np.linalg.norm(g[:, :3, 3], axis=1))))
 

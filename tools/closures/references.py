@@ -120,14 +120,22 @@ def max_clique(adj: np.ndarray, solver: str = "milp", time_limit: float = 600.0)
     if solver == "milp":
         from scipy import sparse
         from scipy.optimize import Bounds, LinearConstraint, milp
-        iu, ju = np.nonzero(np.triu(~adj, 1))
+        adj = adj | np.eye(n, dtype=bool)
+        best = greedy_clique(adj)
+        keep = kcore(adj, len(best) - 1)  # only these can be in a clique larger than best
+        if len(keep) <= len(best):
+            return sorted(best), True
+        sub = adj[np.ix_(keep, keep)]
+        iu, ju = np.nonzero(np.triu(~sub, 1))
         if not len(iu):
-            return list(range(n)), True
+            return keep.tolist(), True
         m = len(iu)
-        A = sparse.csr_matrix((np.ones(2 * m), (np.r_[np.arange(m), np.arange(m)], np.r_[iu, ju])), shape=(m, n))
-        r = milp(-np.ones(n), constraints=[LinearConstraint(A, -np.inf, 1)], integrality=np.ones(n),
-                 bounds=Bounds(0, 1), options=dict(time_limit=time_limit))
-        return np.flatnonzero(r.x > 0.5).tolist(), r.status == 0
+        A = sparse.csr_matrix((np.ones(2 * m), (np.r_[np.arange(m), np.arange(m)], np.r_[iu, ju])),
+                              shape=(m, len(keep)))
+        r = milp(-np.ones(len(keep)), constraints=[LinearConstraint(A, -np.inf, 1)],
+                 integrality=np.ones(len(keep)), bounds=Bounds(0, 1), options=dict(time_limit=time_limit))
+        got = keep[r.x > 0.5].tolist() if r.x is not None else []
+        return (sorted(got) if len(got) >= len(best) else sorted(best)), r.status == 0
     iu, ju = np.nonzero(np.triu(adj, 1))
     if solver == "igraph":
         import igraph
@@ -142,10 +150,44 @@ def max_clique(adj: np.ndarray, solver: str = "milp", time_limit: float = 600.0)
     return sorted(clique), True
 
 
+def greedy_clique(adj: np.ndarray, starts: int = 8) -> list:
+    """A large clique (a lower bound): grown from each of the highest-degree nodes, adding
+    the candidate with the most neighbours among the remaining candidates (adj has a true
+    diagonal; the counts are updated by what each step removes)."""
+    best = []
+    for v in np.argsort(-adj.sum(1))[:starts]:
+        clique, cand = [int(v)], np.flatnonzero(adj[v])
+        cand = cand[cand != v]
+        cnt = adj[np.ix_(cand, cand)].sum(1)
+        while len(cand):
+            k = int(np.argmax(cnt))
+            u = cand[k]
+            clique.append(int(u))
+            stay = adj[u, cand]
+            stay[k] = False
+            gone = cand[~stay]
+            cand, cnt = cand[stay], cnt[stay] - adj[np.ix_(cand[stay], gone)].sum(1)
+        if len(clique) > len(best):
+            best = clique
+    return best
+
+
+def kcore(adj: np.ndarray, k: int) -> np.ndarray:
+    """Nodes of the k-core (every node keeps >= k neighbours; adj has a true diagonal)."""
+    alive = np.ones(len(adj), dtype=bool)
+    while True:
+        deg = adj[:, alive][alive].sum(1) - 1
+        drop = deg < k
+        if not drop.any():
+            return np.flatnonzero(alive)
+        alive[np.flatnonzero(alive)[drop]] = False
+
+
 def oriented(case, tr: Trajectories, rows: np.ndarray, a: int):
     """Closures in rows as a_i -> b_j (a the lower robot; within a robot, from the later
-    keyframe to the earlier), with their covariances in b's frame."""
-    Z, S = case.cl_T[rows].copy(), case.cl_cov[rows].copy()
+    keyframe to the earlier), with their covariances as left perturbations (in b's frame)."""
+    Z = case.cl_T[rows].copy()
+    S = lie.transport(Z, case.cl_cov[rows])  # right -> left
     f, t = case.cl_from[rows], case.cl_to[rows]
     rf, rt = case.place_robot[f], case.place_robot[t]
     flip = (rf != a) | ((rt == rf) & (tr.pos[f] < tr.pos[t]))
@@ -238,10 +280,9 @@ def build_graph(case, drift, closures: np.ndarray, offsets=None):
     for c in closures:
         # Ours: T maps from-frame -> to-frame = inv(X_to) X_from, gtsam's BetweenFactor(i, j, z)
         # measures inv(X_i) X_j: so (to, from, T). Its error Log(z^-1 inv(X_i) X_j) is a right
-        # perturbation of z (in the from-frame): move our to-frame covariance there.
-        T = case.cl_T[c]
-        S = lie.transport(lie.inv(T), case.cl_cov[c])
-        g.add(gtsam.BetweenFactorPose3(int(case.cl_to[c]), int(case.cl_from[c]), gtsam.Pose3(T), _gauss(S)))
+        # perturbation of z, as our covariance is.
+        g.add(gtsam.BetweenFactorPose3(int(case.cl_to[c]), int(case.cl_from[c]), gtsam.Pose3(case.cl_T[c]),
+                                       _gauss(case.cl_cov[c])))
     return g, init, n_fixed
 
 
@@ -300,9 +341,12 @@ def near_places(case) -> list:
     return out
 
 
-def gnc(case, drift, confidence: float = 0.99, loss: str = "TLS", marginals: bool = True) -> dict:
+def gnc(case, drift, confidence: float = 0.99, loss: str = "TLS", marginals: bool = True,
+        offsets=None) -> dict:
+    """``offsets``: each robot's starting frame (None: the identity, i.e. nothing known;
+    the case's true alignments give GNC's best case)."""
     closures = np.arange(len(case.cl_from))
-    g, init, n_fixed = build_graph(case, drift, closures)
+    g, init, n_fixed = build_graph(case, drift, closures, offsets)
     t0 = time.perf_counter()
     lm = gtsam.LevenbergMarquardtParams()
     params = gtsam.GncLMParams(lm)
@@ -346,15 +390,21 @@ def scores(case, accepted: np.ndarray) -> dict:
                 accepted=n_acc, true_positives=tp, n_true=n_true, n_closures=len(accepted), accepted_by_kind=by_kind)
 
 
-def run_all(case, drift, confidence: float = 0.99, skip_gnc: bool = False, solver: str = "milp") -> dict:
-    """PCM (+ its LM alignment) and GNC on a case with drift model (rot, trans) per sqrt(m)."""
+def run_all(case, drift, confidence: float = 0.99, skip_gnc: bool = False, solver: str = "milp",
+            gnc_loss: str = "TLS", gnc_oracle: bool = False) -> dict:
+    """PCM (+ its LM alignment) and GNC on a case with drift model (rot, trans) per sqrt(m);
+    with ``gnc_oracle`` also GNC started from the true alignments ("gnc_oracle")."""
     out = {}
     p = pcm(case, drift, confidence, solver)
     a = solve_alignments(case, drift, p["accepted"])
     out["pcm"] = dict(scores(case, p["accepted"]), seconds=p["seconds"], clique_seconds=p["clique_seconds"],
                       pairs=p["pairs"], align=a["align"], local=a["local"], accepted_mask=p["accepted"])
     if not skip_gnc:
-        q = gnc(case, drift, confidence)
+        q = gnc(case, drift, confidence, gnc_loss)
         out["gnc"] = dict(scores(case, q["accepted"]), seconds=q["seconds"], align=q["align"], local=q["local"],
                           accepted_mask=q["accepted"])
+    if gnc_oracle and not skip_gnc:
+        q = gnc(case, drift, confidence, gnc_loss, offsets=case.align_true)
+        out["gnc_oracle"] = dict(scores(case, q["accepted"]), seconds=q["seconds"], align=q["align"],
+                                 local=q["local"], accepted_mask=q["accepted"])
     return out

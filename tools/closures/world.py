@@ -8,9 +8,10 @@ s_roll = s_pitch 0.0007 rad and s_t 0.02 m per 2 m step. Each robot's trajectory
 odometry frame: its first keyframe is the identity there.
 
 Closures: a closure from place F to place T carries ``transform`` = inv(W_T) @ W_F (points in
-F's body frame -> T's body frame, from the true world poses W) composed on the left with
-Exp(xi), xi ~ N(0, diag(0.01^2 I3, 0.05^2 I3)) (rotation first, in T's frame), and that 6x6
-as its covariance.
+F's body frame -> T's body frame, from the true world poses W) composed on the right with
+Exp(xi), xi ~ N(0, diag(0.01^2 I3, 0.05^2 I3)) (rotation first: a right perturbation, as the
+server's docs/closures.md and verify/src/pcm.rs define a closure's covariance), and that
+6x6 as its covariance.
 - true: for every keyframe of a robot, the nearest keyframe of each robot (itself included,
   at least 30 keyframes back) within 1.5 m, kept with probability ``detect`` (place
   recognition fires on a share of the revisits only);
@@ -63,7 +64,7 @@ class Case:
     cl_from: np.ndarray  # (M,) place row
     cl_to: np.ndarray  # (M,)
     cl_T: np.ndarray  # (M,4,4) from-frame -> to-frame
-    cl_cov: np.ndarray  # (M,6,6) (rotation, translation) in the to-frame
+    cl_cov: np.ndarray  # (M,6,6) (rotation, translation), right perturbation: T Exp(xi)
     cl_true: np.ndarray  # (M,) bool
     cl_kind: np.ndarray  # (M,) "true" / "random" / "alias" / "dataset"
     align_true: np.ndarray  # (R,4,4) robot frame -> robot 0's frame
@@ -138,7 +139,7 @@ def closure_cov() -> np.ndarray:
 
 def measure(T_true: np.ndarray, rng) -> np.ndarray:
     xi = np.concatenate([rng.normal(0, CLOSURE_ROT, 3), rng.normal(0, CLOSURE_TRANS, 3)])
-    return lie.se3_exp(xi) @ T_true
+    return T_true @ lie.se3_exp(xi)
 
 
 def true_pairs(true: np.ndarray, robot: np.ndarray, index: np.ndarray, radius: float = 1.5,

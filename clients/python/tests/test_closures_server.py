@@ -187,9 +187,10 @@ def test_a_query_records_its_verified_hits_as_closures(client: placedb.Client, m
     client.query(map_name, g, k=3, rerank="ransac", lidar=lidar, robots=["a"], seed=5, from_place=query_place)
     assert client.closures(map_name) == []
 
-    hits = client.query(map_name, g, k=3, rerank="ransac", lidar=lidar, robots=["a"], seed=5,
+    hits = client.query(map_name, g, k=3, rerank="ransac", lidar=lidar, robots=["a"], seed=5, threshold=10.0,
                         record_closures=True, from_place=query_place)  # fmt: skip
     assert hits[0].place_id == target_id and hits[0].rigid_transform is not None
+    assert hits[0].is_match, (hits[0].score, hits[0].inliers_lidar)
     recorded = client.closures(map_name)
     mine = [c for c in recorded if (c.from_place, c.to_place) == (query_place, target_id)]
     assert len(mine) == 1, recorded
