@@ -63,9 +63,10 @@ pub fn decide(graph: &Graph) -> Decision {
     let mut pairs = BTreeMap::new();
     for (&key, g) in &graph.groups {
         let mut hyps = Vec::new();
-        for set in [&g.best, &g.second] {
+        for (k, set) in [&g.best, &g.second].into_iter().enumerate() {
             if set.len() >= cfg.min_group.max(1) && key.0 != key.1 {
-                hyps.push(Hypothesis { members: set.clone(), frames: average(g, set, None) });
+                let frames = g.frames[k].unwrap_or_else(|| average(g, set, None));
+                hyps.push(Hypothesis { members: set.clone(), frames });
             } else if set.len() >= cfg.min_group.max(1) && hyps.is_empty() {
                 // A trajectory with itself has no frames to agree on: its largest set alone.
                 hyps.push(Hypothesis { members: set.clone(), frames: Uncertain { t: Iso::IDENTITY, cov: [0.0; 36] } });
@@ -178,11 +179,13 @@ fn settle(pair: &mut Pair, g: &Group, sup: &[usize], against: &[Vec<Traj>], rati
 
 fn states_of(g: &Group, pair: &Pair, temporal_k: usize, out: &mut BTreeMap<u64, (State, String)>) {
     let chosen = pair.accepted().map(|h| h.members.as_slice()).unwrap_or(&[]);
+    let mut is_chosen = crate::clique::Bits::with_len(g.members.len());
+    chosen.iter().for_each(|&v| is_chosen.set(v));
     for v in g.alive.iter() {
         let m = &g.members[v];
-        let state = if chosen.contains(&v) {
-            let later = later_support(g, chosen, m);
-            if m.input.temporal && later < temporal_k {
+        let state = if is_chosen.has(v) {
+            let later = if m.input.temporal { later_support(g, chosen, m) } else { temporal_k };
+            if later < temporal_k {
                 (
                     State::Pending,
                     format!("waiting for {temporal_k} later keyframes with consistent closures (has {later})"),

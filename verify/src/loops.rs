@@ -58,6 +58,11 @@ pub struct Input {
 pub struct Member {
     pub input: Input,
     pub c: Oriented,
+    /// `c.z` inverted, kept for the pairwise tests.
+    pub z_inv: crate::pcm::Uncertain,
+    /// A closure within one trajectory that its own odometry contradicts (checked with
+    /// the drift model between its two places): never in a consistent set.
+    pub contradicts_odometry: bool,
 }
 
 impl Member {
@@ -92,6 +97,9 @@ pub struct Group {
     /// `second` is recomputed from scratch (never grown), so that it is a function of
     /// `best` and the graph alone; stale until [`Graph::refresh`].
     stale: bool,
+    /// What `best` and `second` say of the pair's frames, as of the last refresh.
+    pub frames: [Option<crate::pcm::Uncertain>; 2],
+    frames_of: [Vec<usize>; 2],
 }
 
 impl Group {
@@ -105,7 +113,8 @@ impl Group {
         let mut strict = Bits::with_len(v + 1);
         let mut loose = Bits::with_len(v + 1);
         for (u, other) in self.members.iter().enumerate() {
-            let d = if self.alive.has(u) { pcm::distance2(&other.c, &m.c, 1.0) } else { f64::INFINITY };
+            let live = self.alive.has(u) && !other.contradicts_odometry && !m.contradicts_odometry;
+            let d = if live { pcm::distance2_with(&other.c, &m.c, &m.z_inv, 1.0) } else { f64::INFINITY };
             self.d2.push(d as f32);
             if d < cfg.threshold * scale {
                 strict.set(u);
@@ -130,11 +139,28 @@ impl Group {
         self.stale = true;
     }
 
+    /// The cached frames of slot `k` if they were computed for exactly `set`.
+    fn best_frames_for(&self, set: &[usize], k: usize) -> Option<crate::pcm::Uncertain> {
+        (self.frames_of[k] == set).then_some(self.frames[k]).flatten()
+    }
+
     fn refresh(&mut self, cfg: &Config) {
         if self.stale {
             let mut rest = self.alive.clone();
             self.best.iter().for_each(|&b| rest.clear(b));
-            self.second = clique::max_clique(&self.strict, &rest, cfg.budget);
+            let second = clique::max_clique(&self.strict, &rest, cfg.budget);
+            // The frames are recomputed only for a set that changed, warm-started.
+            let old = [self.best_frames_for(&self.best, 0), self.best_frames_for(&second, 1)];
+            self.second = second;
+            let sets = [self.best.clone(), self.second.clone()];
+            for (k, set) in sets.iter().enumerate() {
+                self.frames[k] = match old[k] {
+                    Some(f) => Some(f),
+                    None if set.is_empty() => None,
+                    None => Some(crate::decide::average(self, set, None)),
+                };
+            }
+            self.frames_of = sets;
             self.stale = false;
         }
     }
@@ -210,9 +236,11 @@ impl Graph {
     pub fn add(&mut self, input: Input) {
         let key = (input.from_traj.min(input.to_traj), input.from_traj.max(input.to_traj));
         let c = if input.from_traj <= input.to_traj { input.c } else { input.c.flipped() };
+        let own = key.0 == key.1;
+        let contradicts_odometry = own && pcm::self_distance2(&c, LOOSE) >= self.cfg.threshold;
         let g = self.groups.entry(key).or_default();
         self.index.insert(input.id, (key, g.members.len()));
-        g.push(Member { input, c }, &self.cfg, self.scale);
+        g.push(Member { input, c, z_inv: c.z.inverse(), contradicts_odometry }, &self.cfg, self.scale);
         if self.cfg.calibrate {
             self.calibrate();
         }

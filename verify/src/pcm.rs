@@ -119,8 +119,35 @@ impl Oriented {
 }
 
 fn odometry(a: &End, b: &End) -> Uncertain {
+    let (t, (r, tr)) = odometry_iso(a, b);
+    Uncertain { t, cov: se3::diag(r, tr) }
+}
+
+/// The odometry from `a` to `b` and its (rotation, translation) variances: the drift
+/// model's covariance is isotropic per block, which [`iso_moved`] moves cheaply.
+fn odometry_iso(a: &End, b: &End) -> (Iso, (f64, f64)) {
     let drift = Drift { rot: a.drift.rot.max(b.drift.rot), trans: a.drift.trans.max(b.drift.trans) };
-    Uncertain { t: a.pose.between(&b.pose), cov: drift.over(a.along - b.along) }
+    let c = drift.over(a.along - b.along);
+    (a.pose.between(&b.pose), (c[0], c[21]))
+}
+
+/// `Ad(T) diag(r I, t I) Ad(T)ᵀ` in closed form: `[[r I, −r [p]×], [r [p]×, r [p]×[p]×ᵀ + t I]]`
+/// with `p` the translation of `T` (the rotation drops out of an isotropic block).
+fn iso_moved(t: &Iso, r: f64, tr: f64) -> se3::Cov {
+    let p = t.t;
+    let h = se3::hat(&p);
+    let n2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
+    let mut c = [0.0; 36];
+    for i in 0..3 {
+        c[i * 7] = r;
+        for j in 0..3 {
+            c[i * 6 + j + 3] = -r * h[i * 3 + j];
+            c[(i + 3) * 6 + j] = r * h[i * 3 + j];
+            let hh = if i == j { n2 } else { 0.0 } - p[i] * p[j];
+            c[(i + 3) * 6 + j + 3] = r * hh + if i == j { tr } else { 0.0 };
+        }
+    }
+    c
 }
 
 /// The squared Mahalanobis distance of the cycle two closures of one group close:
@@ -129,9 +156,30 @@ fn odometry(a: &End, b: &End) -> Uncertain {
 /// cycle's covariance (the self-calibration's factor; 1 as configured). Infinite when
 /// the covariance is degenerate.
 pub fn distance2(c1: &Oriented, c2: &Oriented, scale: f64) -> f64 {
-    let e = chain(&[odometry(&c1.from, &c2.from), c2.z.inverse(), odometry(&c2.to, &c1.to), c1.z]);
-    let cov = se3::scale(&e.cov, scale);
-    se3::mahalanobis2(&se3::log(&e.t), &cov).unwrap_or(f64::INFINITY)
+    distance2_with(c1, c2, &c2.z.inverse(), scale)
+}
+
+/// [`distance2`] with c2's inverse given (a group keeps each member's): the same
+/// product as [`chain`], written out so that the two odometry factors, isotropic per
+/// block, are moved in closed form.
+pub fn distance2_with(c1: &Oriented, c2: &Oriented, z2_inv: &Uncertain, scale: f64) -> f64 {
+    let (f1, (r1, t1)) = odometry_iso(&c1.from, &c2.from);
+    let (f3, (r3, t3)) = odometry_iso(&c2.to, &c1.to);
+    let s3 = c1.z.t;
+    let s2 = f3.compose(&s3);
+    let s1 = z2_inv.t.compose(&s2);
+    let e = f1.compose(&s1);
+    let mut cov = se3::add(&iso_moved(&s1.inverse(), r1, t1), &se3::sandwich(&s2.inverse().adjoint(), &z2_inv.cov));
+    cov = se3::add(&cov, &iso_moved(&s3.inverse(), r3, t3));
+    cov = se3::add(&cov, &c1.z.cov);
+    se3::mahalanobis2(&se3::log(&e), &se3::scale(&cov, scale)).unwrap_or(f64::INFINITY)
+}
+
+/// A closure between two places of one trajectory against that trajectory's own
+/// odometry between them (squared Mahalanobis distance, as [`distance2`]).
+pub fn self_distance2(c: &Oriented, scale: f64) -> f64 {
+    let e = chain(&[odometry(&c.from, &c.to), c.z]);
+    se3::mahalanobis2(&se3::log(&e.t), &se3::scale(&e.cov, scale)).unwrap_or(f64::INFINITY)
 }
 
 #[cfg(test)]

@@ -104,3 +104,23 @@ fn chain_propagates_a_known_covariance() {
     // The inverse's translation variance picks up the rotation's lever arm: 1e-2 + 1e-4·100 across x.
     assert!((inv.cov[28] - 2e-2).abs() < 1e-9, "{}", inv.cov[28]);
 }
+
+#[test]
+fn the_closed_form_matches_the_general_chain() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+    let drift = Drift::from_sigmas(0.002, 0.02);
+    let e = |rng: &mut rand::rngs::StdRng, along: f64| End { pose: random_pose(rng), along, drift };
+    for _ in 0..50 {
+        let sig = (0.01, 0.05);
+        let z = |rng: &mut rand::rngs::StdRng| Uncertain {
+            t: random_pose(rng),
+            cov: se3::diag(sig.0 * sig.0, sig.1 * sig.1),
+        };
+        let c1 = Oriented { from: e(&mut rng, 10.0), to: e(&mut rng, 300.0), z: z(&mut rng) };
+        let c2 = Oriented { from: e(&mut rng, 90.0), to: e(&mut rng, 120.0), z: z(&mut rng) };
+        let general = chain(&[odometry(&c1.from, &c2.from), c2.z.inverse(), odometry(&c2.to, &c1.to), c1.z]);
+        let d_general = se3::mahalanobis2(&se3::log(&general.t), &general.cov).unwrap();
+        let d = distance2(&c1, &c2, 1.0);
+        assert!((d - d_general).abs() <= 1e-6 * d_general.max(1.0), "{d} vs {d_general}");
+    }
+}
