@@ -95,6 +95,30 @@ impl Iso {
         a
     }
 
+    /// The rotation as a unit quaternion (w, x, y, z), w ≥ 0.
+    pub fn quaternion(&self) -> [f64; 4] {
+        let r = &self.r;
+        let tr = r[0] + r[4] + r[8];
+        let q = if tr > 0.0 {
+            let s = (tr + 1.0).sqrt() * 2.0;
+            [s / 4.0, (r[7] - r[5]) / s, (r[2] - r[6]) / s, (r[3] - r[1]) / s]
+        } else if r[0] > r[4] && r[0] > r[8] {
+            let s = (1.0 + r[0] - r[4] - r[8]).sqrt() * 2.0;
+            [(r[7] - r[5]) / s, s / 4.0, (r[1] + r[3]) / s, (r[2] + r[6]) / s]
+        } else if r[4] > r[8] {
+            let s = (1.0 + r[4] - r[0] - r[8]).sqrt() * 2.0;
+            [(r[2] - r[6]) / s, (r[1] + r[3]) / s, s / 4.0, (r[5] + r[7]) / s]
+        } else {
+            let s = (1.0 + r[8] - r[0] - r[4]).sqrt() * 2.0;
+            [(r[3] - r[1]) / s, (r[2] + r[6]) / s, (r[5] + r[7]) / s, s / 4.0]
+        };
+        if q[0] < 0.0 {
+            [-q[0], -q[1], -q[2], -q[3]]
+        } else {
+            q
+        }
+    }
+
     /// Rotation angle in radians.
     pub fn angle(&self) -> f64 {
         let c = ((self.r[0] + self.r[4] + self.r[8] - 1.0) / 2.0).clamp(-1.0, 1.0);
@@ -320,6 +344,10 @@ mod tests {
         assert!(x.iter().zip(&back).all(|(a, b)| (a - b).abs() < 1e-9), "{back:?}");
         assert!(close(&t.compose(&t.inverse()), &Iso::IDENTITY));
         assert!(close(&Iso::from_matrix(&t.matrix()).unwrap(), &t));
+        for x in [[0.3, -0.2, 1.1, 0.0, 0.0, 0.0], [3.0, 0.1, 0.0, 1.0, 2.0, 3.0], [0.0, -3.1, 0.2, 0.0, 0.0, 0.0]] {
+            let t = exp(&x);
+            assert!(close(&Iso::from_pose(t.t, t.quaternion()), &t), "{x:?}");
+        }
     }
 
     #[test]

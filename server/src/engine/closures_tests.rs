@@ -28,8 +28,7 @@ fn places(w: &World) -> Vec<Place> {
         .enumerate()
         .map(|(i, k)| {
             let m = k.odom.matrix();
-            // Rotation matrix → quaternion (the poses here turn mostly about z).
-            let (w4, x, y, z) = quat(&m);
+            let [w4, x, y, z] = k.odom.quaternion();
             let mut p = Place {
                 id: i as u64 + 1,
                 robot_id: format!("r{}", k.traj),
@@ -42,12 +41,6 @@ fn places(w: &World) -> Vec<Place> {
             p
         })
         .collect()
-}
-
-fn quat(m: &[f64; 16]) -> (f64, f64, f64, f64) {
-    let (r00, r11, r22) = (m[0], m[5], m[10]);
-    let w = (1.0 + r00 + r11 + r22).max(1e-12).sqrt() / 2.0;
-    ((w), (m[9] - m[6]) / (4.0 * w), (m[2] - m[8]) / (4.0 * w), (m[4] - m[1]) / (4.0 * w))
 }
 
 fn closures(w: &World) -> Vec<(Closure, bool)> {

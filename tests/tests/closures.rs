@@ -1,0 +1,202 @@
+//! Loop closures through the real server: a simulated 3-robot world (`loop_sim`) added
+//! as places with poses, its true closures mixed with random outliers sent with
+//! AddClosures over gRPC, the states checked against the world's truth, every change
+//! streamed once and in order by WatchClosures, the same answers over REST, the robot's
+//! alignment against its true frame, and all of it the same after `kill -9` and a
+//! restart; on PostgreSQL, a second node holds the same states and decides the next
+//! closures as the first would have.
+
+use placedb_client::{pb, Client};
+use placedb_server::verify::loop_sim::{world, World};
+use placedb_server::verify::se3::Iso;
+use placedb_tests::Server;
+use tokio_stream::StreamExt;
+
+fn schema() -> pb::MapSchema {
+    pb::MapSchema {
+        channels: vec![placedb_client::channel("g", 2, pb::Metric::L2)],
+        closures: Some(pb::ClosureConfig::default()),
+        ..Default::default()
+    }
+}
+
+fn places(w: &World) -> Vec<pb::Place> {
+    w.keyframes
+        .iter()
+        .enumerate()
+        .map(|(i, k)| {
+            let [qw, qx, qy, qz] = k.odom.quaternion();
+            let [x, y, z] = k.odom.t;
+            pb::Place {
+                id: i as u64 + 1,
+                robot_id: format!("r{}", k.traj),
+                session_id: "s".into(),
+                stamp_ns: 1 + k.stamp,
+                pose: Some(pb::Pose { x, y, z, qw, qx, qy, qz, frame: String::new() }),
+                global_descriptors: [("g".to_string(), pb::Vector { values: vec![i as f32, 0.0] })].into(),
+                ..Default::default()
+            }
+        })
+        .collect()
+}
+
+fn closures(w: &World) -> Vec<(pb::Closure, bool)> {
+    w.closures
+        .iter()
+        .map(|&(i, j, z, truth)| {
+            let c = pb::Closure {
+                from_place: i as u64 + 1,
+                to_place: j as u64 + 1,
+                transform: z.matrix().to_vec(),
+                inliers: 40,
+                source: "test".into(),
+                ..Default::default()
+            };
+            (c, truth)
+        })
+        .collect()
+}
+
+async fn all(client: &Client) -> Vec<pb::Closure> {
+    let req = pb::ListClosuresRequest { map: "m".into(), ..Default::default() };
+    client.raw().list_closures(req).await.unwrap().into_inner().closures
+}
+
+async fn alignment(client: &Client, robot: &str) -> pb::Alignment {
+    let req = pb::GetAlignmentRequest { map: "m".into(), robot_id: robot.into(), ..Default::default() };
+    client.raw().get_alignment(req).await.unwrap().into_inner()
+}
+
+fn the_world() -> World {
+    let mut w = world(3, 80, 3);
+    w.true_closures(45, 3);
+    w.outliers(0.3, 4);
+    w
+}
+
+/// Adds the world's closures ten at a time; returns the ids in the world's order.
+async fn add_all(client: &Client, cs: &[(pb::Closure, bool)]) -> Vec<u64> {
+    let mut ids = Vec::new();
+    for chunk in cs.chunks(10) {
+        let req = pb::AddClosuresRequest { map: "m".into(), closures: chunk.iter().map(|(c, _)| c.clone()).collect() };
+        let r = client.raw().add_closures(req).await.unwrap().into_inner();
+        assert_eq!((r.ids.len(), r.states.len()), (chunk.len(), chunk.len()));
+        ids.extend(r.ids);
+    }
+    ids
+}
+
+fn check_states(list: &[pb::Closure], ids: &[u64], cs: &[(pb::Closure, bool)]) {
+    let state: std::collections::HashMap<u64, i32> = list.iter().map(|c| (c.id, c.state)).collect();
+    let accepted = pb::ClosureState::ClosureAccepted as i32;
+    let wrong = ids.iter().zip(cs).filter(|(id, (_, t))| !t && state[id] == accepted).count();
+    let right = ids.iter().zip(cs).filter(|(id, (_, t))| *t && state[id] == accepted).count();
+    let trues = cs.iter().filter(|(_, t)| *t).count();
+    assert_eq!(wrong, 0, "an outlier accepted");
+    assert!(right as f64 >= 0.9 * trues as f64, "{right} of {trues} true closures accepted");
+}
+
+fn rotation_error_deg(w: &World, a: &pb::Alignment) -> f64 {
+    let truth = w.frames[0].between(&w.frames[1]);
+    let got = Iso::from_matrix(&a.transform).expect("a rigid transform");
+    truth.between(&got).angle().to_degrees()
+}
+
+#[tokio::test]
+async fn closures_are_checked_streamed_and_kept_across_kill_9() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start_in(dir.path(), &[]).await;
+    let client = server.client().await;
+    client.create_map("m", schema()).await.unwrap();
+    let w = the_world();
+    client.add_places("m", places(&w)).await.unwrap();
+    let head = client.get_map("m").await.unwrap().last_seq;
+    let watch = pb::WatchClosuresRequest { map: "m".into(), after_seq: head };
+    let mut stream = client.raw().watch_closures(watch).await.unwrap().into_inner();
+
+    let cs = closures(&w);
+    let ids = add_all(&client, &cs).await;
+    let list = all(&client).await;
+    assert_eq!(list.len(), cs.len());
+    check_states(&list, &ids, &cs);
+    assert!(list.windows(2).all(|p| p[0].seq < p[1].seq), "ordered by seq");
+
+    // Every change once, in seq order, ending at each closure's current state.
+    let last = list.iter().map(|c| c.seq).max().unwrap();
+    let (mut seen, mut prev) = (std::collections::HashMap::new(), head);
+    while prev < last {
+        let ev = stream.next().await.expect("the stream stays open").unwrap();
+        assert!(ev.seq > prev, "seq {} after {prev}", ev.seq);
+        prev = ev.seq;
+        let c = ev.closure.unwrap();
+        assert_eq!(c.seq, ev.seq);
+        seen.insert(c.id, c);
+    }
+    for c in &list {
+        assert_eq!(seen.get(&c.id), Some(c), "the stream's last word on closure {} is the list's", c.id);
+    }
+
+    let a = alignment(&client, "r1").await;
+    assert_eq!(a.state, pb::AlignmentState::AlignmentAligned as i32);
+    assert_eq!((a.anchor_robot_id.as_str(), a.covariance.len()), ("r0", 36));
+    assert!(rotation_error_deg(&w, &a) < 3.0, "{}°", rotation_error_deg(&w, &a));
+
+    // REST: the same list and alignment; bad input named.
+    let (code, body) = server.http_json("GET", "/v1/maps/m/closures?state=accepted", None).await;
+    assert_eq!(code, 200, "{body}");
+    let accepted = list.iter().filter(|c| c.state == pb::ClosureState::ClosureAccepted as i32).count();
+    assert_eq!(body["closures"].as_array().unwrap().len(), accepted);
+    let (code, body) = server.http_json("GET", "/v1/maps/m/alignment?robot=r1", None).await;
+    assert_eq!((code, body["state"].as_str()), (200, Some("ALIGNMENT_ALIGNED")), "{body}");
+    let bad = r#"{"closures": [{"from_place": 1, "to_place": 2, "transform": [1, 0, 0]}]}"#;
+    let (code, body) = server.http_json("POST", "/v1/maps/m/closures", Some(bad)).await;
+    assert_eq!(code, 400, "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("closures[0].transform"), "{body}");
+    let (code, _) = server.http_json("GET", "/v1/maps/m/closures?state=maybe", None).await;
+    assert_eq!(code, 400);
+    let gone =
+        r#"{"closures": [{"from_place": 1, "to_place": 99999, "transform": [1,0,0,0, 0,1,0,0, 0,0,1,0, 0,0,0,1]}]}"#;
+    assert_eq!(server.http_json("POST", "/v1/maps/m/closures", Some(gone)).await.0, 404);
+    assert_eq!(all(&client).await, list, "refused calls wrote nothing");
+
+    // kill -9, restart: the same states, the same alignment.
+    server.kill9().await;
+    let server = Server::start_in(dir.path(), &[]).await;
+    let client = server.client().await;
+    assert_eq!(all(&client).await, list);
+    assert_eq!(alignment(&client, "r1").await, a);
+}
+
+#[tokio::test]
+async fn a_second_node_holds_the_same_states_and_decides_as_the_first() {
+    let Some(db) = placedb_tests::pg::Db::new() else { return };
+    let a = Server::start_with(&["--store", &db.url]).await;
+    let b = Server::start_with(&["--store", &db.url]).await;
+    let (ca, cb) = (a.client().await, b.client().await);
+    ca.create_map("m", schema()).await.unwrap();
+    let w = the_world();
+    ca.add_places("m", places(&w)).await.unwrap();
+    let cs = closures(&w);
+    let half = cs.len() / 2;
+    let mut ids = add_all(&ca, &cs[..half]).await;
+    let head = ca.get_map("m").await.unwrap().last_seq;
+    placedb_tests::pg::applied(&cb, "m", head).await;
+    assert_eq!(all(&cb).await, all(&ca).await, "B applied A's decisions");
+    // B decides the rest (rebuilding its graph from the stored closures first).
+    ids.extend(add_all(&cb, &cs[half..]).await);
+    let head = cb.get_map("m").await.unwrap().last_seq;
+    placedb_tests::pg::applied(&ca, "m", head).await;
+    let (la, lb) = (all(&ca).await, all(&cb).await);
+    assert_eq!(la, lb);
+    check_states(&lb, &ids, &cs);
+    // A single node given the same closures in the same order decides the same.
+    let solo = Server::start().await;
+    let cs_client = solo.client().await;
+    cs_client.create_map("m", schema()).await.unwrap();
+    cs_client.add_places("m", places(&w)).await.unwrap();
+    add_all(&cs_client, &cs[..half]).await;
+    add_all(&cs_client, &cs[half..]).await;
+    let states = |l: &[pb::Closure]| l.iter().map(|c| (c.from_place, c.to_place, c.state)).collect::<Vec<_>>();
+    assert_eq!(states(&all(&cs_client).await), states(&lb));
+    assert_eq!(alignment(&ca, "r1").await, alignment(&cb, "r1").await);
+}
