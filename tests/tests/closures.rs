@@ -3,7 +3,7 @@
 //! AddClosures over gRPC, the states checked against the world's truth, every change
 //! streamed once and in order by WatchClosures, the same answers over REST, the robot's
 //! alignment against its true frame, and all of it the same after `kill -9` and a
-//! restart; on PostgreSQL, a second node holds the same states and decides the next
+//! restart and in a snapshot's copy; on PostgreSQL, a second node holds the same states and decides the next
 //! closures as the first would have.
 
 use placedb_client::{pb, Client};
@@ -165,6 +165,15 @@ async fn closures_are_checked_streamed_and_kept_across_kill_9() {
     let client = server.client().await;
     assert_eq!(all(&client).await, list);
     assert_eq!(alignment(&client, "r1").await, a);
+
+    // A snapshot carries the closures: the imported map holds the same states.
+    let mut file = Vec::new();
+    client.export_map_to("m", &mut file, |_| {}).await.unwrap();
+    client.import_map("copy", tokio_stream::iter(vec![file])).await.unwrap();
+    let req = pb::ListClosuresRequest { map: "copy".into(), ..Default::default() };
+    assert_eq!(client.raw().list_closures(req).await.unwrap().into_inner().closures, list);
+    let req = pb::GetAlignmentRequest { map: "copy".into(), robot_id: "r1".into(), ..Default::default() };
+    assert_eq!(client.raw().get_alignment(req).await.unwrap().into_inner().transform, a.transform);
 }
 
 #[tokio::test]

@@ -1,6 +1,7 @@
 // The places drawn by position (x, y), one SVG circle per place (data-id, data-robot),
 // coloured by robot, with each session's path in stamp order, a grid in metres, a
-// legend, and the hits of the last query ringed and numbered.
+// legend, and the hits of the last query ringed and numbered. Then ClosurePlot: each
+// trajectory in the map frame with its loop closures, coloured by state.
 'use strict';
 
 const Plot = (() => {
@@ -175,5 +176,156 @@ const Plot = (() => {
     colorOf,
     esc,
     fmt,
+    fit,
+    gridSvg,
   };
+})();
+
+// Each trajectory (robot, session) of the chosen map drawn top-down in the map frame
+// (its alignment applied to its poses) with its loop closures as lines between their two
+// places: accepted, rejected and pending by colour, revoked only when asked for. A
+// trajectory not aligned is drawn grey in its own frame, and the notes say so. Polylines
+// carry data-robot, data-session, data-alignment; lines data-id, data-state; the SVG
+// data-scale (pixels per metre).
+const ClosurePlot = (() => {
+  const { esc, fmt } = Plot;
+  const HEIGHT = 440;
+  const STATES = ['accepted', 'rejected', 'pending', 'revoked'];
+  /// More closure lines than this and the rest are only counted.
+  const MAX_LINES = 20000;
+  const GREY = '#a3a9b4';
+  let svg, tip, last = null;
+  const $ = (id) => document.getElementById(id);
+
+  /// (x, y) of a place under a row-major 4×4 (none: as stored).
+  function apply(T, p) {
+    if (!T) return { x: p.x, y: p.y };
+    const z = p.z || 0;
+    return { x: T[0] * p.x + T[1] * p.y + T[2] * z + T[3], y: T[4] * p.x + T[5] * p.y + T[6] * z + T[7] };
+  }
+
+  function init(el, tipEl) {
+    svg = el; tip = tipEl;
+    svg.addEventListener('mousemove', (e) => {
+      const text = last && e.target.closest && describe(e.target.closest('[data-id], polyline[data-robot]'));
+      if (!text) { tip.hidden = true; return; }
+      tip.textContent = text;
+      const box = svg.getBoundingClientRect();
+      tip.style.left = `${e.clientX - box.left + 12}px`;
+      tip.style.top = `${e.clientY - box.top + 12}px`;
+      tip.hidden = false;
+    });
+    svg.addEventListener('mouseleave', () => { tip.hidden = true; });
+    window.addEventListener('resize', () => { if (last && !$('closures-card').hidden) render(last); });
+  }
+
+  function describe(el) {
+    if (!el) return '';
+    if (el.dataset.robot !== undefined) {
+      return `${el.dataset.robot} / ${el.dataset.session} · ${el.dataset.points} places · ${el.dataset.alignment}`;
+    }
+    const c = last.closures.get(el.dataset.id);
+    if (!c) return '';
+    return `closure ${c.id} · place ${c.from} → ${c.to} · ${c.state} · ${c.inliers} inliers`
+      + `${c.source ? ' · ' + c.source : ''}${c.reason ? ' · ' + c.reason : ''}`;
+  }
+
+  /// The trajectories in name order, their points in stamp order (map frame where
+  /// aligned), and each place's drawn position by id.
+  function trajectories(places, aligns) {
+    const by = new Map();
+    for (const p of places.values()) {
+      if (p.x === null) continue;
+      const k = p.robot + '\u0000' + p.session;
+      if (!by.has(k)) by.set(k, { robot: p.robot, session: p.session, key: k, list: [] });
+      by.get(k).list.push(p);
+    }
+    const trajs = [...by.values()].sort((a, b) => a.robot.localeCompare(b.robot) || a.session.localeCompare(b.session));
+    const pos = new Map();
+    for (const t of trajs) {
+      t.align = aligns.get(t.key) || { state: 'asking' };
+      t.inMap = t.align.state === 'aligned' && !!t.align.T;
+      t.list.sort((a, b) => a.stamp - b.stamp || a.seqNum - b.seqNum);
+      t.pts = t.list.map((p) => {
+        const q = apply(t.inMap ? t.align.T : null, p);
+        pos.set(p.id, q);
+        return q;
+      });
+    }
+    return { trajs, pos };
+  }
+
+  function alignText(t) {
+    const a = t.align;
+    if (a.state === 'aligned') {
+      return a.anchor === `${t.robot} / ${t.session}` ? 'anchor: the map frame' : `aligned · ${a.closures} closure${a.closures === 1 ? '' : 's'}`;
+    }
+    if (a.state === 'unaligned' || a.state === 'ambiguous') return `${a.state}: own frame`;
+    if (a.state === 'error') return `unknown (${a.error})`;
+    return 'asking…';
+  }
+
+  /// Draws `m` = { places, closures (id → closure), aligns (trajectory → alignment), showRevoked }.
+  function render(m) {
+    last = m;
+    if (!svg) return;
+    const w = Math.max(200, Math.round(svg.clientWidth || 600));
+    svg.setAttribute('viewBox', `0 0 ${w} ${HEIGHT}`);
+    const { trajs, pos } = trajectories(m.places, m.aligns);
+    const v = Plot.fit(trajs.flatMap((t) => t.pts), w, HEIGHT);
+    svg.dataset.scale = String(v.s);
+    const xy = (q) => `${v.px(q.x).toFixed(1)},${v.py(q.y).toFixed(1)}`;
+    svg.querySelector('#closure-grid').innerHTML = Plot.gridSvg(v);
+
+    // Own-frame trajectories underneath, then the aligned ones; a dot where each starts.
+    let paths = '', starts = '', labels = '';
+    for (const t of [...trajs].sort((a, b) => a.inMap - b.inMap)) {
+      const colour = t.inMap ? Plot.colorOf(t.robot) : GREY;
+      paths += `<polyline class="${t.inMap ? 'in-map' : 'own-frame'}" stroke="${colour}" points="${t.pts.map(xy).join(' ')}"`
+        + ` data-robot="${esc(t.robot)}" data-session="${esc(t.session)}" data-alignment="${t.align.state}" data-points="${t.pts.length}"/>`;
+      const [x, y] = xy(t.pts[0]).split(',');
+      starts += `<circle cx="${x}" cy="${y}" r="3.2" fill="${colour}"/>`;
+      if (trajs.length <= 12) labels += `<text x="${+x + 6}" y="${+y - 5}"${t.inMap ? '' : ' class="own-frame"'}>${esc(t.robot)}${t.session ? ' / ' + esc(t.session) : ''}</text>`;
+    }
+    svg.querySelector('#closure-traj').innerHTML = paths + starts;
+
+    const counts = { accepted: 0, rejected: 0, pending: 0, revoked: 0 };
+    const lines = { accepted: '', rejected: '', pending: '', revoked: '' };
+    let ends = '', undrawn = 0, drawn = 0, capped = 0;
+    for (const c of m.closures.values()) {
+      counts[c.state]++;
+      if (c.state === 'revoked' && !m.showRevoked) continue;
+      const a = pos.get(c.from), b = pos.get(c.to);
+      if (!a || !b) { undrawn++; continue; }
+      if (drawn++ >= MAX_LINES) { capped++; continue; }
+      const [x1, y1] = xy(a).split(','), [x2, y2] = xy(b).split(',');
+      lines[c.state] += `<line x1="${x1}" y1="${y1}" x2="${x2}" y2="${y2}" data-id="${esc(c.id)}" data-state="${c.state}"/>`;
+      // Accepted closures join places that coincide in the map frame: their ends show them.
+      if (c.state === 'accepted') ends += `<circle cx="${x1}" cy="${y1}" r="2.4"/><circle cx="${x2}" cy="${y2}" r="2.4"/>`;
+    }
+    svg.querySelector('#closure-lines').innerHTML = ['revoked', 'rejected', 'pending', 'accepted']
+      .map((s) => `<g class="s-${s}">${lines[s]}</g>`).join('') + `<g class="ends">${ends}</g>`;
+    svg.querySelector('#closure-labels').innerHTML = labels;
+
+    $('closure-legend').innerHTML = STATES.map((s) => `<span class="item" data-state="${s}" data-count="${counts[s]}">`
+      + `<span class="line-swatch s-${s}"></span>${s} <b>${counts[s].toLocaleString('en')}</b>`
+      + `${s === 'revoked' && !m.showRevoked && counts[s] ? ' <span class="muted">(hidden)</span>' : ''}</span>`).join('');
+    const rows = trajs.map((t) => `<tr data-robot="${esc(t.robot)}" data-session="${esc(t.session)}" data-alignment="${t.align.state}"${t.inMap ? '' : ' class="own-frame"'}>`
+      + `<td><span class="swatch" style="background:${t.inMap ? Plot.colorOf(t.robot) : GREY}"></span>${esc(t.robot)}${t.session ? ' / ' + esc(t.session) : ''}</td>`
+      + `<td class="num">${t.pts.length}</td><td>${esc(alignText(t))}</td></tr>`).join('');
+    $('closure-trajs').tBodies[0].innerHTML = rows || '<tr><td colspan="3" class="muted">No places with a pose.</td></tr>';
+
+    const anchor = [...m.aligns.values()].find((a) => a.anchor);
+    $('closure-frame').textContent = anchor ? `map frame: ${anchor.anchor}` : '';
+    const own = trajs.filter((t) => !t.inMap).map((t) => `${t.robot}${t.session ? ' / ' + t.session : ''}`);
+    const notes = [];
+    if (own.length) notes.push(`Not in the map frame, drawn grey in ${own.length === 1 ? 'its' : 'their'} own frame: ${own.join(', ')}.`);
+    if (undrawn) notes.push(`${undrawn} closure${undrawn === 1 ? '' : 's'} not drawn: a place without a pose or no longer in the map.`);
+    if (capped) notes.push(`Drawing ${MAX_LINES} of ${MAX_LINES + capped} closures.`);
+    if (!m.closures.size) notes.push('No loop closures in this map yet.');
+    $('closure-note').textContent = notes.join(' ');
+    svg.dataset.loaded = m.seq;
+  }
+
+  return { init, render, fmt };
 })();

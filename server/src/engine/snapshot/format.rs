@@ -25,6 +25,8 @@ const MAX_FRAME: u32 = 1 << 30;
 const HEADER: u8 = 1;
 const ROBOT: u8 = 2;
 const PLACE: u8 = 3;
+/// After every place (its places must exist when it is read back).
+const CLOSURE: u8 = 4;
 const TRAILER: u8 = 0xFF;
 
 /// The first frame: everything about the map but its robots and places.
@@ -48,6 +50,9 @@ pub struct HeaderFrame {
     /// answered once (absent in files of older versions; they ignore it).
     #[prost(message, repeated, tag = "7")]
     pub batches: Vec<BatchFrame>,
+    /// Closure frames that follow the places (0 in files of older versions).
+    #[prost(uint64, tag = "8")]
+    pub closure_count: u64,
 }
 
 /// One idempotency key (`store::BatchKey`).
@@ -79,6 +84,7 @@ pub enum Frame {
     Header(HeaderFrame),
     Robot(RobotRecord),
     Place(PlaceFrame),
+    Closure(crate::store::closure_records::ClosureRecord),
 }
 
 /// What is wrong with a file, worded for the person who sent it.
@@ -129,6 +135,7 @@ impl<W: Write> SnapshotWriter<W> {
             Frame::Header(h) => self.frame(HEADER, h),
             Frame::Robot(r) => self.frame(ROBOT, r),
             Frame::Place(p) => self.frame(PLACE, p),
+            Frame::Closure(c) => self.frame(CLOSURE, c),
         }
     }
 
@@ -233,7 +240,8 @@ impl<R: Read> SnapshotReader<R> {
         let order_ok = match kind {
             HEADER => self.last_kind == 0,
             ROBOT => self.last_kind == HEADER || self.last_kind == ROBOT,
-            PLACE => self.last_kind != 0,
+            PLACE => self.last_kind != 0 && self.last_kind != CLOSURE,
+            CLOSURE => self.last_kind != 0,
             _ => return Err(err(format!("corrupt snapshot: unknown frame kind {kind} at byte {at}"))),
         };
         if !order_ok {
@@ -268,6 +276,7 @@ impl<R: Read> SnapshotReader<R> {
         Ok(Some(match kind {
             HEADER => Frame::Header(HeaderFrame::decode(body.as_slice()).map_err(bad)?),
             ROBOT => Frame::Robot(RobotRecord::decode(body.as_slice()).map_err(bad)?),
+            CLOSURE => Frame::Closure(Message::decode(body.as_slice()).map_err(bad)?),
             _ => Frame::Place(PlaceFrame::decode(body.as_slice()).map_err(bad)?),
         }))
     }

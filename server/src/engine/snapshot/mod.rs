@@ -77,6 +77,7 @@ impl Engine {
         })?;
         order.sort_unstable();
         let robots = view.robots()?;
+        let closures = view.closures()?;
         let batches = view.batches()?.into_iter().map(|b| BatchFrame {
             key: b.key,
             digest: b.digest.to_vec(),
@@ -94,6 +95,7 @@ impl Engine {
             place_count: order.len() as u64,
             exported_ns: now_ns(),
             batches: batches.collect(),
+            closure_count: closures.len() as u64,
         }))
         .map_err(aborted)?;
         for r in robots {
@@ -107,6 +109,9 @@ impl Engine {
             })?;
             let frame = PlaceFrame { place: Some(PlaceRecord::from_place(&p)), local: LocalRecord::from_place(&p) };
             w.write(&Frame::Place(frame)).map_err(aborted)?;
+        }
+        for c in &closures {
+            w.write(&Frame::Closure(crate::store::closure_records::ClosureRecord::of(c))).map_err(aborted)?;
         }
         let (_, bytes) = w.finish().map_err(aborted)?;
         Ok(Exported { bytes, places: order.len() as u64, last_seq: map.last_seq })
@@ -183,6 +188,7 @@ impl Engine {
     ) -> Result<()> {
         let limits = &self.config.limits;
         let (mut robots, mut places, mut last_seq) = (0u64, 0u64, 0u64);
+        let mut closures = Vec::new();
         let mut ids = HashSet::new();
         let mut batch = Vec::with_capacity(IMPORT_BATCH);
         let commit = |batch: &mut Vec<crate::model::Place>| -> Result<()> {
@@ -204,6 +210,26 @@ impl Engine {
         while let Some(frame) = r.next_frame().map_err(invalid)? {
             match frame {
                 Frame::Header(_) => return Err(corrupt("a second header frame")),
+                Frame::Closure(rec) => {
+                    // The reader allows no place after a closure: every place is in.
+                    if !batch.is_empty() {
+                        commit(&mut batch)?;
+                    }
+                    let field = format!("file.closures[{}]", closures.len());
+                    let c = rec.closure().map_err(|e| Invalid::new(field.clone(), e))?;
+                    if !c.gone {
+                        c.validate(&field).map_err(|e| Invalid::new(e.field, e.reason))?;
+                        let st = live.read();
+                        if ![c.from_place, c.to_place].iter().all(|p| st.places.contains_key(p)) {
+                            return Err(Invalid::new(field, "names a place the file does not hold").into());
+                        }
+                    }
+                    let last = closures.last().map_or(0, |p: &crate::model::Closure| p.id);
+                    if c.id <= last || c.seq > stored.last_seq || c.id > stored.last_seq {
+                        return Err(Invalid::new(field, format!("id {} or seq {} out of order or above the map's last seq", c.id, c.seq)).into());
+                    }
+                    closures.push(c);
+                }
                 Frame::Robot(rr) => {
                     let field = format!("file.robots[{robots}]");
                     if rr.robot_id.is_empty() || rr.robot_id.len() > limits.max_string_len {
@@ -254,6 +280,13 @@ impl Engine {
                 header.robot_count, header.place_count
             )));
         }
+        if closures.len() as u64 != header.closure_count {
+            return Err(corrupt(format!(
+                "the header promises {} closures, the file holds {}",
+                header.closure_count,
+                closures.len()
+            )));
+        }
         let keys = import_keys(&header.batches, stored.last_seq)?;
         let c = Commit {
             adds: &[],
@@ -262,9 +295,11 @@ impl Engine {
             next_id: stored.next_id,
             last_seq: stored.last_seq,
             batches: &keys,
-            closures: &[],
+            closures: &closures,
         };
-        Ok(self.store.commit(stored.at(), &c)?)
+        self.store.commit(stored.at(), &c)?;
+        *live.closures() = crate::engine::closures::ClosureBook::load(closures);
+        Ok(())
     }
 }
 
