@@ -209,3 +209,94 @@ async fn a_second_node_holds_the_same_states_and_decides_as_the_first() {
     assert_eq!(states(&all(&cs_client).await), states(&lb));
     assert_eq!(alignment(&ca, "r1").await, alignment(&cb, "r1").await);
 }
+
+/// A LiDAR robot's Localize session on a map whose schema sets `closures`: each verified
+/// hit becomes a closure at once (PENDING: the temporal check waits for later keyframes),
+/// and once enough later keyframes agree the earlier ones are ACCEPTED and the robot is
+/// aligned to the map with its true frame offset.
+#[tokio::test]
+async fn localize_records_closures_that_later_keyframes_accept() {
+    use placedb_server::verify::sim::{Rng, Terrain};
+    let server = Server::start().await;
+    let client = server.client().await;
+    let schema = pb::MapSchema {
+        channels: vec![pb::DescriptorChannel {
+            encoder: "sc".into(),
+            ..placedb_client::channel("scan", 0, pb::Metric::L2)
+        }],
+        lidar_encoders: vec![pb::LidarEncoder {
+            name: "sc".into(),
+            kind: pb::LidarEncoderKind::LidarScanContext as i32,
+            local_features: true,
+            ..Default::default()
+        }],
+        closures: Some(pb::ClosureConfig::default()),
+        ..Default::default()
+    };
+    client.create_map("m", schema).await.unwrap();
+    let mut rng = Rng::new(11);
+    let terrain = Terrain::new(&mut rng);
+    let pose = |x: f64, y: f64, yaw: f64| pb::Pose {
+        x,
+        y,
+        qw: (yaw / 2.0).cos(),
+        qz: (yaw / 2.0).sin(),
+        ..Default::default()
+    };
+    let stops: Vec<[f64; 3]> = (0..8).map(|i| [-105.0 + 30.0 * i as f64, 0.0, 0.0]).collect();
+    let places = stops
+        .iter()
+        .enumerate()
+        .map(|(i, &at)| pb::Place {
+            robot_id: "a".into(),
+            session_id: "s".into(),
+            stamp_ns: 1 + i as i64,
+            pose: Some(pose(at[0], at[1], at[2])),
+            cloud: Some(pb::PointCloud { points: terrain.scan(&mut rng, at, 12_000), intensity: Vec::new() }),
+            ..Default::default()
+        })
+        .collect();
+    client.add_places("m", places).await.unwrap();
+
+    // Robot b drives the same route 0.5 m aside; its own frame is the world shifted by
+    // (−10, −5): its poses read 10 m and 5 m less.
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    let mut stream = client.localize(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap();
+    let mut responses = Vec::new();
+    for (k, at) in stops.iter().enumerate().skip(1) {
+        let q = [at[0] + 0.4, at[1] + 0.5, 0.0];
+        let keyframe = pb::Place {
+            robot_id: "b".into(),
+            session_id: "s".into(),
+            stamp_ns: 100 + k as i64,
+            pose: Some(pose(q[0] - 10.0, q[1] - 5.0, 0.0)),
+            cloud: Some(pb::PointCloud { points: terrain.scan(&mut rng, q, 10_000), intensity: Vec::new() }),
+            ..Default::default()
+        };
+        let query = pb::QueryRequest {
+            map: "m".into(),
+            k: 3,
+            rerank: pb::Rerank::Ransac as i32,
+            threshold: Some(8.0),
+            ..Default::default()
+        };
+        tx.send(pb::LocalizeRequest { keyframe: Some(keyframe), query: Some(query), add: true }).await.unwrap();
+        responses.push(stream.message().await.unwrap().unwrap());
+    }
+    drop(tx);
+    let first = &responses[0].closures;
+    assert!(!first.is_empty(), "the first keyframe's verified hit became a closure: {:?}", responses[0].hits);
+    assert_eq!(first[0].state, pb::ClosureState::ClosurePending as i32, "{:?}", first[0]);
+    assert_eq!(first[0].source, "localize");
+    let list = all(&client).await;
+    let by_id: std::collections::HashMap<u64, &pb::Closure> = list.iter().map(|c| (c.id, c)).collect();
+    assert_eq!(by_id[&first[0].id].state, pb::ClosureState::ClosureAccepted as i32, "{:?}", by_id[&first[0].id]);
+    let last = &responses.last().unwrap().closures;
+    let newest = by_id[&last[0].id];
+    assert_eq!(newest.state, pb::ClosureState::ClosurePending as i32, "no later keyframes yet");
+    assert!(newest.reason.contains("later keyframes"), "{}", newest.reason);
+    let a = alignment(&client, "b").await;
+    assert_eq!(a.state, pb::AlignmentState::AlignmentAligned as i32, "{a:?}");
+    let t = [a.transform[3], a.transform[7]];
+    assert!((t[0] - 10.0).abs() < 0.5 && (t[1] - 5.0).abs() < 0.5, "b's frame offset {t:?}");
+}

@@ -1,5 +1,6 @@
 // The page's state and wiring: the token, the maps, the chosen map's places (listed
-// once, then kept current by the map's live changes), robots, deletes and queries.
+// once, then kept current by the map's live changes), its loop closures and alignments,
+// robots, deletes and queries.
 // URL fragment: #map=NAME picks a map; #token=T stores the admin token (then is removed).
 'use strict';
 
@@ -7,7 +8,11 @@
   const $ = (id) => document.getElementById(id);
   const { api, enc } = Net;
   const PAGE = 10000;
-  const S = { maps: [], map: null, info: null, stats: null, places: new Map(), stream: null, gen: 0, lastSeq: '0' };
+  /// Closures come in pages of at most this many (the server's most).
+  const CLOSURE_PAGE = 1000;
+  /// How often the closures changed since the last look are asked for (ms).
+  const CLOSURE_POLL = 5000;
+  const S = { maps: [], map: null, info: null, stats: null, places: new Map(), stream: null, gen: 0, lastSeq: '0', cl: null };
 
   /// A place as the page keeps it (ids and seqs stay strings: they are 64-bit).
   function norm(p) {
@@ -15,7 +20,7 @@
     return {
       id: String(p.id || '0'), robot: p.robot_id || '', session: p.session_id || '',
       stamp: Number(p.stamp_ns || 0), seqNum: Number(p.seq || 0),
-      x: pose ? pose.x || 0 : null, y: pose ? pose.y || 0 : null,
+      x: pose ? pose.x || 0 : null, y: pose ? pose.y || 0 : null, z: pose ? pose.z || 0 : null,
     };
   }
 
@@ -79,6 +84,8 @@
     Panels.hideToken();
     Panels.clearChanges();
     Panels.liveStatus('off', '');
+    S.cl = null;
+    showClosures(false);
     try {
       const [info, stats] = await Promise.all([api('GET', `/v1/maps/${enc(name)}`), api('GET', `/v1/maps/${enc(name)}/stats`)]);
       // Every change after this seq comes through the stream; listing after taking it
@@ -102,6 +109,8 @@
         fatal: (e) => gen === S.gen && onStreamEnd(name, e),
       });
       loadRobots(gen);
+      S.cl = newClosures();
+      refreshClosures();
     } catch (e) {
       if (gen !== S.gen) return;
       $('map-summary').textContent = '';
@@ -123,12 +132,14 @@
     S.lastSeq = ev.seq;
     Panels.addChange(ev);
     scheduleCounts();
+    closuresSoon();
   }
 
   function onStreamEnd(name, e) {
     if (e.code === 'NOT_FOUND') {
       Panels.say(`Map "${name}" was deleted: ${e.message}`);
       S.map = null;
+      S.cl = null;
       S.places = new Map();
       $('map-view').hidden = true;
       $('no-map').hidden = false;
@@ -163,6 +174,121 @@
   function fillChannels() {
     const chans = (S.info.schema || {}).channels || [];
     $('query-channel').innerHTML = chans.map((c) => `<option value="${Plot.esc(c.name)}">${Plot.esc(c.name)} (${c.dim}-d)</option>`).join('');
+  }
+
+  // ---- loop closures ----
+  // Listed once per map, then kept current: the event stream carries places only, so the
+  // closures changed after the last seq seen are asked for every few seconds, shortly
+  // after a place changes, and on Refresh; when any changed (or a trajectory appeared),
+  // every trajectory's alignment is asked for again.
+
+  const CLOSURE_STATE = { CLOSURE_PENDING: 'pending', CLOSURE_ACCEPTED: 'accepted', CLOSURE_REJECTED: 'rejected', CLOSURE_REVOKED: 'revoked' };
+  const ALIGN_STATE = { ALIGNMENT_ALIGNED: 'aligned', ALIGNMENT_UNALIGNED: 'unaligned', ALIGNMENT_AMBIGUOUS: 'ambiguous' };
+
+  function newClosures() {
+    return { list: new Map(), seq: '0', aligns: new Map(), trajs: '', busy: false, again: false, full: false, shown: false };
+  }
+
+  function normClosure(c) {
+    return {
+      id: String(c.id || '0'), from: String(c.from_place || '0'), to: String(c.to_place || '0'),
+      state: CLOSURE_STATE[c.state] || 'pending', inliers: c.inliers || 0, reason: c.reason || '',
+      source: c.source || '', seq: String(c.seq || '0'),
+    };
+  }
+
+  function normAlignment(a) {
+    const T = (a.transform || []).length === 16 ? a.transform.map(Number) : null;
+    const anchor = a.anchor_robot_id ? a.anchor_robot_id + (a.anchor_session_id ? ' / ' + a.anchor_session_id : '') : '';
+    return { state: ALIGN_STATE[a.state] || 'unaligned', T, anchor, closures: a.closures || 0 };
+  }
+
+  function showClosures(on) {
+    $('closures-card').hidden = !on;
+    $('grid').classList.toggle('with-closures', on);
+  }
+
+  /// Merges the closures changed after `into.seq` into `into` (`cl` or a fresh list);
+  /// true when there were any.
+  async function fetchClosures(cl, into) {
+    let any = false;
+    for (;;) {
+      const page = await api('GET', `/v1/maps/${enc(S.map)}/closures?after_seq=${into.seq}&limit=${CLOSURE_PAGE}`);
+      if (cl !== S.cl) return false;
+      const list = page.closures || [];
+      for (const c of list) {
+        const n = normClosure(c);
+        into.list.set(n.id, n);
+        into.seq = n.seq; // in seq order
+      }
+      any = any || list.length > 0;
+      if (list.length < CLOSURE_PAGE) return any;
+    }
+  }
+
+  /// Every trajectory's alignment, a few at a time.
+  async function fetchAlignments(cl, trajs) {
+    const out = new Map();
+    const todo = [...trajs];
+    const worker = async () => {
+      for (let t = todo.pop(); t; t = todo.pop()) {
+        const [key, robot, session] = t;
+        try {
+          out.set(key, normAlignment(await api('GET', `/v1/maps/${enc(S.map)}/alignment?${new URLSearchParams({ robot, session })}`)));
+        } catch (e) {
+          out.set(key, { state: 'error', error: e.message, T: null });
+        }
+      }
+    };
+    await Promise.all(Array.from({ length: 6 }, worker));
+    if (cl === S.cl) cl.aligns = out;
+  }
+
+  /// Brings the closures view up to date (once at a time; a call meanwhile runs after);
+  /// `full` lists them all again, the old ones shown until the new list is complete.
+  async function refreshClosures(full) {
+    const cl = S.cl;
+    if (!cl) return;
+    cl.full = cl.full || !!full;
+    if (cl.busy) { cl.again = true; return; }
+    cl.busy = true;
+    try {
+      const into = cl.full ? { list: new Map(), seq: '0' } : cl;
+      const changed = (await fetchClosures(cl, into)) || cl.full;
+      if (cl.full && cl === S.cl) Object.assign(cl, { list: into.list, seq: into.seq, full: false });
+      const trajs = new Map();
+      for (const p of S.places.values()) trajs.set(p.robot + '\u0000' + p.session, [p.robot + '\u0000' + p.session, p.robot, p.session]);
+      const keys = [...trajs.keys()].sort().join('\u0001');
+      if (cl !== S.cl) return;
+      cl.shown = cl.shown || !!(S.info.schema || {}).closures || cl.list.size > 0;
+      if (!cl.shown) return;
+      if (changed || keys !== cl.trajs || !cl.aligns.size) {
+        await fetchAlignments(cl, trajs.values());
+        cl.trajs = keys;
+      }
+      if (cl !== S.cl) return;
+      showClosures(true);
+      drawClosures();
+    } catch (e) {
+      if (cl === S.cl) fail('Loading the loop closures', e);
+    } finally {
+      cl.busy = false;
+      if (cl.again && cl === S.cl) { cl.again = false; refreshClosures(); }
+    }
+  }
+
+  function drawClosures() {
+    const cl = S.cl;
+    if (!cl || !cl.shown) return;
+    ClosurePlot.render({ places: S.places, closures: cl.list, aligns: cl.aligns, showRevoked: $('show-revoked').checked, seq: cl.seq });
+  }
+
+  let closuresTimer = null;
+  /// After a place change: the trajectories redrawn, and their closures asked for, once
+  /// for any number of changes close together.
+  function closuresSoon() {
+    if (closuresTimer) return;
+    closuresTimer = setTimeout(() => { closuresTimer = null; drawClosures(); refreshClosures(); }, 400);
   }
 
   // ---- robots ----
@@ -296,6 +422,9 @@
       }
     };
     Plot.init($('plot'), $('plot-tip'), showPlace);
+    ClosurePlot.init($('closure-plot'), $('closure-tip'));
+    $('closures-refresh').onclick = () => refreshClosures(true);
+    $('show-revoked').onchange = drawClosures;
   }
 
   /// Lists the maps and opens `wanted` (or the first); false when the server refused.
@@ -317,6 +446,7 @@
     start(S.wanted);
     // Other maps' counts change too; the chosen map's come live.
     setInterval(() => { if (S.maps.length && document.visibilityState !== 'hidden') refreshMaps(); }, 15000);
+    setInterval(() => { if (S.map && document.visibilityState !== 'hidden') refreshClosures(); }, CLOSURE_POLL);
   }
 
   boot();

@@ -188,7 +188,7 @@ const Plot = (() => {
 // carry data-robot, data-session, data-alignment; lines data-id, data-state; the SVG
 // data-scale (pixels per metre).
 const ClosurePlot = (() => {
-  const { esc, fmt } = Plot;
+  const { esc } = Plot;
   const HEIGHT = 440;
   const STATES = ['accepted', 'rejected', 'pending', 'revoked'];
   /// More closure lines than this and the rest are only counted.
@@ -324,8 +324,8 @@ const ClosurePlot = (() => {
     if (capped) notes.push(`Drawing ${MAX_LINES} of ${MAX_LINES + capped} closures.`);
     if (!m.closures.size) notes.push('No loop closures in this map yet.');
     $('closure-note').textContent = notes.join(' ');
-    svg.dataset.loaded = m.seq;
+    svg.dataset.seq = m.seq;
   }
 
-  return { init, render, fmt };
+  return { init, render };
 })();

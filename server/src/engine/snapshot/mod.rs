@@ -226,7 +226,11 @@ impl Engine {
                     }
                     let last = closures.last().map_or(0, |p: &crate::model::Closure| p.id);
                     if c.id <= last || c.seq > stored.last_seq || c.id > stored.last_seq {
-                        return Err(Invalid::new(field, format!("id {} or seq {} out of order or above the map's last seq", c.id, c.seq)).into());
+                        return Err(Invalid::new(
+                            field,
+                            format!("id {} or seq {} out of order or above the map's last seq", c.id, c.seq),
+                        )
+                        .into());
                     }
                     closures.push(c);
                 }
