@@ -1,6 +1,7 @@
 //! `placedb-cli`: manage maps, add and query places, and benchmark a running server.
 
 mod bench;
+mod closures;
 mod eval;
 mod lidar;
 mod query;
@@ -71,6 +72,9 @@ enum Command {
     Place(PlaceCmd),
     /// Query a map with a global descriptor (and local features for re-ranking).
     Query(query::QueryArgs),
+    /// Loop closures: list, add, watch, and a robot's alignment to the map.
+    #[command(subcommand)]
+    Closures(closures::ClosuresCmd),
     /// Measure ingest and query speed against a running server with synthetic places.
     Bench(bench::BenchArgs),
     /// Many clients for a long time (gRPC adds, RANSAC queries, deletes, Watch; REST
@@ -112,6 +116,10 @@ enum MapCmd {
         /// 80 m), with FPFH as the LiDAR features; leave --lidar-dim at 0.
         #[arg(long, value_name = "NAME")]
         scan_context: Option<String>,
+        /// Check loop closures with the default ClosureConfig (docs/closures.md), and let
+        /// Localize record its verified LiDAR hits as closures.
+        #[arg(long)]
+        closures: bool,
         /// A MapSchema as JSON (replaces all the schema flags).
         #[arg(long, conflicts_with_all = ["channels", "vision_dim", "lidar_dim", "scan_context"])]
         schema: Option<PathBuf>,
@@ -226,6 +234,7 @@ async fn main() -> Result<()> {
         Command::Map(cmd) => map_cmd(&client, cmd).await,
         Command::Place(cmd) => place_cmd(&client, cmd).await,
         Command::Query(args) => query::run(&client, args).await,
+        Command::Closures(cmd) => closures::run(&client, cmd).await,
         Command::Eval(args) => eval::run(&client, args).await,
         Command::Bench(_) | Command::Soak(_) | Command::Synth(_) => unreachable!("handled above"),
     }
@@ -242,6 +251,7 @@ async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
             lidar_superfeatures,
             threshold,
             scan_context,
+            closures,
             schema,
         } => {
             let schema = match schema {
@@ -269,7 +279,7 @@ async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
                         }),
                         defaults: Some(pb::RerankDefaults { threshold, ..Default::default() }),
                         lidar_encoders: Vec::new(),
-                        closures: None,
+                        closures: closures.then(Default::default),
                     };
                     if let Some(name) = &scan_context {
                         lidar::scan_context(&mut s, name);
