@@ -1,3 +1,5 @@
+//! Property tests of the clique search against an exhaustive one.
+
 use super::*;
 use rand::{Rng, SeedableRng};
 

@@ -1,3 +1,5 @@
+//! Decisions on simulated worlds: pending reasons, the temporal rule, a near-place alignment.
+
 use super::*;
 use crate::loop_sim::{true_drift, world};
 use crate::loops::{Config, Graph};

@@ -1,3 +1,5 @@
+//! The closure graph on simulated 3-robot worlds against their truth: outliers, aliasing, calibration, replay.
+
 use super::*;
 use crate::decide::{decide, State};
 use crate::loop_sim::{true_drift, world, World};

@@ -1,3 +1,5 @@
+//! The pairwise test against ground truth: χ² calibration, drift growth, the closed form against the chain.
+
 use super::*;
 use crate::se3::{exp, Iso};
 use rand::{Rng, SeedableRng};

@@ -1,3 +1,5 @@
+//! Unit tests of the engine's closure path: states decided, stored, kept over a restart, revoked by a delete; bad closures refused.
+
 use super::super::EngineConfig;
 use crate::engine::Engine;
 use crate::model::{Channel, Closure, ClosureConfig, ClosureState, MapSchema, Metric, Place, Pose};
