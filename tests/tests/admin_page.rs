@@ -3,14 +3,15 @@
 //! WebSocket client in `admin_page/browser.rs`, no extra crates), and the tests assert what
 //! a person sees — map names and counts, one point per place, changes made through the Rust
 //! client appearing without a reload, robots registered and revoked, deletes after a
-//! confirmation, query hits, the API's errors in words. Every wait polls a condition in the
+//! confirmation, query hits, the API's errors in words, and each robot's trajectory in
+//! the map frame with its loop closures (the closures test's simulated world). Every wait polls a condition in the
 //! page with a bound; none sleeps for timing. Without chromium the browser tests print
 //! SKIPPED and pass (`scripts/install-chromium` installs it). The page's event stream (`GET
 //! /v1/maps/{map}/events`) is also checked without a browser: its cap and its end at
 //! shutdown.
 //!
 //! `cargo test -p placedb-tests --test admin_page -- --ignored screenshot` rewrites
-//! `docs/admin-page.png` from a realistic map.
+//! `docs/admin-page.png` and `docs/admin-closures.png` from realistic maps.
 
 use placedb_client::{pb, Client};
 use placedb_tests::{random_place, random_vec, schema, Server};
@@ -28,6 +29,9 @@ const BOUND_MS: u64 = 30_000;
 #[path = "admin_page/browser.rs"]
 mod browser;
 use browser::*;
+#[path = "admin_page/closures.rs"]
+mod closures;
+use closures::*;
 
 /// `n` random places of `robot` in `session` (poses within ±50 m).
 fn places(rng: &mut StdRng, robot: &str, session: &str, n: usize) -> Vec<pb::Place> {
@@ -381,6 +385,76 @@ async fn screenshot() {
         .unwrap();
     let png = base64_decode(shot["data"].as_str().unwrap());
     let out = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../docs/admin-page.png");
+    std::fs::write(&out, &png).unwrap();
+    eprintln!("wrote {} ({} bytes)", out.display(), png.len());
+    b.close().await;
+}
+
+#[tokio::test]
+async fn the_page_draws_each_trajectory_in_the_map_frame_with_its_closures() {
+    let Some(bin) = chromium() else { return };
+    let s = Server::start_with(&["--admin-token", ADMIN]).await;
+    let admin = s.client().await.with_token(ADMIN).unwrap();
+    admin.create_map("plain", schema(8, pb::Metric::L2)).await.unwrap();
+    let cs = closure_map(&admin, 30).await;
+    let mut b = Browser::open(&bin, &format!("http://{}/#token={ADMIN}&map=loop", s.http)).await;
+    check_closures(&mut b, &admin).await;
+    // The rest arrive while the page is open: it catches up without a reload.
+    b.eval("window.notReloaded = true").await;
+    add_closures(&admin, "loop", &cs[30..]).await;
+    let counts = check_closures(&mut b, &admin).await;
+    assert!(counts["accepted"].as_u64().unwrap() > 30 && counts["rejected"].as_u64().unwrap() > 5, "{counts}");
+    assert_eq!(b.eval("window.notReloaded === true").await, true, "no reload");
+    let (_, _, aligns) = closure_truth(&admin).await;
+    let aligned: Vec<&str> = aligns.iter().filter(|(_, a)| a == "aligned").map(|(r, _)| r.as_str()).collect();
+    assert_eq!(aligned, ["r0", "r1", "r2"], "the world's robots aligned, r9 not");
+    // Revoked closures on request; Refresh lists the same again.
+    b.eval("document.getElementById('show-revoked').click()").await;
+    let revoked = b.eval("document.querySelector('#closure-legend .item[data-state=revoked]').dataset.count").await;
+    assert_eq!(
+        b.eval("document.querySelectorAll('#closure-lines line[data-state=revoked]').length").await.to_string(),
+        revoked.as_str().unwrap()
+    );
+    b.eval("document.getElementById('show-revoked').click(); document.getElementById('closure-plot').dataset.seq = ''; document.getElementById('closures-refresh').click()").await;
+    check_closures(&mut b, &admin).await;
+    // A map without closures shows no closures card.
+    b.eval("document.querySelector('#maps li[data-map=\"plain\"]').click()").await;
+    b.wait_for(
+        "the other map",
+        "document.getElementById('map-name').textContent === 'plain' && document.getElementById('place-count')",
+    )
+    .await;
+    b.eval("new Promise(r => setTimeout(r, 300))").await;
+    assert_eq!(b.eval("document.getElementById('closures-card').hidden").await, true);
+    b.close().await;
+}
+
+#[tokio::test]
+#[ignore = "rewrites docs/admin-closures.png; run by hand and look at the result"]
+async fn screenshot_closures() {
+    let Some(bin) = chromium() else { return };
+    let s = Server::start().await;
+    let c: Client = s.client().await;
+    let cs = closure_map(&c, 0).await;
+    add_closures(&c, "loop", &cs).await;
+    let mut b = Browser::open(&bin, &format!("http://{}/#map=loop", s.http)).await;
+    let metrics = json!({ "width": 1280, "height": 900, "deviceScaleFactor": 1, "mobile": false });
+    b.command("Emulation.setDeviceMetricsOverride", metrics).await.unwrap();
+    check_closures(&mut b, &c).await;
+    b.eval("window.dispatchEvent(new Event('resize'))").await;
+    let rect = b
+        .eval("(() => { const r = document.getElementById('closures-card').getBoundingClientRect(); return [r.x + scrollX, r.y + scrollY, r.width, r.height]; })()")
+        .await;
+    let r: Vec<f64> = rect.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let pad = 8.0;
+    let clip =
+        json!({ "x": r[0] - pad, "y": r[1] - pad, "width": r[2] + 2.0 * pad, "height": r[3] + 2.0 * pad, "scale": 1 });
+    let shot = b
+        .command("Page.captureScreenshot", json!({ "format": "png", "captureBeyondViewport": true, "clip": clip }))
+        .await
+        .unwrap();
+    let png = base64_decode(shot["data"].as_str().unwrap());
+    let out = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../docs/admin-closures.png");
     std::fs::write(&out, &png).unwrap();
     eprintln!("wrote {} ({} bytes)", out.display(), png.len());
     b.close().await;

@@ -362,6 +362,7 @@ mod tests {
                 robot_count: 1,
                 place_count: 1,
                 exported_ns: 12,
+                closure_count: 0,
                 batches: vec![BatchFrame {
                     key: "k".into(),
                     digest: vec![1; 32],
