@@ -3,6 +3,7 @@
 //! offers the real client plus a minimal HTTP/1.1 client for the REST routes.
 
 pub mod history;
+pub mod loop_world;
 pub mod pg;
 pub mod torture;
 

@@ -9,6 +9,7 @@
 use placedb_client::{pb, Client};
 use placedb_server::verify::loop_sim::{world, World};
 use placedb_server::verify::se3::Iso;
+use placedb_tests::loop_world::{closures, places};
 use placedb_tests::Server;
 use tokio_stream::StreamExt;
 
@@ -18,43 +19,6 @@ fn schema() -> pb::MapSchema {
         closures: Some(pb::ClosureConfig::default()),
         ..Default::default()
     }
-}
-
-fn places(w: &World) -> Vec<pb::Place> {
-    w.keyframes
-        .iter()
-        .enumerate()
-        .map(|(i, k)| {
-            let [qw, qx, qy, qz] = k.odom.quaternion();
-            let [x, y, z] = k.odom.t;
-            pb::Place {
-                id: i as u64 + 1,
-                robot_id: format!("r{}", k.traj),
-                session_id: "s".into(),
-                stamp_ns: 1 + k.stamp,
-                pose: Some(pb::Pose { x, y, z, qw, qx, qy, qz, frame: String::new() }),
-                global_descriptors: [("g".to_string(), pb::Vector { values: vec![i as f32, 0.0] })].into(),
-                ..Default::default()
-            }
-        })
-        .collect()
-}
-
-fn closures(w: &World) -> Vec<(pb::Closure, bool)> {
-    w.closures
-        .iter()
-        .map(|&(i, j, z, truth)| {
-            let c = pb::Closure {
-                from_place: i as u64 + 1,
-                to_place: j as u64 + 1,
-                transform: z.matrix().to_vec(),
-                inliers: 40,
-                source: "test".into(),
-                ..Default::default()
-            };
-            (c, truth)
-        })
-        .collect()
 }
 
 async fn all(client: &Client) -> Vec<pb::Closure> {

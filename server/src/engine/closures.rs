@@ -282,8 +282,8 @@ impl Engine {
         Ok(added)
     }
 
-    /// Durable, visible, published: the tail every closure write shares with deletes.
-    fn finish_write(&self, live: &Arc<LiveMap>, seq: u64, events: Vec<Event>) -> Result<()> {
+    /// Durable, visible, published: the tail closure writes and deletes share.
+    pub(super) fn finish_write(&self, live: &Arc<LiveMap>, seq: u64, events: Vec<Event>) -> Result<()> {
         self.store.sync().map_err(Error::outcome_unknown)?;
         {
             let mut st = live.write();

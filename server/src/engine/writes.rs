@@ -449,15 +449,7 @@ impl Engine {
         }
         drop(writer);
         live.upkeep(self.pools.threads());
-        self.store.sync().map_err(Error::outcome_unknown)?;
-        {
-            let mut st = live.write();
-            let upto = seq.max(st.applied_seq);
-            st.raise_durable(upto);
-        }
-        live.note_applied();
-        events.into_iter().for_each(|e| drop(live.events.send(e)));
-        self.trim_if_over(live);
+        self.finish_write(live, seq, events)?;
         Ok(Deleted { deleted: ids.len() as u64, last_seq: seq })
     }
 }

@@ -26,24 +26,7 @@ pub(super) fn closure_schema() -> pb::MapSchema {
 /// poses in each robot's own frame; then `r9`, which no closure links: an S-curve of 24
 /// places in its own frame, ids from 1001.
 pub(super) fn world_places(w: &World) -> Vec<pb::Place> {
-    let mut out: Vec<pb::Place> = w
-        .keyframes
-        .iter()
-        .enumerate()
-        .map(|(i, k)| {
-            let [qw, qx, qy, qz] = k.odom.quaternion();
-            let [x, y, z] = k.odom.t;
-            pb::Place {
-                id: i as u64 + 1,
-                robot_id: format!("r{}", k.traj),
-                session_id: "s".into(),
-                stamp_ns: 1 + k.stamp,
-                pose: Some(pb::Pose { x, y, z, qw, qx, qy, qz, frame: String::new() }),
-                global_descriptors: [("g".to_string(), pb::Vector { values: vec![i as f32, 0.0] })].into(),
-                ..Default::default()
-            }
-        })
-        .collect();
+    let mut out = placedb_tests::loop_world::places(w);
     out.extend((0..24).map(|i| {
         let t = i as f64 / 23.0;
         pb::Place {
@@ -65,17 +48,7 @@ pub(super) fn world_places(w: &World) -> Vec<pb::Place> {
 }
 
 pub(super) fn world_closures(w: &World) -> Vec<pb::Closure> {
-    w.closures
-        .iter()
-        .map(|&(i, j, z, _)| pb::Closure {
-            from_place: i as u64 + 1,
-            to_place: j as u64 + 1,
-            transform: z.matrix().to_vec(),
-            inliers: 40,
-            source: "test".into(),
-            ..Default::default()
-        })
-        .collect()
+    placedb_tests::loop_world::closures(w).into_iter().map(|(c, _)| c).collect()
 }
 
 /// AddClosures over gRPC, ten at a time.
