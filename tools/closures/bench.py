@@ -11,9 +11,10 @@ Runs (each a case and the drift model every method is given, per sqrt(m)):
   random outliers added (``--no-real`` leaves them out);
 - ``--trials N``: N more seeds of synth_out30 for the alignment NEES share.
 
-Methods: PCM (exact max clique per trajectory pair) and its LM alignment, GNC (TLS) from
-the odometry with every robot's offset unknown (identity), on synthetic runs also GNC started
-from the TRUE alignments ("gnc_oracle": its best case, which no back end has), and
+Methods: PCM (exact max clique per trajectory pair) and its LM alignment; GNC from the
+odometry with every robot's offset unknown (identity), with gtsam's default TLS loss ("gnc")
+and, on synthetic runs, GM ("gnc_gm") and TLS started from the TRUE alignments
+("gnc_oracle": a best case no back end has); and
 placedb through its server (``--server ADDR``, or ``--placedb-bin PATH`` to start
 ``PATH serve`` on a fresh data directory; ``--no-placedb`` runs the references only).
 Prints one table and writes ``--out`` (JSON). Asserts nothing.
@@ -43,7 +44,7 @@ import world  # noqa: E402
 
 VARIANTS = {"true": 1.0, "var/4": 0.25, "varx16": 16.0}
 CHI2_95 = lie.CHI2_6[0.95]
-METHODS = ("placedb", "pcm", "gnc", "gnc_oracle")
+METHODS = ("placedb", "pcm", "gnc", "gnc_gm", "gnc_oracle")
 
 
 def build_runs(args) -> list:
@@ -202,7 +203,9 @@ def main() -> None:
     ap.add_argument("--sphere-poses", type=int, default=2500)
     ap.add_argument("--trials", type=int, default=0, help="extra seeds of synth_out30 for the NEES share")
     ap.add_argument("--skip-gnc", action="store_true")
-    ap.add_argument("--gnc-loss", default="TLS", choices=["TLS", "GM"])
+    ap.add_argument("--gnc-loss", nargs="+", default=["TLS", "GM"], choices=["TLS", "GM"],
+                    help="GNC losses on the synthetic runs (the real graphs get the first only)")
+    ap.add_argument("--no-gnc-oracle", action="store_true", help="no GNC from the true alignments")
     ap.add_argument("--solver", default="milp", choices=["milp", "igraph", "networkx"], help="PCM's max clique")
     ap.add_argument("--batch", type=int, default=50, help="closures per AddClosures call")
     ap.add_argument("--fixed-drift", action="store_true", help="placedb: no drift self-calibration")
@@ -217,13 +220,16 @@ def main() -> None:
     try:
         for name, case, scale, group in build_runs(args):
             drift = tuple(float(np.sqrt(scale) * d) for d in case.drift)
+            synth = name.startswith(("synth", "trial"))
             t = time.perf_counter()
             r = dict(run=name, group=group, case=case.summary(), drift=drift, variance_scale=scale,
                      meta=case.meta, **ref.run_all(case, drift, skip_gnc=args.skip_gnc, solver=args.solver,
-                                  gnc_loss=args.gnc_loss, gnc_oracle=name.startswith(("synth", "trial"))))
+                                  gnc_losses=args.gnc_loss if synth else args.gnc_loss[:1],
+                                  gnc_oracle=synth and not args.no_gnc_oracle))
             if pdb is not None:
                 r["placedb"] = pdb.run(case, drift)
             results.append(r)
+            dump(args, results, [], t_all)  # after every run, so an interrupted one leaves its figures
             print(f"{name}: done in {time.perf_counter() - t:.1f}s  " + "  ".join(
                 f"{m} P {fmt(r[m]['precision'])} R {fmt(r[m]['recall'])} {r[m]['seconds']:.2f}s"
                 for m in METHODS if m in r), flush=True)
@@ -236,11 +242,15 @@ def main() -> None:
         print("\nplacedb targets:")
         for what, ok in tg:
             print(f"  [{'pass' if ok else 'FAIL'}] {what}")
+    print(f"wrote {args.out} ({dump(args, results, tg, t_all):.0f} s)")
+
+
+def dump(args, results: list, tg: list, t_all: float) -> float:
     out = dict(runs=clean(results), targets=tg, seconds=time.perf_counter() - t_all,
                versions=versions(), args=vars(args))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1, default=lambda x: np.asarray(x).tolist()))
-    print(f"wrote {args.out} ({out['seconds']:.0f} s)")
+    return out["seconds"]
 
 
 def versions() -> dict:

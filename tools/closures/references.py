@@ -391,20 +391,20 @@ def scores(case, accepted: np.ndarray) -> dict:
 
 
 def run_all(case, drift, confidence: float = 0.99, skip_gnc: bool = False, solver: str = "milp",
-            gnc_loss: str = "TLS", gnc_oracle: bool = False) -> dict:
-    """PCM (+ its LM alignment) and GNC on a case with drift model (rot, trans) per sqrt(m);
-    with ``gnc_oracle`` also GNC started from the true alignments ("gnc_oracle")."""
+            gnc_losses=("TLS",), gnc_oracle: bool = False) -> dict:
+    """PCM (+ its LM alignment) and GNC on a case with drift model (rot, trans) per sqrt(m):
+    "gnc" is TLS (gtsam's default loss), "gnc_gm" GM; with ``gnc_oracle`` also TLS started
+    from the true alignments ("gnc_oracle")."""
     out = {}
     p = pcm(case, drift, confidence, solver)
     a = solve_alignments(case, drift, p["accepted"])
     out["pcm"] = dict(scores(case, p["accepted"]), seconds=p["seconds"], clique_seconds=p["clique_seconds"],
                       pairs=p["pairs"], align=a["align"], local=a["local"], accepted_mask=p["accepted"])
-    if not skip_gnc:
-        q = gnc(case, drift, confidence, gnc_loss)
-        out["gnc"] = dict(scores(case, q["accepted"]), seconds=q["seconds"], align=q["align"], local=q["local"],
-                          accepted_mask=q["accepted"])
+    runs = [] if skip_gnc else [("gnc" if loss == "TLS" else f"gnc_{loss.lower()}", loss, None) for loss in gnc_losses]
     if gnc_oracle and not skip_gnc:
-        q = gnc(case, drift, confidence, gnc_loss, offsets=case.align_true)
-        out["gnc_oracle"] = dict(scores(case, q["accepted"]), seconds=q["seconds"], align=q["align"],
-                                 local=q["local"], accepted_mask=q["accepted"])
+        runs.append(("gnc_oracle", "TLS", case.align_true))
+    for key, loss, offsets in runs:
+        q = gnc(case, drift, confidence, loss, offsets=offsets)
+        out[key] = dict(scores(case, q["accepted"]), seconds=q["seconds"], align=q["align"], local=q["local"],
+                        accepted_mask=q["accepted"])
     return out
