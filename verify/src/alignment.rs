@@ -66,7 +66,12 @@ pub fn align(graph: &Graph, decision: &Decision, traj: Traj, anchor: Traj, near:
             // The edge that touches the trajectory, weighted towards the place asked about.
             (0, Some(n)) => {
                 let local = average(g, &h.members, Some((x == key.1, n.along)));
-                with_drift(local, g, &h.members, x == key.1, n)
+                with_drift(local, g, &h.members, x == key.1, n, false)
+            }
+            // The trajectory's frame is where it starts (0 m along, the identity): the
+            // drift from there to its closures is part of what is not known of it.
+            (0, None) => {
+                with_drift(h.frames, g, &h.members, x == key.1, Near { along: 0.0, pose: Iso::IDENTITY }, true)
             }
             _ => h.frames,
         };
@@ -77,18 +82,23 @@ pub fn align(graph: &Graph, decision: &Decision, traj: Traj, anchor: Traj, near:
     Aligned { state: AlignState::Aligned, frames: pcm::chain(&factors), closures }
 }
 
-/// Adds the drift between the place asked about and the nearest closure on its side,
-/// moved into the alignment's tangent through the place's pose.
-fn with_drift(local: Uncertain, g: &crate::loops::Group, set: &[usize], hi: bool, n: Near) -> Uncertain {
-    let (mut gap, mut drift) = (f64::INFINITY, None);
+/// Adds the drift between the place asked about and the closures on its side (the
+/// nearest one, or with `mean` their mean distance), moved into the alignment's tangent
+/// through the place's pose.
+fn with_drift(local: Uncertain, g: &crate::loops::Group, set: &[usize], hi: bool, n: Near, mean: bool) -> Uncertain {
+    let (mut gap, mut total, mut drift) = (f64::INFINITY, 0.0, None);
     for &v in set {
         let e = if hi { g.members[v].c.to } else { g.members[v].c.from };
+        total += (e.along - n.along).abs();
         if (e.along - n.along).abs() < gap {
             gap = (e.along - n.along).abs();
             drift = Some(e.drift);
         }
     }
     let Some(d) = drift else { return local };
+    if mean {
+        gap = total / set.len() as f64;
+    }
     let moved = se3::sandwich(&n.pose.adjoint(), &d.over(gap));
     Uncertain { t: local.t, cov: se3::add(&local.cov, &moved) }
 }

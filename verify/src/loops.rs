@@ -76,7 +76,7 @@ impl Member {
 /// to the threshold: the self-calibration looks for the true set at 16× the variance.
 const LOOSE: f64 = 16.0;
 /// The calibration factor's range and the pairs of each loose set it samples.
-const SCALE_MIN: f64 = 1.0;
+const SCALE_MIN: f64 = 1.0 / 16.0;
 const SCALE_MAX: f64 = 16.0;
 const SAMPLE_STEPS: usize = 3;
 
@@ -189,15 +189,17 @@ impl Group {
         debug_assert_eq!(self.alive, all);
     }
 
-    /// Squared distances sampled within the loose set, for the calibration.
-    fn loose_sample(&self, out: &mut Vec<f64>) {
-        let c = &self.loose_best;
-        if c.len() < 6 {
-            return;
-        }
-        for i in 0..c.len() {
-            for step in 1..=SAMPLE_STEPS.min(c.len() - 1) {
-                out.push(self.d2(c[i], c[(i + step) % c.len()]) as f64);
+    /// Squared distances sampled within the loose set and within the largest set, for
+    /// the calibration.
+    fn samples(&self, loose: &mut Vec<f64>, strict: &mut Vec<f64>) {
+        for (set, out) in [(&self.loose_best, loose), (&self.best, strict)] {
+            if set.len() < 6 {
+                continue;
+            }
+            for i in 0..set.len() {
+                for step in 1..=SAMPLE_STEPS.min(set.len() - 1) {
+                    out.push(self.d2(set[i], set[(i + step) % set.len()]) as f64);
+                }
             }
         }
     }
@@ -214,6 +216,22 @@ fn grow(adj: &[Bits], alive: &Bits, best: &mut Vec<usize>, v: usize, budget: u64
         if let Some(c) = clique::max_clique_above(adj, &[v], &nb, best.len(), budget) {
             *best = c;
         }
+    }
+}
+
+/// The calibration factor for a measured ratio of the loose sets' 90th percentile to
+/// χ²₆'s, from the `current` one: a clearly optimistic model (ratio past 2^0.75 of the
+/// current factor) is scaled up to the nearest power of two; a clearly pessimistic one
+/// (ratio under a quarter of it: a drift model can be conservative in some directions
+/// and right in others, so only a large margin counts) is tightened, keeping a 4×
+/// margin; anything between keeps the current factor.
+fn scale_for(raw: f64, current: f64) -> f64 {
+    if raw > current * 2f64.powf(0.75) {
+        2f64.powi(raw.log2().round() as i32).clamp(SCALE_MIN, SCALE_MAX)
+    } else if raw < current / 4.0 {
+        2f64.powi((4.0 * raw).log2().ceil() as i32).clamp(SCALE_MIN, current)
+    } else {
+        current
     }
 }
 
@@ -264,24 +282,32 @@ impl Graph {
 
     /// Re-estimates the drift model's scale from the loose sets: their squared
     /// distances should follow χ²₆ once the model is right, so their 90th percentile
-    /// should be 10.6. Only an optimistic model is corrected (a pessimistic one already
-    /// passes the true closures; tightening it lost recall where it is pessimistic in
-    /// some directions and right in others). The factor moves
+    /// should be 10.6 ([`scale_for`] says what is done about it). The factor moves
     /// in powers of two and only when the estimate is clearly off (hysteresis), and then
     /// every group is rebuilt at the new threshold.
     fn calibrate(&mut self) {
-        let mut sample = Vec::new();
-        self.groups.values().for_each(|g| g.loose_sample(&mut sample));
-        if sample.len() < 30 {
+        let (mut loose, mut strict) = (Vec::new(), Vec::new());
+        self.groups.values().for_each(|g| g.samples(&mut loose, &mut strict));
+        if loose.len() < 30 {
             return;
         }
-        let at = sample.len() * 9 / 10;
-        let q90 = *sample.select_nth_unstable_by(at, f64::total_cmp).1;
-        let raw = (q90 / pcm::chi2_6(0.9)).clamp(SCALE_MIN, SCALE_MAX);
-        if (raw.log2() - self.scale.log2()).abs() <= 0.75 {
+        let q90 = |v: &mut Vec<f64>| {
+            let at = v.len() * 9 / 10;
+            *v.select_nth_unstable_by(at, f64::total_cmp).1
+        };
+        let raw = q90(&mut loose) / pcm::chi2_6(0.9);
+        // Raising the scale needs the threshold to bind on the largest sets too (their
+        // distances crowd it at the current scale): a pessimistic model's loose sets can
+        // take in outliers, whose distances alone would ask for a larger scale.
+        let binding = strict.len() >= 30 && q90(&mut strict) > 0.6 * self.cfg.threshold * self.scale;
+        let target = match scale_for(raw, self.scale) {
+            up if up > self.scale && !binding => self.scale,
+            t => t,
+        };
+        if target == self.scale {
             return;
         }
-        self.scale = 2f64.powi(raw.log2().round() as i32);
+        self.scale = target;
         let (cfg, scale) = (self.cfg.clone(), self.scale);
         self.groups.values_mut().for_each(|g| g.replay(&cfg, scale));
     }

@@ -93,6 +93,12 @@ fn an_optimistic_drift_model_is_calibrated() {
     fixed.refresh();
     let (_, r_fixed, _) = score(&w, &fixed, 21);
     assert!(r_fixed < r, "calibrated recall {r}, fixed {r_fixed}");
+    // 64× too large: tightened (with a 4× margin), still every true closure in.
+    let large = Drift { rot: d.rot * 64.0, trans: d.trans * 64.0 };
+    let g = run(&w, large, 21);
+    assert!(g.scale < 1.0, "scale {}", g.scale);
+    let (p, r, _) = score(&w, &g, 21);
+    assert!(p >= 0.999 && r >= 0.95, "64× too large: precision {p}, recall {r}");
 }
 
 #[test]
