@@ -2,6 +2,8 @@
 
 #[path = "grpc_closures.rs"]
 mod closures;
+#[path = "grpc_localize.rs"]
+mod localize;
 
 use super::watch::{Budgeted, Watcher, WATCH_BUFFER_BYTES, WATCH_BUFFER_EVENTS};
 use super::{convert, ApiError, Code, Shared, StreamAuth};
@@ -338,7 +340,7 @@ impl PlaceDb for GrpcApi {
                     .call("grpc", "Localize", move |e| {
                         // Every keyframe: a token revoked since the stream opened stops it.
                         auth.recheck(e)?;
-                        localize_one(e, &auth.who, msg)
+                        localize::localize_one(e, &auth.who, msg)
                     })
                     .await
                     .map_err(Status::from);
@@ -444,86 +446,4 @@ pub(super) async fn export_chunks(
         Some(Err(e)) => Err(e),
         None => Err(ApiError::new(Code::Internal, "the export ended without data; see the server log")),
     }
-}
-
-/// One keyframe of a `Localize` session: query (own recent places excluded by
-/// default), then add it if asked.
-fn localize_one(
-    e: &crate::engine::Engine,
-    who: &Identity,
-    msg: pb::LocalizeRequest,
-) -> Result<pb::LocalizeResponse, ApiError> {
-    let mut keyframe = msg.keyframe.ok_or_else(|| ApiError::new(Code::InvalidArgument, "keyframe: is required"))?;
-    let mut q = msg.query.unwrap_or_default();
-    if q.map.is_empty() {
-        return Err(ApiError::new(Code::InvalidArgument, "query.map: names the map of the session"));
-    }
-    let map = q.map.clone();
-    who.require_map(&map)?;
-    if msg.add {
-        who.require_writer(&map, &keyframe.robot_id, "keyframe.robot_id")?;
-    }
-    let mut surface = None;
-    if !keyframe.image.is_empty() || keyframe.cloud.is_some() {
-        // Encoded once: the descriptors serve both the query and the add.
-        let mut kf = convert::place(keyframe);
-        surface = e.encode_keyframe(&map, &mut kf)?;
-        keyframe = convert::place_out(kf);
-    }
-    if q.global_descriptor.is_empty() {
-        let info = e.get_map(&map)?;
-        // Default: the first channel the keyframe fills (a cloud-only keyframe on a map
-        // whose first channel is the camera's queries its LiDAR channel).
-        let channel = if q.channel.is_empty() {
-            let mut names = info.schema.channels.iter().map(|c| &c.name);
-            let first = names.clone().find(|n| keyframe.global_descriptors.contains_key(*n));
-            first.or(names.next()).cloned().unwrap_or_default()
-        } else {
-            q.channel.clone()
-        };
-        q.channel = channel.clone();
-        q.global_descriptor = keyframe.global_descriptors.get(&channel).map(|v| v.values.clone()).ok_or_else(|| {
-            ApiError::new(
-                Code::InvalidArgument,
-                format!("keyframe.global_descriptors: has no {channel:?} channel to query with"),
-            )
-        })?;
-    }
-    if q.vision.is_none() {
-        q.vision = keyframe.vision.clone();
-    }
-    if q.lidar.is_none() {
-        q.lidar = keyframe.lidar.clone();
-    }
-    if q.stamp_ns == 0 {
-        q.stamp_ns = keyframe.stamp_ns;
-    }
-    let filter = q.filter.get_or_insert_with(Default::default);
-    if filter.exclude_recent.is_none() {
-        filter.exclude_recent = Some(pb::ExcludeRecent {
-            robot_id: keyframe.robot_id.clone(),
-            window_ns: e.config().exclude_recent_window_ns,
-        });
-    }
-    let record = q.record_closures;
-    let mut query = convert::query(q)?;
-    query.lidar_surface = surface;
-    let result = e.query(&map, query)?;
-    let place_id = if msg.add { e.add_places(&map, vec![convert::place(keyframe)])?.ids[0] } else { 0 };
-    let closures = if place_id != 0 && record.unwrap_or_else(|| e.map_records_closures(&map)) {
-        let owner = who.owner();
-        e.record_hits(&map, place_id, &result.hits, "localize", owner)?
-    } else {
-        Vec::new()
-    };
-    let resp = convert::query_result_out(result);
-    let closures = closures.into_iter().map(super::convert_closures::closure_out).collect();
-    Ok(pb::LocalizeResponse {
-        hits: resp.hits,
-        place_id,
-        timing: resp.timing,
-        plan: resp.plan,
-        refused: None,
-        closures,
-    })
 }

@@ -14,12 +14,11 @@ use super::live::{LiveMap, MapState};
 use super::{now_ns, Engine, Error, Result};
 use crate::model::{Closure, ClosureConfig, ClosureState, EventKind, Invalid, MAX_CLOSURES_PER_CALL};
 use crate::store::{Commit, Event};
-use crate::verify::alignment::{self, AlignState, Aligned};
 use crate::verify::decide::{self, Decision, State};
 use crate::verify::loops::{Graph, Input, Traj};
 use crate::verify::pcm::{End, Oriented, Uncertain};
 use crate::verify::se3::Iso;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Arc;
 
 /// A map's closures and, when current, the graph and decision they were decided with.
@@ -29,7 +28,7 @@ pub(super) struct ClosureBook {
     /// Closure ids by the seq of their latest change.
     pub by_seq: BTreeMap<u64, u64>,
     /// `None`: stale (after a restart, a followed change or a failed stage).
-    current: Option<(Graph, Decision, Trajs)>,
+    pub(super) current: Option<(Graph, Decision, Trajs)>,
 }
 
 /// Trajectories numbered in the order closures first name them (so a rebuild numbers
@@ -51,7 +50,7 @@ impl Trajs {
         self.ids.insert(key, t);
         t
     }
-    fn find(&self, robot: &str, session: &str) -> Option<Traj> {
+    pub(super) fn find(&self, robot: &str, session: &str) -> Option<Traj> {
         self.ids.get(&(Arc::from(robot), Arc::from(session))).copied()
     }
 }
@@ -81,10 +80,10 @@ impl ClosureBook {
 
 /// How far along its trajectory each place is (metres over its stored poses, by stamp).
 #[derive(Default)]
-struct Tracks(HashMap<(Arc<str>, Arc<str>), HashMap<u64, f64>>);
+pub(super) struct Tracks(HashMap<(Arc<str>, Arc<str>), HashMap<u64, f64>>);
 
 impl Tracks {
-    fn along(&mut self, st: &MapState, id: u64) -> Option<f64> {
+    pub(super) fn along(&mut self, st: &MapState, id: u64) -> Option<f64> {
         let m = st.places.get(&id)?;
         let key = (m.robot_id.clone(), m.session_id.clone());
         let track = self.0.entry(key).or_insert_with(|| {
@@ -113,7 +112,7 @@ impl Tracks {
     }
 }
 
-fn pose_of(st: &MapState, id: u64) -> Option<Iso> {
+pub(super) fn pose_of(st: &MapState, id: u64) -> Option<Iso> {
     let p = st.places.get(&id)?.pose.as_ref()?;
     Some(Iso::from_pose([p.x, p.y, p.z], [p.qw, p.qx, p.qy, p.qz]))
 }
@@ -139,11 +138,11 @@ fn input(st: &MapState, cfg: &ClosureConfig, trajs: &mut Trajs, tracks: &mut Tra
     })
 }
 
-/// The graph of every live closure, replayed in id order.
-fn rebuild(st: &MapState, cfg: &ClosureConfig, book: &ClosureBook) -> (Graph, Trajs) {
+/// The graph of every live closure but those in `skip`, replayed in id order.
+pub(super) fn rebuild(st: &MapState, cfg: &ClosureConfig, book: &ClosureBook, skip: &BTreeSet<u64>) -> (Graph, Trajs) {
     let mut graph = Graph::new(cfg.graph());
     let (mut trajs, mut tracks) = (Trajs::default(), Tracks::default());
-    for c in book.closures.values().filter(|c| !c.gone) {
+    for c in book.closures.values().filter(|c| !c.gone && !skip.contains(&c.id)) {
         if let Some(i) = input(st, cfg, &mut trajs, &mut tracks, c) {
             graph.add(i);
         }
@@ -232,7 +231,7 @@ impl Engine {
         let (mut graph, _, mut trajs) = match book.current.take() {
             Some(c) => c,
             None => {
-                let (g, t) = rebuild(&st, &cfg, &book);
+                let (g, t) = rebuild(&st, &cfg, &book, &BTreeSet::new());
                 (g, Decision::default(), t)
             }
         };
@@ -268,9 +267,14 @@ impl Engine {
         let events = closure_events(&all, &robot_of, time_ns);
         let next_id = st.next_id;
         drop(st);
+        // Not held across the store call: the writer lock keeps every other change of
+        // the book out (writers and the follower take it first), so readers only wait
+        // for the check, not for the stage.
+        drop(book);
         let commit =
             Commit { adds: &[], deletes: &[], events: &events, next_id, last_seq: seq, batches: &[], closures: &all };
         self.store.stage(live.at(), &commit).map_err(|e| self.stage_failed(e))?;
+        let mut book = live.closures();
         for c in &all {
             book.put(c.clone());
         }
@@ -300,8 +304,8 @@ impl Engine {
     /// as events after `seq` (called under the writer lock, before the delete is staged).
     pub(super) fn revoke_for(&self, live: &LiveMap, ids: &[u64], seq: &mut u64, time_ns: i64) -> Staged {
         let mut book = live.closures();
-        let gone: std::collections::HashSet<u64> = ids.iter().copied().collect();
-        let hit: Vec<u64> = book
+        let gone: BTreeSet<u64> = ids.iter().copied().collect();
+        let hit: BTreeSet<u64> = book
             .closures
             .values()
             .filter(|c| !c.gone && (gone.contains(&c.from_place) || gone.contains(&c.to_place)))
@@ -326,12 +330,10 @@ impl Engine {
             });
         }
         // The others, decided again without them (from a graph rebuilt on what remains).
-        let mut rest = ClosureBook::load(book.closures.values().cloned().collect());
-        out.iter().for_each(|c| rest.apply(c.clone()));
-        let (mut graph, _) = rebuild(&st, &cfg, &rest);
+        let (mut graph, _) = rebuild(&st, &cfg, &book, &hit);
         graph.refresh();
         let decision = decide::decide(&graph);
-        for c in rest.closures.values().filter(|c| !c.gone) {
+        for c in book.closures.values().filter(|c| !c.gone && !hit.contains(&c.id)) {
             let (s, why) = next_state(c, &decision);
             if s != c.state || why != c.reason {
                 *seq += 1;
@@ -349,90 +351,6 @@ impl Engine {
     pub(super) fn revoked(&self, live: &LiveMap, staged: &Staged) {
         let mut book = live.closures();
         staged.closures.iter().for_each(|c| book.apply(c.clone()));
-    }
-
-    /// One page of closures by seq, filtered.
-    pub fn list_closures(
-        &self,
-        map: &str,
-        robot: &str,
-        state: Option<ClosureState>,
-        after_seq: u64,
-        limit: usize,
-    ) -> Result<Vec<Closure>> {
-        let live = self.map(map)?;
-        let limit = if limit == 0 { 1000 } else { limit.min(1000) };
-        let book = live.closures();
-        let st = live.read();
-        let robot_ok = |c: &Closure| {
-            robot.is_empty()
-                || [c.from_place, c.to_place].iter().any(|p| st.places.get(p).is_some_and(|m| &*m.robot_id == robot))
-        };
-        Ok(book
-            .by_seq
-            .range(after_seq.saturating_add(1)..)
-            .map(|(_, id)| &book.closures[id])
-            .filter(|c| state.is_none_or(|s| c.state == s) && robot_ok(c))
-            .take(limit)
-            .cloned()
-            .collect())
-    }
-
-    /// A trajectory's alignment to the map frame.
-    pub fn alignment(&self, map: &str, robot: &str, session: &str, near_place: u64) -> Result<crate::model::Alignment> {
-        let live = self.map(map)?;
-        let cfg = live.schema.closure_config();
-        let mut book = live.closures();
-        let st = live.read();
-        let session = match session {
-            "" => first_session(&st, robot)
-                .ok_or_else(|| Error::NotFound(format!("robot {robot:?} has no places in map {map:?}")))?,
-            s => s.to_string(),
-        };
-        let (anchor_robot, anchor_session) = anchor(&st, &cfg).unwrap_or_default();
-        if book.current.is_none() {
-            let (mut graph, trajs) = rebuild(&st, &cfg, &book);
-            graph.refresh();
-            let decision = decide::decide(&graph);
-            book.current = Some((graph, decision, trajs));
-        }
-        let (graph, decision, trajs) = book.current.as_ref().expect("just built");
-        let near = match near_place {
-            0 => None,
-            id => {
-                let m = st
-                    .places
-                    .get(&id)
-                    .ok_or_else(|| Error::NotFound(format!("near_place: place {id} is not in map {map:?}")))?;
-                if *m.robot_id != *robot || *m.session_id != *session {
-                    return Err(Invalid::new(
-                        "near_place",
-                        format!("place {id} is not on robot {robot:?}'s session {session:?}"),
-                    )
-                    .into());
-                }
-                let mut tracks = Tracks::default();
-                let along = tracks.along(&st, id);
-                match (along, pose_of(&st, id)) {
-                    (Some(along), Some(pose)) => Some(alignment::Near { along, pose }),
-                    _ => return Err(Invalid::new("near_place", format!("place {id} has no pose")).into()),
-                }
-            }
-        };
-        let same = robot == anchor_robot && session == anchor_session;
-        let found = match (same, trajs.find(robot, &session), trajs.find(&anchor_robot, &anchor_session)) {
-            (true, _, _) => Some(Aligned {
-                state: AlignState::Aligned,
-                frames: Uncertain { t: Iso::IDENTITY, cov: [0.0; 36] },
-                closures: Vec::new(),
-            }),
-            (false, Some(t), Some(a)) => Some(alignment::align(graph, decision, t, a, near)),
-            _ => None,
-        };
-        let seq = found
-            .as_ref()
-            .map_or(0, |f| f.closures.iter().filter_map(|id| book.closures.get(id)).map(|c| c.seq).max().unwrap_or(0));
-        Ok(crate::model::Alignment::from_aligned(robot, &session, &anchor_robot, &anchor_session, found, seq))
     }
 }
 
@@ -485,30 +403,6 @@ fn closure_events(cs: &[Closure], robot_of: &dyn Fn(u64) -> String, time_ns: i64
             closure: Some(Box::new(c.clone())),
         })
         .collect()
-}
-
-/// The robot's session of its earliest place.
-fn first_session(st: &MapState, robot: &str) -> Option<String> {
-    st.by_robot
-        .get(robot)?
-        .iter()
-        .filter_map(|id| st.places.get(id).map(|m| (m.seq, m.session_id.to_string())))
-        .min()
-        .map(|(_, s)| s)
-}
-
-/// The map frame's trajectory: the configured anchor, or that of the map's first place.
-fn anchor(st: &MapState, cfg: &ClosureConfig) -> Option<(String, String)> {
-    if !cfg.anchor_robot_id.is_empty() {
-        let session = match cfg.anchor_session_id.as_str() {
-            "" => first_session(st, &cfg.anchor_robot_id).unwrap_or_default(),
-            s => s.to_string(),
-        };
-        return Some((cfg.anchor_robot_id.clone(), session));
-    }
-    let (_, id) = st.by_seq.first_key_value()?;
-    let m = st.places.get(id)?;
-    Some((m.robot_id.to_string(), m.session_id.to_string()))
 }
 
 #[cfg(test)]

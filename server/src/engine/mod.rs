@@ -8,6 +8,7 @@
 //! sees either all of a batch or none of it.
 
 pub mod batches;
+mod closure_reads;
 mod closures;
 mod clouds;
 mod events;

@@ -20,13 +20,28 @@ pub(super) fn stored_map(tx: &ReadTransaction, name: &str, rec: &[u8]) -> Result
     rec.into_stored(&header, first_seq).map_err(|r| corrupt(name, "catalog", r))
 }
 
+/// A table that files of older versions may lack: `None` then.
+fn optional<K: redb::Key + 'static, V: redb::Value + 'static>(
+    tx: &ReadTransaction,
+    def: redb::TableDefinition<'_, K, V>,
+) -> Result<Option<redb::ReadOnlyTable<K, V>>> {
+    match tx.open_table(def) {
+        Ok(t) => Ok(Some(t)),
+        Err(redb::TableError::TableDoesNotExist(_)) => Ok(None),
+        Err(e) => Err(be(e)),
+    }
+}
+
+/// The idempotency key `key` of `map` as of `tx`, if stored.
+pub(super) fn batch_of(tx: &ReadTransaction, map: &str, key: &str) -> Result<Option<BatchKey>> {
+    let Some(table) = optional(tx, Names::of(map).batches())? else { return Ok(None) };
+    let found = table.get(key).map_err(be)?;
+    found.map(|v| BatchKey::decode(map, key, v.value())).transpose()
+}
+
 /// Every idempotency key of `map` as of `tx` (none in files of older versions).
 pub(super) fn batches_of(tx: &ReadTransaction, map: &str) -> Result<Vec<BatchKey>> {
-    let table = match tx.open_table(Names::of(map).batches()) {
-        Ok(t) => t,
-        Err(redb::TableError::TableDoesNotExist(_)) => return Ok(Vec::new()),
-        Err(e) => return Err(be(e)),
-    };
+    let Some(table) = optional(tx, Names::of(map).batches())? else { return Ok(Vec::new()) };
     let mut out = Vec::new();
     for kv in table.iter().map_err(be)? {
         let (k, v) = kv.map_err(be)?;
@@ -37,11 +52,7 @@ pub(super) fn batches_of(tx: &ReadTransaction, map: &str) -> Result<Vec<BatchKey
 
 /// Every closure of `map` as of `tx`, in id order (none in files of older versions).
 pub(super) fn closures_of(tx: &ReadTransaction, map: &str) -> Result<Vec<crate::model::Closure>> {
-    let table = match tx.open_table(Names::of(map).closures()) {
-        Ok(t) => t,
-        Err(redb::TableError::TableDoesNotExist(_)) => return Ok(Vec::new()),
-        Err(e) => return Err(be(e)),
-    };
+    let Some(table) = optional(tx, Names::of(map).closures())? else { return Ok(Vec::new()) };
     let mut out = Vec::new();
     for kv in table.iter().map_err(be)? {
         let (k, v) = kv.map_err(be)?;

@@ -337,15 +337,7 @@ impl Store for RedbStore {
     }
 
     fn batch(&self, at: MapRef<'_>, key: &str) -> Result<Option<BatchKey>> {
-        let map = at.name;
-        let tx = self.read()?;
-        let table = match tx.open_table(Names::of(map).batches()) {
-            Ok(t) => t,
-            Err(redb::TableError::TableDoesNotExist(_)) => return Ok(None),
-            Err(e) => return Err(be(e)),
-        };
-        let found = table.get(key).map_err(be)?;
-        found.map(|v| BatchKey::decode(map, key, v.value())).transpose()
+        read::batch_of(&self.read()?, at.name, key)
     }
 
     fn trim_batches(&self, at: MapRef<'_>, older_than_ns: i64, keep: usize) -> Result<usize> {
