@@ -230,10 +230,12 @@ fn a_churned_graph_is_rebuilt_from_its_live_rows_with_the_changes_made_meanwhile
     assert_eq!((all - linked), 300 + 1, "rows changed meanwhile are the new tail");
     link_all(&ix);
     // Every live place is found at its own vector, the replaced one at its new one, and
-    // no retired place comes back.
+    // no retired place comes back. A wide beam (ef 512): this checks what the rebuild
+    // installed, not recall; at ef 64 a probe missed its own row now and then under a
+    // loaded test run (link order depends on the link pool's scheduling).
     for id in (5_101..=n + 300).step_by(97).chain([6_000]) {
         let v = if id == 6_000 { row(n + 350) } else { row(id - 1) };
-        let got = ix.search_ann(v, 1, 64, None).unwrap();
+        let got = ix.search_ann(v, 1, 512, None).unwrap();
         assert_eq!(got[0].id, id, "place {id}");
         assert!(got[0].distance.abs() < 1e-5);
     }
