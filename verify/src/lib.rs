@@ -3,6 +3,7 @@
 //! about storage, transport or the engine. Randomness is seeded by the caller.
 
 pub mod alignment;
+pub mod budget;
 pub mod clique;
 pub mod decide;
 pub mod fpfh;

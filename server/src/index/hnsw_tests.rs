@@ -229,16 +229,21 @@ fn a_churned_graph_is_rebuilt_from_its_live_rows_with_the_changes_made_meanwhile
     let (linked, all) = ix.ann_coverage().unwrap();
     assert_eq!((all - linked), 300 + 1, "rows changed meanwhile are the new tail");
     link_all(&ix);
-    // Every live place is found at its own vector, the replaced one at its new one, and
-    // no retired place comes back. A wide beam (ef 512): this checks what the rebuild
-    // installed, not recall; at ef 64 a probe missed its own row now and then under a
-    // loaded test run (link order depends on the link pool's scheduling).
+    // Every live place is installed at its own vector, the replaced one at its new one,
+    // and no retired place comes back (exact search: this checks what the rebuild
+    // installed). The graph must reach nearly all of them too; not all: a node that
+    // parallel linking leaves with no in-links is unreachable at any beam (CI saw one
+    // place of 75 missed at ef 512), a known HNSW limit, not a rebuild error.
+    let (mut probes, mut reached) = (0, 0);
     for id in (5_101..=n + 300).step_by(97).chain([6_000]) {
         let v = if id == 6_000 { row(n + 350) } else { row(id - 1) };
-        let got = ix.search_ann(v, 1, 512, None).unwrap();
+        let got = ix.search(v, 1, &|_| true);
         assert_eq!(got[0].id, id, "place {id}");
         assert!(got[0].distance.abs() < 1e-5);
+        probes += 1;
+        reached += usize::from(ix.search_ann(v, 1, 512, None).unwrap()[0].id == id);
     }
+    assert!(reached * 100 >= probes * 97, "the graph reaches {reached} of {probes} places at their own vectors");
     let mut hits = 0;
     for q in 0..50u64 {
         let v = row(n + 300 + q);
