@@ -178,6 +178,7 @@ pub async fn run(client: Client, a: BenchArgs) -> Result<()> {
         defaults: None,
         lidar_encoders: Vec::new(),
         closures: None,
+        budget: None,
     };
     let mut have = 0usize;
     if a.reuse {
@@ -426,6 +427,7 @@ async fn localize_phase(client: &Client, a: &BenchArgs, base: usize) -> Result<(
                     keyframe: Some(f),
                     query: Some(pb::QueryRequest { map: map.clone(), k: 5, ..Default::default() }),
                     add: true,
+                    locals: vec![],
                 };
                 let t = Instant::now();
                 if tx.send(req).await.is_err() {

@@ -120,6 +120,11 @@ enum MapCmd {
         /// Localize record its verified LiDAR hits as closures.
         #[arg(long)]
         closures: bool,
+        /// A bandwidth budget for robots on thin links, as PAIRS/PERIOD_S[/BYTES_PER_S]:
+        /// Localize verifies PAIRS candidate pairs per robot each period and asks for
+        /// deferred local features only for those (docs/budget.md). Example: 5/1.0/200000.
+        #[arg(long, value_name = "PAIRS/PERIOD_S[/BYTES_PER_S]")]
+        budget: Option<String>,
         /// A MapSchema as JSON (replaces all the schema flags).
         #[arg(long, conflicts_with_all = ["channels", "vision_dim", "lidar_dim", "scan_context"])]
         schema: Option<PathBuf>,
@@ -252,6 +257,7 @@ async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
             threshold,
             scan_context,
             closures,
+            budget,
             schema,
         } => {
             let schema = match schema {
@@ -280,6 +286,7 @@ async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
                         defaults: Some(pb::RerankDefaults { threshold, ..Default::default() }),
                         lidar_encoders: Vec::new(),
                         closures: closures.then(Default::default),
+                        budget: budget.as_deref().map(parse_budget).transpose()?,
                     };
                     if let Some(name) = &scan_context {
                         lidar::scan_context(&mut s, name);
@@ -433,4 +440,18 @@ async fn send_batch(client: &Client, map: &str, pending: &mut Vec<pb::Place>, fi
         format!("the batch starting at line {first_line} was refused (places[i] counts from that line); nothing of it was stored")
     })?;
     Ok(n)
+}
+
+/// `--budget PAIRS/PERIOD_S[/BYTES_PER_S]`.
+fn parse_budget(s: &str) -> Result<pb::BandwidthBudget> {
+    let parts: Vec<&str> = s.split('/').collect();
+    let bad = || anyhow::anyhow!("--budget {s:?}: expected PAIRS/PERIOD_S[/BYTES_PER_S], e.g. 5/1.0/200000");
+    if !(2..=3).contains(&parts.len()) {
+        return Err(bad());
+    }
+    Ok(pb::BandwidthBudget {
+        verifications_per_period: parts[0].parse().map_err(|_| bad())?,
+        period_s: parts[1].parse().map_err(|_| bad())?,
+        uplink_bytes_per_s: parts.get(2).map_or(Ok(0), |b| b.parse()).map_err(|_| bad())?,
+    })
 }

@@ -391,7 +391,12 @@ async fn localize_session(
         }
         *stamp += 100_000_000;
         let query = pb::QueryRequest { map: map.to_string(), k: 5, ..Default::default() };
-        let kf = pb::LocalizeRequest { keyframe: Some(graph_place(rng, robot, *stamp)), query: Some(query), add: true };
+        let kf = pb::LocalizeRequest {
+            keyframe: Some(graph_place(rng, robot, *stamp)),
+            query: Some(query),
+            add: true,
+            locals: vec![],
+        };
         let t = Instant::now();
         tx.send(kf).await.map_err(|_| "the Localize stream closed".to_string())?;
         let resp = answers.message().await.map_err(|s| format!("{:?}: {}", s.code(), s.message()))?;

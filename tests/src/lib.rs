@@ -223,6 +223,7 @@ pub fn schema(dim: u32, metric: pb::Metric) -> pb::MapSchema {
         encoders: Vec::new(),
         lidar_encoders: Vec::new(),
         closures: None,
+        budget: None,
     }
 }
 

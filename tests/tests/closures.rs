@@ -244,7 +244,9 @@ async fn localize_records_closures_that_later_keyframes_accept() {
             threshold: Some(8.0),
             ..Default::default()
         };
-        tx.send(pb::LocalizeRequest { keyframe: Some(keyframe), query: Some(query), add: true }).await.unwrap();
+        tx.send(pb::LocalizeRequest { keyframe: Some(keyframe), query: Some(query), add: true, locals: vec![] })
+            .await
+            .unwrap();
         responses.push(stream.message().await.unwrap().unwrap());
     }
     drop(tx);

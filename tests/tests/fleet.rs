@@ -210,6 +210,7 @@ async fn four_robots_find_each_other_only_where_their_paths_overlap() {
                         ..Default::default()
                     }),
                     add: true,
+                    locals: vec![],
                 }
             })
             .collect();
@@ -238,6 +239,7 @@ async fn four_robots_find_each_other_only_where_their_paths_overlap() {
         keyframe: Some(keyframe(&mut rng, "a", 10)),
         query: Some(pb::QueryRequest { map: "fleet".into(), ..Default::default() }),
         add: true,
+        locals: vec![],
     };
     let mut answers = e.localize(tokio_stream::iter(vec![spoof])).await.unwrap();
     let err = answers.next().await.unwrap().unwrap_err();

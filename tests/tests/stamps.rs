@@ -33,6 +33,7 @@ async fn localize(c: &Client, kf: pb::Place) -> Vec<u64> {
         keyframe: Some(kf),
         query: Some(pb::QueryRequest { map: "m".into(), k: 10, ..Default::default() }),
         add: false,
+        locals: vec![],
     };
     let mut answers = c.localize(tokio_stream::iter([req])).await.unwrap();
     let resp = answers.next().await.unwrap().unwrap();

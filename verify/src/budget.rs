@@ -100,13 +100,10 @@ pub fn select(cands: &[Candidate], limits: &Limits, weight: f64) -> Vec<usize> {
             if taken[i] {
                 continue;
             }
-            let mut need: std::collections::HashMap<u32, u64> = Default::default();
-            for (r, b) in cost_of(c, &paid) {
-                *need.entry(r).or_default() += b;
-            }
-            let fits = need.iter().all(|(&r, &b)| {
-                b == 0 || spent.get(&r).copied().unwrap_or(0).saturating_add(b) <= limits.allowance(r)
-            });
+            let [(ra, ca), (rb, cb)] = cost_of(c, &paid);
+            let room =
+                |r: u32, b: u64| b == 0 || spent.get(&r).copied().unwrap_or(0).saturating_add(b) <= limits.allowance(r);
+            let fits = if ra == rb { room(ra, ca + cb) } else { room(ra, ca) && room(rb, cb) };
             if !fits {
                 continue;
             }

@@ -20,9 +20,14 @@ LiDAR scans go in as ``Place(cloud=...)`` / ``query(cloud=...)`` on maps with
 ``lidar_encoders``; :func:`read_cloud` reads ``.npy``, ``.pcd``, ``.ply`` and ``.las``.
 Loop closures (:class:`Closure`) go in with ``add_closures`` and come back from
 ``closures`` / ``watch_closures``; ``alignment`` says where a robot's trajectory sits in
-the map frame. See docs/python.md in the repository.
+the map frame. On a map with a ``budget`` (:class:`BandwidthBudget`), robots on thin
+links open a :class:`BudgetSession` (``budget_session``): keyframes go up without their
+local features, which the session uploads when the server asks. See docs/python.md in
+the repository.
 """
 
+from ._bandwidth import BandwidthBudget
+from ._budget import BudgetSession, BudgetStats
 from ._client import MAX_MESSAGE_BYTES, Client, LocalizeSession, Watch
 from ._closures import Alignment, Closure, ClosureConfig, ClosureEvent
 from ._clouds import read_cloud
@@ -49,6 +54,9 @@ __version__ = "0.1.0"
 
 __all__ = [
     "Alignment",
+    "BandwidthBudget",
+    "BudgetSession",
+    "BudgetStats",
     "Client",
     "Closure",
     "ClosureConfig",

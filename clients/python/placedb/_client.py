@@ -11,6 +11,8 @@ import grpc
 
 from . import _convert as t
 from . import _lidar
+from ._bandwidth import BandwidthBudget, budget_in
+from ._budget_calls import BudgetCalls
 from ._closure_calls import ClosureCalls
 from ._closures import ClosureConfig, closure_config_in
 from ._proto import placedb_pb2 as pb
@@ -40,7 +42,7 @@ MAX_MESSAGE_BYTES = 256 * 1024 * 1024
 
 
 
-class Client(ClosureCalls):
+class Client(ClosureCalls, BudgetCalls):
     """A connection to a placedb server's gRPC face.
 
     >>> import numpy as np, placedb
@@ -56,7 +58,7 @@ class Client(ClosureCalls):
     Every method raises :class:`placedb.Error` on failure. A client is safe to share
     between threads; ``close()`` it (or use ``with``) when done. The loop-closure calls
     (``add_closures``, ``closures``, ``all_closures``, ``watch_closures``,
-    ``alignment``) are in ``_closure_calls``.
+    ``alignment``) are in ``_closure_calls``, ``budget_session`` in ``_budget_calls``.
     """
 
     def __init__(
@@ -166,6 +168,7 @@ class Client(ClosureCalls):
         index: Optional[Mapping[str, Union[str, Mapping[str, int]]]] = None,
         lidar_encoders: Sequence[Union[LidarEncoder, Mapping[str, Any]]] = (),
         closures: Optional[Union[ClosureConfig, Mapping[str, Any]]] = None,
+        budget: Optional[Union[BandwidthBudget, Mapping[str, Any]]] = None,
     ) -> MapInfo:
         """Creates map ``name``.
 
@@ -195,7 +198,11 @@ class Client(ClosureCalls):
         :class:`ClosureConfig` or a dict of its fields; zero fields get the server's
         defaults) sets how loop closures are checked, and makes ``localize`` record its
         verified LiDAR hits as closures by default; without it ``add_closures`` still
-        works, with the defaults. ``ALREADY_EXISTS`` if taken.
+        works, with the defaults. ``budget`` (a :class:`BandwidthBudget` or a dict of its
+        fields; zero fields get the server's defaults) lets robots on thin links defer
+        their keyframes' local features and upload them only for the candidate pairs the
+        server picks to verify each period (docs/budget.md; see ``budget_session``).
+        ``ALREADY_EXISTS`` if taken.
         """
         index = dict(index or {})
         for ch in index:
@@ -233,6 +240,9 @@ class Client(ClosureCalls):
         if closures is not None:
             schema.closures.SetInParent()
             schema.closures.CopyFrom(closure_config_in(closures, "schema.closures"))
+        if budget is not None:
+            schema.budget.SetInParent()  # all zeros is a budget too: the server's defaults
+            schema.budget.CopyFrom(budget_in(budget, "schema.budget"))
         if defaults:
             d = dict(defaults)
             if "scoring" in d:

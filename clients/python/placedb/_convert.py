@@ -12,6 +12,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import numpy.typing as npt
 
+from ._bandwidth import budget_out
 from ._checks import _bad, _choice
 from ._closures import closure_config_out
 from ._lidar import cloud_in, lidar_encoder_out
@@ -266,6 +267,7 @@ def place_in(p: Place, field_name: str) -> pb.Place:
         session_id=p.session,
         stamp_ns=int(p.stamp_ns),
         labels=dict(p.labels),
+        locals_deferred=bool(p.locals_deferred),
     )
     pose = pose_in(p.pose, f"{field_name}.pose")
     if pose is not None:
@@ -321,6 +323,7 @@ def place_out(
         labels=dict(p.labels),
         id=p.id,
         seq=p.seq,
+        locals_deferred=p.locals_deferred,
     )
 
 
@@ -400,6 +403,7 @@ def map_info_out(m: pb.MapInfo) -> MapInfo:
         indexes={c.name: index_out(c.index) for c in m.schema.channels},
         lidar_encoders={e.name: lidar_encoder_out(e) for e in m.schema.lidar_encoders},
         closures=closure_config_out(m.schema.closures) if m.schema.HasField("closures") else None,
+        budget=budget_out(m.schema.budget) if m.schema.HasField("budget") else None,
     )
 
 

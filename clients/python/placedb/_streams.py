@@ -17,7 +17,7 @@ from ._types import Error, Event, FeaturesLike, LocalizeResult, Place
 if TYPE_CHECKING:
     from ._client import Client
 
-__all__ = ["Watch", "ClosureWatch", "LocalizeSession"]
+__all__ = ["Watch", "ClosureWatch", "LocalizeSession", "is_push", "localize_result_out"]
 
 _T = TypeVar("_T")
 _S = TypeVar("_S", bound="_Feed[Any]")
@@ -85,6 +85,20 @@ class ClosureWatch(_Feed[ClosureEvent]):
 _CLOSE = object()
 
 
+def is_push(resp: pb.LocalizeResponse) -> bool:
+    """Whether a ``Localize`` response is a server push rather than the direct answer to
+    a message: a request for local features (``wanted``) or a verified result
+    (``for_place`` set, ``place_id`` 0), per docs/budget.md."""
+    return bool(resp.wanted) or (resp.for_place != 0 and resp.place_id == 0)
+
+
+def localize_result_out(resp: pb.LocalizeResponse) -> LocalizeResult:
+    timing = t.timing_out(resp.timing) if resp.HasField("timing") else None
+    hits = t.hits_out(resp.hits, resp.timing, resp.plan)
+    closures = [closure_out(c) for c in resp.closures]
+    return LocalizeResult(hits=hits, place_id=resp.place_id, timing=timing, closures=closures, for_place=resp.for_place)
+
+
 class LocalizeSession:
     """A ``Localize`` stream (from ``Client.localize``): :meth:`send` one keyframe,
     get its :class:`LocalizeResult`. A keyframe the server refuses raises
@@ -131,20 +145,22 @@ class LocalizeSession:
                 getattr(query, mod).CopyFrom(f)
         req = pb.LocalizeRequest(keyframe=t.place_in(keyframe, "keyframe"), query=query, add=add)
         self._requests.put(req)
-        try:
-            resp = next(self._responses)
-        except StopIteration:
-            self._error = Error("UNAVAILABLE", "the server ended the localize session")
-            raise self._error from None
-        except grpc.RpcError as e:
-            self._error = Error._from_rpc(e)
-            raise self._error from None
+        while True:
+            try:
+                resp = next(self._responses)
+            except StopIteration:
+                self._error = Error("UNAVAILABLE", "the server ended the localize session")
+                raise self._error from None
+            except grpc.RpcError as e:
+                self._error = Error._from_rpc(e)
+                raise self._error from None
+            # A budget map's pushes (docs/budget.md) are not this keyframe's answer: this
+            # session defers nothing, so it has nothing to upload (BudgetSession does).
+            if not is_push(resp):
+                break
         if resp.HasField("refused"):
             raise Error(grpc.StatusCode.RESOURCE_EXHAUSTED.name if resp.refused.code == 8 else str(resp.refused.code), resp.refused.message)
-        timing = t.timing_out(resp.timing) if resp.HasField("timing") else None
-        hits = t.hits_out(resp.hits, resp.timing, resp.plan)
-        closures = [closure_out(c) for c in resp.closures]
-        return LocalizeResult(hits=hits, place_id=resp.place_id, timing=timing, closures=closures)
+        return localize_result_out(resp)
 
     def close(self) -> None:
         """Ends the session (the request stream is half-closed and the answer stream

@@ -22,6 +22,7 @@ import numpy.typing as npt
 from ._proto import placedb_pb2 as pb
 
 if TYPE_CHECKING:
+    from ._bandwidth import BandwidthBudget
     from ._closures import Closure, ClosureConfig
 
 __all__ = [
@@ -218,6 +219,9 @@ class Place:
     map's LiDAR encoders: it fills their channels (and ``lidar`` if one has
     local_features); it is not stored either.
     ``id`` 0 asks the server to assign one on add; ``seq`` is set by the server.
+    ``locals_deferred`` marks a place stored without its local features, which its robot
+    keeps on board and uploads when the server asks (a map with a ``budget``; see
+    :class:`placedb.BudgetSession`); the server clears it once they arrive.
     Places read back (``get_place``, ``watch``) are :class:`StoredPlace`.
     """
 
@@ -233,6 +237,7 @@ class Place:
     seq: int = 0
     image: Optional[ImageLike] = None
     cloud: Optional[CloudLike] = None
+    locals_deferred: bool = False
 
 
 @dataclass
@@ -305,7 +310,8 @@ class MapInfo:
     to its retrieval index as the server echoes it, ``{"kind": "exact" | "hnsw", "m":
     ..., "ef_construction": ..., "ef_search": ...}`` (the HNSW defaults filled in; all 0
     for ``"exact"``), the form ``create_map(index=...)`` takes. ``closures`` is the
-    map's :class:`ClosureConfig` as stored (None when its schema sets none). ``raw`` is
+    map's :class:`ClosureConfig` as stored (None when its schema sets none), ``budget``
+    its :class:`BandwidthBudget` (None without one). ``raw`` is
     the ``placedb.v1.MapInfo`` message.
     """
 
@@ -323,6 +329,7 @@ class MapInfo:
     indexes: Dict[str, Dict[str, Any]] = field(default_factory=dict)
     lidar_encoders: Dict[str, LidarEncoder] = field(default_factory=dict)
     closures: Optional[ClosureConfig] = None
+    budget: Optional[BandwidthBudget] = None
 
 
 @dataclass
@@ -339,9 +346,13 @@ class LocalizeResult:
     """The answer to one keyframe of a ``localize`` session; ``place_id`` is the id the
     keyframe was stored under (0 unless it was sent with ``add=True``); ``closures`` lists
     the :class:`Closure` objects its verified hits became, with their states now (a new
-    one is usually ``"pending"``)."""
+    one is usually ``"pending"``). ``for_place`` is the keyframe (place id) the answer is
+    about: under a budget (:class:`placedb.BudgetSession`) a keyframe's direct answer has
+    ``place_id == for_place`` and unverified global hits, and its verified hits come later
+    in a result of their own with ``place_id`` 0 and ``for_place`` set."""
 
     hits: Hits
     place_id: int
     timing: Optional[Timing] = None
     closures: List[Closure] = field(default_factory=list)
+    for_place: int = 0

@@ -162,6 +162,11 @@ pub fn schema(s: Option<pb::MapSchema>) -> Result<m::MapSchema, Invalid> {
         encoders,
         lidar_encoders: lidar::lidar_encoders(s.lidar_encoders)?,
         closures: s.closures.map(super::convert_closures::config),
+        budget: s.budget.map(|b| m::Budget {
+            verifications_per_period: b.verifications_per_period,
+            period_s: b.period_s,
+            uplink_bytes_per_s: b.uplink_bytes_per_s,
+        }),
     })
 }
 
@@ -221,6 +226,11 @@ pub fn schema_out(s: &m::MapSchema) -> pb::MapSchema {
             .collect(),
         lidar_encoders: lidar::lidar_encoders_out(&s.lidar_encoders),
         closures: s.closures.as_ref().map(super::convert_closures::config_out),
+        budget: s.budget.as_ref().map(|b| pb::BandwidthBudget {
+            verifications_per_period: b.verifications_per_period,
+            period_s: b.period_s,
+            uplink_bytes_per_s: b.uplink_bytes_per_s,
+        }),
         vision: Some(local_schema_out(&s.vision)),
         lidar: Some(local_schema_out(&s.lidar)),
         defaults: Some(pb::RerankDefaults {
@@ -299,6 +309,7 @@ pub fn place(p: pb::Place) -> m::Place {
         seq: 0,
         image: p.image,
         cloud: lidar::cloud(p.cloud),
+        locals_deferred: p.locals_deferred,
     }
 }
 
@@ -316,6 +327,7 @@ pub fn place_out(p: m::Place) -> pb::Place {
         seq: p.seq,
         image: Vec::new(),
         cloud: None,
+        locals_deferred: p.locals_deferred,
     }
 }
 
@@ -401,27 +413,7 @@ pub fn query(q: pb::QueryRequest) -> Result<m::Query, Invalid> {
 
 pub fn query_result_out(r: m::QueryResult) -> pb::QueryResponse {
     pb::QueryResponse {
-        hits: r
-            .hits
-            .into_iter()
-            .map(|h| pb::Hit {
-                place_id: h.place_id,
-                robot_id: h.robot_id,
-                session_id: h.session_id,
-                stamp_ns: h.stamp_ns,
-                pose: h.pose.map(pose_out),
-                global_distance: h.global_distance,
-                score: h.score,
-                inliers_vision: h.inliers_vision,
-                inliers_lidar: h.inliers_lidar,
-                superfeature_matches: h.superfeature_matches,
-                homography: h.homography.map(|a| a.to_vec()).unwrap_or_default(),
-                rigid_transform: h.rigid_transform.map(|a| a.to_vec()).unwrap_or_default(),
-                is_match: h.is_match,
-                note: h.note,
-                yaw_rad: h.yaw_rad,
-            })
-            .collect(),
+        hits: r.hits.into_iter().map(hit_out).collect(),
         timing: Some(pb::Timing {
             retrieve_ms: r.timing.retrieve_ms,
             rerank_ms: r.timing.rerank_ms,
@@ -430,4 +422,37 @@ pub fn query_result_out(r: m::QueryResult) -> pb::QueryResponse {
         }),
         plan: r.plan,
     }
+}
+
+pub fn hit_out(h: m::Hit) -> pb::Hit {
+    pb::Hit {
+        place_id: h.place_id,
+        robot_id: h.robot_id,
+        session_id: h.session_id,
+        stamp_ns: h.stamp_ns,
+        pose: h.pose.map(pose_out),
+        global_distance: h.global_distance,
+        score: h.score,
+        inliers_vision: h.inliers_vision,
+        inliers_lidar: h.inliers_lidar,
+        superfeature_matches: h.superfeature_matches,
+        homography: h.homography.map(|a| a.to_vec()).unwrap_or_default(),
+        rigid_transform: h.rigid_transform.map(|a| a.to_vec()).unwrap_or_default(),
+        is_match: h.is_match,
+        note: h.note,
+        yaw_rad: h.yaw_rad,
+    }
+}
+
+pub fn modality_out(m: m::Modality) -> i32 {
+    (match m {
+        m::Modality::Both => pb::Modality::Both,
+        m::Modality::Vision => pb::Modality::Vision,
+        m::Modality::Lidar => pb::Modality::Lidar,
+    }) as i32
+}
+
+/// An upload of deferred local features.
+pub fn place_locals(l: pb::PlaceLocals) -> crate::engine::PlaceLocals {
+    crate::engine::PlaceLocals { place_id: l.place_id, vision: features(l.vision), lidar: features(l.lidar) }
 }

@@ -4,6 +4,8 @@
 mod closures;
 #[path = "grpc_localize.rs"]
 mod localize;
+#[path = "grpc_localize_stream.rs"]
+mod localize_stream;
 
 use super::watch::{Budgeted, Watcher, WATCH_BUFFER_BYTES, WATCH_BUFFER_EVENTS};
 use super::{convert, ApiError, Code, Shared, StreamAuth};
@@ -290,69 +292,12 @@ impl PlaceDb for GrpcApi {
         let auth = self.auth(&req).await?;
         let n = self.shared.max_watch_streams;
         let slot = Shared::stream_slot(&self.shared.localize_streams, "Localize streams", "max_watch_streams", n)?;
-        let mut input = req.into_inner();
+        let input = req.into_inner();
         let (tx, out) = tokio::sync::mpsc::channel(16);
         let shared = self.shared.clone();
         tokio::spawn(async move {
             let _slot = slot;
-            // A revocation on any node ends the stream at once, even between keyframes.
-            let revoked = super::watch::revoked(&shared, &auth, revocations);
-            tokio::pin!(revoked);
-            loop {
-                let msg = tokio::select! {
-                    biased;
-                    _ = shared.shutting_down() => {
-                        let _ = tx.send(Err(shutting_down())).await;
-                        break;
-                    }
-                    status = &mut revoked => {
-                        let _ = tokio::time::timeout(LOCALIZE_SEND_TIMEOUT, tx.send(Err(status))).await;
-                        break;
-                    }
-                    // The client dropped its end of the answers: the slot goes back now,
-                    // not when its requests end.
-                    _ = tx.closed() => break,
-                    msg = input.message() => match msg {
-                        Ok(Some(m)) => m,
-                        Ok(None) => break,
-                        Err(status) => {
-                            let _ = tx.send(Err(status)).await;
-                            break;
-                        }
-                    },
-                };
-                // A permit per keyframe, like any request: an overloaded server skips
-                // this keyframe, in-band, and keeps the stream for the next one.
-                let Some(permit) = shared.gate.admit().await else {
-                    let refused = pb::KeyframeRefused {
-                        code: tonic::Code::ResourceExhausted as i32,
-                        message: shared.gate.message(),
-                    };
-                    let skipped = pb::LocalizeResponse { refused: Some(refused), ..Default::default() };
-                    let sent = tokio::time::timeout(LOCALIZE_SEND_TIMEOUT, tx.send(Ok(skipped))).await;
-                    if !matches!(sent, Ok(Ok(()))) {
-                        break;
-                    }
-                    continue;
-                };
-                let auth = auth.clone();
-                let answer = shared
-                    .call("grpc", "Localize", move |e| {
-                        // Every keyframe: a token revoked since the stream opened stops it.
-                        auth.recheck(e)?;
-                        localize::localize_one(e, &auth.who, msg)
-                    })
-                    .await
-                    .map_err(Status::from);
-                drop(permit);
-                let failed = answer.is_err();
-                // A client that stops reading its answers loses the stream (and its slot)
-                // after LOCALIZE_SEND_TIMEOUT, rather than holding it for good.
-                let sent = tokio::time::timeout(LOCALIZE_SEND_TIMEOUT, tx.send(answer)).await;
-                if !matches!(sent, Ok(Ok(()))) || failed {
-                    break;
-                }
-            }
+            localize_stream::run(shared, auth, input, tx, revocations).await;
         });
         Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(out))))
     }

@@ -1,6 +1,8 @@
-//! One keyframe of a `Localize` stream: encoded once if it is an image or a cloud,
-//! queried with the keyframe's own defaults, added if asked, its verified hits recorded
-//! as closures on maps that check them.
+//! One message of a `Localize` stream: its uploads of deferred local features stored,
+//! then its keyframe encoded once if it is an image or a cloud, queried with the
+//! keyframe's own defaults, added if asked, its verified hits recorded as closures on
+//! maps that check them. On a map with a bandwidth budget an added keyframe is queried
+//! by its global descriptor only and its hits become the budget's candidates.
 
 use super::super::{convert, ApiError, Code};
 use crate::auth::Identity;
@@ -13,21 +15,42 @@ pub(super) fn localize_one(
     who: &Identity,
     msg: pb::LocalizeRequest,
 ) -> Result<pb::LocalizeResponse, ApiError> {
-    let mut keyframe = msg.keyframe.ok_or_else(|| ApiError::new(Code::InvalidArgument, "keyframe: is required"))?;
     let mut q = msg.query.unwrap_or_default();
     if q.map.is_empty() {
         return Err(ApiError::new(Code::InvalidArgument, "query.map: names the map of the session"));
     }
     let map = q.map.clone();
     who.require_map(&map)?;
+    if !msg.locals.is_empty() {
+        who.require_writer(&map, who.owner().unwrap_or_default(), "locals")?;
+        e.upload_locals(&map, who.owner(), msg.locals.into_iter().map(convert::place_locals).collect())?;
+    }
+    let Some(mut keyframe) = msg.keyframe else {
+        if q.global_descriptor.is_empty() && q.image.is_empty() && q.cloud.is_none() {
+            // An upload alone: acknowledged with neither `wanted` nor `for_place`.
+            return Ok(pb::LocalizeResponse::default());
+        }
+        return Err(ApiError::new(
+            Code::InvalidArgument,
+            "keyframe: is required (only an upload of locals may omit it)",
+        ));
+    };
     if msg.add {
         who.require_writer(&map, &keyframe.robot_id, "keyframe.robot_id")?;
+    }
+    if keyframe.locals_deferred && (keyframe.vision.is_some() || keyframe.lidar.is_some()) {
+        return Err(ApiError::new(
+            Code::InvalidArgument,
+            "keyframe.locals_deferred: a deferred keyframe carries no vision or lidar features (send them when asked)",
+        ));
     }
     let mut surface = None;
     if !keyframe.image.is_empty() || keyframe.cloud.is_some() {
         // Encoded once: the descriptors serve both the query and the add.
         let mut kf = convert::place(keyframe);
         surface = e.encode_keyframe(&map, &mut kf)?;
+        // Features an encoder made on the server need no upload.
+        kf.locals_deferred &= kf.vision.is_empty() && kf.lidar.is_empty();
         keyframe = convert::place_out(kf);
     }
     if q.global_descriptor.is_empty() {
@@ -65,12 +88,21 @@ pub(super) fn localize_one(
             window_ns: e.config().exclude_recent_window_ns,
         });
     }
-    let record = q.record_closures;
+    let record = q.record_closures.unwrap_or_else(|| e.map_records_closures(&map));
     let mut query = convert::query(q)?;
     query.lidar_surface = surface;
+    let budgeted = msg.add && e.get_map(&map)?.schema.budget.is_some();
+    let template = budgeted.then(|| query.clone());
+    if budgeted {
+        // Global only now: the budget chooses which of these hits to verify.
+        query.rerank = crate::model::Rerank::None;
+    }
     let result = e.query(&map, query)?;
     let place_id = if msg.add { e.add_places(&map, vec![convert::place(keyframe)])?.ids[0] } else { 0 };
-    let closures = if place_id != 0 && record.unwrap_or_else(|| e.map_records_closures(&map)) {
+    if let Some(template) = template {
+        e.budget_offer(&map, place_id, &result.hits, template, record)?;
+    }
+    let closures = if place_id != 0 && !budgeted && record {
         let owner = who.owner();
         e.record_hits(&map, place_id, &result.hits, "localize", owner)?
     } else {
@@ -85,5 +117,7 @@ pub(super) fn localize_one(
         plan: resp.plan,
         refused: None,
         closures,
+        wanted: Vec::new(),
+        for_place: place_id,
     })
 }

@@ -313,7 +313,52 @@ impl Shared {
                 self.gate.refused() as f64,
             ),
         ]);
-        self.metrics.render(&gauges)
+        let mut text = self.metrics.render(&gauges);
+        budget_metrics(&self.engine, &mut text);
+        text
+    }
+}
+
+/// Bytes per robot on Localize streams, and each budget's requests and verifications.
+fn budget_metrics(e: &Engine, out: &mut String) {
+    use std::fmt::Write;
+    // Label values are escaped as the exposition format wants (robot ids are free text).
+    let esc = |v: &str| v.replace('\\', "\\\\").replace('"', "\\\"").replace('\n', "\\n");
+    let rows = e.all_robot_bytes();
+    out.push_str("# HELP placedb_robot_bytes_received_total Bytes a robot sent on Localize streams, by part (global descriptors, local features, other).\n");
+    out.push_str("# TYPE placedb_robot_bytes_received_total counter\n");
+    for (map, robot, b) in &rows {
+        let (m, r) = (esc(map), esc(robot));
+        for (part, n) in [("global", b.received_global), ("local", b.received_local), ("other", b.received_other)] {
+            let _ =
+                writeln!(out, "placedb_robot_bytes_received_total{{map=\"{m}\",robot=\"{r}\",part=\"{part}\"}} {n}");
+        }
+    }
+    out.push_str("# HELP placedb_robot_bytes_sent_total Bytes of Localize answers and pushes sent to a robot.\n");
+    out.push_str("# TYPE placedb_robot_bytes_sent_total counter\n");
+    for (map, robot, b) in &rows {
+        let _ =
+            writeln!(out, "placedb_robot_bytes_sent_total{{map=\"{}\",robot=\"{}\"}} {}", esc(map), esc(robot), b.sent);
+    }
+    let counts = e.budget_counts();
+    for (name, help, pick) in [
+        (
+            "placedb_budget_verified_total",
+            "Candidate pairs the bandwidth budget verified.",
+            (|c: &engine::budget::BudgetCounts| c.verified) as fn(&engine::budget::BudgetCounts) -> u64,
+        ),
+        ("placedb_budget_succeeded_total", "Of those, verified as the same place.", |c| c.succeeded),
+        ("placedb_locals_requests_total", "Requests for deferred local features sent to robots.", |c| c.asked),
+        (
+            "placedb_locals_requests_dropped_total",
+            "Requests for local features not answered in time (3 periods, at least 5 s), dropped with their pairs.",
+            |c| c.dropped,
+        ),
+    ] {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter");
+        for (map, c) in &counts {
+            let _ = writeln!(out, "{name}{{map=\"{}\"}} {}", esc(map), pick(c));
+        }
     }
 }
 

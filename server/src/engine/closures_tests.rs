@@ -9,6 +9,7 @@ use std::sync::Arc;
 
 fn schema() -> MapSchema {
     MapSchema {
+        budget: None,
         closures: Some(ClosureConfig::default()),
         encoders: Vec::new(),
         lidar_encoders: Vec::new(),

@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 fn schema(dim: usize) -> MapSchema {
     MapSchema {
         closures: None,
+        budget: None,
         encoders: Vec::new(),
         channels: vec![Channel::new("g", dim, Metric::L2)],
         vision: Default::default(),

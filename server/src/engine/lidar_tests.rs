@@ -11,6 +11,7 @@ use std::sync::Arc;
 fn schema() -> MapSchema {
     MapSchema {
         closures: None,
+        budget: None,
         channels: vec![Channel { encoder: "sc".into(), ..Channel::new("scan", 0, Metric::L2) }],
         vision: LocalSchema::default(),
         lidar: LocalSchema::default(),

@@ -25,6 +25,8 @@ pub(super) struct PlaceMeta {
     pub pose: Option<Pose>,
     pub labels: BTreeMap<String, String>,
     pub seq: u64,
+    /// Stored without its local features (the budget asks its robot for them).
+    pub locals_deferred: bool,
 }
 
 impl PlaceMeta {
@@ -95,6 +97,11 @@ pub(super) struct LiveMap {
     applied_lock: Mutex<()>,
     /// The map's closures (`closures.rs`). Lock order: after `writer`, before `state`.
     closures: Mutex<super::closures::ClosureBook>,
+    /// The bandwidth budget's soft state (`budget.rs`). A leaf: nothing else is taken
+    /// while it is held.
+    pub budget: Mutex<super::budget::BudgetBook>,
+    /// Bytes on Localize streams per robot (`traffic.rs`). A leaf.
+    pub traffic: Mutex<super::traffic::Traffic>,
 }
 
 impl LiveMap {
@@ -114,6 +121,8 @@ impl LiveMap {
             applied: std::sync::Condvar::new(),
             applied_lock: Mutex::new(()),
             closures: Mutex::new(Default::default()),
+            budget: Mutex::new(Default::default()),
+            traffic: Mutex::new(Default::default()),
             state: RwLock::new(MapState {
                 next_id: stored.next_id,
                 last_seq: stored.last_seq,
@@ -309,6 +318,7 @@ impl MapState {
                 pose: p.pose.clone(),
                 labels: p.labels.clone(),
                 seq: p.seq,
+                locals_deferred: p.locals_deferred,
             },
         );
         self.by_seq.insert(p.seq, p.id);

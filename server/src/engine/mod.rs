@@ -8,6 +8,8 @@
 //! sees either all of a batch or none of it.
 
 pub mod batches;
+pub mod budget;
+mod budget_verify;
 mod closure_reads;
 mod closures;
 mod clouds;
@@ -28,11 +30,14 @@ mod robots;
 pub mod snapshot;
 #[cfg(test)]
 mod tests;
+mod traffic;
 mod writes;
 
 pub use crate::store::Event;
+pub use budget_verify::PlaceLocals;
 pub use events::{Retention, Subscription};
 pub use reads::Stop;
+pub use traffic::RobotBytes;
 pub use writes::{Added, Deleted};
 
 use crate::model::{Invalid, Limits, MapInfo};

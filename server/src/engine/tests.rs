@@ -11,6 +11,7 @@ use std::sync::Arc;
 fn schema() -> MapSchema {
     MapSchema {
         closures: None,
+        budget: None,
         encoders: Vec::new(),
         lidar_encoders: Vec::new(),
         channels: vec![Channel::new("g", 2, Metric::L2)],

@@ -45,6 +45,9 @@ impl Engine {
             c.validate("schema.closures")?;
             *c = c.with_defaults();
         }
+        if let Some(b) = schema.budget.take() {
+            schema.budget = Some(b.with_defaults()?);
+        }
         self.check_encoders(&schema)?;
         let exists = || Error::AlreadyExists(format!("map {name:?} already exists"));
         let known = self.catalog().get(name).cloned();

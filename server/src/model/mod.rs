@@ -173,6 +173,42 @@ pub struct MapSchema {
     /// Set: Localize records closures by default; either way AddClosures checks with it
     /// (defaults filled in at CreateMap).
     pub closures: Option<ClosureConfig>,
+    /// Set: Localize verifies only the pairs the budget chooses (defaults filled in).
+    pub budget: Option<Budget>,
+}
+
+/// A map's bandwidth budget, per robot (docs/budget.md).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Budget {
+    pub verifications_per_period: u32,
+    pub period_s: f64,
+    /// 0: no limit.
+    pub uplink_bytes_per_s: u64,
+}
+
+impl Budget {
+    /// Zero fields take the defaults; a bad period is refused.
+    pub fn with_defaults(mut self) -> Result<Budget, Invalid> {
+        if self.verifications_per_period == 0 {
+            self.verifications_per_period = 5;
+        }
+        if self.period_s == 0.0 {
+            self.period_s = 1.0;
+        }
+        if !(self.period_s.is_finite() && (0.01..=3600.0).contains(&self.period_s)) {
+            return Err(Invalid::new(
+                "schema.budget.period_s",
+                format!("must be 0.01..3600 s (got {})", self.period_s),
+            ));
+        }
+        if self.verifications_per_period > 10_000 {
+            return Err(Invalid::new(
+                "schema.budget.verifications_per_period",
+                format!("must be at most 10000 (got {})", self.verifications_per_period),
+            ));
+        }
+        Ok(self)
+    }
 }
 
 impl MapSchema {
@@ -272,6 +308,9 @@ pub struct Place {
     pub image: Vec<u8>,
     /// A LiDAR scan for the map's LiDAR encoders; emptied once encoded, never stored.
     pub cloud: PointCloud,
+    /// Stored with globals and pose only; its robot uploads the local features when the
+    /// map's bandwidth budget asks (docs/budget.md).
+    pub locals_deferred: bool,
 }
 
 impl Place {

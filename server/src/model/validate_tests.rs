@@ -4,6 +4,7 @@ use super::*;
 fn schema() -> MapSchema {
     MapSchema {
         closures: None,
+        budget: None,
         encoders: Vec::new(),
         lidar_encoders: Vec::new(),
         channels: vec![Channel::new("umf", 4, Metric::Cosine)],

@@ -52,6 +52,8 @@ pub struct PlaceRecord {
     pub labels: BTreeMap<String, String>,
     #[prost(uint64, tag = "8")]
     pub seq: u64,
+    #[prost(bool, tag = "9")]
+    pub locals_deferred: bool,
 }
 
 /// Each field is a packed little-endian f32 array. On the wire a packed `repeated
@@ -152,6 +154,7 @@ impl PlaceRecord {
             globals: p.globals.iter().map(|(k, v)| (k.clone(), VectorRecord { values: v.clone() })).collect(),
             labels: p.labels.clone(),
             seq: p.seq,
+            locals_deferred: p.locals_deferred,
         }
     }
 
@@ -179,6 +182,7 @@ impl PlaceRecord {
             seq: self.seq,
             image: Vec::new(),
             cloud: Default::default(),
+            locals_deferred: self.locals_deferred,
         }
     }
 }

@@ -187,6 +187,19 @@ pub struct MapRecord {
     pub lidar_encoders: Vec<LidarEncoderRecord>,
     #[prost(message, optional, tag = "11")]
     pub closures: Option<super::closure_records::ClosureConfigRecord>,
+    #[prost(message, optional, tag = "12")]
+    pub budget: Option<BudgetRecord>,
+}
+
+/// `model::Budget`, stored with its defaults filled in.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct BudgetRecord {
+    #[prost(uint32, tag = "1")]
+    pub verifications_per_period: u32,
+    #[prost(double, tag = "2")]
+    pub period_s: f64,
+    #[prost(uint64, tag = "3")]
+    pub uplink_bytes_per_s: u64,
 }
 
 /// `model::LidarEncoder`, stored with its defaults filled in; kind 1 Scan Context (as the proto).
@@ -350,6 +363,11 @@ impl MapRecord {
             encoders: s.encoders.iter().map(EncoderRecord::of).collect(),
             lidar_encoders: s.lidar_encoders.iter().map(LidarEncoderRecord::of).collect(),
             closures: s.closures.as_ref().map(super::closure_records::ClosureConfigRecord::of),
+            budget: s.budget.as_ref().map(|b| BudgetRecord {
+                verifications_per_period: b.verifications_per_period,
+                period_s: b.period_s,
+                uplink_bytes_per_s: b.uplink_bytes_per_s,
+            }),
         }
     }
 
@@ -417,6 +435,11 @@ impl MapRecord {
             encoders,
             lidar_encoders,
             closures: self.closures.as_ref().map(super::closure_records::ClosureConfigRecord::config),
+            budget: self.budget.as_ref().map(|b| model::Budget {
+                verifications_per_period: b.verifications_per_period,
+                period_s: b.period_s,
+                uplink_bytes_per_s: b.uplink_bytes_per_s,
+            }),
             vision: local_schema(self.vision.clone()),
             lidar: local_schema(self.lidar.clone()),
             defaults: model::RerankParams {

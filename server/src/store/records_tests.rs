@@ -81,6 +81,7 @@ fn a_map_stored_with_the_one_for_both_scoring_reads_it_for_the_kind_it_fits() {
     use crate::model::{Channel, LocalSchema, Metric, RerankParams, Scoring};
     let schema = MapSchema {
         closures: None,
+        budget: None,
         encoders: Vec::new(),
         channels: vec![Channel::new("g", 4, Metric::Cosine)],
         vision: LocalSchema::default(),
@@ -104,6 +105,7 @@ fn a_map_stored_with_the_one_for_both_scoring_reads_it_for_the_kind_it_fits() {
     // New records keep both per-kind defaults.
     let both_kinds = MapSchema {
         closures: None,
+        budget: None,
         defaults: RerankParams {
             scoring_ransac: Some(Scoring::Fused),
             scoring_superfeatures: Some(Scoring::Normalized),

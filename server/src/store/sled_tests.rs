@@ -14,6 +14,7 @@ fn reads_through_a_deleted_map_name_create_no_tree() {
     let store = SledStore::open(dir.path(), 1 << 20).unwrap();
     let schema = MapSchema {
         closures: None,
+        budget: None,
         encoders: Vec::new(),
         channels: vec![Channel::new("g", 2, Metric::L2)],
         vision: Default::default(),

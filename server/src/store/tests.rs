@@ -101,6 +101,7 @@ impl Fixture for Mem {
 fn schema() -> MapSchema {
     MapSchema {
         closures: None,
+        budget: None,
         encoders: Vec::new(),
         channels: vec![Channel::new("g", 2, Metric::L2)],
         vision: LocalSchema { descriptor_dim: 128, keypoint_dim: 2, ..Default::default() },

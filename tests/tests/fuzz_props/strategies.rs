@@ -274,6 +274,7 @@ pub(super) fn schema_request() -> impl Strategy<Value = pb::CreateMapRequest> {
                 encoders: Vec::new(),
                 lidar_encoders: Vec::new(),
                 closures: None,
+                budget: None,
                 channels,
                 vision,
                 lidar,

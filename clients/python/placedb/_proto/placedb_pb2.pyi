@@ -230,7 +230,7 @@ class RerankDefaults(_message.Message):
     def __init__(self, threshold: _Optional[float] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., scoring_ransac: _Optional[_Union[Scoring, str]] = ..., scoring_superfeatures: _Optional[_Union[Scoring, str]] = ...) -> None: ...
 
 class MapSchema(_message.Message):
-    __slots__ = ("channels", "vision", "lidar", "defaults", "encoders", "lidar_encoders", "closures")
+    __slots__ = ("channels", "vision", "lidar", "defaults", "encoders", "lidar_encoders", "closures", "budget")
     CHANNELS_FIELD_NUMBER: _ClassVar[int]
     VISION_FIELD_NUMBER: _ClassVar[int]
     LIDAR_FIELD_NUMBER: _ClassVar[int]
@@ -238,6 +238,7 @@ class MapSchema(_message.Message):
     ENCODERS_FIELD_NUMBER: _ClassVar[int]
     LIDAR_ENCODERS_FIELD_NUMBER: _ClassVar[int]
     CLOSURES_FIELD_NUMBER: _ClassVar[int]
+    BUDGET_FIELD_NUMBER: _ClassVar[int]
     channels: _containers.RepeatedCompositeFieldContainer[DescriptorChannel]
     vision: LocalSchema
     lidar: LocalSchema
@@ -245,7 +246,18 @@ class MapSchema(_message.Message):
     encoders: _containers.RepeatedCompositeFieldContainer[Encoder]
     lidar_encoders: _containers.RepeatedCompositeFieldContainer[LidarEncoder]
     closures: ClosureConfig
-    def __init__(self, channels: _Optional[_Iterable[_Union[DescriptorChannel, _Mapping]]] = ..., vision: _Optional[_Union[LocalSchema, _Mapping]] = ..., lidar: _Optional[_Union[LocalSchema, _Mapping]] = ..., defaults: _Optional[_Union[RerankDefaults, _Mapping]] = ..., encoders: _Optional[_Iterable[_Union[Encoder, _Mapping]]] = ..., lidar_encoders: _Optional[_Iterable[_Union[LidarEncoder, _Mapping]]] = ..., closures: _Optional[_Union[ClosureConfig, _Mapping]] = ...) -> None: ...
+    budget: BandwidthBudget
+    def __init__(self, channels: _Optional[_Iterable[_Union[DescriptorChannel, _Mapping]]] = ..., vision: _Optional[_Union[LocalSchema, _Mapping]] = ..., lidar: _Optional[_Union[LocalSchema, _Mapping]] = ..., defaults: _Optional[_Union[RerankDefaults, _Mapping]] = ..., encoders: _Optional[_Iterable[_Union[Encoder, _Mapping]]] = ..., lidar_encoders: _Optional[_Iterable[_Union[LidarEncoder, _Mapping]]] = ..., closures: _Optional[_Union[ClosureConfig, _Mapping]] = ..., budget: _Optional[_Union[BandwidthBudget, _Mapping]] = ...) -> None: ...
+
+class BandwidthBudget(_message.Message):
+    __slots__ = ("verifications_per_period", "period_s", "uplink_bytes_per_s")
+    VERIFICATIONS_PER_PERIOD_FIELD_NUMBER: _ClassVar[int]
+    PERIOD_S_FIELD_NUMBER: _ClassVar[int]
+    UPLINK_BYTES_PER_S_FIELD_NUMBER: _ClassVar[int]
+    verifications_per_period: int
+    period_s: float
+    uplink_bytes_per_s: int
+    def __init__(self, verifications_per_period: _Optional[int] = ..., period_s: _Optional[float] = ..., uplink_bytes_per_s: _Optional[int] = ...) -> None: ...
 
 class MapInfo(_message.Message):
     __slots__ = ("name", "schema", "place_count", "last_seq", "created_ns", "uid")
@@ -338,7 +350,7 @@ class LocalFeatures(_message.Message):
     def __init__(self, keypoints: _Optional[_Iterable[float]] = ..., descriptors: _Optional[_Iterable[float]] = ..., scores: _Optional[_Iterable[float]] = ..., superfeatures: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Place(_message.Message):
-    __slots__ = ("id", "robot_id", "session_id", "stamp_ns", "pose", "global_descriptors", "vision", "lidar", "labels", "seq", "image", "cloud")
+    __slots__ = ("id", "robot_id", "session_id", "stamp_ns", "pose", "global_descriptors", "vision", "lidar", "labels", "seq", "image", "cloud", "locals_deferred")
     class GlobalDescriptorsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -365,6 +377,7 @@ class Place(_message.Message):
     SEQ_FIELD_NUMBER: _ClassVar[int]
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     CLOUD_FIELD_NUMBER: _ClassVar[int]
+    LOCALS_DEFERRED_FIELD_NUMBER: _ClassVar[int]
     id: int
     robot_id: str
     session_id: str
@@ -377,7 +390,8 @@ class Place(_message.Message):
     seq: int
     image: bytes
     cloud: PointCloud
-    def __init__(self, id: _Optional[int] = ..., robot_id: _Optional[str] = ..., session_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_descriptors: _Optional[_Mapping[str, Vector]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ..., seq: _Optional[int] = ..., image: _Optional[bytes] = ..., cloud: _Optional[_Union[PointCloud, _Mapping]] = ...) -> None: ...
+    locals_deferred: bool
+    def __init__(self, id: _Optional[int] = ..., robot_id: _Optional[str] = ..., session_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_descriptors: _Optional[_Mapping[str, Vector]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., labels: _Optional[_Mapping[str, str]] = ..., seq: _Optional[int] = ..., image: _Optional[bytes] = ..., cloud: _Optional[_Union[PointCloud, _Mapping]] = ..., locals_deferred: _Optional[bool] = ...) -> None: ...
 
 class AddPlacesRequest(_message.Message):
     __slots__ = ("map", "places", "idempotency_key")
@@ -594,30 +608,54 @@ class MapEvent(_message.Message):
     def __init__(self, seq: _Optional[int] = ..., kind: _Optional[_Union[EventKind, str]] = ..., place: _Optional[_Union[Place, _Mapping]] = ...) -> None: ...
 
 class LocalizeRequest(_message.Message):
-    __slots__ = ("keyframe", "query", "add")
+    __slots__ = ("keyframe", "query", "add", "locals")
     KEYFRAME_FIELD_NUMBER: _ClassVar[int]
     QUERY_FIELD_NUMBER: _ClassVar[int]
     ADD_FIELD_NUMBER: _ClassVar[int]
+    LOCALS_FIELD_NUMBER: _ClassVar[int]
     keyframe: Place
     query: QueryRequest
     add: bool
-    def __init__(self, keyframe: _Optional[_Union[Place, _Mapping]] = ..., query: _Optional[_Union[QueryRequest, _Mapping]] = ..., add: _Optional[bool] = ...) -> None: ...
+    locals: _containers.RepeatedCompositeFieldContainer[PlaceLocals]
+    def __init__(self, keyframe: _Optional[_Union[Place, _Mapping]] = ..., query: _Optional[_Union[QueryRequest, _Mapping]] = ..., add: _Optional[bool] = ..., locals: _Optional[_Iterable[_Union[PlaceLocals, _Mapping]]] = ...) -> None: ...
+
+class LocalsWanted(_message.Message):
+    __slots__ = ("place_id", "modality")
+    PLACE_ID_FIELD_NUMBER: _ClassVar[int]
+    MODALITY_FIELD_NUMBER: _ClassVar[int]
+    place_id: int
+    modality: Modality
+    def __init__(self, place_id: _Optional[int] = ..., modality: _Optional[_Union[Modality, str]] = ...) -> None: ...
+
+class PlaceLocals(_message.Message):
+    __slots__ = ("place_id", "vision", "lidar")
+    PLACE_ID_FIELD_NUMBER: _ClassVar[int]
+    VISION_FIELD_NUMBER: _ClassVar[int]
+    LIDAR_FIELD_NUMBER: _ClassVar[int]
+    place_id: int
+    vision: LocalFeatures
+    lidar: LocalFeatures
+    def __init__(self, place_id: _Optional[int] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ...) -> None: ...
 
 class LocalizeResponse(_message.Message):
-    __slots__ = ("hits", "place_id", "timing", "plan", "refused", "closures")
+    __slots__ = ("hits", "place_id", "timing", "plan", "refused", "closures", "wanted", "for_place")
     HITS_FIELD_NUMBER: _ClassVar[int]
     PLACE_ID_FIELD_NUMBER: _ClassVar[int]
     TIMING_FIELD_NUMBER: _ClassVar[int]
     PLAN_FIELD_NUMBER: _ClassVar[int]
     REFUSED_FIELD_NUMBER: _ClassVar[int]
     CLOSURES_FIELD_NUMBER: _ClassVar[int]
+    WANTED_FIELD_NUMBER: _ClassVar[int]
+    FOR_PLACE_FIELD_NUMBER: _ClassVar[int]
     hits: _containers.RepeatedCompositeFieldContainer[Hit]
     place_id: int
     timing: Timing
     plan: str
     refused: KeyframeRefused
     closures: _containers.RepeatedCompositeFieldContainer[Closure]
-    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., place_id: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., plan: _Optional[str] = ..., refused: _Optional[_Union[KeyframeRefused, _Mapping]] = ..., closures: _Optional[_Iterable[_Union[Closure, _Mapping]]] = ...) -> None: ...
+    wanted: _containers.RepeatedCompositeFieldContainer[LocalsWanted]
+    for_place: int
+    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., place_id: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., plan: _Optional[str] = ..., refused: _Optional[_Union[KeyframeRefused, _Mapping]] = ..., closures: _Optional[_Iterable[_Union[Closure, _Mapping]]] = ..., wanted: _Optional[_Iterable[_Union[LocalsWanted, _Mapping]]] = ..., for_place: _Optional[int] = ...) -> None: ...
 
 class KeyframeRefused(_message.Message):
     __slots__ = ("code", "message")

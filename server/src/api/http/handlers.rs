@@ -49,6 +49,7 @@ pub struct Stats {
     per_session: BTreeMap<String, u64>,
     bytes_on_disk: u64,
     last_seq: u64,
+    robot_bytes: BTreeMap<String, crate::engine::RobotBytes>,
 }
 
 impl Stats {
@@ -60,6 +61,18 @@ impl Stats {
             ("per_session", counts("Places per session id.")),
             ("bytes_on_disk", uint()),
             ("last_seq", with_text(uint(), "The seq of the map's latest change.")),
+            (
+                "robot_bytes",
+                with_text(
+                    json!({"type": "object", "additionalProperties": object(&[
+                        ("received_global", uint()),
+                        ("received_local", uint()),
+                        ("received_other", uint()),
+                        ("sent", uint()),
+                    ])}),
+                    "Bytes on Localize streams per robot since the server started (docs/budget.md).",
+                ),
+            ),
         ])
     });
 }
@@ -190,8 +203,10 @@ pub async fn delete_map(State(s): State<Shared>, Path(map): Path<String>) -> Ans
 }
 
 pub async fn stats(State(s): State<Shared>, Path(map): Path<String>) -> Answer<Stats> {
-    let st = call(&s, "GET /v1/maps/{map}/stats", move |e| Ok(e.stats(&map)?)).await?;
+    let (st, robot_bytes) =
+        call(&s, "GET /v1/maps/{map}/stats", move |e| Ok((e.stats(&map)?, e.robot_bytes(&map)?))).await?;
     Ok(Json(Stats {
+        robot_bytes,
         place_count: st.place_count,
         per_robot: st.per_robot,
         per_session: st.per_session,

@@ -162,6 +162,7 @@
 
   function renderAll() {
     Panels.renderCounts(S.places);
+    Panels.renderLink(S.stats.robot_bytes);
     renderMaps();
     const robots = new Set(), sessions = new Set();
     for (const p of S.places.values()) { robots.add(p.robot); sessions.add(p.robot + '\u0000' + p.session); }
@@ -169,6 +170,15 @@
     const ch = ((S.info.schema || {}).channels || []).map((c) => `${c.name} (${c.dim}-d ${(c.metric || '').replace('METRIC_', '').toLowerCase()})`).join(', ');
     $('map-summary').innerHTML = `<span id="place-count">${S.places.size.toLocaleString('en')}</span> places · ${robots.size} robots · `
       + `${sessions.size} sessions · last seq ${Plot.esc(S.lastSeq)} · ${mb} MB on disk · channels ${Plot.esc(ch || '—')}`;
+  }
+
+  // Bytes per robot come with the map's stats, asked for again every few seconds.
+  async function refreshLink() {
+    const name = S.map, gen = S.gen;
+    try {
+      const stats = await api('GET', `/v1/maps/${enc(name)}/stats`);
+      if (gen === S.gen && S.stats) { S.stats = stats; Panels.renderLink(stats.robot_bytes); }
+    } catch (_) { /* the next poll tries again; the stream reports a lost server */ }
   }
 
   function fillChannels() {
@@ -447,6 +457,7 @@
     // Other maps' counts change too; the chosen map's come live.
     setInterval(() => { if (S.maps.length && document.visibilityState !== 'hidden') refreshMaps(); }, 15000);
     setInterval(() => { if (S.map && document.visibilityState !== 'hidden') refreshClosures(); }, CLOSURE_POLL);
+    setInterval(() => { if (S.map && document.visibilityState !== 'hidden') refreshLink(); }, CLOSURE_POLL);
   }
 
   boot();

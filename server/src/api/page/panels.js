@@ -60,6 +60,27 @@ const Panels = (() => {
     $('counts').tBodies[0].innerHTML = rows;
   }
 
+  /** Bytes like 1.2 MB: what a person compares against a radio's budget. */
+  function bytes(n) {
+    const v = Number(n || 0);
+    if (v < 1024) return `${v} B`;
+    const units = ['KB', 'MB', 'GB', 'TB'];
+    let x = v / 1024, i = 0;
+    while (x >= 1024 && i < units.length - 1) { x /= 1024; i++; }
+    return `${x.toFixed(x < 10 ? 1 : 0)} ${units[i]}`;
+  }
+
+  function renderLink(robotBytes) {
+    const rows = Object.keys(robotBytes || {}).sort().map((robot) => {
+      const b = robotBytes[robot] || {};
+      return `<tr data-robot="${esc(robot)}"><td><span class="swatch" style="background:${Plot.colorOf(robot)}"></span>${esc(robot)}</td>`
+        + `<td class="num">${bytes(b.received_global)}</td><td class="num">${bytes(b.received_local)}</td>`
+        + `<td class="num">${bytes(b.received_other)}</td><td class="num">${bytes(b.sent)}</td></tr>`;
+    });
+    $('link-card').hidden = rows.length === 0;
+    $('link').tBodies[0].innerHTML = rows.join('');
+  }
+
   function describe(ev) {
     const p = ev.place || {};
     const added = ev.kind === 'EVENT_ADDED';
@@ -157,7 +178,7 @@ const Panels = (() => {
   }
 
   return {
-    say, unsay, confirm, renderCounts, addChange, clearChanges, liveStatus, renderRobots,
+    say, unsay, confirm, renderCounts, renderLink, addChange, clearChanges, liveStatus, renderRobots,
     showToken, hideToken, parseVector, renderHits, showPlace, nsDate,
   };
 })();

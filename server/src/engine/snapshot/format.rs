@@ -344,6 +344,7 @@ mod tests {
     fn sample() -> (Vec<Frame>, Vec<u8>) {
         let schema = MapSchema {
             closures: None,
+            budget: None,
             encoders: Vec::new(),
             channels: vec![Channel::new("g", 2, Metric::L2)],
             vision: Default::default(),

@@ -9,6 +9,7 @@ use std::sync::Arc;
 fn schema() -> MapSchema {
     MapSchema {
         closures: None,
+        budget: None,
         encoders: Vec::new(),
         channels: vec![Channel::new("g", 2, Metric::L2)],
         vision: LocalSchema { descriptor_dim: 2, keypoint_dim: 2, ..Default::default() },

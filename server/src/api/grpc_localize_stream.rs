@@ -1,0 +1,197 @@
+//! One `Localize` stream: keyframes and uploads in, one answer each in order, and, on a
+//! map with a bandwidth budget, the budget's pushes (`wanted`, verified results) in
+//! between (docs/budget.md). Counts every message's bytes per robot.
+
+use super::super::{Shared, StreamAuth};
+use super::{localize, shutting_down, LOCALIZE_SEND_TIMEOUT};
+use crate::engine::budget::Push;
+use placedb_proto::v1 as pb;
+use prost::Message;
+use std::time::Duration;
+use tokio::sync::mpsc;
+use tonic::{Status, Streaming};
+
+type Tx = mpsc::Sender<Result<pb::LocalizeResponse, Status>>;
+
+/// The map and robot the stream speaks for, and its budget mailbox once it has one.
+#[derive(Default)]
+struct Ctx {
+    map: String,
+    robot: String,
+    mailbox: Option<(u64, mpsc::UnboundedReceiver<Push>)>,
+    period: Option<Duration>,
+}
+
+/// Bytes of a message by part: global descriptors, local features, the rest.
+fn parts(m: &pb::LocalizeRequest) -> [u64; 3] {
+    let mut global = 0;
+    let mut local = 0;
+    let features = |f: &Option<pb::LocalFeatures>| f.as_ref().map_or(0, |f| f.encoded_len() as u64);
+    if let Some(k) = &m.keyframe {
+        global +=
+            k.global_descriptors.iter().map(|(name, v)| (name.len() + 4 * v.values.len() + 8) as u64).sum::<u64>();
+        local += features(&k.vision) + features(&k.lidar);
+    }
+    if let Some(q) = &m.query {
+        global += 4 * q.global_descriptor.len() as u64;
+        local += features(&q.vision) + features(&q.lidar);
+    }
+    local += m.locals.iter().map(|l| l.encoded_len() as u64).sum::<u64>();
+    let all = m.encoded_len() as u64;
+    let local = local.min(all);
+    let global = global.min(all - local);
+    [global, local, all - global - local]
+}
+
+fn push_out(p: Push) -> pb::LocalizeResponse {
+    match p {
+        Push::Wanted(list) => pb::LocalizeResponse {
+            wanted: list
+                .into_iter()
+                .map(|(place_id, m)| pb::LocalsWanted { place_id, modality: super::super::convert::modality_out(m) })
+                .collect(),
+            ..Default::default()
+        },
+        Push::Verified { for_place, hits, closures } => pb::LocalizeResponse {
+            for_place,
+            hits: hits.into_iter().map(super::super::convert::hit_out).collect(),
+            closures: closures.into_iter().map(super::super::convert_closures::closure_out).collect(),
+            ..Default::default()
+        },
+    }
+}
+
+async fn send(shared: &Shared, ctx: &Ctx, tx: &Tx, r: Result<pb::LocalizeResponse, Status>) -> bool {
+    if let Ok(resp) = &r {
+        if !ctx.map.is_empty() {
+            shared.engine.count_sent(&ctx.map, &ctx.robot, resp.encoded_len() as u64);
+        }
+    }
+    // A client that stops reading loses the stream (and its slot) after the timeout.
+    matches!(tokio::time::timeout(LOCALIZE_SEND_TIMEOUT, tx.send(r)).await, Ok(Ok(())))
+}
+
+async fn next_push(ctx: &mut Ctx) -> Option<Push> {
+    match &mut ctx.mailbox {
+        Some((_, rx)) => rx.recv().await,
+        None => std::future::pending().await,
+    }
+}
+
+async fn tick(shared: &Shared, map: &str) {
+    let (engine, map) = (shared.engine.clone(), map.to_string());
+    // Errors (a map deleted meanwhile) end nothing: the next message reports them.
+    let _ = tokio::task::spawn_blocking(move || engine.budget_tick(&map)).await;
+}
+
+/// Runs the stream until the client ends it, it fails, the token is revoked or the
+/// server shuts down.
+pub(super) async fn run(
+    shared: Shared,
+    auth: StreamAuth,
+    mut input: Streaming<pb::LocalizeRequest>,
+    tx: Tx,
+    revocations: tokio::sync::watch::Receiver<u64>,
+) {
+    let mut ctx = Ctx::default();
+    // A revocation on any node ends the stream at once, even between keyframes.
+    let revoked = super::super::watch::revoked(&shared, &auth, revocations);
+    tokio::pin!(revoked);
+    let mut ticker = tokio::time::interval(Duration::from_secs(3600));
+    loop {
+        let mut msg = tokio::select! {
+            biased;
+            _ = shared.shutting_down() => {
+                let _ = tx.send(Err(shutting_down())).await;
+                break;
+            }
+            status = &mut revoked => {
+                let _ = tokio::time::timeout(LOCALIZE_SEND_TIMEOUT, tx.send(Err(status))).await;
+                break;
+            }
+            // The client dropped its end of the answers: the slot goes back now.
+            _ = tx.closed() => break,
+            push = next_push(&mut ctx) => match push {
+                Some(p) => {
+                    if !send(&shared, &ctx, &tx, Ok(push_out(p))).await {
+                        break;
+                    }
+                    continue;
+                }
+                None => { ctx.mailbox = None; continue; }
+            },
+            _ = ticker.tick(), if ctx.period.is_some() => { tick(&shared, &ctx.map).await; continue; }
+            msg = input.message() => match msg {
+                Ok(Some(m)) => m,
+                Ok(None) => break,
+                Err(status) => {
+                    let _ = tx.send(Err(status)).await;
+                    break;
+                }
+            },
+        };
+        // The stream's map and robot: from the keyframe, else as before.
+        let query = msg.query.get_or_insert_with(Default::default);
+        if query.map.is_empty() {
+            query.map = ctx.map.clone();
+        }
+        let map = query.map.clone();
+        let robot = match (auth.who.owner(), &msg.keyframe) {
+            (Some(owner), _) => owner.to_string(),
+            (None, Some(k)) if !k.robot_id.is_empty() => k.robot_id.clone(),
+            _ => ctx.robot.clone(),
+        };
+        shared.engine.count_received(&map, &robot, parts(&msg));
+        if (map.as_str(), robot.as_str()) != (ctx.map.as_str(), ctx.robot.as_str()) {
+            attach(&shared, &mut ctx, map, robot);
+            ticker = tokio::time::interval(ctx.period.unwrap_or(Duration::from_secs(3600)));
+            ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        }
+        // A permit per message, like any request: an overloaded server skips this
+        // keyframe, in-band, and keeps the stream for the next one.
+        let Some(permit) = shared.gate.admit().await else {
+            let refused =
+                pb::KeyframeRefused { code: tonic::Code::ResourceExhausted as i32, message: shared.gate.message() };
+            let skipped = pb::LocalizeResponse { refused: Some(refused), ..Default::default() };
+            if !send(&shared, &ctx, &tx, Ok(skipped)).await {
+                break;
+            }
+            continue;
+        };
+        let auth2 = auth.clone();
+        let answer = shared
+            .call("grpc", "Localize", move |e| {
+                // Every message: a token revoked since the stream opened stops it.
+                auth2.recheck(e)?;
+                localize::localize_one(e, &auth2.who, msg)
+            })
+            .await
+            .map_err(Status::from);
+        drop(permit);
+        let failed = answer.is_err();
+        if !send(&shared, &ctx, &tx, answer).await || failed {
+            break;
+        }
+        if ctx.period.is_some() {
+            tick(&shared, &ctx.map).await;
+        }
+    }
+    if let Some((n, _)) = ctx.mailbox.take() {
+        shared.engine.budget_detach(&ctx.map, &ctx.robot, n);
+    }
+}
+
+/// Moves the stream to `map` / `robot`: its budget mailbox, if the map has a budget.
+fn attach(shared: &Shared, ctx: &mut Ctx, map: String, robot: String) {
+    if let Some((n, _)) = ctx.mailbox.take() {
+        shared.engine.budget_detach(&ctx.map, &ctx.robot, n);
+    }
+    ctx.period = None;
+    if let Ok(Some(mailbox)) = shared.engine.budget_attach(&map, &robot) {
+        ctx.mailbox = Some(mailbox);
+        ctx.period =
+            shared.engine.get_map(&map).ok().and_then(|i| i.schema.budget).map(|b| Duration::from_secs_f64(b.period_s));
+    }
+    ctx.map = map;
+    ctx.robot = robot;
+}

@@ -1,0 +1,385 @@
+//! The bandwidth budget (docs/budget.md): Localize's keyframes on a map with a budget
+//! offer their global hits as candidate pairs; each period the server chooses pairs to
+//! verify (`verify::budget::select`), asks the robots on their open streams for the
+//! deferred local features the chosen pairs need, and verifies a pair once both ends
+//! have them (`budget_verify.rs`).
+//!
+//! All of it is the serving node's memory (`BudgetBook`, a leaf lock): places and
+//! uploads are stored writes, the pool and the requests are not.
+
+use super::live::LiveMap;
+use super::{Engine, Result};
+use crate::model::{Budget, Closure, ClosureState, Hit, Modality, Query};
+use crate::verify::budget::{self as sel, Candidate, Limits, SuccessModel};
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::mpsc;
+
+/// Candidate pairs kept per map (the oldest go first).
+pub const MAX_POOL: usize = 20_000;
+/// Verified outcomes the success model is fitted to.
+const MAX_HISTORY: usize = 10_000;
+/// A keyframe's local features, before the map's first upload says otherwise.
+const DEFAULT_KEYFRAME_BYTES: u64 = 64 * 1024;
+/// How much more a pair that would join two unconnected robot components is worth.
+const JOIN_WEIGHT: f64 = 4.0;
+
+/// A request for local features not answered within this long is dropped.
+pub fn answer_timeout(b: &Budget) -> Duration {
+    Duration::from_secs_f64((3.0 * b.period_s).max(5.0))
+}
+
+/// What the budget sends a robot on its open Localize stream.
+#[derive(Debug)]
+pub enum Push {
+    /// Places of this robot whose local features the server wants, and which part.
+    Wanted(Vec<(u64, Modality)>),
+    /// A chosen pair verified: the keyframe it is about, the hit, the closures it made.
+    Verified { for_place: u64, hits: Vec<Hit>, closures: Vec<Closure> },
+}
+
+/// A candidate pair: a Localize keyframe `q` and one of its global hits `h`.
+#[derive(Clone)]
+pub(super) struct Cand {
+    pub q: u64,
+    pub h: u64,
+    pub robot_q: Arc<str>,
+    pub robot_h: Arc<str>,
+    pub distance: f32,
+    pub need_q: bool,
+    pub need_h: bool,
+    /// The keyframe's query, without its descriptors: how the pair is verified.
+    pub template: Arc<Query>,
+    pub record: bool,
+}
+
+struct Chosen {
+    cand: Cand,
+    /// Places whose features are still to arrive.
+    waiting: Vec<u64>,
+}
+
+/// Counters since start, for `/metrics`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BudgetCounts {
+    pub verified: u64,
+    pub succeeded: u64,
+    pub asked: u64,
+    pub dropped: u64,
+}
+
+#[derive(Default)]
+pub struct BudgetBook {
+    pool: VecDeque<Cand>,
+    /// Pairs in the pool, chosen, or verified since start: each is verified once.
+    pairs: HashSet<(u64, u64)>,
+    chosen: Vec<Chosen>,
+    /// Outstanding requests: place → (its robot, when asked).
+    asked: HashMap<u64, (Arc<str>, Instant)>,
+    /// Deferred places whose features arrived since start.
+    uploaded: HashSet<u64>,
+    /// Each robot's open stream: (stream number, sender).
+    streams: HashMap<Arc<str>, (u64, mpsc::UnboundedSender<Push>)>,
+    next_stream: u64,
+    history: VecDeque<(f32, bool)>,
+    model: SuccessModel,
+    /// Bytes and count of uploads, for the size estimate.
+    uploads: (u64, u64),
+    last_period: Option<Instant>,
+    pub counts: BudgetCounts,
+}
+
+fn modality_of(t: &Query) -> Modality {
+    t.modality
+}
+
+impl BudgetBook {
+    fn push(&mut self, robot: &str, p: Push) {
+        if let Some((_, tx)) = self.streams.get(robot) {
+            if tx.send(p).is_err() {
+                self.streams.remove(robot);
+            }
+        }
+    }
+
+    fn estimate(&self) -> u64 {
+        self.uploads.0.checked_div(self.uploads.1).unwrap_or(DEFAULT_KEYFRAME_BYTES)
+    }
+
+    fn missing(&self, place: u64, needed: bool) -> bool {
+        needed && !self.uploaded.contains(&place)
+    }
+
+    /// Drops requests older than `timeout` and the chosen pairs that waited on them.
+    fn expire(&mut self, now: Instant, timeout: Duration) {
+        let late: HashSet<u64> =
+            self.asked.iter().filter(|(_, (_, at))| now.duration_since(*at) > timeout).map(|(&p, _)| p).collect();
+        if late.is_empty() {
+            return;
+        }
+        self.counts.dropped += late.len() as u64;
+        self.asked.retain(|p, _| !late.contains(p));
+        self.chosen.retain(|c| !c.waiting.iter().any(|w| late.contains(w)));
+    }
+
+    /// One period's choice: asks for what the chosen pairs need; returns those ready now.
+    fn select(&mut self, b: &Budget, joined: &[(Arc<str>, Arc<str>)], now: Instant) -> Vec<Cand> {
+        self.model = SuccessModel::fit(&self.history.iter().copied().collect::<Vec<_>>());
+        let mut index: HashMap<Arc<str>, u32> = HashMap::new();
+        let id = |r: &Arc<str>, index: &mut HashMap<Arc<str>, u32>| {
+            let n = index.len() as u32;
+            *index.entry(r.clone()).or_insert(n)
+        };
+        // Robots joined by accepted closures share a component (union-find).
+        let mut parent: Vec<u32> = Vec::new();
+        fn root(parent: &mut [u32], mut x: u32) -> u32 {
+            while parent[x as usize] != x {
+                parent[x as usize] = parent[parent[x as usize] as usize];
+                x = parent[x as usize];
+            }
+            x
+        }
+        let grow = |parent: &mut Vec<u32>, n: u32| (parent.len() as u32..=n).for_each(|i| parent.push(i));
+        for (a, b) in joined {
+            let (ia, ib) = (id(a, &mut index), id(b, &mut index));
+            grow(&mut parent, ia.max(ib));
+            let (ra, rb) = (root(&mut parent, ia), root(&mut parent, ib));
+            parent[ra as usize] = rb;
+        }
+        let est = self.estimate();
+        let mut slots: Vec<usize> = Vec::new();
+        let mut cands: Vec<Candidate> = Vec::new();
+        let mut query_robots: HashSet<Arc<str>> = HashSet::new();
+        for (i, c) in self.pool.iter().enumerate() {
+            let reachable = |place: u64, robot: &Arc<str>, need: bool| {
+                !self.missing(place, need) || self.asked.contains_key(&place) || self.streams.contains_key(robot)
+            };
+            if !reachable(c.q, &c.robot_q, c.need_q) || !reachable(c.h, &c.robot_h, c.need_h) {
+                continue;
+            }
+            let cost = |place: u64, need: bool| {
+                if self.missing(place, need) && !self.asked.contains_key(&place) {
+                    est
+                } else {
+                    0
+                }
+            };
+            let (ra, rb) = (id(&c.robot_q, &mut index), id(&c.robot_h, &mut index));
+            grow(&mut parent, ra.max(rb));
+            query_robots.insert(c.robot_q.clone());
+            cands.push(Candidate {
+                a: c.q,
+                b: c.h,
+                robot_a: ra,
+                robot_b: rb,
+                comp_a: root(&mut parent, ra),
+                comp_b: root(&mut parent, rb),
+                p: self.model.p(c.distance),
+                cost_a: cost(c.q, c.need_q),
+                cost_b: cost(c.h, c.need_h),
+            });
+            slots.push(i);
+        }
+        let allowance = match b.uplink_bytes_per_s {
+            0 => u64::MAX,
+            bps => (bps as f64 * b.period_s) as u64,
+        };
+        let limits = Limits {
+            pairs: b.verifications_per_period as usize * query_robots.len(),
+            bytes: vec![allowance; index.len()],
+        };
+        let picked = sel::select(&cands, &limits, JOIN_WEIGHT);
+        let mut take: Vec<usize> = picked.iter().map(|&k| slots[k]).collect();
+        take.sort_unstable();
+        let mut chosen = Vec::with_capacity(take.len());
+        for i in take.into_iter().rev() {
+            chosen.extend(self.pool.remove(i));
+        }
+        let mut wanted: HashMap<Arc<str>, Vec<(u64, Modality)>> = HashMap::new();
+        let mut ready = Vec::new();
+        for c in chosen {
+            let mut waiting = Vec::new();
+            for (place, robot, need) in [(c.q, &c.robot_q, c.need_q), (c.h, &c.robot_h, c.need_h)] {
+                if !self.missing(place, need) {
+                    continue;
+                }
+                waiting.push(place);
+                if let std::collections::hash_map::Entry::Vacant(slot) = self.asked.entry(place) {
+                    slot.insert((robot.clone(), now));
+                    self.counts.asked += 1;
+                    wanted.entry(robot.clone()).or_default().push((place, modality_of(&c.template)));
+                }
+            }
+            if waiting.is_empty() {
+                ready.push(c);
+            } else {
+                self.chosen.push(Chosen { cand: c, waiting });
+            }
+        }
+        for (robot, list) in wanted {
+            self.push(&robot, Push::Wanted(list));
+        }
+        ready
+    }
+
+    /// Features of `ids` arrived: the chosen pairs they complete.
+    fn arrived(&mut self, ids: &[u64], bytes: u64) -> Vec<Cand> {
+        self.uploads.0 += bytes;
+        self.uploads.1 += ids.len() as u64;
+        for id in ids {
+            self.uploaded.insert(*id);
+            self.asked.remove(id);
+        }
+        let mut ready = Vec::new();
+        let mut left = Vec::with_capacity(self.chosen.len());
+        for mut c in std::mem::take(&mut self.chosen) {
+            c.waiting.retain(|w| !ids.contains(w));
+            if c.waiting.is_empty() {
+                ready.push(c.cand);
+            } else {
+                left.push(c);
+            }
+        }
+        self.chosen = left;
+        ready
+    }
+
+    /// A verified pair's outcome: learnt from, and sent to the keyframe's robot.
+    pub(super) fn outcome(&mut self, c: &Cand, hits: Vec<Hit>, closures: Vec<Closure>) {
+        let ok = hits.first().is_some_and(|h| h.is_match);
+        self.counts.verified += 1;
+        self.counts.succeeded += u64::from(ok);
+        self.history.push_back((c.distance, ok));
+        if self.history.len() > MAX_HISTORY {
+            self.history.pop_front();
+        }
+        self.push(&c.robot_q.clone(), Push::Verified { for_place: c.q, hits, closures });
+    }
+}
+
+impl Engine {
+    /// Opens `robot`'s mailbox on a map with a budget (a newer stream of the same robot
+    /// takes it over); `None` when the map has no budget.
+    pub fn budget_attach(&self, map: &str, robot: &str) -> Result<Option<(u64, mpsc::UnboundedReceiver<Push>)>> {
+        let live = self.map(map)?;
+        if live.schema.budget.is_none() {
+            return Ok(None);
+        }
+        let (tx, rx) = mpsc::unbounded_channel();
+        let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
+        book.next_stream += 1;
+        let n = book.next_stream;
+        book.streams.insert(robot.into(), (n, tx));
+        Ok(Some((n, rx)))
+    }
+
+    /// Closes the mailbox opened as `stream` (not a newer one of the same robot).
+    pub fn budget_detach(&self, map: &str, robot: &str, stream: u64) {
+        if let Ok(live) = self.map(map) {
+            let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
+            if book.streams.get(robot).is_some_and(|(n, _)| *n == stream) {
+                book.streams.remove(robot);
+            }
+        }
+    }
+
+    /// A keyframe's global hits become candidate pairs.
+    pub fn budget_offer(&self, map: &str, q: u64, hits: &[Hit], mut template: Query, record: bool) -> Result<()> {
+        let live = self.map(map)?;
+        template.vector.clear();
+        template.vision = Default::default();
+        template.lidar = Default::default();
+        template.lidar_surface = None;
+        let template = Arc::new(template);
+        let cands: Vec<Cand> = {
+            let st = live.read();
+            let Some(qm) = st.places.get(&q) else { return Ok(()) };
+            hits.iter()
+                .filter(|h| h.place_id != q)
+                .filter_map(|h| {
+                    let hm = st.places.get(&h.place_id)?;
+                    Some(Cand {
+                        q,
+                        h: h.place_id,
+                        robot_q: qm.robot_id.clone(),
+                        robot_h: hm.robot_id.clone(),
+                        distance: h.global_distance,
+                        need_q: qm.locals_deferred,
+                        need_h: hm.locals_deferred,
+                        template: template.clone(),
+                        record,
+                    })
+                })
+                .collect()
+        };
+        let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
+        for c in cands {
+            if book.pairs.insert((c.q, c.h)) && !book.pairs.contains(&(c.h, c.q)) {
+                book.pool.push_back(c);
+            }
+        }
+        while book.pool.len() > MAX_POOL {
+            if let Some(old) = book.pool.pop_front() {
+                book.pairs.remove(&(old.q, old.h));
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs the period's choice when one is due: drops unanswered requests, chooses,
+    /// asks, and verifies the chosen pairs that need nothing more.
+    pub fn budget_tick(&self, map: &str) -> Result<()> {
+        let live = self.map(map)?;
+        let Some(b) = live.schema.budget.clone() else { return Ok(()) };
+        let now = Instant::now();
+        {
+            let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
+            if book.last_period.is_some_and(|t| now.duration_since(t).as_secs_f64() < b.period_s) {
+                return Ok(());
+            }
+            book.last_period = Some(now);
+        }
+        let joined = joined_robots(&live);
+        let ready = {
+            let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
+            book.expire(now, answer_timeout(&b));
+            book.select(&b, &joined, now)
+        };
+        self.verify_ready(&live, ready)
+    }
+
+    /// Deferred features arrived for `ids` (stored): verifies the pairs they complete.
+    pub(super) fn budget_arrived(&self, live: &Arc<LiveMap>, ids: &[u64], bytes: u64) -> Result<()> {
+        let ready = live.budget.lock().unwrap_or_else(|e| e.into_inner()).arrived(ids, bytes);
+        self.verify_ready(live, ready)
+    }
+
+    /// Counters of every map with a budget, for `/metrics`.
+    pub fn budget_counts(&self) -> Vec<(String, BudgetCounts)> {
+        self.list_maps()
+            .into_iter()
+            .filter_map(|m| {
+                let live = self.map(&m.name).ok()?;
+                live.schema.budget.as_ref()?;
+                let counts = live.budget.lock().unwrap_or_else(|e| e.into_inner()).counts;
+                Some((m.name, counts))
+            })
+            .collect()
+    }
+}
+
+/// Robot pairs joined by an accepted closure (closures, then state: the map's order).
+fn joined_robots(live: &LiveMap) -> Vec<(Arc<str>, Arc<str>)> {
+    let ends: Vec<(u64, u64)> = live
+        .closures()
+        .closures
+        .values()
+        .filter(|c| c.state == ClosureState::Accepted && !c.gone)
+        .map(|c| (c.from_place, c.to_place))
+        .collect();
+    let st = live.read();
+    ends.iter()
+        .filter_map(|(a, b)| Some((st.places.get(a)?.robot_id.clone(), st.places.get(b)?.robot_id.clone())))
+        .collect()
+}

@@ -1,0 +1,174 @@
+//! The budget's writes and verifications: deferred local features stored when their
+//! robot uploads them (the place stored again, at a new seq, with its features), and a
+//! chosen pair verified with its keyframe's query once both ends have features.
+
+use super::budget::Cand;
+use super::live::LiveMap;
+use super::{now_ns, rerank, Engine, Error, Result, Stop};
+use crate::model::{EventKind, Hit, Invalid, LocalFeatures, Place, Rerank};
+use crate::store::{Commit, Event};
+use std::sync::Arc;
+
+/// One upload: a place's local features.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PlaceLocals {
+    pub place_id: u64,
+    pub vision: LocalFeatures,
+    pub lidar: LocalFeatures,
+}
+
+fn floats(f: &LocalFeatures) -> usize {
+    f.keypoints.len() + f.descriptors.len() + f.scores.len() + f.superfeatures.len()
+}
+
+impl Engine {
+    /// Stores uploaded local features of deferred places: all are checked first (the
+    /// place exists, belongs to `owner` when set, the features fit the schema), then
+    /// stored together, then the chosen pairs they complete are verified. A place that
+    /// already has its features is left as it is (a resend after a reconnect).
+    pub fn upload_locals(&self, map: &str, owner: Option<&str>, locals: Vec<PlaceLocals>) -> Result<Vec<u64>> {
+        self.config.limits.check_batch("locals", locals.len())?;
+        let live = self.map(map)?;
+        let mut updates = Vec::new();
+        let mut bytes = 0u64;
+        for (i, l) in locals.into_iter().enumerate() {
+            let field = format!("locals[{i}]");
+            let mut place = self.store.get_place(live.at(), l.place_id, false)?.ok_or_else(|| {
+                Error::NotFound(format!("{field}.place_id: place {} is not in map {map:?}", l.place_id))
+            })?;
+            if let Some(o) = owner.filter(|o| *o != place.robot_id) {
+                return Err(Error::PermissionDenied(format!(
+                    "{field}.place_id: place {} belongs to robot {:?}; this token uploads only robot {o:?}'s features",
+                    l.place_id, place.robot_id
+                )));
+            }
+            if l.vision.is_empty() && l.lidar.is_empty() {
+                return Err(Invalid::new(field, "carries no vision or lidar features").into());
+            }
+            if !place.locals_deferred || updates.iter().any(|p: &Place| p.id == place.id) {
+                continue;
+            }
+            bytes += 4 * (floats(&l.vision) + floats(&l.lidar)) as u64;
+            place.vision = l.vision;
+            place.lidar = l.lidar;
+            place.locals_deferred = false;
+            live.schema.validate_place(&field, &place, &self.config.limits)?;
+            updates.push(place);
+        }
+        if updates.is_empty() {
+            return Ok(Vec::new());
+        }
+        let ids: Vec<u64> = updates.iter().map(|p| p.id).collect();
+        self.retrying(&live, || self.store_again(&live, updates.clone()))?;
+        self.budget_arrived(&live, &ids, bytes)?;
+        Ok(ids)
+    }
+
+    /// Stores existing places again (same ids, new seqs, one `Added` event each): a
+    /// place's features are part of its record, and every store replaces a record
+    /// written under the same id.
+    fn store_again(&self, live: &Arc<LiveMap>, mut places: Vec<Place>) -> Result<()> {
+        let writer = live.lock_writer();
+        let (next_id, mut seq) = {
+            let st = live.read();
+            if let Some(p) = places.iter().find(|p| st.deleted || !st.places.contains_key(&p.id)) {
+                return Err(Error::NotFound(format!("place {} was deleted meanwhile", p.id)));
+            }
+            (st.next_id, st.last_seq)
+        };
+        let time_ns = now_ns();
+        let mut events = Vec::with_capacity(places.len());
+        for p in places.iter_mut() {
+            seq += 1;
+            p.seq = seq;
+            let robot_id = p.robot_id.clone();
+            events.push(Event { seq, kind: EventKind::Added, place_id: p.id, robot_id, time_ns, closure: None });
+        }
+        let commit = Commit {
+            adds: &places,
+            deletes: &[],
+            events: &events,
+            next_id,
+            last_seq: seq,
+            batches: &[],
+            closures: &[],
+        };
+        self.store.stage(live.at(), &commit).map_err(|e| self.stage_failed(e))?;
+        {
+            let mut st = live.write();
+            st.last_seq = seq;
+            st.reserved.extend(places.iter().map(|p| (p.id, p.seq)));
+            st.unindexed.extend(places.iter().map(|p| p.seq));
+        }
+        drop(writer);
+        let synced = self.store.sync();
+        {
+            let mut st = live.write();
+            for p in &places {
+                st.unindexed.remove(&p.seq);
+                if st.reserved.get(&p.id) == Some(&p.seq) {
+                    st.reserved.remove(&p.id);
+                    st.unindex_place(p.id);
+                    st.index_place(&live.schema, p);
+                }
+            }
+            if synced.is_ok() {
+                let upto = seq.max(st.applied_seq);
+                st.raise_durable(upto);
+            }
+        }
+        live.note_applied();
+        live.upkeep(self.pools.threads());
+        synced.map_err(Error::outcome_unknown)?;
+        events.into_iter().for_each(|e| drop(live.events.send(e)));
+        self.trim_if_over(live);
+        Ok(())
+    }
+
+    /// Verifies chosen pairs whose ends have features; a pair one of whose places was
+    /// deleted meanwhile is dropped.
+    pub(super) fn verify_ready(&self, live: &Arc<LiveMap>, ready: Vec<Cand>) -> Result<()> {
+        for c in ready {
+            let Some(hits) = self.verify_pair(live, &c)? else { continue };
+            let closures = if c.record && hits.first().is_some_and(|h| h.is_match) {
+                self.record_hits(&live.name, c.q, &hits, "budget", None)?
+            } else {
+                Vec::new()
+            };
+            live.budget.lock().unwrap_or_else(|e| e.into_inner()).outcome(&c, hits, closures);
+        }
+        Ok(())
+    }
+
+    fn verify_pair(&self, live: &Arc<LiveMap>, c: &Cand) -> Result<Option<Vec<Hit>>> {
+        let Some(q_place) = self.store.get_place(live.at(), c.q, true)? else { return Ok(None) };
+        let hit = {
+            let st = live.read();
+            let Some(m) = st.places.get(&c.h) else { return Ok(None) };
+            Hit {
+                place_id: c.h,
+                robot_id: String::from(&*m.robot_id),
+                session_id: String::from(&*m.session_id),
+                stamp_ns: m.stamp_ns,
+                pose: m.pose.clone(),
+                global_distance: c.distance,
+                score: -c.distance,
+                ..Hit::default()
+            }
+        };
+        let mut query = (*c.template).clone();
+        let Some(v) = q_place.globals.get(&query.channel) else { return Ok(None) };
+        query.vector = v.clone();
+        query.vision = q_place.vision;
+        query.lidar = q_place.lidar;
+        query.k = 1;
+        query.candidates = 1;
+        query.filter = Default::default();
+        if query.rerank == Rerank::None {
+            query.rerank = Rerank::Ransac;
+        }
+        let q = query.resolve(&live.schema, &self.config.limits)?;
+        let hits = rerank::rerank(self, live.at(), &live.schema, &q, vec![hit], &Stop::default())?;
+        Ok(Some(hits))
+    }
+}
