@@ -32,6 +32,8 @@ use browser::*;
 #[path = "admin_page/closures.rs"]
 mod closures;
 use closures::*;
+#[path = "admin_page/link.rs"]
+mod link;
 
 /// `n` random places of `robot` in `session` (poses within ±50 m).
 fn places(rng: &mut StdRng, robot: &str, session: &str, n: usize) -> Vec<pb::Place> {
