@@ -79,6 +79,7 @@ fn schema() -> pb::MapSchema {
         defaults: Some(pb::RerankDefaults { threshold: Some(20.0), ..Default::default() }),
         lidar_encoders: Vec::new(),
         closures: None,
+        budget: None,
     }
 }
 

@@ -230,6 +230,7 @@ pub fn schema() -> pb::MapSchema {
         defaults: None,
         lidar_encoders: Vec::new(),
         closures: None,
+        budget: None,
     }
 }
 

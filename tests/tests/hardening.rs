@@ -34,6 +34,7 @@ fn localize(rng: &mut StdRng, map: &str, robot: &str, stamp: i64) -> pb::Localiz
         keyframe: Some(keyframe(rng, robot, stamp)),
         query: Some(pb::QueryRequest { map: map.into(), k: 3, ..Default::default() }),
         add: true,
+        locals: vec![],
     }
 }
 

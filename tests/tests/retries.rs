@@ -94,6 +94,7 @@ async fn an_overloaded_server_skips_a_localize_keyframe_and_keeps_the_stream() {
         keyframe: Some(random_place(rng, 8, "scout", 1_000)),
         query: Some(pb::QueryRequest { map: "m".into(), k: 2, ..Default::default() }),
         add: false,
+        locals: vec![],
     };
     tx.send(keyframe(&mut rng)).await.unwrap();
     let ok = answers.next().await.unwrap().unwrap();

@@ -94,26 +94,29 @@ def covered(kf, found: set, wanted: set, w: int = 5) -> float:
 
 
 def uplink(args, server) -> dict:
+    """The no-budget run once, then one budget run per ``--uplink`` configuration."""
     kf = keyframes.make(args.seed, args.uplink_robots)
     send_t = keyframes.schedule(kf, args.periods, args.period_s, rate_hz=args.uplink_rate)
-    budget = dict(verifications_per_period=args.vpp, period_s=args.uplink_period_s,
-                  uplink_bytes_per_s=args.uplink_bytes_per_s)
-    periods = int(np.ceil(send_t.max() / args.uplink_period_s)) + 1
-    b = server.analyse(kf, server.run(kf, send_t, f"budget{args.uplink_robots}", budget), periods, args.uplink_period_s)
-    a = server.analyse(kf, server.run(kf, send_t, f"all{args.uplink_robots}", None), periods, args.uplink_period_s)
-    for r in (a, b):
-        r.pop("cand_list")
     local = float(np.mean([kf.local_bytes(i) for i in range(kf.n)]))
+    a = server.analyse(kf, server.run(kf, send_t, f"all{args.uplink_robots}", None), 10**6, 1.0)
+    a.pop("cand_list")
 
     def total(r):
         return r["bytes_server_total"] if r["bytes_server_total"] else r["bytes_client_total"]
-    return dict(keyframes=kf.n, local_bytes=local, budget=budget, budget_run=b, everything=a,
-                bytes_ratio=total(b) / total(a), bytes_ratio_client=b["bytes_client_total"] / a["bytes_client_total"],
-                accepted_ratio=b["accepted_true"] / max(1, a["accepted_true"]),
-                verified_true_ratio=b["true"] / max(1, a["true"]),
-                revisits_covered=covered(kf, b["true_pairs"], a["true_pairs"]),
-                bytes_per_accepted=total(b) / max(1, b["accepted_true"]),
-                bytes_per_accepted_vs_both=total(b) / max(1, b["accepted_true"]) / (2 * local))
+    out = dict(keyframes=kf.n, local_bytes=local, everything=a, budgets=[])
+    for conf in args.uplink:
+        period_s, bps = (float(x) for x in conf.split(":"))
+        budget = dict(verifications_per_period=args.vpp, period_s=period_s, uplink_bytes_per_s=int(bps))
+        b = server.analyse(kf, server.run(kf, send_t, f"budget{args.uplink_robots}", budget), 10**6, period_s)
+        b.pop("cand_list")
+        out["budgets"].append(dict(
+            budget=budget, run=b, bytes_ratio=total(b) / total(a),
+            bytes_ratio_client=b["bytes_client_total"] / a["bytes_client_total"],
+            accepted_ratio=b["accepted_true"] / max(1, a["accepted_true"]),
+            verified_true_ratio=b["true"] / max(1, a["true"]),
+            revisits_covered=covered(kf, b["true_pairs"], a["true_pairs"]),
+            bytes_per_accepted_vs_both=total(b) / max(1, b["accepted_true"]) / (2 * local)))
+    return out
 
 
 class Server:
@@ -154,16 +157,28 @@ def table(sel: dict) -> list:
 
 
 def uplink_rows(u: dict) -> list:
-    b, a = u["budget_run"], u["everything"]
-    return ["| | budget | everything | ratio |", "| --- | ---: | ---: | ---: |",
-            f"| uplink bytes (server /metrics) | {fmt(b['bytes_server_total'], '.0f')} | {fmt(a['bytes_server_total'], '.0f')} | {u['bytes_ratio']:.3f} |",
-            f"| uplink bytes (client count) | {b['bytes_client_total']} | {a['bytes_client_total']} | {u['bytes_ratio_client']:.3f} |",
-            f"| verified pairs | {b['verified']} | {a['verified']} | |",
-            f"| verified true closures | {b['true']} | {a['true']} | {u['verified_true_ratio']:.3f} |",
-            f"| accepted true closures | {b['accepted_true']} of {b['accepted']} | {a['accepted_true']} of {a['accepted']} | {u['accepted_ratio']:.3f} |",
-            f"| revisits covered (±5 keyframes) | | | {u['revisits_covered']:.3f} |",
-            f"| uplink per accepted closure / both endpoints' features | {u['bytes_per_accepted_vs_both']:.2f} | | |",
-            f"| uploads asked (wanted pushes) / uploads sent | {b['wanted']} / {b['uploads']} | | |"]
+    a = u["everything"]
+    head = "| | everything (no budget) | " + " | ".join(
+        f"budget {b['budget']['period_s']:g} s, {b['budget']['uplink_bytes_per_s']} B/s" for b in u["budgets"]) + " |"
+    rows = [head, "| --- |" + " ---: |" * (1 + len(u["budgets"]))]
+
+    def row(name, f_all, f_b):
+        rows.append(f"| {name} | {f_all} | " + " | ".join(f_b(b) for b in u["budgets"]) + " |")
+    row("uplink bytes (server /metrics)", fmt(a["bytes_server_total"], ".0f"),
+        lambda b: f"{fmt(b['run']['bytes_server_total'], '.0f')} ({b['bytes_ratio']:.3f})")
+    row("uplink bytes (client count)", str(a["bytes_client_total"]),
+        lambda b: f"{b['run']['bytes_client_total']} ({b['bytes_ratio_client']:.3f})")
+    row("of which global descriptors (server)", fmt(a["bytes_server"].get("global"), ".0f"),
+        lambda b: fmt(b["run"]["bytes_server"].get("global"), ".0f"))
+    row("verified pairs", str(a["verified"]), lambda b: str(b["run"]["verified"]))
+    row("verified true closures", str(a["true"]), lambda b: f"{b['run']['true']} ({b['verified_true_ratio']:.3f})")
+    row("accepted closures (true of all)", f"{a['accepted_true']} of {a['accepted']}",
+        lambda b: f"{b['run']['accepted_true']} of {b['run']['accepted']} ({b['accepted_ratio']:.3f})")
+    row("revisits covered (a true pair within ±5 keyframes)", "1", lambda b: f"{b['revisits_covered']:.3f}")
+    row("uplink per accepted closure / both endpoints' features", "", lambda b: f"{b['bytes_per_accepted_vs_both']:.2f}")
+    row("wanted pushes / places uploaded", "", lambda b: f"{b['run']['wanted']} / {b['run']['uploads']}")
+    row("last keyframe answered (s after the first sent)", f"{a['answered_s']:.0f}", lambda b: f"{b['run']['answered_s']:.0f}")
+    return rows
 
 
 def write_doc(path: Path, args, res: dict) -> None:
@@ -180,12 +195,20 @@ def write_doc(path: Path, args, res: dict) -> None:
              f"exact top-k: {fmt(sel.get('candidate_overlap'), '.3f')} overlap; RANSAC's verdict agrees with the world's "
              f"truth on {fmt(sel.get('ransac_agrees_with_truth'), '.3f')} of the no-budget run's pairs.", ""]
     lines += table(sel)
+    per = {m: {p: (n, t, d) for p, n, t, d in sel["runs"][m].get("per_period", [])} for m in ("placedb", "greedy")
+           if m in sel["runs"]}
+    if per:
+        lines += ["", "Per period: true / verified (median global distance of the verified pairs)", "",
+                  "| period | " + " | ".join(per) + " |", "| ---: |" + " --- |" * len(per)]
+        for p in sorted(set().union(*[set(v) for v in per.values()])):
+            cells = [f"{v[p][1]} / {v[p][0]} ({v[p][2]:.2f})" if p in v else "" for v in per.values()]
+            lines.append(f"| {p} | " + " | ".join(cells) + " |")
     lines += ["", "Targets: ≥ 70 true per 100 verified; every robot joined within 2 periods; selection ≤ 10 ms with "
               "5000 candidates. Reference selection on a random pool of 5000 (Python): " +
               ", ".join(f"{k} {v:.1f} ms" for k, v in sel["timing_5000_ms"].items()) + "."]
     if u:
         lines += ["", f"## Uplink: {args.uplink_robots} robots at {args.uplink_rate} Hz, {u['keyframes']} keyframes "
-                  f"({u['local_bytes']:.0f} B of LiDAR features each), budget {u['budget']}", ""]
+                  f"({u['local_bytes']:.0f} B of LiDAR features each), {args.vpp} verifications per robot per period", ""]
         lines += uplink_rows(u)
         lines += ["", "Targets: budget bytes ≤ 10 % of everything's; ≥ 90 % of everything's closures; uplink per "
                   "accepted closure ≤ 50 % of both endpoints' features."]
@@ -206,8 +229,8 @@ def main() -> None:
     ap.add_argument("--no-uplink", action="store_true")
     ap.add_argument("--uplink-robots", type=int, default=8)
     ap.add_argument("--uplink-rate", type=float, default=10.0)
-    ap.add_argument("--uplink-period-s", type=float, default=1.0)
-    ap.add_argument("--uplink-bytes-per-s", type=int, default=20_000)
+    ap.add_argument("--uplink", nargs="*", default=["2:32768", "4:16384"],
+                    help="budget runs as PERIOD_S:UPLINK_BYTES_PER_S (one period's allowance must reach 64 KB)")
     ap.add_argument("--out", default=str(REPO / "target/budget-bench.json"))
     ap.add_argument("--doc", default=str(REPO / "docs/bench/budget.md"))
     args = ap.parse_args()

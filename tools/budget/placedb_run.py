@@ -245,7 +245,8 @@ def list_closures(pb, stub, map_name: str) -> list:
 
 
 def run(pb, pb_grpc, grpc_addr: str, http: str, kf, send_t: np.ndarray, map_name: str, budget: dict | None,
-        k: int = 5, threshold: float = 12.0, min_matches: int = 10, drain_s: float = 3.0) -> dict:
+        k: int = 5, threshold: float = 12.0, min_matches: int = 10, drain_s: float = 3.0,
+        answer_wait_s: float = 1800.0) -> dict:
     """One run: every robot's keyframes on schedule, then ``drain_s`` for the last
     uploads, then the streams half-closed. Returns the raw logs and the counters."""
     import grpc
@@ -265,6 +266,11 @@ def run(pb, pb_grpc, grpc_addr: str, http: str, kf, send_t: np.ndarray, map_name
     for rb in robots:
         rb.sender.join()
     last = time.perf_counter() - shared["t0"]
+    # Every keyframe answered first (a slow server falls behind the schedule), then the drain.
+    deadline = time.perf_counter() + answer_wait_s
+    while any(rb.fifo for rb in robots) and time.perf_counter() < deadline and all(rb.reader.is_alive() for rb in robots):
+        time.sleep(0.2)
+    answered = time.perf_counter() - shared["t0"]
     time.sleep(drain_s)
     for rb in robots:
         rb.close()
@@ -275,6 +281,7 @@ def run(pb, pb_grpc, grpc_addr: str, http: str, kf, send_t: np.ndarray, map_name
     m = metrics(http, map_name)
     chan.close()
     return dict(map=map_name, budget=budget, row_of=dict(shared["row_of"]), last_send_s=last, end_s=end,
+                answered_s=answered,
                 robots=[dict(r=rb.r, bytes=rb.bytes, **rb.log) for rb in robots], events=events,
                 closures=[(int(c.id), int(c.from_place), int(c.to_place), int(c.state), list(c.transform))
                           for c in closures], metrics=m)
@@ -293,8 +300,8 @@ def analyse(kf, out: dict, periods: int, period_s: float, pb) -> dict:
                 j = row_of.get(h[0])
                 if j is not None:
                     cands.append((sent, i, j, h[1]))
-                    if not budget:
-                        verified.append((now, i, j, h[2], h[3]))
+                    if not budget:  # verified at once: timed by the schedule, not the server's lag
+                        verified.append((sent, i, j, h[2], h[3], h[1]))
         for now, for_place, hits, _ in rb["verified"]:
             i = row_of.get(for_place)
             for h in hits:
@@ -304,8 +311,8 @@ def analyse(kf, out: dict, periods: int, period_s: float, pb) -> dict:
                 if now > (periods + 1) * period_s:  # the references stop after `periods` selections
                     late += 1
                     continue
-                verified.append((now, i, j, h[2], h[3]))
-    truth = np.array([kf.is_true(i, j) for _, i, j, _, _ in verified], dtype=bool)
+                verified.append((now, i, j, h[2], h[3], h[1]))
+    truth = np.array([kf.is_true(i, j) for _, i, j, _, _, _ in verified], dtype=bool)
     match = np.array([v[3] for v in verified], dtype=bool)
     accepted, acc_true = [], 0
     for cid, f, t, state, T in out["closures"]:
@@ -329,7 +336,7 @@ def analyse(kf, out: dict, periods: int, period_s: float, pb) -> dict:
             break
     # ... and by verified true closures, period by period (the references' measure).
     comps1, conn1 = ref.Components(len(kf.robots), 1), None
-    for (now, i, j, _, _), ok in sorted(zip(verified, truth)):
+    for (now, i, j, _, _, _), ok in sorted(zip(verified, truth)):
         if ok:
             comps1.add(int(kf.robot[i]), int(kf.robot[j]))
             if conn1 is None and comps1.all_joined():
@@ -340,12 +347,19 @@ def analyse(kf, out: dict, periods: int, period_s: float, pb) -> dict:
         if key.startswith("placedb_robot_bytes_received_total"):
             part = key.split('part="')[1].split('"')[0] if 'part="' in key else "?"
             server[part] = server.get(part, 0) + v
-    pairs = {(i, j) for _, i, j, _, _ in verified}
+    pairs = {(i, j) for _, i, j, _, _, _ in verified}
+    per = {}
+    for (now, _, _, _, _, d), ok in zip(verified, truth):
+        e = per.setdefault(int(np.floor(now / period_s)), [0, 0, []])
+        e[0] += 1
+        e[1] += int(ok)
+        e[2].append(d)
     return dict(
-        verified=len(verified), true=int(truth.sum()), per100=100.0 * truth.mean() if len(truth) else 0.0,
+        per_period=[(p, n, t, float(np.median(ds))) for p, (n, t, ds) in sorted(per.items())],
+        answered_s=out["answered_s"], verified=len(verified), true=int(truth.sum()), per100=100.0 * truth.mean() if len(truth) else 0.0,
         match=int(match.sum()), match_agrees=float(np.mean(match == truth)) if len(truth) else None,
         late_verified=late, candidates=len(cands), pairs=sorted(pairs), true_pairs={p for p, ok in zip(
-            [(i, j) for _, i, j, _, _ in verified], truth) if ok},
+            [(i, j) for _, i, j, _, _, _ in verified], truth) if ok},
         accepted=len(accepted), accepted_true=int(acc_true), connected_accepted_s=joined_at,
         connected_accepted_period=None if joined_at is None else int(np.floor(joined_at / period_s)) + 1,
         connected1=conn1, bytes_client=client, bytes_client_total=sum(client.values()), bytes_server=server,

@@ -258,7 +258,9 @@ def run(method: str, kf, cands: list, send_t: np.ndarray, periods: int, vpp: int
         if connected3 is None and joined3.all_joined():
             connected3 = p + 1
     n_ok = sum(v[2] for v in verified)
-    return dict(method=method, verified=len(verified), true=int(n_ok),
+    per = [(p, sum(1 for v in verified if v[0] == p), sum(v[2] for v in verified if v[0] == p),
+            float(np.median([c_d[v[1]] for v in verified if v[0] == p]))) for p in sorted({v[0] for v in verified})]
+    return dict(per_period=per,method=method, verified=len(verified), true=int(n_ok),
                 per100=100.0 * n_ok / max(1, len(verified)), connected1=connected1, connected3=connected3,
                 select_ms_max=max(per_ms) if per_ms else 0.0, select_ms_mean=float(np.mean(per_ms)) if per_ms else 0.0,
                 pairs=[(int(c_a[k]), int(c_b[k]), ok) for _, k, ok in verified], pool_true=float(truth.mean()))

@@ -75,24 +75,70 @@ pub fn feasible(cands: &[Candidate], chosen: &[usize], limits: &Limits) -> bool 
     spent.iter().all(|(&r, &s)| s <= limits.allowance(r))
 }
 
-/// The greedy choice: repeatedly the affordable pair of largest marginal gain (ties: the
-/// lower index), until the pair budget is spent or nothing affordable gains anything.
-/// O(pairs × candidates).
+/// The better of two greedy choices: by marginal gain, and by gain per byte still to
+/// fetch, where a pair's gain counts the pairs its uploads would make free (the
+/// vertex cover's saving: one keyframe's features serve every chosen pair it is in). The
+/// better of the two is within `(1 − 1/e) / 2` of the optimum under one byte allowance
+/// without the look-ahead (Leskovec et al. 2007); the tests measure it with.
+/// O(pairs × candidates × pairs per place).
 pub fn select(cands: &[Candidate], limits: &Limits, weight: f64) -> Vec<usize> {
-    let mut chosen = Vec::new();
+    let by_gain = greedy(cands, limits, weight, false);
+    if cands.iter().all(|c| c.cost_a == 0 && c.cost_b == 0) {
+        return by_gain;
+    }
+    let by_ratio = greedy(cands, limits, weight, true);
+    if gain(cands, &by_ratio, weight) > gain(cands, &by_gain, weight) {
+        by_ratio
+    } else {
+        by_gain
+    }
+}
+
+/// Repeatedly the affordable pair of largest marginal gain (or, `per_byte`, gain plus
+/// what its uploads would make free, per byte plus one; ties: the lower index), until
+/// the pair budget is spent or nothing gains anything.
+fn greedy(cands: &[Candidate], limits: &Limits, weight: f64, per_byte: bool) -> Vec<usize> {
+    // Dense numbers for places, robots and component pairs: the inner loop runs
+    // pairs × candidates times and must not hash.
+    let mut places: std::collections::HashMap<u64, u32> = Default::default();
+    let mut comps: std::collections::HashMap<(u32, u32), u32> = Default::default();
+    let mut dense = Vec::with_capacity(cands.len());
+    let mut robots = 0u32;
+    for c in cands {
+        let mut id = |p: u64| {
+            let n = places.len() as u32;
+            *places.entry(p).or_insert(n)
+        };
+        let (a, b) = (id(c.a), id(c.b));
+        let k = comp_key(c).map(|k| {
+            let n = comps.len() as u32;
+            *comps.entry(k).or_insert(n)
+        });
+        robots = robots.max(c.robot_a.max(c.robot_b) + 1);
+        dense.push((a, b, k));
+    }
+    let mut at: Vec<Vec<usize>> = vec![Vec::new(); if per_byte { places.len() } else { 0 }];
+    if per_byte {
+        for (i, &(a, b, _)) in dense.iter().enumerate() {
+            at[a as usize].push(i);
+            if b != a {
+                at[b as usize].push(i);
+            }
+        }
+    }
+    let allowance: Vec<u64> = (0..robots).map(|r| limits.allowance(r)).collect();
+    let mut spent = vec![0u64; robots as usize];
+    let mut paid = vec![false; places.len()];
+    let mut miss = vec![1.0f64; comps.len()];
     let mut taken = vec![false; cands.len()];
-    let mut miss: std::collections::HashMap<(u32, u32), f64> = Default::default();
-    let mut paid: std::collections::HashSet<u64> = Default::default();
-    let mut spent: std::collections::HashMap<u32, u64> = Default::default();
-    let cost_of = |c: &Candidate, paid: &std::collections::HashSet<u64>| {
-        let mut by_robot = [(c.robot_a, 0u64), (c.robot_b, 0u64)];
-        if c.cost_a > 0 && !paid.contains(&c.a) {
-            by_robot[0].1 = c.cost_a;
-        }
-        if c.cost_b > 0 && !paid.contains(&c.b) && c.b != c.a {
-            by_robot[1].1 = c.cost_b;
-        }
-        by_robot
+    let mut chosen = Vec::new();
+    let mut buf: Vec<f64> = Vec::new();
+    // What fetching each end of pair `i` would still cost (a place shared by both ends once).
+    let cost_of = |i: usize, paid: &[bool]| {
+        let (c, (a, b, _)) = (&cands[i], dense[i]);
+        let ca = if paid[a as usize] { 0 } else { c.cost_a };
+        let cb = if paid[b as usize] || b == a { 0 } else { c.cost_b };
+        (ca, cb)
     };
     while chosen.len() < limits.pairs {
         let mut best: Option<(usize, f64)> = None;
@@ -100,31 +146,55 @@ pub fn select(cands: &[Candidate], limits: &Limits, weight: f64) -> Vec<usize> {
             if taken[i] {
                 continue;
             }
-            let [(ra, ca), (rb, cb)] = cost_of(c, &paid);
-            let room =
-                |r: u32, b: u64| b == 0 || spent.get(&r).copied().unwrap_or(0).saturating_add(b) <= limits.allowance(r);
+            let (ca, cb) = cost_of(i, &paid);
+            let (ra, rb) = (c.robot_a as usize, c.robot_b as usize);
+            let room = |r: usize, b: u64| b == 0 || spent[r].saturating_add(b) <= allowance[r];
             let fits = if ra == rb { room(ra, ca + cb) } else { room(ra, ca) && room(rb, cb) };
             if !fits {
                 continue;
             }
-            let joined = comp_key(c).map_or(0.0, |k| miss.get(&k).copied().unwrap_or(1.0) * c.p);
-            let g = c.p + weight * joined;
+            let (a, b, k) = dense[i];
+            let g = c.p + weight * k.map_or(0.0, |k| miss[k as usize] * c.p);
+            let g = if per_byte && ca + cb > 0 {
+                // The other pairs at this pair's unpaid places that would then cost nothing.
+                let free = |e: u32, cost: u64| cost == 0 || paid[e as usize] || e == a || e == b;
+                buf.clear();
+                for (e, cost) in [(a, ca), (b, cb)] {
+                    if cost == 0 {
+                        continue;
+                    }
+                    for &j in &at[e as usize] {
+                        let (dj, d) = (dense[j], &cands[j]);
+                        // Once per pair: one that also touches `a` was counted there.
+                        let twice = e == b && ca > 0 && (dj.0 == a || dj.1 == a);
+                        if j != i && !taken[j] && !twice && free(dj.0, d.cost_a) && free(dj.1, d.cost_b) {
+                            buf.push(d.p);
+                        }
+                    }
+                }
+                let left = limits.pairs - chosen.len() - 1;
+                if buf.len() > left {
+                    // Only the likeliest of them fit in the pairs left.
+                    buf.sort_by(|x, y| y.total_cmp(x));
+                    buf.truncate(left);
+                }
+                (g + buf.iter().sum::<f64>()) / (1 + ca + cb) as f64
+            } else {
+                g
+            };
             if g > 0.0 && best.is_none_or(|(_, bg)| g > bg) {
                 best = Some((i, g));
             }
         }
         let Some((i, _)) = best else { break };
-        let c = &cands[i];
-        for (r, b) in cost_of(c, &paid) {
-            *spent.entry(r).or_default() += b;
-        }
-        for (place, cost) in [(c.a, c.cost_a), (c.b, c.cost_b)] {
-            if cost > 0 {
-                paid.insert(place);
-            }
-        }
-        if let Some(k) = comp_key(c) {
-            *miss.entry(k).or_insert(1.0) *= 1.0 - c.p;
+        let (c, (a, b, k)) = (&cands[i], dense[i]);
+        let (ca, cb) = cost_of(i, &paid);
+        spent[c.robot_a as usize] += ca;
+        spent[c.robot_b as usize] += cb;
+        paid[a as usize] |= c.cost_a > 0;
+        paid[b as usize] |= c.cost_b > 0;
+        if let Some(k) = k {
+            miss[k as usize] *= 1.0 - c.p;
         }
         taken[i] = true;
         chosen.push(i);

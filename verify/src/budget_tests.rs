@@ -149,3 +149,15 @@ fn the_success_model_falls_with_distance_and_learns_the_sampled_rate() {
     let empty = SuccessModel::fit(&[]);
     assert!(empty.p(0.1) > empty.p(0.9), "the prior ranks by similarity");
 }
+
+#[test]
+fn under_a_tight_allowance_pairs_that_share_an_upload_win() {
+    // Robot 0 can send one keyframe's features this period. Three pairs share place 1;
+    // one likelier pair needs place 9 alone.
+    let pair = |a, b, p| Candidate { a, b, robot_a: 0, robot_b: 1, comp_a: 0, comp_b: 0, p, cost_a: 10, cost_b: 0 };
+    let cands = [pair(9, 20, 0.9), pair(1, 21, 0.5), pair(1, 22, 0.5), pair(1, 23, 0.5)];
+    let limits = Limits { pairs: 4, bytes: vec![10, 100] };
+    let got = select(&cands, &limits, 0.0);
+    assert_eq!(got, vec![1, 2, 3], "one upload serves three pairs");
+    assert!((gain(&cands, &got, 0.0) - optimum(&cands, &limits, 0.0)).abs() < 1e-9);
+}

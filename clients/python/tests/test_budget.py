@@ -85,7 +85,7 @@ def verified_hit(s: placedb.BudgetSession, for_place: int, place_id: int) -> pla
 
 
 def test_a_true_revisit_is_verified_after_the_server_asks_for_both_endpoints(
-    client: placedb.Client, map_name: str
+    server: Server, client: placedb.Client, map_name: str
 ) -> None:
     rv = Revisit(client, map_name)
     assert client.get_map(map_name).budget == BUDGET
@@ -115,6 +115,8 @@ def test_a_true_revisit_is_verified_after_the_server_asks_for_both_endpoints(
         # The pair needed both endpoints: each robot was asked for its own place, and each
         # session answered from what its keyframe left with it.
         for s, own in ((sa, a_id), (sb, b_id)):
+            # The server may push b the result before a's stream has carried a's ack.
+            wait_for(f"the ack of {s.robot}'s upload", lambda: own not in s.stored)  # noqa: B023
             st = s.stats
             assert st.wanted >= 1 and st.uploads >= 1 and st.places_uploaded >= 1, st
             assert st.unanswered == 0 and st.local_bytes_sent > 0 and st.local_bytes_deferred > 0, st
@@ -128,12 +130,21 @@ def test_a_true_revisit_is_verified_after_the_server_asks_for_both_endpoints(
             np.testing.assert_allclose(p.lidar.descriptors, view.descriptors, atol=1e-6)
         assert sa.anomalies == [] and sb.anomalies == []
     assert sa.stats.keyframes == 5 and sb.stats.keyframes == 1
+    # The server counts the same encoded bytes (docs/budget.md, Counters): the uploads as
+    # "local", its answers and pushes as "sent".
+    status, stats = server.rest("GET", f"/v1/maps/{map_name}/stats")
+    assert status == 200, stats
+    for robot, s in (("a", sa), ("b", sb)):
+        counted = stats["robot_bytes"][robot]
+        assert counted["received_local"] == s.stats.local_bytes_sent, (robot, counted, s.stats)
+        assert counted["sent"] == s.stats.bytes_received, (robot, counted, s.stats)
+        assert counted["received_global"] > 0
 
 
-def test_wanted_features_come_from_the_callback_and_results_go_to_on_result(
+def test_wanted_features_come_from_the_callback_and_results_with_closures_go_to_on_result(
     client: placedb.Client, map_name: str
 ) -> None:
-    rv = Revisit(client, map_name)
+    rv = Revisit(client, map_name, closures=placedb.ClosureConfig())
     asked: List[Tuple[int, str]] = []
     lidar_by_id: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}
 
@@ -161,11 +172,33 @@ def test_wanted_features_come_from_the_callback_and_results_go_to_on_result(
         assert sb.next_result(timeout=0) is None, "with on_result nothing is queued"
         matched = [(r.for_place, h.place_id) for r in results for h in r.hits if h.is_match]
         assert matched == [(b_id, a_id)], results
+        # On a map that records closures the verified match is one, from the keyframe.
+        [closure] = [c for r in results for c in r.closures]
+        assert (closure.from_place, closure.to_place, closure.state) == (b_id, a_id, "pending"), closure
+        assert [c.id for c in client.closures(map_name)] == [closure.id]
         assert (a_id, "lidar") in asked or (a_id, "both") in asked, asked
         assert {pid for pid, _ in asked} <= set(lidar_by_id), f"a was asked for another robot's place: {asked}"
         assert sa.callback_error is None and sb.callback_error is None
         p = client.get_place(map_name, a_id)
         assert not p.locals_deferred and p.lidar is not None
+
+
+def test_an_upload_the_server_refuses_ends_the_session_with_its_error(client: placedb.Client, map_name: str) -> None:
+    rv = Revisit(client, map_name)
+
+    def wrong_dims(place_id: int, modality: str) -> Tuple[None, Tuple[np.ndarray, np.ndarray]]:
+        return None, (np.zeros((2, 3)), np.ones((2, LIDAR_DIM + 1)))  # the schema's descriptors are 16-d
+
+    with client.budget_session(map_name, "a", features=wrong_dims) as sa, client.budget_session(map_name, "b") as sb:
+        a_id = sa.send(rv.a).place_id
+        sb.send(rv.b)
+        with pytest.raises(placedb.Error) as e:
+            sa.next_result(timeout=WAIT_S)  # returns when the session ends, raising why
+        assert e.value.code == "INVALID_ARGUMENT" and e.value.message.startswith("locals[0]."), e.value
+        with pytest.raises(placedb.Error) as again:
+            sa.send(rv.decoys[0])
+        assert again.value is e.value
+        assert client.get_place(map_name, a_id).locals_deferred, "nothing was stored"
 
 
 def test_the_budget_comes_back_with_the_map(client: placedb.Client, map_name: str) -> None:

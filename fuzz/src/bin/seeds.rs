@@ -137,6 +137,7 @@ fn validate(dir: &Path) {
         keyframe: Some(seed_place(true, 11)),
         query: Some(query(pb::Rerank::Ransac)),
         add,
+        locals: vec![],
     };
     let stream = join(&[(0, loc(false).encode_to_vec()), (0, loc(true).encode_to_vec())]);
     write(dir, "localize", &msg(3, 1, &|| stream.clone()));

@@ -130,6 +130,8 @@ pub(super) async fn run(
                 }
             },
         };
+        // Counted as the client sent it, before the map is filled in below.
+        let bytes = parts(&msg);
         // The stream's map and robot: from the keyframe, else as before.
         let query = msg.query.get_or_insert_with(Default::default);
         if query.map.is_empty() {
@@ -141,7 +143,7 @@ pub(super) async fn run(
             (None, Some(k)) if !k.robot_id.is_empty() => k.robot_id.clone(),
             _ => ctx.robot.clone(),
         };
-        shared.engine.count_received(&map, &robot, parts(&msg));
+        shared.engine.count_received(&map, &robot, bytes);
         if (map.as_str(), robot.as_str()) != (ctx.map.as_str(), ctx.robot.as_str()) {
             attach(&shared, &mut ctx, map, robot);
             ticker = tokio::time::interval(ctx.period.unwrap_or(Duration::from_secs(3600)));

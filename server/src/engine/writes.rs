@@ -158,7 +158,14 @@ impl Engine {
                 return self.replay_batch(&live, found, digest);
             }
         }
+        let deferred_with = |p: &Place| p.locals_deferred && (!p.vision.is_empty() || !p.lidar.is_empty());
+        if let Some(i) = places.iter().position(deferred_with) {
+            let why = "a deferred place carries no vision or lidar features (its robot uploads them when asked)";
+            return Err(Invalid::new(format!("places[{i}].locals_deferred"), why).into());
+        }
         self.encode_places(&live.schema, "places", &mut places)?;
+        // Features an encoder made on the server need no upload.
+        places.iter_mut().for_each(|p| p.locals_deferred &= p.vision.is_empty() && p.lidar.is_empty());
         let keyed = keyed.as_ref().map(|(k, d)| (*k, d));
         if !self.store.shared() {
             return self.add_batch(&live, map, places, keyed);

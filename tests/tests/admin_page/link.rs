@@ -11,7 +11,9 @@ async fn localize(c: &Client, robot: &str, n: usize, rng: &mut StdRng) {
         let mut kf = random_place(rng, 8, robot, i as i64 + 1);
         kf.vision = None;
         let query = pb::QueryRequest { map: "link".into(), ..Default::default() };
-        tx.send(pb::LocalizeRequest { keyframe: Some(kf), query: Some(query), add: true, locals: vec![] }).await.unwrap();
+        tx.send(pb::LocalizeRequest { keyframe: Some(kf), query: Some(query), add: true, locals: vec![] })
+            .await
+            .unwrap();
         answers.message().await.unwrap().expect("an answer");
     }
 }
@@ -37,7 +39,11 @@ fn shown(v: &Value) -> String {
             x /= 1024.0;
             i += 1;
         }
-        if x < 10.0 { format!("{x:.1} {}", units[i]) } else { format!("{x:.0} {}", units[i]) }
+        if x < 10.0 {
+            format!("{x:.1} {}", units[i])
+        } else {
+            format!("{x:.0} {}", units[i])
+        }
     };
     let rows: serde_json::Map<String, Value> = v
         .as_object()
@@ -68,7 +74,9 @@ async fn the_page_shows_each_robots_link_use_and_keeps_it_current() {
     localize(&c, "rover-a", 3, &mut rng).await;
     localize(&c, "rover-b", 1, &mut rng).await;
     let want = shown(&robot_bytes(&s).await);
-    let got = b.wait_for("both robots' bytes", &format!("(() => {{ const r = {ROWS}; return r === {want:?} && r; }})()")).await;
+    let got = b
+        .wait_for("both robots' bytes", &format!("(() => {{ const r = {ROWS}; return r === {want:?} && r; }})()"))
+        .await;
     assert_eq!(got.as_str().unwrap(), want);
     // More traffic while the page is open: the card follows without a reload.
     localize(&c, "rover-b", 4, &mut rng).await;

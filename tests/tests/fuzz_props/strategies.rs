@@ -113,6 +113,7 @@ pub(super) fn place() -> impl Strategy<Value = pb::Place> {
         lidar,
         labels,
         seq: 0,
+        locals_deferred: false,
     })
 }
 
