@@ -4,6 +4,7 @@ mod bench;
 mod closures;
 mod eval;
 mod lidar;
+mod localize;
 mod query;
 mod recall;
 mod soak;
@@ -75,6 +76,11 @@ enum Command {
     /// Loop closures: list, add, watch, and a robot's alignment to the map.
     #[command(subcommand)]
     Closures(closures::ClosuresCmd),
+    /// A robot's keyframes (JSON Lines of Place) through one Localize session; with
+    /// --defer, local features go only when the server's bandwidth budget asks.
+    ///
+    /// Example: placedb-cli localize etna rover-b.jsonl --defer --k 5
+    Localize(localize::LocalizeArgs),
     /// Measure ingest and query speed against a running server with synthetic places.
     Bench(bench::BenchArgs),
     /// Many clients for a long time (gRPC adds, RANSAC queries, deletes, Watch; REST
@@ -240,6 +246,7 @@ async fn main() -> Result<()> {
         Command::Place(cmd) => place_cmd(&client, cmd).await,
         Command::Query(args) => query::run(&client, args).await,
         Command::Closures(cmd) => closures::run(&client, cmd).await,
+        Command::Localize(args) => localize::run(&client, args).await,
         Command::Eval(args) => eval::run(&client, args).await,
         Command::Bench(_) | Command::Soak(_) | Command::Synth(_) => unreachable!("handled above"),
     }

@@ -18,9 +18,11 @@ Run: ``/tmp/bv/bin/python tools/budget/bench.py`` (see README.md).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -126,7 +128,13 @@ class Server:
         self.pb, self.pb_grpc = placedb_run.stubs()
         work = Path(tempfile.mkdtemp(prefix="placedb-budget-"))
         binary = Path(args.placedb_bin or os.environ.get("PLACEDB_BIN") or REPO / "target/debug/placedb")
-        self.proc, self.grpc, self.http = placedb_run.start_server(binary, work / "data", work / "server.log")
+        # A copy: a rebuild during the run changes neither the server nor the record of it.
+        st = binary.stat()
+        self.built = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(st.st_mtime))
+        copy = work / "placedb"
+        shutil.copy2(binary, copy)
+        self.sha = hashlib.sha256(copy.read_bytes()).hexdigest()[:12]
+        self.proc, self.grpc, self.http = placedb_run.start_server(copy, work / "data", work / "server.log")
         self.binary, self.log, self.k, self.n = binary, work / "server.log", args.k, 0
         print(f"placedb {binary} at {self.grpc} / {self.http} (log {self.log})", flush=True)
 
@@ -235,7 +243,7 @@ def main() -> None:
     ap.add_argument("--doc", default=str(REPO / "docs/bench/budget.md"))
     args = ap.parse_args()
     server = None if args.no_placedb else Server(args)
-    res = {"args": vars(args), "binary": str(server.binary) if server else None}
+    res = {"args": vars(args), "binary": f"{server.binary} (built {server.built}, sha256 {server.sha})" if server else None}
     try:
         print("selection", flush=True)
         res["selection"] = selection(args, server)

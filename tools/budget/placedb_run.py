@@ -323,9 +323,15 @@ def analyse(kf, out: dict, periods: int, period_s: float, pb) -> dict:
         ok = kf.is_true(a, b) and lie.rot_err_deg(Tm, Tt) < 3 and lie.trans_err(Tm, Tt) < 1.0
         accepted.append((a, b, bool(ok)))
         acc_true += ok
-    # When were all robots joined by accepted closures? Replay the closure events.
+    # When were all robots joined by accepted closures? Replay the closure events, each
+    # timed by the schedule of the newest keyframe answered before it (a server that falls
+    # behind the schedule is not charged its lag twice).
+    acks = sorted((a[0], a[2]) for rb in out["robots"] for a in rb["acks"])
+    ack_now, ack_sent = np.array([a[0] for a in acks]), np.maximum.accumulate([a[1] for a in acks])
     state, joined_at = {}, None
     for now, cid, f, t, st, _ in sorted(out["events"]):
+        k = np.searchsorted(ack_now, now, side="right") - 1
+        now = min(now, float(ack_sent[k])) if k >= 0 else now
         state[cid] = (f, t, st)
         comps = ref.Components(len(kf.robots), 1)
         for f2, t2, s2 in state.values():

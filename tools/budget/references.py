@@ -20,9 +20,12 @@ leave it. Methods:
   rounded to the top B of x (ties by weight).
 - ``mac_cal``: MAC with weights = calibrated P(success | d), the isotonic model below
   fitted to its own verified history.
-- ``budget_rs``: verify/src/budget.rs in Python (gain p × (1 + 4 × unjoined), diminishing
-  per component pair, the same isotonic model): what the server should do, without the
-  server. Robots count as joined after 3 verified closures (min_group's proxy).
+- ``budget_rs``: server/src/engine/budget.rs + verify/src/budget.rs in Python (gain
+  p × (1 + 4 × unjoined), diminishing per component pair; p from the isotonic model with
+  the prior 1 − d / (2 × the pool's median d), or, next to a verified pair of the same
+  robots (stamps within 5 s at both ends), the rate such pairs verified at; pairs under
+  p 0.05 skipped): what the server should do, without the server. Robots count as
+  joined after 3 verified closures (min_group's proxy).
 - ``oracle``: true pairs first (by similarity): the most any selection can find.
 """
 
@@ -37,6 +40,8 @@ import scipy.linalg
 POOL_MAX = 20_000
 WEIGHT = 4.0  # budget.rs: the bonus for joining two unjoined robot components
 PRIOR_WEIGHT = 2.0
+MIN_P = 0.05  # engine/budget.rs: pairs less likely than this are not chosen
+NEAR_NS = 5_000_000_000  # engine/budget.rs: "next to a verified pair" in stamps
 METHODS = ("random", "greedy", "mac", "mac_cal", "budget_rs", "oracle")
 
 
@@ -44,7 +49,8 @@ class SuccessModel:
     """verify/src/budget.rs's SuccessModel: pool-adjacent-violators on (d, ok), each
     block shrunk towards the prior 1 − d/2 by two pseudo-outcomes."""
 
-    def __init__(self, history=()):
+    def __init__(self, history=(), scale: float = 2.0):
+        self.scale = scale if scale > 0 and np.isfinite(scale) else 2.0
         self.blocks = []  # (largest d, successes, outcomes)
         for d, ok in sorted(history):
             self.blocks.append([d, float(ok), 1.0])
@@ -56,9 +62,8 @@ class SuccessModel:
                 self.blocks.pop()
                 self.blocks[-1] = [d1, s0 + s1, n0 + n1]
 
-    @staticmethod
-    def prior(d):
-        return np.clip(1.0 - np.asarray(d) / 2.0, 0.01, 0.99)
+    def prior(self, d):
+        return np.clip(1.0 - np.asarray(d) / self.scale, 0.01, 0.99)
 
     def p(self, d: np.ndarray) -> np.ndarray:
         d = np.asarray(d, dtype=float)
@@ -126,10 +131,34 @@ def select_oracle(pool: Pool, B: int, st) -> np.ndarray:
     return np.lexsort((pool.d, ~pool.truth))[:B]
 
 
+def _near(st, pool: Pool) -> np.ndarray:
+    kf, wins = st["kf"], st["wins"]
+    out = np.zeros(len(pool.a), dtype=bool)
+    for q, (a, b) in enumerate(zip(pool.a, pool.b)):
+        (ra, sa), (rb, sb) = sorted([(kf.robot[a], kf.stamp_ns[a]), (kf.robot[b], kf.stamp_ns[b])], key=lambda x: x[0])
+        w = wins.get((ra, rb))
+        out[q] = w is not None and bool(np.any((np.abs(w[:, 0] - sa) <= NEAR_NS) & (np.abs(w[:, 1] - sb) <= NEAR_NS)))
+    return out
+
+
 def select_budget_rs(pool: Pool, B: int, st) -> np.ndarray:
-    p = st["model"].p(pool.d)
-    key = np.where(pool.comp_a != pool.comp_b,
-                   np.minimum(pool.comp_a, pool.comp_b) * 10_000 + np.maximum(pool.comp_a, pool.comp_b), -1)
+    st["model"] = SuccessModel(st["cold"], 2.0 * float(np.median(pool.d)))
+    near = _near(st, pool)
+    s_, n_ = st["rate"]
+    p = np.where(near, (s_ + PRIOR_WEIGHT * st["model"].p(pool.d)) / (n_ + PRIOR_WEIGHT), st["model"].p(pool.d))
+    keep = p >= MIN_P
+    if not keep.any():
+        return np.array([], dtype=int)
+    sub = np.flatnonzero(keep)
+    B = min(B, st["vpp"] * len(np.unique(pool.ra[sub])))  # only robots with a pair left count
+    st["near_of"] = {int(pool.idx[q]): bool(near[q]) for q in sub}
+    chosen = _budget_greedy(p[sub], pool.comp_a[sub], pool.comp_b[sub], B)
+    return sub[chosen]
+
+
+def _budget_greedy(p: np.ndarray, comp_a: np.ndarray, comp_b: np.ndarray, B: int) -> np.ndarray:
+    """verify/src/budget.rs's greedy by marginal gain (no byte limits)."""
+    key = np.where(comp_a != comp_b, np.minimum(comp_a, comp_b) * 10_000 + np.maximum(comp_a, comp_b), -1)
     miss: dict = {}
     taken = np.zeros(len(p), dtype=bool)
     chosen = []
@@ -203,7 +232,8 @@ def run(method: str, kf, cands: list, send_t: np.ndarray, periods: int, vpp: int
     joined1 = Components(R, 1)  # verified closures joining robots (greedy's notion; reported)
     joined3 = Components(R, 3)  # budget.rs's proxy for accepted
     history, closures = [], []
-    st = {"rng": np.random.default_rng([seed, 11]), "model": SuccessModel()}
+    st = {"rng": np.random.default_rng([seed, 11]), "model": SuccessModel(), "kf": kf, "vpp": vpp,
+          "wins": {}, "rate": (0.0, 0.0), "cold": [], "near_of": {}}
     in_pool = np.zeros(len(cands), dtype=bool)
     verified, per_ms, connected1, connected3 = [], [], None, None
     send_order = np.argsort(send_t, kind="stable")
@@ -247,12 +277,23 @@ def run(method: str, kf, cands: list, send_t: np.ndarray, periods: int, vpp: int
             ok = bool(truth[k])
             verified.append((p, int(k), ok))
             history.append((c_d[k], ok))
+            if method == "budget_rs":  # near pairs feed the run rate, the rest the distance model
+                if st["near_of"].get(int(k)):
+                    st["rate"] = (st["rate"][0] + ok, st["rate"][1] + 1)
+                else:
+                    st["cold"].append((c_d[k], ok))
+                if ok:
+                    (ra_, sa), (rb_, sb) = sorted([(kf.robot[c_a[k]], kf.stamp_ns[c_a[k]]),
+                                                   (kf.robot[c_b[k]], kf.stamp_ns[c_b[k]])], key=lambda x: x[0])
+                    w = st["wins"].get((ra_, rb_), np.zeros((0, 2), dtype=np.int64))
+                    st["wins"][(ra_, rb_)] = np.vstack([w, [[sa, sb]]])[-256:]
             if ok:
                 closures.append((c_a[k], c_b[k]))
                 joined1.add(int(kf.robot[c_a[k]]), int(kf.robot[c_b[k]]))
                 joined3.add(int(kf.robot[c_a[k]]), int(kf.robot[c_b[k]]))
         in_pool[live[pick]] = False
-        st["model"] = SuccessModel(history)
+        if method != "budget_rs":
+            st["model"] = SuccessModel(history)
         if connected1 is None and joined1.all_joined():
             connected1 = p + 1
         if connected3 is None and joined3.all_joined():
@@ -287,8 +328,11 @@ def timing_5000(seed: int = 0, robots: int = 3, vpp: int = 5) -> dict:
                 rng.uniform(size=n) < 0.5, ra, rb)
     st = {"rng": rng, "model": SuccessModel([(float(d), bool(d < 0.5)) for d in rng.uniform(0, 1, 300)])}
     out = {}
-    for m in ("random", "greedy", "budget_rs"):
+    for m in ("random", "greedy"):
         t0 = time.perf_counter()
         SELECT[m](pool, vpp * robots, st)
         out[m] = 1e3 * (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    _budget_greedy(st["model"].p(pool.d), pool.comp_a, pool.comp_b, vpp * robots)
+    out["budget_rs (greedy only)"] = 1e3 * (time.perf_counter() - t0)
     return out

@@ -42,7 +42,7 @@ fn main() {
         })
         .collect();
     let t = Instant::now();
-    let model = SuccessModel::fit(&history);
+    let model = SuccessModel::fit(&history, 2.0);
     let fit_ms = t.elapsed().as_secs_f64() * 1e3;
     println!("success model fit on 10 000 outcomes: {fit_ms:.2} ms (p(0.2) = {:.3})", model.p(0.2));
     println!("{:<36} {:>12} {:>16}", "5 000 candidates", "select (ms)", "sort by sim (ms)");

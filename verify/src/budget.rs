@@ -205,24 +205,27 @@ fn greedy(cands: &[Candidate], limits: &Limits, weight: f64, per_byte: bool) -> 
 /// P(verification succeeds | global distance), fitted to a map's verified history: the
 /// outcomes sorted by distance, pooled into blocks whose success rate falls with distance
 /// (pool-adjacent-violators), each block's rate shrunk towards the prior by `PRIOR_WEIGHT`
-/// pseudo-outcomes. With no history it is the prior: `1 − d / 2` for a cosine distance,
-/// clamped to [0.01, 0.99] — the similarity order Swarm-SLAM's greedy selection uses.
+/// pseudo-outcomes. The prior is `1 − d / scale`, clamped to [0.01, 0.99]: the similarity
+/// order Swarm-SLAM's greedy selection uses, on the caller's scale of distances (2 for
+/// cosine; the engine passes twice the median candidate distance, so any metric works).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct SuccessModel {
     /// (largest distance in the block, successes, outcomes), by distance.
     blocks: Vec<(f32, f64, f64)>,
+    scale: f32,
 }
 
 /// Pseudo-outcomes of the prior in every block.
 pub const PRIOR_WEIGHT: f64 = 2.0;
 
-fn prior(d: f32) -> f64 {
-    (1.0 - d as f64 / 2.0).clamp(0.01, 0.99)
+fn prior(d: f32, scale: f32) -> f64 {
+    let scale = if scale > 0.0 && scale.is_finite() { scale } else { 2.0 };
+    (1.0 - d as f64 / scale as f64).clamp(0.01, 0.99)
 }
 
 impl SuccessModel {
     /// Fits the model to `(global distance, verified)` outcomes, in any order.
-    pub fn fit(history: &[(f32, bool)]) -> SuccessModel {
+    pub fn fit(history: &[(f32, bool)], scale: f32) -> SuccessModel {
         let mut h: Vec<(f32, bool)> = history.iter().copied().filter(|(d, _)| d.is_finite()).collect();
         h.sort_by(|x, y| x.0.total_cmp(&y.0));
         let mut blocks: Vec<(f32, f64, f64)> = Vec::new();
@@ -240,15 +243,15 @@ impl SuccessModel {
                 *last = (d1, s0 + s1, n0 + n1);
             }
         }
-        SuccessModel { blocks }
+        SuccessModel { blocks, scale }
     }
 
     /// The estimated success probability at global distance `d`.
     pub fn p(&self, d: f32) -> f64 {
         let i = self.blocks.partition_point(|b| b.0 < d);
         match self.blocks.get(i).or(self.blocks.last()) {
-            Some(&(_, s, n)) => (s + PRIOR_WEIGHT * prior(d)) / (n + PRIOR_WEIGHT),
-            None => prior(d),
+            Some(&(_, s, n)) => (s + PRIOR_WEIGHT * prior(d, self.scale)) / (n + PRIOR_WEIGHT),
+            None => prior(d, self.scale),
         }
     }
 

@@ -134,7 +134,7 @@ fn the_success_model_falls_with_distance_and_learns_the_sampled_rate() {
             (d, rng.random_bool(truth(d)))
         })
         .collect();
-    let m = SuccessModel::fit(&history);
+    let m = SuccessModel::fit(&history, 2.0);
     let mut last = 1.0;
     for i in 0..80 {
         let d = i as f32 / 100.0;
@@ -146,7 +146,7 @@ fn the_success_model_falls_with_distance_and_learns_the_sampled_rate() {
         assert!((m.p(d) - truth(d)).abs() < 0.08, "p({d}) = {} vs {}", m.p(d), truth(d));
     }
     assert_eq!(m.outcomes(), 4000.0);
-    let empty = SuccessModel::fit(&[]);
+    let empty = SuccessModel::fit(&[], 2.0);
     assert!(empty.p(0.1) > empty.p(0.9), "the prior ranks by similarity");
 }
 

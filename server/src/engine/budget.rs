@@ -7,10 +7,11 @@
 //! All of it is the serving node's memory (`BudgetBook`, a leaf lock): places and
 //! uploads are stored writes, the pool and the requests are not.
 
+use super::budget_wins::Wins;
 use super::live::LiveMap;
 use super::{Engine, Result};
 use crate::model::{Budget, Closure, ClosureState, Hit, Modality, Query};
-use crate::verify::budget::{self as sel, Candidate, Limits, SuccessModel};
+use crate::verify::budget::{self as sel, Candidate, Limits, SuccessModel, PRIOR_WEIGHT};
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -24,6 +25,8 @@ const MAX_HISTORY: usize = 10_000;
 const DEFAULT_KEYFRAME_BYTES: u64 = 64 * 1024;
 /// How much more a pair that would join two unconnected robot components is worth.
 const JOIN_WEIGHT: f64 = 4.0;
+/// A pair less likely than this to verify is not worth a thin link's bytes.
+pub const MIN_P: f64 = 0.05;
 
 /// A request for local features not answered within this long is dropped.
 pub fn answer_timeout(b: &Budget) -> Duration {
@@ -49,6 +52,10 @@ pub(super) struct Cand {
     pub distance: f32,
     pub need_q: bool,
     pub need_h: bool,
+    pub stamp_q: i64,
+    pub stamp_h: i64,
+    /// Chosen next to an earlier verified pair of the same robots (`Wins::near`).
+    pub near: bool,
     /// The keyframe's query, without its descriptors: how the pair is verified.
     pub template: Arc<Query>,
     pub record: bool,
@@ -86,6 +93,7 @@ pub struct BudgetBook {
     model: SuccessModel,
     /// Bytes and count of uploads, for the size estimate.
     uploads: (u64, u64),
+    wins: Wins,
     last_period: Option<Instant>,
     pub counts: BudgetCounts,
 }
@@ -125,7 +133,15 @@ impl BudgetBook {
 
     /// One period's choice: asks for what the chosen pairs need; returns those ready now.
     fn select(&mut self, b: &Budget, joined: &[(Arc<str>, Arc<str>)], now: Instant) -> Vec<Cand> {
-        self.model = SuccessModel::fit(&self.history.iter().copied().collect::<Vec<_>>());
+        // The prior's scale: twice the median distance of the candidates (any metric).
+        let mut ds: Vec<f32> = self.pool.iter().map(|c| c.distance).filter(|d| d.is_finite()).collect();
+        let scale = if ds.is_empty() {
+            2.0
+        } else {
+            let mid = ds.len() / 2;
+            2.0 * *ds.select_nth_unstable_by(mid, f32::total_cmp).1
+        };
+        self.model = SuccessModel::fit(&self.history.iter().copied().collect::<Vec<_>>(), scale);
         let mut index: HashMap<Arc<str>, u32> = HashMap::new();
         let id = |r: &Arc<str>, index: &mut HashMap<Arc<str>, u32>| {
             let n = index.len() as u32;
@@ -165,6 +181,18 @@ impl BudgetBook {
                     0
                 }
             };
+            let cold = self.model.p(c.distance);
+            // Revisits come in runs: next to a verified pair of the same robots, the rate
+            // such pairs have verified at (shrunk towards the distance model's).
+            let p = if self.wins.near(c) {
+                let (s, n) = self.wins.rate;
+                (s + PRIOR_WEIGHT * cold) / (n + PRIOR_WEIGHT)
+            } else {
+                cold
+            };
+            if p < MIN_P {
+                continue;
+            }
             let (ra, rb) = (id(&c.robot_q, &mut index), id(&c.robot_h, &mut index));
             grow(&mut parent, ra.max(rb));
             query_robots.insert(c.robot_q.clone());
@@ -175,7 +203,7 @@ impl BudgetBook {
                 robot_b: rb,
                 comp_a: root(&mut parent, ra),
                 comp_b: root(&mut parent, rb),
-                p: self.model.p(c.distance),
+                p,
                 cost_a: cost(c.q, c.need_q),
                 cost_b: cost(c.h, c.need_h),
             });
@@ -198,7 +226,8 @@ impl BudgetBook {
         }
         let mut wanted: HashMap<Arc<str>, Vec<(u64, Modality)>> = HashMap::new();
         let mut ready = Vec::new();
-        for c in chosen {
+        for mut c in chosen {
+            c.near = self.wins.near(&c);
             let mut waiting = Vec::new();
             for (place, robot, need) in [(c.q, &c.robot_q, c.need_q), (c.h, &c.robot_h, c.need_h)] {
                 if !self.missing(place, need) {
@@ -250,9 +279,18 @@ impl BudgetBook {
         let ok = hits.first().is_some_and(|h| h.is_match);
         self.counts.verified += 1;
         self.counts.succeeded += u64::from(ok);
-        self.history.push_back((c.distance, ok));
-        if self.history.len() > MAX_HISTORY {
-            self.history.pop_front();
+        if c.near {
+            self.wins.rate.0 += f64::from(u8::from(ok));
+            self.wins.rate.1 += 1.0;
+        } else {
+            // The distance model describes pairs with no verified neighbour.
+            self.history.push_back((c.distance, ok));
+            if self.history.len() > MAX_HISTORY {
+                self.history.pop_front();
+            }
+        }
+        if ok {
+            self.wins.add(c);
         }
         self.push(&c.robot_q.clone(), Push::Verified { for_place: c.q, hits, closures });
     }
@@ -307,6 +345,9 @@ impl Engine {
                         distance: h.global_distance,
                         need_q: qm.locals_deferred,
                         need_h: hm.locals_deferred,
+                        stamp_q: qm.stamp_ns,
+                        stamp_h: hm.stamp_ns,
+                        near: false,
                         template: template.clone(),
                         record,
                     })

@@ -10,6 +10,7 @@
 pub mod batches;
 pub mod budget;
 mod budget_verify;
+mod budget_wins;
 mod closure_reads;
 mod closures;
 mod clouds;
