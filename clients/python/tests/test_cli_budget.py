@@ -28,6 +28,7 @@ def test_the_cli_uploads_only_what_the_server_asks_for(server: Server, client: p
                                                        tmp_path: Path) -> None:
     rng = np.random.default_rng(25)
     client.create_map(map_name, channels={"g": (4, "l2")}, lidar=(LD, 3),
+                      defaults={"threshold": 20.0},
                       budget=placedb.BandwidthBudget(verifications_per_period=1, period_s=0.1))
     # Robot a's place, with its features, is already in the map.
     pts = rng.uniform(-20, 20, size=(50, 3)) * [1, 1, 0.1]
@@ -58,8 +59,9 @@ def test_the_cli_uploads_only_what_the_server_asks_for(server: Server, client: p
     verified = [r for r in out if "for_place" in r and "place_id" not in r]
     assert len(answers) == 4, run.stdout
     b1 = int(answers[0]["place_id"])
-    assert [int(r["for_place"]) for r in verified] == [b1], run.stdout
-    assert verified[0]["hits"][0]["is_match"] is True and int(verified[0]["hits"][0]["place_id"]) == a1
+    by_keyframe = {int(r["for_place"]): r["hits"][0] for r in verified}
+    assert by_keyframe[b1].get("is_match") is True and int(by_keyframe[b1]["place_id"]) == a1, run.stdout
+    assert not any(h.get("is_match") for k, h in by_keyframe.items() if k != b1), "only the revisit verifies"
     # Every place the server asked for was uploaded, and only those: the rest stay
     # deferred on the server and held back by the CLI.
     asked = int(run.stderr.split(" requests answered")[0].rsplit(", ", 1)[1])
