@@ -101,27 +101,7 @@ impl Engine {
             st.unindexed.extend(places.iter().map(|p| p.seq));
         }
         drop(writer);
-        let synced = self.store.sync();
-        {
-            let mut st = live.write();
-            for p in &places {
-                st.unindexed.remove(&p.seq);
-                if st.reserved.get(&p.id) == Some(&p.seq) {
-                    st.reserved.remove(&p.id);
-                    st.unindex_place(p.id);
-                    st.index_place(&live.schema, p);
-                }
-            }
-            if synced.is_ok() {
-                let upto = seq.max(st.applied_seq);
-                st.raise_durable(upto);
-            }
-        }
-        live.note_applied();
-        live.upkeep(self.pools.threads());
-        synced.map_err(Error::outcome_unknown)?;
-        events.into_iter().for_each(|e| drop(live.events.send(e)));
-        self.trim_if_over(live);
+        self.publish_staged(live, &places, seq, events, true)?;
         Ok(())
     }
 
@@ -142,20 +122,7 @@ impl Engine {
 
     fn verify_pair(&self, live: &Arc<LiveMap>, c: &Cand) -> Result<Option<Vec<Hit>>> {
         let Some(q_place) = self.store.get_place(live.at(), c.q, true)? else { return Ok(None) };
-        let hit = {
-            let st = live.read();
-            let Some(m) = st.places.get(&c.h) else { return Ok(None) };
-            Hit {
-                place_id: c.h,
-                robot_id: String::from(&*m.robot_id),
-                session_id: String::from(&*m.session_id),
-                stamp_ns: m.stamp_ns,
-                pose: m.pose.clone(),
-                global_distance: c.distance,
-                score: -c.distance,
-                ..Hit::default()
-            }
-        };
+        let Some(hit) = live.read().places.get(&c.h).map(|m| m.hit(c.h, c.distance)) else { return Ok(None) };
         let mut query = (*c.template).clone();
         let Some(v) = q_place.globals.get(&query.channel) else { return Ok(None) };
         query.vector = v.clone();

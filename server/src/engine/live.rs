@@ -30,6 +30,21 @@ pub(super) struct PlaceMeta {
 }
 
 impl PlaceMeta {
+    /// The place as a hit at global distance `distance`, scored by it.
+    pub fn hit(&self, id: u64, distance: f32) -> crate::model::Hit {
+        crate::model::Hit {
+            place_id: id,
+            // A plain copy, not `to_string`'s formatting machinery.
+            robot_id: String::from(&*self.robot_id),
+            session_id: String::from(&*self.session_id),
+            stamp_ns: self.stamp_ns,
+            pose: self.pose.clone(),
+            global_distance: distance,
+            score: -distance,
+            ..Default::default()
+        }
+    }
+
     pub fn key(&self) -> PlaceKey<'_> {
         PlaceKey {
             robot_id: &self.robot_id,

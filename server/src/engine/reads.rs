@@ -268,22 +268,7 @@ impl Engine {
             // Every lookup first, then the copies: the lookups are independent cache
             // misses, which overlap when no allocation sits between them.
             let metas: Vec<_> = found.into_iter().filter_map(|nb| Some((nb, st.places.get(&nb.id)?))).collect();
-            let hits = metas
-                .into_iter()
-                .map(|(nb, m)| {
-                    Hit {
-                        place_id: nb.id,
-                        // A plain copy, not `to_string`'s formatting machinery.
-                        robot_id: String::from(&*m.robot_id),
-                        session_id: String::from(&*m.session_id),
-                        stamp_ns: m.stamp_ns,
-                        pose: m.pose.clone(),
-                        global_distance: nb.distance,
-                        score: -nb.distance,
-                        ..Hit::default()
-                    }
-                })
-                .collect();
+            let hits = metas.into_iter().map(|(nb, m)| m.hit(nb.id, nb.distance)).collect();
             (hits, why)
         };
         let retrieved = Instant::now();

@@ -310,20 +310,36 @@ impl Engine {
             st.unindexed.extend(places.iter().map(|p| p.seq));
         }
         drop(writer);
-        // Durable outside the writer lock, so concurrent writers share syncs (group
-        // commit); only then is the batch indexed, published and acknowledged. Events
-        // may reach the channel out of seq order here; `Watch` fills gaps from the log.
+        self.publish_staged(live, &places, seq, events, false)?;
+        Ok(Added { ids: places.iter().map(|p| p.id).collect(), last_seq: seq })
+    }
+
+    /// After a stage of `places` (up to `seq`) and with the writer lock released: sync
+    /// (outside the lock, so concurrent writers share syncs: group commit), then index
+    /// (`replace`: the ids were indexed before), publish and trim. Events may reach the
+    /// channel out of seq order here; `Watch` fills gaps from the log.
+    pub(super) fn publish_staged(
+        &self,
+        live: &Arc<LiveMap>,
+        places: &[Place],
+        seq: u64,
+        events: Vec<Event>,
+        replace: bool,
+    ) -> Result<()> {
         let synced = self.store.sync();
         {
             // Index even when the sync failed: the batch is staged whole in the store.
             // The client gets the error and a retry with the same ids gets ALREADY_EXISTS.
             let mut st = live.write();
-            for p in &places {
+            for p in places {
                 st.unindexed.remove(&p.seq);
                 // Still ours unless another node deleted (or re-added) the id after our
                 // stage and the follower applied that first: then it is not ours to index.
                 if st.reserved.get(&p.id) == Some(&p.seq) {
                     st.reserved.remove(&p.id);
+                    if replace {
+                        st.unindex_place(p.id);
+                    }
                     st.index_place(&live.schema, p);
                 }
             }
@@ -339,7 +355,7 @@ impl Engine {
         synced.map_err(Error::outcome_unknown)?;
         events.into_iter().for_each(|e| drop(live.events.send(e)));
         self.trim_if_over(live);
-        Ok(Added { ids: places.iter().map(|p| p.id).collect(), last_seq: seq })
+        Ok(())
     }
 
     /// Deletes the ids that exist (unknown ids are ignored: deleting is idempotent).
