@@ -18,11 +18,16 @@ const ADMIN: &str = "admin-token-for-tests-0123456789";
 const WAIT: Duration = Duration::from_secs(30);
 
 fn schema() -> pb::MapSchema {
+    schema_at(0)
+}
+
+/// The map with `uplink_bytes_per_s` per robot (0: no limit).
+fn schema_at(uplink_bytes_per_s: u64) -> pb::MapSchema {
     pb::MapSchema {
         channels: vec![channel("g", 8, pb::Metric::L2)],
         lidar: Some(pb::LocalSchema { descriptor_dim: LD as u32, keypoint_dim: 3, ..Default::default() }),
         defaults: Some(pb::RerankDefaults { threshold: Some(20.0), ..Default::default() }),
-        budget: Some(pb::BandwidthBudget { verifications_per_period: 1, period_s: 0.1, uplink_bytes_per_s: 0 }),
+        budget: Some(pb::BandwidthBudget { verifications_per_period: 1, period_s: 0.1, uplink_bytes_per_s }),
         ..Default::default()
     }
 }
@@ -298,4 +303,18 @@ async fn a_restart_in_the_middle_of_an_exchange_loses_nothing_acknowledged() {
     rb.upload(r.place_id, &sc.b1_lidar).await.unwrap();
     let v = rb.push().await;
     assert_eq!((v.for_place, v.hits[0].place_id, v.hits[0].is_match), (r.place_id, sc.a[0].0, true));
+}
+
+#[tokio::test]
+async fn a_link_slower_than_a_keyframe_per_period_is_still_asked_once_its_bytes_add_up() {
+    // 200 KB/s at 0.1 s periods: 20 KB a period, less than the 64 KB a keyframe is taken
+    // to be before the first upload. The bucket fills over a few periods, then asks.
+    let s = Server::start().await;
+    let client = s.client().await;
+    client.create_map("m", schema_at(200_000)).await.unwrap();
+    let mut rng = StdRng::seed_from_u64(29);
+    let (mut ra, mut rb) = (Robot::open(&client).await, Robot::open(&client).await);
+    let sc = scene_with(&client, &mut ra, &mut rb, &mut rng).await;
+    assert_eq!(ra.push().await.wanted[0].place_id, sc.a[0].0);
+    assert_eq!(rb.push().await.wanted[0].place_id, sc.b1);
 }

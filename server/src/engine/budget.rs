@@ -19,8 +19,9 @@ use tokio::sync::mpsc;
 
 /// Candidate pairs kept per map (the oldest go first).
 pub const MAX_POOL: usize = 20_000;
-/// Verified outcomes the success model is fitted to.
-const MAX_HISTORY: usize = 10_000;
+/// Verified outcomes the success model is fitted to, newest kept: a map's early
+/// periods (nothing revisited yet, every pair fails) must not outweigh what comes later.
+const MAX_HISTORY: usize = 1_000;
 /// A keyframe's local features, before the map's first upload says otherwise.
 const DEFAULT_KEYFRAME_BYTES: u64 = 64 * 1024;
 /// How much more a pair that would join two unconnected robot components is worth.
@@ -94,6 +95,8 @@ pub struct BudgetBook {
     /// Bytes and count of uploads, for the size estimate.
     uploads: (u64, u64),
     wins: Wins,
+    /// Upload bytes each robot may still be asked for (a token bucket).
+    credit: HashMap<Arc<str>, f64>,
     last_period: Option<Instant>,
     pub counts: BudgetCounts,
 }
@@ -166,6 +169,7 @@ impl BudgetBook {
         let est = self.estimate();
         let mut slots: Vec<usize> = Vec::new();
         let mut cands: Vec<Candidate> = Vec::new();
+        let mut low: Option<(f64, (usize, Candidate))> = None;
         let mut query_robots: HashSet<Arc<str>> = HashSet::new();
         for (i, c) in self.pool.iter().enumerate() {
             let reachable = |place: u64, robot: &Arc<str>, need: bool| {
@@ -190,13 +194,12 @@ impl BudgetBook {
             } else {
                 cold
             };
-            if p < MIN_P {
+            if p < MIN_P && low.is_some_and(|(lp, _)| lp >= p) {
                 continue;
             }
             let (ra, rb) = (id(&c.robot_q, &mut index), id(&c.robot_h, &mut index));
             grow(&mut parent, ra.max(rb));
-            query_robots.insert(c.robot_q.clone());
-            cands.push(Candidate {
+            let cand = Candidate {
                 a: c.q,
                 b: c.h,
                 robot_a: ra,
@@ -206,17 +209,41 @@ impl BudgetBook {
                 p,
                 cost_a: cost(c.q, c.need_q),
                 cost_b: cost(c.h, c.need_h),
-            });
+            };
+            if p < MIN_P {
+                low = Some((p, (i, cand)));
+                continue;
+            }
+            query_robots.insert(c.robot_q.clone());
+            cands.push(cand);
             slots.push(i);
         }
-        let allowance = match b.uplink_bytes_per_s {
-            0 => u64::MAX,
-            bps => (bps as f64 * b.period_s) as u64,
-        };
-        let limits = Limits {
-            pairs: b.verifications_per_period as usize * query_robots.len(),
-            bytes: vec![allowance; index.len()],
-        };
+        // Nothing worth a link's bytes: the likeliest pair still goes, so that a map
+        // whose every pair failed so far (no revisit yet) keeps learning.
+        if let (true, Some((_, (i, cand)))) = (cands.is_empty(), low) {
+            query_robots.insert(self.pool[i].robot_q.clone());
+            cands.push(cand);
+            slots.push(i);
+        }
+        // Per robot, a bucket of upload bytes: each period adds uplink_bytes_per_s ×
+        // period_s, up to ten periods' worth (at least two keyframes), so a link slower
+        // than one keyframe per period still gets one now and then.
+        let mut names: Vec<Arc<str>> = vec![Arc::from(""); index.len()];
+        index.iter().for_each(|(r, &n)| names[n as usize] = r.clone());
+        let bytes = names
+            .iter()
+            .map(|r| match b.uplink_bytes_per_s {
+                0 => u64::MAX,
+                bps => {
+                    let fill = bps as f64 * b.period_s;
+                    let cap = (10.0 * fill).max(2.0 * est as f64);
+                    let credit = self.credit.entry(r.clone()).or_insert(0.0);
+                    *credit = (*credit + fill).min(cap);
+                    *credit as u64
+                }
+            })
+            .collect();
+        let limits = Limits { pairs: b.verifications_per_period as usize * query_robots.len(), bytes };
         let picked = sel::select(&cands, &limits, JOIN_WEIGHT);
         let mut take: Vec<usize> = picked.iter().map(|&k| slots[k]).collect();
         take.sort_unstable();
@@ -237,6 +264,9 @@ impl BudgetBook {
                 if let std::collections::hash_map::Entry::Vacant(slot) = self.asked.entry(place) {
                     slot.insert((robot.clone(), now));
                     self.counts.asked += 1;
+                    if let Some(credit) = self.credit.get_mut(robot) {
+                        *credit = (*credit - est as f64).max(0.0);
+                    }
                     wanted.entry(robot.clone()).or_default().push((place, modality_of(&c.template)));
                 }
             }
