@@ -80,7 +80,8 @@ pub struct BudgetCounts {
 #[derive(Default)]
 pub struct BudgetBook {
     pool: VecDeque<Cand>,
-    /// Pairs in the pool, chosen, or verified since start: each is verified once.
+    /// Pairs in the pool or chosen (so a pair is offered once while it waits); a pair
+    /// leaves when verified, dropped or evicted, so this stays as small as the pool.
     pairs: HashSet<(u64, u64)>,
     chosen: Vec<Chosen>,
     /// Outstanding requests: place → (its robot, when asked).
@@ -131,7 +132,15 @@ impl BudgetBook {
         }
         self.counts.dropped += late.len() as u64;
         self.asked.retain(|p, _| !late.contains(p));
-        self.chosen.retain(|c| !c.waiting.iter().any(|w| late.contains(w)));
+        let (gone, kept): (Vec<Chosen>, Vec<Chosen>) =
+            std::mem::take(&mut self.chosen).into_iter().partition(|c| c.waiting.iter().any(|w| late.contains(w)));
+        gone.iter().for_each(|c| self.forget(&c.cand));
+        self.chosen = kept;
+    }
+
+    /// A chosen pair is done with (verified, dropped, or one of its places deleted).
+    pub(super) fn forget(&mut self, c: &Cand) {
+        self.pairs.remove(&(c.q, c.h));
     }
 
     /// One period's choice: asks for what the chosen pairs need; returns those ready now.
@@ -306,6 +315,7 @@ impl BudgetBook {
 
     /// A verified pair's outcome: learnt from, and sent to the keyframe's robot.
     pub(super) fn outcome(&mut self, c: &Cand, hits: Vec<Hit>, closures: Vec<Closure>) {
+        self.forget(c);
         let ok = hits.first().is_some_and(|h| h.is_match);
         self.counts.verified += 1;
         self.counts.succeeded += u64::from(ok);

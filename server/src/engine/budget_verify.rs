@@ -106,12 +106,27 @@ impl Engine {
     }
 
     /// Verifies chosen pairs whose ends have features; a pair one of whose places was
-    /// deleted meanwhile is dropped.
+    /// deleted meanwhile is dropped. A failure (a store error) is logged and ends only
+    /// that pair: the upload or the period that completed it has succeeded.
     pub(super) fn verify_ready(&self, live: &Arc<LiveMap>, ready: Vec<Cand>) -> Result<()> {
         for c in ready {
-            let Some(hits) = self.verify_pair(live, &c)? else { continue };
+            let hits = match self.verify_pair(live, &c) {
+                Ok(Some(hits)) => hits,
+                Ok(None) => {
+                    live.budget.lock().unwrap_or_else(|e| e.into_inner()).forget(&c);
+                    continue;
+                }
+                Err(e) => {
+                    tracing::warn!(map = live.name, from = c.q, to = c.h, error = %e, "budget: a chosen pair could not be verified");
+                    live.budget.lock().unwrap_or_else(|e| e.into_inner()).forget(&c);
+                    continue;
+                }
+            };
             let closures = if c.record && hits.first().is_some_and(|h| h.is_match) {
-                self.record_hits(&live.name, c.q, &hits, "budget", None)?
+                self.record_hits(&live.name, c.q, &hits, "budget", None).unwrap_or_else(|e| {
+                    tracing::warn!(map = live.name, from = c.q, error = %e, "budget: a verified pair's closure was not recorded");
+                    Vec::new()
+                })
             } else {
                 Vec::new()
             };
