@@ -257,9 +257,11 @@ async fn a_robot_token_uploads_only_its_own_places_features_and_bad_uploads_are_
     let err = ra.upload(sc.a[0].0, &bad).await.unwrap_err();
     assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
     assert!(err.message().contains("locals[0]"), "{}", err.message());
+    // A place that is not (or no longer) in the map: acknowledged, nothing stored.
     let mut ra = Robot::open(&ca).await;
-    let err = ra.upload(999, &sc.a[0].1).await.unwrap_err();
-    assert_eq!(err.code(), Code::NotFound, "{err:?}");
+    let ack = ra.upload(999, &sc.a[0].1).await.unwrap();
+    assert!(ack.wanted.is_empty() && ack.for_place == 0, "{ack:?}");
+    assert!(admin.get_place("m", 999).await.is_err());
     let mut ra = Robot::open(&ca).await;
     let mut both = keyframe("a", random_vec(&mut rng, 8), 7);
     both.lidar = Some(sc.a[0].1.clone());
@@ -317,4 +319,32 @@ async fn a_link_slower_than_a_keyframe_per_period_is_still_asked_once_its_bytes_
     let sc = scene_with(&client, &mut ra, &mut rb, &mut rng).await;
     assert_eq!(ra.push().await.wanted[0].place_id, sc.a[0].0);
     assert_eq!(rb.push().await.wanted[0].place_id, sc.b1);
+}
+
+#[tokio::test]
+async fn a_robot_that_reconnects_is_asked_again_and_a_deleted_place_is_acknowledged() {
+    let s = Server::start().await;
+    let client = s.client().await;
+    client.create_map("m", schema()).await.unwrap();
+    let mut rng = StdRng::seed_from_u64(30);
+    let (mut ra, mut rb) = (Robot::open(&client).await, Robot::open(&client).await);
+    let sc = scene_with(&client, &mut ra, &mut rb, &mut rng).await;
+    assert_eq!(ra.push().await.wanted[0].place_id, sc.a[0].0);
+    assert_eq!(rb.push().await.wanted[0].place_id, sc.b1);
+    rb.upload(sc.b1, &sc.b1_lidar).await.unwrap();
+    // a's link drops before it answers; its next stream's first message gets the request again.
+    drop(ra);
+    let mut ra = Robot::open(&client).await;
+    ra.add(keyframe("a", random_vec(&mut rng, 8), 2_000), 1).await;
+    let again = ra.push().await;
+    assert!(again.wanted.iter().any(|w| w.place_id == sc.a[0].0), "{again:?}");
+    ra.upload(sc.a[0].0, &sc.a[0].1).await.unwrap();
+    let v = rb.push().await;
+    assert_eq!((v.for_place, v.hits[0].is_match), (sc.b1, true));
+    // A place deleted while its robot holds a request: the upload is acknowledged and
+    // the stream goes on.
+    client.delete_places("m", vec![sc.a[1].0]).await.unwrap();
+    let ack = ra.upload(sc.a[1].0, &sc.a[1].1).await.unwrap();
+    assert!(ack.wanted.is_empty() && ack.for_place == 0, "{ack:?}");
+    ra.add(keyframe("a", random_vec(&mut rng, 8), 3_000), 1).await;
 }

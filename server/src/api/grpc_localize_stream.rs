@@ -5,19 +5,31 @@
 use super::super::{Shared, StreamAuth};
 use super::{localize, shutting_down, LOCALIZE_SEND_TIMEOUT};
 use crate::engine::budget::Push;
+use crate::engine::RobotCounters;
 use placedb_proto::v1 as pb;
 use prost::Message;
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tonic::{Status, Streaming};
 
 type Tx = mpsc::Sender<Result<pb::LocalizeResponse, Status>>;
 
-/// The map and robot the stream speaks for, and its budget mailbox once it has one.
+/// The map and robot the stream speaks for (set by its first message that succeeds),
+/// their byte counters, and the budget mailbox once the map has one.
 #[derive(Default)]
 struct Ctx {
     map: String,
     robot: String,
+    counters: Option<Arc<RobotCounters>>,
+    mailbox: Option<(u64, mpsc::UnboundedReceiver<Push>)>,
+    period: Option<Duration>,
+}
+
+/// What a message's blocking call hands back besides its answer: the stream's new
+/// counters and mailbox when the message moved it to another map or robot.
+struct Moved {
+    counters: Arc<RobotCounters>,
     mailbox: Option<(u64, mpsc::UnboundedReceiver<Push>)>,
     period: Option<Duration>,
 }
@@ -61,11 +73,9 @@ fn push_out(p: Push) -> pb::LocalizeResponse {
     }
 }
 
-async fn send(shared: &Shared, ctx: &Ctx, tx: &Tx, r: Result<pb::LocalizeResponse, Status>) -> bool {
-    if let Ok(resp) = &r {
-        if !ctx.map.is_empty() {
-            shared.engine.count_sent(&ctx.map, &ctx.robot, resp.encoded_len() as u64);
-        }
+async fn send(ctx: &Ctx, tx: &Tx, r: Result<pb::LocalizeResponse, Status>) -> bool {
+    if let (Ok(resp), Some(c)) = (&r, &ctx.counters) {
+        c.sent(resp.encoded_len() as u64);
     }
     // A client that stops reading loses the stream (and its slot) after the timeout.
     matches!(tokio::time::timeout(LOCALIZE_SEND_TIMEOUT, tx.send(r)).await, Ok(Ok(())))
@@ -78,10 +88,12 @@ async fn next_push(ctx: &mut Ctx) -> Option<Push> {
     }
 }
 
-async fn tick(shared: &Shared, map: &str) {
+/// Runs the map's period if one is due, off this stream: verifying the chosen pairs
+/// must not hold up this robot's answers (at most one runs per period: `budget_tick`).
+fn tick(shared: &Shared, map: &str) {
     let (engine, map) = (shared.engine.clone(), map.to_string());
     // Errors (a map deleted meanwhile) end nothing: the next message reports them.
-    let _ = tokio::task::spawn_blocking(move || engine.budget_tick(&map)).await;
+    drop(tokio::task::spawn_blocking(move || engine.budget_tick(&map)));
 }
 
 /// Runs the stream until the client ends it, it fails, the token is revoked or the
@@ -113,14 +125,14 @@ pub(super) async fn run(
             _ = tx.closed() => break,
             push = next_push(&mut ctx) => match push {
                 Some(p) => {
-                    if !send(&shared, &ctx, &tx, Ok(push_out(p))).await {
+                    if !send(&ctx, &tx, Ok(push_out(p))).await {
                         break;
                     }
                     continue;
                 }
                 None => { ctx.mailbox = None; continue; }
             },
-            _ = ticker.tick(), if ctx.period.is_some() => { tick(&shared, &ctx.map).await; continue; }
+            _ = ticker.tick(), if ctx.period.is_some() => { tick(&shared, &ctx.map); continue; }
             msg = input.message() => match msg {
                 Ok(Some(m)) => m,
                 Ok(None) => break,
@@ -143,57 +155,66 @@ pub(super) async fn run(
             (None, Some(k)) if !k.robot_id.is_empty() => k.robot_id.clone(),
             _ => ctx.robot.clone(),
         };
-        shared.engine.count_received(&map, &robot, bytes);
-        if (map.as_str(), robot.as_str()) != (ctx.map.as_str(), ctx.robot.as_str()) {
-            attach(&shared, &mut ctx, map, robot);
-            ticker = tokio::time::interval(ctx.period.unwrap_or(Duration::from_secs(3600)));
-            ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        }
+        let moving = !robot.is_empty() && (map.as_str(), robot.as_str()) != (ctx.map.as_str(), ctx.robot.as_str());
         // A permit per message, like any request: an overloaded server skips this
         // keyframe, in-band, and keeps the stream for the next one.
         let Some(permit) = shared.gate.admit().await else {
             let refused =
                 pb::KeyframeRefused { code: tonic::Code::ResourceExhausted as i32, message: shared.gate.message() };
             let skipped = pb::LocalizeResponse { refused: Some(refused), ..Default::default() };
-            if !send(&shared, &ctx, &tx, Ok(skipped)).await {
+            if !send(&ctx, &tx, Ok(skipped)).await {
                 break;
             }
             continue;
         };
         let auth2 = auth.clone();
+        let old = ctx.mailbox.as_ref().map(|(n, _)| (ctx.map.clone(), ctx.robot.clone(), *n));
         let answer = shared
             .call("grpc", "Localize", move |e| {
                 // Every message: a token revoked since the stream opened stops it.
                 auth2.recheck(e)?;
-                localize::localize_one(e, &auth2.who, msg)
+                let answer = localize::localize_one(e, &auth2.who, msg)?;
+                // Only a message that went through (so its map and robot were checked)
+                // moves the stream, its counters and its mailbox.
+                let moved = if moving {
+                    if let Some((m, r, n)) = &old {
+                        e.budget_detach(m, r, *n);
+                    }
+                    let mailbox = e.budget_attach(&map, &robot)?;
+                    let period = e.get_map(&map)?.schema.budget.map(|b| b.period());
+                    Some(Moved { counters: e.robot_counters(&map, &robot)?, mailbox, period })
+                } else {
+                    None
+                };
+                Ok((answer, moved, map, robot))
             })
             .await
             .map_err(Status::from);
         drop(permit);
+        let answer = match answer {
+            Ok((answer, moved, map, robot)) => {
+                if let Some(m) = moved {
+                    ctx = Ctx { map, robot, counters: Some(m.counters), mailbox: m.mailbox, period: m.period };
+                    ticker = tokio::time::interval(ctx.period.unwrap_or(Duration::from_secs(3600)));
+                    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+                }
+                if let Some(c) = &ctx.counters {
+                    c.received(bytes);
+                }
+                Ok(answer)
+            }
+            Err(status) => Err(status),
+        };
         let failed = answer.is_err();
-        if !send(&shared, &ctx, &tx, answer).await || failed {
+        if !send(&ctx, &tx, answer).await || failed {
             break;
         }
         if ctx.period.is_some() {
-            tick(&shared, &ctx.map).await;
+            tick(&shared, &ctx.map);
         }
     }
     if let Some((n, _)) = ctx.mailbox.take() {
-        shared.engine.budget_detach(&ctx.map, &ctx.robot, n);
+        let engine = shared.engine.clone();
+        drop(tokio::task::spawn_blocking(move || engine.budget_detach(&ctx.map, &ctx.robot, n)));
     }
-}
-
-/// Moves the stream to `map` / `robot`: its budget mailbox, if the map has a budget.
-fn attach(shared: &Shared, ctx: &mut Ctx, map: String, robot: String) {
-    if let Some((n, _)) = ctx.mailbox.take() {
-        shared.engine.budget_detach(&ctx.map, &ctx.robot, n);
-    }
-    ctx.period = None;
-    if let Ok(Some(mailbox)) = shared.engine.budget_attach(&map, &robot) {
-        ctx.mailbox = Some(mailbox);
-        ctx.period =
-            shared.engine.get_map(&map).ok().and_then(|i| i.schema.budget).map(|b| Duration::from_secs_f64(b.period_s));
-    }
-    ctx.map = map;
-    ctx.robot = robot;
 }

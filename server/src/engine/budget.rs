@@ -31,8 +31,13 @@ pub const MIN_P: f64 = 0.05;
 
 /// A request for local features not answered within this long is dropped.
 pub fn answer_timeout(b: &Budget) -> Duration {
-    Duration::from_secs_f64((3.0 * b.period_s).max(5.0))
+    (3 * b.period()).max(Duration::from_secs(5))
 }
+
+/// Stream numbers, unique in the process (a map deleted and created again keeps none).
+static NEXT_STREAM: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+/// Pairs chosen in one period at most, whatever the map's robots.
+const MAX_PAIRS_PER_PERIOD: usize = 1_000;
 
 /// What the budget sends a robot on its open Localize stream.
 #[derive(Debug)]
@@ -89,8 +94,8 @@ pub struct BudgetBook {
     /// Deferred places whose features arrived since start.
     uploaded: HashSet<u64>,
     /// Each robot's open stream: (stream number, sender).
-    streams: HashMap<Arc<str>, (u64, mpsc::UnboundedSender<Push>)>,
-    next_stream: u64,
+    /// Newest last: a robot's pushes go to its newest open stream.
+    streams: HashMap<Arc<str>, Vec<(u64, mpsc::UnboundedSender<Push>)>>,
     history: VecDeque<(f32, bool)>,
     model: SuccessModel,
     /// Bytes and count of uploads, for the size estimate.
@@ -102,16 +107,25 @@ pub struct BudgetBook {
     pub counts: BudgetCounts,
 }
 
-fn modality_of(t: &Query) -> Modality {
-    t.modality
+/// What a request asks for: every part the map has. A place is deferred as a whole, so
+/// its upload must serve every later pair, whichever modality that pair verifies.
+fn all_parts(live: &LiveMap) -> Modality {
+    match (live.schema.vision.descriptor_dim > 0, live.schema.lidar.descriptor_dim > 0) {
+        (true, false) => Modality::Vision,
+        (false, true) => Modality::Lidar,
+        _ => Modality::Both,
+    }
 }
 
 impl BudgetBook {
     fn push(&mut self, robot: &str, p: Push) {
-        if let Some((_, tx)) = self.streams.get(robot) {
-            if tx.send(p).is_err() {
-                self.streams.remove(robot);
-            }
+        let Some(list) = self.streams.get_mut(robot) else { return };
+        list.retain(|(_, tx)| !tx.is_closed());
+        if let Some((_, tx)) = list.last() {
+            let _ = tx.send(p);
+        }
+        if list.is_empty() {
+            self.streams.remove(robot);
         }
     }
 
@@ -144,7 +158,7 @@ impl BudgetBook {
     }
 
     /// One period's choice: asks for what the chosen pairs need; returns those ready now.
-    fn select(&mut self, b: &Budget, joined: &[(Arc<str>, Arc<str>)], now: Instant) -> Vec<Cand> {
+    fn select(&mut self, b: &Budget, joined: &[(Arc<str>, Arc<str>)], modality: Modality, now: Instant) -> Vec<Cand> {
         // The prior's scale: twice the median distance of the candidates (any metric).
         let mut ds: Vec<f32> = self.pool.iter().map(|c| c.distance).filter(|d| d.is_finite()).collect();
         let scale = if ds.is_empty() {
@@ -244,7 +258,7 @@ impl BudgetBook {
             .map(|r| match b.uplink_bytes_per_s {
                 0 => u64::MAX,
                 bps => {
-                    let fill = bps as f64 * b.period_s;
+                    let fill = bps as f64 * b.period().as_secs_f64();
                     let cap = (10.0 * fill).max(2.0 * est as f64);
                     let credit = self.credit.entry(r.clone()).or_insert(0.0);
                     *credit = (*credit + fill).min(cap);
@@ -252,7 +266,8 @@ impl BudgetBook {
                 }
             })
             .collect();
-        let limits = Limits { pairs: b.verifications_per_period as usize * query_robots.len(), bytes };
+        let pairs = (b.verifications_per_period as usize * query_robots.len()).min(MAX_PAIRS_PER_PERIOD);
+        let limits = Limits { pairs, bytes };
         let picked = sel::select(&cands, &limits, JOIN_WEIGHT);
         let mut take: Vec<usize> = picked.iter().map(|&k| slots[k]).collect();
         take.sort_unstable();
@@ -276,7 +291,7 @@ impl BudgetBook {
                     if let Some(credit) = self.credit.get_mut(robot) {
                         *credit = (*credit - est as f64).max(0.0);
                     }
-                    wanted.entry(robot.clone()).or_default().push((place, modality_of(&c.template)));
+                    wanted.entry(robot.clone()).or_default().push((place, modality));
                 }
             }
             if waiting.is_empty() {
@@ -292,9 +307,10 @@ impl BudgetBook {
     }
 
     /// Features of `ids` arrived: the chosen pairs they complete.
-    fn arrived(&mut self, ids: &[u64], bytes: u64) -> Vec<Cand> {
+    /// `stored` of them were uploaded now, `bytes` in all (the size estimate).
+    fn arrived(&mut self, ids: &[u64], stored: usize, bytes: u64) -> Vec<Cand> {
         self.uploads.0 += bytes;
-        self.uploads.1 += ids.len() as u64;
+        self.uploads.1 += stored as u64;
         for id in ids {
             self.uploaded.insert(*id);
             self.asked.remove(id);
@@ -345,10 +361,15 @@ impl Engine {
             return Ok(None);
         }
         let (tx, rx) = mpsc::unbounded_channel();
+        let n = NEXT_STREAM.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let robot: Arc<str> = robot.into();
         let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
-        book.next_stream += 1;
-        let n = book.next_stream;
-        book.streams.insert(robot.into(), (n, tx));
+        // Requests still open for this robot (it reconnected): asked again on this stream.
+        let open: Vec<u64> = book.asked.iter().filter(|(_, (r, _))| *r == robot).map(|(&p, _)| p).collect();
+        if !open.is_empty() {
+            let _ = tx.send(Push::Wanted(open.into_iter().map(|p| (p, all_parts(&live))).collect()));
+        }
+        book.streams.entry(robot).or_default().push((n, tx));
         Ok(Some((n, rx)))
     }
 
@@ -356,8 +377,11 @@ impl Engine {
     pub fn budget_detach(&self, map: &str, robot: &str, stream: u64) {
         if let Ok(live) = self.map(map) {
             let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
-            if book.streams.get(robot).is_some_and(|(n, _)| *n == stream) {
-                book.streams.remove(robot);
+            if let Some(list) = book.streams.get_mut(robot) {
+                list.retain(|(n, _)| *n != stream);
+                if list.is_empty() {
+                    book.streams.remove(robot);
+                }
             }
         }
     }
@@ -396,7 +420,7 @@ impl Engine {
         };
         let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
         for c in cands {
-            if book.pairs.insert((c.q, c.h)) && !book.pairs.contains(&(c.h, c.q)) {
+            if !book.pairs.contains(&(c.h, c.q)) && book.pairs.insert((c.q, c.h)) {
                 book.pool.push_back(c);
             }
         }
@@ -416,7 +440,7 @@ impl Engine {
         let now = Instant::now();
         {
             let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
-            if book.last_period.is_some_and(|t| now.duration_since(t).as_secs_f64() < b.period_s) {
+            if book.last_period.is_some_and(|t| now.duration_since(t) < b.period()) {
                 return Ok(());
             }
             book.last_period = Some(now);
@@ -425,14 +449,14 @@ impl Engine {
         let ready = {
             let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
             book.expire(now, answer_timeout(&b));
-            book.select(&b, &joined, now)
+            book.select(&b, &joined, all_parts(&live), now)
         };
         self.verify_ready(&live, ready)
     }
 
     /// Deferred features arrived for `ids` (stored): verifies the pairs they complete.
-    pub(super) fn budget_arrived(&self, live: &Arc<LiveMap>, ids: &[u64], bytes: u64) -> Result<()> {
-        let ready = live.budget.lock().unwrap_or_else(|e| e.into_inner()).arrived(ids, bytes);
+    pub(super) fn budget_arrived(&self, live: &Arc<LiveMap>, ids: &[u64], stored: usize, bytes: u64) -> Result<()> {
+        let ready = live.budget.lock().unwrap_or_else(|e| e.into_inner()).arrived(ids, stored, bytes);
         self.verify_ready(live, ready)
     }
 

@@ -23,19 +23,22 @@ fn floats(f: &LocalFeatures) -> usize {
 
 impl Engine {
     /// Stores uploaded local features of deferred places: all are checked first (the
-    /// place exists, belongs to `owner` when set, the features fit the schema), then
-    /// stored together, then the chosen pairs they complete are verified. A place that
-    /// already has its features is left as it is (a resend after a reconnect).
+    /// place belongs to `owner` when set, the features fit the schema), then stored
+    /// together, then the chosen pairs they complete are verified. A place that already
+    /// has its features (a resend after a reconnect, or an upload through another node)
+    /// or is no longer in the map (deleted meanwhile) is acknowledged and left as it is.
     pub fn upload_locals(&self, map: &str, owner: Option<&str>, locals: Vec<PlaceLocals>) -> Result<Vec<u64>> {
         self.config.limits.check_batch("locals", locals.len())?;
         let live = self.map(map)?;
         let mut updates = Vec::new();
+        let mut settled = Vec::new();
         let mut bytes = 0u64;
         for (i, l) in locals.into_iter().enumerate() {
             let field = format!("locals[{i}]");
-            let mut place = self.store.get_place(live.at(), l.place_id, false)?.ok_or_else(|| {
-                Error::NotFound(format!("{field}.place_id: place {} is not in map {map:?}", l.place_id))
-            })?;
+            let Some(mut place) = self.store.get_place(live.at(), l.place_id, false)? else {
+                settled.push(l.place_id);
+                continue;
+            };
             if let Some(o) = owner.filter(|o| *o != place.robot_id) {
                 return Err(Error::PermissionDenied(format!(
                     "{field}.place_id: place {} belongs to robot {:?}; this token uploads only robot {o:?}'s features",
@@ -46,6 +49,7 @@ impl Engine {
                 return Err(Invalid::new(field, "carries no vision or lidar features").into());
             }
             if !place.locals_deferred || updates.iter().any(|p: &Place| p.id == place.id) {
+                settled.push(place.id);
                 continue;
             }
             bytes += 4 * (floats(&l.vision) + floats(&l.lidar)) as u64;
@@ -55,12 +59,12 @@ impl Engine {
             live.schema.validate_place(&field, &place, &self.config.limits)?;
             updates.push(place);
         }
-        if updates.is_empty() {
-            return Ok(Vec::new());
-        }
         let ids: Vec<u64> = updates.iter().map(|p| p.id).collect();
-        self.retrying(&live, || self.store_again(&live, updates.clone()))?;
-        self.budget_arrived(&live, &ids, bytes)?;
+        if !updates.is_empty() {
+            self.retrying(&live, || self.store_again(&live, updates.clone()))?;
+        }
+        // The pairs waiting on any of them can go on (or, for a place gone, be dropped).
+        self.budget_arrived(&live, &[ids.as_slice(), &settled].concat(), ids.len(), bytes)?;
         Ok(ids)
     }
 
@@ -71,8 +75,12 @@ impl Engine {
         let writer = live.lock_writer();
         let (next_id, mut seq) = {
             let st = live.read();
-            if let Some(p) = places.iter().find(|p| st.deleted || !st.places.contains_key(&p.id)) {
-                return Err(Error::NotFound(format!("place {} was deleted meanwhile", p.id)));
+            // The record read before is still the place's (not deleted, or added again).
+            if let Some(p) = places.iter().find(|p| st.deleted || st.places.get(&p.id).map(|m| m.seq) != Some(p.seq)) {
+                return Err(Error::FailedPrecondition(format!(
+                    "locals: place {} changed while its features were stored; send them again",
+                    p.id
+                )));
             }
             (st.next_id, st.last_seq)
         };
@@ -150,7 +158,8 @@ impl Engine {
             query.rerank = Rerank::Ransac;
         }
         let q = query.resolve(&live.schema, &self.config.limits)?;
-        let hits = rerank::rerank(self, live.at(), &live.schema, &q, vec![hit], &Stop::default())?;
+        let stop = Stop { deadline: Some(std::time::Instant::now() + self.config.query_timeout), cancelled: None };
+        let hits = rerank::rerank(self, live.at(), &live.schema, &q, vec![hit], &stop)?;
         Ok(Some(hits))
     }
 }

@@ -10,7 +10,7 @@ use std::sync::Arc;
 type RobotPair = (Arc<str>, Arc<str>);
 
 /// Stamps within this of a verified pair's (both ends, same robots) make a pair "near".
-const NEAR_NS: i64 = 5_000_000_000;
+const NEAR_NS: u64 = 5_000_000_000;
 /// Verified pairs remembered per robot pair.
 const WINS_PER_PAIR: usize = 256;
 
@@ -45,7 +45,7 @@ impl Wins {
         let (k, (a, b)) = Wins::key(c);
         self.by_robots
             .get(&k)
-            .is_some_and(|l| l.iter().any(|&(x, y)| (x - a).abs() <= NEAR_NS && (y - b).abs() <= NEAR_NS))
+            .is_some_and(|l| l.iter().any(|&(x, y)| x.abs_diff(a) <= NEAR_NS && y.abs_diff(b) <= NEAR_NS))
     }
 }
 

@@ -38,7 +38,7 @@ pub use crate::store::Event;
 pub use budget_verify::PlaceLocals;
 pub use events::{Retention, Subscription};
 pub use reads::Stop;
-pub use traffic::RobotBytes;
+pub use traffic::{RobotBytes, RobotCounters};
 pub use writes::{Added, Deleted};
 
 use crate::model::{Invalid, Limits, MapInfo};

@@ -1,10 +1,12 @@
 //! Bytes on `Localize` streams per map and robot, by part, for `/metrics` and the map's
 //! stats: what a robot on a thin link actually spent. Counted by the gRPC adapter as
-//! encoded protobuf; kept in memory (counters restart with the process, as Prometheus
-//! expects).
+//! encoded protobuf, on atomics it holds (no lock on a tokio worker); kept in memory
+//! (counters restart with the process, as Prometheus expects).
 
 use super::{Engine, Result};
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+use std::sync::Arc;
 
 /// Robots counted per map; later ones share the `"(other robots)"` row, so a client
 /// inventing robot ids cannot grow the server's memory or the metrics without bound.
@@ -24,43 +26,49 @@ pub struct RobotBytes {
     pub sent: u64,
 }
 
+/// One robot's live counters: [global, local, other, sent].
+#[derive(Debug, Default)]
+pub struct RobotCounters([AtomicU64; 4]);
+
+impl RobotCounters {
+    /// One message from the robot: bytes of global descriptors, local features, rest.
+    pub fn received(&self, parts: [u64; 3]) {
+        for (c, n) in self.0.iter().zip(parts) {
+            c.fetch_add(n, Relaxed);
+        }
+    }
+
+    /// One answer or push to the robot.
+    pub fn sent(&self, bytes: u64) {
+        self.0[3].fetch_add(bytes, Relaxed);
+    }
+
+    fn read(&self) -> RobotBytes {
+        let v = |i: usize| self.0[i].load(Relaxed);
+        RobotBytes { received_global: v(0), received_local: v(1), received_other: v(2), sent: v(3) }
+    }
+}
+
 /// A map's counters by robot.
 #[derive(Default)]
 pub struct Traffic {
-    robots: BTreeMap<String, RobotBytes>,
-}
-
-impl Traffic {
-    fn row(&mut self, robot: &str) -> &mut RobotBytes {
-        let key = if self.robots.contains_key(robot) || self.robots.len() < MAX_ROBOTS { robot } else { OVERFLOW };
-        self.robots.entry(key.to_string()).or_default()
-    }
+    robots: BTreeMap<String, Arc<RobotCounters>>,
 }
 
 impl Engine {
-    /// Counts one message from `robot`: bytes of global descriptors, local features, rest.
-    pub fn count_received(&self, map: &str, robot: &str, parts: [u64; 3]) {
-        if let Ok(live) = self.map(map) {
-            let mut t = live.traffic.lock().unwrap_or_else(|e| e.into_inner());
-            let row = t.row(robot);
-            row.received_global += parts[0];
-            row.received_local += parts[1];
-            row.received_other += parts[2];
-        }
-    }
-
-    /// Counts one answer or push to `robot`.
-    pub fn count_sent(&self, map: &str, robot: &str, bytes: u64) {
-        if let Ok(live) = self.map(map) {
-            live.traffic.lock().unwrap_or_else(|e| e.into_inner()).row(robot).sent += bytes;
-        }
+    /// `robot`'s counters on `map`, for a stream to add to as it goes.
+    pub fn robot_counters(&self, map: &str, robot: &str) -> Result<Arc<RobotCounters>> {
+        let live = self.map(map)?;
+        let mut t = live.traffic.lock().unwrap_or_else(|e| e.into_inner());
+        let key = if t.robots.contains_key(robot) || t.robots.len() < MAX_ROBOTS { robot } else { OVERFLOW };
+        Ok(t.robots.entry(key.to_string()).or_default().clone())
     }
 
     /// One map's counters by robot.
     pub fn robot_bytes(&self, map: &str) -> Result<BTreeMap<String, RobotBytes>> {
         let live = self.map(map)?;
         let t = live.traffic.lock().unwrap_or_else(|e| e.into_inner());
-        Ok(t.robots.clone())
+        Ok(t.robots.iter().map(|(r, c)| (r.clone(), c.read())).collect())
     }
 
     /// Every map's counters, for `/metrics`: (map, robot, bytes).

@@ -470,7 +470,12 @@ impl Engine {
         {
             // Staged is what the store holds from now on, synced or not.
             let mut st = live.write();
-            ids.iter().for_each(|id| st.unindex_place(*id));
+            ids.iter().for_each(|id| {
+                st.unindex_place(*id);
+                // A write of the same id still syncing (features stored again) must not
+                // index it after this delete, as for a followed delete.
+                st.reserved.remove(id);
+            });
             st.last_seq = seq;
         }
         drop(writer);

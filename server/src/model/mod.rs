@@ -201,13 +201,20 @@ impl Budget {
                 format!("must be 0.01..3600 s (got {})", self.period_s),
             ));
         }
-        if self.verifications_per_period > 10_000 {
+        if self.verifications_per_period > 100 {
             return Err(Invalid::new(
                 "schema.budget.verifications_per_period",
-                format!("must be at most 10000 (got {})", self.verifications_per_period),
+                format!("must be at most 100 (got {})", self.verifications_per_period),
             ));
         }
         Ok(self)
+    }
+
+    /// The period as a duration, whatever the stored value (an imported snapshot is not
+    /// checked as CreateMap checks): 0.01..3600 s, 1 s for a value that is not a number.
+    pub fn period(&self) -> std::time::Duration {
+        let s = if self.period_s.is_finite() { self.period_s.clamp(0.01, 3600.0) } else { 1.0 };
+        std::time::Duration::from_secs_f64(s)
     }
 }
 

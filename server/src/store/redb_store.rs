@@ -253,7 +253,10 @@ impl Store for RedbStore {
             for p in c.adds {
                 let rec = PlaceRecord::from_place(p).encode_to_vec();
                 delta += 8 + rec.len() as i64;
-                places.insert(p.id, rec.as_slice()).map_err(be)?;
+                // A place stored again (its deferred features arrived) replaces its record.
+                if let Some(old) = places.insert(p.id, rec.as_slice()).map_err(be)? {
+                    delta -= 8 + old.value().len() as i64;
+                }
                 if let Some(l) = LocalRecord::from_place(p) {
                     for (i, chunk) in l.encode_to_vec().chunks(LOCAL_CHUNK).enumerate() {
                         delta += 12 + chunk.len() as i64;
