@@ -6,6 +6,10 @@ use serde::Deserialize;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+#[path = "config_file.rs"]
+mod file;
+pub use file::{FileAuth, FileConfig, FileLimits, FileTls};
+
 /// Settings of one `placedb serve` process. `Debug` prints the admin token as `"***"`.
 #[derive(Clone)]
 pub struct Config {
@@ -101,66 +105,6 @@ impl Default for Config {
             limits: Limits::default(),
         }
     }
-}
-
-/// The TOML file's shape; every key is optional. See `deploy/placedb.toml`.
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FileConfig {
-    pub data_dir: Option<PathBuf>,
-    pub grpc_addr: Option<SocketAddr>,
-    pub http_addr: Option<SocketAddr>,
-    pub max_request_bytes: Option<usize>,
-    pub query_threads: Option<usize>,
-    pub store: Option<String>,
-    pub store_cache_mb: Option<u64>,
-    pub retain_events: Option<u64>,
-    pub retain_days: Option<f64>,
-    pub exclude_recent_s: Option<f64>,
-    pub query_timeout_s: Option<f64>,
-    pub max_watch_streams: Option<usize>,
-    pub auth: Option<FileAuth>,
-    pub limits: Option<FileLimits>,
-    pub allow_unauthenticated: Option<bool>,
-    pub quarantine_corrupt: Option<bool>,
-    pub tls: Option<FileTls>,
-    pub max_concurrent_requests: Option<usize>,
-    pub queue_wait_ms: Option<u64>,
-    pub max_connections: Option<usize>,
-    pub max_snapshot_bytes: Option<u64>,
-    pub request_head_timeout_s: Option<f64>,
-    pub model_dir: Option<PathBuf>,
-    pub encode_threads: Option<usize>,
-    pub encode_intra_threads: Option<usize>,
-    pub encode_queue: Option<usize>,
-}
-
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FileTls {
-    pub cert: Option<PathBuf>,
-    pub key: Option<PathBuf>,
-    pub client_ca: Option<PathBuf>,
-}
-
-#[derive(Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FileAuth {
-    pub admin_token: Option<String>,
-}
-
-#[derive(Debug, Default, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FileLimits {
-    pub max_dim: Option<usize>,
-    pub max_k: Option<usize>,
-    pub max_candidates: Option<usize>,
-    pub max_local_rows: Option<usize>,
-    pub max_rerank_rows: Option<usize>,
-    pub max_filter_values: Option<usize>,
-    pub max_batch_places: Option<usize>,
-    pub max_delete_ids: Option<usize>,
-    pub max_cloud_points: Option<usize>,
 }
 
 /// Flag and environment overrides (clap fills these; `None` = not given). `Debug` prints
@@ -274,7 +218,7 @@ pub struct Overrides {
 }
 
 /// What `Debug` shows for a secret: `Some("***")` when set, `None` when not.
-fn redacted(secret: &Option<String>) -> Option<&'static str> {
+pub(crate) fn redacted(secret: &Option<String>) -> Option<&'static str> {
     secret.as_ref().map(|_| "***")
 }
 
@@ -308,12 +252,6 @@ impl std::fmt::Debug for Config {
             .field("encode_queue", &self.encode_queue)
             .field("limits", &self.limits)
             .finish()
-    }
-}
-
-impl std::fmt::Debug for FileAuth {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FileAuth").field("admin_token", &redacted(&self.admin_token)).finish()
     }
 }
 

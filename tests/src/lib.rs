@@ -227,6 +227,23 @@ pub fn schema(dim: u32, metric: pb::Metric) -> pb::MapSchema {
     }
 }
 
+/// One channel filled by the server's Scan Context encoder (`scan`), with FPFH features.
+pub fn scan_context_schema() -> pb::MapSchema {
+    pb::MapSchema {
+        channels: vec![pb::DescriptorChannel {
+            encoder: "sc".into(),
+            ..placedb_client::channel("scan", 0, pb::Metric::L2)
+        }],
+        lidar_encoders: vec![pb::LidarEncoder {
+            name: "sc".into(),
+            kind: pb::LidarEncoderKind::LidarScanContext as i32,
+            local_features: true,
+            ..Default::default()
+        }],
+        ..Default::default()
+    }
+}
+
 pub fn random_vec(rng: &mut StdRng, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
 }

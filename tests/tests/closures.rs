@@ -183,20 +183,7 @@ async fn localize_records_closures_that_later_keyframes_accept() {
     use placedb_server::verify::sim::{Rng, Terrain};
     let server = Server::start().await;
     let client = server.client().await;
-    let schema = pb::MapSchema {
-        channels: vec![pb::DescriptorChannel {
-            encoder: "sc".into(),
-            ..placedb_client::channel("scan", 0, pb::Metric::L2)
-        }],
-        lidar_encoders: vec![pb::LidarEncoder {
-            name: "sc".into(),
-            kind: pb::LidarEncoderKind::LidarScanContext as i32,
-            local_features: true,
-            ..Default::default()
-        }],
-        closures: Some(pb::ClosureConfig::default()),
-        ..Default::default()
-    };
+    let schema = pb::MapSchema { closures: Some(pb::ClosureConfig::default()), ..placedb_tests::scan_context_schema() };
     client.create_map("m", schema).await.unwrap();
     let mut rng = Rng::new(11);
     let terrain = Terrain::new(&mut rng);

@@ -9,19 +9,7 @@ use placedb_tests::Server;
 use tonic::Code;
 
 fn schema() -> pb::MapSchema {
-    pb::MapSchema {
-        channels: vec![pb::DescriptorChannel {
-            encoder: "sc".into(),
-            ..placedb_client::channel("scan", 0, pb::Metric::L2)
-        }],
-        lidar_encoders: vec![pb::LidarEncoder {
-            name: "sc".into(),
-            kind: pb::LidarEncoderKind::LidarScanContext as i32,
-            local_features: true,
-            ..Default::default()
-        }],
-        ..Default::default()
-    }
+    placedb_tests::scan_context_schema()
 }
 
 fn cloud(points: Vec<f32>) -> Option<pb::PointCloud> {

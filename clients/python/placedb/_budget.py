@@ -25,7 +25,7 @@ import grpc
 
 from . import _convert as t
 from ._proto import placedb_pb2 as pb
-from ._streams import localize_result_out
+from ._streams import _CLOSE, localize_result_out, queued_requests
 from ._types import Error, FeaturesLike, LocalizeResult, Place
 
 if TYPE_CHECKING:
@@ -39,7 +39,6 @@ __all__ = ["BudgetSession", "BudgetStats", "FeatureSource"]
 FeatureSource = Callable[[int, str], Optional[Tuple[Optional[FeaturesLike], Optional[FeaturesLike]]]]
 
 _MODALITY_NAMES: Dict[int, str] = {pb.MODALITY_BOTH: "both", pb.MODALITY_VISION: "vision", pb.MODALITY_LIDAR: "lidar"}
-_CLOSE = object()  # ends the request stream (half-close)
 _STOP = object()  # ends the worker
 _END = object()  # ends the results queue
 
@@ -130,7 +129,7 @@ class BudgetSession:
         self._requests: "queue.Queue[Any]" = queue.Queue()
         self._jobs: "queue.Queue[Any]" = queue.Queue()
         self._results: "queue.Queue[Any]" = queue.Queue()
-        self._call = client._stub.Localize(self._request_iter(), metadata=client._metadata)
+        self._call = client._stub.Localize(queued_requests(self._requests), metadata=client._metadata)
         self._reader = threading.Thread(target=self._read, name=f"placedb-budget-read-{robot}", daemon=True)
         self._worker = threading.Thread(target=self._work, name=f"placedb-budget-work-{robot}", daemon=True)
         self._reader.start()
@@ -209,13 +208,6 @@ class BudgetSession:
             self._pending.append(entry)
             self._counts["bytes_sent"] += size
             self._requests.put(req)
-
-    def _request_iter(self) -> Iterator[pb.LocalizeRequest]:
-        while True:
-            item = self._requests.get()
-            if item is _CLOSE:
-                return
-            yield item
 
     # -- reading --------------------------------------------------------------------
 

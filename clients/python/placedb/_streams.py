@@ -85,6 +85,16 @@ class ClosureWatch(_Feed[ClosureEvent]):
 _CLOSE = object()
 
 
+def queued_requests(requests: "queue.Queue[Any]") -> Iterator[pb.LocalizeRequest]:
+    """The request side of a Localize stream fed from a queue: gRPC's thread takes each
+    message as it is put; ``_CLOSE`` half-closes the stream."""
+    while True:
+        item = requests.get()
+        if item is _CLOSE:
+            return
+        yield item
+
+
 def is_push(resp: pb.LocalizeResponse) -> bool:
     """Whether a ``Localize`` response is a server push rather than the direct answer to
     a message: a request for local features (``wanted``) or a verified result
@@ -110,14 +120,8 @@ class LocalizeSession:
         self._requests: "queue.Queue[Any]" = queue.Queue()
         self._closed = False
         self._error: Optional[Error] = None
-        self._responses = client._stub.Localize(self._request_iter(), metadata=client._metadata)
+        self._responses = client._stub.Localize(queued_requests(self._requests), metadata=client._metadata)
 
-    def _request_iter(self) -> Iterator[pb.LocalizeRequest]:
-        while True:
-            item = self._requests.get()
-            if item is _CLOSE:
-                return
-            yield item
 
     def send(
         self,

@@ -91,8 +91,8 @@ pub(super) fn localize_one(
     let record = q.record_closures.unwrap_or_else(|| e.map_records_closures(&map));
     let mut query = convert::query(q)?;
     query.lidar_surface = surface;
-    let budgeted = msg.add && e.get_map(&map)?.schema.budget.is_some();
-    let template = budgeted.then(|| query.clone());
+    let budgeted = msg.add && e.budget_of(&map)?.is_some();
+    let template = budgeted.then(|| query.settings());
     if budgeted {
         // Global only now: the budget chooses which of these hits to verify.
         query.rerank = crate::model::Rerank::None;

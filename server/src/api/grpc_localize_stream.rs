@@ -181,7 +181,7 @@ pub(super) async fn run(
                         e.budget_detach(m, r, *n);
                     }
                     let mailbox = e.budget_attach(&map, &robot)?;
-                    let period = e.get_map(&map)?.schema.budget.map(|b| b.period());
+                    let period = e.budget_of(&map)?.map(|b| b.period());
                     Some(Moved { counters: e.robot_counters(&map, &robot)?, mailbox, period })
                 } else {
                     None
@@ -208,9 +208,6 @@ pub(super) async fn run(
         let failed = answer.is_err();
         if !send(&ctx, &tx, answer).await || failed {
             break;
-        }
-        if ctx.period.is_some() {
-            tick(&shared, &ctx.map);
         }
     }
     if let Some((n, _)) = ctx.mailbox.take() {

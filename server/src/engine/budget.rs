@@ -348,11 +348,16 @@ impl BudgetBook {
         if ok {
             self.wins.add(c);
         }
-        self.push(&c.robot_q.clone(), Push::Verified { for_place: c.q, hits, closures });
+        self.push(&c.robot_q, Push::Verified { for_place: c.q, hits, closures });
     }
 }
 
 impl Engine {
+    /// The map's bandwidth budget, if its schema sets one.
+    pub fn budget_of(&self, map: &str) -> Result<Option<Budget>> {
+        Ok(self.map(map)?.schema.budget.clone())
+    }
+
     /// Opens `robot`'s mailbox on a map with a budget (a newer stream of the same robot
     /// takes it over); `None` when the map has no budget.
     pub fn budget_attach(&self, map: &str, robot: &str) -> Result<Option<(u64, mpsc::UnboundedReceiver<Push>)>> {
@@ -387,12 +392,9 @@ impl Engine {
     }
 
     /// A keyframe's global hits become candidate pairs.
-    pub fn budget_offer(&self, map: &str, q: u64, hits: &[Hit], mut template: Query, record: bool) -> Result<()> {
+    /// `template`: the keyframe's query settings (`Query::settings`), for verifying them.
+    pub fn budget_offer(&self, map: &str, q: u64, hits: &[Hit], template: Query, record: bool) -> Result<()> {
         let live = self.map(map)?;
-        template.vector.clear();
-        template.vision = Default::default();
-        template.lidar = Default::default();
-        template.lidar_surface = None;
         let template = Arc::new(template);
         let cands: Vec<Cand> = {
             let st = live.read();
@@ -451,13 +453,14 @@ impl Engine {
             book.expire(now, answer_timeout(&b));
             book.select(&b, &joined, all_parts(&live), now)
         };
-        self.verify_ready(&live, ready)
+        self.verify_ready(&live, ready);
+        Ok(())
     }
 
     /// Deferred features arrived for `ids` (stored): verifies the pairs they complete.
-    pub(super) fn budget_arrived(&self, live: &Arc<LiveMap>, ids: &[u64], stored: usize, bytes: u64) -> Result<()> {
+    pub(super) fn budget_arrived(&self, live: &Arc<LiveMap>, ids: &[u64], stored: usize, bytes: u64) {
         let ready = live.budget.lock().unwrap_or_else(|e| e.into_inner()).arrived(ids, stored, bytes);
-        self.verify_ready(live, ready)
+        self.verify_ready(live, ready);
     }
 
     /// Counters of every map with a budget, for `/metrics`.

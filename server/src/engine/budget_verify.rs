@@ -64,7 +64,7 @@ impl Engine {
             self.retrying(&live, || self.store_again(&live, updates.clone()))?;
         }
         // The pairs waiting on any of them can go on (or, for a place gone, be dropped).
-        self.budget_arrived(&live, &[ids.as_slice(), &settled].concat(), ids.len(), bytes)?;
+        self.budget_arrived(&live, &[ids.as_slice(), &settled].concat(), ids.len(), bytes);
         Ok(ids)
     }
 
@@ -116,7 +116,7 @@ impl Engine {
     /// Verifies chosen pairs whose ends have features; a pair one of whose places was
     /// deleted meanwhile is dropped. A failure (a store error) is logged and ends only
     /// that pair: the upload or the period that completed it has succeeded.
-    pub(super) fn verify_ready(&self, live: &Arc<LiveMap>, ready: Vec<Cand>) -> Result<()> {
+    pub(super) fn verify_ready(&self, live: &Arc<LiveMap>, ready: Vec<Cand>) {
         for c in ready {
             let hits = match self.verify_pair(live, &c) {
                 Ok(Some(hits)) => hits,
@@ -140,7 +140,6 @@ impl Engine {
             };
             live.budget.lock().unwrap_or_else(|e| e.into_inner()).outcome(&c, hits, closures);
         }
-        Ok(())
     }
 
     fn verify_pair(&self, live: &Arc<LiveMap>, c: &Cand) -> Result<Option<Vec<Hit>>> {

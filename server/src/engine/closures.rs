@@ -70,12 +70,6 @@ impl ClosureBook {
         self.closures.insert(c.id, c);
         self.current = None;
     }
-
-    fn put(&mut self, c: Closure) {
-        let current = self.current.take();
-        self.apply(c);
-        self.current = current;
-    }
 }
 
 /// How far along its trajectory each place is (metres over its stored poses, by stamp).
@@ -275,9 +269,8 @@ impl Engine {
             Commit { adds: &[], deletes: &[], events: &events, next_id, last_seq: seq, batches: &[], closures: &all };
         self.store.stage(live.at(), &commit).map_err(|e| self.stage_failed(e))?;
         let mut book = live.closures();
-        for c in &all {
-            book.put(c.clone());
-        }
+        // `apply` marks the graph stale; it is current again at once, with these in it.
+        all.iter().for_each(|c| book.apply(c.clone()));
         book.current = Some((graph, decision, trajs));
         drop(book);
         live.write().last_seq = seq;

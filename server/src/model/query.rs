@@ -142,6 +142,31 @@ pub struct Query {
 }
 
 impl Query {
+    /// The query's settings without its data (descriptor, features, image, cloud): how a
+    /// later verification of one of its hits runs, without copying the data first.
+    pub fn settings(&self) -> Query {
+        Query {
+            channel: self.channel.clone(),
+            vector: Vec::new(),
+            vision: LocalFeatures::default(),
+            lidar: LocalFeatures::default(),
+            k: self.k,
+            candidates: self.candidates,
+            rerank: self.rerank,
+            modality: self.modality,
+            filter: self.filter.clone(),
+            params: self.params,
+            stamp_ns: self.stamp_ns,
+            seed: self.seed,
+            image: Vec::new(),
+            cloud: Default::default(),
+            lidar_surface: None,
+            min_seq: self.min_seq,
+            exact: self.exact,
+            ef_search: self.ef_search,
+        }
+    }
+
     pub fn local(&self, modality: LocalModality) -> &LocalFeatures {
         modality.pick(&self.vision, &self.lidar)
     }

@@ -19,11 +19,13 @@ use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRec
 use super::{BatchKey, Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use prost::Message;
-use redb::{Durability, ReadTransaction, ReadableDatabase, ReadableTable, ReadableTableMetadata, WriteTransaction};
+use redb::{Durability, ReadTransaction, ReadableDatabase, ReadableTable, WriteTransaction};
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
+#[path = "redb_retention.rs"]
+mod retention;
 #[path = "redb_tables.rs"]
 mod tables;
 use tables::{Names, CATALOG, HEADERS, LOCAL_CHUNK};
@@ -42,6 +44,18 @@ fn be(e: impl std::fmt::Display) -> StoreError {
 
 fn corrupt(map: &str, key: impl std::fmt::Display, reason: impl std::fmt::Display) -> StoreError {
     StoreError::Corrupt { map: map.to_string(), key: key.to_string(), reason: reason.to_string() }
+}
+
+/// Removes a place's local-feature chunks; returns the bytes they took.
+fn remove_local(local: &mut redb::Table<(u64, u32), &[u8]>, id: u64) -> Result<i64> {
+    let mut freed = 0;
+    for i in 0u32.. {
+        match local.remove((id, i)).map_err(be)? {
+            Some(v) => freed += 12 + v.value().len() as i64,
+            None => break,
+        }
+    }
+    Ok(freed)
 }
 
 fn decode<M: Message + Default>(map: &str, key: impl std::fmt::Display, bytes: &[u8]) -> Result<M> {
@@ -253,9 +267,11 @@ impl Store for RedbStore {
             for p in c.adds {
                 let rec = PlaceRecord::from_place(p).encode_to_vec();
                 delta += 8 + rec.len() as i64;
-                // A place stored again (its deferred features arrived) replaces its record.
+                // A place stored again (its deferred features arrived) replaces its record
+                // and whatever features it had.
                 if let Some(old) = places.insert(p.id, rec.as_slice()).map_err(be)? {
                     delta -= 8 + old.value().len() as i64;
+                    delta -= remove_local(&mut local, p.id)?;
                 }
                 if let Some(l) = LocalRecord::from_place(p) {
                     for (i, chunk) in l.encode_to_vec().chunks(LOCAL_CHUNK).enumerate() {
@@ -289,12 +305,7 @@ impl Store for RedbStore {
                 if let Some(v) = places.remove(id).map_err(be)? {
                     delta -= 8 + v.value().len() as i64;
                 }
-                for i in 0u32.. {
-                    match local.remove((id, i)).map_err(be)? {
-                        Some(v) => delta -= 12 + v.value().len() as i64,
-                        None => break,
-                    }
-                }
+                delta -= remove_local(&mut local, id)?;
             }
         }
         header.next_id = c.next_id;
@@ -344,93 +355,11 @@ impl Store for RedbStore {
     }
 
     fn trim_batches(&self, at: MapRef<'_>, older_than_ns: i64, keep: usize) -> Result<usize> {
-        let map = at.name;
-        let gone = {
-            let tx = self.read()?;
-            match tx.open_table(Names::of(map).batches()) {
-                Ok(t) if t.len().map_err(be)? as usize > keep => {}
-                Ok(_) | Err(redb::TableError::TableDoesNotExist(_)) => return Ok(0),
-                Err(e) => return Err(be(e)),
-            }
-            let keys = read::batches_of(&tx, map)?.into_iter().map(|b| (b.time_ns, b.key)).collect();
-            super::batch_keys_to_drop(keys, older_than_ns, keep)
-        };
-        if gone.is_empty() {
-            return Ok(0);
-        }
-        let d = self.begin_durable()?;
-        Self::check_uid(&d.tx, at)?;
-        {
-            let mut table = d.tx.open_table(Names::of(map).batches()).map_err(be)?;
-            for k in &gone {
-                table.remove(k.as_str()).map_err(be)?;
-            }
-        }
-        d.commit()?;
-        Ok(gone.len())
+        self.drop_batches(at, older_than_ns, keep)
     }
 
     fn trim_events(&self, at: MapRef<'_>, below_seq: u64, older_than_ns: i64) -> Result<u64> {
-        let map = at.name;
-        let drop_it = |seq: u64, time_ns: i64| seq < below_seq || (time_ns != 0 && time_ns < older_than_ns);
-        {
-            // The once-a-minute age check mostly finds nothing to drop: answer that from a
-            // read transaction, without taking the writer slot and an fsync.
-            let tx = self.read()?;
-            let n = Names::of(map);
-            let events = tx.open_table(n.events()).map_err(be)?;
-            let oldest = events.first().map_err(be)?;
-            match oldest {
-                Some((k, v)) => {
-                    let rec: EventRecord = decode(map, "event", v.value())?;
-                    if !drop_it(k.value(), rec.time_ns) {
-                        return Ok(k.value());
-                    }
-                }
-                None => {
-                    let headers = tx.open_table(HEADERS).map_err(be)?;
-                    let h = headers.get(map).map_err(be)?;
-                    let header: HeaderRecord = match h {
-                        Some(v) => decode(map, "header", v.value())?,
-                        None => return Err(corrupt(map, "header", "missing")),
-                    };
-                    return Ok(header.last_seq.saturating_add(1));
-                }
-            }
-        }
-        let d = self.begin_durable()?;
-        let tx = &d.tx;
-        Self::check_uid(tx, at)?;
-        let mut header = Self::header(tx, map)?;
-        let mut first = None;
-        {
-            let mut events = tx.open_table(Names::of(map).events()).map_err(be)?;
-            let mut delta = 0i64;
-            loop {
-                let Some((seq, len, time_ns)) = events
-                    .first()
-                    .map_err(be)?
-                    .map(|(k, v)| {
-                        let rec: Result<EventRecord> = decode(map, "event", v.value());
-                        rec.map(|r| (k.value(), v.value().len(), r.time_ns))
-                    })
-                    .transpose()?
-                else {
-                    break;
-                };
-                if drop_it(seq, time_ns) {
-                    events.remove(seq).map_err(be)?;
-                    delta -= 8 + len as i64;
-                } else {
-                    first = Some(seq);
-                    break;
-                }
-            }
-            header.bytes = header.bytes.saturating_add_signed(delta);
-        }
-        Self::put_header(tx, map, &header)?;
-        d.commit()?;
-        Ok(first.unwrap_or(header.last_seq.saturating_add(1)))
+        self.drop_events(at, below_seq, older_than_ns)
     }
 
     fn bytes_on_disk(&self, at: MapRef<'_>) -> Result<u64> {

@@ -73,7 +73,12 @@ async fn the_page_shows_each_robots_link_use_and_keeps_it_current() {
     assert_eq!(b.eval("document.getElementById('link-card').hidden").await, true);
     localize(&c, "rover-a", 3, &mut rng).await;
     localize(&c, "rover-b", 1, &mut rng).await;
-    let want = shown(&robot_bytes(&s).await);
+    let counted = robot_bytes(&s).await;
+    for robot in ["rover-a", "rover-b"] {
+        let b = &counted[robot];
+        assert!(b["received_global"].as_u64() > Some(0) && b["sent"].as_u64() > Some(0), "{robot}: {counted}");
+    }
+    let want = shown(&counted);
     let got = b
         .wait_for("both robots' bytes", &format!("(() => {{ const r = {ROWS}; return r === {want:?} && r; }})()"))
         .await;
