@@ -428,6 +428,7 @@ async fn localize_phase(client: &Client, a: &BenchArgs, base: usize) -> Result<(
                     query: Some(pb::QueryRequest { map: map.clone(), k: 5, ..Default::default() }),
                     add: true,
                     locals: vec![],
+                    ..Default::default()
                 };
                 let t = Instant::now();
                 if tx.send(req).await.is_err() {

@@ -84,7 +84,13 @@ impl Session {
             if !locals.is_empty() {
                 self.tally.uploaded += locals.iter().map(|l| l.encoded_len() as u64).sum::<u64>();
                 let query = pb::QueryRequest { map: self.map.clone(), ..Default::default() };
-                let req = pb::LocalizeRequest { keyframe: None, query: Some(query), add: false, locals };
+                let req = pb::LocalizeRequest {
+                    keyframe: None,
+                    query: Some(query),
+                    add: false,
+                    locals,
+                    ..Default::default()
+                };
                 self.send(req, Pending::Upload).await?;
             }
             return Ok(());
@@ -126,8 +132,13 @@ pub async fn run(client: &Client, a: LocalizeArgs) -> Result<()> {
     for mut kf in keyframes {
         s.tally.keyframes += 1;
         let query = pb::QueryRequest { map: a.map.clone(), k: a.k, ..Default::default() };
-        let whole =
-            pb::LocalizeRequest { keyframe: Some(kf.clone()), query: Some(query.clone()), add: true, locals: vec![] };
+        let whole = pb::LocalizeRequest {
+            keyframe: Some(kf.clone()),
+            query: Some(query.clone()),
+            add: true,
+            locals: vec![],
+            ..Default::default()
+        };
         s.tally.whole += whole.encoded_len() as u64;
         let kept = if a.defer {
             kf.locals_deferred = true;
@@ -135,7 +146,13 @@ pub async fn run(client: &Client, a: LocalizeArgs) -> Result<()> {
         } else {
             (None, None)
         };
-        let req = pb::LocalizeRequest { keyframe: Some(kf), query: Some(query), add: true, locals: vec![] };
+        let req = pb::LocalizeRequest {
+            keyframe: Some(kf),
+            query: Some(query),
+            add: true,
+            locals: vec![],
+            ..Default::default()
+        };
         s.send(req, Pending::Keyframe(kept.0, kept.1)).await?;
         // Answers and pushes until this keyframe's own answer is in.
         while s.pending.iter().any(|p| matches!(p, Pending::Keyframe(..))) {

@@ -1,5 +1,6 @@
 //! `placedb-cli`: manage maps, add and query places, and benchmark a running server.
 
+mod bag;
 mod bench;
 mod closures;
 mod eval;
@@ -81,6 +82,9 @@ enum Command {
     ///
     /// Example: placedb-cli localize etna rover-b.jsonl --defer --k 5
     Localize(localize::LocalizeArgs),
+    /// ROS 2 bags: list a bag's topics; import a robot's recording as places and closures.
+    #[command(subcommand)]
+    Bag(bag::BagCmd),
     /// Measure ingest and query speed against a running server with synthetic places.
     Bench(bench::BenchArgs),
     /// Many clients for a long time (gRPC adds, RANSAC queries, deletes, Watch; REST
@@ -228,6 +232,9 @@ async fn main() -> Result<()> {
     if let Command::Synth(args) = cli.command {
         return synth::run(args);
     }
+    if let Command::Bag(bag::BagCmd::Info { bag, json }) = &cli.command {
+        return bag::info(bag, *json);
+    }
     let mut client = match tls_options(&cli)? {
         Some(tls) => Client::connect_tls(&cli.server, &tls).await?,
         None => Client::connect(&cli.server).await?,
@@ -248,6 +255,8 @@ async fn main() -> Result<()> {
         Command::Closures(cmd) => closures::run(&client, cmd).await,
         Command::Localize(args) => localize::run(&client, args).await,
         Command::Eval(args) => eval::run(&client, args).await,
+        Command::Bag(bag::BagCmd::Import(args)) => bag::import(&client, args).await,
+        Command::Bag(bag::BagCmd::Info { .. }) => unreachable!("handled above"),
         Command::Bench(_) | Command::Soak(_) | Command::Synth(_) => unreachable!("handled above"),
     }
 }

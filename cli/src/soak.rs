@@ -397,6 +397,7 @@ async fn localize_session(
             query: Some(query),
             add: true,
             locals: vec![],
+            ..Default::default()
         };
         let t = Instant::now();
         tx.send(kf).await.map_err(|_| "the Localize stream closed".to_string())?;

@@ -57,7 +57,16 @@ async fn a_robot_revoked_on_one_node_loses_its_streams_on_the_other_at_once() {
     let (kf_tx, kf_rx) = tokio::sync::mpsc::channel(4);
     let mut session = robot_b.localize(tokio_stream::wrappers::ReceiverStream::new(kf_rx)).await.unwrap();
     let q = pb::QueryRequest { map: "m".into(), k: 1, ..Default::default() };
-    kf_tx.send(pb::LocalizeRequest { keyframe: Some(p), query: Some(q), add: false, locals: vec![] }).await.unwrap();
+    kf_tx
+        .send(pb::LocalizeRequest {
+            keyframe: Some(p),
+            query: Some(q),
+            add: false,
+            locals: vec![],
+            ..Default::default()
+        })
+        .await
+        .unwrap();
     let answer = tokio::time::timeout(Duration::from_secs(30), session.next()).await.expect("localize answers");
     assert!(answer.unwrap().is_ok());
 

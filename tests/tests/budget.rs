@@ -106,9 +106,15 @@ impl Robot {
 
     async fn add(&mut self, place: pb::Place, k: u32) -> pb::LocalizeResponse {
         let query = pb::QueryRequest { map: "m".into(), k, ..Default::default() };
-        self.send(pb::LocalizeRequest { keyframe: Some(place), query: Some(query), add: true, locals: vec![] })
-            .await
-            .unwrap()
+        self.send(pb::LocalizeRequest {
+            keyframe: Some(place),
+            query: Some(query),
+            add: true,
+            locals: vec![],
+            ..Default::default()
+        })
+        .await
+        .unwrap()
     }
 
     async fn upload(
@@ -118,7 +124,8 @@ impl Robot {
     ) -> Result<pb::LocalizeResponse, tonic::Status> {
         let locals = vec![pb::PlaceLocals { place_id, vision: None, lidar: Some(lidar.clone()) }];
         let query = pb::QueryRequest { map: "m".into(), ..Default::default() };
-        self.send(pb::LocalizeRequest { keyframe: None, query: Some(query), add: false, locals }).await
+        self.send(pb::LocalizeRequest { keyframe: None, query: Some(query), add: false, locals, ..Default::default() })
+            .await
     }
 
     async fn push(&mut self) -> pb::LocalizeResponse {
@@ -266,8 +273,15 @@ async fn a_robot_token_uploads_only_its_own_places_features_and_bad_uploads_are_
     let mut both = keyframe("a", random_vec(&mut rng, 8), 7);
     both.lidar = Some(sc.a[0].1.clone());
     let query = pb::QueryRequest { map: "m".into(), ..Default::default() };
-    let err =
-        ra.send(pb::LocalizeRequest { keyframe: Some(both), query: Some(query), add: true, locals: vec![] }).await;
+    let err = ra
+        .send(pb::LocalizeRequest {
+            keyframe: Some(both),
+            query: Some(query),
+            add: true,
+            locals: vec![],
+            ..Default::default()
+        })
+        .await;
     let err = err.unwrap_err();
     assert_eq!(err.code(), Code::InvalidArgument);
     assert!(err.message().contains("keyframe.locals_deferred"), "{}", err.message());

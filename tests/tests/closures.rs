@@ -231,9 +231,15 @@ async fn localize_records_closures_that_later_keyframes_accept() {
             threshold: Some(8.0),
             ..Default::default()
         };
-        tx.send(pb::LocalizeRequest { keyframe: Some(keyframe), query: Some(query), add: true, locals: vec![] })
-            .await
-            .unwrap();
+        tx.send(pb::LocalizeRequest {
+            keyframe: Some(keyframe),
+            query: Some(query),
+            add: true,
+            locals: vec![],
+            ..Default::default()
+        })
+        .await
+        .unwrap();
         responses.push(stream.message().await.unwrap().unwrap());
     }
     drop(tx);

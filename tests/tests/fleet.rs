@@ -211,6 +211,7 @@ async fn four_robots_find_each_other_only_where_their_paths_overlap() {
                     }),
                     add: true,
                     locals: vec![],
+                    ..Default::default()
                 }
             })
             .collect();
@@ -240,6 +241,7 @@ async fn four_robots_find_each_other_only_where_their_paths_overlap() {
         query: Some(pb::QueryRequest { map: "fleet".into(), ..Default::default() }),
         add: true,
         locals: vec![],
+        ..Default::default()
     };
     let mut answers = e.localize(tokio_stream::iter(vec![spoof])).await.unwrap();
     let err = answers.next().await.unwrap().unwrap_err();

@@ -226,7 +226,11 @@ fn real_encodings() -> Vec<(usize, Vec<u8>)> {
         (0, pb::CreateMapRequest { name: "n".into(), schema: Some(wire_schema()) }.encode_to_vec()),
         (1, pb::AddPlacesRequest { map: "m".into(), places: vec![p.clone()], ..Default::default() }.encode_to_vec()),
         (2, q.encode_to_vec()),
-        (3, pb::LocalizeRequest { keyframe: Some(p), query: Some(q), add: true, locals: vec![] }.encode_to_vec()),
+        (
+            3,
+            pb::LocalizeRequest { keyframe: Some(p), query: Some(q), add: true, locals: vec![], ..Default::default() }
+                .encode_to_vec(),
+        ),
         (4, pb::WatchRequest { map: "m".into(), after_seq: 1, ..Default::default() }.encode_to_vec()),
     ]
 }

@@ -35,6 +35,7 @@ fn localize(rng: &mut StdRng, map: &str, robot: &str, stamp: i64) -> pb::Localiz
         query: Some(pb::QueryRequest { map: map.into(), k: 3, ..Default::default() }),
         add: true,
         locals: vec![],
+        ..Default::default()
     }
 }
 

@@ -100,6 +100,7 @@ async fn clouds_in_give_loop_closures_with_their_transform_and_survive_a_kill() 
         }),
         add: true,
         locals: vec![],
+        ..Default::default()
     })
     .await
     .unwrap();
@@ -178,9 +179,15 @@ async fn a_cloud_keyframe_queries_the_lidar_channel_of_a_map_with_a_camera_first
     let keyframe =
         pb::Place { robot_id: "b".into(), cloud: cloud(terrain.scan(&mut rng, q, 10_000)), ..Default::default() };
     let query = pb::QueryRequest { map: "m".into(), k: 1, ..Default::default() };
-    tx.send(pb::LocalizeRequest { keyframe: Some(keyframe), query: Some(query), add: false, locals: vec![] })
-        .await
-        .unwrap();
+    tx.send(pb::LocalizeRequest {
+        keyframe: Some(keyframe),
+        query: Some(query),
+        add: false,
+        locals: vec![],
+        ..Default::default()
+    })
+    .await
+    .unwrap();
     let resp = stream.message().await.unwrap().unwrap();
     assert!(resp.refused.is_none(), "{resp:?}");
     assert_eq!(resp.hits[0].place_id, 3, "{resp:?}");

@@ -95,6 +95,7 @@ async fn an_overloaded_server_skips_a_localize_keyframe_and_keeps_the_stream() {
         query: Some(pb::QueryRequest { map: "m".into(), k: 2, ..Default::default() }),
         add: false,
         locals: vec![],
+        ..Default::default()
     };
     tx.send(keyframe(&mut rng)).await.unwrap();
     let ok = answers.next().await.unwrap().unwrap();

@@ -34,6 +34,7 @@ async fn localize(c: &Client, kf: pb::Place) -> Vec<u64> {
         query: Some(pb::QueryRequest { map: "m".into(), k: 10, ..Default::default() }),
         add: false,
         locals: vec![],
+        ..Default::default()
     };
     let mut answers = c.localize(tokio_stream::iter([req])).await.unwrap();
     let resp = answers.next().await.unwrap().unwrap();

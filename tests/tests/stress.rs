@@ -203,9 +203,15 @@ async fn mixed_fleet_load_never_freezes_the_node() {
                     filter: Some(near(&mut rng, 30.0)),
                     ..Default::default()
                 };
-                tx.send(pb::LocalizeRequest { keyframe: Some(kf), query: Some(query), add: true, locals: vec![] })
-                    .await
-                    .unwrap();
+                tx.send(pb::LocalizeRequest {
+                    keyframe: Some(kf),
+                    query: Some(query),
+                    add: true,
+                    locals: vec![],
+                    ..Default::default()
+                })
+                .await
+                .unwrap();
                 t.time("Localize keyframe", async {
                     answers.next().await.ok_or("stream ended")?.map_err(|e| e.to_string())
                 })

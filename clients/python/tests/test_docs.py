@@ -41,6 +41,7 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import tokenize
 from dataclasses import dataclass
 from pathlib import Path
@@ -422,6 +423,40 @@ def test_cli_worked_example(worked_example: WorkedExample) -> None:
     assert [h["place_id"] for h in top2["hits"]] == ["1", "3"], top2
     only_b = _json(out, "$cli query etna --vector 1,0,0,0 --robot rover-b", label)
     assert [(h["place_id"], h["robot_id"]) for h in only_b["hits"]] == [("3", "rover-b")], only_b
+
+
+BAG_HEADING = "ROS 2: your own bag"
+
+
+def test_bag_worked_example(tmp_path: Path) -> None:
+    """README's "your own bag": demo bags written by tools/ros2/ros2_bags.py (PyPI rosbags),
+    imported by two robots into one map, closures accepted and rover b aligned near its true
+    offset."""
+    pytest.importorskip("rosbags", reason="pip install rosbags (scripts/test-python does)")
+    [block] = [b for b in fenced_blocks("README.md") if b.heading == BAG_HEADING and b.lang == "sh"]
+    server = Server(tmp_path / "data")
+    try:
+        script = _substitute("\n" + block.code, "\ncli=target/release/placedb-cli\n",
+                             f'\ncli="{_cli_binary()} --server {server.grpc}"\n', block.label)  # fmt: skip
+        script = _substitute(script, "\npython3 tools/ros2/ros2_bags.py ",
+                             f"\n{sys.executable} {REPO / 'tools' / 'ros2' / 'ros2_bags.py'} ", block.label)  # fmt: skip
+        cwd = tmp_path / "cwd"
+        cwd.mkdir()
+        out, label = run_sh(block, script, cwd), block.label
+    finally:
+        assert server.stop() == 0, f"placedb did not exit cleanly on SIGTERM; see {server.log_path}"
+    info = _output(out, "$cli bag info demo/rover_a", label)
+    assert "/points" in info and "sensor_msgs/msg/PointCloud2" in info and "mcap" in info, info
+    for robot, n in (("a", 8), ("b", 7)):
+        text = _output(out, f"$cli bag import demo/rover_{robot} --map moon --robot {robot} --session day1 --k 3", label)
+        summary = json.loads(text.splitlines()[-1])["summary"]
+        assert summary["stored"] == n, summary
+    accepted = [json.loads(line) for line in _output(out, "$cli closures list moon --state accepted --robot b", label).splitlines()]
+    assert len(accepted) >= 3, accepted
+    align = _json(out, "$cli closures align moon b", label)
+    assert align["state"] == "ALIGNMENT_ALIGNED", align
+    t = align["transform"]
+    assert abs(t[3] - 10.0) < 0.5 and abs(t[7] - 5.0) < 0.5, t
 
 
 def test_rest_worked_example(worked_example: WorkedExample) -> None:

@@ -138,6 +138,7 @@ fn validate(dir: &Path) {
         query: Some(query(pb::Rerank::Ransac)),
         add,
         locals: vec![],
+        ..Default::default()
     };
     let stream = join(&[(0, loc(false).encode_to_vec()), (0, loc(true).encode_to_vec())]);
     write(dir, "localize", &msg(3, 1, &|| stream.clone()));

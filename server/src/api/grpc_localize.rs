@@ -45,13 +45,20 @@ pub(super) fn localize_one(
         ));
     }
     let mut surface = None;
-    if !keyframe.image.is_empty() || keyframe.cloud.is_some() {
+    let encoded = !keyframe.image.is_empty() || keyframe.cloud.is_some();
+    if encoded {
         // Encoded once: the descriptors serve both the query and the add.
         let mut kf = convert::place(keyframe);
         surface = e.encode_keyframe(&map, &mut kf)?;
         // Features an encoder made on the server need no upload.
         kf.locals_deferred &= kf.vision.is_empty() && kf.lidar.is_empty();
         keyframe = convert::place_out(kf);
+    }
+    let key = if msg.add { msg.idempotency_key } else { String::new() };
+    if e.batch_stored(&map, &key)? {
+        // Stored by an earlier run: the same place again, nothing queried or recorded.
+        let place_id = e.add_places_keyed(&map, vec![convert::place(keyframe)], &key)?.ids[0];
+        return Ok(pb::LocalizeResponse { place_id, for_place: place_id, replayed: true, ..Default::default() });
     }
     if q.global_descriptor.is_empty() {
         let info = e.get_map(&map)?;
@@ -81,6 +88,12 @@ pub(super) fn localize_one(
     if q.stamp_ns == 0 {
         q.stamp_ns = keyframe.stamp_ns;
     }
+    let featureless = |f: &Option<pb::LocalFeatures>| f.as_ref().is_none_or(|f| f.descriptors.is_empty());
+    if encoded && q.rerank == pb::Rerank::Ransac as i32 && featureless(&q.vision) && featureless(&q.lidar) {
+        // The encoders found nothing to verify with (a sparse or blank scan): the
+        // keyframe is still answered and added, by its global descriptor alone.
+        q.rerank = pb::Rerank::None as i32;
+    }
     let filter = q.filter.get_or_insert_with(Default::default);
     if filter.exclude_recent.is_none() {
         filter.exclude_recent = Some(pb::ExcludeRecent {
@@ -98,7 +111,7 @@ pub(super) fn localize_one(
         query.rerank = crate::model::Rerank::None;
     }
     let result = e.query(&map, query)?;
-    let place_id = if msg.add { e.add_places(&map, vec![convert::place(keyframe)])?.ids[0] } else { 0 };
+    let place_id = if msg.add { e.add_places_keyed(&map, vec![convert::place(keyframe)], &key)?.ids[0] } else { 0 };
     if let Some(template) = template {
         e.budget_offer(&map, place_id, &result.hits, template, record)?;
     }
@@ -119,5 +132,6 @@ pub(super) fn localize_one(
         closures,
         wanted: Vec::new(),
         for_place: place_id,
+        replayed: false,
     })
 }

@@ -95,6 +95,17 @@ pub fn digest(places: &[Place]) -> [u8; 32] {
 }
 
 impl Engine {
+    /// Whether this node has a batch stored under `key` on `map` (an empty key: never).
+    /// Lets a Localize keyframe that carries a key skip its query when it is a replay
+    /// (a bag imported again); the add that follows still replays through
+    /// [`Engine::add_places_keyed`], which checks that the batch is the same.
+    pub fn batch_stored(&self, map: &str, key: &str) -> Result<bool> {
+        let Some(key) = check_key(key)? else { return Ok(false) };
+        let live = self.map(map)?;
+        let _writer = live.lock_writer();
+        Ok(self.store.batch(live.at(), key)?.is_some())
+    }
+
     /// Drops each map's batch keys past retention ([`KEEP_KEYS`], [`KEEP_AGE_NS`]); run
     /// periodically by the server.
     pub fn trim_batch_keys(&self) {

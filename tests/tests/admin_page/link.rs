@@ -11,9 +11,15 @@ async fn localize(c: &Client, robot: &str, n: usize, rng: &mut StdRng) {
         let mut kf = random_place(rng, 8, robot, i as i64 + 1);
         kf.vision = None;
         let query = pb::QueryRequest { map: "link".into(), ..Default::default() };
-        tx.send(pb::LocalizeRequest { keyframe: Some(kf), query: Some(query), add: true, locals: vec![] })
-            .await
-            .unwrap();
+        tx.send(pb::LocalizeRequest {
+            keyframe: Some(kf),
+            query: Some(query),
+            add: true,
+            locals: vec![],
+            ..Default::default()
+        })
+        .await
+        .unwrap();
         answers.message().await.unwrap().expect("an answer");
     }
 }

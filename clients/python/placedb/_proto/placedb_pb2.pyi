@@ -608,16 +608,18 @@ class MapEvent(_message.Message):
     def __init__(self, seq: _Optional[int] = ..., kind: _Optional[_Union[EventKind, str]] = ..., place: _Optional[_Union[Place, _Mapping]] = ...) -> None: ...
 
 class LocalizeRequest(_message.Message):
-    __slots__ = ("keyframe", "query", "add", "locals")
+    __slots__ = ("keyframe", "query", "add", "locals", "idempotency_key")
     KEYFRAME_FIELD_NUMBER: _ClassVar[int]
     QUERY_FIELD_NUMBER: _ClassVar[int]
     ADD_FIELD_NUMBER: _ClassVar[int]
     LOCALS_FIELD_NUMBER: _ClassVar[int]
+    IDEMPOTENCY_KEY_FIELD_NUMBER: _ClassVar[int]
     keyframe: Place
     query: QueryRequest
     add: bool
     locals: _containers.RepeatedCompositeFieldContainer[PlaceLocals]
-    def __init__(self, keyframe: _Optional[_Union[Place, _Mapping]] = ..., query: _Optional[_Union[QueryRequest, _Mapping]] = ..., add: _Optional[bool] = ..., locals: _Optional[_Iterable[_Union[PlaceLocals, _Mapping]]] = ...) -> None: ...
+    idempotency_key: str
+    def __init__(self, keyframe: _Optional[_Union[Place, _Mapping]] = ..., query: _Optional[_Union[QueryRequest, _Mapping]] = ..., add: _Optional[bool] = ..., locals: _Optional[_Iterable[_Union[PlaceLocals, _Mapping]]] = ..., idempotency_key: _Optional[str] = ...) -> None: ...
 
 class LocalsWanted(_message.Message):
     __slots__ = ("place_id", "modality")
@@ -638,7 +640,7 @@ class PlaceLocals(_message.Message):
     def __init__(self, place_id: _Optional[int] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ...) -> None: ...
 
 class LocalizeResponse(_message.Message):
-    __slots__ = ("hits", "place_id", "timing", "plan", "refused", "closures", "wanted", "for_place")
+    __slots__ = ("hits", "place_id", "timing", "plan", "refused", "closures", "wanted", "for_place", "replayed")
     HITS_FIELD_NUMBER: _ClassVar[int]
     PLACE_ID_FIELD_NUMBER: _ClassVar[int]
     TIMING_FIELD_NUMBER: _ClassVar[int]
@@ -647,6 +649,7 @@ class LocalizeResponse(_message.Message):
     CLOSURES_FIELD_NUMBER: _ClassVar[int]
     WANTED_FIELD_NUMBER: _ClassVar[int]
     FOR_PLACE_FIELD_NUMBER: _ClassVar[int]
+    REPLAYED_FIELD_NUMBER: _ClassVar[int]
     hits: _containers.RepeatedCompositeFieldContainer[Hit]
     place_id: int
     timing: Timing
@@ -655,7 +658,8 @@ class LocalizeResponse(_message.Message):
     closures: _containers.RepeatedCompositeFieldContainer[Closure]
     wanted: _containers.RepeatedCompositeFieldContainer[LocalsWanted]
     for_place: int
-    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., place_id: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., plan: _Optional[str] = ..., refused: _Optional[_Union[KeyframeRefused, _Mapping]] = ..., closures: _Optional[_Iterable[_Union[Closure, _Mapping]]] = ..., wanted: _Optional[_Iterable[_Union[LocalsWanted, _Mapping]]] = ..., for_place: _Optional[int] = ...) -> None: ...
+    replayed: bool
+    def __init__(self, hits: _Optional[_Iterable[_Union[Hit, _Mapping]]] = ..., place_id: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., plan: _Optional[str] = ..., refused: _Optional[_Union[KeyframeRefused, _Mapping]] = ..., closures: _Optional[_Iterable[_Union[Closure, _Mapping]]] = ..., wanted: _Optional[_Iterable[_Union[LocalsWanted, _Mapping]]] = ..., for_place: _Optional[int] = ..., replayed: _Optional[bool] = ...) -> None: ...
 
 class KeyframeRefused(_message.Message):
     __slots__ = ("code", "message")

@@ -1,0 +1,144 @@
+//! `placedb-cli bag`: ROS 2 bags in. `info` lists a bag's topics; `import` turns a
+//! robot's recording into places through one Localize session, as the robot would have
+//! sent them live (docs/ros2.md).
+
+mod container;
+mod import;
+
+use anyhow::Result;
+use clap::{Args, Subcommand};
+use placedb_client::Client;
+use std::path::PathBuf;
+
+#[derive(Subcommand)]
+pub enum BagCmd {
+    /// Topics, message types, counts, time span and storage of a bag.
+    ///
+    /// BAG is a rosbag2 folder (metadata.yaml with sqlite3 .db3 or MCAP files, split bags
+    /// too) or a bare .mcap file. No ROS install is needed.
+    ///
+    /// Example: placedb-cli bag info ~/bags/rover_a
+    Info {
+        bag: PathBuf,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// A robot's recording into a map: keyframes chosen by travel, each posed by the
+    /// odometry (or /tf) interpolated at its header stamp, sent through Localize with
+    /// add, so the map gets the places and loop closures the robot would have made live.
+    ///
+    /// Run it again, or after Ctrl-C, and nothing is stored twice. Several robots' bags
+    /// into one map, one after another, give inter-robot closures and alignments.
+    ///
+    /// Example: placedb-cli bag import rover_a/ --map etna --robot rover-a --session day1
+    Import(Box<ImportArgs>),
+}
+
+#[derive(Args)]
+pub struct ImportArgs {
+    pub bag: PathBuf,
+    /// The map (it must exist, with LiDAR encoders for clouds or image encoders for images).
+    #[arg(long)]
+    pub map: String,
+    /// The robot the places belong to.
+    #[arg(long)]
+    pub robot: String,
+    /// The session (a run of the robot).
+    #[arg(long)]
+    pub session: String,
+    /// sensor_msgs/msg/PointCloud2 topic (default: the bag's only one).
+    #[arg(long)]
+    pub cloud_topic: Option<String>,
+    /// sensor_msgs/msg/Image or CompressedImage topic (default: the bag's only one, when it has no cloud topic).
+    #[arg(long)]
+    pub image_topic: Option<String>,
+    /// nav_msgs/msg/Odometry (or geometry_msgs/msg/PoseStamped) topic for poses (default:
+    /// the bag's only one; without one, /tf with --tf-frames).
+    #[arg(long)]
+    pub odom_topic: Option<String>,
+    /// Poses from /tf + /tf_static instead of odometry: the PARENT:CHILD pair whose
+    /// transform is the robot's pose, e.g. odom:base_link.
+    #[arg(long, value_name = "PARENT:CHILD")]
+    pub tf_frames: Option<String>,
+    /// A new keyframe once the sensor moved this far (metres) since the last one...
+    #[arg(long, default_value_t = 1.0)]
+    pub keyframe_m: f64,
+    /// ... or turned this much (degrees). 0 for either keeps every message.
+    #[arg(long, default_value_t = 15.0)]
+    pub keyframe_deg: f64,
+    /// Take the sensor's frame as the pose's child frame even where /tf_static does not
+    /// join them (no extrinsic applied).
+    #[arg(long)]
+    pub no_extrinsic: bool,
+    /// Hits per keyframe.
+    #[arg(long, default_value_t = 5)]
+    pub k: u32,
+    /// Re-ranking of each keyframe's hits: ransac, superfeatures or none (default: ransac
+    /// where the map keeps local features, so verified hits become closures).
+    #[arg(long)]
+    pub rerank: Option<String>,
+    /// Same-place threshold of the re-ranking (default: the map's).
+    #[arg(long)]
+    pub threshold: Option<f32>,
+    /// Keyframes in flight on the stream at once.
+    #[arg(long, default_value_t = 8)]
+    pub window: usize,
+}
+
+pub async fn import(client: &Client, a: Box<ImportArgs>) -> Result<()> {
+    import::run(client, *a).await
+}
+
+fn stamp(ns: i64) -> String {
+    format!("{}.{:09}", ns.div_euclid(1_000_000_000), ns.rem_euclid(1_000_000_000))
+}
+
+/// `bag info`: needs no server.
+pub fn info(path: &std::path::Path, json: bool) -> Result<()> {
+    let bag = container::Bag::open(path)?;
+    if json {
+        let v = serde_json::json!({
+            "path": bag.path,
+            "storage": bag.storage.name(),
+            "files": bag.files,
+            "start_ns": bag.span_ns.map(|s| s.0),
+            "end_ns": bag.span_ns.map(|s| s.1),
+            "messages": bag.topics.iter().map(|t| t.count).sum::<u64>(),
+            "topics": bag.topics,
+            "damage": bag.damage,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!("bag:      {}", bag.path.display());
+    println!(
+        "storage:  {} ({} file{})",
+        bag.storage.name(),
+        bag.files.len(),
+        if bag.files.len() == 1 { "" } else { "s" }
+    );
+    for f in &bag.files {
+        let size = std::fs::metadata(f).map(|m| m.len()).unwrap_or(0);
+        println!("          {} ({size} bytes)", f.display());
+    }
+    match bag.span_ns {
+        Some((a, b)) => {
+            println!("start:    {} s", stamp(a));
+            println!("end:      {} s", stamp(b));
+            println!("duration: {:.3} s", (b - a) as f64 / 1e9);
+        }
+        None => println!("duration: no messages"),
+    }
+    println!("messages: {}", bag.topics.iter().map(|t| t.count).sum::<u64>());
+    if let Some(d) = &bag.damage {
+        println!("damaged:  {d} (counts are of the messages before)");
+    }
+    let wide = bag.topics.iter().map(|t| t.name.len()).max().unwrap_or(5).max(5);
+    let wide_type = bag.topics.iter().map(|t| t.msg_type.len()).max().unwrap_or(4).max(4);
+    println!("{:<wide$}  {:<wide_type$}  {:>8}  format", "topic", "type", "count");
+    for t in &bag.topics {
+        println!("{:<wide$}  {:<wide_type$}  {:>8}  {}", t.name, t.msg_type, t.count, t.serialization);
+    }
+    Ok(())
+}
