@@ -75,6 +75,9 @@ impl<'a> Reader<'a> {
     pub fn i32(&mut self) -> Result<i32> {
         self.array().map(i32::from_le_bytes)
     }
+    pub fn u64(&mut self) -> Result<u64> {
+        self.array().map(u64::from_le_bytes)
+    }
     pub fn f64(&mut self) -> Result<f64> {
         self.array().map(f64::from_le_bytes)
     }
@@ -104,56 +107,61 @@ impl<'a> Reader<'a> {
     }
 }
 
-#[cfg(test)]
-pub mod tests {
-    /// A CDR writer for the tests (little-endian unless `big`), mirroring the reader.
-    pub struct Writer {
-        pub body: Vec<u8>,
-        big: bool,
-    }
+/// A CDR writer (little-endian unless `big`, as the reader reads): what the bridge
+/// publishes, and the tests' messages.
+pub struct Writer {
+    pub body: Vec<u8>,
+    big: bool,
+}
 
-    impl Writer {
-        pub fn new(big: bool) -> Self {
-            Writer { body: Vec::new(), big }
-        }
-        fn put(&mut self, mut b: Vec<u8>) {
-            let n = b.len();
-            while !self.body.len().is_multiple_of(n) {
-                self.body.push(0);
-            }
-            if self.big {
-                b.reverse();
-            }
-            self.body.extend(b);
-        }
-        pub fn u8(&mut self, v: u8) {
-            self.body.push(v);
-        }
-        pub fn u32(&mut self, v: u32) {
-            self.put(v.to_le_bytes().to_vec());
-        }
-        pub fn i32(&mut self, v: i32) {
-            self.put(v.to_le_bytes().to_vec());
-        }
-        pub fn f64(&mut self, v: f64) {
-            self.put(v.to_le_bytes().to_vec());
-        }
-        pub fn string(&mut self, s: &str) {
-            self.u32(s.len() as u32 + 1);
-            self.body.extend(s.as_bytes());
+impl Writer {
+    pub fn new(big: bool) -> Self {
+        Writer { body: Vec::new(), big }
+    }
+    fn put(&mut self, mut b: Vec<u8>) {
+        let n = b.len();
+        while !self.body.len().is_multiple_of(n) {
             self.body.push(0);
         }
-        pub fn bytes(&mut self, b: &[u8]) {
-            self.u32(b.len() as u32);
-            self.body.extend(b);
+        if self.big {
+            b.reverse();
         }
-        pub fn finish(self) -> Vec<u8> {
-            let mut out = vec![0, if self.big { 0 } else { 1 }, 0, 0];
-            out.extend(self.body);
-            out
-        }
+        self.body.extend(b);
     }
+    pub fn u8(&mut self, v: u8) {
+        self.body.push(v);
+    }
+    pub fn u32(&mut self, v: u32) {
+        self.put(v.to_le_bytes().to_vec());
+    }
+    pub fn i32(&mut self, v: i32) {
+        self.put(v.to_le_bytes().to_vec());
+    }
+    pub fn u64(&mut self, v: u64) {
+        self.put(v.to_le_bytes().to_vec());
+    }
+    pub fn f64(&mut self, v: f64) {
+        self.put(v.to_le_bytes().to_vec());
+    }
+    pub fn string(&mut self, s: &str) {
+        self.u32(s.len() as u32 + 1);
+        self.body.extend(s.as_bytes());
+        self.body.push(0);
+    }
+    pub fn bytes(&mut self, b: &[u8]) {
+        self.u32(b.len() as u32);
+        self.body.extend(b);
+    }
+    /// The message: the encapsulation header, then the body.
+    pub fn finish(self) -> Vec<u8> {
+        let mut out = vec![0, if self.big { 0 } else { 1 }, 0, 0];
+        out.extend(self.body);
+        out
+    }
+}
 
+#[cfg(test)]
+mod tests {
     use super::*;
 
     #[test]

@@ -8,4 +8,5 @@ pub mod cloud;
 pub mod image;
 pub mod keyframe;
 pub mod msgs;
+pub mod placedb_msgs;
 pub mod poses;

@@ -46,6 +46,30 @@ impl Iso {
         Iso::new(self.apply(other.t), qmul(self.q, other.q))
     }
 
+    /// From a row-major 4 × 4 rigid transform (placedb's `transform` fields).
+    pub fn from_matrix(m: &[f64]) -> Option<Iso> {
+        if m.len() != 16 {
+            return None;
+        }
+        let r = |i: usize, j: usize| m[4 * i + j];
+        let trace = r(0, 0) + r(1, 1) + r(2, 2);
+        // Shepperd's method: divide by the largest of the four candidates.
+        let q = if trace > 0.0 {
+            let s = 2.0 * (1.0 + trace).sqrt();
+            [0.25 * s, (r(2, 1) - r(1, 2)) / s, (r(0, 2) - r(2, 0)) / s, (r(1, 0) - r(0, 1)) / s]
+        } else if r(0, 0) > r(1, 1) && r(0, 0) > r(2, 2) {
+            let s = 2.0 * (1.0 + r(0, 0) - r(1, 1) - r(2, 2)).sqrt();
+            [(r(2, 1) - r(1, 2)) / s, 0.25 * s, (r(0, 1) + r(1, 0)) / s, (r(0, 2) + r(2, 0)) / s]
+        } else if r(1, 1) > r(2, 2) {
+            let s = 2.0 * (1.0 + r(1, 1) - r(0, 0) - r(2, 2)).sqrt();
+            [(r(0, 2) - r(2, 0)) / s, (r(0, 1) + r(1, 0)) / s, 0.25 * s, (r(1, 2) + r(2, 1)) / s]
+        } else {
+            let s = 2.0 * (1.0 + r(2, 2) - r(0, 0) - r(1, 1)).sqrt();
+            [(r(1, 0) - r(0, 1)) / s, (r(0, 2) + r(2, 0)) / s, (r(1, 2) + r(2, 1)) / s, 0.25 * s]
+        };
+        Some(Iso::new([r(0, 3), r(1, 3), r(2, 3)], q))
+    }
+
     pub fn inverse(&self) -> Iso {
         let q = [self.q[0], -self.q[1], -self.q[2], -self.q[3]];
         let inv = Iso { t: [0.0; 3], q };
@@ -103,6 +127,24 @@ impl Track {
             }
         }
         track
+    }
+
+    /// Adds a pose as it arrives (live odometry): appended when newest, else put in order.
+    pub fn push(&mut self, stamp: i64, pose: Iso) {
+        match self.stamps.binary_search(&stamp) {
+            Ok(i) => self.poses[i] = pose,
+            Err(i) => {
+                self.stamps.insert(i, stamp);
+                self.poses.insert(i, pose);
+            }
+        }
+    }
+
+    /// Forgets the poses before `stamp` but the last of them (which brackets it).
+    pub fn trim_before(&mut self, stamp: i64) {
+        let i = self.stamps.partition_point(|&s| s < stamp).saturating_sub(1);
+        self.stamps.drain(..i);
+        self.poses.drain(..i);
     }
 
     pub fn len(&self) -> usize {
@@ -175,6 +217,11 @@ impl TfTree {
             links.entry(child.to_string()).or_insert((parent.to_string(), Link::Moving(Track::new(samples))));
         }
         TfTree { links }
+    }
+
+    /// A `/tf_static` transform arriving live; the first one for a frame stays.
+    pub fn insert_fixed(&mut self, s: &crate::msgs::Stamped) {
+        self.links.entry(s.child.clone()).or_insert((s.parent.clone(), Link::Fixed(s.pose)));
     }
 
     pub fn has(&self, frame: &str) -> bool {
@@ -271,6 +318,20 @@ mod tests {
 
     proptest! {
         #[test]
+        fn a_matrix_gives_back_its_rotation(a in arb_iso(), p in prop::array::uniform3(-10.0..10.0f64)) {
+            let cols = [a.rotate([1.0, 0.0, 0.0]), a.rotate([0.0, 1.0, 0.0]), a.rotate([0.0, 0.0, 1.0])];
+            let mut m = [0.0; 16];
+            for i in 0..3 {
+                for j in 0..3 {
+                    m[4 * i + j] = cols[j][i];
+                }
+                m[4 * i + 3] = a.t[i];
+            }
+            m[15] = 1.0;
+            prop_assert!(close(Iso::from_matrix(&m).unwrap().apply(p), a.apply(p), 1e-9));
+        }
+
+        #[test]
         fn inverse_undoes_and_then_composes(a in arb_iso(), b in arb_iso(), p in prop::array::uniform3(-10.0..10.0f64)) {
             prop_assert!(close(a.inverse().apply(a.apply(p)), p, 1e-9));
             prop_assert!(close(a.then(&b).apply(p), a.apply(b.apply(p)), 1e-9));
@@ -289,6 +350,18 @@ mod tests {
             let (_, angle) = got.travel_to(&want);
             prop_assert!(angle < 1e-6, "{} rad off", angle);
         }
+    }
+
+    #[test]
+    fn a_live_track_takes_poses_in_any_order_and_forgets_old_ones() {
+        let mut t = Track::default();
+        for s in [30, 10, 20, 40] {
+            t.push(s, Iso::new([s as f64, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]));
+        }
+        assert_eq!(t.at(25).unwrap().t[0], 25.0);
+        t.trim_before(25);
+        assert_eq!(t.span(), Some((20, 40)), "the pose before 25 stays: it brackets 25");
+        assert!(t.at(15).is_none());
     }
 
     #[test]
