@@ -4,6 +4,7 @@
 //!   and the wiring that starts them (`lib.rs`, `main.rs`, `net.rs`, `tls.rs`), and none in the
 //!   re-ranking crate.
 //! - Every Rust source file opens with a `//!` doc saying what it is for.
+//! - `placedb-ros` (`ros/src`) does no I/O: no files, sockets, DDS or gRPC.
 //! - Every file a doc names exists: paths in the Markdown files and in Rust comments.
 //!   The project's steering documents live beside the repository, in `../shared/`, and
 //!   are named with that prefix.
@@ -133,6 +134,30 @@ fn every_file_a_doc_names_exists() {
     assert!(
         bad.is_empty(),
         "fix these references (steering documents: prefix them with ../shared/):\n{}",
+        bad.join("\n")
+    );
+}
+
+/// `placedb-ros` is pure functions on bytes and slices: no files, sockets, DDS or gRPC.
+/// The bag containers live in the CLI, DDS in `placedb-ros2`.
+#[test]
+fn the_ros_message_crate_does_no_io() {
+    let forbidden = ["std::fs", "std::net", "tokio", "tonic", "rustdds", "std::process", "File::"];
+    let mut bad = Vec::new();
+    for f in all(".rs").into_iter().filter(|f| rel(f).starts_with("ros/src/")) {
+        let text = std::fs::read_to_string(&f).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            if line.trim_start().starts_with("//") {
+                continue;
+            }
+            if let Some(word) = forbidden.iter().find(|w| line.contains(*w)) {
+                bad.push(format!("{}:{}: `{word}` in placedb-ros", rel(&f), i + 1));
+            }
+        }
+    }
+    assert!(
+        bad.is_empty(),
+        "keep I/O out of ros/src (the CLI reads bags, placedb-ros2 speaks DDS):\n{}",
         bad.join("\n")
     );
 }

@@ -1,6 +1,11 @@
 #!/usr/bin/env python3
 """A ROS 2 (rclpy) node sketch: loop-closure candidates from placedb for a SLAM frontend.
 
+For a robot whose clouds or images and odometry are on ROS 2 topics, the ready-made bridge
+is ``placedb-ros2`` (docs/ros2.md): it keyframes them, runs the encoders in the server and
+publishes verified closures with both endpoints and covariance, and the map -> odom TF.
+This sketch is for a frontend that computes its own global descriptors.
+
 Copy it into your package and adapt the topics. It needs no ROS install to be read or
 imported: the placedb part (:class:`LoopClosureDetector`) is plain Python, and rclpy and
 the message packages are imported only in :func:`main`.
