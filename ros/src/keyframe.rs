@@ -38,6 +38,80 @@ impl Sensor {
     }
 }
 
+/// What both front ends (`bag import`, `placedb-ros2`) take for keyframes and their
+/// queries.
+#[derive(Debug, Clone)]
+#[cfg_attr(feature = "clap", derive(clap::Args))]
+pub struct KeyframeFlags {
+    /// A new keyframe once the sensor moved this far (metres) since the last one...
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 1.0))]
+    pub keyframe_m: f64,
+    /// ... or turned this much (degrees). 0 for either keeps every message.
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 15.0))]
+    pub keyframe_deg: f64,
+    /// Take the sensor at the robot's pose where no /tf_static joins their frames (no
+    /// extrinsic applied).
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub no_extrinsic: bool,
+    /// Hits per keyframe.
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 5))]
+    pub k: u32,
+    /// Re-ranking of each keyframe's hits: ransac, superfeatures or none (default: ransac
+    /// where the map keeps local features, so verified hits become closures).
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub rerank: Option<String>,
+    /// Same-place threshold of the re-ranking (default: the map's).
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub threshold: Option<f32>,
+}
+
+/// The query every keyframe of a session carries, once the map is seen to have the
+/// encoders `sensor` needs; the error names what to change.
+pub fn session_query(
+    map: &str,
+    schema: &pb::MapSchema,
+    sensor: Sensor,
+    topic: &str,
+    f: &KeyframeFlags,
+) -> Result<pb::QueryRequest, String> {
+    match sensor {
+        Sensor::Cloud if schema.lidar_encoders.is_empty() => {
+            return Err(format!("map {map:?} has no LiDAR encoder to turn {topic}'s clouds into descriptors (map create --scan-context NAME)"));
+        }
+        Sensor::Image | Sensor::Compressed if schema.encoders.is_empty() => {
+            return Err(format!(
+                "map {map:?} has no image encoder to turn {topic}'s images into descriptors (see docs/encoders.md)"
+            ));
+        }
+        _ => {}
+    }
+    let rerank = match f.rerank.as_deref() {
+        Some("ransac") => pb::Rerank::Ransac,
+        Some("superfeatures") => pb::Rerank::Superfeatures,
+        Some("none") => pb::Rerank::None,
+        Some(other) => return Err(format!("--rerank {other}: give ransac, superfeatures or none")),
+        None => {
+            let local = |l: &Option<pb::LocalSchema>| l.as_ref().is_some_and(|l| l.descriptor_dim > 0);
+            let featured = match sensor {
+                Sensor::Cloud => local(&schema.lidar) || schema.lidar_encoders.iter().any(|e| e.local_features),
+                _ => local(&schema.vision),
+            };
+            if featured {
+                pb::Rerank::Ransac
+            } else {
+                pb::Rerank::None
+            }
+        }
+    };
+    Ok(pb::QueryRequest {
+        map: map.to_string(),
+        k: f.k,
+        rerank: rerank as i32,
+        threshold: f.threshold,
+        ..Default::default()
+    })
+}
+
 /// A robot's pose over time: `child` (its body) in `parent` (its odometry frame), and
 /// the TF tree for the extrinsic from the body to each sensor's frame.
 #[derive(Default, Debug, Clone)]

@@ -136,7 +136,7 @@ impl Bridge {
                 break;
             }
             let (_, data) = self.waiting.pop_front().expect("a front");
-            let pose = match self.poses.sensor_at(header.stamp_ns, &header.frame_id, self.args.no_extrinsic) {
+            let pose = match self.poses.sensor_at(header.stamp_ns, &header.frame_id, self.args.keyframes.no_extrinsic) {
                 Ok(Some(p)) => p,
                 Ok(None) => {
                     self.counts.outside_poses += 1;
@@ -300,26 +300,10 @@ pub async fn run(args: Args) -> Result<()> {
         (None, Some(t)) => (if args.compressed { Sensor::Compressed } else { Sensor::Image }, t.clone()),
         (None, None) => bail!("give --cloud-topic or --image-topic"),
     };
-    if sensor == Sensor::Cloud && schema.lidar_encoders.is_empty() {
-        bail!("map {:?} has no LiDAR encoder to turn {sensor_topic}'s clouds into descriptors", args.map);
-    }
-    if sensor != Sensor::Cloud && schema.encoders.is_empty() {
-        bail!("map {:?} has no image encoder to turn {sensor_topic}'s images into descriptors", args.map);
-    }
     let sigmas =
         schema.closures.as_ref().map_or((0.0, 0.0), |c| (c.closure_rotation_sigma_rad, c.closure_translation_sigma_m));
-    let featured = match sensor {
-        Sensor::Cloud => schema.lidar_encoders.iter().any(|e| e.local_features),
-        _ => schema.vision.as_ref().is_some_and(|v| v.descriptor_dim > 0),
-    };
-    let rerank = if featured { pb::Rerank::Ransac } else { pb::Rerank::None };
-    let query = pb::QueryRequest {
-        map: args.map.clone(),
-        k: args.k,
-        rerank: rerank as i32,
-        threshold: args.threshold,
-        ..Default::default()
-    };
+    let query = keyframe::session_query(&args.map, &schema, sensor, &sensor_topic, &args.keyframes)
+        .map_err(anyhow::Error::msg)?;
 
     let node = Node::new(args.domain_id)?;
     let (tx, mut rx) = mpsc::channel::<Incoming>(64);
@@ -336,7 +320,7 @@ pub async fn run(args: Args) -> Result<()> {
     let mut tick = tokio::time::interval(Duration::from_secs_f64(args.tf_period_s.max(0.05)));
     let odom_frame = args.odom_frame.clone();
     let mut b = Bridge {
-        selector: Selector::new(args.keyframe_m, args.keyframe_deg),
+        selector: Selector::new(args.keyframes.keyframe_m, args.keyframes.keyframe_deg),
         args,
         client,
         sensor,

@@ -59,21 +59,8 @@ pub struct Args {
     /// Child frame of the alignment's TF (default: the odometry's header frame).
     #[arg(long)]
     pub odom_frame: Option<String>,
-    /// A keyframe once the sensor moved this far (metres) since the last one...
-    #[arg(long, default_value_t = 1.0)]
-    pub keyframe_m: f64,
-    /// ... or turned this much (degrees).
-    #[arg(long, default_value_t = 15.0)]
-    pub keyframe_deg: f64,
-    /// Take the sensor at the robot's pose when no /tf_static joins their frames.
-    #[arg(long)]
-    pub no_extrinsic: bool,
-    /// Hits per keyframe.
-    #[arg(long, default_value_t = 5)]
-    pub k: u32,
-    /// Same-place threshold of the re-ranking (default: the map's).
-    #[arg(long)]
-    pub threshold: Option<f32>,
+    #[command(flatten)]
+    pub keyframes: placedb_ros::keyframe::KeyframeFlags,
     /// Keyframes in flight on the Localize stream at most; a sensor message that would
     /// make one more is skipped (the robot goes on; the next keyframe comes later).
     #[arg(long, default_value_t = 4)]

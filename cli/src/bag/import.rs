@@ -199,14 +199,15 @@ struct Pass2 {
 fn produce(p: &Pass2, out: &mpsc::Sender<Result<Keyframe>>, bar: &ProgressBar) -> Result<u64> {
     let Pass2 { bag, args: a, poses, topic, sensor, query } = p;
     let sensor = *sensor;
-    let mut selector = Selector::new(a.keyframe_m, a.keyframe_deg);
+    let mut selector = Selector::new(a.keyframes.keyframe_m, a.keyframes.keyframe_deg);
     let mut outside = 0;
     bag.visit(&[topic.as_str()], |m| {
         bar.inc(1);
         let at = origin(&m);
         let fail = |e: String| anyhow::anyhow!("{at}: {e}");
         let header = msgs::header_of(m.data).map_err(|e| fail(e.0))?;
-        let Some(pose) = poses.sensor_at(header.stamp_ns, &header.frame_id, a.no_extrinsic).map_err(fail)? else {
+        let Some(pose) = poses.sensor_at(header.stamp_ns, &header.frame_id, a.keyframes.no_extrinsic).map_err(fail)?
+        else {
             outside += 1;
             return Ok(true);
         };
@@ -229,27 +230,6 @@ fn produce(p: &Pass2, out: &mpsc::Sender<Result<Keyframe>>, bar: &ProgressBar) -
     Ok(outside)
 }
 
-fn rerank(a: &ImportArgs, schema: &pb::MapSchema, sensor: Sensor) -> Result<pb::Rerank> {
-    Ok(match a.rerank.as_deref() {
-        Some("ransac") => pb::Rerank::Ransac,
-        Some("superfeatures") => pb::Rerank::Superfeatures,
-        Some("none") => pb::Rerank::None,
-        Some(other) => bail!("--rerank {other}: give ransac, superfeatures or none"),
-        None => {
-            let local = |l: &Option<pb::LocalSchema>| l.as_ref().is_some_and(|l| l.descriptor_dim > 0);
-            let featured = match sensor {
-                Sensor::Cloud => local(&schema.lidar) || schema.lidar_encoders.iter().any(|e| e.local_features),
-                _ => local(&schema.vision),
-            };
-            if featured {
-                pb::Rerank::Ransac
-            } else {
-                pb::Rerank::None
-            }
-        }
-    })
-}
-
 pub async fn run(client: &Client, a: ImportArgs) -> Result<()> {
     let started = Instant::now();
     let bag = Bag::open(&a.bag)?;
@@ -263,25 +243,7 @@ pub async fn run(client: &Client, a: ImportArgs) -> Result<()> {
         _ => anyhow::Error::from(e),
     })?;
     let schema = info.schema.unwrap_or_default();
-    match sensor {
-        Sensor::Cloud if schema.lidar_encoders.is_empty() => {
-            bail!("map {:?} has no LiDAR encoder to turn {topic}'s clouds into descriptors (map create --scan-context NAME)", a.map)
-        }
-        Sensor::Image | Sensor::Compressed if schema.encoders.is_empty() => {
-            bail!(
-                "map {:?} has no image encoder to turn {topic}'s images into descriptors (see docs/encoders.md)",
-                a.map
-            )
-        }
-        _ => {}
-    }
-    let query = pb::QueryRequest {
-        map: a.map.clone(),
-        k: a.k,
-        rerank: rerank(&a, &schema, sensor)? as i32,
-        threshold: a.threshold,
-        ..Default::default()
-    };
+    let query = keyframe::session_query(&a.map, &schema, sensor, &topic, &a.keyframes).map_err(anyhow::Error::msg)?;
     let poses = read_poses(&bag, &a)?;
     let total = bag.topic(&topic).map_or(0, |t| t.count);
     let bar = ProgressBar::new(total);

@@ -19,6 +19,7 @@ pub enum BagCmd {
     ///
     /// Example: placedb-cli bag info ~/bags/rover_a
     Info {
+        /// A rosbag2 folder or a bare .mcap file.
         bag: PathBuf,
         /// Print JSON instead of a table.
         #[arg(long)]
@@ -37,6 +38,7 @@ pub enum BagCmd {
 
 #[derive(Args)]
 pub struct ImportArgs {
+    /// A rosbag2 folder (metadata.yaml with sqlite3 .db3 or MCAP files) or a bare .mcap file.
     pub bag: PathBuf,
     /// The map (it must exist, with LiDAR encoders for clouds or image encoders for images).
     #[arg(long)]
@@ -61,26 +63,8 @@ pub struct ImportArgs {
     /// transform is the robot's pose, e.g. odom:base_link.
     #[arg(long, value_name = "PARENT:CHILD")]
     pub tf_frames: Option<String>,
-    /// A new keyframe once the sensor moved this far (metres) since the last one...
-    #[arg(long, default_value_t = 1.0)]
-    pub keyframe_m: f64,
-    /// ... or turned this much (degrees). 0 for either keeps every message.
-    #[arg(long, default_value_t = 15.0)]
-    pub keyframe_deg: f64,
-    /// Take the sensor's frame as the pose's child frame even where /tf_static does not
-    /// join them (no extrinsic applied).
-    #[arg(long)]
-    pub no_extrinsic: bool,
-    /// Hits per keyframe.
-    #[arg(long, default_value_t = 5)]
-    pub k: u32,
-    /// Re-ranking of each keyframe's hits: ransac, superfeatures or none (default: ransac
-    /// where the map keeps local features, so verified hits become closures).
-    #[arg(long)]
-    pub rerank: Option<String>,
-    /// Same-place threshold of the re-ranking (default: the map's).
-    #[arg(long)]
-    pub threshold: Option<f32>,
+    #[command(flatten)]
+    pub keyframes: placedb_ros::keyframe::KeyframeFlags,
     /// Keyframes in flight on the stream at once.
     #[arg(long, default_value_t = 8)]
     pub window: usize,
