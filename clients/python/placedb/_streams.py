@@ -106,7 +106,8 @@ def localize_result_out(resp: pb.LocalizeResponse) -> LocalizeResult:
     timing = t.timing_out(resp.timing) if resp.HasField("timing") else None
     hits = t.hits_out(resp.hits, resp.timing, resp.plan)
     closures = [closure_out(c) for c in resp.closures]
-    return LocalizeResult(hits=hits, place_id=resp.place_id, timing=timing, closures=closures, for_place=resp.for_place)
+    return LocalizeResult(hits=hits, place_id=resp.place_id, timing=timing, closures=closures, for_place=resp.for_place,
+                          replayed=resp.replayed)  # fmt: skip
 
 
 class LocalizeSession:
@@ -130,13 +131,17 @@ class LocalizeSession:
         *,
         vision: Optional[FeaturesLike] = None,
         lidar: Optional[FeaturesLike] = None,
+        idempotency_key: str = "",
     ) -> LocalizeResult:
         """Queries with ``keyframe`` (its global descriptor of the session's channel,
         its local features unless ``vision``/``lidar`` replace them, its stamp), then
         stores it if ``add``. A keyframe with an ``image`` or a ``cloud`` (a LiDAR scan,
         anything :func:`placedb.read_cloud` accepts) is encoded by the server once, for
         both the query and the add: the channel it fills is the query's, and a LiDAR
-        encoder's local features its ``lidar``. Blocks until the answer arrives."""
+        encoder's local features its ``lidar``. With ``add`` and an ``idempotency_key``
+        (1..128 bytes) a keyframe the map already holds under that key is neither queried
+        nor added again: the result has its first ``place_id`` and ``replayed`` True.
+        Blocks until the answer arrives."""
         if self._error is not None:
             raise self._error
         if self._closed:
@@ -147,7 +152,8 @@ class LocalizeSession:
             f = t.features_in(value, f"query.{mod}")
             if f is not None:
                 getattr(query, mod).CopyFrom(f)
-        req = pb.LocalizeRequest(keyframe=t.place_in(keyframe, "keyframe"), query=query, add=add)
+        req = pb.LocalizeRequest(keyframe=t.place_in(keyframe, "keyframe"), query=query, add=add,
+                                 idempotency_key=idempotency_key)  # fmt: skip
         self._requests.put(req)
         while True:
             try:

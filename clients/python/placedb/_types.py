@@ -349,10 +349,12 @@ class LocalizeResult:
     one is usually ``"pending"``). ``for_place`` is the keyframe (place id) the answer is
     about: under a budget (:class:`placedb.BudgetSession`) a keyframe's direct answer has
     ``place_id == for_place`` and unverified global hits, and its verified hits come later
-    in a result of their own with ``place_id`` 0 and ``for_place`` set."""
+    in a result of their own with ``place_id`` 0 and ``for_place`` set. ``replayed``: the
+    keyframe's ``idempotency_key`` was stored already, so nothing was queried or added."""
 
     hits: Hits
     place_id: int
     timing: Optional[Timing] = None
     closures: List[Closure] = field(default_factory=list)
     for_place: int = 0
+    replayed: bool = False

@@ -394,6 +394,24 @@ def test_an_import_stopped_by_ctrl_c_resumes_without_duplicates(server: Server, 
     assert client.get_map(map_name).place_count == n
 
 
+def test_a_keyed_keyframe_is_stored_once_and_answered_as_replayed(client: placedb.Client, map_name: str) -> None:
+    """What the importer relies on, through the Python client: the same keyframe and key
+    again, in another session, is not queried or added; without a key it is added again."""
+    scan_map(client, map_name)
+    kf = placedb.Place(robot="r", session="s", stamp_ns=T0, pose=(0.0, 0.0, 0.0),
+                       cloud=ring(np.random.default_rng(4)).astype(np.float32))  # fmt: skip
+    with client.localize(map_name, k=3) as s1:
+        first = s1.send(kf, add=True, idempotency_key="ros1-test-key")
+    assert first.place_id > 0 and not first.replayed
+    with client.localize(map_name, k=3) as s2:
+        again = s2.send(kf, add=True, idempotency_key="ros1-test-key")
+        assert (again.place_id, again.replayed, len(again.hits)) == (first.place_id, True, 0), again
+        assert client.get_map(map_name).place_count == 1
+        plain = s2.send(kf, add=True)
+    assert plain.place_id != first.place_id and not plain.replayed
+    assert client.get_map(map_name).place_count == 2
+
+
 # ---- bad bags ----
 
 
