@@ -166,12 +166,13 @@ class BagWriter:
     def write(self, path: Path, storage: str = "mcap") -> Path:
         plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
         with Writer(path, version=8, storage_plugin=plugin) as w:
-            conns: Dict[str, object] = {}
+            # A connection per (topic, type), as a recorder makes them.
+            conns: Dict[Tuple[str, str], object] = {}
             for topic, typ, _, _ in self.messages:
-                if topic not in conns:
-                    conns[topic] = w.add_connection(topic, typ, typestore=TS)
+                if (topic, typ) not in conns:
+                    conns[(topic, typ)] = w.add_connection(topic, typ, typestore=TS)
             for topic, typ, ns, msg in sorted(self.messages, key=lambda m: m[2]):
-                w.write(conns[topic], ns, TS.serialize_cdr(msg, typ))
+                w.write(conns[(topic, typ)], ns, TS.serialize_cdr(msg, typ))
         return path
 
 

@@ -143,9 +143,25 @@ impl Bag {
     fn read_topics(&mut self) -> Result<()> {
         let mut topics: Vec<Topic> = Vec::new();
         let mut span: Option<(i64, i64)> = None;
+        // One name, one type: messages are told apart by topic alone.
         let add = |topics: &mut Vec<Topic>, t: Topic| match topics.iter_mut().find(|x| x.name == t.name) {
-            Some(x) => x.count += t.count,
-            None => topics.push(t),
+            Some(x) if x.msg_type != t.msg_type && !t.msg_type.is_empty() && !x.msg_type.is_empty() => {
+                bail!(
+                    "{}: topic {} is recorded with two message types, {} and {}; placedb cannot tell its messages apart",
+                    self.path.display(),
+                    t.name,
+                    x.msg_type,
+                    t.msg_type
+                )
+            }
+            Some(x) => {
+                x.count += t.count;
+                Ok(())
+            }
+            None => {
+                topics.push(t);
+                Ok(())
+            }
         };
         let mut widen = |lo: i64, hi: i64| span = Some(span.map_or((lo, hi), |(a, b)| (a.min(lo), b.max(hi))));
         for file in &self.files {
@@ -173,7 +189,7 @@ impl Bag {
                             serialization: r.get(2).map_err(fail)?,
                             count: count as u64,
                         };
-                        add(&mut topics, t);
+                        add(&mut topics, t)?;
                     }
                 }
                 Storage::Mcap => {
@@ -189,7 +205,7 @@ impl Bag {
                             channels.sort_by_key(|c| c.id);
                             for c in channels {
                                 let count = stats.channel_message_counts.get(&c.id).copied().unwrap_or(0);
-                                add(&mut topics, topic_of(c, count));
+                                add(&mut topics, topic_of(c, count))?;
                             }
                         }
                         None => {
@@ -201,7 +217,7 @@ impl Bag {
                                 match m {
                                     Ok(m) => {
                                         widen(m.log_time as i64, m.log_time as i64);
-                                        add(&mut seen, topic_of(&m.channel, 1));
+                                        add(&mut seen, topic_of(&m.channel, 1))?;
                                     }
                                     Err(e) => {
                                         self.damage.get_or_insert(format!("{:#}", mcap_error(file, i, e)));
@@ -210,7 +226,7 @@ impl Bag {
                                 }
                             }
                             for t in seen {
-                                add(&mut topics, t);
+                                add(&mut topics, t)?;
                             }
                         }
                     }

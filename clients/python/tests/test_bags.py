@@ -447,6 +447,13 @@ def test_bad_bags_and_flags_are_refused_naming_what_is_wrong(server: Server, cli
     db.write_bytes(bytes(raw))
     err = refused(db3)
     assert ".db3" in err and ("corrupt" in err or "not a" in err), err
+    # One topic recorded with two types (writers allow it; ROS does not).
+    mixed = rs.BagWriter()
+    mixed.add("/odom", rs.odometry(T0, (0, 0, 0), 0.0), T0)
+    mixed.add("/camera", rs.raw_image(T0, np.zeros((2, 2), np.uint8), "mono8"), T0)
+    mixed.add("/camera", rs.compressed_image(T0 + 1, rs.png_bytes(np.zeros((2, 2), np.uint8)), "png"), T0 + 1)
+    err = refused(mixed.write(tmp_path / "mixed", "mcap"))
+    assert "/camera" in err and "two message types" in err and "CompressedImage" in err, err
     err = refused(tmp_path / "nowhere")
     assert "no such bag" in err, err
     assert cli(server, "map", "create", "plain_" + map_name, "--channel", "g:4:l2").returncode == 0
