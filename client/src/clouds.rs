@@ -290,5 +290,4 @@ fn las(b: &[u8]) -> Result<pb::PointCloud, String> {
 }
 
 #[cfg(test)]
-#[path = "clouds_tests.rs"]
 mod tests;
