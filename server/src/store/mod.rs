@@ -7,12 +7,13 @@
 //! Every write is one atomic batch (`stage`) made durable by `sync`; the engine
 //! acknowledges a client only after both have come back.
 
-pub(crate) mod closure_records;
+/// Public (with `records`) for the fuzz targets, which decode the on-disk records directly.
+pub mod closure_records;
 #[cfg(test)]
 pub mod faulty;
 mod mem_store;
 mod postgres;
-pub(crate) mod records;
+pub mod records;
 mod redb_store;
 mod sled_store;
 #[cfg(test)]
