@@ -5,7 +5,7 @@
 //! (a cloud's points, an image as PNG or JPEG) and an idempotency key that names the
 //! message, so that a keyframe sent twice is stored once.
 
-use crate::msgs::{self, Header};
+use crate::msgs;
 use crate::poses::{Iso, TfTree, Track};
 use crate::{cloud, image};
 use placedb_proto::v1 as pb;
@@ -177,8 +177,8 @@ pub enum Payload {
     Image(Vec<u8>),
 }
 
-/// A sensor message's header and payload.
-pub fn payload(sensor: Sensor, data: &[u8]) -> Result<(Header, Payload), String> {
+/// A sensor message's payload (its header is read once, by the caller, to pose it).
+pub fn payload(sensor: Sensor, data: &[u8]) -> Result<Payload, String> {
     let cdr = |e: crate::cdr::CdrError| e.0;
     match sensor {
         Sensor::Cloud => {
@@ -187,16 +187,10 @@ pub fn payload(sensor: Sensor, data: &[u8]) -> Result<(Header, Payload), String>
             if points.is_empty() {
                 return Err("the cloud has no finite point".into());
             }
-            Ok((pc.header, Payload::Cloud { points, intensity }))
+            Ok(Payload::Cloud { points, intensity })
         }
-        Sensor::Image => {
-            let m = msgs::image(data).map_err(cdr)?;
-            Ok((m.header.clone(), Payload::Image(image::raw(&m)?)))
-        }
-        Sensor::Compressed => {
-            let m = msgs::compressed_image(data).map_err(cdr)?;
-            Ok((m.header.clone(), Payload::Image(image::compressed(&m)?)))
-        }
+        Sensor::Image => Ok(Payload::Image(image::raw(&msgs::image(data).map_err(cdr)?)?)),
+        Sensor::Compressed => Ok(Payload::Image(image::compressed(&msgs::compressed_image(data).map_err(cdr)?)?)),
     }
 }
 

@@ -159,7 +159,7 @@ impl Bridge {
                 continue;
             }
             let payload = match keyframe::payload(self.sensor, &data) {
-                Ok((_, p)) => p,
+                Ok(p) => p,
                 Err(e) => {
                     eprintln!("placedb-ros2: {}: a message at {} ns: {e}", self.sensor_topic, header.stamp_ns);
                     self.counts.undecodable += 1;
@@ -188,7 +188,11 @@ impl Bridge {
         }
         let e = match self.client.get_place(&self.args.map, place).await {
             Ok(p) => Endpoint { robot: p.robot_id, session: p.session_id, place, stamp_ns: p.stamp_ns },
-            Err(_) => Endpoint { place, ..Default::default() },
+            Err(e) => {
+                // Published with the place id alone (a deleted place); asked again next time.
+                eprintln!("placedb-ros2: place {place} of a closure: {e}");
+                return Endpoint { place, ..Default::default() };
+            }
         };
         self.others.insert(place, e.clone());
         e
@@ -200,7 +204,14 @@ impl Bridge {
             return false;
         }
         let (from, to) = (self.endpoint(c.from_place).await, self.endpoint(c.to_place).await);
-        let Some(measurement) = Iso::from_matrix(&c.transform) else { return false };
+        let Some(measurement) = Iso::from_matrix(&c.transform) else {
+            eprintln!(
+                "placedb-ros2: closure {} has {} transform values, not 16: not published",
+                c.id,
+                c.transform.len()
+            );
+            return false;
+        };
         let msg = LoopClosure {
             stamp_ns: now_ns(),
             map: self.args.map.clone(),

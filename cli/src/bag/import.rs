@@ -214,7 +214,7 @@ fn produce(p: &Pass2, out: &mpsc::Sender<Result<Keyframe>>, bar: &ProgressBar) -
         if !selector.wants(&pose) {
             return Ok(true);
         }
-        let (_, payload) = keyframe::payload(sensor, m.data).map_err(fail)?;
+        let payload = keyframe::payload(sensor, m.data).map_err(fail)?;
         selector.took(pose);
         let place = keyframe::place(&a.robot, &a.session, header.stamp_ns, &pose, &poses.parent, payload);
         let req = pb::LocalizeRequest {
