@@ -102,6 +102,9 @@ pub fn schema(rich: bool) -> MapSchema {
             vision: LocalSchema::default(),
             lidar: LocalSchema::default(),
             defaults: Default::default(),
+            lidar_encoders: Vec::new(),
+            closures: None,
+            budget: None,
         };
     }
     MapSchema {
@@ -114,6 +117,9 @@ pub fn schema(rich: bool) -> MapSchema {
         vision: LocalSchema { descriptor_dim: 8, keypoint_dim: 2, superfeature_dim: 4, superfeature_count: 3 },
         lidar: LocalSchema { descriptor_dim: 4, keypoint_dim: 3, superfeature_dim: 0, superfeature_count: 0 },
         defaults: Default::default(),
+        lidar_encoders: Vec::new(),
+        closures: None,
+        budget: None,
     }
 }
 
@@ -197,6 +203,8 @@ pub fn shared(engine: Arc<Engine>) -> (Shared, tokio::sync::watch::Sender<bool>)
         admin_hash: None,
         shutdown: stop_rx,
         watch_streams: Arc::new(tokio::sync::Semaphore::new(4)),
+        localize_streams: Arc::new(tokio::sync::Semaphore::new(4)),
+        export_streams: Arc::new(tokio::sync::Semaphore::new(api::MAX_EXPORTS)),
         max_watch_streams: 4,
         gate: api::admission::Gate::new(64, std::time::Duration::from_millis(100)),
     };

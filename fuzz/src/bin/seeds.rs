@@ -44,7 +44,7 @@ fn records(dir: &Path) {
                 b.extend(l.encode_to_vec());
                 parts.push((3, b));
             }
-            let e = Event { seq: id, kind: EventKind::Added, place_id: id, robot_id: p.robot_id.clone(), time_ns: 7 };
+            let e = Event { seq: id, kind: EventKind::Added, place_id: id, robot_id: p.robot_id.clone(), time_ns: 7, closure: None };
             parts.push((4, keyed(id, EventRecord::new(&e).encode_to_vec())));
         }
         let robot = StoredRobot { robot_id: "r0".into(), secret_hash: [7; 32], created_ns: 3 };
