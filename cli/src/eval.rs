@@ -1,7 +1,7 @@
 //! `placedb-cli eval`: recall and precision–recall of a running server on a database
 //! and a query set with ground-truth positions (files as written by `synth`).
 
-use crate::recall::{one_percent_n, precision_recall, recall_at, PrPoint, Ranked};
+use crate::recall::{decision, one_percent_n, precision_recall, recall_at, PrPoint, Ranked};
 use crate::synth::read_stream;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -90,6 +90,8 @@ struct Outcome {
     top1pct: f64,
     mean_ms: f64,
     pr: Vec<PrPoint>,
+    /// (precision, recall) of `is_match` at the map's threshold.
+    same_place: (f64, f64),
 }
 
 pub async fn run(client: &Client, a: EvalArgs) -> Result<()> {
@@ -143,8 +145,8 @@ pub async fn run(client: &Client, a: EvalArgs) -> Result<()> {
         let mut ranked = Vec::with_capacity(usable.len());
         let mut total_ms = 0.0;
         for q in &usable {
-            // A query that carries an image is encoded by the server (the map's encoders).
-            let by_image = !q.image.is_empty();
+            // A query that carries an image or a cloud is encoded by the server (the map's encoders).
+            let by_image = !q.image.is_empty() || q.cloud.is_some();
             let req = pb::QueryRequest {
                 map: a.map.clone(),
                 channel: channel.clone(),
@@ -156,6 +158,8 @@ pub async fn run(client: &Client, a: EvalArgs) -> Result<()> {
                 vision: if by_image { None } else { q.vision.clone() },
                 lidar: q.lidar.clone(),
                 image: q.image.clone(),
+                cloud: q.cloud.clone(),
+                seed: Some(1),
                 k: 25,
                 candidates: 25,
                 rerank: cfg.rerank as i32,
@@ -173,6 +177,7 @@ pub async fn run(client: &Client, a: EvalArgs) -> Result<()> {
                     .map(|h| h.pose.as_ref().is_some_and(|p| dist([p.x, p.y, p.z], qp) <= a.radius))
                     .collect(),
                 top_score: resp.hits.first().map(|h| h.score),
+                top_match: resp.hits.first().is_some_and(|h| h.is_match),
             });
             b.inc(1);
         }
@@ -185,6 +190,7 @@ pub async fn run(client: &Client, a: EvalArgs) -> Result<()> {
             top1pct,
             mean_ms: total_ms / usable.len().max(1) as f64,
             pr: precision_recall(&ranked),
+            same_place: decision(&ranked),
         });
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
@@ -193,14 +199,16 @@ pub async fn run(client: &Client, a: EvalArgs) -> Result<()> {
 }
 
 fn write_reports(out: &Path, outcomes: &[Outcome], db: usize, queries: usize, skipped: usize, n1: usize) -> Result<()> {
-    let mut md = format!("Database {db} places, {queries} queries ({skipped} skipped: no positive), top-1 % = top {n1}.\n\n| method | R@1 | R@5 | top-1 % | mean latency (ms) |\n|---|---|---|---|---|\n");
+    let mut md = format!("Database {db} places, {queries} queries ({skipped} skipped: no positive), top-1 % = top {n1}.\n\n| method | R@1 | R@5 | top-1 % | same_place precision / recall | mean latency (ms) |\n|---|---|---|---|---|---|\n");
     for o in outcomes {
         md.push_str(&format!(
-            "| {} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
+            "| {} | {:.1} | {:.1} | {:.1} | {:.3} / {:.3} | {:.1} |\n",
             o.name,
             100.0 * o.recall[0],
             100.0 * o.recall[4],
             100.0 * o.top1pct,
+            o.same_place.0,
+            o.same_place.1,
             o.mean_ms
         ));
     }
@@ -211,6 +219,7 @@ fn write_reports(out: &Path, outcomes: &[Outcome], db: usize, queries: usize, sk
         "configs": outcomes.iter().map(|o| json!({
             "name": o.name, "recall_at": o.recall, "recall_at_1": o.recall[0], "recall_at_5": o.recall[4],
             "top1pct_recall": o.top1pct, "mean_latency_ms": o.mean_ms,
+            "same_place_precision": o.same_place.0, "same_place_recall": o.same_place.1,
         })).collect::<Vec<_>>(),
     });
     std::fs::write(out.join("eval.json"), serde_json::to_string_pretty(&js)?)?;

@@ -7,6 +7,16 @@
 pub struct Ranked {
     pub positive: Vec<bool>,
     pub top_score: Option<f32>,
+    /// The server's own same-place decision (`is_match`) on the top hit.
+    pub top_match: bool,
+}
+
+/// (precision, recall) of the server's same-place decision on the top hit: a claimed
+/// match is right when the top hit is a positive; recall is over all queries.
+pub fn decision(queries: &[Ranked]) -> (f64, f64) {
+    let claimed = queries.iter().filter(|q| q.top_match).count();
+    let right = queries.iter().filter(|q| q.top_match && q.positive.first().copied().unwrap_or(false)).count();
+    (if claimed > 0 { right as f64 / claimed as f64 } else { 1.0 }, right as f64 / queries.len().max(1) as f64)
 }
 
 /// Recall@1..=max_n: share of queries whose top N hold a positive. Every query given
@@ -62,7 +72,7 @@ mod tests {
     use super::*;
 
     fn q(positive: &[bool], score: f32) -> Ranked {
-        Ranked { positive: positive.to_vec(), top_score: Some(score) }
+        Ranked { positive: positive.to_vec(), top_score: Some(score), top_match: false }
     }
 
     #[test]

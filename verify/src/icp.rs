@@ -109,6 +109,27 @@ pub fn point_to_plane(
     Some(m)
 }
 
+/// How well `src` (moved by `m` into the surface's frame) lies on the surface after a fit:
+/// the share of its points with a surface point within `gate` that, where the surface has
+/// `normals`, they also touch along its normal to `gate / 4`. A keypoint inlier count
+/// says that matched descriptors agree; this says that the two scans' geometry does,
+/// including the keypoints whose descriptors matched nothing.
+pub fn overlap(src: &[[f64; 3]], surface: &Grid<'_>, normals: Option<&[[f64; 3]]>, m: &Rigid, gate: f64) -> f64 {
+    if src.is_empty() {
+        return 0.0;
+    }
+    let target = surface.points();
+    let on = src
+        .iter()
+        .filter(|&&p| {
+            let q = m.apply(p);
+            let Some(j) = surface.nearest(q, gate) else { return false };
+            normals.is_none_or(|n| (0..3).map(|k| n[j][k] * (q[k] - target[j][k])).sum::<f64>().abs() <= gate / 4.0)
+        })
+        .count();
+    on as f64 / src.len() as f64
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -143,6 +164,32 @@ mod tests {
             let dt = ((got.t[0] - truth.t[0]).powi(2) + (got.t[1] - truth.t[1]).powi(2)).sqrt();
             assert!(dyaw.abs() < 0.5 && dt < 0.15, "trial {trial}: yaw off {dyaw:.2}°, xy off {dt:.2} m");
         }
+    }
+
+    #[test]
+    fn overlap_is_high_at_the_true_transform_and_low_elsewhere() {
+        let mut rng = Rng::new(7);
+        let terrain = Terrain::new(&mut rng);
+        let p = crate::fpfh::FpfhParams::default();
+        for trial in 0..3 {
+            let x = -50.0 + 45.0 * trial as f64;
+            let place = crate::fpfh::describe(&terrain.scan(&mut rng, [x, 0.0, 0.0], 12_000), &p);
+            let (yaw, dx, dy) = (1.1 * trial as f64 - 0.9, 1.5, 2.0);
+            let query = crate::fpfh::describe(&terrain.scan(&mut rng, [x + dx, dy, yaw], 12_000), &p);
+            let truth = inverse(&yaw_tilt(yaw, [dx, dy, 0.0]));
+            let grid = Grid::new(&query.surface, 1.0);
+            let src: Vec<[f64; 3]> =
+                place.keypoints.chunks_exact(3).map(|k| [k[0] as f64, k[1] as f64, k[2] as f64]).collect();
+            let at = |m: &Rigid, normals| overlap(&src, &grid, normals, m, 1.0);
+            let right = at(&truth, Some(&query.normals));
+            // 4 m and 20° off: the rocks and rims no longer meet.
+            let wrong = Rigid { t: [truth.t[0] + 4.0, truth.t[1], truth.t[2]], ..yaw_tilt(-yaw + 0.35, [0.0; 3]) };
+            let off = at(&wrong, Some(&query.normals));
+            assert!(right > 0.6 && off < 0.75 * right, "trial {trial}: overlap {right:.2} true, {off:.2} off");
+            // Without normals the test is the nearest point only: never stricter.
+            assert!(at(&truth, None) >= right);
+        }
+        assert_eq!(overlap(&[], &Grid::new(&[[0.0; 3]], 1.0), None, &yaw_tilt(0.0, [0.0; 3]), 1.0), 0.0);
     }
 
     #[test]

@@ -189,7 +189,7 @@ class Client(ClosureCalls, BudgetCalls):
         superfeature_dim, superfeature_count)`` — keypoints are 2-D for vision, 3-D for
         LiDAR; None keeps none. ``defaults`` sets per-map re-ranking defaults
         (``RerankDefaults`` field names: ``threshold``, ``min_matches_vision``, ...,
-        ``scoring`` as ``"fused"``/``"normalized"``). ``index`` picks a channel's
+        ``scoring`` as ``"fused"``/``"normalized"``/``"count"``/``"geometric"``). ``index`` picks a channel's
         retrieval index: channel name → ``"exact"`` (the default: an exact scan) or
         ``"hnsw"`` (an HNSW graph the server links in the background after writes), or a
         dict ``{"kind": "hnsw", "m": 16, "ef_construction": 100, "ef_search": 128}``

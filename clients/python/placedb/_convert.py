@@ -50,7 +50,8 @@ _POOLING_NAMES = {v: k for k, v in _POOLING.items()}
 _INDEX_KINDS = {"exact": pb.INDEX_EXACT, "hnsw": pb.INDEX_HNSW}
 _INDEX_KIND_NAMES = {v: k for k, v in _INDEX_KINDS.items()}
 _INDEX_PARAMS = ("m", "ef_construction", "ef_search")
-_SCORING = {None: pb.SCORING_DEFAULT, "default": pb.SCORING_DEFAULT, "fused": pb.SCORING_FUSED, "normalized": pb.SCORING_NORMALIZED}
+_SCORING = {None: pb.SCORING_DEFAULT, "default": pb.SCORING_DEFAULT, "fused": pb.SCORING_FUSED,
+            "normalized": pb.SCORING_NORMALIZED, "count": pb.SCORING_COUNT, "geometric": pb.SCORING_GEOMETRIC}
 # Keypoint dimensions the server accepts (schema validation): 2-D pixels, 3-D points.
 _KEYPOINT_DIM = {"vision": 2, "lidar": 3}
 
@@ -350,6 +351,7 @@ def hit_out(h: pb.Hit) -> Hit:
         superfeature_matches=h.superfeature_matches,
         note=h.note,
         yaw_rad=h.yaw_rad if h.HasField("yaw_rad") else None,
+        overlap=h.overlap if h.HasField("overlap") else None,
     )
 
 

@@ -267,7 +267,9 @@ class Hit:
     frame) are set when RANSAC verified that modality, else None. ``yaw_rad`` is set on
     a Scan Context channel: the yaw (radians, about +z, query frame → place frame) of
     the column shift that best aligns the two matrices: a whole number of sectors (6° at
-    60), so within about a sector of the truth; None elsewhere. ``note`` says why a part scored 0.
+    60), so within about a sector of the truth; None elsewhere. ``overlap`` (0 to 1) is
+    set when RANSAC found a LiDAR transform: the share of the place's keypoints that lie
+    on the query's surface once aligned. ``note`` says why a part scored 0.
     """
 
     place_id: int
@@ -285,6 +287,7 @@ class Hit:
     superfeature_matches: int = 0
     note: str = ""
     yaw_rad: Optional[float] = None
+    overlap: Optional[float] = None
 
 
 class Hits(List[Hit]):

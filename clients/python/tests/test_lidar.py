@@ -334,6 +334,14 @@ def test_ransac_recovers_the_rigid_transform(lidar_map: LidarMap) -> None:
     err = float(np.hypot(*(m[:2, 3] - shift)))
     assert err < 0.5, f"translation off by {err:.2f} m ({top.inliers_lidar} inliers)"
     assert top.inliers_lidar > 0
+    # The built-in geometric score: Scan Context similarity and overlap, a match past 0.5.
+    assert top.overlap is not None and top.overlap > 0.5, top
+    v = top.overlap if top.inliers_lidar >= 8 else 0.0  # fits on fewer inliers are no evidence
+    assert top.score == pytest.approx(((1 - top.global_distance) + v) / 2, abs=1e-5), top
+    assert top.is_match and all(0.0 <= h.score <= 1.0 for h in hits)
+    counted = lidar_map.client.query(lidar_map.name, cloud=lidar_map.query, k=3, rerank="ransac", seed=1,
+                                     scoring="count")
+    assert counted[0].score == counted[0].inliers_lidar and not counted[0].is_match
 
 
 def test_a_localize_keyframe_may_carry_a_cloud(lidar_map: LidarMap) -> None:

@@ -59,6 +59,7 @@ fn scoring(field: &str, value: i32) -> Result<Option<m::Scoring>, Invalid> {
         Ok(pb::Scoring::Count) => Ok(Some(m::Scoring::Count)),
         Ok(pb::Scoring::Fused) => Ok(Some(m::Scoring::Fused)),
         Ok(pb::Scoring::Normalized) => Ok(Some(m::Scoring::Normalized)),
+        Ok(pb::Scoring::Geometric) => Ok(Some(m::Scoring::Geometric)),
         Err(_) => Err(Invalid::new(field, format!("unknown value {value}"))),
     }
 }
@@ -89,19 +90,22 @@ fn defaults(d: Option<pb::RerankDefaults>) -> Result<m::RerankParams, Invalid> {
     let ransac = scoring("schema.defaults.scoring_ransac", d.scoring_ransac)?;
     let superfeatures = scoring("schema.defaults.scoring_superfeatures", d.scoring_superfeatures)?;
     if ransac == Some(m::Scoring::Normalized) {
-        return Err(Invalid::new("schema.defaults.scoring_ransac", "must be SCORING_COUNT or SCORING_FUSED"));
+        return Err(Invalid::new(
+            "schema.defaults.scoring_ransac",
+            "must be SCORING_COUNT, SCORING_FUSED or SCORING_GEOMETRIC",
+        ));
     }
-    if superfeatures == Some(m::Scoring::Fused) {
+    if matches!(superfeatures, Some(m::Scoring::Fused | m::Scoring::Geometric)) {
         return Err(Invalid::new(
             "schema.defaults.scoring_superfeatures",
             "must be SCORING_COUNT or SCORING_NORMALIZED",
         ));
     }
-    let fits = |kind: m::Scoring| shared.filter(|s| *s == kind || *s == m::Scoring::Count);
+    let fits = |kinds: &[m::Scoring]| shared.filter(|s| kinds.contains(s) || *s == m::Scoring::Count);
     Ok(m::RerankParams {
         scoring: None,
-        scoring_ransac: ransac.or(fits(m::Scoring::Fused)),
-        scoring_superfeatures: superfeatures.or(fits(m::Scoring::Normalized)),
+        scoring_ransac: ransac.or(fits(&[m::Scoring::Fused, m::Scoring::Geometric])),
+        scoring_superfeatures: superfeatures.or(fits(&[m::Scoring::Normalized])),
         ..params("schema.defaults", Some(pb::RerankDefaults { scoring: 0, ..d }))?
     })
 }
@@ -185,6 +189,7 @@ fn scoring_out(s: Option<m::Scoring>) -> i32 {
         Some(m::Scoring::Count) => pb::Scoring::Count,
         Some(m::Scoring::Fused) => pb::Scoring::Fused,
         Some(m::Scoring::Normalized) => pb::Scoring::Normalized,
+        Some(m::Scoring::Geometric) => pb::Scoring::Geometric,
     }) as i32
 }
 
@@ -244,6 +249,7 @@ pub fn schema_out(s: &m::MapSchema) -> pb::MapSchema {
             // The one-for-both field echoes a non-counting default, for older clients.
             scoring: match (d.scoring_ransac, d.scoring_superfeatures) {
                 (Some(m::Scoring::Fused), _) => pb::Scoring::Fused,
+                (Some(m::Scoring::Geometric), _) => pb::Scoring::Geometric,
                 (_, Some(m::Scoring::Normalized)) => pb::Scoring::Normalized,
                 _ => pb::Scoring::Default,
             } as i32,
@@ -441,6 +447,7 @@ pub fn hit_out(h: m::Hit) -> pb::Hit {
         is_match: h.is_match,
         note: h.note,
         yaw_rad: h.yaw_rad,
+        overlap: h.overlap,
     }
 }
 

@@ -3,7 +3,9 @@
 //! registration, with the transform checked against the scans' true poses.
 
 use super::{Engine, EngineConfig, Error};
-use crate::model::{Channel, Hit, LidarEncoder, LocalSchema, MapSchema, Metric, Place, PointCloud, Query, Rerank};
+use crate::model::{
+    Channel, Hit, LidarEncoder, LocalSchema, MapSchema, Metric, Place, PointCloud, Query, Rerank, Scoring,
+};
 use crate::store::MemStore;
 use crate::verify::sim::{relative, wrap, Rng, Terrain};
 use std::sync::Arc;
@@ -154,4 +156,83 @@ fn lidar_encoder_declarations_get_their_defaults_or_a_clear_refusal() {
         s.channels[0].dim = 4;
     };
     assert_eq!(refused(&unknown), "schema.channels[0].encoder");
+}
+
+/// Issue #34: on unstructured ground, the count of FPFH inliers re-ordered candidates worse
+/// than the Scan Context distance it was given. Revisits 0–4 m off at any heading over a
+/// database scanned every 6 m (on this seed counting took first place from 5 of the 13
+/// revisits Scan Context ranked first): the default (geometric) score never does, and a
+/// hit is a same-place match only where its transform is right.
+#[test]
+fn verification_never_ranks_a_revisit_below_where_scan_context_put_it() {
+    let mut rng = Rng::new(37);
+    let terrain = Terrain::new(&mut rng);
+    let engine = engine();
+    let poses: Vec<[f64; 3]> =
+        (0..20).map(|i| [-114.0 + 6.0 * i as f64, rng.uniform(-3.0, 3.0), rng.uniform(-3.1, 3.1)]).collect();
+    let places: Vec<Place> = poses
+        .iter()
+        .enumerate()
+        .map(|(i, &at)| Place {
+            id: i as u64 + 1,
+            cloud: cloud(terrain.scan(&mut rng, at, 12_000)),
+            ..Place::default()
+        })
+        .collect();
+    engine.add_places("m", places).unwrap();
+    let first = |hits: &[Hit], id: u64| hits.first().is_some_and(|h| h.place_id == id);
+    let (mut sc, mut counted, mut geometric, mut matches) = (0, 0, 0, 0);
+    for trial in 0..16 {
+        let target = 1 + (trial * 7) % 18;
+        let p = poses[target];
+        let q = [p[0] + rng.uniform(-3.0, 3.0), p[1] + rng.uniform(-4.0, 4.0), rng.uniform(-3.1, 3.1)];
+        let cloud = cloud(terrain.scan(&mut rng, q, 10_000));
+        let ask = |rerank, scoring| {
+            let mut q = Query { k: 25, candidates: 25, ..query(cloud.clone(), rerank) };
+            q.params.scoring = scoring;
+            engine.query("m", q).unwrap().hits
+        };
+        let none = ask(Rerank::None, None);
+        let count = ask(Rerank::Ransac, Some(Scoring::Count));
+        let default = ask(Rerank::Ransac, None);
+        let id = target as u64 + 1;
+        assert!(
+            !first(&none, id) || first(&default, id),
+            "trial {trial}: Scan Context ranked place {id} first, the geometric score {:?}",
+            default.iter().take(3).map(|h| (h.place_id, h.score, h.overlap, h.inliers_lidar)).collect::<Vec<_>>()
+        );
+        sc += first(&none, id) as usize;
+        counted += first(&count, id) as usize;
+        geometric += first(&default, id) as usize;
+        for h in default.iter().filter(|h| h.is_match) {
+            let (_, truth) = relative(poses[h.place_id as usize - 1], q);
+            let t = h.rigid_transform.expect("a match has a transform");
+            let err = ((t[3] - truth[0]).powi(2) + (t[7] - truth[1]).powi(2)).sqrt();
+            assert!(err < 1.5, "trial {trial}: place {} matched {err:.2} m off", h.place_id);
+            matches += 1;
+        }
+    }
+    eprintln!("R@1 of 16: Scan Context {sc}, inlier counting {counted}, geometric {geometric}; {matches} matches");
+    assert!(geometric >= sc.max(counted), "geometric R@1 {geometric}/16, Scan Context {sc}, counting {counted}");
+    assert!(matches >= sc / 2, "{matches} same-place matches where Scan Context found {sc}");
+}
+
+/// The geometric score is Scan Context's order until a fit with enough inliers lifts a
+/// candidate, and more overlap lifts it further.
+#[test]
+fn the_geometric_score_only_lifts_and_needs_enough_inliers() {
+    use super::rerank::{geometric, GEOMETRIC_MIN_INLIERS as MIN};
+    let mut rng = Rng::new(3);
+    for _ in 0..200 {
+        let (d1, d2) = (rng.uniform(0.0, 1.2) as f32, rng.uniform(0.0, 1.2) as f32);
+        let o = rng.uniform(0.0, 1.0) as f32;
+        // Without a fit (or with too few inliers) the order is the distance's.
+        let unfit = |d| geometric(d, None, 0);
+        assert_eq!(unfit(d1) >= unfit(d2), d1 <= d2 || (d1 >= 1.0 && d2 >= 1.0));
+        assert_eq!(geometric(d1, Some(o), MIN - 1), unfit(d1));
+        // A fit never lowers a score, more overlap raises it, and it stays in [0, 1].
+        let lifted = geometric(d1, Some(o), MIN);
+        assert!(lifted >= unfit(d1) && (0.0..=1.0).contains(&lifted));
+        assert!(geometric(d1, Some((o + 0.1).min(1.0)), MIN) >= lifted);
+    }
 }

@@ -2,7 +2,9 @@
 //! verification (vision homography, LiDAR rigid transform) or Super-feature matching.
 //! On a Scan Context channel the candidates (found by ring key) are first re-ranked by
 //! the column-shift distance, whose shift seeds the LiDAR registration with a yaw; a
-//! query that came as a cloud has its LiDAR transforms refined on its dense surface.
+//! query that came as a cloud has its LiDAR transforms refined on its dense surface, and
+//! every LiDAR fit is checked by how much of the candidate lands on the query's surface
+//! (`Hit.overlap`), which the geometric score combines with the shift distance.
 //! The algorithms live in `verify`; this file picks the parts, fetches the candidates'
 //! local features from the store, runs candidates in parallel on the engine's bounded
 //! pool, scores, re-orders and decides.
@@ -37,16 +39,19 @@ fn add_note(h: &mut Hit, note: String) {
     h.note.push_str(&note);
 }
 
-/// The query scan's surface gridded for ICP, and its normals.
-type Surface<'a> = Option<(grid::Grid<'a>, &'a [[f64; 3]])>;
+/// The query scan's shape, gridded once per query: its dense surface with normals where
+/// it came as a cloud (fits are refined on it), else its keypoints (overlap only).
+struct Surface<'a> {
+    grid: grid::Grid<'a>,
+    normals: Option<&'a [[f64; 3]]>,
+}
 
 /// Refines a LiDAR fit (query → place) by pulling the candidate's keypoints onto the
 /// query's surface; kept only if it stays within a gate of the fit (ICP that wanders
 /// off is worse than no ICP).
-fn refine(fit: rigid::Rigid, cand: &[f32], surface: &Surface<'_>, gate: f64) -> rigid::Rigid {
-    let Some((grid, normals)) = surface else { return fit };
-    let src = points::<3>(cand, 0..cand.len() / 3);
-    let Some(back) = icp::point_to_plane(&src, grid, normals, icp::inverse(&fit), gate) else { return fit };
+fn refine(fit: rigid::Rigid, src: &[[f64; 3]], surface: &Surface<'_>, gate: f64) -> rigid::Rigid {
+    let Some(normals) = surface.normals else { return fit };
+    let Some(back) = icp::point_to_plane(src, &surface.grid, normals, icp::inverse(&fit), gate) else { return fit };
     let refined = icp::inverse(&back);
     let moved = (0..3).map(|i| (refined.t[i] - fit.t[i]).powi(2)).sum::<f64>().sqrt();
     let cos = ((0..9).map(|i| refined.r[i] * fit.r[i]).sum::<f64>() - 1.0) / 2.0;
@@ -63,7 +68,7 @@ fn ransac_one(
     m: LocalModality,
     qs: &QuerySet,
     cand: &LocalFeatures,
-    surface: &Surface<'_>,
+    surface: Option<&Surface<'_>>,
     h: &mut Hit,
 ) -> (u32, usize) {
     if cand.descriptors.is_empty() {
@@ -94,7 +99,16 @@ fn ransac_one(
             // can move it one more: search a sector either way.
             let hint = h.yaw_rad.zip(q.scan_context).map(|(y, p)| (y, std::f64::consts::TAU / p.sectors as f64));
             rigid::register(&src, &dst, hint, &params).map(|fit| {
-                h.rigid_transform = Some(refine(fit.model, &cand.keypoints, surface, threshold as f64).matrix());
+                let mut model = fit.model;
+                if let Some(s) = surface {
+                    // The candidate's keypoints, moved onto the query's surface, refine the
+                    // fit and then say how much of the two scans' geometry agrees.
+                    let kp = points::<3>(&cand.keypoints, 0..cand.keypoints.len() / 3);
+                    model = refine(model, &kp, s, threshold as f64);
+                    h.overlap =
+                        Some(icp::overlap(&kp, &s.grid, s.normals, &icp::inverse(&model), threshold as f64) as f32);
+                }
+                h.rigid_transform = Some(model.matrix());
                 fit.inliers.len()
             })
         }
@@ -112,7 +126,7 @@ fn score_ransac(
     schema: &MapSchema,
     q: &Resolved,
     sets: &[(LocalModality, QuerySet)],
-    surface: &Surface<'_>,
+    surface: Option<&Surface<'_>>,
     place: &Place,
     h: &mut Hit,
 ) {
@@ -134,8 +148,27 @@ fn score_ransac(
     }
     h.score = match q.tuning.scoring {
         Scoring::Fused => fused as f32,
+        Scoring::Geometric => geometric(h.global_distance, h.overlap, h.inliers_lidar),
         _ => (h.inliers_vision + h.inliers_lidar) as f32,
     };
+}
+
+/// Fewer keypoint inliers than this are no evidence for the geometric score: RANSAC
+/// accepts 6, and on the evaluation scenes (docs/bench/lidar.md) three in four wrong
+/// fits had 6 or 7 where the right ones had a median of 16.
+pub const GEOMETRIC_MIN_INLIERS: u32 = 8;
+
+/// The geometric score (#34), in [0, 1]: the mean of the Scan Context similarity
+/// `1 − d` and the overlap after alignment (`None`: no transform), the latter counted
+/// only on at least [`GEOMETRIC_MIN_INLIERS`] inliers. Candidates without a fit keep
+/// Scan Context's order among themselves, and verification only lifts: the true place
+/// loses the rank Scan Context gave it only to a candidate whose verified overlap beats
+/// its own by more than their distances differ. Inlier counts alone re-ordered worse
+/// than the distance on terrain, where most keypoints are ground (issue #34).
+pub(super) fn geometric(d: f32, overlap: Option<f32>, inliers: u32) -> f32 {
+    let s = (1.0 - d).clamp(0.0, 1.0);
+    let v = overlap.filter(|_| inliers >= GEOMETRIC_MIN_INLIERS).unwrap_or(0.0).clamp(0.0, 1.0);
+    0.5 * (s + v)
 }
 
 fn score_superfeatures(
@@ -206,11 +239,12 @@ pub(super) fn rerank(
     // Gridded once per query, shared by every candidate's refinement.
     // At least 5 cm: a query's tiny inlier threshold must not make a grid of 1e-30 m cells.
     let gate = (q.tuning.ransac(LocalModality::Lidar).1 as f64).max(0.05);
-    let surface: Surface<'_> = q
-        .lidar_surface
-        .as_ref()
-        .filter(|_| q.rerank == Rerank::Ransac && q.modalities.contains(&LocalModality::Lidar))
-        .map(|s| (grid::Grid::new(&s.points, gate), s.normals.as_slice()));
+    let query_keypoints = points::<3>(&q.lidar.keypoints, 0..q.lidar.keypoints.len() / 3);
+    let surface =
+        (q.rerank == Rerank::Ransac && q.modalities.contains(&LocalModality::Lidar)).then(|| match &q.lidar_surface {
+            Some(s) => Surface { grid: grid::Grid::new(&s.points, gate), normals: Some(s.normals.as_slice()) },
+            None => Surface { grid: grid::Grid::new(&query_keypoints, gate), normals: None },
+        });
     let scored: Vec<Result<Scored>> = engine.pools.rerank(|| {
         hits.into_par_iter()
             .map(|mut h| {
@@ -245,7 +279,7 @@ pub(super) fn rerank(
                 match q.rerank {
                     Rerank::None => h.score = -h.global_distance,
                     Rerank::Superfeatures => score_superfeatures(schema, q, &sets, &place, &mut h),
-                    Rerank::Ransac => score_ransac(schema, q, &sets, &surface, &place, &mut h),
+                    Rerank::Ransac => score_ransac(schema, q, &sets, surface.as_ref(), &place, &mut h),
                 }
                 Ok(Scored::Hit(h))
             })

@@ -131,6 +131,11 @@ pub enum Scoring {
     Fused,
     /// Super-features only: `matches / superfeature_count` per modality, summed.
     Normalized,
+    /// RANSAC on a Scan Context channel's LiDAR features (#34): the column-shift
+    /// similarity `1 − d`, lifted by what verification found (the share of the
+    /// candidate's keypoints on the query's surface once aligned); see
+    /// `engine::rerank::geometric` and docs/lidar.md. The built-in there.
+    Geometric,
 }
 
 impl RerankParams {
@@ -150,15 +155,15 @@ impl RerankParams {
         }
     }
 
-    /// The scoring a query of `kind` gets: its own choice, else the map's default for
-    /// that kind, else counting.
-    pub fn scoring_for(&self, kind: Rerank) -> Scoring {
+    /// The scoring a query of `kind` asked for: its own choice, else the map's default
+    /// for that kind; `None` leaves it to the built-in (which depends on the channel).
+    pub fn scoring_for(&self, kind: Rerank) -> Option<Scoring> {
         let default = match kind {
             Rerank::Ransac => self.scoring_ransac,
             Rerank::Superfeatures => self.scoring_superfeatures,
             Rerank::None => None,
         };
-        self.scoring.or(default).unwrap_or(Scoring::Count)
+        self.scoring.or(default)
     }
 }
 

@@ -193,6 +193,9 @@ pub struct Hit {
     pub note: String,
     /// On a Scan Context channel: the yaw (query → place frame) of the best column shift.
     pub yaw_rad: Option<f64>,
+    /// LiDAR RANSAC: the share of the candidate's keypoints on the query's surface once
+    /// aligned (`verify::icp::overlap`); `None` where no transform was found.
+    pub overlap: Option<f32>,
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

@@ -12,6 +12,9 @@ pub const DEFAULT_MIN_MATCHES_LIDAR: u32 = 40;
 pub const DEFAULT_INLIER_THRESHOLD_VISION: f32 = 4.0;
 pub const DEFAULT_INLIER_THRESHOLD_LIDAR: f32 = 0.3;
 pub const DEFAULT_SUPERFEATURE_RATIO: f32 = 0.8;
+/// `is_match` on a geometric score where nobody set a threshold: calibrated on the
+/// evaluation scenes of docs/bench/lidar.md (#34); the other scorings have none.
+pub const DEFAULT_THRESHOLD_GEOMETRIC: f32 = 0.5;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Resolved {
@@ -57,7 +60,8 @@ impl Resolved {
 /// Re-ranking and decision values, query over map over built-in.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Tuning {
-    /// `is_match = score > threshold`; `+∞` (never a match) when nobody set one.
+    /// `is_match = score > threshold`; where nobody set one, `+∞` (never a match), or
+    /// [`DEFAULT_THRESHOLD_GEOMETRIC`] on a geometric score.
     pub threshold: f32,
     pub min_matches_vision: u32,
     pub min_matches_lidar: u32,
@@ -85,7 +89,7 @@ impl Tuning {
 /// against the map and fixes every value.
 pub(super) fn finish(q: super::Query, schema: &super::MapSchema, channel: usize) -> Result<Resolved, super::Invalid> {
     let c = &schema.channels[channel];
-    let modalities = if q.rerank == Rerank::None { Vec::new() } else { rerank_modalities(schema, &q)? };
+    let modalities = if q.rerank == Rerank::None { Vec::new() } else { rerank_modalities(schema, &q, channel)? };
     let scan_context = schema.scan_context(channel);
     let wanted = if q.rerank == Rerank::None && scan_context.is_none() { q.k } else { q.candidates.max(q.k) };
     let ef_search = match c.index.kind {
@@ -93,15 +97,25 @@ pub(super) fn finish(q: super::Query, schema: &super::MapSchema, channel: usize)
         super::IndexKind::Hnsw => if q.ef_search > 0 { q.ef_search } else { c.index.ef_search as usize }.max(wanted),
     };
     let p = &q.params;
+    // Scan Context's distance is bounded and means the same on every map, so a LiDAR
+    // query there is scored by it and its verification together; elsewhere by counting.
+    let scoring = p.scoring.unwrap_or(
+        if q.rerank == Rerank::Ransac && scan_context.is_some() && modalities.contains(&LocalModality::Lidar) {
+            Scoring::Geometric
+        } else {
+            Scoring::Count
+        },
+    );
+    let built_in = if scoring == Scoring::Geometric { DEFAULT_THRESHOLD_GEOMETRIC } else { f32::INFINITY };
     let tuning = Tuning {
-        threshold: p.threshold.unwrap_or(f32::INFINITY),
+        threshold: p.threshold.unwrap_or(built_in),
         min_matches_vision: p.min_matches_vision.unwrap_or(DEFAULT_MIN_MATCHES_VISION),
         min_matches_lidar: p.min_matches_lidar.unwrap_or(DEFAULT_MIN_MATCHES_LIDAR),
         inlier_threshold_vision: p.inlier_threshold_vision.unwrap_or(DEFAULT_INLIER_THRESHOLD_VISION),
         inlier_threshold_lidar: p.inlier_threshold_lidar.unwrap_or(DEFAULT_INLIER_THRESHOLD_LIDAR),
         ratio_test: p.ratio_test,
         superfeature_ratio: p.superfeature_ratio.unwrap_or(DEFAULT_SUPERFEATURE_RATIO),
-        scoring: p.scoring_for(q.rerank),
+        scoring,
     };
     Ok(Resolved {
         channel,
@@ -124,9 +138,22 @@ pub(super) fn finish(q: super::Query, schema: &super::MapSchema, channel: usize)
     })
 }
 
+/// Whether a query could be scored geometrically: RANSAC with LiDAR features on a Scan
+/// Context channel.
+pub(super) fn geometric_fits(schema: &super::MapSchema, channel: usize, rerank: Rerank, modality: Modality) -> bool {
+    rerank == Rerank::Ransac
+        && schema.scan_context(channel).is_some()
+        && modality.includes(LocalModality::Lidar)
+        && schema.lidar.has_keypoints()
+}
+
 /// The modalities a re-ranking query uses, each checked to exist in the map and the
 /// query, and its scoring mode checked against its re-rank kind.
-fn rerank_modalities(schema: &super::MapSchema, q: &super::Query) -> Result<Vec<LocalModality>, super::Invalid> {
+fn rerank_modalities(
+    schema: &super::MapSchema,
+    q: &super::Query,
+    channel: usize,
+) -> Result<Vec<LocalModality>, super::Invalid> {
     use super::Invalid;
     let sf = q.rerank == Rerank::Superfeatures;
     let needed =
@@ -155,10 +182,21 @@ fn rerank_modalities(schema: &super::MapSchema, q: &super::Query) -> Result<Vec<
         }
     }
     match (q.rerank, q.params.scoring_for(q.rerank)) {
-        (Rerank::Ransac, Scoring::Normalized) => {
+        (Rerank::Ransac, Some(Scoring::Geometric))
+            if !geometric_fits(schema, channel, q.rerank, q.modality) || !usable.contains(&LocalModality::Lidar) =>
+        {
+            Err(Invalid::new(
+                "scoring",
+                "SCORING_GEOMETRIC scores LiDAR verification on a Scan Context channel (its distance is the first term)",
+            ))
+        }
+        (Rerank::Superfeatures, Some(Scoring::Geometric)) => {
+            Err(Invalid::new("scoring", "SCORING_GEOMETRIC applies to RERANK_RANSAC"))
+        }
+        (Rerank::Ransac, Some(Scoring::Normalized)) => {
             Err(Invalid::new("scoring", "SCORING_NORMALIZED applies to RERANK_SUPERFEATURES"))
         }
-        (Rerank::Superfeatures, Scoring::Fused) => {
+        (Rerank::Superfeatures, Some(Scoring::Fused)) => {
             Err(Invalid::new("scoring", "SCORING_FUSED applies to RERANK_RANSAC"))
         }
         _ => Ok(usable),

@@ -148,6 +148,7 @@ fn scoring_code(s: Option<model::Scoring>) -> Option<u32> {
         model::Scoring::Count => 1,
         model::Scoring::Fused => 2,
         model::Scoring::Normalized => 3,
+        model::Scoring::Geometric => 4,
     })
 }
 
@@ -156,6 +157,7 @@ fn scoring_of(code: Option<u32>) -> Option<model::Scoring> {
         Some(1) => Some(model::Scoring::Count),
         Some(2) => Some(model::Scoring::Fused),
         Some(3) => Some(model::Scoring::Normalized),
+        Some(4) => Some(model::Scoring::Geometric),
         _ => None,
     }
 }
@@ -453,7 +455,7 @@ impl MapRecord {
                 scoring: None,
                 // An older record's one default fills the kind it applies to.
                 scoring_ransac: scoring_of(d.scoring_ransac).or(match scoring_of(d.scoring) {
-                    s @ Some(model::Scoring::Count | model::Scoring::Fused) => s,
+                    s @ Some(model::Scoring::Count | model::Scoring::Fused | model::Scoring::Geometric) => s,
                     _ => None,
                 }),
                 scoring_superfeatures: scoring_of(d.scoring_superfeatures).or(match scoring_of(d.scoring) {

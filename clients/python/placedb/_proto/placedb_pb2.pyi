@@ -37,6 +37,7 @@ class Scoring(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     SCORING_FUSED: _ClassVar[Scoring]
     SCORING_NORMALIZED: _ClassVar[Scoring]
     SCORING_COUNT: _ClassVar[Scoring]
+    SCORING_GEOMETRIC: _ClassVar[Scoring]
 
 class Rerank(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -86,6 +87,7 @@ SCORING_DEFAULT: Scoring
 SCORING_FUSED: Scoring
 SCORING_NORMALIZED: Scoring
 SCORING_COUNT: Scoring
+SCORING_GEOMETRIC: Scoring
 RERANK_NONE: Rerank
 RERANK_RANSAC: Rerank
 RERANK_SUPERFEATURES: Rerank
@@ -528,7 +530,7 @@ class QueryRequest(_message.Message):
     def __init__(self, map: _Optional[str] = ..., channel: _Optional[str] = ..., global_descriptor: _Optional[_Iterable[float]] = ..., vision: _Optional[_Union[LocalFeatures, _Mapping]] = ..., lidar: _Optional[_Union[LocalFeatures, _Mapping]] = ..., k: _Optional[int] = ..., candidates: _Optional[int] = ..., rerank: _Optional[_Union[Rerank, str]] = ..., modality: _Optional[_Union[Modality, str]] = ..., filter: _Optional[_Union[Filter, _Mapping]] = ..., threshold: _Optional[float] = ..., stamp_ns: _Optional[int] = ..., seed: _Optional[int] = ..., min_matches_vision: _Optional[int] = ..., min_matches_lidar: _Optional[int] = ..., inlier_threshold_vision: _Optional[float] = ..., inlier_threshold_lidar: _Optional[float] = ..., ratio_test: _Optional[float] = ..., superfeature_ratio: _Optional[float] = ..., scoring: _Optional[_Union[Scoring, str]] = ..., image: _Optional[bytes] = ..., min_seq: _Optional[int] = ..., exact: _Optional[bool] = ..., ef_search: _Optional[int] = ..., cloud: _Optional[_Union[PointCloud, _Mapping]] = ..., record_closures: _Optional[bool] = ..., from_place: _Optional[int] = ...) -> None: ...
 
 class Hit(_message.Message):
-    __slots__ = ("place_id", "robot_id", "stamp_ns", "pose", "global_distance", "score", "inliers_vision", "inliers_lidar", "superfeature_matches", "homography", "rigid_transform", "is_match", "session_id", "note", "yaw_rad")
+    __slots__ = ("place_id", "robot_id", "stamp_ns", "pose", "global_distance", "score", "inliers_vision", "inliers_lidar", "superfeature_matches", "homography", "rigid_transform", "is_match", "session_id", "note", "yaw_rad", "overlap")
     PLACE_ID_FIELD_NUMBER: _ClassVar[int]
     ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
     STAMP_NS_FIELD_NUMBER: _ClassVar[int]
@@ -544,6 +546,7 @@ class Hit(_message.Message):
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     NOTE_FIELD_NUMBER: _ClassVar[int]
     YAW_RAD_FIELD_NUMBER: _ClassVar[int]
+    OVERLAP_FIELD_NUMBER: _ClassVar[int]
     place_id: int
     robot_id: str
     stamp_ns: int
@@ -559,7 +562,8 @@ class Hit(_message.Message):
     session_id: str
     note: str
     yaw_rad: float
-    def __init__(self, place_id: _Optional[int] = ..., robot_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_distance: _Optional[float] = ..., score: _Optional[float] = ..., inliers_vision: _Optional[int] = ..., inliers_lidar: _Optional[int] = ..., superfeature_matches: _Optional[int] = ..., homography: _Optional[_Iterable[float]] = ..., rigid_transform: _Optional[_Iterable[float]] = ..., is_match: _Optional[bool] = ..., session_id: _Optional[str] = ..., note: _Optional[str] = ..., yaw_rad: _Optional[float] = ...) -> None: ...
+    overlap: float
+    def __init__(self, place_id: _Optional[int] = ..., robot_id: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., global_distance: _Optional[float] = ..., score: _Optional[float] = ..., inliers_vision: _Optional[int] = ..., inliers_lidar: _Optional[int] = ..., superfeature_matches: _Optional[int] = ..., homography: _Optional[_Iterable[float]] = ..., rigid_transform: _Optional[_Iterable[float]] = ..., is_match: _Optional[bool] = ..., session_id: _Optional[str] = ..., note: _Optional[str] = ..., yaw_rad: _Optional[float] = ..., overlap: _Optional[float] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("retrieve_ms", "rerank_ms", "total_ms", "encode_ms")
