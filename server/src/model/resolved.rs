@@ -181,7 +181,7 @@ fn rerank_modalities(
             ));
         }
     }
-    match (q.rerank, q.params.scoring_for(q.rerank)) {
+    match (q.rerank, q.params.scoring) {
         (Rerank::Ransac, Some(Scoring::Geometric))
             if !geometric_fits(schema, channel, q.rerank, q.modality) || !usable.contains(&LocalModality::Lidar) =>
         {
