@@ -134,7 +134,7 @@ pub enum Scoring {
     /// RANSAC on a Scan Context channel's LiDAR features (#34): the column-shift
     /// similarity `1 − d`, lifted by what verification found (the share of the
     /// candidate's keypoints on the query's surface once aligned); see
-    /// `engine::rerank::geometric` and docs/lidar.md. The built-in there.
+    /// `engine::rerank::geometric` and docs/bench/lidar.md. The built-in there.
     Geometric,
 }
 
