@@ -194,45 +194,55 @@ async fn a_cloud_keyframe_queries_the_lidar_channel_of_a_map_with_a_camera_first
     assert!(resp.hits[0].yaw_rad.is_some(), "answered from the Scan Context channel: {resp:?}");
 }
 
-/// Issue #34's score through the real server: a map's RANSAC default may be geometric
-/// (echoed back), a verified revisit scores in [0, 1] with its overlap and is a match at
-/// the built-in threshold, `SCORING_COUNT` still counts inliers, and geometric scoring
-/// where it cannot score is refused naming the field.
+/// Issue #34's score through the real server: a verified revisit scores in [0, 1] with
+/// its overlap and is a match at the built-in threshold; `SCORING_COUNT`, or a threshold
+/// on the inlier-count scale, still counts inliers; a map's RANSAC default may be
+/// geometric (echoed back); geometric scoring where it cannot score is refused naming
+/// the field.
 #[tokio::test]
 async fn the_geometric_score_ranks_lidar_and_is_refused_where_it_cannot_score() {
     let server = Server::start().await;
     let client = server.client().await;
-    let mut s = schema();
-    s.channels.insert(0, placedb_client::channel("cam", 4, pb::Metric::L2));
-    s.defaults = Some(pb::RerankDefaults { scoring_ransac: pb::Scoring::Geometric as i32, ..Default::default() });
-    client.create_map("m", s.clone()).await.unwrap();
-    let d = client.get_map("m").await.unwrap().schema.unwrap().defaults.unwrap();
-    assert_eq!(d.scoring_ransac, pb::Scoring::Geometric as i32);
+    client.create_map("m", schema()).await.unwrap();
     let mut rng = Rng::new(12);
     let (terrain, poses) = mapped(&client, &mut rng).await;
     let q = [poses[4][0] + 0.8, poses[4][1] - 0.6, poses[4][2] + 2.0];
     let pts = terrain.scan(&mut rng, q, 10_000);
-    let ask = |scoring: pb::Scoring| pb::QueryRequest {
-        channel: "scan".into(),
+    let ask = |scoring: pb::Scoring, threshold: Option<f32>| pb::QueryRequest {
         seed: Some(1),
         scoring: scoring as i32,
+        threshold,
         ..request(pts.clone(), pb::Rerank::Ransac)
     };
-    let resp = client.query(ask(pb::Scoring::Default)).await.unwrap();
+    let resp = client.query(ask(pb::Scoring::Default, None)).await.unwrap();
     assert_verified(&resp, 5, relative(poses[4], q));
     let top = &resp.hits[0];
     let overlap = top.overlap.expect("a verified LiDAR hit carries its overlap");
     assert!(overlap > 0.5 && top.inliers_lidar >= 8, "{top:?}");
     assert!((top.score - ((1.0 - top.global_distance) + overlap) / 2.0).abs() < 1e-5, "{top:?}");
     assert!(top.is_match && resp.hits.iter().all(|h| (0.0..=1.0).contains(&h.score)), "{:?}", resp.hits);
-    let counted = client.query(ask(pb::Scoring::Count)).await.unwrap();
+    let counted = client.query(ask(pb::Scoring::Count, None)).await.unwrap();
     assert_eq!(counted.hits[0].score, counted.hits[0].inliers_lidar as f32);
     assert!(!counted.hits[0].is_match, "no threshold, no match when counting");
+    // A threshold set on the count scale (as before #34) keeps counting...
+    let by_count = client.query(ask(pb::Scoring::Default, Some(8.0))).await.unwrap();
+    let top = &by_count.hits[0];
+    assert_eq!((top.score, top.is_match), (top.inliers_lidar as f32, top.inliers_lidar > 8), "{top:?}");
+    // ... and asked of the geometric score, it is refused.
+    let e = client.query(ask(pb::Scoring::Geometric, Some(8.0))).await.unwrap_err();
+    assert_eq!(e.code(), Some(Code::InvalidArgument));
+    assert!(e.to_string().contains("threshold") && e.to_string().contains("[0, 1]"), "{e}");
 
-    // The camera channel has no Scan Context: a query's own SCORING_GEOMETRIC is refused.
+    // A map may make it its RANSAC default; its camera channel has no Scan Context.
+    let mut s = schema();
+    s.channels.insert(0, placedb_client::channel("cam", 4, pb::Metric::L2));
+    s.defaults = Some(pb::RerankDefaults { scoring_ransac: pb::Scoring::Geometric as i32, ..Default::default() });
+    client.create_map("g", s.clone()).await.unwrap();
+    let d = client.get_map("g").await.unwrap().schema.unwrap().defaults.unwrap();
+    assert_eq!(d.scoring_ransac, pb::Scoring::Geometric as i32);
     let lidar = pb::LocalFeatures { keypoints: vec![0.0; 3], descriptors: vec![0.0; 33], ..Default::default() };
     let cam = pb::QueryRequest {
-        map: "m".into(),
+        map: "g".into(),
         channel: "cam".into(),
         global_descriptor: vec![0.0; 4],
         lidar: Some(lidar),
@@ -241,10 +251,11 @@ async fn the_geometric_score_ranks_lidar_and_is_refused_where_it_cannot_score() 
         scoring: pb::Scoring::Geometric as i32,
         ..Default::default()
     };
+    // The query's own SCORING_GEOMETRIC there is refused...
     let e = client.query(cam.clone()).await.unwrap_err();
     assert_eq!(e.code(), Some(Code::InvalidArgument));
     assert!(e.to_string().contains("scoring") && e.to_string().contains("Scan Context"), "{e}");
-    // Left to the map's geometric default, the same query is not refused (it is counted).
+    // ... and left to the map's geometric default, the same query is not (it counts).
     client.query(pb::QueryRequest { scoring: 0, ..cam }).await.unwrap();
     // Super-features cannot be scored geometrically, as a map default either.
     s.defaults =

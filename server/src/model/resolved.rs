@@ -99,13 +99,20 @@ pub(super) fn finish(q: super::Query, schema: &super::MapSchema, channel: usize)
     let p = &q.params;
     // Scan Context's distance is bounded and means the same on every map, so a LiDAR
     // query there is scored by it and its verification together; elsewhere by counting.
-    let scoring = p.scoring.unwrap_or(
-        if q.rerank == Rerank::Ransac && scan_context.is_some() && modalities.contains(&LocalModality::Lidar) {
-            Scoring::Geometric
-        } else {
-            Scoring::Count
-        },
-    );
+    // A threshold above 1 was set on the inlier-count scale (before #34): it keeps counting.
+    let counted_threshold = p.threshold.is_some_and(|t| t > 1.0);
+    let geometric = q.rerank == Rerank::Ransac && scan_context.is_some() && modalities.contains(&LocalModality::Lidar);
+    let scoring =
+        p.scoring.unwrap_or(if geometric && !counted_threshold { Scoring::Geometric } else { Scoring::Count });
+    if scoring == Scoring::Geometric && counted_threshold {
+        return Err(super::Invalid::new(
+            "threshold",
+            format!(
+                "{} is above the geometric score's range [0, 1] (SCORING_GEOMETRIC); send a threshold in [0, 1], or scoring SCORING_COUNT to compare it with inlier counts",
+                p.threshold.unwrap_or_default()
+            ),
+        ));
+    }
     let built_in = if scoring == Scoring::Geometric { DEFAULT_THRESHOLD_GEOMETRIC } else { f32::INFINITY };
     let tuning = Tuning {
         threshold: p.threshold.unwrap_or(built_in),
