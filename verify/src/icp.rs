@@ -140,25 +140,34 @@ mod tests {
         Rigid { r: [c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0], t }
     }
 
+    /// A place scanned at (x, 0) heading 0 and a revisit at (x + dx, dy) heading `yaw`:
+    /// the place's keypoints, the revisit's description and the true place → revisit
+    /// transform (the inverse of revisit → place = yaw, (dx, dy)).
+    fn revisit(
+        terrain: &Terrain,
+        rng: &mut Rng,
+        x: f64,
+        (yaw, dx, dy): (f64, f64, f64),
+    ) -> (Vec<[f64; 3]>, crate::fpfh::Described, Rigid) {
+        let p = crate::fpfh::FpfhParams::default();
+        let place = crate::fpfh::describe(&terrain.scan(rng, [x, 0.0, 0.0], 12_000), &p);
+        let query = crate::fpfh::describe(&terrain.scan(rng, [x + dx, dy, yaw], 12_000), &p);
+        let src = place.keypoints.chunks_exact(3).map(|k| [k[0] as f64, k[1] as f64, k[2] as f64]).collect();
+        (src, query, inverse(&yaw_tilt(yaw, [dx, dy, 0.0])))
+    }
+
     #[test]
     fn keypoints_pulled_onto_a_dense_surface_give_the_transform_to_centimetres() {
         let mut rng = Rng::new(5);
         let terrain = Terrain::new(&mut rng);
-        let p = crate::fpfh::FpfhParams::default();
         for trial in 0..4 {
-            let x = -60.0 + 40.0 * trial as f64;
-            // Place scan at the origin of its frame; the query 1 m off and turned.
-            let place = crate::fpfh::describe(&terrain.scan(&mut rng, [x, 0.0, 0.0], 12_000), &p);
-            let (yaw, dx, dy) = (0.7 + 0.5 * trial as f64, 0.6, -0.8);
-            let query = crate::fpfh::describe(&terrain.scan(&mut rng, [x + dx, dy, yaw], 12_000), &p);
-            // place -> query: the inverse of (query -> place = yaw, (dx, dy)).
-            let truth = inverse(&yaw_tilt(yaw, [dx, dy, 0.0]));
+            // The query 1 m off and turned.
+            let yaw = 0.7 + 0.5 * trial as f64;
+            let (src, query, truth) = revisit(&terrain, &mut rng, -60.0 + 40.0 * trial as f64, (yaw, 0.6, -0.8));
             // Start 2° and 0.6 m off, as RANSAC on keypoints leaves it.
             let start =
                 Rigid { t: [truth.t[0] + 0.4, truth.t[1] - 0.45, truth.t[2]], ..yaw_tilt(-yaw + 0.035, [0.0; 3]) };
             let grid = Grid::new(&query.surface, 1.0);
-            let src: Vec<[f64; 3]> =
-                place.keypoints.chunks_exact(3).map(|k| [k[0] as f64, k[1] as f64, k[2] as f64]).collect();
             let got = point_to_plane(&src, &grid, &query.normals, start, 1.0).expect("a fit");
             let dyaw = (got.r[3].atan2(got.r[0]) - truth.r[3].atan2(truth.r[0])).to_degrees();
             let dt = ((got.t[0] - truth.t[0]).powi(2) + (got.t[1] - truth.t[1]).powi(2)).sqrt();
@@ -170,16 +179,10 @@ mod tests {
     fn overlap_is_high_at_the_true_transform_and_low_elsewhere() {
         let mut rng = Rng::new(7);
         let terrain = Terrain::new(&mut rng);
-        let p = crate::fpfh::FpfhParams::default();
         for trial in 0..3 {
-            let x = -50.0 + 45.0 * trial as f64;
-            let place = crate::fpfh::describe(&terrain.scan(&mut rng, [x, 0.0, 0.0], 12_000), &p);
-            let (yaw, dx, dy) = (1.1 * trial as f64 - 0.9, 1.5, 2.0);
-            let query = crate::fpfh::describe(&terrain.scan(&mut rng, [x + dx, dy, yaw], 12_000), &p);
-            let truth = inverse(&yaw_tilt(yaw, [dx, dy, 0.0]));
+            let yaw = 1.1 * trial as f64 - 0.9;
+            let (src, query, truth) = revisit(&terrain, &mut rng, -50.0 + 45.0 * trial as f64, (yaw, 1.5, 2.0));
             let grid = Grid::new(&query.surface, 1.0);
-            let src: Vec<[f64; 3]> =
-                place.keypoints.chunks_exact(3).map(|k| [k[0] as f64, k[1] as f64, k[2] as f64]).collect();
             let at = |m: &Rigid, normals| overlap(&src, &grid, normals, m, 1.0);
             let right = at(&truth, Some(&query.normals));
             // 4 m and 20° off: the rocks and rims no longer meet.
