@@ -262,7 +262,7 @@ class Hit:
     ``global_distance`` is the retrieval distance (smaller is closer); ``score`` the
     re-ranking score (higher is better; with no re-ranking it is minus the distance)
     and ``is_match`` whether it exceeds the threshold (the query's or the map's
-    default; always False when neither is set). ``homography`` (3 × 3,
+    default; when neither is set, 0.5 for a geometric LiDAR score and never otherwise). ``homography`` (3 × 3,
     query pixels → place pixels) and ``rigid_transform`` (4 × 4, query frame → place
     frame) are set when RANSAC verified that modality, else None. ``yaw_rad`` is set on
     a Scan Context channel: the yaw (radians, about +z, query frame → place frame) of
