@@ -262,9 +262,9 @@ class Hit:
     ``global_distance`` is the retrieval distance (smaller is closer); ``score`` the
     re-ranking score (higher is better; with no re-ranking it is minus the distance)
     and ``is_match`` whether it exceeds the threshold (the query's or the map's
-    default; when neither is set, 0.5 for a geometric LiDAR score and never otherwise). ``homography`` (3 × 3,
-    query pixels → place pixels) and ``rigid_transform`` (4 × 4, query frame → place
-    frame) are set when RANSAC verified that modality, else None. ``yaw_rad`` is set on
+    default; when neither is set, 0.5 for a geometric LiDAR score and never
+    otherwise). ``homography`` (3 × 3, query pixels → place pixels) and
+    ``rigid_transform`` (4 × 4, query frame → place frame) are set when RANSAC verified that modality, else None. ``yaw_rad`` is set on
     a Scan Context channel: the yaw (radians, about +z, query frame → place frame) of
     the column shift that best aligns the two matrices: a whole number of sectors (6° at
     60), so within about a sector of the truth; None elsewhere. ``overlap`` (0 to 1) is
