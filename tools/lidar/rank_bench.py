@@ -76,7 +76,8 @@ def run_server(binary: Path, db_scans, meta_db, q_scans, args) -> dict:
             hits = client.query("eval", cloud=cloud, k=K, candidates=K)
             out["none"].append([hit_row(h, index_of) for h in hits])
             out["none_ms"].append(hits.timing.total_ms - hits.timing.encode_ms)
-            hits = client.query("eval", cloud=cloud, k=K, candidates=K, rerank="ransac", seed=1)
+            extra = {"ratio_test": args.ratio} if args.ratio else {}
+            hits = client.query("eval", cloud=cloud, k=K, candidates=K, rerank="ransac", seed=1, **extra)
             out["ransac"].append([hit_row(h, index_of) for h in hits])
             out["rerank_ms"].append(hits.timing.rerank_ms)
             # Inlier counting, the RANSAC scoring before #34 (still SCORING_COUNT).
@@ -228,6 +229,7 @@ def main() -> None:
     ap.add_argument("--radius", type=float, default=5.0)
     ap.add_argument("--max-range", type=float, default=0.0, help="the encoder's max_range_m (0: its default)")
     ap.add_argument("--sensor-height", type=float, default=0.0, help="the encoder's sensor_height_m (0: its default)")
+    ap.add_argument("--ratio", type=float, default=0.0, help="Lowe's ratio for the FPFH matches (0: the map's, off)")
     ap.add_argument("--open3d", action="store_true", help="also Open3D FPFH + RANSAC + ICP on the true pairs")
     ap.add_argument("--out", type=Path, default=REPO / "target/lidar-rank.json")
     ap.add_argument("--from", dest="saved", type=Path, help="summarise a saved --out again; runs no server")
