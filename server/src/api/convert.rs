@@ -4,7 +4,6 @@
 use crate::model::{self as m, Invalid};
 use placedb_proto::v1 as pb;
 
-#[path = "convert_lidar.rs"]
 mod lidar;
 
 pub fn metric(field: &str, v: i32) -> Result<m::Metric, Invalid> {

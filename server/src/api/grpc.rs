@@ -1,10 +1,7 @@
 //! The gRPC face (`placedb.v1.PlaceDb`), for SLAM frontends and fleet tools.
 
-#[path = "grpc_closures.rs"]
 mod closures;
-#[path = "grpc_localize.rs"]
 mod localize;
-#[path = "grpc_localize_stream.rs"]
 mod localize_stream;
 
 use super::watch::{Budgeted, Watcher, WATCH_BUFFER_BYTES, WATCH_BUFFER_EVENTS};
