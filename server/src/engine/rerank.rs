@@ -239,12 +239,17 @@ pub(super) fn rerank(
     // Gridded once per query, shared by every candidate's refinement.
     // At least 5 cm: a query's tiny inlier threshold must not make a grid of 1e-30 m cells.
     let gate = (q.tuning.ransac(LocalModality::Lidar).1 as f64).max(0.05);
-    let query_keypoints = points::<3>(&q.lidar.keypoints, 0..q.lidar.keypoints.len() / 3);
-    let surface =
-        (q.rerank == Rerank::Ransac && q.modalities.contains(&LocalModality::Lidar)).then(|| match &q.lidar_surface {
-            Some(s) => Surface { grid: grid::Grid::new(&s.points, gate), normals: Some(s.normals.as_slice()) },
-            None => Surface { grid: grid::Grid::new(&query_keypoints, gate), normals: None },
-        });
+    let lidar_ransac = q.rerank == Rerank::Ransac && q.modalities.contains(&LocalModality::Lidar);
+    // Only a LiDAR query that came without its cloud needs its keypoints as the surface.
+    let query_keypoints = if lidar_ransac && q.lidar_surface.is_none() {
+        points::<3>(&q.lidar.keypoints, 0..q.lidar.keypoints.len() / 3)
+    } else {
+        Vec::new()
+    };
+    let surface = lidar_ransac.then(|| match &q.lidar_surface {
+        Some(s) => Surface { grid: grid::Grid::new(&s.points, gate), normals: Some(s.normals.as_slice()) },
+        None => Surface { grid: grid::Grid::new(&query_keypoints, gate), normals: None },
+    });
     let scored: Vec<Result<Scored>> = engine.pools.rerank(|| {
         hits.into_par_iter()
             .map(|mut h| {

@@ -89,7 +89,7 @@ impl Tuning {
 /// against the map and fixes every value.
 pub(super) fn finish(q: super::Query, schema: &super::MapSchema, channel: usize) -> Result<Resolved, super::Invalid> {
     let c = &schema.channels[channel];
-    let modalities = if q.rerank == Rerank::None { Vec::new() } else { rerank_modalities(schema, &q, channel)? };
+    let modalities = if q.rerank == Rerank::None { Vec::new() } else { rerank_modalities(schema, &q)? };
     let scan_context = schema.scan_context(channel);
     let wanted = if q.rerank == Rerank::None && scan_context.is_none() { q.k } else { q.candidates.max(q.k) };
     let ef_search = match c.index.kind {
@@ -97,22 +97,7 @@ pub(super) fn finish(q: super::Query, schema: &super::MapSchema, channel: usize)
         super::IndexKind::Hnsw => if q.ef_search > 0 { q.ef_search } else { c.index.ef_search as usize }.max(wanted),
     };
     let p = &q.params;
-    // Scan Context's distance is bounded and means the same on every map, so a LiDAR
-    // query there is scored by it and its verification together; elsewhere by counting.
-    // A threshold above 1 was set on the inlier-count scale (before #34): it keeps counting.
-    let counted_threshold = p.threshold.is_some_and(|t| t > 1.0);
-    let geometric = q.rerank == Rerank::Ransac && scan_context.is_some() && modalities.contains(&LocalModality::Lidar);
-    let scoring =
-        p.scoring.unwrap_or(if geometric && !counted_threshold { Scoring::Geometric } else { Scoring::Count });
-    if scoring == Scoring::Geometric && counted_threshold {
-        return Err(super::Invalid::new(
-            "threshold",
-            format!(
-                "{} is above the geometric score's range [0, 1] (SCORING_GEOMETRIC); send a threshold in [0, 1], or scoring SCORING_COUNT to compare it with inlier counts",
-                p.threshold.unwrap_or_default()
-            ),
-        ));
-    }
+    let scoring = scoring(&q, scan_context.is_some() && modalities.contains(&LocalModality::Lidar))?;
     let built_in = if scoring == Scoring::Geometric { DEFAULT_THRESHOLD_GEOMETRIC } else { f32::INFINITY };
     let tuning = Tuning {
         threshold: p.threshold.unwrap_or(built_in),
@@ -145,22 +130,43 @@ pub(super) fn finish(q: super::Query, schema: &super::MapSchema, channel: usize)
     })
 }
 
-/// Whether a query could be scored geometrically: RANSAC with LiDAR features on a Scan
-/// Context channel.
-pub(super) fn geometric_fits(schema: &super::MapSchema, channel: usize, rerank: Rerank, modality: Modality) -> bool {
-    rerank == Rerank::Ransac
-        && schema.scan_context(channel).is_some()
-        && modality.includes(LocalModality::Lidar)
-        && schema.lidar.has_keypoints()
+/// How the query is scored, the one place that decides: its own choice, else the map's
+/// default for its re-rank kind (a geometric default only where it can score), else the
+/// built-in. `lidar_on_scan_context`: the query verifies LiDAR on a Scan Context channel.
+/// Scan Context's distance is bounded and means the same on every map, so such a query
+/// is scored by it and its verification together (#34); elsewhere by counting, as is a
+/// query with a threshold above 1, set on the inlier-count scale before #34.
+fn scoring(q: &super::Query, lidar_on_scan_context: bool) -> Result<Scoring, super::Invalid> {
+    use super::Invalid;
+    let geometric = q.rerank == Rerank::Ransac && lidar_on_scan_context;
+    let counted_threshold = q.params.threshold.is_some_and(|t| t > 1.0);
+    let asked = q.params.scoring.or(q.params.scoring_for(q.rerank).filter(|s| *s != Scoring::Geometric || geometric));
+    let scoring = asked.unwrap_or(if geometric && !counted_threshold { Scoring::Geometric } else { Scoring::Count });
+    match (q.rerank, scoring) {
+        (Rerank::Ransac, Scoring::Geometric) if !geometric => Err(Invalid::new(
+            "scoring",
+            "SCORING_GEOMETRIC scores LiDAR verification on a Scan Context channel (its distance is the first term)",
+        )),
+        (Rerank::Ransac, Scoring::Geometric) if counted_threshold => Err(Invalid::new(
+            "threshold",
+            format!(
+                "{} is above the geometric score's range [0, 1] (SCORING_GEOMETRIC); send a threshold in [0, 1], or scoring SCORING_COUNT to compare it with inlier counts",
+                q.params.threshold.unwrap_or_default()
+            ),
+        )),
+        (Rerank::Superfeatures, Scoring::Geometric) => {
+            Err(Invalid::new("scoring", "SCORING_GEOMETRIC applies to RERANK_RANSAC"))
+        }
+        (Rerank::Ransac, Scoring::Normalized) => {
+            Err(Invalid::new("scoring", "SCORING_NORMALIZED applies to RERANK_SUPERFEATURES"))
+        }
+        (Rerank::Superfeatures, Scoring::Fused) => Err(Invalid::new("scoring", "SCORING_FUSED applies to RERANK_RANSAC")),
+        _ => Ok(scoring),
+    }
 }
 
-/// The modalities a re-ranking query uses, each checked to exist in the map and the
-/// query, and its scoring mode checked against its re-rank kind.
-fn rerank_modalities(
-    schema: &super::MapSchema,
-    q: &super::Query,
-    channel: usize,
-) -> Result<Vec<LocalModality>, super::Invalid> {
+/// The modalities a re-ranking query uses, each checked to exist in the map and the query.
+fn rerank_modalities(schema: &super::MapSchema, q: &super::Query) -> Result<Vec<LocalModality>, super::Invalid> {
     use super::Invalid;
     let sf = q.rerank == Rerank::Superfeatures;
     let needed =
@@ -188,24 +194,5 @@ fn rerank_modalities(
             ));
         }
     }
-    match (q.rerank, q.params.scoring) {
-        (Rerank::Ransac, Some(Scoring::Geometric))
-            if !geometric_fits(schema, channel, q.rerank, q.modality) || !usable.contains(&LocalModality::Lidar) =>
-        {
-            Err(Invalid::new(
-                "scoring",
-                "SCORING_GEOMETRIC scores LiDAR verification on a Scan Context channel (its distance is the first term)",
-            ))
-        }
-        (Rerank::Superfeatures, Some(Scoring::Geometric)) => {
-            Err(Invalid::new("scoring", "SCORING_GEOMETRIC applies to RERANK_RANSAC"))
-        }
-        (Rerank::Ransac, Some(Scoring::Normalized)) => {
-            Err(Invalid::new("scoring", "SCORING_NORMALIZED applies to RERANK_SUPERFEATURES"))
-        }
-        (Rerank::Superfeatures, Some(Scoring::Fused)) => {
-            Err(Invalid::new("scoring", "SCORING_FUSED applies to RERANK_RANSAC"))
-        }
-        _ => Ok(usable),
-    }
+    Ok(usable)
 }

@@ -400,17 +400,7 @@ impl Query {
             }
         }
         self.params.validate("query")?;
-        let own = self.params.scoring;
         self.params = schema.defaults.overridden_by(&self.params);
-        self.params.scoring = self.params.scoring_for(self.rerank);
-        // A map's geometric default leaves queries it cannot score to the built-in; a
-        // query's own choice is checked (and refused) with its modalities.
-        if own.is_none()
-            && self.params.scoring == Some(super::Scoring::Geometric)
-            && !super::resolved::geometric_fits(schema, channel, self.rerank, self.modality)
-        {
-            self.params.scoring = None;
-        }
         super::resolved::finish(self, schema, channel)
     }
 }
