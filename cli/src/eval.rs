@@ -146,17 +146,18 @@ pub async fn run(client: &Client, a: EvalArgs) -> Result<()> {
         let mut total_ms = 0.0;
         for q in &usable {
             // A query that carries an image or a cloud is encoded by the server (the map's encoders).
-            let by_image = !q.image.is_empty() || q.cloud.is_some();
+            let encoded = !q.image.is_empty() || q.cloud.is_some();
             let req = pb::QueryRequest {
                 map: a.map.clone(),
                 channel: channel.clone(),
-                global_descriptor: if by_image {
+                global_descriptor: if encoded {
                     Vec::new()
                 } else {
                     q.global_descriptors.get(&channel).map(|v| v.values.clone()).unwrap_or_default()
                 },
-                vision: if by_image { None } else { q.vision.clone() },
-                lidar: q.lidar.clone(),
+                vision: if encoded { None } else { q.vision.clone() },
+                // A cloud fills the LiDAR features itself.
+                lidar: if q.cloud.is_some() { None } else { q.lidar.clone() },
                 image: q.image.clone(),
                 cloud: q.cloud.clone(),
                 seed: Some(1),
