@@ -4,6 +4,7 @@ mod bag;
 mod bench;
 mod closures;
 mod eval;
+mod json;
 mod lidar;
 mod localize;
 mod query;
@@ -14,6 +15,7 @@ mod synth;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use json::{print_json, read_json};
 use placedb_client::{pb, Client};
 use std::io::BufRead;
 use std::path::PathBuf;
@@ -214,16 +216,6 @@ fn parse_superfeatures(flag: &str, s: &Option<String>) -> Result<(u32, u32)> {
         c.parse().with_context(|| format!("{flag}: bad COUNT"))?,
         d.parse().with_context(|| format!("{flag}: bad DIM"))?,
     ))
-}
-
-fn read_json<T: serde::de::DeserializeOwned>(path: &PathBuf) -> Result<T> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON for this command", path.display()))
-}
-
-fn print_json<T: serde::Serialize>(v: &T) -> Result<()> {
-    println!("{}", serde_json::to_string_pretty(v)?);
-    Ok(())
 }
 
 #[tokio::main]

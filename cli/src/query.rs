@@ -1,7 +1,8 @@
 //! `placedb-cli query`: a QueryRequest from flags (or a JSON file they override), by
 //! global descriptor or by LiDAR cloud file.
 
-use crate::{lidar, print_json, read_json};
+use crate::json::{print_json, read_json};
+use crate::lidar;
 use anyhow::{bail, Result};
 use clap::ValueEnum;
 use placedb_client::{pb, Client};

@@ -96,7 +96,7 @@ pub fn points(pc: &PointCloud2) -> Result<(Vec<f32>, Vec<f32>), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::msgs::Header;
+    use crate::msgs::{point_cloud2, point_cloud2_cdr, Header};
     use proptest::prelude::*;
 
     fn field(name: &str, offset: u32, datatype: u8) -> PointField {
@@ -155,6 +155,14 @@ mod tests {
             row_step: width * step + pad,
             data,
         }
+    }
+
+    #[test]
+    fn what_msgs_writes_reads_back_as_points() {
+        let pts = [1.0f32, 2.0, 3.0, -4.0, 5.5, 6.0];
+        let data = point_cloud2_cdr(7, "velodyne", &pts);
+        let pc = point_cloud2(&data).unwrap();
+        assert_eq!(points(&pc).unwrap().0, pts.to_vec());
     }
 
     proptest! {

@@ -3,7 +3,7 @@
 //! Only the fields placedb uses are kept; the rest are read past.
 
 use crate::cdr::{Reader, Result, Writer};
-use crate::poses::Iso;
+pub use crate::poses::{Iso, Stamped};
 
 pub const POINT_CLOUD2: &str = "sensor_msgs/msg/PointCloud2";
 pub const IMAGE: &str = "sensor_msgs/msg/Image";
@@ -106,16 +106,6 @@ pub fn compressed_image(data: &[u8]) -> Result<CompressedImage<'_>> {
     let header = header_from(&mut r)?;
     let format = r.string()?;
     Ok(CompressedImage { header, format, data: r.bytes()? })
-}
-
-/// A pose of `child` in `parent` at `stamp_ns`: one `Odometry`, one `PoseStamped`
-/// (its child frame is empty), or one transform of a `TFMessage`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Stamped {
-    pub stamp_ns: i64,
-    pub parent: String,
-    pub child: String,
-    pub pose: Iso,
 }
 
 /// `nav_msgs/Odometry`: header, child_frame_id, then the pose (covariance and twist
@@ -251,10 +241,7 @@ mod tests {
         };
         assert_eq!(tf_message(&tf_message_cdr(std::slice::from_ref(&s))).unwrap(), vec![s.clone()]);
         assert_eq!(odometry(&odometry_cdr(&s)).unwrap(), s);
-        let pts = [1.0f32, 2.0, 3.0, -4.0, 5.5, 6.0];
-        let data = point_cloud2_cdr(7, "velodyne", &pts);
-        let pc = point_cloud2(&data).unwrap();
-        assert_eq!(crate::cloud::points(&pc).unwrap().0, pts.to_vec());
-        assert_eq!(pc.header, Header { stamp_ns: 7, frame_id: "velodyne".into() });
+        let data = point_cloud2_cdr(7, "velodyne", &[1.0f32, 2.0, 3.0]);
+        assert_eq!(point_cloud2(&data).unwrap().header, Header { stamp_ns: 7, frame_id: "velodyne".into() });
     }
 }

@@ -106,6 +106,16 @@ impl Iso {
     }
 }
 
+/// A pose of `child` in `parent` at `stamp_ns`: read from one `Odometry`, one `PoseStamped`
+/// (its child frame is empty), or one transform of a `TFMessage`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stamped {
+    pub stamp_ns: i64,
+    pub parent: String,
+    pub child: String,
+    pub pose: Iso,
+}
+
 /// One frame's poses over time, sorted by stamp.
 #[derive(Debug, Default, Clone)]
 pub struct Track {
@@ -199,7 +209,7 @@ const MAX_DEPTH: usize = 64;
 impl TfTree {
     /// From every transform of the bag's `/tf_static` and `/tf` messages; a frame
     /// keeps the parent its first transform names.
-    pub fn new(fixed: &[crate::msgs::Stamped], moving: &[crate::msgs::Stamped]) -> TfTree {
+    pub fn new(fixed: &[Stamped], moving: &[Stamped]) -> TfTree {
         let mut links = HashMap::new();
         for s in fixed {
             links.entry(s.child.clone()).or_insert((s.parent.clone(), Link::Fixed(s.pose)));
@@ -220,7 +230,7 @@ impl TfTree {
     }
 
     /// A `/tf_static` transform arriving live; the first one for a frame stays.
-    pub fn insert_fixed(&mut self, s: &crate::msgs::Stamped) {
+    pub fn insert_fixed(&mut self, s: &Stamped) {
         self.links.entry(s.child.clone()).or_insert((s.parent.clone(), Link::Fixed(s.pose)));
     }
 
@@ -377,7 +387,6 @@ mod tests {
 
     #[test]
     fn the_tree_chains_moving_and_fixed_links() {
-        use crate::msgs::Stamped;
         let s = |stamp, parent: &str, child: &str, pose| Stamped {
             stamp_ns: stamp,
             parent: parent.into(),

@@ -6,12 +6,13 @@ use serde::Deserialize;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-#[path = "config_file.rs"]
 mod file;
+mod secret;
 pub use file::{FileAuth, FileConfig, FileLimits, FileTls};
+pub use secret::Secret;
 
 /// Settings of one `placedb serve` process. `Debug` prints the admin token as `"***"`.
-#[derive(Clone)]
+#[derive(Clone, Debug)]
 pub struct Config {
     pub data_dir: PathBuf,
     pub grpc_addr: SocketAddr,
@@ -35,7 +36,7 @@ pub struct Config {
     /// Open `Watch` streams allowed at once; the next is refused with RESOURCE_EXHAUSTED.
     pub max_watch_streams: usize,
     /// With a token set, every request must authenticate (see README, "Access").
-    pub admin_token: Option<String>,
+    pub admin_token: Option<Secret>,
     /// Serve a non-loopback address with auth off anyway.
     pub allow_unauthenticated: bool,
     /// Start despite undecodable place records, setting them aside (see `EngineConfig`).
@@ -109,7 +110,7 @@ impl Default for Config {
 
 /// Flag and environment overrides (clap fills these; `None` = not given). `Debug` prints
 /// the admin token as `"***"`.
-#[derive(Default, Clone, clap::Args)]
+#[derive(Default, Clone, Debug, clap::Args)]
 pub struct Overrides {
     /// Directory of the embedded database (created if missing).
     #[arg(long, env = "PLACEDB_DATA_DIR")]
@@ -156,7 +157,7 @@ pub struct Overrides {
     /// Admin token; when set, every request must carry `authorization: Bearer <token>`
     /// (admin or a robot token). Prefer the env var over the flag (flags show in `ps`).
     #[arg(long, env = "PLACEDB_ADMIN_TOKEN", hide_env_values = true)]
-    pub admin_token: Option<String>,
+    pub admin_token: Option<Secret>,
     /// Serve a non-loopback address with auth off (every map open to whoever reaches the
     /// port). Without it such a start is refused with what to set.
     #[arg(long, env = "PLACEDB_ALLOW_UNAUTHENTICATED")]
@@ -217,78 +218,6 @@ pub struct Overrides {
     pub encode_queue: Option<usize>,
 }
 
-/// What `Debug` shows for a secret: `Some("***")` when set, `None` when not.
-pub(crate) fn redacted(secret: &Option<String>) -> Option<&'static str> {
-    secret.as_ref().map(|_| "***")
-}
-
-impl std::fmt::Debug for Config {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Config")
-            .field("data_dir", &self.data_dir)
-            .field("grpc_addr", &self.grpc_addr)
-            .field("http_addr", &self.http_addr)
-            .field("max_request_bytes", &self.max_request_bytes)
-            .field("query_threads", &self.query_threads)
-            .field("store", &self.store)
-            .field("store_cache_mb", &self.store_cache_mb)
-            .field("retain_events", &self.retain_events)
-            .field("retain_days", &self.retain_days)
-            .field("exclude_recent_s", &self.exclude_recent_s)
-            .field("query_timeout_s", &self.query_timeout_s)
-            .field("max_watch_streams", &self.max_watch_streams)
-            .field("admin_token", &redacted(&self.admin_token))
-            .field("allow_unauthenticated", &self.allow_unauthenticated)
-            .field("quarantine_corrupt", &self.quarantine_corrupt)
-            .field("tls", &self.tls)
-            .field("max_concurrent_requests", &self.max_concurrent_requests)
-            .field("queue_wait_ms", &self.queue_wait_ms)
-            .field("max_connections", &self.max_connections)
-            .field("max_snapshot_bytes", &self.max_snapshot_bytes)
-            .field("request_head_timeout_s", &self.request_head_timeout_s)
-            .field("model_dir", &self.model_dir)
-            .field("encode_threads", &self.encode_threads)
-            .field("encode_intra_threads", &self.encode_intra_threads)
-            .field("encode_queue", &self.encode_queue)
-            .field("limits", &self.limits)
-            .finish()
-    }
-}
-
-impl std::fmt::Debug for Overrides {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Overrides")
-            .field("data_dir", &self.data_dir)
-            .field("grpc_addr", &self.grpc_addr)
-            .field("http_addr", &self.http_addr)
-            .field("max_request_bytes", &self.max_request_bytes)
-            .field("query_threads", &self.query_threads)
-            .field("store", &self.store)
-            .field("retain_events", &self.retain_events)
-            .field("retain_days", &self.retain_days)
-            .field("store_cache_mb", &self.store_cache_mb)
-            .field("exclude_recent_s", &self.exclude_recent_s)
-            .field("query_timeout_s", &self.query_timeout_s)
-            .field("max_watch_streams", &self.max_watch_streams)
-            .field("admin_token", &redacted(&self.admin_token))
-            .field("allow_unauthenticated", &self.allow_unauthenticated)
-            .field("quarantine_corrupt", &self.quarantine_corrupt)
-            .field("tls_cert", &self.tls_cert)
-            .field("tls_key", &self.tls_key)
-            .field("tls_client_ca", &self.tls_client_ca)
-            .field("max_concurrent_requests", &self.max_concurrent_requests)
-            .field("queue_wait_ms", &self.queue_wait_ms)
-            .field("max_connections", &self.max_connections)
-            .field("max_snapshot_bytes", &self.max_snapshot_bytes)
-            .field("request_head_timeout_s", &self.request_head_timeout_s)
-            .field("model_dir", &self.model_dir)
-            .field("encode_threads", &self.encode_threads)
-            .field("encode_intra_threads", &self.encode_intra_threads)
-            .field("encode_queue", &self.encode_queue)
-            .finish()
-    }
-}
-
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read config file {path}: {source}")]
@@ -330,7 +259,11 @@ impl Config {
             exclude_recent_s: over.exclude_recent_s.or(fc.exclude_recent_s).unwrap_or(d.exclude_recent_s),
             query_timeout_s: over.query_timeout_s.or(fc.query_timeout_s).unwrap_or(d.query_timeout_s),
             max_watch_streams: over.max_watch_streams.or(fc.max_watch_streams).unwrap_or(d.max_watch_streams),
-            admin_token: over.admin_token.clone().or(fc.auth.and_then(|a| a.admin_token)).filter(|t| !t.is_empty()),
+            admin_token: over
+                .admin_token
+                .clone()
+                .or(fc.auth.and_then(|a| a.admin_token))
+                .filter(|t| !t.expose().is_empty()),
             allow_unauthenticated: over.allow_unauthenticated || fc.allow_unauthenticated.unwrap_or(false),
             quarantine_corrupt: over.quarantine_corrupt || fc.quarantine_corrupt.unwrap_or(false),
             tls: tls_files(over, fc.tls.unwrap_or_default())?,
@@ -383,7 +316,7 @@ impl Config {
                 "{addr} is not a loopback address and auth is off, so every map would be open to anyone who can reach it: set an admin token (PLACEDB_ADMIN_TOKEN, or auth.admin_token in the config file; README \"Access\"), or pass --allow-unauthenticated (PLACEDB_ALLOW_UNAUTHENTICATED=true) if that is really meant"
             )));
         }
-        if c.admin_token.as_ref().is_some_and(|t| t.len() < 16) {
+        if c.admin_token.as_ref().is_some_and(|t| t.expose().len() < 16) {
             return Err(ConfigError::Invalid("auth.admin_token must be at least 16 characters".into()));
         }
         if !(c.retain_days.is_finite() && c.retain_days >= 0.0) {
@@ -436,5 +369,4 @@ fn tls_files(over: &Overrides, file: FileTls) -> Result<Option<TlsFiles>, Config
 }
 
 #[cfg(test)]
-#[path = "config_tests.rs"]
 mod tests;

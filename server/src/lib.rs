@@ -13,8 +13,6 @@ pub mod model;
 pub mod net;
 pub mod store;
 pub mod tls;
-/// The re-ranking algorithms, a crate of their own so the compiler holds the boundary.
-pub use placedb_verify as verify;
 
 use config::Config;
 use engine::{Engine, EngineConfig};
@@ -124,7 +122,7 @@ pub async fn serve(
     let shared = api::Shared {
         engine: engine.clone(),
         metrics: Arc::new(metrics::Metrics::default()),
-        admin_hash: config.admin_token.as_deref().map(|t| auth::hash(t.as_bytes())),
+        admin_hash: config.admin_token.as_ref().map(|t| auth::hash(t.expose().as_bytes())),
         shutdown: stop_rx.clone(),
         watch_streams: Arc::new(tokio::sync::Semaphore::new(config.max_watch_streams)),
         max_watch_streams: config.max_watch_streams,

@@ -7,10 +7,10 @@
 //! closures as the first would have.
 
 use placedb_client::{pb, Client};
-use placedb_server::verify::loop_sim::{world, World};
-use placedb_server::verify::se3::Iso;
 use placedb_tests::loop_world::{closures, places};
 use placedb_tests::Server;
+use placedb_verify::loop_sim::{world, World};
+use placedb_verify::se3::Iso;
 use tokio_stream::StreamExt;
 
 fn schema() -> pb::MapSchema {
@@ -180,7 +180,7 @@ async fn a_second_node_holds_the_same_states_and_decides_as_the_first() {
 /// aligned to the map with its true frame offset.
 #[tokio::test]
 async fn localize_records_closures_that_later_keyframes_accept() {
-    use placedb_server::verify::sim::{Rng, Terrain};
+    use placedb_verify::sim::{Rng, Terrain};
     let server = Server::start().await;
     let client = server.client().await;
     let schema = pb::MapSchema { closures: Some(pb::ClosureConfig::default()), ..placedb_tests::scan_context_schema() };

@@ -4,8 +4,8 @@
 //! `kill -9` and a restart (the ring-key index is rebuilt from the stored matrices).
 
 use placedb_client::{pb, Client};
-use placedb_server::verify::sim::{relative, wrap, Rng, Terrain};
 use placedb_tests::Server;
+use placedb_verify::sim::{relative, wrap, Rng, Terrain};
 use tonic::Code;
 
 fn schema() -> pb::MapSchema {

@@ -3,7 +3,8 @@
 //! composed with their covariances. Never a confident wrong answer: a trajectory only
 //! an ambiguous pair reaches is AMBIGUOUS, not aligned.
 
-use crate::decide::{average, Decision, PairState};
+use crate::decide::{Decision, PairState};
+use crate::loops::average;
 use crate::loops::{Graph, Traj};
 use crate::pcm::{self, Uncertain};
 use crate::se3::{self, Iso};

@@ -262,5 +262,4 @@ impl SuccessModel {
 }
 
 #[cfg(test)]
-#[path = "budget_tests.rs"]
 mod tests;

@@ -170,5 +170,4 @@ pub fn greedy_clique(adj: &[Bits], within: &Bits) -> Vec<usize> {
 }
 
 #[cfg(test)]
-#[path = "clique_tests.rs"]
 mod tests;

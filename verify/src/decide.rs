@@ -3,7 +3,7 @@
 //! frames, the cycle check across trajectory triples (the frames must compose to the
 //! identity around every triangle), and each closure's state with its reason.
 
-use crate::loops::{Graph, Group, Member, Traj};
+use crate::loops::{average, Graph, Group, Member, Traj};
 use crate::pcm::{self, Uncertain};
 use crate::se3::{self, Iso};
 use std::collections::BTreeMap;
@@ -227,62 +227,5 @@ fn later_support(g: &Group, chosen: &[usize], m: &Member) -> usize {
     seen.len()
 }
 
-/// What a set of closures says of the pair's frames: a robust (Weiszfeld, in the
-/// tangent space) average of each closure's `P_to · z · P_from⁻¹`. With `near`, each
-/// weighs `1 / (1 + (d / 20 m)²)` by its distance `d` along the higher trajectory from
-/// `near` (metres along it) on the higher trajectory's side (`near.0`) or the lower's. The covariance is the weighted spread of the closures plus
-/// their own uncertainty over the effective count.
-pub fn average(g: &Group, set: &[usize], near: Option<(bool, f64)>) -> Uncertain {
-    let samples: Vec<Iso> = set.iter().map(|&v| g.members[v].c.frames()).collect();
-    let prior: Vec<f64> = set
-        .iter()
-        .map(|&v| {
-            let c = &g.members[v].c;
-            near.map_or(1.0, |(hi, a)| {
-                1.0 / (1.0 + (((if hi { c.to.along } else { c.from.along }) - a) / 20.0).powi(2))
-            })
-        })
-        .collect();
-    let own = set.iter().fold([0.0; 36], |acc, &v| se3::add(&acc, &g.members[v].c.z.cov));
-    let own = se3::scale(&own, 1.0 / set.len().max(1) as f64);
-    let (sr, st) = (own[0].max(1e-8).sqrt(), own[21].max(1e-8).sqrt());
-    let mut mean = samples[0];
-    let mut w = prior.clone();
-    for _ in 0..20 {
-        let mut step = [0.0; 6];
-        let mut total = 0.0;
-        for (k, s) in samples.iter().enumerate() {
-            let r = se3::log(&mean.between(s));
-            let norm = ((r[0] * r[0] + r[1] * r[1] + r[2] * r[2]) / (sr * sr)
-                + (r[3] * r[3] + r[4] * r[4] + r[5] * r[5]) / (st * st))
-                .sqrt();
-            w[k] = prior[k] / norm.max(1e-3);
-            total += w[k];
-            for i in 0..6 {
-                step[i] += w[k] * r[i];
-            }
-        }
-        step.iter_mut().for_each(|x| *x /= total);
-        mean = mean.compose(&se3::exp(&step));
-        if step.iter().map(|x| x.abs()).fold(0.0, f64::max) < 1e-10 {
-            break;
-        }
-    }
-    let (sum, sum2) = (prior.iter().sum::<f64>(), prior.iter().map(|p| p * p).sum::<f64>());
-    let n_eff = (sum * sum / sum2.max(1e-300)).max(1.0);
-    let mut spread = [0.0; 36];
-    for (k, s) in samples.iter().enumerate() {
-        let r = se3::log(&mean.between(s));
-        for i in 0..6 {
-            for j in 0..6 {
-                spread[i * 6 + j] += prior[k] * r[i] * r[j] / sum;
-            }
-        }
-    }
-    let spread = se3::scale(&spread, n_eff / (n_eff - 1.0).max(1.0));
-    Uncertain { t: mean, cov: se3::add(&spread, &se3::scale(&own, 1.0 / n_eff)) }
-}
-
 #[cfg(test)]
-#[path = "decide_tests.rs"]
 mod tests;

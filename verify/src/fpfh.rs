@@ -287,5 +287,4 @@ pub fn keypoints_and_descriptors(points: &[f32], p: &FpfhParams) -> (Vec<f32>, V
 }
 
 #[cfg(test)]
-#[path = "fpfh_tests.rs"]
 mod tests;

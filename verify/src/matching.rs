@@ -386,5 +386,4 @@ mod fused {
 }
 
 #[cfg(test)]
-#[path = "matching_tests.rs"]
 mod tests;

@@ -183,5 +183,4 @@ pub fn self_distance2(c: &Oriented, scale: f64) -> f64 {
 }
 
 #[cfg(test)]
-#[path = "pcm_tests.rs"]
 mod tests;

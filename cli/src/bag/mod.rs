@@ -4,9 +4,10 @@
 
 mod container;
 mod import;
+pub use import::ImportArgs;
 
 use anyhow::Result;
-use clap::{Args, Subcommand};
+use clap::Subcommand;
 use placedb_client::Client;
 use std::path::PathBuf;
 
@@ -34,40 +35,6 @@ pub enum BagCmd {
     ///
     /// Example: placedb-cli bag import rover_a/ --map etna --robot rover-a --session day1
     Import(Box<ImportArgs>),
-}
-
-#[derive(Args)]
-pub struct ImportArgs {
-    /// A rosbag2 folder (metadata.yaml with sqlite3 .db3 or MCAP files) or a bare .mcap file.
-    pub bag: PathBuf,
-    /// The map (it must exist, with LiDAR encoders for clouds or image encoders for images).
-    #[arg(long)]
-    pub map: String,
-    /// The robot the places belong to.
-    #[arg(long)]
-    pub robot: String,
-    /// The session (a run of the robot).
-    #[arg(long)]
-    pub session: String,
-    /// sensor_msgs/msg/PointCloud2 topic (default: the bag's only one).
-    #[arg(long)]
-    pub cloud_topic: Option<String>,
-    /// sensor_msgs/msg/Image or CompressedImage topic (default: the bag's only one, when it has no cloud topic).
-    #[arg(long)]
-    pub image_topic: Option<String>,
-    /// nav_msgs/msg/Odometry (or geometry_msgs/msg/PoseStamped) topic for poses (default:
-    /// the bag's only one; without one, /tf with --tf-frames).
-    #[arg(long)]
-    pub odom_topic: Option<String>,
-    /// Poses from /tf + /tf_static instead of odometry: the PARENT:CHILD pair whose
-    /// transform is the robot's pose, e.g. odom:base_link.
-    #[arg(long, value_name = "PARENT:CHILD")]
-    pub tf_frames: Option<String>,
-    #[command(flatten)]
-    pub keyframes: placedb_ros::keyframe::KeyframeFlags,
-    /// Keyframes in flight on the stream at once.
-    #[arg(long, default_value_t = 8)]
-    pub window: usize,
 }
 
 pub async fn import(client: &Client, a: Box<ImportArgs>) -> Result<()> {

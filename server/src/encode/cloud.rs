@@ -5,7 +5,7 @@
 
 use super::{EncodeError, Encoded, Encoders, Slots};
 use crate::model::{Invalid, LidarEncoder, LidarSurface, LocalFeatures, MapSchema, PointCloud};
-use crate::verify::{fpfh, scan_context};
+use placedb_verify::{fpfh, scan_context};
 use std::sync::atomic::Ordering;
 use std::time::Instant;
 

@@ -11,9 +11,9 @@ pub mod image;
 pub mod pooling;
 pub mod runtime;
 
-use crate::model::{Invalid, LocalFeatures, MapSchema};
+use crate::model::{model_path, Invalid, LocalFeatures, MapSchema};
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Component, Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
@@ -76,15 +76,6 @@ pub struct Encoders {
     encode_ns: AtomicU64,
     clouds: AtomicU64,
     cloud_ns: AtomicU64,
-}
-
-/// `model` as a path inside `dir`; `Err` when it would leave it.
-pub fn model_path(dir: &Path, model: &str) -> Result<PathBuf, String> {
-    let rel = Path::new(model);
-    if model.is_empty() || !rel.components().all(|c| matches!(c, Component::Normal(_))) {
-        return Err(format!("{model:?} must be a file name inside the model directory (no '..', no absolute path)"));
-    }
-    Ok(dir.join(rel))
 }
 
 impl Encoders {
@@ -373,7 +364,7 @@ mod tests {
 
     #[test]
     fn model_names_stay_inside_the_directory() {
-        let dir = Path::new("/srv/models");
+        let dir = std::path::Path::new("/srv/models");
         assert_eq!(model_path(dir, "vit/a.onnx").unwrap(), dir.join("vit/a.onnx"));
         for bad in ["", "../x.onnx", "/etc/passwd", "a/../../b", "./a.onnx"] {
             assert!(model_path(dir, bad).is_err(), "{bad:?}");

@@ -11,7 +11,7 @@ use super::budget_wins::Wins;
 use super::live::LiveMap;
 use super::{Engine, Result};
 use crate::model::{Budget, Closure, ClosureState, Hit, Modality, Query};
-use crate::verify::budget::{self as sel, Candidate, Limits, SuccessModel, PRIOR_WEIGHT};
+use placedb_verify::budget::{self as sel, Candidate, Limits, SuccessModel, PRIOR_WEIGHT};
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 use std::time::{Duration, Instant};

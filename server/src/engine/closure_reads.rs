@@ -6,10 +6,10 @@ use super::closures::{pose_of, rebuild, Tracks};
 use super::live::MapState;
 use super::{Engine, Error, Result};
 use crate::model::{Closure, ClosureConfig, ClosureState, Invalid};
-use crate::verify::alignment::{self, AlignState, Aligned};
-use crate::verify::decide;
-use crate::verify::pcm::Uncertain;
-use crate::verify::se3::Iso;
+use placedb_verify::alignment::{self, AlignState, Aligned};
+use placedb_verify::decide;
+use placedb_verify::pcm::Uncertain;
+use placedb_verify::se3::Iso;
 
 impl Engine {
     /// One page of closures by seq, filtered.

@@ -14,10 +14,10 @@ use super::live::{LiveMap, MapState};
 use super::{now_ns, Engine, Error, Result};
 use crate::model::{Closure, ClosureConfig, ClosureState, EventKind, Invalid, MAX_CLOSURES_PER_CALL};
 use crate::store::{Commit, Event};
-use crate::verify::decide::{self, Decision, State};
-use crate::verify::loops::{Graph, Input, Traj};
-use crate::verify::pcm::{End, Oriented, Uncertain};
-use crate::verify::se3::Iso;
+use placedb_verify::decide::{self, Decision, State};
+use placedb_verify::loops::{Graph, Input, Traj};
+use placedb_verify::pcm::{End, Oriented, Uncertain};
+use placedb_verify::se3::Iso;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Arc;
 
@@ -399,5 +399,4 @@ fn closure_events(cs: &[Closure], robot_of: &dyn Fn(u64) -> String, time_ns: i64
 }
 
 #[cfg(test)]
-#[path = "closures_tests.rs"]
 mod tests;

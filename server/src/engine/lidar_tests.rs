@@ -7,7 +7,7 @@ use crate::model::{
     Channel, Hit, LidarEncoder, LocalSchema, MapSchema, Metric, Place, PointCloud, Query, Rerank, Scoring,
 };
 use crate::store::MemStore;
-use crate::verify::sim::{relative, wrap, Rng, Terrain};
+use placedb_verify::sim::{relative, wrap, Rng, Terrain};
 use std::sync::Arc;
 
 fn schema() -> MapSchema {

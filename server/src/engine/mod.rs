@@ -17,11 +17,9 @@ mod clouds;
 mod events;
 mod follow;
 #[cfg(test)]
-#[path = "follow_tests.rs"]
 mod follow_tests;
 mod images;
 #[cfg(test)]
-#[path = "lidar_tests.rs"]
 mod lidar_tests;
 mod live;
 pub(crate) mod pool;
@@ -242,7 +240,7 @@ impl Engine {
             "indices rebuilt from storage"
         );
         tracing::info!(
-            backend = if crate::verify::avx512() { "avx512" } else { "portable" },
+            backend = if placedb_verify::avx512() { "avx512" } else { "portable" },
             "re-ranking kernels (PLACEDB_PORTABLE=1 forces the portable ones)"
         );
         tracing::info!(

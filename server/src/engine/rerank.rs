@@ -12,8 +12,8 @@
 use super::{Engine, Result};
 use crate::model::{Hit, LocalFeatures, LocalModality, MapSchema, Place, Rerank, Resolved, Scoring};
 use crate::store::{MapRef, StoreError};
-use crate::verify::matching::QuerySet;
-use crate::verify::{grid, homography, icp, ransac, rigid, scan_context, superfeatures, RansacParams};
+use placedb_verify::matching::QuerySet;
+use placedb_verify::{grid, homography, icp, ransac, rigid, scan_context, superfeatures, RansacParams};
 use rayon::prelude::*;
 
 /// Global-only decision: `score = −global_distance`, a match when `score > θ`.

@@ -1,4 +1,4 @@
-//! The HNSW side of a [`FlatIndex`]: rows are appended, never moved, and linked into the
+//! The HNSW side of a [`super::FlatIndex`] (the flat index calls it with its rows): rows are appended, never moved, and linked into the
 //! graph by a background job in short batches, each under the map's read lock (queries
 //! go on; a writer waits at most one batch). Rows not linked yet — the tail — are scanned
 //! exactly by every ANN query, so a new place is found the moment its write returns.
@@ -13,7 +13,6 @@
 //! may hold the map's read guard while it waits for them (ARCHITECTURE.md, "Locks and pools").
 
 use super::hnsw::{Graph, Space};
-use super::{FlatIndex, Neighbor, TopK, DEAD};
 use crate::model::IndexSpec;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
@@ -64,103 +63,58 @@ impl Ann {
         self.graph.bytes()
     }
 
-    /// Holds the link job exactly when `old` does (an index taking `old`'s place).
-    pub(super) fn take_claim_of(&self, old: &Ann) {
-        self.busy.store(old.busy.load(Ordering::Acquire), Ordering::Release);
-    }
-}
-
-impl FlatIndex {
-    /// Insert or replace for an index with a graph: the row is appended (a replaced
-    /// place's old row dies), and the graph gets an unlinked node for it.
-    pub(super) fn append_stable(&mut self, id: u64, row: &[f32]) {
-        if let Some(old) = self.row_of.remove(&id) {
-            self.ids[old] = DEAD;
-        }
-        self.row_of.insert(id, self.ids.len());
-        self.ids.push(id);
-        super::pages::reserve(&mut self.data, row.len());
-        self.data.extend_from_slice(row);
-        if let Some(ann) = &mut self.ann {
-            ann.graph.push_node();
-        }
+    /// A node for the row just appended, not linked yet.
+    pub(super) fn push_node(&mut self) {
+        self.graph.push_node();
     }
 
-    /// `(linked rows, all rows)` for an index with a graph.
-    pub fn ann_coverage(&self) -> Option<(usize, usize)> {
-        self.ann.as_ref().map(|a| (a.linked.load(Ordering::Acquire), self.ids.len()))
+    /// Rows `0..linked()` are in the graph.
+    pub fn linked(&self) -> usize {
+        self.linked.load(Ordering::Acquire)
     }
 
-    /// Takes the index's link job if there are unlinked rows and no job holds it.
-    pub fn ann_claim(&self) -> bool {
-        let Some(a) = &self.ann else { return false };
-        a.linked.load(Ordering::Acquire) < self.ids.len()
-            && a.busy.compare_exchange(false, true, Ordering::AcqRel, Ordering::Acquire).is_ok()
+    /// Takes the link job if rows below `rows` are unlinked and no job holds it.
+    pub fn claim(&self, rows: usize) -> bool {
+        self.linked() < rows && self.busy.compare_exchange(false, true, Ordering::AcqRel, Ordering::Acquire).is_ok()
     }
 
-    /// Links the next batch of the tail on the link pool (`threads` workers, fixed by the
-    /// first call); returns how many rows it linked. Only the claimant calls it (so
-    /// batches never overlap).
-    pub fn ann_step(&self, threads: usize) -> usize {
+    /// Links the next batch of the tail of `space`'s `rows` on the link pool (`threads`
+    /// workers, fixed by the first call); returns how many rows it linked. Only the
+    /// claimant calls it (so batches never overlap).
+    pub fn step(&self, space: &Space, rows: usize, threads: usize) -> usize {
         use rayon::prelude::*;
-        let Some(a) = &self.ann else { return 0 };
-        let from = a.linked.load(Ordering::Acquire);
-        let to = (from + BATCH).min(self.ids.len());
-        let space = Space { data: &self.data, dim: self.dim, metric: self.metric };
-        let link = |r: usize| a.graph.insert(&space, r as u32);
+        let from = self.linked();
+        let to = (from + BATCH).min(rows);
+        let link = |r: usize| self.graph.insert(space, r as u32);
         match link_pool(threads) {
             // One node per task: each insert is a whole graph search, far above rayon's overhead.
             Some(pool) => pool.install(|| (from..to).into_par_iter().with_max_len(1).for_each(link)),
             None => (from..to).for_each(link),
         }
-        a.linked.store(to, Ordering::Release);
+        self.linked.store(to, Ordering::Release);
         to - from
     }
 
     /// Gives the link job back.
-    pub fn ann_release(&self) {
-        if let Some(a) = &self.ann {
-            a.busy.store(false, Ordering::Release);
-        }
+    pub fn release(&self) {
+        self.busy.store(false, Ordering::Release);
     }
 
-    /// Approximate top-k among the ids `eligible` accepts (every id when `None`): the
-    /// graph's best `ef` linked rows plus an exact scan of the tail, with the exact scan's
-    /// distances and order. `None` when the index has no graph.
-    pub fn search_ann(
+    /// The graph's best `ef` among its first `linked` nodes that `ok` accepts: (node, distance).
+    pub fn search(
         &self,
-        query: &[f32],
+        space: &Space,
+        q: &[f32],
         k: usize,
         ef: usize,
-        eligible: Option<&(dyn Fn(u64) -> bool + Sync)>,
-    ) -> Option<Vec<Neighbor>> {
-        let unfiltered = eligible.is_none();
-        let eligible = eligible.unwrap_or(&|_| true);
-        let a = self.ann.as_ref()?;
-        if k == 0 || self.is_empty() {
-            return Some(Vec::new());
-        }
-        let q = self.prepare(query);
-        let linked = a.linked.load(Ordering::Acquire).min(self.ids.len());
-        let space = Space { data: &self.data, dim: self.dim, metric: self.metric };
-        let ok = |node: u32| {
-            let id = self.ids[node as usize];
-            id != DEAD && eligible(id)
-        };
-        // With no dead rows and no filter every node is a result: the walk then need not
-        // read `ids` (another random load per scored node) until it has its answer.
-        let all_live = |node: u32| node < linked as u32;
-        let nothing_dead = self.row_of.len() == self.ids.len();
-        let walk_ok: &dyn Fn(u32) -> bool = if nothing_dead && unfiltered { &all_live } else { &ok };
-        let mut top = TopK::new(k);
-        for (node, distance) in a.graph.search(&space, &q, k, ef, linked as u32, walk_ok) {
-            top.push(Neighbor { id: self.ids[node as usize], distance });
-        }
-        for r in linked..self.ids.len() {
-            if ok(r as u32) {
-                top.push(Neighbor { id: self.ids[r], distance: space.dist(&q, r as u32) });
-            }
-        }
-        Some(self.finish(top.into_sorted()))
+        linked: u32,
+        ok: &dyn Fn(u32) -> bool,
+    ) -> Vec<(u32, f32)> {
+        self.graph.search(space, q, k, ef, linked, ok)
+    }
+
+    /// Holds the link job exactly when `old` does (an index taking `old`'s place).
+    pub(super) fn take_claim_of(&self, old: &Ann) {
+        self.busy.store(old.busy.load(Ordering::Acquire), Ordering::Release);
     }
 }

@@ -144,5 +144,4 @@ impl<C: Code> CodedRows<C> {
 }
 
 #[cfg(test)]
-#[path = "codes_tests.rs"]
 mod tests;

@@ -435,5 +435,4 @@ fn prefetch(p: *const u8) {
 }
 
 #[cfg(test)]
-#[path = "hnsw_tests.rs"]
 mod tests;

@@ -19,6 +19,7 @@ pub use ann::Ann;
 pub use kernels::{dot, fma_ok, normalize, squared_l2};
 
 use crate::model::{IndexKind, IndexSpec, Metric};
+use hnsw::Space;
 use rayon::prelude::*;
 use std::cmp::Ordering;
 use std::collections::{BinaryHeap, HashMap};
@@ -479,6 +480,88 @@ impl FlatIndex {
     }
 }
 
+/// The index with a graph (`ann.rs`): rows appended and linked, approximate search.
+impl FlatIndex {
+    /// Insert or replace for an index with a graph: the row is appended (a replaced
+    /// place's old row dies), and the graph gets an unlinked node for it.
+    pub(super) fn append_stable(&mut self, id: u64, row: &[f32]) {
+        if let Some(old) = self.row_of.remove(&id) {
+            self.ids[old] = DEAD;
+        }
+        self.row_of.insert(id, self.ids.len());
+        self.ids.push(id);
+        pages::reserve(&mut self.data, row.len());
+        self.data.extend_from_slice(row);
+        if let Some(ann) = &mut self.ann {
+            ann.push_node();
+        }
+    }
+
+    /// `(linked rows, all rows)` for an index with a graph.
+    pub fn ann_coverage(&self) -> Option<(usize, usize)> {
+        self.ann.as_ref().map(|a| (a.linked(), self.ids.len()))
+    }
+
+    /// Takes the index's link job if there are unlinked rows and no job holds it.
+    pub fn ann_claim(&self) -> bool {
+        self.ann.as_ref().is_some_and(|a| a.claim(self.ids.len()))
+    }
+
+    /// Links the next batch of the tail on the link pool (`threads` workers, fixed by the
+    /// first call); returns how many rows it linked. Only the claimant calls it (so
+    /// batches never overlap).
+    pub fn ann_step(&self, threads: usize) -> usize {
+        let Some(a) = &self.ann else { return 0 };
+        a.step(&Space { data: &self.data, dim: self.dim, metric: self.metric }, self.ids.len(), threads)
+    }
+
+    /// Gives the link job back.
+    pub fn ann_release(&self) {
+        if let Some(a) = &self.ann {
+            a.release();
+        }
+    }
+
+    /// Approximate top-k among the ids `eligible` accepts (every id when `None`): the
+    /// graph's best `ef` linked rows plus an exact scan of the tail, with the exact scan's
+    /// distances and order. `None` when the index has no graph.
+    pub fn search_ann(
+        &self,
+        query: &[f32],
+        k: usize,
+        ef: usize,
+        eligible: Option<&(dyn Fn(u64) -> bool + Sync)>,
+    ) -> Option<Vec<Neighbor>> {
+        let unfiltered = eligible.is_none();
+        let eligible = eligible.unwrap_or(&|_| true);
+        let a = self.ann.as_ref()?;
+        if k == 0 || self.is_empty() {
+            return Some(Vec::new());
+        }
+        let q = self.prepare(query);
+        let linked = a.linked().min(self.ids.len());
+        let space = Space { data: &self.data, dim: self.dim, metric: self.metric };
+        let ok = |node: u32| {
+            let id = self.ids[node as usize];
+            id != DEAD && eligible(id)
+        };
+        // With no dead rows and no filter every node is a result: the walk then need not
+        // read `ids` (another random load per scored node) until it has its answer.
+        let all_live = |node: u32| node < linked as u32;
+        let nothing_dead = self.row_of.len() == self.ids.len();
+        let walk_ok: &dyn Fn(u32) -> bool = if nothing_dead && unfiltered { &all_live } else { &ok };
+        let mut top = TopK::new(k);
+        for (node, distance) in a.search(&space, &q, k, ef, linked as u32, walk_ok) {
+            top.push(Neighbor { id: self.ids[node as usize], distance });
+        }
+        for r in linked..self.ids.len() {
+            if ok(r as u32) {
+                top.push(Neighbor { id: self.ids[r], distance: space.dist(&q, r as u32) });
+            }
+        }
+        Some(self.finish(top.into_sorted()))
+    }
+}
+
 #[cfg(test)]
-#[path = "flat_tests.rs"]
 mod tests;

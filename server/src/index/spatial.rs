@@ -289,5 +289,4 @@ impl SpatialIndex {
 }
 
 #[cfg(test)]
-#[path = "spatial_tests.rs"]
 mod tests;

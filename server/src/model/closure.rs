@@ -2,7 +2,7 @@
 //! state as the consistency check decides it, and the map's `ClosureConfig`.
 
 use super::Invalid;
-use crate::verify::{loops, pcm, se3};
+use placedb_verify::{loops, pcm, se3};
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum ClosureState {
@@ -245,10 +245,10 @@ impl Alignment {
         session: &str,
         anchor_robot: &str,
         anchor_session: &str,
-        found: Option<crate::verify::alignment::Aligned>,
+        found: Option<placedb_verify::alignment::Aligned>,
         seq: u64,
     ) -> Alignment {
-        use crate::verify::alignment::AlignState;
+        use placedb_verify::alignment::AlignState;
         let mut a = Alignment {
             robot_id: robot.into(),
             session_id: session.into(),

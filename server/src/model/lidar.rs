@@ -4,9 +4,7 @@
 //! key (each ring's mean), the rotation-invariant vector the paper's first phase
 //! searches. `index_dim` / `index_key` are the one place that difference lives.
 
-use super::{Channel, MapSchema};
-use crate::verify::{fpfh::FpfhParams, scan_context::ScanContextParams};
-use std::borrow::Cow;
+use placedb_verify::{fpfh::FpfhParams, scan_context::ScanContextParams};
 
 /// Which descriptor a LiDAR encoder computes.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -92,43 +90,5 @@ pub struct LidarSurface {
 impl PointCloud {
     pub fn is_empty(&self) -> bool {
         self.points.is_empty() && self.intensity.is_empty()
-    }
-}
-
-impl MapSchema {
-    pub fn lidar_encoder(&self, name: &str) -> Option<&LidarEncoder> {
-        self.lidar_encoders.iter().find(|e| e.name == name)
-    }
-
-    /// The Scan Context shape of a channel that a LiDAR encoder fills.
-    pub fn scan_context(&self, channel: usize) -> Option<ScanContextParams> {
-        self.scan_context_of(&self.channels[channel])
-    }
-
-    fn scan_context_of(&self, c: &Channel) -> Option<ScanContextParams> {
-        if c.encoder.is_empty() {
-            return None;
-        }
-        self.lidar_encoder(&c.encoder).map(LidarEncoder::scan_context)
-    }
-
-    /// The length of the vectors channel `channel`'s index holds.
-    pub fn index_dim(&self, channel: usize) -> usize {
-        let c = &self.channels[channel];
-        self.scan_context_of(c).map_or(c.dim, |p| p.rings)
-    }
-
-    /// What channel `channel`'s index holds for one of its vectors: the vector, or a
-    /// Scan Context matrix's ring key.
-    pub fn index_key<'a>(&self, channel: usize, v: &'a [f32]) -> Cow<'a, [f32]> {
-        match self.scan_context(channel) {
-            Some(p) => Cow::Owned(crate::verify::scan_context::ring_key(v, &p)),
-            None => Cow::Borrowed(v),
-        }
-    }
-
-    /// Whether a LiDAR encoder fills the LiDAR local features.
-    pub fn lidar_fills_locals(&self) -> bool {
-        self.lidar_encoders.iter().any(|e| e.local_features)
     }
 }

@@ -1,15 +1,7 @@
 //! What a query asks for (retrieval, filters, re-ranking) and what it answers: the
 //! request side before `Query::resolve` checks it, and the hits and timings after.
 
-use super::{LocalFeatures, LocalModality, Pose, RerankParams};
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
-pub enum Rerank {
-    #[default]
-    None,
-    Ransac,
-    Superfeatures,
-}
+use super::{LocalFeatures, LocalModality, Pose, Rerank, RerankParams};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Modality {

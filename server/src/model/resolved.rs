@@ -31,7 +31,7 @@ pub struct Resolved {
     pub wanted: usize,
     /// The channel's Scan Context shape, where a LiDAR encoder fills it: its candidates
     /// are re-ranked by the column-shift distance before anything else.
-    pub scan_context: Option<crate::verify::scan_context::ScanContextParams>,
+    pub scan_context: Option<placedb_verify::scan_context::ScanContextParams>,
     /// The query scan's surface, where it came as a cloud: LiDAR fits are refined on it.
     pub lidar_surface: Option<std::sync::Arc<super::LidarSurface>>,
     pub rerank: Rerank,

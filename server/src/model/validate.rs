@@ -1,21 +1,12 @@
 //! Shape and value checks. Every error names the offending field the way a client wrote
 //! it (`places[3].vision.descriptors`), so a person can find it in their own payload.
 
-use super::*;
-
-/// A refused input: which field, and why.
-#[derive(Clone, Debug, PartialEq, thiserror::Error)]
-#[error("{field}: {reason}")]
-pub struct Invalid {
-    pub field: String,
-    pub reason: String,
-}
-
-impl Invalid {
-    pub fn new(field: impl Into<String>, reason: impl Into<String>) -> Self {
-        Invalid { field: field.into(), reason: reason.into() }
-    }
-}
+use super::invalid::Invalid;
+use super::limits::Limits;
+use super::place::*;
+use super::query::*;
+use super::resolved::Resolved;
+use super::schema::*;
 
 pub const DEFAULT_K: usize = 5;
 pub const DEFAULT_CANDIDATES: usize = 25;
@@ -405,11 +396,9 @@ impl Query {
     }
 }
 
-#[path = "validate_encoders.rs"]
-mod encoders;
+pub(super) mod encoders;
 
 #[cfg(test)]
-#[path = "validate_tests.rs"]
 mod tests;
 
 /// The widest HNSW search a schema or a query may ask for.

@@ -467,10 +467,8 @@ impl MapRecord {
     }
 }
 
-#[path = "place_records.rs"]
 mod place;
 pub use place::*;
 
 #[cfg(test)]
-#[path = "records_tests.rs"]
 mod tests;

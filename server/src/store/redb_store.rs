@@ -1,7 +1,7 @@
 //! The redb backend, the default. One file, `placedb.redb`, in the data directory.
 //!
 //! Layout: table `catalog` maps a map name to its `MapRecord`, `headers` a map name to
-//! its `HeaderRecord` (counters, byte count). Each map has five tables of its own (`redb_tables.rs`):
+//! its `HeaderRecord` (counters, byte count). Each map has five tables of its own (`redb_store/tables.rs`):
 //! `places/<map>` id → `PlaceRecord` (metadata and globals: all start-up reads),
 //! `local/<map>` (id, chunk) → a slice of the `LocalRecord`, `events/<map>` seq →
 //! `EventRecord`, `robots/<map>` robot id → `RobotRecord`, `batches/<map>` idempotency key →
@@ -24,9 +24,7 @@ use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
-#[path = "redb_retention.rs"]
 mod retention;
-#[path = "redb_tables.rs"]
 mod tables;
 use tables::{Names, CATALOG, HEADERS, LOCAL_CHUNK};
 
@@ -155,7 +153,6 @@ impl DurableTx<'_> {
     }
 }
 
-#[path = "redb_read.rs"]
 mod read;
 use read::{read_place, robot, robots_of, stored_map, RedbView};
 

@@ -449,7 +449,6 @@ impl Store for SledStore {
     }
 }
 
-#[path = "sled_view.rs"]
 mod view;
 use view::SledView;
 
@@ -487,5 +486,4 @@ impl SledStore {
 }
 
 #[cfg(test)]
-#[path = "sled_tests.rs"]
 mod tests;

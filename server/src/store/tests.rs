@@ -2,82 +2,14 @@
 //! model): each test is a function over a [`Fixture`], and `conformance!` runs all of
 //! them against redb, sled and the in-memory store.
 
-use super::{BatchKey, Commit, Event, MapRef, MemStore, RedbStore, Store, StoredMap, StoredRobot};
-use crate::model::{Channel, EventKind, LocalSchema, MapSchema, Metric, Place, RerankParams};
+use super::{BatchKey, Commit, MemStore, RedbStore, Store, StoredMap, StoredRobot};
+use crate::model::{EventKind, Place};
 use std::sync::Arc;
 
-#[path = "test_fixtures.rs"]
 mod fixtures;
 pub use fixtures::Fixture;
 pub(crate) use fixtures::Postgres;
-use fixtures::{with_database, Mem, Redb, Sled};
-
-fn schema() -> MapSchema {
-    MapSchema {
-        closures: None,
-        budget: None,
-        encoders: Vec::new(),
-        channels: vec![Channel::new("g", 2, Metric::L2)],
-        vision: LocalSchema { descriptor_dim: 128, keypoint_dim: 2, ..Default::default() },
-        lidar: LocalSchema { descriptor_dim: 32, keypoint_dim: 3, ..Default::default() },
-        defaults: RerankParams { threshold: Some(3.5), ..Default::default() },
-        lidar_encoders: Vec::new(),
-    }
-}
-
-/// A map whose uid follows from its name, so that a test can name it with [`r`].
-fn stored(name: &str) -> StoredMap {
-    StoredMap { uid: uid_of(name), ..StoredMap::new(name, schema(), 42) }
-}
-
-fn uid_of(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3)) | 1
-}
-
-/// The incarnation [`stored`] makes.
-fn r(name: &str) -> MapRef<'_> {
-    MapRef { name, uid: uid_of(name) }
-}
-
-/// A place with `rows` vision features (spanning many redb chunks at 300 rows).
-fn place(id: u64, rows: usize) -> Place {
-    let mut p = Place {
-        id,
-        robot_id: format!("r{}", id % 3),
-        session_id: "s".into(),
-        seq: id,
-        stamp_ns: id as i64,
-        ..Place::default()
-    };
-    p.globals.insert("g".into(), vec![id as f32, -1.5]);
-    p.labels.insert("terrain".into(), "lava".into());
-    p.vision.keypoints = (0..2 * rows).map(|i| (i as f32 * 0.37 + id as f32).sin()).collect();
-    p.vision.descriptors = (0..128 * rows).map(|i| (i as f32 * 0.11 + id as f32).cos()).collect();
-    p.lidar.keypoints = (0..3 * rows / 2).map(|i| i as f32 * 0.01).collect();
-    p.lidar.descriptors = (0..32 * rows / 2).map(|i| i as f32 * -0.02).collect();
-    p
-}
-
-fn meta(p: &Place) -> Place {
-    Place { vision: Default::default(), lidar: Default::default(), ..p.clone() }
-}
-
-fn ev(seq: u64, kind: EventKind, id: u64, time_ns: i64) -> Event {
-    Event { seq, kind, place_id: id, robot_id: format!("r{}", id % 3), time_ns, closure: None }
-}
-
-fn add(s: &dyn Store, map: &str, places: &[Place], first_seq: u64, time_ns: i64) -> u64 {
-    let events: Vec<Event> =
-        places.iter().enumerate().map(|(i, p)| ev(first_seq + i as u64, EventKind::Added, p.id, time_ns)).collect();
-    let last = first_seq + places.len() as u64 - 1;
-    let next_id = places.iter().map(|p| p.id + 1).max().unwrap();
-    s.commit(
-        r(map),
-        &Commit { adds: places, deletes: &[], events: &events, next_id, last_seq: last, batches: &[], closures: &[] },
-    )
-    .unwrap();
-    last
-}
+use fixtures::{add, ev, meta, place, r, schema, stored, Mem, Redb, Sled};
 
 pub fn round_trip_survives_reopen(f: &dyn Fixture) {
     let big = place(7, 300);
@@ -409,7 +341,6 @@ pub fn batch_keys_are_stored_with_the_batch_and_trimmed(f: &dyn Fixture) {
     assert_eq!(s.batch(r("m"), "k4").unwrap(), None);
 }
 
-#[path = "incarnation_tests.rs"]
 mod incarnation;
 use incarnation::*;
 

@@ -3,7 +3,7 @@
 //! page's closures card against the server's ListClosures and GetAlignment.
 
 use super::*;
-use placedb_server::verify::loop_sim::{world, World};
+use placedb_verify::loop_sim::{world, World};
 
 /// The closures test's world (`tests/tests/closures.rs`): three robots driving laps of a shared
 /// loop, each in its own frame, its true closures mixed with random outliers.

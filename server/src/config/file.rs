@@ -45,10 +45,10 @@ pub struct FileTls {
     pub client_ca: Option<PathBuf>,
 }
 
-#[derive(Default, Deserialize)]
+#[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FileAuth {
-    pub admin_token: Option<String>,
+    pub admin_token: Option<super::Secret>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -63,10 +63,4 @@ pub struct FileLimits {
     pub max_batch_places: Option<usize>,
     pub max_delete_ids: Option<usize>,
     pub max_cloud_points: Option<usize>,
-}
-
-impl std::fmt::Debug for FileAuth {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FileAuth").field("admin_token", &super::redacted(&self.admin_token)).finish()
-    }
 }

@@ -25,7 +25,7 @@ impl MapSchema {
             if self.encoders[..i].iter().any(|o| o.name == e.name) {
                 return Err(Invalid::new(f("name"), format!("encoder {:?} is declared twice", e.name)));
             }
-            crate::encode::model_path(std::path::Path::new(""), &e.model).map_err(|r| Invalid::new(f("model"), r))?;
+            model_path(std::path::Path::new(""), &e.model).map_err(|r| Invalid::new(f("model"), r))?;
             // ONNX tensor names as exporters write them ("/backbone/layernorm/Add_1_output_0").
             for (name, v) in [("input", &e.input), ("output", &e.output)] {
                 check_string(&f(name), v, limits)?;
@@ -108,7 +108,7 @@ impl MapSchema {
         }
         if let Some(e) = self.lidar_encoders.iter().find(|e| e.local_features) {
             if self.lidar.descriptor_dim == 0 && self.lidar.keypoint_dim == 0 {
-                self.lidar.descriptor_dim = crate::verify::fpfh::DIM;
+                self.lidar.descriptor_dim = placedb_verify::fpfh::DIM;
                 self.lidar.keypoint_dim = 3;
             }
             // Keypoints one per 2 m cell of a 1 m support land up to about a voxel from
@@ -176,7 +176,7 @@ impl MapSchema {
             ));
         }
         if let Some((i, _)) = self.lidar_encoders.iter().enumerate().find(|(_, e)| e.local_features) {
-            if self.lidar.descriptor_dim != crate::verify::fpfh::DIM || self.lidar.keypoint_dim != 3 {
+            if self.lidar.descriptor_dim != placedb_verify::fpfh::DIM || self.lidar.keypoint_dim != 3 {
                 return Err(Invalid::new(
                     format!("schema.lidar_encoders[{i}].local_features"),
                     format!(
@@ -210,4 +210,13 @@ impl MapSchema {
         }
         Ok(())
     }
+}
+
+/// `model` as a path inside `dir`; `Err` when it would leave it.
+pub fn model_path(dir: &std::path::Path, model: &str) -> Result<std::path::PathBuf, String> {
+    let rel = std::path::Path::new(model);
+    if model.is_empty() || !rel.components().all(|c| matches!(c, std::path::Component::Normal(_))) {
+        return Err(format!("{model:?} must be a file name inside the model directory (no '..', no absolute path)"));
+    }
+    Ok(dir.join(rel))
 }

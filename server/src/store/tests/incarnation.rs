@@ -2,7 +2,7 @@
 //! created again under its name is another one, which the old handle cannot write. And
 //! what only the shared store (PostgreSQL) has: nodes that start beside each other.
 
-use super::{ev, place, r, stored, with_database, Fixture, Postgres};
+use super::fixtures::{ev, place, r, stored, with_database, Fixture, Postgres};
 use crate::model::EventKind;
 use crate::store::{Commit, MapRef, StoreError, StoredMap, StoredRobot};
 

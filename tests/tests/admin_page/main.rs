@@ -26,13 +26,10 @@ const ADMIN: &str = "admin-token-for-tests-0123456789";
 /// The longest any condition in the page is waited for.
 const BOUND_MS: u64 = 30_000;
 
-#[path = "admin_page/browser.rs"]
 mod browser;
 use browser::*;
-#[path = "admin_page/closures.rs"]
 mod closures;
 use closures::*;
-#[path = "admin_page/link.rs"]
 mod link;
 
 /// `n` random places of `robot` in `session` (poses within ±50 m).

@@ -1,7 +1,8 @@
 //! The conformance suite's backends: each opens a store over the same state as often as
 //! a test asks (a real reopen for the disk backends; PostgreSQL on a database of its own).
 
-use crate::store::{MemStore, PostgresStore, RedbStore, SledStore, Store};
+use crate::model::{Channel, EventKind, LocalSchema, MapSchema, Metric, Place, RerankParams};
+use crate::store::{Commit, Event, MapRef, MemStore, PostgresStore, RedbStore, SledStore, Store, StoredMap};
 use std::sync::Arc;
 
 /// Opens a backend over the same state as often as a test asks: a real reopen of the
@@ -92,4 +93,73 @@ impl Fixture for Mem {
     fn open(&self) -> Arc<dyn Store> {
         self.0.clone()
     }
+}
+
+// ---- what the tests write ----
+
+pub fn schema() -> MapSchema {
+    MapSchema {
+        closures: None,
+        budget: None,
+        encoders: Vec::new(),
+        channels: vec![Channel::new("g", 2, Metric::L2)],
+        vision: LocalSchema { descriptor_dim: 128, keypoint_dim: 2, ..Default::default() },
+        lidar: LocalSchema { descriptor_dim: 32, keypoint_dim: 3, ..Default::default() },
+        defaults: RerankParams { threshold: Some(3.5), ..Default::default() },
+        lidar_encoders: Vec::new(),
+    }
+}
+
+/// A map whose uid follows from its name, so that a test can name it with [`r`].
+pub fn stored(name: &str) -> StoredMap {
+    StoredMap { uid: uid_of(name), ..StoredMap::new(name, schema(), 42) }
+}
+
+pub fn uid_of(name: &str) -> u64 {
+    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3)) | 1
+}
+
+/// The incarnation [`stored`] makes.
+pub fn r(name: &str) -> MapRef<'_> {
+    MapRef { name, uid: uid_of(name) }
+}
+
+/// A place with `rows` vision features (spanning many redb chunks at 300 rows).
+pub fn place(id: u64, rows: usize) -> Place {
+    let mut p = Place {
+        id,
+        robot_id: format!("r{}", id % 3),
+        session_id: "s".into(),
+        seq: id,
+        stamp_ns: id as i64,
+        ..Place::default()
+    };
+    p.globals.insert("g".into(), vec![id as f32, -1.5]);
+    p.labels.insert("terrain".into(), "lava".into());
+    p.vision.keypoints = (0..2 * rows).map(|i| (i as f32 * 0.37 + id as f32).sin()).collect();
+    p.vision.descriptors = (0..128 * rows).map(|i| (i as f32 * 0.11 + id as f32).cos()).collect();
+    p.lidar.keypoints = (0..3 * rows / 2).map(|i| i as f32 * 0.01).collect();
+    p.lidar.descriptors = (0..32 * rows / 2).map(|i| i as f32 * -0.02).collect();
+    p
+}
+
+pub fn meta(p: &Place) -> Place {
+    Place { vision: Default::default(), lidar: Default::default(), ..p.clone() }
+}
+
+pub fn ev(seq: u64, kind: EventKind, id: u64, time_ns: i64) -> Event {
+    Event { seq, kind, place_id: id, robot_id: format!("r{}", id % 3), time_ns, closure: None }
+}
+
+pub fn add(s: &dyn Store, map: &str, places: &[Place], first_seq: u64, time_ns: i64) -> u64 {
+    let events: Vec<Event> =
+        places.iter().enumerate().map(|(i, p)| ev(first_seq + i as u64, EventKind::Added, p.id, time_ns)).collect();
+    let last = first_seq + places.len() as u64 - 1;
+    let next_id = places.iter().map(|p| p.id + 1).max().unwrap();
+    s.commit(
+        r(map),
+        &Commit { adds: places, deletes: &[], events: &events, next_id, last_seq: last, batches: &[], closures: &[] },
+    )
+    .unwrap();
+    last
 }

@@ -46,7 +46,7 @@ fn debug_output_redacts_the_admin_token() {
     std::fs::write(&path, format!("[auth]\nadmin_token = \"{token}\"\n")).unwrap();
     let over = Overrides { admin_token: Some(token.into()), ..Overrides::default() };
     let c = Config::load(Some(&path), &over).unwrap();
-    assert_eq!(c.admin_token.as_deref(), Some(token));
+    assert_eq!(c.admin_token.as_ref().map(|t| t.expose()), Some(token));
     let fc: FileConfig = toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     for text in [format!("{c:?}"), format!("{over:?}"), format!("{fc:?}")] {
         assert!(!text.contains(token), "{text}");

@@ -4,7 +4,7 @@ use super::super::EngineConfig;
 use crate::engine::Engine;
 use crate::model::{Channel, Closure, ClosureConfig, ClosureState, MapSchema, Metric, Place, Pose};
 use crate::store::{MemStore, Store};
-use crate::verify::loop_sim::{world, World};
+use placedb_verify::loop_sim::{world, World};
 use std::sync::Arc;
 
 fn schema() -> MapSchema {
@@ -89,7 +89,7 @@ fn closures_are_decided_stored_and_the_same_after_a_restart() {
     let a = e.alignment("m", "r1", "", 0).unwrap();
     assert_eq!(a.state, crate::model::AlignmentState::Aligned);
     let truth = w.frames[0].between(&w.frames[1]);
-    let got = crate::verify::se3::Iso::from_matrix(&a.transform).unwrap();
+    let got = placedb_verify::se3::Iso::from_matrix(&a.transform).unwrap();
     assert!(truth.between(&got).angle().to_degrees() < 3.0);
     drop(e);
     let again = open(store.clone());
@@ -112,7 +112,7 @@ fn bad_closures_are_refused_naming_the_field_and_nothing_is_written() {
     let good = Closure {
         from_place: 1,
         to_place: 25,
-        transform: crate::verify::se3::Iso::IDENTITY.matrix().to_vec(),
+        transform: placedb_verify::se3::Iso::IDENTITY.matrix().to_vec(),
         ..Closure::default()
     };
     let cases = [

@@ -12,7 +12,7 @@
 //!   validation refuses is a 400, and the server answers normally afterwards.
 //!
 //! The store's record decoders and the snapshot reader have their own property tests
-//! (server/src/store/records_tests.rs, engine/snapshot/tests.rs).
+//! (server/src/store/records/tests.rs, engine/snapshot/tests.rs).
 
 use placedb_client::pb;
 use placedb_server::api::convert;
@@ -59,7 +59,6 @@ fn engine() -> Engine {
     engine
 }
 
-#[path = "fuzz_props/strategies.rs"]
 mod strategies;
 use strategies::*;
 
@@ -272,7 +271,6 @@ fn structured_schemas_are_validated_consistently() {
     assert!(accepted > 20 && refused > 20, "schemas: {accepted} accepted, {refused} refused");
 }
 
-#[path = "fuzz_props/rest.rs"]
 mod rest;
 
 // ---- regressions for what the fuzzers found ----------------------------------------
