@@ -26,7 +26,7 @@ use std::sync::Mutex;
 
 mod retention;
 mod tables;
-use tables::{Names, CATALOG, HEADERS, LOCAL_CHUNK};
+use tables::{be, corrupt, decode, Names, CATALOG, HEADERS, LOCAL_CHUNK};
 
 pub struct RedbStore {
     db: redb::Database,
@@ -34,14 +34,6 @@ pub struct RedbStore {
     staged: AtomicU64,
     /// The `staged` count the last durable commit covered; its lock orders syncs.
     durable: Mutex<u64>,
-}
-
-fn be(e: impl std::fmt::Display) -> StoreError {
-    StoreError::Backend(e.to_string())
-}
-
-fn corrupt(map: &str, key: impl std::fmt::Display, reason: impl std::fmt::Display) -> StoreError {
-    StoreError::Corrupt { map: map.to_string(), key: key.to_string(), reason: reason.to_string() }
 }
 
 /// Removes a place's local-feature chunks; returns the bytes they took.
@@ -54,10 +46,6 @@ fn remove_local(local: &mut redb::Table<(u64, u32), &[u8]>, id: u64) -> Result<i
         }
     }
     Ok(freed)
-}
-
-fn decode<M: Message + Default>(map: &str, key: impl std::fmt::Display, bytes: &[u8]) -> Result<M> {
-    M::decode(bytes).map_err(|e| corrupt(map, key, e))
 }
 
 impl RedbStore {

@@ -449,9 +449,6 @@ impl Store for SledStore {
     }
 }
 
-mod view;
-use view::SledView;
-
 impl SledStore {
     fn header(&self, map: &str) -> Result<HeaderRecord> {
         // A missing header means the process stopped between creating the catalog
@@ -482,6 +479,47 @@ impl SledStore {
 
     fn robot_record(r: &StoredRobot) -> Vec<u8> {
         RobotRecord::new(r).encode_to_vec()
+    }
+}
+
+/// sled has no read snapshots: a view reads the live trees, so the engine keeps the
+/// map's writers off while one is in use.
+struct SledView<'a> {
+    store: &'a SledStore,
+    map: StoredMap,
+}
+
+impl MapView for SledView<'_> {
+    fn map(&self) -> &StoredMap {
+        &self.map
+    }
+    fn batches(&self) -> Result<Vec<BatchKey>> {
+        self.store.batches_of(&self.map.name)
+    }
+    fn closures(&self) -> Result<Vec<crate::model::Closure>> {
+        self.store.closures_of(&self.map.name)
+    }
+    fn robots(&self) -> Result<Vec<StoredRobot>> {
+        self.store.robots(self.map.at())
+    }
+    fn for_each_place(&self, with_local: bool, f: &mut dyn FnMut(Place) -> Result<()>) -> Result<()> {
+        let name = &self.map.name;
+        let Some(tree) = self.store.tree_if_exists(name)? else { return Ok(()) };
+        for kv in tree.scan_prefix([PLACE]) {
+            let (k, v) = kv.map_err(backend)?;
+            let mut place = decode::<PlaceRecord>(name, &k, &v)?.into_place();
+            if with_local {
+                let lk = key(LOCAL, place.id);
+                if let Some(l) = tree.get(lk).map_err(backend)? {
+                    decode::<LocalRecord>(name, &lk, &l)?.fill(&mut place).map_err(|r| corrupt(name, &lk, r))?;
+                }
+            }
+            f(place)?;
+        }
+        Ok(())
+    }
+    fn get_place(&self, id: u64, with_local: bool) -> Result<Option<Place>> {
+        self.store.get_place(self.map.at(), id, with_local)
     }
 }
 

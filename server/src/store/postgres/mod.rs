@@ -44,7 +44,8 @@ use pool::{be, Conn, Mode, Pool, SNAPSHOT};
 use postgres::Config;
 use prost::Message;
 use reads::{
-    corrupt, decode, place_of, read_place, read_robots, robot_of, stored_map, uid, walk, PostgresView, MAP, MAPS,
+    corrupt, decode, place_of, read_place, read_robots, robot_of, sql_u64, stored_map, uid, walk, PostgresView, MAP,
+    MAPS,
 };
 use std::cell::RefCell;
 use std::time::Duration;
@@ -67,11 +68,6 @@ const NOTIFY: &str = "SELECT pg_notify($1, $2)";
 
 fn no_map(map: &str) -> StoreError {
     StoreError::NoMap(map.to_string())
-}
-
-/// Ids and seqs stay below 2^63 (the engine refuses larger ids), so BIGINT holds them.
-fn sql_u64(v: u64) -> i64 {
-    v.min(i64::MAX as u64) as i64
 }
 
 /// Key plus value bytes of a row, for the map's byte count (as the redb store counts).

@@ -3,7 +3,6 @@
 //! `PostgresView`, the snapshot a `MapView` reads through.
 
 use super::pool::{be, Conn, PgResult, Pool, Session};
-use super::sql_u64;
 use crate::model::Place;
 use crate::store::records::{LocalRecord, MapRecord, PlaceRecord, RobotRecord};
 use crate::store::{BatchKey, MapRef, MapView, Result, StoreError, StoredMap, StoredRobot};
@@ -193,4 +192,9 @@ impl MapView for PostgresView<'_> {
             Ok(rows.iter().map(|r| BatchKey::decode(name, r.get::<_, &str>(0), r.get::<_, &[u8]>(1))).collect())
         })
     }
+}
+
+/// Ids and seqs stay below 2^63 (the engine refuses larger ids), so BIGINT holds them.
+pub(super) fn sql_u64(v: u64) -> i64 {
+    v.min(i64::MAX as u64) as i64
 }

@@ -1,7 +1,7 @@
 //! The read side of the redb store: catalog entries, places (with their chunked local
 //! features), robots, and the isolated view a snapshot export reads from.
 
-use super::{be, corrupt, decode, Names, HEADERS};
+use super::tables::{be, corrupt, decode, Names, HEADERS};
 use crate::model::Place;
 use crate::store::records::{HeaderRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
 use crate::store::{BatchKey, MapView, Result, StoredMap, StoredRobot};

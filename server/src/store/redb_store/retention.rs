@@ -2,8 +2,8 @@
 //! age are dropped, each in one durable transaction, after a read transaction has shown
 //! there is something to drop (the periodic check usually finds nothing).
 
-use super::tables::{Names, HEADERS};
-use super::{be, corrupt, decode, RedbStore};
+use super::tables::{be, corrupt, decode, Names, HEADERS};
+use super::RedbStore;
 use crate::store::records::{EventRecord, HeaderRecord};
 use crate::store::{MapRef, Result};
 use redb::{ReadableTable, ReadableTableMetadata};

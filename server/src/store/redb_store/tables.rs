@@ -1,5 +1,7 @@
 //! The redb backend's tables: the two shared ones and each map's own, by name.
 
+use crate::store::{Result, StoreError};
+use prost::Message;
 use redb::TableDefinition;
 
 pub(super) const CATALOG: TableDefinition<&str, &[u8]> = TableDefinition::new("catalog");
@@ -56,4 +58,18 @@ impl Names {
     pub(super) fn closures(&self) -> Places<'_> {
         TableDefinition::new(&self.closures)
     }
+}
+
+/// A redb error as the store reports it.
+pub(super) fn be(e: impl std::fmt::Display) -> StoreError {
+    StoreError::Backend(e.to_string())
+}
+
+/// A record that does not decode: which map, which key, why.
+pub(super) fn corrupt(map: &str, key: impl std::fmt::Display, reason: impl std::fmt::Display) -> StoreError {
+    StoreError::Corrupt { map: map.to_string(), key: key.to_string(), reason: reason.to_string() }
+}
+
+pub(super) fn decode<M: Message + Default>(map: &str, key: impl std::fmt::Display, bytes: &[u8]) -> Result<M> {
+    M::decode(bytes).map_err(|e| corrupt(map, key, e))
 }
