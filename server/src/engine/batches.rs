@@ -94,6 +94,15 @@ pub fn digest(places: &[Place]) -> [u8; 32] {
     h.finalize().into()
 }
 
+/// What an acknowledged `AddPlaces` returns.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Added {
+    /// The places' ids, in request order.
+    pub ids: Vec<u64>,
+    /// The map's last seq after the batch.
+    pub last_seq: u64,
+}
+
 impl Engine {
     /// Whether this node has a batch stored under `key` on `map` (an empty key: never).
     /// Lets a Localize keyframe that carries a key skip its query when it is a replay
@@ -124,7 +133,7 @@ impl Engine {
     /// original's sync may be the failure the client retries after), its places out of
     /// `reserved`, and on a shared store this node caught up to it. Refused if the key
     /// came with another batch. Called with no engine lock held.
-    pub(super) fn replay_batch(&self, live: &Arc<LiveMap>, found: BatchKey, digest: &[u8; 32]) -> Result<super::Added> {
+    pub(super) fn replay_batch(&self, live: &Arc<LiveMap>, found: BatchKey, digest: &[u8; 32]) -> Result<Added> {
         if found.digest != *digest {
             return Err(super::Error::FailedPrecondition(format!(
                 "idempotency_key {:?} was used for a different batch on map {:?}; use a fresh key per batch",
@@ -157,7 +166,7 @@ impl Engine {
             }
             std::thread::sleep(Duration::from_millis(2));
         }
-        Ok(super::Added { ids: found.ids, last_seq: found.last_seq })
+        Ok(Added { ids: found.ids, last_seq: found.last_seq })
     }
 }
 

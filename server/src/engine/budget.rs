@@ -7,7 +7,7 @@
 //! All of it is the serving node's memory (`BudgetBook`, a leaf lock): places and
 //! uploads are stored writes, the pool and the requests are not.
 
-use super::budget_wins::Wins;
+use super::budget_wins::{Cand, Wins};
 use super::live::LiveMap;
 use super::{Engine, Result};
 use crate::model::{Budget, Closure, ClosureState, Hit, Modality, Query};
@@ -46,25 +46,6 @@ pub enum Push {
     Wanted(Vec<(u64, Modality)>),
     /// A chosen pair verified: the keyframe it is about, the hit, the closures it made.
     Verified { for_place: u64, hits: Vec<Hit>, closures: Vec<Closure> },
-}
-
-/// A candidate pair: a Localize keyframe `q` and one of its global hits `h`.
-#[derive(Clone)]
-pub(super) struct Cand {
-    pub q: u64,
-    pub h: u64,
-    pub robot_q: Arc<str>,
-    pub robot_h: Arc<str>,
-    pub distance: f32,
-    pub need_q: bool,
-    pub need_h: bool,
-    pub stamp_q: i64,
-    pub stamp_h: i64,
-    /// Chosen next to an earlier verified pair of the same robots (`Wins::near`).
-    pub near: bool,
-    /// The keyframe's query, without its descriptors: how the pair is verified.
-    pub template: Arc<Query>,
-    pub record: bool,
 }
 
 struct Chosen {
@@ -115,6 +96,11 @@ fn all_parts(live: &LiveMap) -> Modality {
         (false, true) => Modality::Lidar,
         _ => Modality::Both,
     }
+}
+
+/// `live`'s budget state: a leaf lock, nothing else is taken while it is held.
+pub(super) fn book(live: &LiveMap) -> std::sync::MutexGuard<'_, BudgetBook> {
+    live.feature::<BudgetBook>().lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl BudgetBook {
@@ -368,7 +354,7 @@ impl Engine {
         let (tx, rx) = mpsc::unbounded_channel();
         let n = NEXT_STREAM.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let robot: Arc<str> = robot.into();
-        let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
+        let mut book = book(&live);
         // Requests still open for this robot (it reconnected): asked again on this stream.
         let open: Vec<u64> = book.asked.iter().filter(|(_, (r, _))| *r == robot).map(|(&p, _)| p).collect();
         if !open.is_empty() {
@@ -381,7 +367,7 @@ impl Engine {
     /// Closes the mailbox opened as `stream` (not a newer one of the same robot).
     pub fn budget_detach(&self, map: &str, robot: &str, stream: u64) {
         if let Ok(live) = self.map(map) {
-            let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
+            let mut book = book(&live);
             if let Some(list) = book.streams.get_mut(robot) {
                 list.retain(|(n, _)| *n != stream);
                 if list.is_empty() {
@@ -420,7 +406,7 @@ impl Engine {
                 })
                 .collect()
         };
-        let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
+        let mut book = book(&live);
         for c in cands {
             if !book.pairs.contains(&(c.h, c.q)) && book.pairs.insert((c.q, c.h)) {
                 book.pool.push_back(c);
@@ -441,7 +427,7 @@ impl Engine {
         let Some(b) = live.schema.budget.clone() else { return Ok(()) };
         let now = Instant::now();
         {
-            let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
+            let mut book = book(&live);
             if book.last_period.is_some_and(|t| now.duration_since(t) < b.period()) {
                 return Ok(());
             }
@@ -449,7 +435,7 @@ impl Engine {
         }
         let joined = joined_robots(&live);
         let ready = {
-            let mut book = live.budget.lock().unwrap_or_else(|e| e.into_inner());
+            let mut book = book(&live);
             book.expire(now, answer_timeout(&b));
             book.select(&b, &joined, all_parts(&live), now)
         };
@@ -459,7 +445,7 @@ impl Engine {
 
     /// Deferred features arrived for `ids` (stored): verifies the pairs they complete.
     pub(super) fn budget_arrived(&self, live: &Arc<LiveMap>, ids: &[u64], stored: usize, bytes: u64) {
-        let ready = live.budget.lock().unwrap_or_else(|e| e.into_inner()).arrived(ids, stored, bytes);
+        let ready = book(&live).arrived(ids, stored, bytes);
         self.verify_ready(live, ready);
     }
 
@@ -470,7 +456,7 @@ impl Engine {
             .filter_map(|m| {
                 let live = self.map(&m.name).ok()?;
                 live.schema.budget.as_ref()?;
-                let counts = live.budget.lock().unwrap_or_else(|e| e.into_inner()).counts;
+                let counts = book(&live).counts;
                 Some((m.name, counts))
             })
             .collect()
@@ -479,8 +465,7 @@ impl Engine {
 
 /// Robot pairs joined by an accepted closure (closures, then state: the map's order).
 fn joined_robots(live: &LiveMap) -> Vec<(Arc<str>, Arc<str>)> {
-    let ends: Vec<(u64, u64)> = live
-        .closures()
+    let ends: Vec<(u64, u64)> = super::closures::closure_book(live)
         .closures
         .values()
         .filter(|c| c.state == ClosureState::Accepted && !c.gone)

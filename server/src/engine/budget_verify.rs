@@ -2,7 +2,7 @@
 //! robot uploads them (the place stored again, at a new seq, with its features), and a
 //! chosen pair verified with its keyframe's query once both ends have features.
 
-use super::budget::Cand;
+use super::budget_wins::Cand;
 use super::live::LiveMap;
 use super::{now_ns, rerank, Engine, Error, Result, Stop};
 use crate::model::{EventKind, Hit, Invalid, LocalFeatures, Place, Rerank};
@@ -121,12 +121,12 @@ impl Engine {
             let hits = match self.verify_pair(live, &c) {
                 Ok(Some(hits)) => hits,
                 Ok(None) => {
-                    live.budget.lock().unwrap_or_else(|e| e.into_inner()).forget(&c);
+                    super::budget::book(&live).forget(&c);
                     continue;
                 }
                 Err(e) => {
                     tracing::warn!(map = live.name, from = c.q, to = c.h, error = %e, "budget: a chosen pair could not be verified");
-                    live.budget.lock().unwrap_or_else(|e| e.into_inner()).forget(&c);
+                    super::budget::book(&live).forget(&c);
                     continue;
                 }
             };
@@ -138,7 +138,7 @@ impl Engine {
             } else {
                 Vec::new()
             };
-            live.budget.lock().unwrap_or_else(|e| e.into_inner()).outcome(&c, hits, closures);
+            super::budget::book(&live).outcome(&c, hits, closures);
         }
     }
 

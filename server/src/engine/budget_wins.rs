@@ -2,9 +2,28 @@
 //! a verified pair of the same two robots (both stamps within `NEAR_NS`) is priced at the
 //! rate such candidates have verified at, not by its global distance alone.
 
-use super::budget::Cand;
+use crate::model::Query;
 use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
+
+/// A candidate pair: a Localize keyframe `q` and one of its global hits `h`.
+#[derive(Clone)]
+pub(super) struct Cand {
+    pub q: u64,
+    pub h: u64,
+    pub robot_q: Arc<str>,
+    pub robot_h: Arc<str>,
+    pub distance: f32,
+    pub need_q: bool,
+    pub need_h: bool,
+    pub stamp_q: i64,
+    pub stamp_h: i64,
+    /// Chosen next to an earlier verified pair of the same robots (`Wins::near`).
+    pub near: bool,
+    /// The keyframe's query, without its descriptors: how the pair is verified.
+    pub template: Arc<Query>,
+    pub record: bool,
+}
 
 /// Two robots, in a fixed order.
 type RobotPair = (Arc<str>, Arc<str>);

@@ -23,7 +23,7 @@ impl Engine {
     ) -> Result<Vec<Closure>> {
         let live = self.map(map)?;
         let limit = if limit == 0 { 1000 } else { limit.min(1000) };
-        let book = live.closures();
+        let book = super::closures::closure_book(&live);
         let st = live.read();
         let robot_ok = |c: &Closure| {
             robot.is_empty()
@@ -43,7 +43,7 @@ impl Engine {
     pub fn alignment(&self, map: &str, robot: &str, session: &str, near_place: u64) -> Result<crate::model::Alignment> {
         let live = self.map(map)?;
         let cfg = live.schema.closure_config();
-        let mut book = live.closures();
+        let mut book = super::closures::closure_book(&live);
         let st = live.read();
         let session = match session {
             "" => first_session(&st, robot)

@@ -10,168 +10,16 @@
 //! not decide the latest change itself, and the graph is a function of that order, so
 //! any node deciding next decides the same.
 
-use super::live::{LiveMap, MapState};
+use super::live::LiveMap;
 use super::{now_ns, Engine, Error, Result};
-use crate::model::{Closure, ClosureConfig, ClosureState, EventKind, Invalid, MAX_CLOSURES_PER_CALL};
+use crate::model::{Closure, ClosureState, EventKind, Invalid, MAX_CLOSURES_PER_CALL};
 use crate::store::{Commit, Event};
-use placedb_verify::decide::{self, Decision, State};
-use placedb_verify::loops::{Graph, Input, Traj};
-use placedb_verify::pcm::{End, Oriented, Uncertain};
-use placedb_verify::se3::Iso;
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use placedb_verify::decide::{self, Decision};
+use std::collections::BTreeSet;
 use std::sync::Arc;
 
-/// A map's closures and, when current, the graph and decision they were decided with.
-#[derive(Default)]
-pub(super) struct ClosureBook {
-    pub closures: BTreeMap<u64, Closure>,
-    /// Closure ids by the seq of their latest change.
-    pub by_seq: BTreeMap<u64, u64>,
-    /// `None`: stale (after a restart, a followed change or a failed stage).
-    pub(super) current: Option<(Graph, Decision, Trajs)>,
-}
-
-/// Trajectories numbered in the order closures first name them (so a rebuild numbers
-/// them as the live graph did).
-#[derive(Default, Clone)]
-pub(super) struct Trajs {
-    ids: HashMap<(Arc<str>, Arc<str>), Traj>,
-    names: Vec<(Arc<str>, Arc<str>)>,
-}
-
-impl Trajs {
-    fn of(&mut self, robot: &Arc<str>, session: &Arc<str>) -> Traj {
-        let key = (robot.clone(), session.clone());
-        if let Some(&t) = self.ids.get(&key) {
-            return t;
-        }
-        let t = self.names.len() as Traj;
-        self.names.push(key.clone());
-        self.ids.insert(key, t);
-        t
-    }
-    pub(super) fn find(&self, robot: &str, session: &str) -> Option<Traj> {
-        self.ids.get(&(Arc::from(robot), Arc::from(session))).copied()
-    }
-}
-
-impl ClosureBook {
-    pub fn load(closures: Vec<Closure>) -> ClosureBook {
-        let by_seq = closures.iter().map(|c| (c.seq, c.id)).collect();
-        ClosureBook { closures: closures.into_iter().map(|c| (c.id, c)).collect(), by_seq, current: None }
-    }
-
-    /// Takes a closure as another node stored it.
-    pub fn apply(&mut self, c: Closure) {
-        if let Some(old) = self.closures.get(&c.id) {
-            self.by_seq.remove(&old.seq);
-        }
-        self.by_seq.insert(c.seq, c.id);
-        self.closures.insert(c.id, c);
-        self.current = None;
-    }
-}
-
-/// How far along its trajectory each place is (metres over its stored poses, by stamp).
-#[derive(Default)]
-pub(super) struct Tracks(HashMap<(Arc<str>, Arc<str>), HashMap<u64, f64>>);
-
-impl Tracks {
-    pub(super) fn along(&mut self, st: &MapState, id: u64) -> Option<f64> {
-        let m = st.places.get(&id)?;
-        let key = (m.robot_id.clone(), m.session_id.clone());
-        let track = self.0.entry(key).or_insert_with(|| {
-            let mut ps: Vec<(i64, u64, [f64; 3])> = st
-                .by_robot
-                .get(&m.robot_id)
-                .into_iter()
-                .flatten()
-                .filter_map(|pid| st.places.get(pid).map(|p| (pid, p)))
-                .filter(|(_, p)| p.session_id == m.session_id)
-                .filter_map(|(pid, p)| p.pose.as_ref().map(|pose| (p.stamp_ns, *pid, pose.position())))
-                .collect();
-            ps.sort_by_key(|&(stamp, pid, _)| (stamp, pid));
-            let mut along = 0.0;
-            let mut out = HashMap::with_capacity(ps.len());
-            for (i, (_, pid, pos)) in ps.iter().enumerate() {
-                if i > 0 {
-                    let prev = ps[i - 1].2;
-                    along += (0..3).map(|k| (pos[k] - prev[k]).powi(2)).sum::<f64>().sqrt();
-                }
-                out.insert(*pid, along);
-            }
-            out
-        });
-        track.get(&id).copied()
-    }
-}
-
-pub(super) fn pose_of(st: &MapState, id: u64) -> Option<Iso> {
-    let p = st.places.get(&id)?.pose.as_ref()?;
-    Some(Iso::from_pose([p.x, p.y, p.z], [p.qw, p.qx, p.qy, p.qz]))
-}
-
-/// The graph's view of a closure, or why it cannot be checked.
-fn input(st: &MapState, cfg: &ClosureConfig, trajs: &mut Trajs, tracks: &mut Tracks, c: &Closure) -> Option<Input> {
-    let (f, t) = (st.places.get(&c.from_place)?, st.places.get(&c.to_place)?);
-    let end = |tracks: &mut Tracks, id: u64, robot: &str| -> Option<End> {
-        Some(End { pose: pose_of(st, id)?, along: tracks.along(st, id)?, drift: cfg.drift(robot) })
-    };
-    let (from, to) = (end(tracks, c.from_place, &f.robot_id)?, end(tracks, c.to_place, &t.robot_id)?);
-    let z = Uncertain { t: Iso::from_matrix(&c.transform)?, cov: cfg.covariance(c) };
-    Some(Input {
-        id: c.id,
-        from_traj: trajs.of(&f.robot_id, &f.session_id),
-        to_traj: trajs.of(&t.robot_id, &t.session_id),
-        from_place: c.from_place,
-        to_place: c.to_place,
-        from_stamp: f.stamp_ns,
-        to_stamp: t.stamp_ns,
-        c: Oriented { from, to, z },
-        temporal: c.source == "localize",
-    })
-}
-
-/// The graph of every live closure but those in `skip`, replayed in id order.
-pub(super) fn rebuild(st: &MapState, cfg: &ClosureConfig, book: &ClosureBook, skip: &BTreeSet<u64>) -> (Graph, Trajs) {
-    let mut graph = Graph::new(cfg.graph());
-    let (mut trajs, mut tracks) = (Trajs::default(), Tracks::default());
-    for c in book.closures.values().filter(|c| !c.gone && !skip.contains(&c.id)) {
-        if let Some(i) = input(st, cfg, &mut trajs, &mut tracks, c) {
-            graph.add(i);
-        }
-    }
-    (graph, trajs)
-}
-
-fn state_of(s: State) -> ClosureState {
-    match s {
-        State::Pending => ClosureState::Pending,
-        State::Accepted => ClosureState::Accepted,
-        State::Rejected => ClosureState::Rejected,
-    }
-}
-
-/// A closure's new state and reason: what the decision says, except that one accepted
-/// before and not now is REVOKED (until it is accepted again).
-fn next_state(old: &Closure, d: &Decision) -> (ClosureState, String) {
-    let Some((s, why)) = d.states.get(&old.id) else {
-        return (old.state, old.reason.clone());
-    };
-    let s = state_of(*s);
-    let was = matches!(old.state, ClosureState::Accepted | ClosureState::Revoked);
-    if was && s != ClosureState::Accepted && old.state != ClosureState::Pending {
-        let why = if old.state == ClosureState::Revoked { old.reason.clone() } else { format!("revoked: {why}") };
-        return (ClosureState::Revoked, why);
-    }
-    (s, why.clone())
-}
-
-/// What a write of closures hands the store and the callers.
-pub(super) struct Staged {
-    pub closures: Vec<Closure>,
-    pub events: Vec<Event>,
-}
+mod book;
+pub(super) use book::*;
 
 impl Engine {
     /// Adds closures and returns them with their states. `owner`: a robot's token, which
@@ -194,7 +42,7 @@ impl Engine {
     fn add_closures_once(&self, live: &Arc<LiveMap>, new: &[Closure], owner: Option<&str>) -> Result<Vec<Closure>> {
         let writer = live.lock_writer();
         let cfg = live.schema.closure_config();
-        let mut book = live.closures();
+        let mut book = closure_book(&live);
         let st = live.read();
         if st.deleted {
             return Err(Error::NotFound(format!("map {:?} does not exist", live.name)));
@@ -268,7 +116,7 @@ impl Engine {
         let commit =
             Commit { adds: &[], deletes: &[], events: &events, next_id, last_seq: seq, batches: &[], closures: &all };
         self.store.stage(live.at(), &commit).map_err(|e| self.stage_failed(e))?;
-        let mut book = live.closures();
+        let mut book = closure_book(&live);
         // `apply` marks the graph stale; it is current again at once, with these in it.
         all.iter().for_each(|c| book.apply(c.clone()));
         book.current = Some((graph, decision, trajs));
@@ -296,7 +144,7 @@ impl Engine {
     /// The closures that deleting `ids` revokes, and every state that changes with them,
     /// as events after `seq` (called under the writer lock, before the delete is staged).
     pub(super) fn revoke_for(&self, live: &LiveMap, ids: &[u64], seq: &mut u64, time_ns: i64) -> Staged {
-        let mut book = live.closures();
+        let mut book = closure_book(&live);
         let gone: BTreeSet<u64> = ids.iter().copied().collect();
         let hit: BTreeSet<u64> = book
             .closures
@@ -342,7 +190,7 @@ impl Engine {
 
     /// Applies what [`Engine::revoke_for`] staged.
     pub(super) fn revoked(&self, live: &LiveMap, staged: &Staged) {
-        let mut book = live.closures();
+        let mut book = closure_book(&live);
         staged.closures.iter().for_each(|c| book.apply(c.clone()));
     }
 }

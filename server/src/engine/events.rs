@@ -17,21 +17,6 @@ pub struct Subscription {
     pub uid: u64,
 }
 
-/// How much of each map's event log is kept.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Retention {
-    /// Newest events kept per map (0: no count limit).
-    pub events: u64,
-    /// Events older than this many seconds are dropped (0: no age limit).
-    pub max_age_s: u64,
-}
-
-impl Default for Retention {
-    fn default() -> Self {
-        Retention { events: 1_000_000, max_age_s: 30 * 24 * 3600 }
-    }
-}
-
 impl Engine {
     pub fn subscribe(&self, map: &str) -> Result<Subscription> {
         let live = self.map(map)?;

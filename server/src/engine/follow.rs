@@ -11,8 +11,9 @@
 //! (its own stage then meets `Conflict` until this node has caught up, and it helps
 //! apply the rest page by page, as the follower does).
 
+use super::catalog::{check_stored, load_map};
 use super::live::LiveMap;
-use super::{check_stored, load_map, Engine, Error, Result};
+use super::{Engine, Error, Result};
 use crate::model::Place;
 use std::collections::HashMap;
 use std::sync::atomic::Ordering;
@@ -155,7 +156,7 @@ impl Engine {
             self.store.places_between(live.at(), after, upto)?.into_iter().map(|p| (p.seq, p)).collect();
         {
             // Closures as the writing node decided them (lock order: closures, then state).
-            let mut book = live.closures();
+            let mut book = super::closures::closure_book(&live);
             events.iter().filter_map(|e| e.closure.as_deref()).for_each(|c| book.apply(c.clone()));
         }
         {

@@ -5,9 +5,10 @@ use crate::index::spatial::SpatialIndex;
 use crate::index::FlatIndex;
 use crate::model::{MapInfo, MapSchema, Place, PlaceKey, Pose};
 use crate::store::{Event, MapRef, StoredMap};
+use std::any::{Any, TypeId};
 use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, RwLock};
+use std::sync::{Arc, Mutex, OnceLock, RwLock};
 use tokio::sync::broadcast;
 
 /// Live events buffered per map before a slow subscriber has to catch up from the log.
@@ -110,14 +111,15 @@ pub(super) struct LiveMap {
     /// Lock order: `applied_lock`, then `state`; the signaller takes it after `state`.
     applied: std::sync::Condvar,
     applied_lock: Mutex<()>,
-    /// The map's closures (`closures.rs`). Lock order: after `writer`, before `state`.
-    closures: Mutex<super::closures::ClosureBook>,
-    /// The bandwidth budget's soft state (`budget.rs`). A leaf: nothing else is taken
-    /// while it is held.
-    pub budget: Mutex<super::budget::BudgetBook>,
-    /// Bytes on Localize streams per robot (`traffic.rs`). A leaf.
-    pub traffic: Mutex<super::traffic::Traffic>,
+    /// What the features built on the map keep per incarnation, one slot per type
+    /// ([`LiveMap::feature`]): closures (`closures.rs`; lock order: after `writer`, before
+    /// `state`), the bandwidth budget (`budget.rs`, a leaf) and stream traffic
+    /// (`traffic.rs`, a leaf). The map drops them with itself and never names them.
+    features: [OnceLock<(TypeId, Box<dyn Any + Send + Sync>)>; FEATURE_SLOTS],
 }
+
+/// Feature types a map can carry.
+const FEATURE_SLOTS: usize = 4;
 
 impl LiveMap {
     pub fn new(stored: StoredMap) -> Self {
@@ -135,9 +137,7 @@ impl LiveMap {
             robots_gen: AtomicU64::new(stored.robots_gen),
             applied: std::sync::Condvar::new(),
             applied_lock: Mutex::new(()),
-            closures: Mutex::new(Default::default()),
-            budget: Mutex::new(Default::default()),
-            traffic: Mutex::new(Default::default()),
+            features: Default::default(),
             state: RwLock::new(MapState {
                 next_id: stored.next_id,
                 last_seq: stored.last_seq,
@@ -162,9 +162,17 @@ impl LiveMap {
         MapRef { name: &self.name, uid: self.uid }
     }
 
-    pub fn closures(&self) -> std::sync::MutexGuard<'_, super::closures::ClosureBook> {
-        super::pool::assert_off_pool("a map's closures lock");
-        self.closures.lock().unwrap_or_else(|e| e.into_inner())
+    /// The state of type `T` this incarnation keeps for a feature built on it, created
+    /// empty on first use. The slots are claimed once each, so this never blocks.
+    pub fn feature<T: Default + Send + 'static>(&self) -> &Mutex<T> {
+        let want = TypeId::of::<T>();
+        for slot in &self.features {
+            let (id, state) = slot.get_or_init(|| (want, Box::new(Mutex::new(T::default()))));
+            if *id == want {
+                return state.downcast_ref().expect("a slot holds the type it is keyed by");
+            }
+        }
+        panic!("more feature types than FEATURE_SLOTS")
     }
 
     pub fn read(&self) -> std::sync::RwLockReadGuard<'_, MapState> {

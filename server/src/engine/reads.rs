@@ -1,35 +1,10 @@
 //! The read path: single places, listings, stats, and queries (retrieve with filters
 //! inside the scan → fetch local features → re-rank → decide).
 
-use super::{rerank, Engine, Error, Result};
+use super::{rerank, Engine, Error, Result, Stop};
 use crate::model::{Hit, MapStats, Place, PlaceSummary, Query, QueryResult, Rerank, Resolved, Timing};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, OnceLock};
+use std::sync::OnceLock;
 use std::time::Instant;
-
-/// When a query must give up: the client's deadline (gRPC `grpc-timeout`), and a flag the
-/// adapter sets when the client goes away. The engine adds its own `query_timeout`.
-#[derive(Clone, Debug, Default)]
-pub struct Stop {
-    pub deadline: Option<Instant>,
-    pub cancelled: Option<Arc<AtomicBool>>,
-}
-
-impl Stop {
-    /// Err once the query should stop; checked between candidates, so the work done
-    /// past it is at most one candidate per pool thread.
-    pub(super) fn check(&self) -> Result<()> {
-        if self.cancelled.as_ref().is_some_and(|c| c.load(Ordering::Relaxed)) {
-            return Err(Error::Cancelled);
-        }
-        if self.deadline.is_some_and(|d| Instant::now() >= d) {
-            return Err(Error::DeadlineExceeded(
-                "the query ran past its deadline (the client's, or the server's query_timeout_s) and was stopped; ask for fewer candidates or keypoints".into(),
-            ));
-        }
-        Ok(())
-    }
-}
 
 /// The query plan's one rule: a `near` filter scans only the places the spatial index
 /// finds inside its ball when those are at most this share of the map. Past it the
@@ -176,6 +151,12 @@ fn estimate_share(st: &super::live::MapState, q: &Resolved) -> f64 {
 }
 
 impl Engine {
+    /// Queries answered by each plan since start: (name, count).
+    pub fn plan_counts(&self) -> Vec<(&'static str, u64)> {
+        let n = |i: usize| self.plans[i].load(std::sync::atomic::Ordering::Relaxed);
+        Plan::NAMES.iter().enumerate().map(|(i, name)| (*name, n(i))).collect()
+    }
+
     pub fn get_place(&self, map: &str, id: u64) -> Result<Place> {
         let live = self.map(map)?;
         self.store

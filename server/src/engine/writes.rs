@@ -3,6 +3,7 @@
 //! is indexed even if its sync fails (a later sync or a restart keeps it), so seqs are
 //! never handed out twice.
 
+use super::batches::Added;
 use super::live::LiveMap;
 use super::{now_ns, Engine, Error, Result};
 use crate::model::{validate_map_name, EventKind, Invalid, MapInfo, MapSchema, Place, PlaceSelector};
@@ -18,15 +19,6 @@ const ID_LIMIT: u64 = 1 << 63;
 /// (one the server has already reached, e.g. a place it assigned, deleted, added again).
 /// So whatever ids robots pick, at least 2^62 ids remain for the server to assign.
 const MAX_NEW_CLIENT_ID: u64 = 1 << 62;
-
-/// What an acknowledged `AddPlaces` returns.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Added {
-    /// The places' ids, in request order.
-    pub ids: Vec<u64>,
-    /// The map's last seq after the batch.
-    pub last_seq: u64,
-}
 
 /// What an acknowledged delete returns.
 #[derive(Clone, Debug, PartialEq)]

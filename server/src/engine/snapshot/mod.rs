@@ -302,7 +302,7 @@ impl Engine {
             closures: &closures,
         };
         self.store.commit(stored.at(), &c)?;
-        *live.closures() = crate::engine::closures::ClosureBook::load(closures);
+        *crate::engine::closures::closure_book(&live) = crate::engine::closures::ClosureBook::load(closures);
         Ok(())
     }
 }
