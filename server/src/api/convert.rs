@@ -413,6 +413,8 @@ pub fn query(q: pb::QueryRequest) -> Result<m::Query, Invalid> {
             Some(0) => return Err(Invalid::new("ef_search", "must be at least 1 (leave it unset for the channel's)")),
             v => v.unwrap_or(0) as usize,
         },
+        record_closures: q.record_closures == Some(true),
+        from_place: q.from_place,
     })
 }
 

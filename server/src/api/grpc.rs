@@ -4,10 +4,10 @@ mod closures;
 mod localize;
 mod localize_stream;
 
+use super::snapshots::{export_chunks, spool_chunk};
 use super::watch::{Budgeted, Watcher, WATCH_BUFFER_BYTES, WATCH_BUFFER_EVENTS};
 use super::{convert, ApiError, Code, Shared, StreamAuth};
 use crate::auth::Identity;
-use crate::engine::snapshot::{ChunkWriter, Spool};
 use placedb_proto::v1 as pb;
 use placedb_proto::v1::place_db_server::{PlaceDb, PlaceDbServer};
 use std::pin::Pin;
@@ -86,21 +86,11 @@ pub fn oversize_to_resource_exhausted<B>(mut res: http::Response<B>) -> http::Re
     res
 }
 
+pub(super) type ClosureStream = Pin<Box<dyn Stream<Item = Result<pb::ClosureEvent, Status>> + Send>>;
+
 type EventStream = Pin<Box<dyn Stream<Item = Result<pb::MapEvent, Status>> + Send>>;
 type LocalizeStream = Pin<Box<dyn Stream<Item = Result<pb::LocalizeResponse, Status>> + Send>>;
 type SnapshotStream = Pin<Box<dyn Stream<Item = Result<pb::SnapshotChunk, Status>> + Send>>;
-/// A snapshot file as it is produced, chunk by chunk (shared with the REST face).
-pub(super) type Chunks = Pin<Box<dyn Stream<Item = Result<Vec<u8>, ApiError>> + Send>>;
-
-/// Longest a `Localize` answer waits for a client that is not reading.
-const LOCALIZE_SEND_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
-
-/// How every open stream ends once shutdown has started.
-pub fn shutting_down() -> Status {
-    Status::unavailable(
-        "server shutting down; reconnect to another instance or once it is back (Watch: resume from the last seq seen)",
-    )
-}
 
 impl GrpcApi {
     /// The caller's identity from the `authorization` metadata.
@@ -139,7 +129,7 @@ impl PlaceDb for GrpcApi {
         self.list_closures_rpc(req).await
     }
 
-    type WatchClosuresStream = closures::ClosureStream;
+    type WatchClosuresStream = ClosureStream;
 
     async fn watch_closures(
         &self,
@@ -230,13 +220,7 @@ impl PlaceDb for GrpcApi {
         who.require_map(&req.map).map_err(ApiError::from)?;
         self.call("Query", move |e| {
             let map = req.map.clone();
-            let (record, from) = (req.record_closures == Some(true), req.from_place);
-            let q = convert::query(req)?;
-            let result = e.query_until(&map, q, stop)?;
-            if record {
-                closures::record(e, &map, from, &result, who.owner())?;
-            }
-            Ok(convert::query_result_out(result))
+            Ok(convert::query_result_out(e.query_recording(&map, convert::query(req)?, stop, who.owner())?))
         })
         .await
     }
@@ -327,65 +311,5 @@ impl PlaceDb for GrpcApi {
             Ok(convert::map_info_out(e.import_map(&name, path)?))
         })
         .await
-    }
-}
-
-/// Appends `data` to the spool on the blocking pool. Without a spool, first refuses
-/// the name `map` if it cannot be imported into, then opens one.
-pub(super) async fn spool_chunk(
-    shared: &Shared,
-    spool: Option<Spool>,
-    map: &str,
-    data: Vec<u8>,
-) -> Result<Spool, ApiError> {
-    let (engine, map) = (shared.engine.clone(), map.to_string());
-    tokio::task::spawn_blocking(move || -> Result<Spool, ApiError> {
-        let mut spool = match spool {
-            Some(s) => s,
-            None => {
-                engine.check_import_name(&map)?;
-                engine.spool()?
-            }
-        };
-        spool.write(&data)?;
-        Ok(spool)
-    })
-    .await
-    .map_err(|_| ApiError::new(Code::Internal, "spooling the snapshot failed; see the server log"))?
-}
-
-/// Runs an export on the blocking pool, its chunks passed through a bounded channel
-/// (never the whole file in memory). Resolves once the first chunk, or the error that
-/// came before any, is there, so a refused export is an ordinary error answer.
-pub(super) async fn export_chunks(
-    shared: &Shared,
-    surface: &'static str,
-    method: &'static str,
-    map: String,
-) -> Result<Chunks, ApiError> {
-    let slot = Shared::stream_slot(&shared.export_streams, "exports", "exports at once", super::MAX_EXPORTS)?;
-    let (tx, mut rx) = tokio::sync::mpsc::channel::<Result<Vec<u8>, ApiError>>(4);
-    let s = shared.clone();
-    tokio::spawn(async move {
-        let _slot = slot;
-        let errors = tx.clone();
-        let done = s
-            .call(surface, method, move |e| {
-                let mut out = ChunkWriter::new(|chunk| tx.blocking_send(Ok(chunk)).is_ok());
-                e.export_map(&map, &mut out)?;
-                Ok(())
-            })
-            .await;
-        if let Err(e) = done {
-            let _ = errors.send(Err(e)).await;
-        }
-    });
-    match rx.recv().await {
-        Some(Ok(first)) => {
-            let rest = tokio_stream::wrappers::ReceiverStream::new(rx);
-            Ok(Box::pin(tokio_stream::StreamExt::chain(tokio_stream::once(Ok(first)), rest)))
-        }
-        Some(Err(e)) => Err(e),
-        None => Err(ApiError::new(Code::Internal, "the export ended without data; see the server log")),
     }
 }

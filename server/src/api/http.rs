@@ -4,14 +4,13 @@
 //! (`GET /openapi.json`, see `openapi.rs`), so neither can name a route the other lacks.
 
 mod closures;
+mod extract;
 mod handlers;
 
 use super::openapi::{self, Body, In, Operation, Param};
-use super::{ApiError, Code, Shared};
-use axum::body::Bytes;
-use axum::extract::rejection::{BytesRejection, QueryRejection};
-use axum::extract::{DefaultBodyLimit, Query, State};
-use axum::http::{Method, StatusCode};
+use super::{status, ApiError, Code, Shared};
+use axum::extract::{DefaultBodyLimit, State};
+use axum::http::Method;
 use axum::response::{IntoResponse, Response};
 use axum::routing::{on, MethodFilter, MethodRouter};
 use axum::{Json, Router};
@@ -39,7 +38,7 @@ pub fn routes() -> Vec<Route> {
         route(M::GET, "/metrics", "metrics", "Prometheus metrics.", h::metrics)
             .ok(200, "Prometheus text format", text("text/plain; version=0.0.4"))
             .ungated(),
-        route(M::GET, "/openapi.json", "openapi", "This document.", h::openapi).ok(
+        route(M::GET, "/openapi.json", "openapi", "This document.", openapi_json).ok(
             200,
             "OpenAPI 3.1",
             Body::Raw("application/json", || json!({"type": "object"})),
@@ -349,102 +348,24 @@ pub fn router(shared: Shared, max_request_bytes: usize) -> Router {
         .with_state(shared)
 }
 
-/// The HTTP status each code is answered with (CONTRACT.md).
-pub fn status(code: Code) -> StatusCode {
-    match code {
-        Code::Ok => StatusCode::OK,
-        Code::InvalidArgument => StatusCode::BAD_REQUEST,
-        Code::NotFound => StatusCode::NOT_FOUND,
-        Code::AlreadyExists => StatusCode::CONFLICT,
-        Code::FailedPrecondition => StatusCode::BAD_REQUEST,
-        Code::PermissionDenied => StatusCode::FORBIDDEN,
-        Code::Unauthenticated => StatusCode::UNAUTHORIZED,
-        Code::ResourceExhausted => StatusCode::PAYLOAD_TOO_LARGE,
-        Code::Unimplemented => StatusCode::NOT_IMPLEMENTED,
-        Code::OutOfRange => StatusCode::BAD_REQUEST,
-        Code::DeadlineExceeded => StatusCode::GATEWAY_TIMEOUT,
-        // Nobody is left to read it; 408 is the nearest standard status.
-        Code::Cancelled => StatusCode::REQUEST_TIMEOUT,
-        Code::Internal => StatusCode::INTERNAL_SERVER_ERROR,
-        Code::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
-        Code::Aborted => StatusCode::CONFLICT,
-    }
-}
-
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         (status(self.code), Json(json!({"error": {"code": self.code.name(), "message": self.message}}))).into_response()
     }
 }
 
-/// Reads a JSON body into a proto message; size and syntax errors become our JSON errors.
-/// Largest body re-parsed to rewrite integral floats (see [`body`]).
-const REPARSE_MAX_BYTES: usize = 1 << 20;
-
-fn body<T: DeserializeOwned>(body: Result<Bytes, BytesRejection>) -> Result<T, ApiError> {
-    let bytes = read(body, |limit| format!("request body is too large: {limit}"))?;
-    if bytes.is_empty() {
-        return Err(ApiError::new(Code::InvalidArgument, "request body is empty; expected a JSON object"));
-    }
-    serde_json::from_slice(&bytes).or_else(|e| {
-        // proto3 JSON lets integers be written as integral floats (`5.0`, `1e2`) and
-        // pbjson does not: retry with those rewritten. Only for a value of the wrong type
-        // in a body small enough to hold as a `Value` tree (~10x its size): a syntax error
-        // or a large body is answered from the first parse.
-        let retry = e.classify() == serde_json::error::Category::Data && bytes.len() <= REPARSE_MAX_BYTES;
-        let retried = retry
-            .then(|| serde_json::from_slice::<Value>(&bytes).ok())
-            .flatten()
-            .and_then(|mut v| integral_floats_to_integers(&mut v).then(|| serde_json::from_value(v)));
-        retried.unwrap_or(Err(e)).map_err(|e| ApiError::new(Code::InvalidArgument, format!("malformed JSON body: {e}")))
+/// The served document, built once.
+pub fn json_text() -> &'static str {
+    static DOC: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    DOC.get_or_init(|| {
+        let ops: Vec<Operation> = routes().into_iter().map(|r| r.op).collect();
+        serde_json::to_string_pretty(&openapi::document(&ops)).expect("JSON")
     })
 }
 
-/// Rewrites every number written as a float with no fraction (within 64 bits) as an
-/// integer; true if any was. Float fields read integers as well, so this changes no value.
-fn integral_floats_to_integers(v: &mut Value) -> bool {
-    match v {
-        Value::Number(n) if n.is_f64() => {
-            let f = n.as_f64().unwrap_or(f64::NAN);
-            let int = if f.fract() != 0.0 || !f.is_finite() {
-                None
-            } else if (0.0..18_446_744_073_709_551_616.0).contains(&f) {
-                Some(Value::from(f as u64))
-            } else if (-9_223_372_036_854_775_808.0..0.0).contains(&f) {
-                Some(Value::from(f as i64))
-            } else {
-                None
-            };
-            int.map(|i| *v = i).is_some()
-        }
-        Value::Array(a) => a.iter_mut().fold(false, |any, v| integral_floats_to_integers(v) | any),
-        Value::Object(o) => o.values_mut().fold(false, |any, v| integral_floats_to_integers(v) | any),
-        _ => false,
-    }
-}
-/// The body's bytes; `too_large` words the error for one over the limit.
-fn read(body: Result<Bytes, BytesRejection>, too_large: fn(String) -> String) -> Result<Bytes, ApiError> {
-    body.map_err(|r| {
-        if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            ApiError::new(Code::ResourceExhausted, too_large(r.body_text()))
-        } else {
-            ApiError::new(Code::InvalidArgument, format!("cannot read request body: {}", r.body_text()))
-        }
-    })
-}
-
-/// Query-string parameters; a malformed one is a 400 in our JSON error shape.
-fn query_params<T>(params: Result<Query<T>, QueryRejection>) -> Result<T, ApiError> {
-    params.map(|Query(p)| p).map_err(|r| ApiError::new(Code::InvalidArgument, r.body_text()))
-}
-
-/// Runs an engine call with metrics under the matched route name.
-async fn call<T, F>(s: &Shared, route: &str, f: F) -> Result<T, ApiError>
-where
-    T: Send + 'static,
-    F: FnOnce(&crate::engine::Engine) -> Result<T, ApiError> + Send + 'static,
-{
-    s.call("http", route, f).await
+/// `GET /openapi.json`: the document of the routes above.
+async fn openapi_json() -> impl IntoResponse {
+    ([(axum::http::header::CONTENT_TYPE, "application/json")], json_text())
 }
 
 async fn admin_only(State(s): State<Shared>, req: axum::extract::Request, next: axum::middleware::Next) -> Response {

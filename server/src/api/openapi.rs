@@ -104,9 +104,9 @@ impl Operation {
 }
 
 /// The gRPC codes answered with `status` (see `http::status`).
-fn codes_for(status: u16) -> Vec<&'static str> {
+pub(crate) fn codes_for(status: u16) -> Vec<&'static str> {
     let mut codes: Vec<&str> =
-        ALL_CODES.iter().filter(|c| super::http::status(**c).as_u16() == status).map(|c| c.name()).collect();
+        ALL_CODES.iter().filter(|c| super::error::status(**c).as_u16() == status).map(|c| c.name()).collect();
     if status == 429 {
         codes.push(Code::ResourceExhausted.name());
     }
@@ -306,7 +306,7 @@ fn add_messages(schemas: &mut Map<String, Value>, root: &Value) {
     }
 }
 
-fn refs(v: &Value, out: &mut Vec<String>) {
+pub(crate) fn refs(v: &Value, out: &mut Vec<String>) {
     match v {
         Value::Object(o) => {
             if let Some(r) = o.get("$ref").and_then(Value::as_str) {
@@ -352,57 +352,4 @@ pub fn nullable(s: Value) -> Value {
 pub fn with_text(mut s: Value, text: &str) -> Value {
     proto::describe(&mut s, text);
     s
-}
-
-/// The served document, built once.
-pub fn json_text() -> &'static str {
-    static DOC: std::sync::OnceLock<String> = std::sync::OnceLock::new();
-    DOC.get_or_init(|| {
-        let ops: Vec<Operation> = super::http::routes().into_iter().map(|r| r.op).collect();
-        serde_json::to_string_pretty(&document(&ops)).expect("JSON")
-    })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_document_is_complete() {
-        let doc: Value = serde_json::from_str(json_text()).unwrap();
-        let schemas = doc["components"]["schemas"].as_object().unwrap();
-        let mut all = Vec::new();
-        refs(&doc, &mut all);
-        for r in all {
-            assert!(schemas.contains_key(&r), "{r} is referenced but not defined");
-        }
-        // Emitted 64-bit integers are strings, accepted ones numbers or strings.
-        assert_eq!(schemas["MapInfo"]["properties"]["place_count"]["type"], "string");
-        assert!(schemas["QueryRequestInput"]["properties"]["seed"]["anyOf"].is_array());
-        assert_eq!(schemas["Hit"]["properties"]["place_id"]["type"], "string");
-        assert_eq!(
-            schemas["Place"]["properties"]["global_descriptors"]["additionalProperties"]["$ref"],
-            "#/components/schemas/Vector"
-        );
-        let metric = &schemas["DescriptorChannelInput"]["properties"]["metric"]["anyOf"][0]["enum"];
-        assert_eq!(metric[1], "METRIC_L2");
-        // Proto comments become descriptions.
-        let note = schemas["Hit"]["properties"]["note"]["description"].as_str().unwrap();
-        assert!(note.contains("Why a part scored 0"), "{note}");
-        // Every error status of every operation has its schema.
-        for (path, item) in doc["paths"].as_object().unwrap() {
-            for (method, op) in item.as_object().unwrap() {
-                for (status, r) in op["responses"].as_object().unwrap() {
-                    let s: u16 = status.parse().unwrap();
-                    if s >= 400 {
-                        assert!(!codes_for(s).is_empty(), "{method} {path}: {s} has no code");
-                        assert_eq!(
-                            r["content"]["application/json"]["schema"]["$ref"],
-                            format!("#/components/schemas/Error{s}")
-                        );
-                    }
-                }
-            }
-        }
-    }
 }

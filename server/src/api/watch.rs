@@ -3,7 +3,6 @@
 //! budget, until the client goes, the map is deleted, the token is revoked or shutdown
 //! starts.
 
-use super::grpc::shutting_down;
 use super::{convert, Shared, StreamAuth};
 use placedb_proto::v1 as pb;
 use std::pin::Pin;
@@ -11,6 +10,13 @@ use std::sync::Arc;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_stream::Stream;
 use tonic::Status;
+
+/// How every open stream ends once shutdown has started.
+pub fn shutting_down() -> Status {
+    Status::unavailable(
+        "server shutting down; reconnect to another instance or once it is back (Watch: resume from the last seq seen)",
+    )
+}
 
 /// Events a `Watch` stream may have queued for a slow client: at most this many, and at
 /// most [`WATCH_BUFFER_BYTES`] of them (an event with local features can be megabytes; a

@@ -11,8 +11,8 @@
 //! any node deciding next decides the same.
 
 use super::live::LiveMap;
-use super::{now_ns, Engine, Error, Result};
-use crate::model::{Closure, ClosureState, EventKind, Invalid, MAX_CLOSURES_PER_CALL};
+use super::{now_ns, Engine, Error, Result, Stop};
+use crate::model::{Closure, ClosureState, EventKind, Invalid, Query, QueryResult, MAX_CLOSURES_PER_CALL};
 use crate::store::{Commit, Event};
 use placedb_verify::decide::{self, Decision};
 use std::collections::BTreeSet;
@@ -199,6 +199,19 @@ impl Engine {
     /// Whether Localize records closures on this map by default (its schema sets them).
     pub fn map_records_closures(&self, map: &str) -> bool {
         self.map(map).is_ok_and(|live| live.schema.closures.is_some())
+    }
+
+    /// A Query as both faces serve it. One that asks to record closures without naming
+    /// its place is refused before anything runs; with `record_closures`, its verified
+    /// hits become closures from `from_place` (a robot's token: only from its own places).
+    pub fn query_recording(&self, map: &str, q: Query, stop: Stop, owner: Option<&str>) -> Result<QueryResult> {
+        q.check_recording()?;
+        let (record, from) = (q.record_closures, q.from_place);
+        let result = self.query_until(map, q, stop)?;
+        if record {
+            self.record_hits(map, from, &result.hits, "query", owner)?;
+        }
+        Ok(result)
     }
 
     /// Verified hits with a rigid transform become closures from `from_place` (the

@@ -131,6 +131,10 @@ pub struct Query {
     pub exact: bool,
     /// The ANN search width for this query (0: the channel's `ef_search`).
     pub ef_search: usize,
+    /// Record the verified hits as closures from `from_place` (`Engine::query_recording`).
+    pub record_closures: bool,
+    /// The stored place this query describes: where recorded closures start.
+    pub from_place: u64,
 }
 
 impl Query {
@@ -156,6 +160,8 @@ impl Query {
             min_seq: self.min_seq,
             exact: self.exact,
             ef_search: self.ef_search,
+            record_closures: false,
+            from_place: 0,
         }
     }
 

@@ -303,6 +303,18 @@ impl RerankParams {
 }
 
 impl Query {
+    /// A query that asks to record closures names the place they start from; checked
+    /// before anything runs (the map need not even exist).
+    pub fn check_recording(&self) -> Result<(), Invalid> {
+        if self.record_closures && self.from_place == 0 {
+            return Err(Invalid::new(
+                "from_place",
+                "record_closures needs from_place: the stored place this query describes",
+            ));
+        }
+        Ok(())
+    }
+
     /// Applies defaults (`k` 0 → 5, `candidates` 0 → 25, empty `channel` → the map's first,
     /// re-ranking parameters from the map) and checks the query against the schema.
     /// Checks the query against the map and the limits and makes it ready to run.

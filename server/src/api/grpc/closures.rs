@@ -4,34 +4,11 @@
 use super::super::convert_closures as cc;
 use super::super::watch::{Budgeted, Watcher, WATCH_BUFFER_BYTES, WATCH_BUFFER_EVENTS};
 use super::super::{ApiError, Shared};
-use super::GrpcApi;
+use super::{ClosureStream, GrpcApi};
 use placedb_proto::v1 as pb;
-use std::pin::Pin;
 use std::sync::Arc;
 use tokio::sync::Semaphore;
-use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
-
-pub(super) type ClosureStream = Pin<Box<dyn Stream<Item = Result<pb::ClosureEvent, Status>> + Send>>;
-
-/// A query's verified hits recorded as closures from `from` (a Query with `record_closures`).
-pub(super) fn record(
-    e: &crate::engine::Engine,
-    map: &str,
-    from: u64,
-    result: &crate::model::QueryResult,
-    owner: Option<&str>,
-) -> Result<(), ApiError> {
-    if from == 0 {
-        return Err(crate::model::Invalid::new(
-            "from_place",
-            "record_closures needs from_place: the stored place this query describes",
-        )
-        .into());
-    }
-    e.record_hits(map, from, &result.hits, "query", owner)?;
-    Ok(())
-}
 
 impl GrpcApi {
     pub(super) async fn add_closures_rpc(

@@ -2,8 +2,9 @@
 //! map with a bandwidth budget, the budget's pushes (`wanted`, verified results) in
 //! between (docs/budget.md). Counts every message's bytes per robot.
 
+use super::super::watch::shutting_down;
 use super::super::{Shared, StreamAuth};
-use super::{localize, shutting_down, LOCALIZE_SEND_TIMEOUT};
+use super::localize;
 use crate::engine::budget::Push;
 use crate::engine::RobotCounters;
 use placedb_proto::v1 as pb;
@@ -12,6 +13,9 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tonic::{Status, Streaming};
+
+/// Longest a `Localize` answer waits for a client that is not reading.
+const LOCALIZE_SEND_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
 
 type Tx = mpsc::Sender<Result<pb::LocalizeResponse, Status>>;
 

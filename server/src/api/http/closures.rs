@@ -1,6 +1,6 @@
 //! REST for loop closures: `GET/POST /v1/maps/{map}/closures`, `GET .../alignment`.
 
-use super::{body, call, query_params};
+use super::extract::{body, call, query_params};
 use crate::api::convert_closures as cc;
 use crate::api::{ApiError, Shared};
 use axum::body::Bytes;

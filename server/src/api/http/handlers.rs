@@ -1,8 +1,8 @@
 //! The REST handlers, and the few hand-made JSON bodies with their schemas next to them
 //! (every other body is a proto message, described from the descriptor set).
 
-use super::{body, call, query_params};
-use crate::api::openapi::{self, array, int, nullable, object, reference, string, uint, with_text, Body};
+use super::extract::{body, call, query_params};
+use crate::api::openapi::{array, int, nullable, object, reference, string, uint, with_text, Body};
 use crate::api::{convert, ApiError, Code, Shared};
 use axum::body::Bytes;
 use axum::extract::rejection::{BytesRejection, QueryRejection};
@@ -173,10 +173,6 @@ pub async fn metrics(State(s): State<Shared>) -> Response {
     }
 }
 
-pub async fn openapi() -> impl IntoResponse {
-    ([(header::CONTENT_TYPE, "application/json")], openapi::json_text())
-}
-
 pub async fn list_maps(State(s): State<Shared>) -> Answer<MapList> {
     let maps = call(&s, "GET /v1/maps", |e| Ok(e.list_maps())).await?;
     Ok(Json(MapList { maps: maps.into_iter().map(convert::map_info_out).collect() }))
@@ -328,7 +324,8 @@ pub async fn query(
     let result = call(&s, "POST /v1/maps/{map}/query", move |e| {
         let req = req?;
         same_map(&req.map, &map)?;
-        Ok(e.query_until(&map, convert::query(req)?, stop)?)
+        // REST is the operator's face (admin only): no robot owns the recorded closures.
+        Ok(e.query_recording(&map, convert::query(req)?, stop, None)?)
     })
     .await?;
     Ok(Json(query_json(&convert::query_result_out(result))))
@@ -397,7 +394,7 @@ pub async fn revoke_robot(State(s): State<Shared>, Path((map, robot)): Path<(Str
 pub async fn export_snapshot(State(s): State<Shared>, Path(map): Path<String>) -> Result<Response, ApiError> {
     use tokio_stream::StreamExt;
     let file = format!("attachment; filename=\"{map}.placedb-snapshot\"");
-    let chunks = crate::api::grpc::export_chunks(&s, "http", "GET /v1/maps/{map}/snapshot", map).await?;
+    let chunks = crate::api::snapshots::export_chunks(&s, "http", "GET /v1/maps/{map}/snapshot", map).await?;
     // An error after the first chunk can only cut the body short; the file's trailer
     // is then missing, so an import of it is refused as truncated.
     let body = axum::body::Body::from_stream(chunks.map(|c| c.map_err(|e| std::io::Error::other(e.message))));
@@ -415,11 +412,11 @@ pub async fn import_snapshot(
 ) -> Created<pb::MapInfo> {
     let mut body = body.into_data_stream();
     // The name is checked (and the spool opened) before the first byte is read.
-    let mut spool = crate::api::grpc::spool_chunk(&s, None, &map, Vec::new()).await?;
+    let mut spool = crate::api::snapshots::spool_chunk(&s, None, &map, Vec::new()).await?;
     while let Some(chunk) = tokio_stream::StreamExt::next(&mut body).await {
         let chunk =
             chunk.map_err(|e| ApiError::new(Code::InvalidArgument, format!("reading the snapshot body: {e}")))?;
-        spool = crate::api::grpc::spool_chunk(&s, Some(spool), &map, chunk.to_vec()).await?;
+        spool = crate::api::snapshots::spool_chunk(&s, Some(spool), &map, chunk.to_vec()).await?;
     }
     let info = call(&s, "POST /v1/maps/{map}/snapshot", move |e| Ok(e.import_map(&map, spool.finish()?)?)).await?;
     Ok((StatusCode::CREATED, Json(convert::map_info_out(info))))

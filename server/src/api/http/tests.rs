@@ -1,6 +1,9 @@
 //! The route table against the router, and the body rules of `http.rs`.
 
+use super::extract::*;
 use super::*;
+use axum::body::Bytes;
+use axum::http::StatusCode;
 use std::collections::BTreeSet;
 
 #[test]
@@ -125,4 +128,43 @@ fn infinite_distances_are_proto3_json_strings() {
 #[test]
 fn query_parameter_structs_are_read_field_by_field() {
     assert_eq!(fields_of::<handlers::ListParams>(), &["robot", "session", "after_seq", "limit"]);
+}
+
+#[test]
+fn the_document_is_complete() {
+    let doc: Value = serde_json::from_str(json_text()).unwrap();
+    let schemas = doc["components"]["schemas"].as_object().unwrap();
+    let mut all = Vec::new();
+    openapi::refs(&doc, &mut all);
+    for r in all {
+        assert!(schemas.contains_key(&r), "{r} is referenced but not defined");
+    }
+    // Emitted 64-bit integers are strings, accepted ones numbers or strings.
+    assert_eq!(schemas["MapInfo"]["properties"]["place_count"]["type"], "string");
+    assert!(schemas["QueryRequestInput"]["properties"]["seed"]["anyOf"].is_array());
+    assert_eq!(schemas["Hit"]["properties"]["place_id"]["type"], "string");
+    assert_eq!(
+        schemas["Place"]["properties"]["global_descriptors"]["additionalProperties"]["$ref"],
+        "#/components/schemas/Vector"
+    );
+    let metric = &schemas["DescriptorChannelInput"]["properties"]["metric"]["anyOf"][0]["enum"];
+    assert_eq!(metric[1], "METRIC_L2");
+    // Proto comments become descriptions.
+    let note = schemas["Hit"]["properties"]["note"]["description"].as_str().unwrap();
+    assert!(note.contains("Why a part scored 0"), "{note}");
+    // Every error status of every operation has its schema.
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for (method, op) in item.as_object().unwrap() {
+            for (status, r) in op["responses"].as_object().unwrap() {
+                let s: u16 = status.parse().unwrap();
+                if s >= 400 {
+                    assert!(!openapi::codes_for(s).is_empty(), "{method} {path}: {s} has no code");
+                    assert_eq!(
+                        r["content"]["application/json"]["schema"]["$ref"],
+                        format!("#/components/schemas/Error{s}")
+                    );
+                }
+            }
+        }
+    }
 }
