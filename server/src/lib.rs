@@ -12,6 +12,7 @@ pub mod metrics;
 pub mod model;
 pub mod net;
 pub mod store;
+pub mod sync;
 pub mod tls;
 
 use config::Config;

@@ -1,6 +1,7 @@
 //! Request counters and latency histograms, rendered in Prometheus text format.
 //! Hand-rolled: a mutex-guarded map is plenty at the request rates of a map server.
 
+use crate::sync::Locked;
 use std::collections::BTreeMap;
 use std::fmt::Write;
 use std::sync::Mutex;
@@ -26,7 +27,7 @@ pub struct Metrics {
 
 impl Metrics {
     pub fn observe(&self, surface: &'static str, method: &str, code: &str, elapsed: Duration) {
-        let mut all = self.series.lock().unwrap_or_else(|e| e.into_inner());
+        let mut all = self.series.locked();
         let s = all.entry((surface, method.to_string())).or_default();
         *s.codes.entry(code.to_string()).or_default() += 1;
         let secs = elapsed.as_secs_f64();
@@ -41,7 +42,7 @@ impl Metrics {
 
     /// The Prometheus exposition text; `gauges` are extra (name, help, value) lines.
     pub fn render(&self, gauges: &[(&str, &str, f64)]) -> String {
-        let all = self.series.lock().unwrap_or_else(|e| e.into_inner());
+        let all = self.series.locked();
         let mut out = String::new();
         out.push_str("# HELP placedb_requests_total Requests handled, by surface, method and status code.\n");
         out.push_str("# TYPE placedb_requests_total counter\n");

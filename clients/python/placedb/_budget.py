@@ -29,7 +29,7 @@ from ._streams import _CLOSE, localize_result_out, queued_requests
 from ._types import Error, FeaturesLike, LocalizeResult, Place
 
 if TYPE_CHECKING:
-    from ._client import Client
+    from ._transport import Transport
 
 __all__ = ["BudgetSession", "BudgetStats", "FeatureSource"]
 
@@ -101,7 +101,7 @@ class BudgetSession:
 
     def __init__(
         self,
-        client: Client,
+        transport: Transport,
         map: str,
         robot: str,
         template: pb.QueryRequest,
@@ -129,7 +129,7 @@ class BudgetSession:
         self._requests: "queue.Queue[Any]" = queue.Queue()
         self._jobs: "queue.Queue[Any]" = queue.Queue()
         self._results: "queue.Queue[Any]" = queue.Queue()
-        self._call = client._stub.Localize(queued_requests(self._requests), metadata=client._metadata)
+        self._call = transport.stub.Localize(queued_requests(self._requests), metadata=transport.metadata)
         self._reader = threading.Thread(target=self._read, name=f"placedb-budget-read-{robot}", daemon=True)
         self._worker = threading.Thread(target=self._work, name=f"placedb-budget-work-{robot}", daemon=True)
         self._reader.start()

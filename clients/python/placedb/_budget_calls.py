@@ -3,14 +3,12 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Callable, Optional, Sequence, Tuple
+from typing import Any, Callable, Optional, Sequence, Tuple
 
 from ._budget import BudgetSession, FeatureSource
 from ._requests import Near, query_request
+from ._transport import Transport
 from ._types import LocalizeResult
-
-if TYPE_CHECKING:
-    from ._proto import placedb_pb2_grpc as pb_grpc
 
 __all__ = ["BudgetCalls"]
 
@@ -18,10 +16,7 @@ __all__ = ["BudgetCalls"]
 class BudgetCalls:
     """``Client.budget_session`` (:class:`placedb.Client` inherits it)."""
 
-    if TYPE_CHECKING:
-        _stub: pb_grpc.PlaceDbStub
-        _metadata: Tuple[Tuple[str, str], ...]
-        _timeout: Optional[float]
+    _t: Transport
 
     def budget_session(
         self,
@@ -57,8 +52,7 @@ class BudgetCalls:
             exclude_robots=exclude_robots, sessions=sessions, near=near, stamp_min_ns=0, stamp_max_ns=0,
             exclude_recent=exclude_recent, candidates=candidates, modality=modality, stamp_ns=0, options=options,
         )  # fmt: skip
-        client: Any = self
         return BudgetSession(
-            client, map, robot, template, features=features, on_result=on_result, keep_locals=keep_locals,
-            timeout=self._timeout,
+            self._t, map, robot, template, features=features, on_result=on_result, keep_locals=keep_locals,
+            timeout=self._t.timeout,
         )  # fmt: skip

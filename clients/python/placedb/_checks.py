@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from ._types import Error
+from ._errors import Error
 
 
 def _bad(field_name: str, message: str) -> Error:

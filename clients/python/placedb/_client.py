@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import threading
 import time
 import uuid
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 import grpc
 
@@ -33,12 +32,10 @@ from ._types import (
 )
 from ._requests import Near, query_request
 from ._streams import LocalizeSession, Watch
+from ._transport import MAX_MESSAGE_BYTES, Transport
 
 __all__ = ["Client", "Watch", "LocalizeSession", "MAX_MESSAGE_BYTES"]
 
-#: Largest message sent or accepted (a place with many local features can exceed
-#: gRPC's 4 MiB default); the same bound as the Rust client's.
-MAX_MESSAGE_BYTES = 256 * 1024 * 1024
 
 
 
@@ -70,31 +67,8 @@ class Client(ClosureCalls, BudgetCalls):
         credentials: Optional[grpc.ChannelCredentials] = None,
         options: Sequence[Tuple[str, Any]] = (),
     ) -> None:
-        target, secure = address, credentials is not None
-        if address.startswith("http://"):
-            target = address[len("http://") :]
-        elif address.startswith("https://"):
-            target, secure = address[len("https://") :], True
-        target = target.rstrip("/")
-        if not target or "://" in target:
-            raise Error("INVALID_ARGUMENT", f"address: {address!r}; expected HOST:PORT or http(s)://HOST:PORT")
-        if token is not None and (not token or not token.isascii() or not token.isprintable()):
-            raise Error("INVALID_ARGUMENT", "token: must be non-empty printable ASCII")
-        opts = [
-            ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-            ("grpc.max_send_message_length", MAX_MESSAGE_BYTES),
-            *options,
-        ]
-        if secure:
-            self._channel = grpc.secure_channel(target, credentials or grpc.ssl_channel_credentials(), options=opts)
-        else:
-            self._channel = grpc.insecure_channel(target, options=opts)
+        self._t = Transport(address, token, timeout, credentials, options)
         self.address = address
-        self._stub = pb_grpc.PlaceDbStub(self._channel)  # type: ignore[no-untyped-call]
-        self._metadata: Tuple[Tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
-        self._timeout = timeout
-        self._schemas: Dict[str, Tuple[Optional[LocalSchema], Optional[LocalSchema]]] = {}
-        self._lock = threading.Lock()
 
     # -- plumbing -----------------------------------------------------------------
 
@@ -102,57 +76,30 @@ class Client(ClosureCalls, BudgetCalls):
     def stub(self) -> pb_grpc.PlaceDbStub:
         """The generated stub, for RPCs and fields this wrapper does not cover. Pass
         ``metadata=client.metadata`` to authenticate its calls."""
-        return self._stub
+        return self._t.stub
 
     @property
     def metadata(self) -> Tuple[Tuple[str, str], ...]:
         """The call metadata (the ``authorization`` header, when there is a token)."""
-        return self._metadata
-
-    def _call(self, method: Any, request: Any) -> Any:
-        try:
-            return method(request, metadata=self._metadata, timeout=self._timeout)
-        except grpc.RpcError as e:
-            raise Error._from_rpc(e) from None
+        return self._t.metadata
 
     def wait_ready(self, timeout: float = 10.0) -> None:
         """Blocks until the channel is connected (raises ``Error("UNAVAILABLE")`` after
         ``timeout`` seconds)."""
         try:
-            grpc.channel_ready_future(self._channel).result(timeout=timeout)
+            grpc.channel_ready_future(self._t.channel).result(timeout=timeout)
         except grpc.FutureTimeoutError:
             raise Error("UNAVAILABLE", f"no connection to {self.address} within {timeout} s") from None
 
     def close(self) -> None:
         """Closes the channel; streams still open are cancelled."""
-        self._channel.close()
+        self._t.channel.close()
 
     def __enter__(self) -> "Client":
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
-
-    def _local_schemas(self, map: str, refresh: bool = False) -> Tuple[Optional[LocalSchema], Optional[LocalSchema]]:
-        with self._lock:
-            cached = self._schemas.get(map)
-        if cached is None or refresh:
-            info = self.get_map(map)
-            cached = (info.vision, info.lidar)
-            with self._lock:
-                self._schemas[map] = cached
-        return cached
-
-    def _place_out(self, map: str, p: pb.Place) -> StoredPlace:
-        # Local features reshape by the keypoint dims the server enforces; the schema
-        # (cached per map) is only fetched when Super-features need their row count.
-        if p.vision.superfeatures or p.lidar.superfeatures:
-            try:
-                vision, lidar = self._local_schemas(map)
-            except Error:
-                vision = lidar = None
-            return t.place_out(p, vision, lidar)
-        return t.place_out(p)
 
     # -- maps ----------------------------------------------------------------------
 
@@ -251,25 +198,23 @@ class Client(ClosureCalls, BudgetCalls):
                 schema.defaults.CopyFrom(pb.RerankDefaults(**d))
             except (TypeError, ValueError) as e:
                 raise Error("INVALID_ARGUMENT", f"schema.defaults: {e}") from None
-        info = self._call(self._stub.CreateMap, pb.CreateMapRequest(name=name, schema=schema))
-        with self._lock:
-            self._schemas.pop(name, None)
+        info = self._t.call(self._t.stub.CreateMap, pb.CreateMapRequest(name=name, schema=schema))
+        self._t.forget(name)
         return t.map_info_out(info)
 
     def get_map(self, name: str) -> MapInfo:
         """The map's schema and counters (``NOT_FOUND`` if there is none)."""
-        return t.map_info_out(self._call(self._stub.GetMap, pb.GetMapRequest(name=name)))
+        return t.map_info_out(self._t.call(self._t.stub.GetMap, pb.GetMapRequest(name=name)))
 
     def list_maps(self) -> List[MapInfo]:
         """Every map the caller may see."""
-        return [t.map_info_out(m) for m in self._call(self._stub.ListMaps, pb.ListMapsRequest()).maps]
+        return [t.map_info_out(m) for m in self._t.call(self._t.stub.ListMaps, pb.ListMapsRequest()).maps]
 
     def delete_map(self, name: str) -> bool:
         """Deletes map ``name`` with all its places (``NOT_FOUND`` if there is none);
         returns the server's ``deleted`` flag."""
-        with self._lock:
-            self._schemas.pop(name, None)
-        return bool(self._call(self._stub.DeleteMap, pb.DeleteMapRequest(name=name)).deleted)
+        self._t.forget(name)
+        return bool(self._t.call(self._t.stub.DeleteMap, pb.DeleteMapRequest(name=name)).deleted)
 
     # -- places --------------------------------------------------------------------
 
@@ -281,7 +226,7 @@ class Client(ClosureCalls, BudgetCalls):
         req = pb.AddPlacesRequest(map=map, idempotency_key=idempotency_key)
         for i, p in enumerate(places):
             req.places.append(t.place_in(p, f"places[{i}]"))
-        return list(self._call(self._stub.AddPlaces, req).ids)
+        return list(self._t.call(self._t.stub.AddPlaces, req).ids)
 
     def add_places_retrying(
         self, map: str, places: Iterable[Place], *, attempts: int = 6, backoff_s: float = 0.1
@@ -304,12 +249,12 @@ class Client(ClosureCalls, BudgetCalls):
 
     def get_place(self, map: str, id: int) -> StoredPlace:
         """One place with its descriptors and local features (``NOT_FOUND`` if absent)."""
-        return self._place_out(map, self._call(self._stub.GetPlace, pb.GetPlaceRequest(map=map, id=int(id))))
+        return self._t.place_out(map, self._t.call(self._t.stub.GetPlace, pb.GetPlaceRequest(map=map, id=int(id))))
 
     def delete_places(self, map: str, ids: Iterable[int]) -> int:
         """Deletes the given places (unknown ids are ignored); returns how many were."""
         req = pb.DeletePlacesRequest(map=map, ids=[int(i) for i in ids])
-        return int(self._call(self._stub.DeletePlaces, req).deleted)
+        return int(self._t.call(self._t.stub.DeletePlaces, req).deleted)
 
     # -- queries -------------------------------------------------------------------
 
@@ -388,7 +333,7 @@ class Client(ClosureCalls, BudgetCalls):
                 ef_search=ef_search, record_closures=record_closures, from_place=from_place or None,
             ),
         )  # fmt: skip
-        resp = self._call(self._stub.Query, req)
+        resp = self._t.call(self._t.stub.Query, req)
         return t.hits_out(resp.hits, resp.timing if resp.HasField("timing") else None, resp.plan)
 
     # -- streams -------------------------------------------------------------------
@@ -418,10 +363,10 @@ class Client(ClosureCalls, BudgetCalls):
             uid=int(uid),
         )
         try:
-            call = self._stub.Watch(req, metadata=self._metadata, timeout=timeout)
+            call = self._t.stub.Watch(req, metadata=self._t.metadata, timeout=timeout)
         except grpc.RpcError as e:  # pragma: no cover - errors arrive on iteration
             raise Error._from_rpc(e) from None
-        return Watch(self, map, call)
+        return Watch(self._t, map, call)
 
     def localize(
         self,
@@ -453,4 +398,4 @@ class Client(ClosureCalls, BudgetCalls):
             exclude_robots=exclude_robots, sessions=sessions, near=near, stamp_min_ns=0, stamp_max_ns=0,
             exclude_recent=exclude_recent, candidates=candidates, modality=modality, stamp_ns=0, options=options,
         )  # fmt: skip
-        return LocalizeSession(self, map, template)
+        return LocalizeSession(self._t, map, template)

@@ -3,17 +3,15 @@ GetAlignment), kept apart from ``_client``: :class:`Client` inherits them."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Iterable, Iterator, List, Mapping, Optional, Tuple, Union
+from typing import Any, Iterable, Iterator, List, Mapping, Optional, Tuple, Union
 
 import grpc
 
 from ._closures import Alignment, Closure, alignment_out, closure_in, closure_out, state_name, state_of, uint_of
 from ._proto import placedb_pb2 as pb
 from ._streams import ClosureWatch
-from ._types import Error
-
-if TYPE_CHECKING:
-    from ._proto import placedb_pb2_grpc as pb_grpc
+from ._transport import Transport
+from ._errors import Error
 
 __all__ = ["ClosureCalls"]
 
@@ -24,11 +22,7 @@ ClosureLike = Union[Closure, Mapping[str, Any], pb.Closure]
 class ClosureCalls:
     """The loop-closure methods of :class:`placedb.Client`."""
 
-    if TYPE_CHECKING:
-        _stub: pb_grpc.PlaceDbStub
-        _metadata: Tuple[Tuple[str, str], ...]
-
-        def _call(self, method: Any, request: Any) -> Any: ...
+    _t: Transport
 
     def add_closures(self, map: str, closures: Iterable[ClosureLike]) -> List[Tuple[int, str]]:
         """Adds a back end's own closures (e.g. PnP results) between stored places; each
@@ -44,7 +38,7 @@ class ClosureCalls:
         req = pb.AddClosuresRequest(map=map)
         for i, c in enumerate(closures):
             req.closures.append(closure_in(c, f"closures[{i}]"))
-        resp = self._call(self._stub.AddClosures, req)
+        resp = self._t.call(self._t.stub.AddClosures, req)
         return [(int(i), state_name(s)) for i, s in zip(resp.ids, resp.states)]
 
     def closures(
@@ -68,7 +62,7 @@ class ClosureCalls:
             after_seq=uint_of(after_seq, "after_seq"),
             limit=uint_of(limit, "limit", 32),
         )
-        return [closure_out(c) for c in self._call(self._stub.ListClosures, req).closures]
+        return [closure_out(c) for c in self._t.call(self._t.stub.ListClosures, req).closures]
 
     def all_closures(
         self, map: str, robot: Optional[str] = None, state: Optional[str] = None, *, page_size: int = 0
@@ -93,7 +87,7 @@ class ClosureCalls:
         stream after that many seconds (``DEADLINE_EXCEEDED``)."""
         req = pb.WatchClosuresRequest(map=map, after_seq=uint_of(after_seq, "after_seq"))
         try:
-            call = self._stub.WatchClosures(req, metadata=self._metadata, timeout=timeout)
+            call = self._t.stub.WatchClosures(req, metadata=self._t.metadata, timeout=timeout)
         except grpc.RpcError as e:  # pragma: no cover - errors arrive on iteration
             raise Error._from_rpc(e) from None
         return ClosureWatch(call)
@@ -108,4 +102,4 @@ class ClosureCalls:
         req = pb.GetAlignmentRequest(
             map=map, robot_id=robot, session_id=session, near_place=uint_of(near_place, "near_place")
         )
-        return alignment_out(self._call(self._stub.GetAlignment, req))
+        return alignment_out(self._t.call(self._t.stub.GetAlignment, req))

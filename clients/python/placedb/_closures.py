@@ -20,7 +20,7 @@ import numpy.typing as npt
 
 from ._checks import _bad
 from ._proto import placedb_pb2 as pb
-from ._types import Error
+from ._errors import Error
 
 __all__ = ["Closure", "Alignment", "ClosureConfig", "ClosureEvent"]
 

@@ -15,7 +15,7 @@ from ._proto import placedb_pb2 as pb
 from ._types import Error, Event, FeaturesLike, LocalizeResult, Place
 
 if TYPE_CHECKING:
-    from ._client import Client
+    from ._transport import Transport
 
 __all__ = ["Watch", "ClosureWatch", "LocalizeSession", "is_push", "localize_result_out"]
 
@@ -62,14 +62,14 @@ class Watch(_Feed[Event]):
     example ``NOT_FOUND`` when the map is deleted, ``OUT_OF_RANGE`` for an
     ``after_seq`` beyond the map's last seq)."""
 
-    def __init__(self, client: Client, map: str, call: Any) -> None:
+    def __init__(self, transport: Transport, map: str, call: Any) -> None:
         super().__init__(call)
-        self._client, self._map = client, map
+        self._t, self._map = transport, map
 
     def __next__(self) -> Event:
         ev = self._message()
         kind = {pb.EVENT_ADDED: "added", pb.EVENT_DELETED: "deleted"}.get(ev.kind, "unspecified")
-        place = self._client._place_out(self._map, ev.place) if ev.HasField("place") else None
+        place = self._t.place_out(self._map, ev.place) if ev.HasField("place") else None
         return Event(seq=ev.seq, kind=kind, place=place)
 
 
@@ -116,12 +116,12 @@ class LocalizeSession:
     :class:`placedb.Error` and ends the session (open a new one), except an overloaded
     server's ``RESOURCE_EXHAUSTED``: that keyframe was skipped and the session goes on."""
 
-    def __init__(self, client: Client, map: str, template: pb.QueryRequest) -> None:
-        self._client, self._map, self._template = client, map, template
+    def __init__(self, transport: Transport, map: str, template: pb.QueryRequest) -> None:
+        self._t, self._map, self._template = transport, map, template
         self._requests: "queue.Queue[Any]" = queue.Queue()
         self._closed = False
         self._error: Optional[Error] = None
-        self._responses = client._stub.Localize(queued_requests(self._requests), metadata=client._metadata)
+        self._responses = transport.stub.Localize(queued_requests(self._requests), metadata=transport.metadata)
 
 
     def send(

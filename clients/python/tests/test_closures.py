@@ -211,7 +211,7 @@ def test_query_request_carries_record_closures_and_from_place() -> None:
 
 
 class _Recorder:
-    """Stands in for ``Client._call``: records each request, answers from ``answer``."""
+    """Stands in for the transport's ``call``: records each request, answers from ``answer``."""
 
     def __init__(self, answer: Any) -> None:
         self.requests: List[Any] = []
@@ -225,7 +225,7 @@ class _Recorder:
 def _offline(answer: Any) -> Tuple[placedb.Client, _Recorder]:
     c = placedb.Client("127.0.0.1:1")
     rec = _Recorder(answer)
-    c._call = rec  # type: ignore[method-assign]
+    c._t.call = rec  # type: ignore[method-assign]
     return c, rec
 
 
@@ -332,7 +332,7 @@ class _FakeStub:
 def test_watch_closures_and_localize_results_carry_closures() -> None:
     c = placedb.Client("127.0.0.1:1")
     stub = _FakeStub()
-    c._stub = stub  # type: ignore[assignment]
+    c._t.stub = stub  # type: ignore[assignment]
     with c.watch_closures("m", after_seq=4) as w:
         events = list(w)
     assert stub.calls[0] == pb.WatchClosuresRequest(map="m", after_seq=4)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import Any, Dict, List, Tuple
 
+import grpc
 import numpy as np
 import pytest
 from scenes import T_TRUE, scene, unrelated_view
@@ -164,7 +165,10 @@ def test_the_stored_config_comes_back(client: placedb.Client, map_name: str) -> 
     np.testing.assert_allclose(al.transform[:3, 3], [-B_SHIFT, 0.0, 0.0], atol=1e-3)
 
 
-def test_a_query_records_its_verified_hits_as_closures(client: placedb.Client, map_name: str) -> None:
+def recording_scene(client: placedb.Client, map_name: str) -> Tuple[np.ndarray, Tuple[Any, Any], int, int]:
+    """A map where a query verifies one hit: (its descriptor, its LiDAR features, the
+    target's id, the stored place the query describes). Seeded, so two maps built by it
+    hold the same places under the same ids."""
     rng = np.random.default_rng(31)
     client.create_map(map_name, channels={"g": (DIM, "l2")}, lidar=(16, 3))
     s = scene(rng)
@@ -182,6 +186,11 @@ def test_a_query_records_its_verified_hits_as_closures(client: placedb.Client, m
     [query_place] = client.add_places(map_name, [
         placedb.Place(robot="b", session="b1", stamp_ns=100, pose=(0.0, 0.0, 0.0), globals={"g": g}, lidar=lidar)
     ])  # fmt: skip
+    return g, lidar, target_id, query_place
+
+
+def test_a_query_records_its_verified_hits_as_closures(client: placedb.Client, map_name: str) -> None:
+    g, lidar, target_id, query_place = recording_scene(client, map_name)
 
     # Without record_closures nothing is recorded.
     client.query(map_name, g, k=3, rerank="ransac", lidar=lidar, robots=["a"], seed=5, from_place=query_place)
@@ -198,3 +207,41 @@ def test_a_query_records_its_verified_hits_as_closures(client: placedb.Client, m
     assert c.source == "query" and c.state in ("pending", "accepted") and c.inliers > 0
     np.testing.assert_allclose(c.transform, hits[0].rigid_transform, atol=1e-9)
     np.testing.assert_allclose(c.transform[:3, 3], T_TRUE[:3, 3], atol=3e-2)
+
+
+def test_both_faces_record_the_same_closures_and_refuse_one_without_from_place(
+    server: Any, client: placedb.Client, map_name: str
+) -> None:
+    from google.protobuf import json_format
+
+    # Refused before anything runs: the map does not even exist, yet the answer names
+    # from_place (gRPC INVALID_ARGUMENT, REST 400), not the map.
+    ghost = map_name + "_none"
+    raw = pb.QueryRequest(map=ghost, global_descriptor=[1.0] * DIM, record_closures=True)
+    with pytest.raises(grpc.RpcError) as e:
+        client.stub.Query(raw, metadata=client.metadata)
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and e.value.details().startswith("from_place: ")
+    status, body = server.rest("POST", f"/v1/maps/{ghost}/query", json_format.MessageToDict(raw))
+    assert status == 400 and body["error"]["message"].startswith("from_place: "), body
+
+    # With from_place, one query over each face on two maps built alike records the same closure.
+    g, lidar, target_id, query_place = recording_scene(client, map_name)
+    rest_map = map_name + "_rest"
+    assert recording_scene(client, rest_map)[2:] == (target_id, query_place)
+    kw: Dict[str, Any] = dict(k=3, rerank="ransac", lidar=lidar, robots=["a"], seed=5, threshold=10.0,
+                              record_closures=True, from_place=query_place)  # fmt: skip
+    client.query(map_name, g, **kw)
+    # The client's own request, sent to REST as proto3 JSON.
+    sent: List[Any] = []
+    offline = placedb.Client("127.0.0.1:1")
+    offline._t.call = lambda method, req: (sent.append(req), pb.QueryResponse())[1]  # type: ignore[method-assign]
+    offline.query(rest_map, g, **kw)
+    status, body = server.rest("POST", f"/v1/maps/{rest_map}/query", json_format.MessageToDict(sent[0]))
+    assert status == 200, body
+
+    def recorded(m: str) -> List[Tuple[Any, ...]]:
+        cs = client.closures(m)
+        return sorted((c.from_place, c.to_place, c.source, c.inliers, tuple(np.round(c.transform.ravel(), 6))) for c in cs)
+
+    assert len(recorded(map_name)) == 1 and recorded(map_name)[0][:2] == (query_place, target_id)
+    assert recorded(rest_map) == recorded(map_name)

@@ -12,6 +12,7 @@ pub mod pooling;
 pub mod runtime;
 
 use crate::model::{model_path, Invalid, LocalFeatures, MapSchema};
+use crate::sync::Locked;
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -110,7 +111,7 @@ impl Encoders {
     /// The opened model for `file`, opening it on first use.
     fn model(&self, field: &str, file: &str) -> Result<Arc<runtime::Model>, EncodeError> {
         let path = model_path(&self.config.model_dir, file).map_err(|r| Invalid::new(field, r))?;
-        if let Some(m) = self.models.lock().unwrap_or_else(|e| e.into_inner()).get(&path) {
+        if let Some(m) = self.models.locked().get(&path) {
             return Ok(m.clone());
         }
         if !path.is_file() {
@@ -130,7 +131,7 @@ impl Encoders {
         let model = runtime::Model::open(&path, self.config.threads, self.config.intra_threads)
             .map_err(EncodeError::Unavailable)?;
         let model = Arc::new(model);
-        self.models.lock().unwrap_or_else(|e| e.into_inner()).insert(path, model.clone());
+        self.models.locked().insert(path, model.clone());
         Ok(model)
     }
 

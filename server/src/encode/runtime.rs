@@ -3,6 +3,7 @@
 //! sessions (one per encoder thread, since a run needs its session to itself), and one
 //! run of a float32 tensor. Errors are strings a person can act on.
 
+use crate::sync::Locked;
 use ort::environment::Environment;
 use ort::session::{builder::GraphOptimizationLevel, Session};
 use ort::value::{TensorRef, ValueType};
@@ -90,7 +91,7 @@ impl Model {
                 .map_err(|e| format!("ONNX Runtime refused {}: {}", path.display(), e.message()))
         };
         let sessions = (0..copies.max(1)).map(|_| open().map(Mutex::new)).collect::<Result<Vec<_>, _>>()?;
-        let first = sessions[0].lock().unwrap_or_else(|e| e.into_inner());
+        let first = sessions[0].locked();
         let inputs = first.inputs().iter().map(|o| describe(o.name(), o.dtype())).collect();
         let outputs = first.outputs().iter().map(|o| describe(o.name(), o.dtype())).collect();
         let float_inputs = first.inputs().iter().all(|o| is_f32(o.dtype()));
@@ -110,7 +111,7 @@ impl Model {
         data: &[f32],
         output: &str,
     ) -> Result<(Vec<usize>, Vec<f32>), String> {
-        let mut session = self.sessions[slot % self.sessions.len()].lock().unwrap_or_else(|e| e.into_inner());
+        let mut session = self.sessions[slot % self.sessions.len()].locked();
         let tensor = TensorRef::from_array_view((shape, data)).map_err(|e| format!("input tensor: {e}"))?;
         let outputs = session.run(ort::inputs![input => tensor]).map_err(|e| format!("the model failed: {e}"))?;
         let value = outputs.get(output).ok_or_else(|| format!("the model gave no output {output:?}"))?;

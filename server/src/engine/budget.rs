@@ -11,6 +11,7 @@ use super::budget_wins::{Cand, Wins};
 use super::live::LiveMap;
 use super::{Engine, Result};
 use crate::model::{Budget, Closure, ClosureState, Hit, Modality, Query};
+use crate::sync::Locked;
 use placedb_verify::budget::{self as sel, Candidate, Limits, SuccessModel, PRIOR_WEIGHT};
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
@@ -100,7 +101,7 @@ fn all_parts(live: &LiveMap) -> Modality {
 
 /// `live`'s budget state: a leaf lock, nothing else is taken while it is held.
 pub(super) fn book(live: &LiveMap) -> std::sync::MutexGuard<'_, BudgetBook> {
-    live.feature::<BudgetBook>().lock().unwrap_or_else(|e| e.into_inner())
+    live.feature::<BudgetBook>().locked()
 }
 
 impl BudgetBook {

@@ -7,6 +7,7 @@ use super::live::LiveMap;
 use super::pool;
 use crate::model::{Limits, MapInfo};
 use crate::store::{Store, StoreError};
+use crate::sync::RwLocked;
 use std::collections::HashMap;
 use std::sync::{Arc, RwLock};
 use std::time::Instant;
@@ -187,12 +188,12 @@ impl Engine {
     /// The catalog of live maps, read. Taken briefly, never on a query pool.
     pub(super) fn catalog(&self) -> std::sync::RwLockReadGuard<'_, HashMap<String, Arc<LiveMap>>> {
         pool::assert_off_pool("the map catalog");
-        self.maps.read().unwrap_or_else(|e| e.into_inner())
+        self.maps.read_locked()
     }
 
     pub(super) fn catalog_mut(&self) -> std::sync::RwLockWriteGuard<'_, HashMap<String, Arc<LiveMap>>> {
         pool::assert_off_pool("the map catalog");
-        self.maps.write().unwrap_or_else(|e| e.into_inner())
+        self.maps.write_locked()
     }
 
     pub(super) fn map(&self, name: &str) -> Result<Arc<LiveMap>> {

@@ -5,6 +5,7 @@ use crate::index::spatial::SpatialIndex;
 use crate::index::FlatIndex;
 use crate::model::{MapInfo, MapSchema, Place, PlaceKey, Pose};
 use crate::store::{Event, MapRef, StoredMap};
+use crate::sync::{Locked, RwLocked};
 use std::any::{Any, TypeId};
 use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -177,18 +178,18 @@ impl LiveMap {
 
     pub fn read(&self) -> std::sync::RwLockReadGuard<'_, MapState> {
         super::pool::assert_off_pool("a map's state lock");
-        self.state.read().unwrap_or_else(|e| e.into_inner())
+        self.state.read_locked()
     }
 
     pub fn write(&self) -> std::sync::RwLockWriteGuard<'_, MapState> {
         super::pool::assert_off_pool("a map's state lock");
-        self.state.write().unwrap_or_else(|e| e.into_inner())
+        self.state.write_locked()
     }
 
     /// Wakes the readers waiting in [`LiveMap::wait_durable`]; call after raising
     /// `durable_seq`, with no lock held.
     pub fn note_applied(&self) {
-        let _g = self.applied_lock.lock().unwrap_or_else(|e| e.into_inner());
+        let _g = self.applied_lock.locked();
         self.applied.notify_all();
     }
 
@@ -196,7 +197,7 @@ impl LiveMap {
     /// the writer and state locks stay free for the writers and the follower.
     pub fn wait_durable(&self, seq: u64, deadline: std::time::Instant) -> bool {
         super::pool::assert_off_pool("a map's applied signal");
-        let mut g = self.applied_lock.lock().unwrap_or_else(|e| e.into_inner());
+        let mut g = self.applied_lock.locked();
         loop {
             if self.read().durable_seq >= seq {
                 return true;
@@ -211,7 +212,7 @@ impl LiveMap {
 
     pub fn lock_writer(&self) -> std::sync::MutexGuard<'_, ()> {
         super::pool::assert_off_pool("a map's writer lock");
-        self.writer.lock().unwrap_or_else(|e| e.into_inner())
+        self.writer.locked()
     }
 
     pub fn info(&self) -> MapInfo {

@@ -4,6 +4,7 @@
 //! (counters restart with the process, as Prometheus expects).
 
 use super::{Engine, Result};
+use crate::sync::Locked;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
 use std::sync::Arc;
@@ -59,7 +60,7 @@ impl Engine {
     /// `robot`'s counters on `map`, for a stream to add to as it goes.
     pub fn robot_counters(&self, map: &str, robot: &str) -> Result<Arc<RobotCounters>> {
         let live = self.map(map)?;
-        let mut t = live.feature::<Traffic>().lock().unwrap_or_else(|e| e.into_inner());
+        let mut t = live.feature::<Traffic>().locked();
         let key = if t.robots.contains_key(robot) || t.robots.len() < MAX_ROBOTS { robot } else { OVERFLOW };
         Ok(t.robots.entry(key.to_string()).or_default().clone())
     }
@@ -67,7 +68,7 @@ impl Engine {
     /// One map's counters by robot.
     pub fn robot_bytes(&self, map: &str) -> Result<BTreeMap<String, RobotBytes>> {
         let live = self.map(map)?;
-        let t = live.feature::<Traffic>().lock().unwrap_or_else(|e| e.into_inner());
+        let t = live.feature::<Traffic>().locked();
         Ok(t.robots.iter().map(|(r, c)| (r.clone(), c.read())).collect())
     }
 

@@ -9,6 +9,7 @@
 
 use super::{FlatIndex, DEAD};
 use crate::model::{IndexSpec, Metric};
+use crate::sync::Locked;
 
 /// Dead rows' share of an HNSW index past which it is rebuilt from its live rows.
 pub const COMPACT_DEAD_SHARE: f64 = 0.25;
@@ -44,7 +45,7 @@ impl FlatIndex {
         if dead < COMPACT_MIN_DEAD || (dead as f64) < COMPACT_DEAD_SHARE * self.ids.len() as f64 {
             return None;
         }
-        let mut log = self.compacting.lock().unwrap_or_else(|e| e.into_inner());
+        let mut log = self.compacting.locked();
         if log.is_some() {
             return None;
         }

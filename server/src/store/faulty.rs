@@ -4,6 +4,7 @@
 
 use super::{Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
+use crate::sync::Locked;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, Sender};
 use std::sync::{Arc, Mutex};
@@ -57,7 +58,7 @@ impl FaultyStore {
     /// Waits at the gate if it is set for `op`.
     fn pass(&self, op: &str) {
         let gate = {
-            let mut g = self.gate.lock().unwrap_or_else(|e| e.into_inner());
+            let mut g = self.gate.locked();
             if g.as_ref().is_some_and(|g| g.op == op) {
                 g.take()
             } else {
@@ -163,7 +164,7 @@ impl Store for FaultyStore {
         self.inner.shared()
     }
     fn heads(&self) -> Result<Vec<StoredMap>> {
-        match self.faults.frozen_heads.lock().unwrap_or_else(|e| e.into_inner()).clone() {
+        match self.faults.frozen_heads.locked().clone() {
             Some(heads) => Ok(heads),
             None => self.inner.heads(),
         }

@@ -3,6 +3,7 @@
 
 use super::{BatchKey, Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
+use crate::sync::Locked;
 use std::collections::BTreeMap;
 use std::sync::{Mutex, MutexGuard};
 
@@ -35,7 +36,7 @@ impl MemStore {
     }
 
     fn lock(&self) -> MutexGuard<'_, BTreeMap<String, MemMap>> {
-        self.maps.lock().unwrap_or_else(|e| e.into_inner())
+        self.maps.locked()
     }
 
     /// Runs `f` on that incarnation of the map; `NoMap` if it is gone.

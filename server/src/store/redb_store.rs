@@ -106,7 +106,7 @@ impl RedbStore {
     /// a concurrent sync (seen under 8 Localize sessions when the minute's retention trim
     /// ran; test `durable_writes_and_syncs_from_many_threads_finish`).
     fn begin_durable(&self) -> Result<DurableTx<'_>> {
-        let guard = self.durable.lock().unwrap_or_else(|e| e.into_inner());
+        let guard = self.durable.locked();
         let covered = self.staged.load(Ordering::SeqCst);
         let tx = self.begin(Durability::Immediate)?;
         Ok(DurableTx { guard, covered, tx })
@@ -142,6 +142,7 @@ impl DurableTx<'_> {
 }
 
 mod read;
+use crate::sync::Locked;
 use read::{read_place, robot, robots_of, stored_map, RedbView};
 
 impl Store for RedbStore {
@@ -304,7 +305,7 @@ impl Store for RedbStore {
 
     fn sync(&self) -> Result<()> {
         let target = self.staged.load(Ordering::SeqCst);
-        let mut durable = self.durable.lock().unwrap_or_else(|e| e.into_inner());
+        let mut durable = self.durable.locked();
         if *durable >= target {
             // A sync that started after our stage already covered it (group commit).
             return Ok(());

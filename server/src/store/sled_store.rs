@@ -9,6 +9,7 @@
 use super::records::{EventRecord, HeaderRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
 use super::{BatchKey, Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
+use crate::sync::Locked;
 use prost::Message;
 use std::path::Path;
 
@@ -108,14 +109,14 @@ impl SledStore {
 
     /// Adds `delta` bytes to a map's counted size, if it is being counted.
     fn count(&self, map: &str, delta: i64) {
-        let mut sizes = self.sizes.lock().unwrap_or_else(|e| e.into_inner());
+        let mut sizes = self.sizes.locked();
         if let Some(n) = sizes.get_mut(map) {
             *n = n.saturating_add_signed(delta);
         }
     }
 
     fn counted(&self, map: &str) -> bool {
-        self.sizes.lock().unwrap_or_else(|e| e.into_inner()).contains_key(map)
+        self.sizes.locked().contains_key(map)
     }
 
     /// Every idempotency key of `map`.
@@ -216,7 +217,7 @@ impl Store for SledStore {
         if !self.holds(at)? {
             return Ok(false);
         }
-        self.sizes.lock().unwrap_or_else(|e| e.into_inner()).remove(name);
+        self.sizes.locked().remove(name);
         let existed = self.catalog.remove(name.as_bytes()).map_err(backend)?.is_some();
         // The catalog entry goes first and durably: once it is gone the map is gone, and
         // `open` removes the tree if we stop before `drop_tree` finishes.
@@ -434,7 +435,7 @@ impl Store for SledStore {
 
     fn bytes_on_disk(&self, at: MapRef<'_>) -> Result<u64> {
         let map = at.name;
-        if let Some(n) = self.sizes.lock().unwrap_or_else(|e| e.into_inner()).get(map) {
+        if let Some(n) = self.sizes.locked().get(map) {
             return Ok(*n);
         }
         // First use: one full scan (it reads every value, blobs included), then counted.
@@ -444,7 +445,7 @@ impl Store for SledStore {
             let (k, v) = kv.map_err(backend)?;
             total += (k.len() + v.len()) as u64;
         }
-        self.sizes.lock().unwrap_or_else(|e| e.into_inner()).entry(map.to_string()).or_insert(total);
+        self.sizes.locked().entry(map.to_string()).or_insert(total);
         Ok(total)
     }
 }

@@ -1,6 +1,6 @@
 //! The admin web page (`GET /`) in a real browser: Debian's headless `chromium` loads it
 //! against a real server with places in it, driven over the DevTools protocol (a small
-//! WebSocket client in `admin_page/browser.rs`, no extra crates), and the tests assert what
+//! WebSocket client in `browser.rs`, no extra crates), and the tests assert what
 //! a person sees — map names and counts, one point per place, changes made through the Rust
 //! client appearing without a reload, robots registered and revoked, deletes after a
 //! confirmation, query hits, the API's errors in words, and each robot's trajectory in

@@ -1,4 +1,4 @@
-//! `fuzz_props/main.rs`'s REST half: arbitrary and mutated JSON bodies against the real
+//! `main.rs`'s REST half: arbitrary and mutated JSON bodies against the real
 //! server on loopback, for every route that takes a body.
 
 use super::strategies::*;

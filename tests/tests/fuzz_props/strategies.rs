@@ -1,4 +1,4 @@
-//! Strategies for `fuzz_props/main.rs`: mostly valid requests, each part sometimes off in one
+//! Strategies for `main.rs`: mostly valid requests, each part sometimes off in one
 //! of the ways it can be (non-finite floats, lengths at and past the limits, bad enums).
 
 use super::*;

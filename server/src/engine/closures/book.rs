@@ -4,6 +4,7 @@
 use super::super::live::{LiveMap, MapState};
 use crate::model::{Closure, ClosureConfig, ClosureState};
 use crate::store::Event;
+use crate::sync::Locked;
 use placedb_verify::decide::{Decision, State};
 use placedb_verify::loops::{Graph, Input, Traj};
 use placedb_verify::pcm::{End, Oriented, Uncertain};
@@ -14,7 +15,7 @@ use std::sync::Arc;
 /// `live`'s closures. Lock order: after the map's writer lock, before its state.
 pub(crate) fn closure_book(live: &LiveMap) -> std::sync::MutexGuard<'_, ClosureBook> {
     super::super::pool::assert_off_pool("a map's closures lock");
-    live.feature::<ClosureBook>().lock().unwrap_or_else(|e| e.into_inner())
+    live.feature::<ClosureBook>().locked()
 }
 
 /// A map's closures and, when current, the graph and decision they were decided with.

@@ -2,6 +2,7 @@
 //! made again after it breaks; the follower re-reads the catalog after every wake-up.
 
 use super::{PostgresStore, CHANNEL};
+use crate::sync::Locked;
 use postgres::fallible_iterator::FallibleIterator;
 use std::time::Duration;
 
@@ -10,7 +11,7 @@ impl PostgresStore {
     /// whichever comes first. The caller re-reads the heads after each, so a lost
     /// notification only delays a change by one timeout.
     pub(super) fn wait_for_notification(&self, timeout: Duration) {
-        let mut slot = self.listener.lock().unwrap_or_else(|e| e.into_inner());
+        let mut slot = self.listener.locked();
         if slot.is_none() {
             match self
                 .tls

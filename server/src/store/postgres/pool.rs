@@ -2,6 +2,7 @@
 //! prepared once; failed connections are dropped and replaced (module notes above).
 
 use super::super::{Result, StoreError};
+use crate::sync::Locked;
 use postgres::types::ToSql;
 use postgres::{Client, Config, Row, Statement};
 use std::collections::HashMap;
@@ -162,7 +163,7 @@ impl Pool {
     }
 
     fn lock(&self) -> MutexGuard<'_, Slots> {
-        self.slots.lock().unwrap_or_else(|e| e.into_inner())
+        self.slots.locked()
     }
 
     fn connect(&self) -> Result<Conn> {

@@ -1,4 +1,4 @@
-//! Unit tests of `records.rs` and `records/place.rs`.
+//! Unit tests of `records.rs` and `place.rs`.
 use super::place::{features, features_record};
 use super::*;
 use crate::model::{LocalFeatures, Place};

@@ -8,8 +8,13 @@
 //! - Every file a doc names exists: paths in the Markdown files and in Rust comments.
 //!   The project's steering documents live beside the repository, in `../shared/`, and
 //!   are named with that prefix.
+//! - No import cycle between files, in any crate of the workspace or the Python client
+//!   (`imports.rs` computes the graphs), and no `#[path]`: a module lives where its name says.
+//! - Layers: `engine/map/` never names the `Engine`, REST never names the gRPC adapter.
 
 use std::path::{Path, PathBuf};
+
+mod imports;
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ sits in the repository").to_path_buf()
@@ -160,4 +165,110 @@ fn the_ros_message_crate_does_no_io() {
         "keep I/O out of ros/src (the CLI reads bags, placedb-ros2 speaks DDS):\n{}",
         bad.join("\n")
     );
+}
+
+/// The crates whose files the cycle rule covers: every workspace member's `src/`.
+const CRATES: [&str; 8] =
+    ["server/src", "verify/src", "proto/src", "client/src", "cli/src", "ros/src", "ros2/src", "tests/src"];
+
+#[test]
+fn no_import_cycle_between_files() {
+    let mut bad = Vec::new();
+    for krate in CRATES {
+        let g = imports::rust_crate(&repo().join(krate));
+        for c in g.cycles() {
+            bad.push(format!("{krate}: {}", g.describe(&c)));
+        }
+    }
+    let g = imports::python_package(&repo().join("clients/python/placedb"));
+    for c in g.cycles() {
+        bad.push(format!("clients/python/placedb: {}", g.describe(&c)));
+    }
+    assert!(
+        bad.is_empty(),
+        "{} import cycles; move what both sides need into a file below both (a parent module \
+         re-exports its children; it does not define what they import):\n{}",
+        bad.len(),
+        bad.join("\n")
+    );
+}
+
+#[test]
+fn the_import_graph_sees_a_cycle() {
+    // The rule's own check: two files that import each other, one through a re-export.
+    let dir = tempfile::tempdir().unwrap();
+    let w = |f: &str, t: &str| {
+        let p = dir.path().join(f);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(p, t).unwrap();
+    };
+    w("lib.rs", "//! root\nmod a;\nmod b;\npub use b::Thing;\n");
+    w("a.rs", "//! a\nuse crate::Thing;\npub struct A;\n");
+    w("b.rs", "//! b\npub struct Thing(super::a::A);\nconst S: &str = \"crate::c::D\"; // crate::a\n");
+    let g = imports::rust_crate(dir.path());
+    let cycles: Vec<String> = g.cycles().iter().map(|c| g.describe(c)).collect();
+    assert_eq!(cycles.len(), 1, "{cycles:?}");
+    assert!(cycles[0].starts_with("a.rs, b.rs"), "{cycles:?}");
+    w("b.rs", "//! b\npub struct Thing;\n");
+    assert!(imports::rust_crate(dir.path()).cycles().is_empty());
+}
+
+#[test]
+fn no_module_is_given_a_path() {
+    let mut bad = Vec::new();
+    // The one exception: a benchmark outside the workspace that compiles the server's own
+    // graph and kernel files, with a counting kernel in place of the real one.
+    for f in all(".rs").into_iter().filter(|f| !rel(f).starts_with("bench/ann-candidates/")) {
+        let text = std::fs::read_to_string(&f).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            if line.trim_start().starts_with("#[path") {
+                bad.push(format!("{}:{}", rel(&f), i + 1));
+            }
+        }
+    }
+    assert!(
+        bad.is_empty(),
+        "drop `#[path]`: put the file where its module's name says (foo.rs's child in foo/child.rs):\n{}",
+        bad.join("\n")
+    );
+}
+
+/// Lines of the files under `prefix` (comments left out) that contain one of `words`.
+fn naming(prefix: &str, words: &[&str]) -> Vec<String> {
+    let mut bad = Vec::new();
+    for f in all(".rs").into_iter().filter(|f| rel(f).starts_with(prefix)) {
+        let text = std::fs::read_to_string(&f).unwrap();
+        for (i, line) in text.lines().enumerate() {
+            if line.trim_start().starts_with("//") {
+                continue;
+            }
+            if let Some(w) = words.iter().find(|w| line.contains(*w)) {
+                bad.push(format!("{}:{}: `{w}`", rel(&f), i + 1));
+            }
+        }
+    }
+    bad
+}
+
+/// Both faces stand on the shared adapter code (`api/{error,shared,snapshots,convert}`);
+/// neither borrows from the other.
+#[test]
+fn rest_never_names_the_grpc_adapter() {
+    let bad = naming("server/src/api/http", &["grpc::", "api::grpc"]);
+    assert!(
+        bad.is_empty(),
+        "move what both faces need below them (server/src/api/shared.rs, snapshots.rs):\n{}",
+        bad.join("\n")
+    );
+}
+
+/// A live map is the map and nothing built on it: the engine, closures, the budget and
+/// traffic keep their state in the map's typed feature slots (`LiveMap::feature`).
+#[test]
+fn the_live_map_names_nothing_built_on_it() {
+    let bad = naming(
+        "server/src/engine/live.rs",
+        &["Engine", "closures::", "budget::", "traffic::", "ClosureBook", "BudgetBook", "Traffic"],
+    );
+    assert!(bad.is_empty(), "keep engine/live.rs below the features built on it:\n{}", bad.join("\n"));
 }
