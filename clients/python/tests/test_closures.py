@@ -381,7 +381,7 @@ def test_a_cancelled_stream_stops_and_a_failed_one_raises() -> None:
     # The map watch shares the plumbing.
     c = placedb.Client("127.0.0.1:1")
     added = pb.MapEvent(seq=3, kind=pb.EVENT_ADDED, place=pb.Place(id=4, robot_id="r"))
-    with placedb.Watch(c, "m", _FailingCall([added], grpc.StatusCode.CANCELLED)) as mw:
+    with placedb.Watch(c._t, "m", _FailingCall([added], grpc.StatusCode.CANCELLED)) as mw:
         ev = next(mw)
         assert (ev.seq, ev.kind, ev.place.id if ev.place else 0) == (3, "added", 4)
     with pytest.raises(StopIteration):

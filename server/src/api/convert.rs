@@ -464,3 +464,6 @@ pub fn modality_out(m: m::Modality) -> i32 {
 pub fn place_locals(l: pb::PlaceLocals) -> crate::engine::PlaceLocals {
     crate::engine::PlaceLocals { place_id: l.place_id, vision: features(l.vision), lidar: features(l.lidar) }
 }
+
+#[cfg(test)]
+mod tests;

@@ -68,7 +68,7 @@ impl From<engine::Error> for ApiError {
         use engine::Error as E;
         let code = match &e {
             E::Invalid(_) => Code::InvalidArgument,
-            E::NotFound(_) => Code::NotFound,
+            E::NotFound(_) | E::NoMap { .. } | E::NoPlace { .. } => Code::NotFound,
             E::AlreadyExists(_) => Code::AlreadyExists,
             E::FailedPrecondition(_) => Code::FailedPrecondition,
             E::PermissionDenied(_) => Code::PermissionDenied,

@@ -81,7 +81,7 @@ impl StreamAuth {
                 "robot {robot_id:?} was revoked and registered again on map {map:?} with a new token"
             ))),
             Ok(None) => Err(revoked(format!("robot {robot_id:?} is no longer registered on map {map:?}"))),
-            Err(engine::Error::NotFound(_)) => Err(revoked(format!("map {map:?} was deleted"))),
+            Err(engine::Error::NoMap { .. }) => Err(revoked(format!("map {map:?} was deleted"))),
             Err(e) => Err(e.into()),
         }
     }
@@ -139,7 +139,7 @@ impl Shared {
             Ok(Some(h)) if auth::constant_time_eq(&auth::hash(&secret), &h) => {
                 Ok(StreamAuth { who: Identity::Robot { map, robot_id }, secret_hash: Some(h) })
             }
-            Ok(_) | Err(engine::Error::NotFound(_)) => Err(bad()),
+            Ok(_) | Err(engine::Error::NoMap { .. }) => Err(bad()),
             Err(e) => Err(e.into()),
         }
     }

@@ -446,7 +446,7 @@ impl Engine {
 
     /// Deferred features arrived for `ids` (stored): verifies the pairs they complete.
     pub(super) fn budget_arrived(&self, live: &Arc<LiveMap>, ids: &[u64], stored: usize, bytes: u64) {
-        let ready = book(&live).arrived(ids, stored, bytes);
+        let ready = book(live).arrived(ids, stored, bytes);
         self.verify_ready(live, ready);
     }
 

@@ -109,7 +109,7 @@ impl Engine {
             st.unindexed.extend(places.iter().map(|p| p.seq));
         }
         drop(writer);
-        self.publish_staged(live, &places, seq, events, true)?;
+        self.publish_staged(live, &places, seq, events, super::writes::Staged::Again)?;
         Ok(())
     }
 
@@ -121,12 +121,12 @@ impl Engine {
             let hits = match self.verify_pair(live, &c) {
                 Ok(Some(hits)) => hits,
                 Ok(None) => {
-                    super::budget::book(&live).forget(&c);
+                    super::budget::book(live).forget(&c);
                     continue;
                 }
                 Err(e) => {
                     tracing::warn!(map = live.name, from = c.q, to = c.h, error = %e, "budget: a chosen pair could not be verified");
-                    super::budget::book(&live).forget(&c);
+                    super::budget::book(live).forget(&c);
                     continue;
                 }
             };
@@ -138,7 +138,7 @@ impl Engine {
             } else {
                 Vec::new()
             };
-            super::budget::book(&live).outcome(&c, hits, closures);
+            super::budget::book(live).outcome(&c, hits, closures);
         }
     }
 

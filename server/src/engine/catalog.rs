@@ -197,7 +197,7 @@ impl Engine {
     }
 
     pub(super) fn map(&self, name: &str) -> Result<Arc<LiveMap>> {
-        self.catalog().get(name).cloned().ok_or_else(|| Error::NotFound(format!("map {name:?} does not exist")))
+        self.catalog().get(name).cloned().ok_or_else(|| Error::NoMap { map: name.to_string() })
     }
 
     pub fn get_map(&self, name: &str) -> Result<MapInfo> {

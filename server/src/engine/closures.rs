@@ -42,10 +42,10 @@ impl Engine {
     fn add_closures_once(&self, live: &Arc<LiveMap>, new: &[Closure], owner: Option<&str>) -> Result<Vec<Closure>> {
         let writer = live.lock_writer();
         let cfg = live.schema.closure_config();
-        let mut book = closure_book(&live);
+        let mut book = closure_book(live);
         let st = live.read();
         if st.deleted {
-            return Err(Error::NotFound(format!("map {:?} does not exist", live.name)));
+            return Err(Error::NoMap { map: live.name.clone() });
         }
         for (i, c) in new.iter().enumerate() {
             for (field, id) in [("from_place", c.from_place), ("to_place", c.to_place)] {
@@ -116,7 +116,7 @@ impl Engine {
         let commit =
             Commit { adds: &[], deletes: &[], events: &events, next_id, last_seq: seq, batches: &[], closures: &all };
         self.store.stage(live.at(), &commit).map_err(|e| self.stage_failed(e))?;
-        let mut book = closure_book(&live);
+        let mut book = closure_book(live);
         // `apply` marks the graph stale; it is current again at once, with these in it.
         all.iter().for_each(|c| book.apply(c.clone()));
         book.current = Some((graph, decision, trajs));
@@ -144,7 +144,7 @@ impl Engine {
     /// The closures that deleting `ids` revokes, and every state that changes with them,
     /// as events after `seq` (called under the writer lock, before the delete is staged).
     pub(super) fn revoke_for(&self, live: &LiveMap, ids: &[u64], seq: &mut u64, time_ns: i64) -> Staged {
-        let mut book = closure_book(&live);
+        let mut book = closure_book(live);
         let gone: BTreeSet<u64> = ids.iter().copied().collect();
         let hit: BTreeSet<u64> = book
             .closures
@@ -190,7 +190,7 @@ impl Engine {
 
     /// Applies what [`Engine::revoke_for`] staged.
     pub(super) fn revoked(&self, live: &LiveMap, staged: &Staged) {
-        let mut book = closure_book(&live);
+        let mut book = closure_book(live);
         staged.closures.iter().for_each(|c| book.apply(c.clone()));
     }
 }

@@ -1,5 +1,6 @@
-//! The engine's errors. They still mirror the gRPC codes the adapters map them to
-//! (`api/mod.rs` picks the gRPC code and the HTTP status); a store error becomes one here.
+//! The engine's errors: what went wrong in the domain's terms where a caller acts on it
+//! (`NoMap`, `NoPlace`, `OutcomeUnknown`, …), otherwise a kind and a message. `api/error.rs`
+//! alone picks the gRPC code and the HTTP status; a store error becomes one here.
 
 use crate::model::Invalid;
 use crate::store::StoreError;
@@ -8,6 +9,12 @@ use crate::store::StoreError;
 pub enum Error {
     #[error(transparent)]
     Invalid(#[from] Invalid),
+    /// No map of that name (never created, or deleted, maybe while the call waited).
+    #[error("map {map:?} does not exist")]
+    NoMap { map: String },
+    /// No place of that id in the map.
+    #[error("place {id} does not exist in map {map:?}")]
+    NoPlace { map: String, id: u64 },
     #[error("{0}")]
     NotFound(String),
     #[error("{0}")]
@@ -51,7 +58,7 @@ impl From<StoreError> for Error {
         match e {
             StoreError::Unavailable(_) => Error::Unavailable(e.to_string()),
             StoreError::Conflict(_) => Error::Aborted(e.to_string()),
-            StoreError::NoMap(_) => Error::NotFound(e.to_string()),
+            StoreError::NoMap(map) => Error::NoMap { map },
             StoreError::Backend(_) | StoreError::Corrupt { .. } => Error::Storage(e.to_string()),
         }
     }

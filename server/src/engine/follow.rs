@@ -99,7 +99,7 @@ impl Engine {
         match self.store.last_seq(live.at())? {
             Some(stored) if stored >= seq => {}
             Some(_) => return Err(beyond()),
-            None => return Err(Error::NotFound(format!("map {:?} does not exist", live.name))),
+            None => return Err(Error::NoMap { map: live.name.clone() }),
         }
         let deadline = deadline.unwrap_or_else(|| Instant::now() + MIN_SEQ_WAIT);
         if live.wait_durable(seq, deadline) {
@@ -156,7 +156,7 @@ impl Engine {
             self.store.places_between(live.at(), after, upto)?.into_iter().map(|p| (p.seq, p)).collect();
         {
             // Closures as the writing node decided them (lock order: closures, then state).
-            let mut book = super::closures::closure_book(&live);
+            let mut book = super::closures::closure_book(live);
             events.iter().filter_map(|e| e.closure.as_deref()).for_each(|c| book.apply(c.clone()));
         }
         {

@@ -84,7 +84,7 @@ fn a_node_that_missed_a_delete_and_create_cannot_write_into_the_new_map() {
     b.delete_map("m").unwrap();
     b.create_map("m", schema(3)).unwrap();
     match a.add_places("m", vec![place(7, 2)]) {
-        Err(Error::NotFound(m)) => assert!(m.contains("\"m\""), "{m}"),
+        Err(Error::NoMap { map }) => assert_eq!(map, "m"),
         other => panic!("a write validated against the old incarnation landed: {other:?}"),
     }
     b.catch_up().unwrap();
@@ -134,7 +134,7 @@ fn catch_up_keeps_a_map_created_here_after_it_read_the_heads() {
     let stored = store.inner.maps().unwrap().remove(0);
     store.inner.delete_map(stored.at()).unwrap();
     engine.catch_up().unwrap();
-    assert!(matches!(engine.get_map("m"), Err(Error::NotFound(_))));
+    assert!(matches!(engine.get_map("m"), Err(Error::NoMap { .. })));
 }
 
 #[test]
@@ -179,7 +179,7 @@ fn a_delete_followed_between_a_local_stage_and_its_index_is_not_undone() {
     b.catch_up().unwrap();
     release.send(()).unwrap();
     adding.join().unwrap().unwrap();
-    assert!(matches!(b.get_place("m", 7), Err(Error::NotFound(_))), "the deleted place came back on B");
+    assert!(matches!(b.get_place("m", 7), Err(Error::NoPlace { id: 7, .. })), "the deleted place came back on B");
     assert_eq!(b.get_map("m").unwrap().place_count, 0);
 }
 
@@ -203,7 +203,7 @@ fn a_stale_node_deleting_a_map_created_again_elsewhere_gets_not_found() {
     a.create_map("m", schema(2)).unwrap();
     a.add_places("m", vec![place(1, 2)]).unwrap();
     // B still holds the first incarnation: its delete must not remove the second.
-    assert!(matches!(b.delete_map("m"), Err(Error::NotFound(_))));
+    assert!(matches!(b.delete_map("m"), Err(Error::NoMap { .. })));
     assert_eq!(a.get_map("m").unwrap().place_count, 1);
     b.catch_up().unwrap();
     assert_eq!(b.get_map("m").unwrap().place_count, 1);

@@ -159,9 +159,7 @@ impl Engine {
 
     pub fn get_place(&self, map: &str, id: u64) -> Result<Place> {
         let live = self.map(map)?;
-        self.store
-            .get_place(live.at(), id, true)?
-            .ok_or_else(|| Error::NotFound(format!("place {id} does not exist in map {map:?}")))
+        self.store.get_place(live.at(), id, true)?.ok_or_else(|| Error::NoPlace { map: map.to_string(), id })
     }
 
     /// Place metadata in seq order, after `after_seq`, at most `limit`.

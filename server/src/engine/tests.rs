@@ -74,7 +74,7 @@ fn failed_sync_during_delete_keeps_memory_and_store_agreeing() {
     assert!(matches!(engine.delete_places("m", &[1], None), Err(Error::OutcomeUnknown(_))));
     // The delete is staged: the place is gone from memory as from the store.
     assert_eq!(engine.get_map("m").unwrap().place_count, 1);
-    assert!(matches!(engine.get_place("m", 1), Err(Error::NotFound(_))));
+    assert!(matches!(engine.get_place("m", 1), Err(Error::NoPlace { id: 1, .. })));
     assert_eq!(engine.list_places("m", None, None, 0, 10).unwrap().len(), 1);
     let added = engine.add_places("m", vec![place(3)]).unwrap();
     assert_eq!(added.last_seq, 4, "the delete's seq 3 is not reused");
@@ -104,7 +104,7 @@ fn create_map_failing_half_way_leaves_the_name_free() {
     let (store, engine) = faulty();
     store.faults.create_after_apply.store(true, Ordering::SeqCst);
     assert!(matches!(engine.create_map("new", schema()), Err(Error::Storage(_))));
-    assert!(matches!(engine.get_map("new"), Err(Error::NotFound(_))));
+    assert!(matches!(engine.get_map("new"), Err(Error::NoMap { .. })));
     assert!(store.maps().unwrap().iter().all(|m| m.name != "new"), "no half-created map for a restart to find");
     store.faults.create_after_apply.store(false, Ordering::SeqCst);
     engine.create_map("new", schema()).expect("the name is free, not ALREADY_EXISTS");
@@ -118,8 +118,8 @@ fn delete_map_failing_after_the_catalog_removal_takes_the_map_down() {
     assert!(engine.delete_map("m").is_err());
     // The store no longer has the map, so the engine must not acknowledge writes to it
     // that the next restart would drop.
-    assert!(matches!(engine.add_places("m", vec![place(2)]), Err(Error::NotFound(_))));
-    assert!(matches!(engine.get_map("m"), Err(Error::NotFound(_))));
+    assert!(matches!(engine.add_places("m", vec![place(2)]), Err(Error::NoMap { .. })));
+    assert!(matches!(engine.get_map("m"), Err(Error::NoMap { .. })));
     assert!(reopened(&store).list_maps().is_empty());
 }
 
@@ -211,7 +211,7 @@ fn a_write_to_a_map_gone_from_the_store_is_not_found() {
     let (store, engine) = faulty();
     store.delete_map(stored(&*store, "m").at()).unwrap();
     match engine.add_places("m", vec![place(7)]) {
-        Err(Error::NotFound(m)) => assert!(m.contains("\"m\""), "{m}"),
+        Err(Error::NoMap { map }) => assert_eq!(map, "m"),
         r => panic!("{r:?}"),
     }
 }
@@ -307,7 +307,7 @@ fn concurrent_deletes_of_one_map_succeed_once() {
         .map(|t| t.join().unwrap())
         .collect();
     assert_eq!(results.iter().filter(|r| r.is_ok()).count(), 1);
-    assert!(results.iter().filter(|r| r.is_err()).all(|r| matches!(r, Err(Error::NotFound(_)))));
+    assert!(results.iter().filter(|r| r.is_err()).all(|r| matches!(r, Err(Error::NoMap { .. }))));
 }
 
 #[test]

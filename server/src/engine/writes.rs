@@ -27,6 +27,15 @@ pub struct Deleted {
     pub last_seq: u64,
 }
 
+/// What a published write's places are to the indices.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub(super) enum Staged {
+    /// Places new to the map.
+    New,
+    /// Places indexed before, stored again (their local features arrived).
+    Again,
+}
+
 impl Engine {
     /// Creates a map. The store call (an fsync) runs without the engine-wide maps lock,
     /// so other maps keep answering; the store itself refuses a name taken meanwhile.
@@ -84,7 +93,7 @@ impl Engine {
         let live = self.map(name)?;
         let _writer = live.lock_writer();
         if live.read().deleted {
-            return Err(Error::NotFound(format!("map {name:?} does not exist")));
+            return Err(Error::NoMap { map: name.to_string() });
         }
         let gone = || self.forget_map(&live);
         let deleted = self.store.delete_map(live.at());
@@ -92,7 +101,7 @@ impl Engine {
             // Another node deleted this incarnation first (and may have created the name
             // again): nothing of it is left to delete.
             self.forget_map(&live);
-            return Err(Error::NotFound(format!("map {name:?} does not exist")));
+            return Err(Error::NoMap { map: name.to_string() });
         }
         if let Err(e) = deleted {
             // The store may have got as far as dropping the catalog entry, after which a
@@ -223,7 +232,7 @@ impl Engine {
         let (mut next_id, mut seq) = {
             let st = live.read();
             if st.deleted {
-                return Err(Error::NotFound(format!("map {map:?} does not exist")));
+                return Err(Error::NoMap { map: map.to_string() });
             }
             if let Some((i, p)) =
                 places.iter().enumerate().find(|(_, p)| p.id >= MAX_NEW_CLIENT_ID && p.id >= st.next_id)
@@ -302,13 +311,13 @@ impl Engine {
             st.unindexed.extend(places.iter().map(|p| p.seq));
         }
         drop(writer);
-        self.publish_staged(live, &places, seq, events, false)?;
+        self.publish_staged(live, &places, seq, events, Staged::New)?;
         Ok(Added { ids: places.iter().map(|p| p.id).collect(), last_seq: seq })
     }
 
     /// After a stage of `places` (up to `seq`) and with the writer lock released: sync
     /// (outside the lock, so concurrent writers share syncs: group commit), then index
-    /// (`replace`: the ids were indexed before), publish and trim. Events may reach the
+    /// (`Staged::Again`: the ids were indexed before), publish and trim. Events may reach the
     /// channel out of seq order here; `Watch` fills gaps from the log.
     pub(super) fn publish_staged(
         &self,
@@ -316,7 +325,7 @@ impl Engine {
         places: &[Place],
         seq: u64,
         events: Vec<Event>,
-        replace: bool,
+        staged: Staged,
     ) -> Result<()> {
         let synced = self.store.sync();
         {
@@ -329,7 +338,7 @@ impl Engine {
                 // stage and the follower applied that first: then it is not ours to index.
                 if st.reserved.get(&p.id) == Some(&p.seq) {
                     st.reserved.remove(&p.id);
-                    if replace {
+                    if staged == Staged::Again {
                         st.unindex_place(p.id);
                     }
                     st.index_place(&live.schema, p);
@@ -424,7 +433,7 @@ impl Engine {
         let (mut seq, next_id) = {
             let st = live.read();
             if st.deleted {
-                return Err(Error::NotFound(format!("map {:?} does not exist", live.name)));
+                return Err(Error::NoMap { map: live.name.clone() });
             }
             (st.last_seq, st.next_id)
         };

@@ -2,6 +2,8 @@
 //! the adapters in `api/` convert wire messages into these types, and `store/` has its
 //! own on-disk records.
 
+#[cfg(test)]
+pub mod arbitrary;
 mod closure;
 mod invalid;
 mod lidar;

@@ -358,6 +358,9 @@ fn use_tree(toks: &[Tok], j: &mut usize, prefix: &mut Vec<String>, scope: &[Stri
     prefix.truncate(base);
 }
 
+/// A path an import stands for, and the module scope it was written in.
+type Target = (Vec<String>, Vec<String>);
+
 /// The file graph of one Rust crate whose sources are under `src`.
 pub fn rust_crate(src: &Path) -> Graph {
     let mut paths = Vec::new();
@@ -396,8 +399,8 @@ pub fn rust_crate(src: &Path) -> Graph {
         .collect();
 
     // Imports and re-exports: (module, name) → the path it stands for, in the importing scope.
-    let mut reexports: BTreeMap<(usize, String), (Vec<String>, Vec<String>)> = BTreeMap::new();
-    let mut globs: BTreeMap<usize, Vec<(Vec<String>, Vec<String>)>> = BTreeMap::new();
+    let mut reexports: BTreeMap<(usize, String), Target> = BTreeMap::new();
+    let mut globs: BTreeMap<usize, Vec<Target>> = BTreeMap::new();
     for (fi, list) in named.iter().enumerate() {
         for n in list.iter().filter(|n| n.imported) {
             let last = n.segs.last().unwrap().clone();
@@ -416,8 +419,8 @@ pub fn rust_crate(src: &Path) -> Graph {
 
     struct R<'a> {
         modules: &'a BTreeMap<Vec<String>, usize>,
-        reexports: &'a BTreeMap<(usize, String), (Vec<String>, Vec<String>)>,
-        globs: &'a BTreeMap<usize, Vec<(Vec<String>, Vec<String>)>>,
+        reexports: &'a BTreeMap<(usize, String), Target>,
+        globs: &'a BTreeMap<usize, Vec<Target>>,
         defines: &'a [BTreeSet<String>],
     }
     impl R<'_> {

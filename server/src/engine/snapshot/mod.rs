@@ -60,8 +60,7 @@ impl Engine {
     pub fn export_map(&self, name: &str, out: &mut dyn Write) -> Result<Exported> {
         let live = self.map(name)?;
         let writer = live.lock_writer();
-        let view =
-            self.store.view(live.at())?.ok_or_else(|| Error::NotFound(format!("map {name:?} does not exist")))?;
+        let view = self.store.view(live.at())?.ok_or_else(|| Error::NoMap { map: name.to_string() })?;
         // Isolated views need no lock beyond this point; sled's keep writers off.
         let _writer = if self.store.consistent_views() {
             drop(writer);
@@ -302,7 +301,7 @@ impl Engine {
             closures: &closures,
         };
         self.store.commit(stored.at(), &c)?;
-        *crate::engine::closures::closure_book(&live) = crate::engine::closures::ClosureBook::load(closures);
+        *crate::engine::closures::closure_book(live) = crate::engine::closures::ClosureBook::load(closures);
         Ok(())
     }
 }

@@ -116,3 +116,32 @@ fn a_map_stored_with_the_one_for_both_scoring_reads_it_for_the_kind_it_fits() {
     let rec = MapRecord::new("m", &both_kinds, 0);
     assert_eq!(MapRecord::decode(rec.encode_to_vec().as_slice()).unwrap().schema().unwrap(), both_kinds);
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig { cases: 64, ..Default::default() })]
+
+    /// What the store writes of a place (its metadata and globals, its local features
+    /// apart) reads back as the place, through the encoded bytes.
+    #[test]
+    fn a_place_reads_back_from_its_records(p in crate::model::arbitrary::place()) {
+        let meta = PlaceRecord::decode(PlaceRecord::from_place(&p).encode_to_vec().as_slice()).unwrap();
+        let mut back = meta.into_place();
+        if let Some(local) = LocalRecord::from_place(&p) {
+            LocalRecord::decode(local.encode_to_vec().as_slice()).unwrap().fill(&mut back).unwrap();
+        }
+        proptest::prop_assert_eq!(back, p);
+    }
+
+    #[test]
+    fn a_schema_reads_back_from_its_map_record(s in crate::model::arbitrary::schema()) {
+        let rec = MapRecord::decode(MapRecord::new("m", &s, 7).encode_to_vec().as_slice()).unwrap();
+        proptest::prop_assert_eq!(rec.schema(), Some(s));
+    }
+
+    #[test]
+    fn a_closure_reads_back_from_its_record(c in crate::model::arbitrary::closure()) {
+        use crate::store::closure_records::ClosureRecord;
+        let rec = ClosureRecord::decode(ClosureRecord::of(&c).encode_to_vec().as_slice()).unwrap();
+        proptest::prop_assert_eq!(rec.closure(), Ok(c));
+    }
+}
