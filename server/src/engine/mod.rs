@@ -13,15 +13,13 @@ mod budget_verify;
 mod budget_wins;
 mod catalog;
 mod clock;
-mod closure_reads;
 mod closures;
-mod clouds;
+mod encode;
 mod error;
 mod events;
 mod follow;
 #[cfg(test)]
 mod follow_tests;
-mod images;
 #[cfg(test)]
 mod lidar_tests;
 mod live;
