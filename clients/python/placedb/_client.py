@@ -4,16 +4,26 @@ from __future__ import annotations
 
 import time
 import uuid
-from typing import Any, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Iterable, Iterator, List, Mapping, Optional, Sequence, Tuple, Union
 
 import grpc
 
 from . import _convert as t
 from . import _lidar
 from ._bandwidth import BandwidthBudget, budget_in
-from ._budget_calls import BudgetCalls
-from ._closure_calls import ClosureCalls
-from ._closures import ClosureConfig, closure_config_in
+from ._budget import BudgetSession, FeatureSource
+from ._closures import (
+    Alignment,
+    Closure,
+    ClosureConfig,
+    alignment_out,
+    closure_config_in,
+    closure_in,
+    closure_out,
+    state_name,
+    state_of,
+    uint_of,
+)
 from ._proto import placedb_pb2 as pb
 from ._proto import placedb_pb2_grpc as pb_grpc
 from ._types import (
@@ -28,18 +38,20 @@ from ._types import (
     LocalSchema,
     MapInfo,
     Place,
+    LocalizeResult,
     StoredPlace,
 )
 from ._requests import Near, query_request
-from ._streams import LocalizeSession, Watch
+from ._streams import ClosureWatch, LocalizeSession, Watch
 from ._transport import MAX_MESSAGE_BYTES, Transport
 
 __all__ = ["Client", "Watch", "LocalizeSession", "MAX_MESSAGE_BYTES"]
 
+#: A closure as :meth:`Client.add_closures` takes it.
+ClosureLike = Union[Closure, Mapping[str, Any], pb.Closure]
 
 
-
-class Client(ClosureCalls, BudgetCalls):
+class Client:
     """A connection to a placedb server's gRPC face.
 
     >>> import numpy as np, placedb
@@ -55,7 +67,7 @@ class Client(ClosureCalls, BudgetCalls):
     Every method raises :class:`placedb.Error` on failure. A client is safe to share
     between threads; ``close()`` it (or use ``with``) when done. The loop-closure calls
     (``add_closures``, ``closures``, ``all_closures``, ``watch_closures``,
-    ``alignment``) are in ``_closure_calls``, ``budget_session`` in ``_budget_calls``.
+    ``alignment``) and ``budget_session`` follow the streams.
     """
 
     def __init__(
@@ -399,3 +411,126 @@ class Client(ClosureCalls, BudgetCalls):
             exclude_recent=exclude_recent, candidates=candidates, modality=modality, stamp_ns=0, options=options,
         )  # fmt: skip
         return LocalizeSession(self._t, map, template)
+
+    # -- loop closures -------------------------------------------------------------
+
+    def add_closures(self, map: str, closures: Iterable[ClosureLike]) -> List[Tuple[int, str]]:
+        """Adds a back end's own closures (e.g. PnP results) between stored places; each
+        is checked against the robots' trajectories and the other closures. Each is a
+        :class:`Closure` (``Closure(from_place=..., to_place=..., transform=...)``; the
+        transform maps the from-place's frame to the to-place's), a dict of its fields,
+        or a ``placedb.v1.Closure`` (sent as it is). Returns ``(id, state)`` per closure,
+        in order, the state as it is now: ``"pending"`` until enough consistent closures
+        link the same pair of trajectories (the map's ``ClosureConfig.min_group``, 3 by
+        default), then ``"accepted"``; ``"rejected"`` when it contradicts the accepted
+        ones. An unknown place is ``NOT_FOUND``; a robot token may add closures from its
+        own places only."""
+        req = pb.AddClosuresRequest(map=map)
+        for i, c in enumerate(closures):
+            req.closures.append(closure_in(c, f"closures[{i}]"))
+        resp = self._t.call(self._t.stub.AddClosures, req)
+        return [(int(i), state_name(s)) for i, s in zip(resp.ids, resp.states)]
+
+    def closures(
+        self,
+        map: str,
+        robot: Optional[str] = None,
+        state: Optional[str] = None,
+        after_seq: int = 0,
+        limit: int = 0,
+    ) -> List[Closure]:
+        """One page of the map's closures with seq > ``after_seq``, ordered by seq (the
+        seq of each one's latest change): only those with a place of ``robot`` (None:
+        all) and in ``state`` (``"pending"``, ``"accepted"``, ``"rejected"``,
+        ``"revoked"``; None: every state); at most ``limit`` (0: the server's page, 1000).
+        The next page starts after the last one's ``seq``; :meth:`all_closures` pages
+        through them all."""
+        req = pb.ListClosuresRequest(
+            map=map,
+            robot_id=robot or "",
+            state=state_of(state, "state") if state is not None else pb.CLOSURE_STATE_UNSPECIFIED,
+            after_seq=uint_of(after_seq, "after_seq"),
+            limit=uint_of(limit, "limit", 32),
+        )
+        return [closure_out(c) for c in self._t.call(self._t.stub.ListClosures, req).closures]
+
+    def all_closures(
+        self, map: str, robot: Optional[str] = None, state: Optional[str] = None, *, page_size: int = 0
+    ) -> Iterator[Closure]:
+        """Every closure :meth:`closures` would list, page by page (``page_size`` each, 0:
+        the server's; each page asked for after the last one's ``seq``) until a page comes
+        back empty. A closure that changes while this runs may come again, later, at its
+        new seq."""
+        after = 0
+        while True:
+            page = self.closures(map, robot=robot, state=state, after_seq=after, limit=page_size)
+            if not page:
+                return
+            yield from page
+            after = max(c.seq for c in page)
+
+    def watch_closures(self, map: str, after_seq: int = 0, *, timeout: Optional[float] = None) -> ClosureWatch:
+        """Every closure change of ``map`` with seq > ``after_seq``, in seq order, then
+        live ones as they happen (gapless and resumable, like :meth:`watch`): an iterator
+        of :class:`ClosureEvent` ``(seq, closure)``, the closure as that change left it.
+        ``cancel()`` it or use it as a context manager to stop; ``timeout`` ends the
+        stream after that many seconds (``DEADLINE_EXCEEDED``)."""
+        req = pb.WatchClosuresRequest(map=map, after_seq=uint_of(after_seq, "after_seq"))
+        try:
+            call = self._t.stub.WatchClosures(req, metadata=self._t.metadata, timeout=timeout)
+        except grpc.RpcError as e:  # pragma: no cover - errors arrive on iteration
+            raise Error._from_rpc(e) from None
+        return ClosureWatch(call)
+
+    def alignment(self, map: str, robot: str, session: str = "", near_place: int = 0) -> Alignment:
+        """How the trajectory of ``robot`` (its ``session``; "": its only or first one)
+        sits in the map frame, the anchor trajectory's frame, from its accepted closures:
+        an :class:`Alignment` whose ``transform`` maps the trajectory's frame to the map
+        frame. With ``near_place`` (a place of that trajectory) the alignment local to it:
+        closures near it along the trajectory weigh more, and the drift from them is in
+        the covariance."""
+        req = pb.GetAlignmentRequest(
+            map=map, robot_id=robot, session_id=session, near_place=uint_of(near_place, "near_place")
+        )
+        return alignment_out(self._t.call(self._t.stub.GetAlignment, req))
+
+    # -- the bandwidth budget --------------------------------------------------------
+
+    def budget_session(
+        self,
+        map: str,
+        robot: str,
+        *,
+        features: Optional[FeatureSource] = None,
+        on_result: Optional[Callable[[LocalizeResult], None]] = None,
+        keep_locals: Optional[bool] = None,
+        k: int = 5,
+        channel: str = "",
+        rerank: Optional[str] = "ransac",
+        robots: Optional[Sequence[str]] = None,
+        exclude_robots: Optional[Sequence[str]] = None,
+        sessions: Optional[Sequence[str]] = None,
+        near: Optional[Near] = None,
+        exclude_recent: Optional[Tuple[str, int]] = None,
+        candidates: int = 0,
+        modality: Optional[str] = None,
+        **options: Any,
+    ) -> BudgetSession:
+        """Opens robot ``robot``'s :class:`BudgetSession` on ``map`` (a map created with
+        ``budget``): a ``Localize`` stream whose keyframes defer their local features.
+        The query options are :meth:`localize`'s (``rerank`` defaults to ``"ransac"``:
+        the server verifies the pairs it picks with them). The session answers the
+        server's requests for features from what its deferred keyframes left with it
+        (``keep_locals``, the default without ``features``) or by calling
+        ``features(place_id, modality) -> (vision, lidar)`` on its worker thread.
+        ``on_result(result)``, run on that thread, takes the verified results instead
+        of :meth:`BudgetSession.next_result`."""
+        template = query_request(
+            map, None, k=k, channel=channel, rerank=rerank, vision=None, lidar=None, robots=robots,
+            exclude_robots=exclude_robots, sessions=sessions, near=near, stamp_min_ns=0, stamp_max_ns=0,
+            exclude_recent=exclude_recent, candidates=candidates, modality=modality, stamp_ns=0, options=options,
+        )  # fmt: skip
+        return BudgetSession(
+            self._t, map, robot, template, features=features, on_result=on_result, keep_locals=keep_locals,
+            timeout=self._t.timeout,
+        )  # fmt: skip
