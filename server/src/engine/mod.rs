@@ -23,6 +23,7 @@ mod follow_tests;
 #[cfg(test)]
 mod lidar_tests;
 mod live;
+mod localize;
 pub(crate) mod pool;
 mod reads;
 mod rerank;
@@ -38,6 +39,7 @@ pub use crate::store::Event;
 pub use batches::Added;
 pub use budget_verify::PlaceLocals;
 pub use events::Subscription;
+pub use localize::{LocalizeMessage, Localized};
 pub use traffic::{RobotBytes, RobotCounters};
 pub use writes::Deleted;
 
