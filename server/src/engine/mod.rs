@@ -1,6 +1,9 @@
-//! A live map is the store plus in-memory indices. This module owns the write path
-//! (validate → persist → index → acknowledge) and the query pipeline (retrieve with
-//! filters inside the scan → fetch local features → re-rank → decide).
+//! The engine: every use case both faces call. A live map is the store plus in-memory
+//! indices (`live.rs`); the `Engine` and its catalog of maps are in `catalog.rs`; each
+//! other file is one job on a map: the write path (validate → persist → index →
+//! acknowledge), the query pipeline (retrieve with filters inside the scan → fetch local
+//! features → re-rank → decide), closures, the budget, Localize, snapshots. This file is
+//! the module list.
 //!
 //! All methods are blocking; the adapters call them from `spawn_blocking`, never from a
 //! tokio worker. Per map, one writer at a time (a mutex around persist+index), while
