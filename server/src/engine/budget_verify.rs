@@ -4,9 +4,9 @@
 
 use super::budget_wins::Cand;
 use super::live::LiveMap;
-use super::{now_ns, rerank, Engine, Error, Result, Stop};
+use super::txn::{Changes, WriteTxn};
+use super::{rerank, Engine, Error, Result, Stop};
 use crate::model::{EventKind, Hit, Invalid, LocalFeatures, Place, Rerank};
-use crate::store::{Commit, Event};
 use std::sync::Arc;
 
 /// One upload: a place's local features.
@@ -72,43 +72,33 @@ impl Engine {
     /// place's features are part of its record, and every store replaces a record
     /// written under the same id.
     fn store_again(&self, live: &Arc<LiveMap>, mut places: Vec<Place>) -> Result<()> {
-        let writer = live.lock_writer();
-        let (next_id, mut seq) = {
+        let changed = |id: u64| {
+            Error::FailedPrecondition(format!(
+                "locals: place {id} changed while its features were stored; send them again"
+            ))
+        };
+        let mut txn = match WriteTxn::begin(live) {
+            Err(Error::NoMap { .. }) if !places.is_empty() => return Err(changed(places[0].id)),
+            txn => txn?,
+        };
+        {
             let st = live.read();
             // The record read before is still the place's (not deleted, or added again).
-            if let Some(p) = places.iter().find(|p| st.deleted || st.places.get(&p.id).map(|m| m.seq) != Some(p.seq)) {
-                return Err(Error::FailedPrecondition(format!(
-                    "locals: place {} changed while its features were stored; send them again",
-                    p.id
-                )));
+            if let Some(p) = places.iter().find(|p| st.places.get(&p.id).map(|m| m.seq) != Some(p.seq)) {
+                return Err(changed(p.id));
             }
-            (st.next_id, st.last_seq)
-        };
-        let time_ns = now_ns();
-        let mut events = Vec::with_capacity(places.len());
-        for p in places.iter_mut() {
-            seq += 1;
-            p.seq = seq;
-            let robot_id = p.robot_id.clone();
-            events.push(Event { seq, kind: EventKind::Added, place_id: p.id, robot_id, time_ns, closure: None });
         }
-        let commit = Commit {
-            adds: &places,
-            deletes: &[],
-            events: &events,
-            next_id,
-            last_seq: seq,
-            batches: &[],
-            closures: &[],
-        };
-        self.store.stage(live.at(), &commit).map_err(|e| self.stage_failed(e))?;
+        for p in places.iter_mut() {
+            p.seq = txn.event(EventKind::Added, p.id, p.robot_id.clone());
+        }
+        txn.stage(self, Changes { adds: &places, ..Default::default() })?;
         {
             let mut st = live.write();
-            st.last_seq = seq;
+            st.last_seq = txn.seq;
             st.reserved.extend(places.iter().map(|p| (p.id, p.seq)));
             st.unindexed.extend(places.iter().map(|p| p.seq));
         }
-        drop(writer);
+        let (events, seq) = txn.release();
         self.publish_staged(live, &places, seq, events, super::writes::Staged::Again)?;
         Ok(())
     }

@@ -13,11 +13,12 @@
 //! any node deciding next decides the same.
 
 use super::live::{LiveMap, MapState};
-use super::{now_ns, Engine, Error, Result, Stop};
+use super::txn::{Changes, WriteTxn};
+use super::{Engine, Error, Result, Stop};
 use crate::model::{
     Closure, ClosureConfig, ClosureState, EventKind, Invalid, Query, QueryResult, MAX_CLOSURES_PER_CALL,
 };
-use crate::store::{Commit, Event};
+use crate::store::Event;
 use placedb_verify::alignment::{self, AlignState, Aligned};
 use placedb_verify::decide::{self, Decision};
 use placedb_verify::pcm::Uncertain;
@@ -47,13 +48,10 @@ impl Engine {
     }
 
     fn add_closures_once(&self, live: &Arc<LiveMap>, new: &[Closure], owner: Option<&str>) -> Result<Vec<Closure>> {
-        let writer = live.lock_writer();
+        let mut txn = WriteTxn::begin(live)?;
         let cfg = live.schema.closure_config();
         let mut book = closure_book(live);
         let st = live.read();
-        if st.deleted {
-            return Err(Error::NoMap { map: live.name.clone() });
-        }
         for (i, c) in new.iter().enumerate() {
             for (field, id) in [("from_place", c.from_place), ("to_place", c.to_place)] {
                 let Some(m) = st.places.get(&id) else {
@@ -84,12 +82,10 @@ impl Engine {
                 (g, Decision::default(), t)
             }
         };
-        let mut seq = st.last_seq;
-        let time_ns = now_ns();
         let mut tracks = Tracks::default();
         let mut added = Vec::with_capacity(new.len());
         for c in new {
-            seq += 1;
+            let seq = txn.next_seq();
             let c =
                 Closure { id: seq, seq, state: ClosureState::Pending, reason: String::new(), gone: false, ..c.clone() };
             if let Some(i) = input(&st, &cfg, &mut trajs, &mut tracks, &c) {
@@ -103,8 +99,7 @@ impl Engine {
         for c in book.closures.values().filter(|c| !c.gone) {
             let (s, why) = next_state(c, &decision);
             if s != c.state || why != c.reason {
-                seq += 1;
-                changed.push(Closure { state: s, reason: why, seq, ..c.clone() });
+                changed.push(Closure { state: s, reason: why, seq: txn.next_seq(), ..c.clone() });
             }
         }
         for c in added.iter_mut() {
@@ -113,23 +108,20 @@ impl Engine {
         }
         let robot_of = |id: u64| st.places.get(&id).map_or(String::new(), |m| m.robot_id.to_string());
         let all: Vec<Closure> = added.iter().chain(&changed).cloned().collect();
-        let events = closure_events(&all, &robot_of, time_ns);
-        let next_id = st.next_id;
+        txn.events = closure_events(&all, &robot_of, txn.time_ns);
         drop(st);
         // Not held across the store call: the writer lock keeps every other change of
         // the book out (writers and the follower take it first), so readers only wait
         // for the check, not for the stage.
         drop(book);
-        let commit =
-            Commit { adds: &[], deletes: &[], events: &events, next_id, last_seq: seq, batches: &[], closures: &all };
-        self.store.stage(live.at(), &commit).map_err(|e| self.stage_failed(e))?;
+        txn.stage(self, Changes { closures: &all, ..Default::default() })?;
         let mut book = closure_book(live);
         // `apply` marks the graph stale; it is current again at once, with these in it.
         all.iter().for_each(|c| book.apply(c.clone()));
         book.current = Some((graph, decision, trajs));
         drop(book);
-        live.write().last_seq = seq;
-        drop(writer);
+        live.write().last_seq = txn.seq;
+        let (events, seq) = txn.release();
         self.finish_write(live, seq, events)?;
         Ok(added)
     }

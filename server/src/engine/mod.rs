@@ -36,6 +36,7 @@ mod stop;
 #[cfg(test)]
 mod tests;
 mod traffic;
+mod txn;
 mod writes;
 
 pub use crate::store::Event;

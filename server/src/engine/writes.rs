@@ -5,9 +5,10 @@
 
 use super::batches::Added;
 use super::live::LiveMap;
+use super::txn::{Changes, WriteTxn};
 use super::{now_ns, Engine, Error, Result};
 use crate::model::{validate_map_name, EventKind, Invalid, MapInfo, MapSchema, Place, PlaceSelector};
-use crate::store::{BatchKey, Commit, Event, StoreError, StoredMap};
+use crate::store::{BatchKey, Event, StoreError, StoredMap};
 use std::collections::HashSet;
 use std::sync::Arc;
 
@@ -221,19 +222,16 @@ impl Engine {
             }
         }
 
-        let writer = live.lock_writer();
+        let mut txn = WriteTxn::begin(live)?;
         if let Some((k, digest)) = keyed {
             // Again under the writer lock: a retry racing its original finds it staged.
             if let Some(found) = self.store.batch(live.at(), k)? {
-                drop(writer); // the answer's sync runs outside it, like every sync
+                drop(txn); // the answer's sync runs outside it, like every sync
                 return self.replay_batch(live, found, digest);
             }
         }
-        let (mut next_id, mut seq) = {
+        {
             let st = live.read();
-            if st.deleted {
-                return Err(Error::NoMap { map: map.to_string() });
-            }
             if let Some((i, p)) =
                 places.iter().enumerate().find(|(_, p)| p.id >= MAX_NEW_CLIENT_ID && p.id >= st.next_id)
             {
@@ -249,10 +247,9 @@ impl Engine {
                     p.id
                 )));
             }
-            (st.next_id, st.last_seq)
-        };
+        }
         // Server-assigned ids start above every id the batch names, so they cannot collide.
-        next_id = next_id.max(seen.iter().max().map_or(0, |m| m + 1));
+        let mut next_id = txn.next_id.max(seen.iter().max().map_or(0, |m| m + 1));
         let assigned = places.iter().filter(|p| p.id == 0).count() as u64;
         if assigned > ID_LIMIT.saturating_sub(next_id) {
             // Unreachable in practice (client ids leave 2^62 free), but never wrap or
@@ -261,13 +258,11 @@ impl Engine {
                 "map {map:?} has no ids left to assign (next id {next_id}); give the places explicit ids"
             )));
         }
-        let time_ns = now_ns();
-        let mut events = Vec::with_capacity(places.len());
         for p in places.iter_mut() {
             // Unstamped: the server's receive time, so the recent-window exclusion treats
             // the place by its real age (CONTRACT.md, "Stamps").
             if p.stamp_ns == 0 {
-                p.stamp_ns = time_ns;
+                p.stamp_ns = txn.time_ns;
             }
             if p.id == 0 {
                 p.id = next_id;
@@ -275,42 +270,25 @@ impl Engine {
             } else {
                 next_id = next_id.max(p.id + 1);
             }
-            seq += 1;
-            p.seq = seq;
-            events.push(Event {
-                seq,
-                kind: EventKind::Added,
-                place_id: p.id,
-                robot_id: p.robot_id.clone(),
-                time_ns,
-                closure: None,
-            });
+            p.seq = txn.event(EventKind::Added, p.id, p.robot_id.clone());
         }
+        txn.next_id = next_id;
         let batch = keyed.map(|(key, digest)| BatchKey {
             key: key.to_string(),
             digest: *digest,
             ids: places.iter().map(|p| p.id).collect(),
-            last_seq: seq,
-            time_ns,
+            last_seq: txn.seq,
+            time_ns: txn.time_ns,
         });
-        let commit = Commit {
-            adds: &places,
-            deletes: &[],
-            events: &events,
-            next_id,
-            last_seq: seq,
-            batches: batch.as_slice(),
-            closures: &[],
-        };
-        self.store.stage(live.at(), &commit).map_err(|e| self.stage_failed(e))?;
+        txn.stage(self, Changes { adds: &places, batches: batch.as_slice(), ..Default::default() })?;
         {
             let mut st = live.write();
-            st.next_id = next_id;
-            st.last_seq = seq;
+            st.next_id = txn.next_id;
+            st.last_seq = txn.seq;
             st.reserved.extend(places.iter().map(|p| (p.id, p.seq)));
             st.unindexed.extend(places.iter().map(|p| p.seq));
         }
-        drop(writer);
+        let (events, seq) = txn.release();
         self.publish_staged(live, &places, seq, events, Staged::New)?;
         Ok(Added { ids: places.iter().map(|p| p.id).collect(), last_seq: seq })
     }
@@ -430,43 +408,19 @@ impl Engine {
         writer: std::sync::MutexGuard<'_, ()>,
         existing: Vec<(u64, String)>,
     ) -> Result<Deleted> {
-        let (mut seq, next_id) = {
-            let st = live.read();
-            if st.deleted {
-                return Err(Error::NoMap { map: live.name.clone() });
-            }
-            (st.last_seq, st.next_id)
-        };
+        let mut txn = WriteTxn::under(live, writer)?;
         if existing.is_empty() {
-            return Ok(Deleted { deleted: 0, last_seq: seq });
+            return Ok(Deleted { deleted: 0, last_seq: txn.seq });
         }
-        let time_ns = now_ns();
-        let events: Vec<Event> = existing
-            .iter()
-            .map(|(id, robot)| {
-                seq += 1;
-                Event { seq, kind: EventKind::Deleted, place_id: *id, robot_id: robot.clone(), time_ns, closure: None }
-            })
-            .collect();
+        for (id, robot) in &existing {
+            txn.event(EventKind::Deleted, *id, robot.clone());
+        }
         let ids: Vec<u64> = existing.iter().map(|(id, _)| *id).collect();
-        let mut events = events;
         // The closures of deleted places are revoked in the same commit.
-        let revoked = self.revoke_for(live, &ids, &mut seq, time_ns);
-        events.extend(revoked.events.iter().cloned());
-        self.store
-            .stage(
-                live.at(),
-                &Commit {
-                    adds: &[],
-                    deletes: &ids,
-                    events: &events,
-                    next_id,
-                    last_seq: seq,
-                    batches: &[],
-                    closures: &revoked.closures,
-                },
-            )
-            .map_err(|e| self.stage_failed(e))?;
+        let time_ns = txn.time_ns;
+        let revoked = self.revoke_for(live, &ids, &mut txn.seq, time_ns);
+        txn.events.extend(revoked.events.iter().cloned());
+        txn.stage(self, Changes { deletes: &ids, closures: &revoked.closures, ..Default::default() })?;
         self.revoked(live, &revoked);
         {
             // Staged is what the store holds from now on, synced or not.
@@ -477,9 +431,9 @@ impl Engine {
                 // index it after this delete, as for a followed delete.
                 st.reserved.remove(id);
             });
-            st.last_seq = seq;
+            st.last_seq = txn.seq;
         }
-        drop(writer);
+        let (events, seq) = txn.release();
         live.upkeep(self.pools.threads());
         self.finish_write(live, seq, events)?;
         Ok(Deleted { deleted: ids.len() as u64, last_seq: seq })
