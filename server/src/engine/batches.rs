@@ -141,7 +141,7 @@ impl Engine {
             )));
         }
         self.store.sync().map_err(super::Error::outcome_unknown)?;
-        if self.store.shared() {
+        if self.store.shared().is_some() {
             self.wait_applied(live, found.last_seq, None)?;
         }
         // The original indexes its places right after its own sync: wait for that (a

@@ -174,7 +174,7 @@ impl Engine {
             // A node of a shared store is not ready until its follower has caught up once.
             store_ok: true.into(),
         };
-        engine.store_ok.store(!engine.store.shared(), std::sync::atomic::Ordering::SeqCst);
+        engine.store_ok.store(engine.store.shared().is_none(), std::sync::atomic::Ordering::SeqCst);
         // Graphs are linked in the background; the exact scan answers until they cover the map.
         engine.live_maps().iter().for_each(|m| m.upkeep(engine.pools.threads()));
         engine.clear_spool_dir();

@@ -29,15 +29,16 @@ pub(super) const MIN_SEQ_WAIT: Duration = Duration::from_secs(5);
 impl Engine {
     /// Whether other nodes may write the same store (see [`Engine::follow`]).
     pub fn store_is_shared(&self) -> bool {
-        self.store.shared()
+        self.store.shared().is_some()
     }
 
     /// Brings this node up to the store: maps new elsewhere loaded, maps gone elsewhere
     /// dropped, robot changes made elsewhere announced to open streams, and every other
     /// node's changes applied in seq order. Returns how many changes it applied.
     pub fn catch_up(&self) -> Result<u64> {
+        let Some(shared) = self.store.shared() else { return Ok(0) };
         let heads: HashMap<String, crate::store::StoredMap> =
-            self.store.heads()?.into_iter().map(|m| (m.name.clone(), m)).collect();
+            shared.heads()?.into_iter().map(|m| (m.name.clone(), m)).collect();
         for live in self.live_maps() {
             match heads.get(&live.name) {
                 Some(h) if h.uid == live.uid => {}
@@ -45,7 +46,7 @@ impl Engine {
                 // after `heads` was read: only an incarnation the store no longer holds
                 // is dropped (checked now, after the catalog entry was made).
                 _ => {
-                    if self.store.last_seq(live.at())?.is_some() {
+                    if shared.last_seq(live.at())?.is_some() {
                         continue;
                     }
                     self.forget_map(&live);
@@ -93,10 +94,8 @@ impl Engine {
                 live.name
             ))
         };
-        if !self.store.shared() {
-            return Err(beyond());
-        }
-        match self.store.last_seq(live.at())? {
+        let Some(shared) = self.store.shared() else { return Err(beyond()) };
+        match shared.last_seq(live.at())? {
             Some(stored) if stored >= seq => {}
             Some(_) => return Err(beyond()),
             None => return Err(Error::NoMap { map: live.name.clone() }),
@@ -203,7 +202,10 @@ impl Engine {
         loop {
             // The first round runs at once: what other nodes wrote while this one loaded.
             if !std::mem::take(&mut first) {
-                self.store.wait_for_change(poll);
+                match self.store.shared() {
+                    Some(shared) => shared.wait_for_change(poll),
+                    None => std::thread::sleep(poll),
+                }
             }
             match self.catch_up() {
                 Ok(n) => {

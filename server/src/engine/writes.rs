@@ -57,7 +57,7 @@ impl Engine {
             // On a shared store the name may have been freed by another node a moment
             // ago: the store decides, and a map it no longer holds is dropped here now
             // rather than at the follower's next round.
-            if !self.store.shared() || self.store.last_seq(old.at())?.is_some() {
+            if self.store.shared().map_or(Ok(true), |s| s.last_seq(old.at()).map(|l| l.is_some()))? {
                 return Err(exists());
             }
             self.forget_map(&old);
@@ -169,7 +169,7 @@ impl Engine {
         // Features an encoder made on the server need no upload.
         places.iter_mut().for_each(|p| p.locals_deferred &= p.vision.is_empty() && p.lidar.is_empty());
         let keyed = keyed.as_ref().map(|(k, d)| (*k, d));
-        if !self.store.shared() {
+        if self.store.shared().is_none() {
             return self.add_batch(&live, map, places, keyed);
         }
         self.retrying(&live, || self.add_batch(&live, map, places.clone(), keyed))
@@ -179,7 +179,7 @@ impl Engine {
     /// the commit may have landed before the answer was lost.
     pub(super) fn stage_failed(&self, e: StoreError) -> Error {
         match e {
-            StoreError::Unavailable(_) if self.store.shared() => Error::outcome_unknown(e),
+            StoreError::Unavailable(_) if self.store.shared().is_some() => Error::outcome_unknown(e),
             e => e.into(),
         }
     }

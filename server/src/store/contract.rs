@@ -248,26 +248,26 @@ pub trait Store: Send + Sync {
     fn robots(&self, map: MapRef<'_>) -> Result<Vec<StoredRobot>>;
     /// Revokes a robot durably; `false` if there was none.
     fn delete_robot(&self, map: MapRef<'_>, robot_id: &str) -> Result<bool>;
-    /// Whether other processes write this store too (several nodes on one PostgreSQL):
-    /// the engine then follows their changes, and `stage` answers `Conflict` when the
-    /// map's log moved on since this node last looked.
-    fn shared(&self) -> bool {
-        false
+    /// The shared capability of a store other processes write too (several nodes on one
+    /// PostgreSQL): the engine then follows their changes, and `stage` answers
+    /// `Conflict` when the map's log moved on since this node last looked. `None` for a
+    /// store one process owns.
+    fn shared(&self) -> Option<&dyn SharedStore> {
+        None
     }
-    /// Every visible map with its counters, for a node following others (unlike `maps`,
-    /// it never drops an unfinished import: another node may be running it).
-    fn heads(&self) -> Result<Vec<StoredMap>> {
-        self.maps()
-    }
+}
+
+/// What a node following others needs of a shared store, beyond [`Store`].
+pub trait SharedStore: Send + Sync {
+    /// Every visible map with its counters (unlike `maps`, it never drops an unfinished
+    /// import: another node may be running it).
+    fn heads(&self) -> Result<Vec<StoredMap>>;
     /// The stored last seq of that incarnation (`None`: it is gone), read without
     /// locking it: a `min_seq` reader asks whether a write exists before waiting for it,
-    /// and a follower whether a map it holds is still there. For shared stores (the
-    /// default reads `heads`).
+    /// and a follower whether a map it holds is still there.
     fn last_seq(&self, map: MapRef<'_>) -> Result<Option<u64>> {
         Ok(self.heads()?.into_iter().find(|m| m.at() == map).map(|m| m.last_seq))
     }
     /// Returns when another node may have changed something, or after `timeout`.
-    fn wait_for_change(&self, timeout: std::time::Duration) {
-        std::thread::sleep(timeout)
-    }
+    fn wait_for_change(&self, timeout: std::time::Duration);
 }

@@ -2,7 +2,7 @@
 //! paths no end-to-end test can: a sync that fails after the batch was staged, a
 //! CreateMap or DeleteMap that fails half-way, a sync that blocks mid-write.
 
-use super::{Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{Commit, Event, MapRef, MapView, Result, SharedStore, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use crate::sync::Locked;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -160,19 +160,33 @@ impl Store for FaultyStore {
     fn places_between(&self, map: MapRef<'_>, after_seq: u64, upto_seq: u64) -> Result<Vec<Place>> {
         self.inner.places_between(map, after_seq, upto_seq)
     }
-    fn shared(&self) -> bool {
-        self.inner.shared()
+    /// Always shared, so the follower's tests run over an embedded store too: the heads
+    /// are the inner store's (its `heads` when shared, else its maps) unless frozen.
+    fn shared(&self) -> Option<&dyn SharedStore> {
+        Some(self)
     }
+}
+
+impl SharedStore for FaultyStore {
     fn heads(&self) -> Result<Vec<StoredMap>> {
         match self.faults.frozen_heads.locked().clone() {
             Some(heads) => Ok(heads),
-            None => self.inner.heads(),
+            None => match self.inner.shared() {
+                Some(s) => s.heads(),
+                None => self.inner.maps(),
+            },
         }
     }
     fn last_seq(&self, map: MapRef<'_>) -> Result<Option<u64>> {
-        self.inner.last_seq(map)
+        match self.inner.shared() {
+            Some(s) => s.last_seq(map),
+            None => Ok(self.inner.maps()?.into_iter().find(|m| m.at() == map).map(|m| m.last_seq)),
+        }
     }
     fn wait_for_change(&self, timeout: std::time::Duration) {
-        self.inner.wait_for_change(timeout)
+        match self.inner.shared() {
+            Some(s) => s.wait_for_change(timeout),
+            None => std::thread::sleep(timeout),
+        }
     }
 }

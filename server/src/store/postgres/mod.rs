@@ -38,7 +38,7 @@ mod schema;
 mod tls;
 
 use super::records::{EventRecord, LocalRecord, MapRecord, PlaceRecord, RobotRecord};
-use super::{BatchKey, Commit, Event, MapRef, MapView, Result, Store, StoreError, StoredMap, StoredRobot};
+use super::{BatchKey, Commit, Event, MapRef, MapView, Result, SharedStore, Store, StoreError, StoredMap, StoredRobot};
 use crate::model::Place;
 use pool::{be, Conn, Mode, Pool, SNAPSHOT};
 use postgres::Config;
@@ -471,10 +471,12 @@ impl Store for PostgresStore {
         Ok(n == 1)
     }
 
-    fn shared(&self) -> bool {
-        true
+    fn shared(&self) -> Option<&dyn SharedStore> {
+        Some(self)
     }
+}
 
+impl SharedStore for PostgresStore {
     fn heads(&self) -> Result<Vec<StoredMap>> {
         let rows = self.pool.run(Mode::Read, |s| s.query(MAPS, &[]))?;
         let maps = rows.iter().map(stored_map).collect::<Result<Vec<_>>>()?;
