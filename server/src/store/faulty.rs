@@ -160,10 +160,12 @@ impl Store for FaultyStore {
     fn places_between(&self, map: MapRef<'_>, after_seq: u64, upto_seq: u64) -> Result<Vec<Place>> {
         self.inner.places_between(map, after_seq, upto_seq)
     }
-    /// Always shared, so the follower's tests run over an embedded store too: the heads
-    /// are the inner store's (its `heads` when shared, else its maps) unless frozen.
+    /// Shared when the inner store is, or while `frozen_heads` is set (a follower's test
+    /// over an embedded store): the heads are then the inner store's (its `heads` when
+    /// shared, else its maps) unless frozen.
     fn shared(&self) -> Option<&dyn SharedStore> {
-        Some(self)
+        let shared = self.inner.shared().is_some() || self.faults.frozen_heads.locked().is_some();
+        shared.then_some(self as &dyn SharedStore)
     }
 }
 
