@@ -28,23 +28,7 @@ mod model {
     }
 }
 
-// `#[path = "."]`: nested file modules resolve from src/ (src/index/ does not exist).
-#[path = "."]
-mod index {
-    //! placedb's kernels and graph, compiled from the server's own files.
-
-    #[path = "counted_kernels.rs"]
-    pub mod kernels;
-    pub use kernels::dot;
-
-    #[path = "../../../server/src/index/pages.rs"]
-    #[allow(dead_code)]
-    mod pages;
-
-    #[path = "../../../server/src/index/hnsw.rs"]
-    #[allow(dead_code)]
-    pub mod hnsw;
-}
+mod index;
 
 use index::dot;
 use index::hnsw::{Graph, Space};

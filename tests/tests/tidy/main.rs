@@ -216,9 +216,7 @@ fn the_import_graph_sees_a_cycle() {
 #[test]
 fn no_module_is_given_a_path() {
     let mut bad = Vec::new();
-    // The one exception: a benchmark outside the workspace that compiles the server's own
-    // graph and kernel files, with a counting kernel in place of the real one.
-    for f in all(".rs").into_iter().filter(|f| !rel(f).starts_with("bench/ann-candidates/")) {
+    for f in all(".rs") {
         let text = std::fs::read_to_string(&f).unwrap();
         for (i, line) in text.lines().enumerate() {
             if line.trim_start().starts_with("#[path") {

@@ -2,7 +2,7 @@
 //! which the graph calls, also counts its calls per thread, so a run reports distance
 //! evaluations per query beside FAISS's `hnsw_stats.ndis`.
 
-#[path = "../../../server/src/index/kernels.rs"]
+// `kernels/real.rs` is a link to the server's file.
 #[allow(dead_code)]
 mod real;
 pub use real::*;

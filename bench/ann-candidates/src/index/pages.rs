@@ -1,0 +1,1 @@
+../../../../server/src/index/pages.rs
