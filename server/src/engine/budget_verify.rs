@@ -99,7 +99,7 @@ impl Engine {
             st.unindexed.extend(places.iter().map(|p| p.seq));
         }
         let (events, seq) = txn.release();
-        self.publish_staged(live, &places, seq, events, super::writes::Staged::Again)?;
+        self.publish_staged(live, &places, seq, events, super::writes::Indexed::Again)?;
         Ok(())
     }
 

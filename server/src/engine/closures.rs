@@ -142,7 +142,8 @@ impl Engine {
 
     /// The closures that deleting `ids` revokes, and every state that changes with them,
     /// as events after `seq` (called under the writer lock, before the delete is staged).
-    pub(super) fn revoke_for(&self, live: &LiveMap, ids: &[u64], seq: &mut u64, time_ns: i64) -> Staged {
+    pub(super) fn revoke_for(&self, txn: &mut WriteTxn<'_>, ids: &[u64]) -> Vec<Closure> {
+        let live = txn.live;
         let mut book = closure_book(live);
         let gone: BTreeSet<u64> = ids.iter().copied().collect();
         let hit: BTreeSet<u64> = book
@@ -152,20 +153,20 @@ impl Engine {
             .map(|c| c.id)
             .collect();
         if hit.is_empty() {
-            return Staged { closures: Vec::new(), events: Vec::new() };
+            return Vec::new();
         }
         let cfg = live.schema.closure_config();
         let st = live.read();
         let robot_of = |id: u64| st.places.get(&id).map_or(String::new(), |m| m.robot_id.to_string());
         let mut out = Vec::new();
         for id in &hit {
-            *seq += 1;
+            let seq = txn.next_seq();
             let c = &book.closures[id];
             out.push(Closure {
                 state: ClosureState::Revoked,
                 reason: "revoked: one of its places was deleted".into(),
                 gone: true,
-                seq: *seq,
+                seq,
                 ..c.clone()
             });
         }
@@ -176,21 +177,20 @@ impl Engine {
         for c in book.closures.values().filter(|c| !c.gone && !hit.contains(&c.id)) {
             let (s, why) = next_state(c, &decision);
             if s != c.state || why != c.reason {
-                *seq += 1;
-                out.push(Closure { state: s, reason: why, seq: *seq, ..c.clone() });
+                out.push(Closure { state: s, reason: why, seq: txn.next_seq(), ..c.clone() });
             }
         }
-        let events = closure_events(&out, &robot_of, time_ns);
+        txn.events.extend(closure_events(&out, &robot_of, txn.time_ns));
         drop(st);
         // Stale: the places go only once the delete is staged; the next write rebuilds.
         book.current = None;
-        Staged { closures: out, events }
+        out
     }
 
-    /// Applies what [`Engine::revoke_for`] staged.
-    pub(super) fn revoked(&self, live: &LiveMap, staged: &Staged) {
+    /// Applies the closures [`Engine::revoke_for`] staged.
+    pub(super) fn revoked(&self, live: &LiveMap, closures: &[Closure]) {
         let mut book = closure_book(live);
-        staged.closures.iter().for_each(|c| book.apply(c.clone()));
+        closures.iter().for_each(|c| book.apply(c.clone()));
     }
 }
 

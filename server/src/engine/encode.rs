@@ -49,6 +49,14 @@ impl Sensor {
         }
     }
 
+    /// "an encoder" / "a LiDAR encoder".
+    fn an_encoder(self) -> &'static str {
+        match self {
+            Sensor::Camera => "an encoder",
+            Sensor::Lidar => "a LiDAR encoder",
+        }
+    }
+
     fn has_encoders(self, s: &MapSchema) -> bool {
         match self {
             Sensor::Camera => !s.encoders.is_empty(),
@@ -135,7 +143,10 @@ fn query_channel<'s>(schema: &'s MapSchema, q: &Query, sensor: Sensor) -> std::r
     let input = sensor.input();
     if q.channel.is_empty() {
         return schema.channels.iter().find(|c| sensor.fills(schema, c)).ok_or_else(|| {
-            Invalid::new(input, format!("this map has no channel with {}; send global_descriptor instead", a(sensor)))
+            Invalid::new(
+                input,
+                format!("this map has no channel with {}; send global_descriptor instead", sensor.an_encoder()),
+            )
         });
     }
     let (_, c) = schema
@@ -148,14 +159,6 @@ fn query_channel<'s>(schema: &'s MapSchema, q: &Query, sensor: Sensor) -> std::r
         ));
     }
     Ok(c)
-}
-
-/// "an encoder" / "a LiDAR encoder".
-fn a(sensor: Sensor) -> &'static str {
-    match sensor {
-        Sensor::Camera => "an encoder",
-        Sensor::Lidar => "a LiDAR encoder",
-    }
 }
 
 impl Engine {

@@ -30,7 +30,7 @@ pub struct Deleted {
 
 /// What a published write's places are to the indices.
 #[derive(Clone, Copy, PartialEq, Eq)]
-pub(super) enum Staged {
+pub(super) enum Indexed {
     /// Places new to the map.
     New,
     /// Places indexed before, stored again (their local features arrived).
@@ -289,13 +289,13 @@ impl Engine {
             st.unindexed.extend(places.iter().map(|p| p.seq));
         }
         let (events, seq) = txn.release();
-        self.publish_staged(live, &places, seq, events, Staged::New)?;
+        self.publish_staged(live, &places, seq, events, Indexed::New)?;
         Ok(Added { ids: places.iter().map(|p| p.id).collect(), last_seq: seq })
     }
 
     /// After a stage of `places` (up to `seq`) and with the writer lock released: sync
     /// (outside the lock, so concurrent writers share syncs: group commit), then index
-    /// (`Staged::Again`: the ids were indexed before), publish and trim. Events may reach the
+    /// (`Indexed::Again`: the ids were indexed before), publish and trim. Events may reach the
     /// channel out of seq order here; `Watch` fills gaps from the log.
     pub(super) fn publish_staged(
         &self,
@@ -303,7 +303,7 @@ impl Engine {
         places: &[Place],
         seq: u64,
         events: Vec<Event>,
-        staged: Staged,
+        indexed: Indexed,
     ) -> Result<()> {
         let synced = self.store.sync();
         {
@@ -316,7 +316,7 @@ impl Engine {
                 // stage and the follower applied that first: then it is not ours to index.
                 if st.reserved.get(&p.id) == Some(&p.seq) {
                     st.reserved.remove(&p.id);
-                    if staged == Staged::Again {
+                    if indexed == Indexed::Again {
                         st.unindex_place(p.id);
                     }
                     st.index_place(&live.schema, p);
@@ -417,10 +417,8 @@ impl Engine {
         }
         let ids: Vec<u64> = existing.iter().map(|(id, _)| *id).collect();
         // The closures of deleted places are revoked in the same commit.
-        let time_ns = txn.time_ns;
-        let revoked = self.revoke_for(live, &ids, &mut txn.seq, time_ns);
-        txn.events.extend(revoked.events.iter().cloned());
-        txn.stage(self, Changes { deletes: &ids, closures: &revoked.closures, ..Default::default() })?;
+        let revoked = self.revoke_for(&mut txn, &ids);
+        txn.stage(self, Changes { deletes: &ids, closures: &revoked, ..Default::default() })?;
         self.revoked(live, &revoked);
         {
             // Staged is what the store holds from now on, synced or not.

@@ -3,7 +3,6 @@
 
 use super::super::live::{LiveMap, MapState};
 use crate::model::{Closure, ClosureConfig, ClosureState};
-use crate::store::Event;
 use crate::sync::Locked;
 use placedb_verify::decide::{Decision, State};
 use placedb_verify::loops::{Graph, Input, Traj};
@@ -168,10 +167,4 @@ pub(crate) fn next_state(old: &Closure, d: &Decision) -> (ClosureState, String) 
         return (ClosureState::Revoked, why);
     }
     (s, why.clone())
-}
-
-/// What a write of closures hands the store and the callers.
-pub(crate) struct Staged {
-    pub closures: Vec<Closure>,
-    pub events: Vec<Event>,
 }
