@@ -6,10 +6,12 @@
 //! the whole 90 %-outlier case from nothing. Issue 24's targets: ≤ 1 µs, ≤ 5 ms p99,
 //! ≤ 2 s. Prints figures with precision and recall; asserts nothing.
 
+use placedb_verify::alignment::{self, Near};
 use placedb_verify::decide::{decide, State};
 use placedb_verify::loop_sim::{true_drift, world};
 use placedb_verify::loops::{Config, Graph};
 use placedb_verify::pcm;
+use placedb_verify::posegraph::Track;
 use std::hint::black_box;
 use std::time::Instant;
 
@@ -50,6 +52,35 @@ fn main() {
         good as f64 / accepted.len().max(1) as f64,
         good as f64 / trues as f64
     );
+
+    // A near-place alignment: the pose graph over every accepted closure, for robot 1's
+    // last place, against the weighted average it replaced.
+    let mut tracks: std::collections::BTreeMap<_, Track> = Default::default();
+    for (i, k) in w.keyframes.iter().enumerate() {
+        let t = tracks.entry(k.traj).or_default();
+        t.ids.push(i as u64);
+        t.poses.push(k.odom);
+        t.along.push(k.along);
+        t.drift = Some(true_drift());
+    }
+    let (idx, kf) = w.keyframes.iter().enumerate().rfind(|(_, k)| k.traj == 1).unwrap();
+    let near = Near { along: kf.along, pose: kf.odom };
+    let true_pose = w.frames[0].inverse().compose(&kf.truth);
+    for (name, solve) in [("pose graph", true), ("weighted average", false)] {
+        let t0 = Instant::now();
+        let a = if solve {
+            alignment::align_near(&g, &d, 1, 0, near, idx as u64, &tracks)
+        } else {
+            alignment::align(&g, &d, 1, 0, Some(near))
+        };
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        let e = true_pose.between(&a.frames.t.compose(&kf.odom));
+        let off = e.t.iter().map(|x| x * x).sum::<f64>().sqrt();
+        println!(
+            "near_place alignment by {name}: {ms:.2} ms, {:.2}° and {off:.2} m off at robot 1's last place",
+            e.angle().to_degrees()
+        );
+    }
 
     // One more closure into the largest group, which holds about 1 000.
     let (key, size) = g.groups.iter().map(|(k, gr)| (*k, gr.members.len())).max_by_key(|&(_, n)| n).unwrap();

@@ -7,6 +7,7 @@ use crate::decide::{Decision, PairState};
 use crate::loops::average;
 use crate::loops::{Graph, Traj};
 use crate::pcm::{self, Uncertain};
+use crate::posegraph::{self, Track};
 use crate::se3::{self, Iso};
 use std::collections::{BTreeMap, VecDeque};
 
@@ -81,6 +82,50 @@ pub fn align(graph: &Graph, decision: &Decision, traj: Traj, anchor: Traj, near:
     }
     closures.sort_unstable();
     Aligned { state: AlignState::Aligned, frames: pcm::chain(&factors), closures }
+}
+
+/// [`align`] near a place, by the pose graph of every settled pair linked to the anchor
+/// ([`posegraph::solve`]) where every trajectory's track is given: it uses the closures on
+/// both sides of the place and those that undo the anchor's own drift, which the weighted
+/// average of [`align`] cannot. Falls back to that average where the solve cannot run.
+pub fn align_near(
+    graph: &Graph,
+    decision: &Decision,
+    traj: Traj,
+    anchor: Traj,
+    near: Near,
+    place: u64,
+    tracks: &BTreeMap<Traj, Track>,
+) -> Aligned {
+    let local = align(graph, decision, traj, anchor, Some(near));
+    if local.state != AlignState::Aligned || traj == anchor {
+        return local;
+    }
+    let trajs: std::collections::BTreeSet<Traj> = graph.groups.keys().flat_map(|&(a, b)| [a, b]).collect();
+    let init: BTreeMap<Traj, Iso> = trajs
+        .iter()
+        .filter_map(|&t| {
+            let a = align(graph, decision, t, anchor, None);
+            (a.state == AlignState::Aligned).then_some((t, a.frames.t))
+        })
+        .collect();
+    let pairs: Vec<((Traj, Traj), Vec<usize>)> = decision
+        .pairs
+        .iter()
+        .filter(|(k, p)| {
+            matches!(p.state, PairState::Settled { .. }) && init.contains_key(&k.0) && init.contains_key(&k.1)
+        })
+        .filter_map(|(&k, p)| p.accepted().map(|h| (k, h.members.clone())))
+        .collect();
+    match posegraph::solve(graph, &pairs, tracks, &init, anchor, traj, place) {
+        Some(frames) => {
+            let mut closures: Vec<u64> =
+                pairs.iter().flat_map(|(k, set)| set.iter().map(|&v| graph.groups[k].members[v].input.id)).collect();
+            closures.sort_unstable();
+            Aligned { state: AlignState::Aligned, frames, closures }
+        }
+        None => local,
+    }
 }
 
 /// Adds the drift between the place asked about and the closures on its side (the

@@ -14,6 +14,7 @@ pub mod loop_sim;
 pub mod loops;
 pub mod matching;
 pub mod pcm;
+pub mod posegraph;
 pub mod ransac;
 pub mod rigid;
 pub mod scan_context;

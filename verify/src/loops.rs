@@ -54,11 +54,14 @@ pub struct Input {
     pub temporal: bool,
 }
 
-/// A closure inside its group, oriented from the lower trajectory to the higher.
+/// A closure inside its group, oriented from the lower trajectory to the higher, or
+/// within one trajectory from the later place to the earlier.
 #[derive(Clone, Copy, Debug)]
 pub struct Member {
     pub input: Input,
     pub c: Oriented,
+    /// `c` is the input seen the other way round.
+    pub flipped: bool,
     /// `c.z` inverted, kept for the pairwise tests.
     pub z_inv: crate::pcm::Uncertain,
     /// A closure within one trajectory that its own odometry contradicts (checked with
@@ -71,6 +74,16 @@ impl Member {
     pub fn keyframe(&self) -> (u64, i64) {
         (self.input.from_place, self.input.from_stamp)
     }
+
+    /// The places at `c`'s two ends: (its `from`, its `to`).
+    pub fn places(&self) -> (u64, u64) {
+        let (f, t) = (self.input.from_place, self.input.to_place);
+        if self.flipped {
+            (t, f)
+        } else {
+            (f, t)
+        }
+    }
 }
 
 /// The squared distance of consistency-graph edges kept for the loose search, relative
@@ -80,6 +93,8 @@ const LOOSE: f64 = 16.0;
 const SCALE_MIN: f64 = 1.0 / 16.0;
 const SCALE_MAX: f64 = 16.0;
 const SAMPLE_STEPS: usize = 3;
+/// Samples of the largest sets a raise of the scale needs.
+const RAISE_SAMPLES: usize = 90;
 
 /// One trajectory pair's closures and the consistency among them.
 #[derive(Clone, Debug, Default)]
@@ -254,12 +269,17 @@ impl Graph {
 
     pub fn add(&mut self, input: Input) {
         let key = (input.from_traj.min(input.to_traj), input.from_traj.max(input.to_traj));
-        let c = if input.from_traj <= input.to_traj { input.c } else { input.c.flipped() };
         let own = key.0 == key.1;
+        // One orientation per group, so that two closures of one revisit close a short
+        // cycle: within a trajectory, a closure given from the earlier place to the later
+        // would otherwise meet the others across the whole stretch between them, whose
+        // drift hides any error.
+        let flipped = if own { input.c.from.along < input.c.to.along } else { input.from_traj > input.to_traj };
+        let c = if flipped { input.c.flipped() } else { input.c };
         let contradicts_odometry = own && pcm::self_distance2(&c, LOOSE) >= self.cfg.threshold;
         let g = self.groups.entry(key).or_default();
         self.index.insert(input.id, (key, g.members.len()));
-        g.push(Member { input, c, z_inv: c.z.inverse(), contradicts_odometry }, &self.cfg, self.scale);
+        g.push(Member { input, c, flipped, z_inv: c.z.inverse(), contradicts_odometry }, &self.cfg, self.scale);
         if self.cfg.calibrate {
             self.calibrate();
         }
@@ -281,9 +301,9 @@ impl Graph {
         true
     }
 
-    /// Re-estimates the drift model's scale from the loose sets: their squared
-    /// distances should follow χ²₆ once the model is right, so their 90th percentile
-    /// should be 10.6 ([`scale_for`] says what is done about it). The factor moves
+    /// Re-estimates the drift model's scale from the loose sets, and tightens it from the
+    /// largest sets: their squared distances should follow χ²₆ once the model is right,
+    /// so their 90th percentile should be 10.6 ([`scale_for`] says what is done about it). The factor moves
     /// in powers of two and only when the estimate is clearly off (hysteresis), and then
     /// every group is rebuilt at the new threshold.
     fn calibrate(&mut self) {
@@ -297,14 +317,26 @@ impl Graph {
             *v.select_nth_unstable_by(at, f64::total_cmp).1
         };
         let raw = q90(&mut loose) / pcm::chi2_6(0.9);
+        let strict_q90 = (strict.len() >= 30).then(|| q90(&mut strict));
         // Raising the scale needs the threshold to bind on the largest sets too (their
         // distances crowd it at the current scale): a pessimistic model's loose sets can
         // take in outliers, whose distances alone would ask for a larger scale.
-        let binding = strict.len() >= 30 && q90(&mut strict) > 0.6 * self.cfg.threshold * self.scale;
-        let target = match scale_for(raw, self.scale) {
+        // Early on, with many outliers, a largest set can be outliers that happen to
+        // agree, so raising also waits for the sets to hold ~30 members in all.
+        let binding =
+            strict.len() >= RAISE_SAMPLES && strict_q90.is_some_and(|q| q > 0.6 * self.cfg.threshold * self.scale);
+        let mut target = match scale_for(raw, self.scale) {
             up if up > self.scale && !binding => self.scale,
             t => t,
         };
+        // A pessimistic model shows in the largest sets too: outliers only add to their
+        // distances, so when even they sit far under χ²₆ the model is too wide, however
+        // many outliers its loose sets (16× wider still) took in.
+        if let Some(tight) = strict_q90.map(|q| scale_for(q / pcm::chi2_6(0.9), self.scale)) {
+            if tight < self.scale {
+                target = target.min(tight);
+            }
+        }
         if target == self.scale {
             return;
         }

@@ -21,7 +21,9 @@ use crate::model::{
 use crate::store::Event;
 use placedb_verify::alignment::{self, AlignState, Aligned};
 use placedb_verify::decide::{self, Decision};
+use placedb_verify::loops::Traj;
 use placedb_verify::pcm::Uncertain;
+use placedb_verify::posegraph::Track;
 use placedb_verify::se3::Iso;
 use std::collections::BTreeSet;
 use std::sync::Arc;
@@ -324,7 +326,7 @@ impl Engine {
                 let mut tracks = Tracks::default();
                 let along = tracks.along(&st, id);
                 match (along, pose_of(&st, id)) {
-                    (Some(along), Some(pose)) => Some(alignment::Near { along, pose }),
+                    (Some(along), Some(pose)) => Some((id, alignment::Near { along, pose })),
                     _ => return Err(Invalid::new("near_place", format!("place {id} has no pose")).into()),
                 }
             }
@@ -336,7 +338,19 @@ impl Engine {
                 frames: Uncertain { t: Iso::IDENTITY, cov: [0.0; 36] },
                 closures: Vec::new(),
             }),
-            (false, Some(t), Some(a)) => Some(alignment::align(graph, decision, t, a, near)),
+            (false, Some(t), Some(a)) => Some(match near {
+                None => alignment::align(graph, decision, t, a, None),
+                Some((id, n)) => {
+                    // Every trajectory's track, for the pose graph around the place.
+                    let tracks = (trajs.names.iter().enumerate())
+                        .map(|(k, (robot, session))| {
+                            let track = Track { drift: Some(cfg.drift(robot)), ..track(&st, robot, session) };
+                            (k as Traj, track)
+                        })
+                        .collect();
+                    alignment::align_near(graph, decision, t, a, n, id, &tracks)
+                }
+            }),
             _ => None,
         };
         let seq = found

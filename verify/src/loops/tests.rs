@@ -127,3 +127,26 @@ fn replaying_the_closures_in_order_builds_the_same_graph() {
     without.refresh();
     assert_eq!(decide(&live).states, decide(&without).states);
 }
+
+#[test]
+fn a_pessimistic_drift_model_lets_no_outlier_in_at_90_percent() {
+    // 16× too large a variance with 90 % random outliers: the loose sets that the
+    // calibration used to read are full of outliers there, so it never tightened, and
+    // outliers that fit within 4σ of the truth joined the largest sets.
+    let d = true_drift();
+    let large = Drift { rot: d.rot * 16.0, trans: d.trans * 16.0 };
+    let (mut wrong, mut right, mut total) = (0, 0, 0);
+    for seed in 1..=6u64 {
+        let mut w = world(3, 200, seed);
+        w.true_closures(70, seed);
+        w.outliers(0.9, seed + 300);
+        let g = run(&w, large, seed);
+        let (p, r, n) = score(&w, &g, seed);
+        let good = (p * n as f64).round() as usize;
+        wrong += n - good;
+        right += good;
+        total += (good as f64 / r.max(1e-9)).round() as usize;
+    }
+    assert_eq!(wrong, 0, "{wrong} outliers accepted beside {right} true closures");
+    assert!(right as f64 >= 0.95 * total as f64, "recall {right} of {total}");
+}

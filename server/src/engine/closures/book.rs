@@ -7,6 +7,7 @@ use crate::sync::Locked;
 use placedb_verify::decide::{Decision, State};
 use placedb_verify::loops::{Graph, Input, Traj};
 use placedb_verify::pcm::{End, Oriented, Uncertain};
+use placedb_verify::posegraph::Track;
 use placedb_verify::se3::Iso;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::Arc;
@@ -77,29 +78,38 @@ impl Tracks {
         let m = st.places.get(&id)?;
         let key = (m.robot_id.clone(), m.session_id.clone());
         let track = self.0.entry(key).or_insert_with(|| {
-            let mut ps: Vec<(i64, u64, [f64; 3])> = st
-                .by_robot
-                .get(&m.robot_id)
-                .into_iter()
-                .flatten()
-                .filter_map(|pid| st.places.get(pid).map(|p| (pid, p)))
-                .filter(|(_, p)| p.session_id == m.session_id)
-                .filter_map(|(pid, p)| p.pose.as_ref().map(|pose| (p.stamp_ns, *pid, pose.position())))
-                .collect();
-            ps.sort_by_key(|&(stamp, pid, _)| (stamp, pid));
-            let mut along = 0.0;
-            let mut out = HashMap::with_capacity(ps.len());
-            for (i, (_, pid, pos)) in ps.iter().enumerate() {
-                if i > 0 {
-                    let prev = ps[i - 1].2;
-                    along += (0..3).map(|k| (pos[k] - prev[k]).powi(2)).sum::<f64>().sqrt();
-                }
-                out.insert(*pid, along);
-            }
-            out
+            let t = track(st, &m.robot_id, &m.session_id);
+            t.ids.into_iter().zip(t.along).collect()
         });
         track.get(&id).copied()
     }
+}
+
+/// A trajectory's places with a pose, ordered by stamp (then id), and the distance along
+/// it at each: what the closure check measures drift over.
+pub(crate) fn track(st: &MapState, robot: &str, session: &str) -> Track {
+    let mut ps: Vec<(i64, u64, Iso)> = st
+        .by_robot
+        .get(robot)
+        .into_iter()
+        .flatten()
+        .filter_map(|pid| st.places.get(pid).map(|p| (pid, p)))
+        .filter(|(_, p)| &*p.session_id == session)
+        .filter_map(|(pid, p)| pose_of(st, *pid).map(|pose| (p.stamp_ns, *pid, pose)))
+        .collect();
+    ps.sort_by_key(|&(stamp, pid, _)| (stamp, pid));
+    let mut t = Track::default();
+    let mut along = 0.0;
+    for (i, (_, pid, pose)) in ps.iter().enumerate() {
+        if i > 0 {
+            let prev = ps[i - 1].2.t;
+            along += (0..3).map(|k| (pose.t[k] - prev[k]).powi(2)).sum::<f64>().sqrt();
+        }
+        t.ids.push(*pid);
+        t.poses.push(*pose);
+        t.along.push(along);
+    }
+    t
 }
 
 pub(crate) fn pose_of(st: &MapState, id: u64) -> Option<Iso> {
