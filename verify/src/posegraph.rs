@@ -14,6 +14,7 @@ use crate::loops::{Graph, Traj};
 use crate::pcm::{Drift, Uncertain};
 use crate::se3::{self, Cov, Iso};
 use faer::prelude::Solve;
+use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMat, Triplet};
 use faer::{Mat, Side};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -38,7 +39,7 @@ struct Between {
 
 /// How many Gauss-Newton steps at most, and when a step is small enough to stop.
 const MAX_STEPS: usize = 12;
-const TOLERANCE: f64 = 1e-9;
+const TOLERANCE: f64 = 1e-6;
 /// The most nodes one solve takes (it runs under the map's closure lock): past that the
 /// caller falls back to the weighted average.
 pub const MAX_NODES: usize = 4000;
@@ -115,10 +116,15 @@ pub fn solve(
     let n = vars.len();
     let pose = |x: &[Iso], v: usize| if v == FIXED { anchor_pose } else { x[v] };
     let mut llt = None;
+    // The pattern is the same at every step: its symbolic factorisation is made once.
+    let mut symbolic: Option<SymbolicLlt<usize>> = None;
     for _ in 0..MAX_STEPS {
         let (h, g) = normal_equations(&factors, &x, &pose, n);
         let matrix = sparse(&h, n)?;
-        let chol = matrix.sp_cholesky(Side::Lower).ok()?;
+        if symbolic.is_none() {
+            symbolic = Some(SymbolicLlt::try_new(matrix.symbolic(), Side::Lower).ok()?);
+        }
+        let chol = Llt::try_new_with_symbolic(symbolic.clone()?, matrix.as_ref(), Side::Lower).ok()?;
         let rhs = Mat::from_fn(6 * n, 1, |r, _| -g[r]);
         let step = chol.solve(&rhs);
         let mut largest: f64 = 0.0;
