@@ -11,7 +11,6 @@ use placedb_verify::decide::{decide, State};
 use placedb_verify::loop_sim::{true_drift, world};
 use placedb_verify::loops::{Config, Graph};
 use placedb_verify::pcm;
-use placedb_verify::posegraph::Track;
 use std::hint::black_box;
 use std::time::Instant;
 
@@ -55,14 +54,7 @@ fn main() {
 
     // A near-place alignment: the pose graph over every accepted closure, for robot 1's
     // last place, against the weighted average it replaced.
-    let mut tracks: std::collections::BTreeMap<_, Track> = Default::default();
-    for (i, k) in w.keyframes.iter().enumerate() {
-        let t = tracks.entry(k.traj).or_default();
-        t.ids.push(i as u64);
-        t.poses.push(k.odom);
-        t.along.push(k.along);
-        t.drift = Some(true_drift());
-    }
+    let tracks = w.tracks(true_drift());
     let (idx, kf) = w.keyframes.iter().enumerate().rfind(|(_, k)| k.traj == 1).unwrap();
     let near = Near { along: kf.along, pose: kf.odom };
     let true_pose = w.frames[0].inverse().compose(&kf.truth);

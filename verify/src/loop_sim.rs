@@ -5,6 +5,7 @@
 
 use crate::loops::{Input, Traj};
 use crate::pcm::{Drift, End, Oriented, Uncertain};
+use crate::posegraph::Track;
 use crate::se3::{self, Iso};
 use crate::sim::Rng;
 
@@ -168,6 +169,21 @@ impl World {
             order.swap(i, index(&mut rng, i + 1));
         }
         order.iter().map(|&k| self.closures[k].3).collect()
+    }
+}
+
+impl World {
+    /// Each robot's keyframes as the pose graph takes its tracks (ids are keyframe indices).
+    pub fn tracks(&self, drift: Drift) -> std::collections::BTreeMap<Traj, Track> {
+        let mut out: std::collections::BTreeMap<Traj, Track> = Default::default();
+        for (i, k) in self.keyframes.iter().enumerate() {
+            let t = out.entry(k.traj).or_default();
+            t.ids.push(i as u64);
+            t.poses.push(k.odom);
+            t.along.push(k.along);
+            t.drift = Some(drift);
+        }
+        out
     }
 }
 

@@ -169,7 +169,6 @@ fn chained(tr: &Track, drift: Drift, i: usize, j: usize) -> Cov {
 }
 
 /// `H` as 6×6 blocks (lower triangle, block row ≥ block column) and `g`, linearised at `x`.
-#[allow(clippy::type_complexity)]
 fn normal_equations(
     factors: &[Between],
     x: &[Iso],

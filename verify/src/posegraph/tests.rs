@@ -5,20 +5,8 @@
 use super::*;
 use crate::alignment::{align, align_near, AlignState, Near};
 use crate::decide::decide;
-use crate::loop_sim::{true_drift, world, World};
+use crate::loop_sim::{true_drift, world};
 use crate::loops::Config;
-
-fn tracks_of(w: &World) -> BTreeMap<Traj, Track> {
-    let mut out: BTreeMap<Traj, Track> = BTreeMap::new();
-    for (i, k) in w.keyframes.iter().enumerate() {
-        let t = out.entry(k.traj).or_default();
-        t.ids.push(i as u64);
-        t.poses.push(k.odom);
-        t.along.push(k.along);
-        t.drift = Some(true_drift());
-    }
-    out
-}
 
 fn error(est: &Iso, truth: &Iso) -> (f64, f64) {
     let e = truth.between(est);
@@ -36,7 +24,7 @@ fn a_place_is_found_within_its_covariance_and_closer_than_by_averaging() {
         w.inputs(true_drift(), seed).into_iter().for_each(|i| g.add(i));
         g.refresh();
         let d = decide(&g);
-        let tracks = tracks_of(&w);
+        let tracks = w.tracks(true_drift());
         for traj in [1, 2] {
             for nth in [80, 159] {
                 let (idx, kf) = w.keyframes.iter().enumerate().filter(|(_, k)| k.traj == traj).nth(nth).unwrap();
@@ -76,7 +64,7 @@ fn a_place_off_its_track_or_a_track_missing_gives_nothing() {
     w.inputs(true_drift(), 3).into_iter().for_each(|i| g.add(i));
     g.refresh();
     let d = decide(&g);
-    let tracks = tracks_of(&w);
+    let tracks = w.tracks(true_drift());
     let pairs: Vec<_> = d.pairs.iter().filter_map(|(&k, p)| p.accepted().map(|h| (k, h.members.clone()))).collect();
     let init: BTreeMap<Traj, Iso> = [(0, Iso::IDENTITY), (1, align(&g, &d, 1, 0, None).frames.t)].into();
     assert!(solve(&g, &pairs, &tracks, &init, 0, 1, 10_000).is_none());
