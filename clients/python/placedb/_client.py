@@ -487,8 +487,8 @@ class Client:
         sits in the map frame, the anchor trajectory's frame, from its accepted closures:
         an :class:`Alignment` whose ``transform`` maps the trajectory's frame to the map
         frame. With ``near_place`` (a place of that trajectory) the alignment local to it:
-        closures near it along the trajectory weigh more, and the drift from them is in
-        the covariance."""
+        the place's pose solved in a pose graph of the accepted closures and the odometry
+        between them, so that ``transform @ pose`` is the place's pose in the map frame."""
         req = pb.GetAlignmentRequest(
             map=map, robot_id=robot, session_id=session, near_place=uint_of(near_place, "near_place")
         )
