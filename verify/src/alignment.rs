@@ -97,10 +97,6 @@ pub fn align_near(
     place: u64,
     tracks: &BTreeMap<Traj, Track>,
 ) -> Aligned {
-    let local = align(graph, decision, traj, anchor, Some(near));
-    if local.state != AlignState::Aligned || traj == anchor {
-        return local;
-    }
     let trajs: std::collections::BTreeSet<Traj> = graph.groups.keys().flat_map(|&(a, b)| [a, b]).collect();
     let init: BTreeMap<Traj, Iso> = trajs
         .iter()
@@ -109,6 +105,9 @@ pub fn align_near(
             (a.state == AlignState::Aligned).then_some((t, a.frames.t))
         })
         .collect();
+    if traj == anchor || !init.contains_key(&traj) {
+        return align(graph, decision, traj, anchor, Some(near));
+    }
     let pairs: Vec<((Traj, Traj), Vec<usize>)> = decision
         .pairs
         .iter()
@@ -124,7 +123,7 @@ pub fn align_near(
             closures.sort_unstable();
             Aligned { state: AlignState::Aligned, frames, closures }
         }
-        None => local,
+        None => align(graph, decision, traj, anchor, Some(near)),
     }
 }
 

@@ -66,10 +66,7 @@ pub fn solve(
     let mut nodes: BTreeSet<(Traj, usize)> = BTreeSet::new();
     let mut closures = Vec::new();
     for (key, members) in pairs {
-        if !init.contains_key(&key.0) || !init.contains_key(&key.1) {
-            continue;
-        }
-        let g = &graph.groups[key];
+        let g = graph.groups.get(key)?;
         for &v in members {
             let m = &g.members[v];
             let (from, to) = m.places();
@@ -90,7 +87,8 @@ pub fn solve(
         nodes.iter().filter(|&&n| n != fixed).enumerate().map(|(k, &n)| (n, k)).collect();
     const FIXED: usize = usize::MAX;
     let var = |n: &(Traj, usize)| vars.get(n).copied().unwrap_or(FIXED);
-    let mut x: Vec<Iso> = vars.keys().map(|&(t, i)| init[&t].compose(&tracks[&t].poses[i])).collect();
+    let mut x: Vec<Iso> =
+        vars.keys().map(|&(t, i)| Some(init.get(&t)?.compose(&tracks[&t].poses[i]))).collect::<Option<_>>()?;
     let anchor_pose = tracks.get(&anchor)?.poses.first().copied()?;
 
     let mut factors = Vec::new();
@@ -161,9 +159,6 @@ fn chained(tr: &Track, drift: Drift, i: usize, j: usize) -> Cov {
     for k in i + 1..=j {
         let step = tr.poses[k - 1].between(&tr.poses[k]);
         cov = se3::add(&se3::sandwich(&step.inverse().adjoint(), &cov), &drift.over(tr.along[k] - tr.along[k - 1]));
-    }
-    if i == j {
-        cov = drift.over(0.0);
     }
     cov
 }

@@ -95,7 +95,7 @@ pub(crate) fn track(st: &MapState, robot: &str, session: &str) -> Track {
         .flatten()
         .filter_map(|pid| st.places.get(pid).map(|p| (pid, p)))
         .filter(|(_, p)| &*p.session_id == session)
-        .filter_map(|(pid, p)| pose_of(st, *pid).map(|pose| (p.stamp_ns, *pid, pose)))
+        .filter_map(|(pid, p)| p.pose.as_ref().map(|pose| (p.stamp_ns, *pid, iso(pose))))
         .collect();
     ps.sort_by_key(|&(stamp, pid, _)| (stamp, pid));
     let mut t = Track::default();
@@ -113,8 +113,11 @@ pub(crate) fn track(st: &MapState, robot: &str, session: &str) -> Track {
 }
 
 pub(crate) fn pose_of(st: &MapState, id: u64) -> Option<Iso> {
-    let p = st.places.get(&id)?.pose.as_ref()?;
-    Some(Iso::from_pose([p.x, p.y, p.z], [p.qw, p.qx, p.qy, p.qz]))
+    st.places.get(&id)?.pose.as_ref().map(iso)
+}
+
+fn iso(p: &crate::model::Pose) -> Iso {
+    Iso::from_pose([p.x, p.y, p.z], [p.qw, p.qx, p.qy, p.qz])
 }
 
 /// The graph's view of a closure, or why it cannot be checked.

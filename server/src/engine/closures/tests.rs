@@ -1,4 +1,4 @@
-//! Unit tests of the engine's closure path: states decided, stored, kept over a restart, revoked by a delete; bad closures refused.
+//! Unit tests of the engine's closure path: states decided, stored, kept over a restart, revoked by a delete; bad closures refused; a near-place alignment is the pose graph over the stored tracks.
 
 use super::super::EngineConfig;
 use crate::engine::Engine;
@@ -129,4 +129,61 @@ fn bad_closures_are_refused_naming_the_field_and_nothing_is_written() {
     assert!(e.list_closures("m", "", None, 0, 0).unwrap().is_empty());
     let err = e.add_closures("m", vec![good.clone()], Some("r1")).unwrap_err().to_string();
     assert!(err.contains("own places"), "{err}");
+}
+
+#[test]
+fn a_near_place_alignment_is_the_pose_graph_over_the_stored_tracks() {
+    use placedb_verify::alignment::{align, align_near, Near};
+    use placedb_verify::se3::Iso;
+    let mut w = world(3, 120, 5);
+    w.true_closures(50, 5);
+    let cfg = ClosureConfig::default().with_defaults();
+    let drift = cfg.drift("r1");
+    // Distance along each trajectory as the engine measures it: over the stored poses.
+    let mut along = vec![0.0; w.keyframes.len()];
+    for i in 1..w.keyframes.len() {
+        let (a, b) = (&w.keyframes[i - 1], &w.keyframes[i]);
+        if a.traj == b.traj {
+            along[i] = along[i - 1] + a.odom.t.iter().zip(&b.odom.t).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+        }
+    }
+    let mut inputs = w.inputs(drift, 5);
+    for i in &mut inputs {
+        i.c.from.along = along[i.from_place as usize];
+        i.c.to.along = along[i.to_place as usize];
+    }
+    let mut tracks = w.tracks(drift);
+    for t in tracks.values_mut() {
+        t.along = t.ids.iter().map(|&id| along[id as usize]).collect();
+    }
+    // The engine, given the same closures in the same order.
+    let e = open(Arc::new(MemStore::new()));
+    e.create_map("m", schema()).unwrap();
+    e.add_places("m", places(&w)).unwrap();
+    let cs: Vec<Closure> = inputs
+        .iter()
+        .map(|i| Closure {
+            from_place: i.from_place + 1,
+            to_place: i.to_place + 1,
+            transform: i.c.z.t.matrix().to_vec(),
+            inliers: 40,
+            source: "test".into(),
+            ..Closure::default()
+        })
+        .collect();
+    e.add_closures("m", cs, None).unwrap();
+    let mut g = placedb_verify::loops::Graph::new(cfg.graph());
+    inputs.into_iter().for_each(|i| g.add(i));
+    g.refresh();
+    let d = placedb_verify::decide::decide(&g);
+    let (idx, kf) = w.keyframes.iter().enumerate().filter(|(_, k)| k.traj == 1).nth(100).unwrap();
+    let near = Near { along: along[idx], pose: kf.odom };
+    let solved = align_near(&g, &d, 1, 0, near, idx as u64, &tracks).frames.t.compose(&kf.odom);
+    let averaged = align(&g, &d, 1, 0, Some(near)).frames.t.compose(&kf.odom);
+    let a = e.alignment("m", "r1", "", idx as u64 + 1).unwrap();
+    let got = Iso::from_matrix(&a.transform).unwrap().compose(&kf.odom);
+    let off = |x: &Iso, y: &Iso| x.t.iter().zip(&y.t).map(|(p, q)| (p - q).powi(2)).sum::<f64>().sqrt();
+    assert!(off(&solved, &averaged) > 0.01, "the two answers must differ for this test to tell them apart");
+    assert!(off(&got, &solved) < 1e-3, "the engine's answer is {:.4} m from the pose graph's", off(&got, &solved));
+    assert!(got.between(&solved).angle() < 1e-4);
 }
