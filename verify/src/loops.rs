@@ -303,9 +303,9 @@ impl Graph {
 
     /// Re-estimates the drift model's scale from the loose sets, and tightens it from the
     /// largest sets: their squared distances should follow χ²₆ once the model is right,
-    /// so their 90th percentile should be 10.6 ([`scale_for`] says what is done about it). The factor moves
-    /// in powers of two and only when the estimate is clearly off (hysteresis), and then
-    /// every group is rebuilt at the new threshold.
+    /// so their 90th percentile should be 10.6 ([`scale_for`] says what is done about
+    /// it). The factor moves in powers of two and only when the estimate is clearly off
+    /// (hysteresis), and then every group is rebuilt at the new threshold.
     fn calibrate(&mut self) {
         let (mut loose, mut strict) = (Vec::new(), Vec::new());
         self.groups.values().for_each(|g| g.samples(&mut loose, &mut strict));
