@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 mod file;
 mod secret;
-pub use file::{FileAuth, FileConfig, FileLimits, FileTls};
+pub use file::{FileAuth, FileConfig, FileLimits, FileObjects, FileTls};
 pub use secret::Secret;
 
 /// Settings of one `placedb serve` process. `Debug` prints the admin token as `"***"`.
@@ -62,6 +62,8 @@ pub struct Config {
     pub encode_intra_threads: usize,
     /// Images queued or being encoded at once; a request past it gets RESOURCE_EXHAUSTED.
     pub encode_queue: usize,
+    /// Local features in S3-compatible object storage; `None`: in the store, as ever.
+    pub objects: Option<crate::store::objects::ObjectsConfig>,
     pub limits: Limits,
 }
 
@@ -103,6 +105,7 @@ impl Default for Config {
             encode_threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
             encode_intra_threads: 1,
             encode_queue: 16,
+            objects: None,
             limits: Limits::default(),
         }
     }
@@ -216,6 +219,43 @@ pub struct Overrides {
     /// / 429 at once, so image bursts cannot hold descriptor queries up [default: 16].
     #[arg(long, env = "PLACEDB_ENCODE_QUEUE")]
     pub encode_queue: Option<usize>,
+    /// Keep local features (~98 % of a place's bytes) in an S3-compatible bucket,
+    /// `s3://BUCKET/PREFIX`, and only the catalog in --store (docs/scale.md). Credentials
+    /// and region from the standard AWS_* variables (AWS_ACCESS_KEY_ID,
+    /// AWS_SECRET_ACCESS_KEY, AWS_SESSION_TOKEN, AWS_REGION) [default: off].
+    #[arg(long, env = "PLACEDB_OBJECTS")]
+    pub objects: Option<String>,
+    /// Endpoint of an S3-compatible server (MinIO, Ceph, R2, moto), e.g.
+    /// http://127.0.0.1:9000 [default: AWS S3 of AWS_REGION].
+    #[arg(long, env = "PLACEDB_OBJECTS_ENDPOINT")]
+    pub objects_endpoint: Option<String>,
+    /// Bytes of fetched local features this node keeps in memory for re-ranking, least
+    /// recently used out first [default: 536870912 (512 MiB)].
+    #[arg(long, env = "PLACEDB_FEATURE_CACHE_BYTES")]
+    pub feature_cache_bytes: Option<u64>,
+    /// Seconds an unreferenced segment (a batch that never committed, deleted places)
+    /// stays in the bucket before housekeeping deletes it; a batch must commit within
+    /// half of it. Keep it well above clock skew between nodes and the bucket [default: 3600].
+    #[arg(long, env = "PLACEDB_OBJECTS_GRACE_S")]
+    pub objects_grace_s: Option<f64>,
+}
+
+/// `--objects` and its companions over `[objects]` of the file.
+fn objects(over: &Overrides, f: FileObjects) -> Result<Option<crate::store::objects::ObjectsConfig>, ConfigError> {
+    let Some(url) = over.objects.clone().or(f.url).filter(|u| !u.is_empty()) else {
+        return Ok(None);
+    };
+    crate::store::objects::parse_url(&url).map_err(ConfigError::Invalid)?;
+    let grace_s = over.objects_grace_s.or(f.grace_s).unwrap_or(3600.0);
+    if !(grace_s.is_finite() && grace_s >= 0.0) {
+        return Err(ConfigError::Invalid("objects grace_s must be a number of seconds ≥ 0".into()));
+    }
+    Ok(Some(crate::store::objects::ObjectsConfig {
+        url,
+        endpoint: over.objects_endpoint.clone().or(f.endpoint).filter(|e| !e.is_empty()),
+        cache_bytes: over.feature_cache_bytes.or(f.feature_cache_bytes).unwrap_or(512 << 20),
+        grace: std::time::Duration::from_secs_f64(grace_s),
+    }))
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -285,6 +325,7 @@ impl Config {
                 .or(fc.encode_intra_threads)
                 .unwrap_or(d.encode_intra_threads),
             encode_queue: over.encode_queue.or(fc.encode_queue).unwrap_or(d.encode_queue),
+            objects: objects(over, fc.objects.unwrap_or_default())?,
             limits: Limits {
                 max_dim: fl.max_dim.unwrap_or(dl.max_dim),
                 max_k: fl.max_k.unwrap_or(dl.max_k),

@@ -53,8 +53,12 @@ pub async fn serve(
         move || -> Result<Engine, engine::Error> {
             std::fs::create_dir_all(&config.data_dir)
                 .map_err(|e| engine::Error::Internal(format!("cannot create directory: {e}")))?;
-            let store = store::open(&config.store, &config.data_dir, config.store_cache_mb << 20)?;
+            let mut store = store::open(&config.store, &config.data_dir, config.store_cache_mb << 20)?;
             tracing::info!(store = ?config.store, dir = %config.data_dir.display(), "store opened");
+            if let Some(o) = &config.objects {
+                store = Box::new(store::objects::ObjectsStore::open(store, o)?);
+                tracing::info!(objects = %o.url, endpoint = ?o.endpoint, cache_bytes = o.cache_bytes, "local features in object storage");
+            }
             Engine::open(
                 Arc::from(store),
                 EngineConfig {
@@ -100,15 +104,19 @@ pub async fn serve(
         tracing::info!("shared store: following other nodes' changes");
     }
     // Once a minute: age-based log retention (count-based runs with the writes), then
-    // freed heap goes back to the kernel (`heap::trim`).
+    // freed heap goes back to the kernel (`heap::trim`); unreferenced objects less often.
     let trimmer = {
         let engine = engine.clone();
         tokio::spawn(async move {
             let mut tick = tokio::time::interval(std::time::Duration::from_secs(60));
-            loop {
+            for round in 0u64.. {
                 tick.tick().await;
                 let engine = engine.clone();
                 let _ = tokio::task::spawn_blocking(move || {
+                    // At start, then every ten minutes: it lists the whole bucket.
+                    if round % 10 == 0 {
+                        engine.collect_garbage();
+                    }
                     engine.trim_logs();
                     engine.trim_batch_keys();
                     heap::trim();

@@ -315,6 +315,7 @@ pub fn place(p: pb::Place) -> m::Place {
         image: p.image,
         cloud: lidar::cloud(p.cloud),
         locals_deferred: p.locals_deferred,
+        local_at: None,
     }
 }
 

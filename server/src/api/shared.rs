@@ -189,6 +189,36 @@ impl Shared {
                 self.gate.refused() as f64,
             ),
         ]);
+        let objects = self.engine.object_stats();
+        if let Some(o) = &objects {
+            gauges.extend_from_slice(&[
+                (
+                    "placedb_objects_put_bytes_total",
+                    "Bytes of local features put to object storage since start (--objects).",
+                    o.put_bytes as f64,
+                ),
+                (
+                    "placedb_objects_get_bytes_total",
+                    "Bytes of local features fetched from object storage since start.",
+                    o.got_bytes as f64,
+                ),
+                (
+                    "placedb_feature_cache_bytes",
+                    "Bytes of fetched local features held in the node-local cache (--feature-cache-bytes).",
+                    o.cache_bytes as f64,
+                ),
+                (
+                    "placedb_feature_cache_hits_total",
+                    "Candidates whose local features the cache held, since start.",
+                    o.cache_hits as f64,
+                ),
+                (
+                    "placedb_feature_cache_misses_total",
+                    "Candidates whose local features were fetched from the bucket, since start.",
+                    o.cache_misses as f64,
+                ),
+            ]);
+        }
         let mut text = self.metrics.render(&gauges);
         budget_metrics(&self.engine, &mut text);
         text

@@ -35,6 +35,17 @@ pub struct FileConfig {
     pub encode_threads: Option<usize>,
     pub encode_intra_threads: Option<usize>,
     pub encode_queue: Option<usize>,
+    pub objects: Option<FileObjects>,
+}
+
+/// `[objects]`: local features in an S3-compatible bucket (`--objects` and companions).
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileObjects {
+    pub url: Option<String>,
+    pub endpoint: Option<String>,
+    pub feature_cache_bytes: Option<u64>,
+    pub grace_s: Option<f64>,
 }
 
 #[derive(Debug, Default, Deserialize)]

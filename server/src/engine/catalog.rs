@@ -220,6 +220,19 @@ impl Engine {
         (n(0), n(1))
     }
 
+    /// Object-storage counters for metrics (`--objects`).
+    pub fn object_stats(&self) -> Option<crate::store::ObjectStats> {
+        self.store.object_stats()
+    }
+
+    /// Housekeeping of the store: object storage's unreferenced segments go (errors are
+    /// logged; the next round tries again).
+    pub fn collect_garbage(&self) {
+        if let Err(e) = self.store.collect_garbage() {
+            tracing::warn!(error = %e, "collecting unreferenced objects failed; the next round retries");
+        }
+    }
+
     /// Total places across maps and bytes of in-memory vectors, for metrics.
     pub fn memory_summary(&self) -> MemorySummary {
         self.live_maps().iter().fold(MemorySummary::default(), |acc, m| {

@@ -59,6 +59,7 @@ impl From<StoreError> for Error {
             StoreError::Unavailable(_) => Error::Unavailable(e.to_string()),
             StoreError::Conflict(_) => Error::Aborted(e.to_string()),
             StoreError::NoMap(map) => Error::NoMap { map },
+            StoreError::Refused(_) => Error::ResourceExhausted(e.to_string()),
             StoreError::Backend(_) | StoreError::Corrupt { .. } => Error::Storage(e.to_string()),
         }
     }

@@ -223,8 +223,9 @@ impl Engine {
         }
     }
 
-    /// Whether the last catch-up reached the store (always, for an embedded one).
+    /// Whether the last catch-up reached the store (always, for an embedded one), and
+    /// the bucket answers (with `--objects`).
     pub fn store_reachable(&self) -> bool {
-        self.store_ok.load(Ordering::SeqCst)
+        self.store_ok.load(Ordering::SeqCst) && self.store.reachable()
     }
 }

@@ -250,12 +250,16 @@ pub(super) fn rerank(
         Some(s) => Surface { grid: grid::Grid::new(&s.points, gate), normals: Some(s.normals.as_slice()) },
         None => Surface { grid: grid::Grid::new(&query_keypoints, gate), normals: None },
     });
+    let locals = q.rerank != Rerank::None;
     let scored: Vec<Result<Scored>> = engine.pools.rerank(|| {
+        // All candidates at once: object storage fetches them concurrently.
+        let ids: Vec<u64> = hits.iter().map(|h| h.place_id).collect();
+        let places = engine.store.get_places(at, &ids, locals);
         hits.into_par_iter()
-            .map(|mut h| {
+            .zip(places)
+            .map(|(mut h, place)| {
                 stop.check()?;
-                let locals = q.rerank != Rerank::None;
-                let place = match engine.store.get_place(at, h.place_id, locals) {
+                let place = match place {
                     Ok(Some(place)) => place,
                     // A candidate deleted since the global stage simply drops out.
                     Ok(None) => return Ok(Scored::Gone),

@@ -168,6 +168,12 @@ impl Engine {
         self.encode_places(&live.schema, "places", &mut places)?;
         // Features an encoder made on the server need no upload.
         places.iter_mut().for_each(|p| p.locals_deferred &= p.vision.is_empty() && p.lidar.is_empty());
+        for (i, p) in places.iter().enumerate() {
+            live.schema.validate_place(&format!("places[{i}]"), p, &self.config.limits)?;
+        }
+        // Object storage: the features are put (and confirmed) before the writer lock,
+        // so other writers never wait for the bucket; the catalog commit below references them.
+        self.store.offload(live.at(), &mut places)?;
         let keyed = keyed.as_ref().map(|(k, d)| (*k, d));
         if self.store.shared().is_none() {
             return self.add_batch(&live, map, places, keyed);
@@ -205,9 +211,6 @@ impl Engine {
         mut places: Vec<Place>,
         keyed: Option<(&str, &[u8; 32])>,
     ) -> Result<Added> {
-        for (i, p) in places.iter().enumerate() {
-            live.schema.validate_place(&format!("places[{i}]"), p, &self.config.limits)?;
-        }
         let mut seen = HashSet::new();
         for (i, p) in places.iter().enumerate() {
             if p.id >= ID_LIMIT {

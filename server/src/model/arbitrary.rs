@@ -58,6 +58,7 @@ pub fn place() -> impl Strategy<Value = Place> {
                 image: Vec::new(),
                 cloud: PointCloud::default(),
                 locals_deferred: deferred,
+                local_at: None,
             },
         )
 }

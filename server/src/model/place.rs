@@ -63,6 +63,18 @@ pub struct Place {
     /// Stored with globals and pose only; its robot uploads the local features when the
     /// map's bandwidth budget asks (docs/budget.md).
     pub locals_deferred: bool,
+    /// Where the local features are kept when they live in object storage
+    /// (`--objects`): set and read by the store alone (`store/objects`), never on the wire.
+    pub local_at: Option<LocalAt>,
+}
+
+/// A place's local features as a byte range of an immutable object (a segment).
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub struct LocalAt {
+    /// The segment's name under the map's prefix.
+    pub segment: String,
+    pub offset: u64,
+    pub len: u32,
 }
 
 impl Place {

@@ -18,6 +18,20 @@ pub enum StoreError {
     /// The map is not in the store (another node deleted it, on a shared store).
     #[error("map {0:?} does not exist")]
     NoMap(String),
+    /// The storage refuses the write (object storage: permission, quota); the message
+    /// names the bucket.
+    #[error("{0}")]
+    Refused(String),
+}
+
+/// Object-storage counters for `/metrics` (`--objects`).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ObjectStats {
+    pub put_bytes: u64,
+    pub got_bytes: u64,
+    pub cache_bytes: u64,
+    pub cache_hits: u64,
+    pub cache_misses: u64,
 }
 
 pub type Result<T> = std::result::Result<T, StoreError>;
@@ -202,6 +216,32 @@ pub trait Store: Send + Sync {
     fn for_each_place(&self, map: MapRef<'_>, f: &mut dyn FnMut(u64, Result<Place>)) -> Result<()>;
     /// One place; local features are read only when asked for.
     fn get_place(&self, map: MapRef<'_>, id: u64, with_local: bool) -> Result<Option<Place>>;
+    /// Several places, one result per id in order: re-ranking's read of its candidates.
+    /// Called on a query pool (the default reads them in parallel there); object storage
+    /// fetches the features of all of them concurrently.
+    fn get_places(&self, map: MapRef<'_>, ids: &[u64], with_local: bool) -> Vec<Result<Option<Place>>> {
+        use rayon::prelude::*;
+        ids.par_iter().map(|&id| self.get_place(map, id, with_local)).collect()
+    }
+    /// Moves the local features of a batch about to be staged out of its places, before
+    /// the writer lock is taken (object storage puts them and leaves a reference; other
+    /// stores keep them inline and do nothing). `stage` takes places either way.
+    fn offload(&self, _map: MapRef<'_>, _places: &mut [Place]) -> Result<()> {
+        Ok(())
+    }
+    /// Housekeeping: deletes what no committed change references any more (object
+    /// storage's orphaned segments); returns how many.
+    fn collect_garbage(&self) -> Result<usize> {
+        Ok(0)
+    }
+    /// Whether every service the store needs answers now (readiness).
+    fn reachable(&self) -> bool {
+        true
+    }
+    /// Object-storage counters; `None` without object storage.
+    fn object_stats(&self) -> Option<ObjectStats> {
+        None
+    }
     /// The places stored with a seq in `(after_seq, upto_seq]` (without local features),
     /// in one read where the backend can: a node catching up reads the places of a page
     /// of the log at once (a place added in that page and not replaced since).

@@ -13,6 +13,7 @@ mod contract;
 #[cfg(test)]
 pub mod faulty;
 mod mem_store;
+pub mod objects;
 mod open;
 mod postgres;
 pub mod records;

@@ -6,10 +6,10 @@ use super::{BatchKey, Commit, MemStore, RedbStore, Store, StoredMap, StoredRobot
 use crate::model::{EventKind, Place};
 use std::sync::Arc;
 
-mod fixtures;
+pub(crate) mod fixtures;
 pub use fixtures::Fixture;
 pub(crate) use fixtures::Postgres;
-use fixtures::{add, ev, meta, place, r, schema, stored, Mem, Redb, Sled};
+use fixtures::{add, ev, meta, place, r, schema, stored, Mem, Objects, Redb, Sled};
 
 pub fn round_trip_survives_reopen(f: &dyn Fixture) {
     let big = place(7, 300);
@@ -346,14 +346,22 @@ use incarnation::*;
 
 macro_rules! conformance {
     ($backend:ident, $fixture:expr) => {
+        conformance!(@mod $backend, $fixture; byte_count_follows_adds_and_deletes);
+    };
+    // Local features in a bucket: the store's own bytes on disk leave them out.
+    ($backend:ident, $fixture:expr, features_elsewhere) => {
+        conformance!(@mod $backend, $fixture;);
+    };
+    (@mod $backend:ident, $fixture:expr; $($extra:ident),*) => {
         mod $backend {
             use super::*;
             conformance!(@each $fixture; round_trip_survives_reopen, staged_batches_share_one_sync,
                 deletes_remove_places_and_features, events_in_seq_order_with_limits,
                 trim_drops_the_oldest_events, deleted_map_leaves_nothing_behind, robots_register_once,
-                byte_count_follows_adds_and_deletes, unfinished_import_is_invisible_and_dropped,
+                unfinished_import_is_invisible_and_dropped,
                 views_read_one_moment, durable_writes_and_syncs_from_many_threads_finish,
-                batch_keys_are_stored_with_the_batch_and_trimmed, a_stale_incarnation_cannot_write_the_new_one);
+                batch_keys_are_stored_with_the_batch_and_trimmed, a_stale_incarnation_cannot_write_the_new_one
+                $(, $extra)*);
         }
     };
     (@each $fixture:expr; $($test:ident),*) => {
@@ -364,6 +372,11 @@ macro_rules! conformance {
 conformance!(redb, Redb(tempfile::tempdir().unwrap()));
 conformance!(sled, Sled(tempfile::tempdir().unwrap()));
 conformance!(mem, Mem(Arc::new(MemStore::new())));
+conformance!(
+    objects,
+    Objects(tempfile::tempdir().unwrap(), Arc::new(object_store::memory::InMemory::new())),
+    features_elsewhere
+);
 // Skipped (with a line on stderr) unless PLACEDB_TEST_POSTGRES names a server.
 conformance!(
     postgres,

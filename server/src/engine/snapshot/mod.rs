@@ -247,6 +247,8 @@ impl Engine {
                 Frame::Place(pf) => {
                     let field = format!("file.places[{places}]");
                     let mut p = pf.place.ok_or_else(|| corrupt(format!("{field} has no place record")))?.into_place();
+                    // A snapshot carries features inline; a bucket reference means nothing here.
+                    p.local_at = None;
                     if let Some(local) = pf.local {
                         local.fill(&mut p).map_err(|e| Invalid::new(format!("{field}.local"), e))?;
                     }

@@ -3,7 +3,7 @@
 //! local features under a key of their own, log entries and robot records.
 
 use super::super::{Event, StoredRobot};
-use crate::model::{EventKind, LocalFeatures, Place, Pose};
+use crate::model::{EventKind, LocalAt, LocalFeatures, Place, Pose};
 use std::collections::BTreeMap;
 
 #[derive(Clone, PartialEq, prost::Message)]
@@ -54,6 +54,19 @@ pub struct PlaceRecord {
     pub seq: u64,
     #[prost(bool, tag = "9")]
     pub locals_deferred: bool,
+    /// Local features in object storage (`--objects`): the segment and byte range.
+    #[prost(message, optional, tag = "10")]
+    pub local_at: Option<LocalAtRecord>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct LocalAtRecord {
+    #[prost(string, tag = "1")]
+    pub segment: String,
+    #[prost(uint64, tag = "2")]
+    pub offset: u64,
+    #[prost(uint32, tag = "3")]
+    pub len: u32,
 }
 
 /// Each field is a packed little-endian f32 array. On the wire a packed `repeated
@@ -155,6 +168,11 @@ impl PlaceRecord {
             labels: p.labels.clone(),
             seq: p.seq,
             locals_deferred: p.locals_deferred,
+            local_at: p.local_at.as_ref().map(|a| LocalAtRecord {
+                segment: a.segment.clone(),
+                offset: a.offset,
+                len: a.len,
+            }),
         }
     }
 
@@ -183,6 +201,7 @@ impl PlaceRecord {
             image: Vec::new(),
             cloud: Default::default(),
             locals_deferred: self.locals_deferred,
+            local_at: self.local_at.map(|a| LocalAt { segment: a.segment, offset: a.offset, len: a.len }),
         }
     }
 }

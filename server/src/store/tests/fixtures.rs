@@ -14,6 +14,21 @@ pub trait Fixture {
 pub(super) struct Redb(pub tempfile::TempDir);
 pub(super) struct Sled(pub tempfile::TempDir);
 pub(super) struct Mem(pub Arc<MemStore>);
+/// redb for the catalog, features in `object_store`'s in-memory bucket (kept across reopens).
+pub(super) struct Objects(pub tempfile::TempDir, pub Arc<object_store::memory::InMemory>);
+
+impl Fixture for Objects {
+    fn open(&self) -> Arc<dyn Store> {
+        let inner = Box::new(RedbStore::open(&self.0.path().join("placedb.redb"), 8 << 20).unwrap());
+        let config = crate::store::objects::ObjectsConfig {
+            url: "s3://conformance/p".into(),
+            endpoint: None,
+            cache_bytes: 1 << 20,
+            grace: std::time::Duration::from_secs(3600),
+        };
+        Arc::new(crate::store::objects::over_client(inner, self.1.clone(), &config))
+    }
+}
 
 impl Fixture for Redb {
     fn open(&self) -> Arc<dyn Store> {
