@@ -5,6 +5,8 @@
 pub mod history;
 pub mod loop_world;
 pub mod pg;
+pub mod revisit;
+pub mod s3;
 pub mod torture;
 
 use placedb_client::{pb, Client};

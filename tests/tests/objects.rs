@@ -1,0 +1,355 @@
+//! Local features in S3-compatible object storage (`--objects`), through the real server
+//! against a real S3 server (moto on a free port, behind a proxy a test can cut): the
+//! bulk lands in the bucket and not on the node's disk or in PostgreSQL; re-ranking
+//! verifies revisits from the bucket with any cache size, on a node that starts on an
+//! empty data directory; acknowledged batches survive `kill -9`; an outage leaves no
+//! half-written batch, readiness reports it and writes heal; unreferenced segments
+//! (a crash between put and commit, a deleted map) are collected after the grace.
+//!
+//! Waits poll with a deadline (a bound on a hang, not a timing assertion).
+
+use placedb_client::{pb, Client};
+use placedb_tests::pg::{applied, Db};
+use placedb_tests::revisit::{aliased_map, map_schema, place, random_local};
+use placedb_tests::s3::S3;
+use placedb_tests::{random_vec, Server};
+use rand::{rngs::StdRng, SeedableRng};
+use std::path::Path;
+use std::time::{Duration, Instant};
+use tonic::Code;
+
+/// A server on `dir` with `args` plus `--objects` under `prefix` of the bucket.
+async fn with_objects(s3: &S3, dir: &Path, prefix: &str, args: &[&str]) -> Server {
+    let mut all: Vec<String> = s3.args(prefix);
+    all.extend(args.iter().map(|a| a.to_string()));
+    let all: Vec<&str> = all.iter().map(String::as_str).collect();
+    Server::start_in_env(dir, &all, &S3::env()).await
+}
+
+fn ransac(q: &pb::QueryRequest) -> pb::QueryRequest {
+    pb::QueryRequest { rerank: pb::Rerank::Ransac as i32, k: 5, ..q.clone() }
+}
+
+/// Bytes of a place's local features as f32s on the wire.
+fn local_bytes(p: &pb::Place) -> u64 {
+    [&p.vision, &p.lidar]
+        .into_iter()
+        .flatten()
+        .map(|f| 4 * (f.keypoints.len() + f.descriptors.len() + f.scores.len() + f.superfeatures.len()) as u64)
+        .sum()
+}
+
+async fn metric(s: &Server, name: &str) -> f64 {
+    let (code, text) = s.http("GET", "/metrics", None).await;
+    assert_eq!(code, 200);
+    let line = text
+        .lines()
+        .find(|l| l.split_whitespace().next() == Some(name))
+        .unwrap_or_else(|| panic!("no {name} in /metrics"));
+    line.split_whitespace().nth(1).unwrap().parse().unwrap()
+}
+
+async fn until(what: &str, mut ok: impl AsyncFnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !ok().await {
+        assert!(Instant::now() < deadline, "{what}: not within 60 s");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+async fn serving(s: &Server) -> bool {
+    use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
+    let mut health = HealthClient::new(s.channel().await);
+    let r = health.check(HealthCheckRequest { service: "placedb.v1.PlaceDb".into() }).await.unwrap().into_inner();
+    r.status == ServingStatus::Serving as i32
+}
+
+fn bucket_bytes(objects: &[(String, u64)]) -> u64 {
+    objects.iter().filter(|(k, _)| k.ends_with(".seg")).map(|(_, n)| n).sum()
+}
+
+#[tokio::test]
+async fn ransac_from_the_bucket_answers_as_from_redb_with_any_cache() {
+    let s3 = S3::start().await;
+    let tmp = tempfile::tempdir().unwrap();
+    let plain = Server::start_in(&tmp.path().join("plain"), &[]).await;
+    let big = with_objects(&s3, &tmp.path().join("big"), "big", &[]).await;
+    // One byte: smaller than any candidate's features, so every query fetches them all.
+    let tiny = with_objects(&s3, &tmp.path().join("tiny"), "tiny", &["--feature-cache-bytes", "1"]).await;
+    let mut answers = Vec::new();
+    for s in [&plain, &big, &tiny] {
+        let c = s.client().await;
+        let q = aliased_map(&c, &mut StdRng::seed_from_u64(35)).await;
+        let global = c.query(q.clone()).await.unwrap();
+        assert_eq!(global.hits[0].place_id, 2, "the look-alike wins globally");
+        let mut r = Vec::new();
+        for _ in 0..2 {
+            let hits = c.query(ransac(&q)).await.unwrap().hits;
+            assert_eq!(hits[0].place_id, 1, "RANSAC puts the revisit first: {hits:?}");
+            assert!(hits[0].is_match && !hits[1].is_match, "{hits:?}");
+            assert!(hits[0].inliers_vision >= 95 && hits[0].inliers_lidar >= 75, "{:?}", hits[0]);
+            r.push(hits);
+        }
+        assert_eq!(r[0], r[1], "the second (cached) answer is the first");
+        // Places are stamped on receipt: each server stamps its own.
+        answers.push(r.remove(0).into_iter().map(|h| pb::Hit { stamp_ns: 0, ..h }).collect::<Vec<_>>());
+    }
+    assert_eq!(answers[0], answers[1], "objects with a cache answer as redb does");
+    assert_eq!(answers[0], answers[2], "objects with a 1-byte cache answer as redb does");
+
+    // Metrics: the warm node hits its cache; the 1-byte one misses every time and holds
+    // nothing; both put and got bytes.
+    assert!(metric(&big, "placedb_feature_cache_hits_total").await >= 5.0);
+    assert!(metric(&big, "placedb_feature_cache_bytes").await > 0.0);
+    assert_eq!(metric(&tiny, "placedb_feature_cache_hits_total").await, 0.0);
+    assert!(metric(&tiny, "placedb_feature_cache_misses_total").await >= 10.0);
+    assert!(metric(&tiny, "placedb_feature_cache_bytes").await <= 1.0);
+    for s in [&big, &tiny] {
+        assert!(metric(s, "placedb_objects_put_bytes_total").await > 0.0);
+        assert!(metric(s, "placedb_objects_get_bytes_total").await > 0.0);
+    }
+    // get_place returns the features from the bucket, whole.
+    let (cp, ct) = (plain.client().await, tiny.client().await);
+    for id in [1, 2, 25] {
+        let (t, p) = (ct.get_place("m", id).await.unwrap(), cp.get_place("m", id).await.unwrap());
+        assert!(t.vision.is_some() && t.lidar.is_some());
+        assert_eq!(pb::Place { stamp_ns: 0, ..t }, pb::Place { stamp_ns: 0, ..p }, "place {id}");
+    }
+}
+
+/// Map "m" with 300 places of ~16 KB local features each, in batches of 30.
+async fn fill(c: &Client, rng: &mut StdRng) -> (Vec<u64>, u64) {
+    c.create_map("m", map_schema()).await.unwrap();
+    fill_more(c, rng).await
+}
+
+#[tokio::test]
+async fn local_feature_bytes_land_in_the_bucket_not_on_the_node() {
+    let s3 = S3::start().await;
+    let tmp = tempfile::tempdir().unwrap();
+    let (plain_dir, obj_dir) = (tmp.path().join("plain"), tmp.path().join("obj"));
+    let plain = Server::start_in(&plain_dir, &[]).await;
+    let obj = with_objects(&s3, &obj_dir, "fleet/a", &[]).await;
+    let (_, local) = fill(&plain.client().await, &mut StdRng::seed_from_u64(1)).await;
+    fill(&obj.client().await, &mut StdRng::seed_from_u64(1)).await;
+    plain.terminate().await;
+    obj.terminate().await;
+    let size = |d: &Path| std::fs::metadata(d.join("placedb.redb")).unwrap().len();
+    let (with, without) = (size(&obj_dir), size(&plain_dir));
+    eprintln!("local features {local} B; redb {without} B without objects, {with} B with");
+    assert!(
+        without.saturating_sub(with) as f64 >= 0.9 * local as f64,
+        "≥ 90 % of {local} B of local features off the node's disk: redb {without} → {with} B"
+    );
+    let listed = s3.list("fleet/a/").await;
+    assert!(listed.iter().all(|(k, _)| k.starts_with("fleet/a/maps/")), "{listed:?}");
+    assert_eq!(listed.iter().filter(|(k, _)| k.ends_with(".seg")).count(), 10, "one segment per batch: {listed:?}");
+    assert!(bucket_bytes(&listed) as f64 >= 0.9 * local as f64, "{} B in the bucket", bucket_bytes(&listed));
+}
+
+#[tokio::test]
+async fn a_node_on_an_empty_data_directory_verifies_from_the_bucket_and_postgres_holds_no_features() {
+    let Some(db) = Db::new() else { return };
+    let s3 = S3::start().await;
+    let tmp = tempfile::tempdir().unwrap();
+    let a = with_objects(&s3, &tmp.path().join("a"), "pg", &["--store", &db.url]).await;
+    let ca = a.client().await;
+    let q = aliased_map(&ca, &mut StdRng::seed_from_u64(35)).await;
+    let (_, local) = fill_more(&ca, &mut StdRng::seed_from_u64(2)).await;
+    let last = ca.get_map("m").await.unwrap().last_seq;
+
+    // B joins with nothing of its own: an empty data directory, the same database and bucket.
+    let b = with_objects(&s3, &tmp.path().join("b-empty"), "pg", &["--store", &db.url]).await;
+    let cb = b.client().await;
+    applied(&cb, "m", last).await;
+    let hits = cb.query(ransac(&q)).await.unwrap().hits;
+    assert_eq!(hits[0].place_id, 1, "{hits:?}");
+    assert!(hits[0].is_match && hits[0].inliers_vision >= 95 && hits[0].inliers_lidar >= 75, "{:?}", hits[0]);
+    assert_eq!(hits, ca.query(ransac(&q)).await.unwrap().hits, "both nodes answer alike");
+    assert!(metric(&b, "placedb_objects_get_bytes_total").await > 0.0, "B read the features from the bucket");
+    assert_eq!(metric(&b, "placedb_objects_put_bytes_total").await, 0.0);
+
+    // PostgreSQL holds the catalog, not the features.
+    let url = db.url.clone();
+    let pg_bytes: i64 = std::thread::spawn(move || {
+        let mut c = postgres::Client::connect(&url, postgres::NoTls).unwrap();
+        // Table data (TOAST included) without indexes: what the rows take.
+        let rows = c
+            .query(
+                "SELECT tablename::text, pg_table_size(quote_ident(tablename)::regclass) \
+                 FROM pg_tables WHERE schemaname = 'public'",
+                &[],
+            )
+            .unwrap();
+        let mut total = 0;
+        for r in rows {
+            let (t, n): (String, i64) = (r.get(0), r.get(1));
+            eprintln!("{t}: {n} B");
+            total += n;
+        }
+        total
+    })
+    .join()
+    .unwrap();
+    eprintln!("local features {local} B; PostgreSQL tables {pg_bytes} B");
+    assert!(
+        (pg_bytes as f64) < 0.1 * local as f64,
+        "PostgreSQL holds {pg_bytes} B, more than 10 % of {local} B of local features"
+    );
+    assert!(bucket_bytes(&s3.list("pg/").await) as f64 >= 0.9 * local as f64);
+}
+
+/// 300 places of ~16 KB local features each into the existing map "m", in batches of 30;
+/// their ids and local-feature bytes.
+async fn fill_more(c: &Client, rng: &mut StdRng) -> (Vec<u64>, u64) {
+    let (mut ids, mut bytes) = (Vec::new(), 0);
+    for _ in 0..10 {
+        let batch: Vec<pb::Place> = (0..30).map(|_| place(random_vec(rng, 8), random_local(rng, 150, 120))).collect();
+        bytes += batch.iter().map(local_bytes).sum::<u64>();
+        ids.extend(c.add_places("m", batch).await.unwrap().ids);
+    }
+    (ids, bytes)
+}
+
+#[tokio::test]
+async fn acknowledged_batches_survive_kill_9() {
+    let s3 = S3::start().await;
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("data");
+    let s = with_objects(&s3, &dir, "k9", &[]).await;
+    let c = s.client().await;
+    c.create_map("m", map_schema()).await.unwrap();
+    let mut rng = StdRng::seed_from_u64(9);
+    let mut acked = Vec::new();
+    for _ in 0..8 {
+        let batch: Vec<pb::Place> = (0..5).map(|_| place(random_vec(&mut rng, 8), random_local(&mut rng, 40, 30))).collect();
+        let ids = c.add_places("m", batch.clone()).await.unwrap().ids;
+        acked.extend(ids.into_iter().zip(batch));
+    }
+    s.kill9().await;
+    let s = with_objects(&s3, &dir, "k9", &[]).await;
+    let c = s.client().await;
+    assert_eq!(c.get_map("m").await.unwrap().place_count, acked.len() as u64);
+    for (id, sent) in &acked {
+        let got = c.get_place("m", *id).await.unwrap();
+        assert_eq!((got.vision.as_ref(), got.lidar.as_ref()), (sent.vision.as_ref(), sent.lidar.as_ref()), "place {id}");
+    }
+}
+
+#[tokio::test]
+async fn an_outage_leaves_no_half_written_batch_is_reported_and_heals() {
+    let s3 = S3::start().await;
+    let tmp = tempfile::tempdir().unwrap();
+    let s = with_objects(&s3, &tmp.path().join("data"), "out", &[]).await;
+    let c = s.client().await;
+    c.create_map("m", map_schema()).await.unwrap();
+    let mut rng = StdRng::seed_from_u64(5);
+    let mut batch = |n: usize| -> Vec<pb::Place> {
+        (0..n).map(|_| place(random_vec(&mut rng, 8), random_local(&mut rng, 40, 30))).collect()
+    };
+    c.add_places("m", batch(4)).await.unwrap();
+    assert!(serving(&s).await);
+
+    // A writer that keeps writing across a cut and a restore (until it has seen a batch
+    // refused and then three acknowledged): every batch it sends is either acknowledged
+    // and whole, or refused and absent.
+    let writer = {
+        let (c, mut rng) = (c.clone(), StdRng::seed_from_u64(6));
+        tokio::spawn(async move {
+            let (mut out, mut healed) = (Vec::new(), 0);
+            for i in 0..5000 {
+                let b: Vec<pb::Place> =
+                    (0..3).map(|_| place(random_vec(&mut rng, 8), random_local(&mut rng, 40, 30))).collect();
+                let r = c.add_places_keyed("m", b.clone(), &format!("w{i}")).await;
+                let seen_refusal = out.iter().any(|(_, r): &(_, Result<_, _>)| r.is_err());
+                healed += usize::from(seen_refusal && r.is_ok());
+                out.push((b, r.map(|r| r.ids).map_err(|e| e.to_string())));
+                if healed == 3 {
+                    break;
+                }
+            }
+            out
+        })
+    };
+    s3.cut();
+    until("health NOT_SERVING during the outage", async || !serving(&s).await).await;
+    let before = c.get_map("m").await.unwrap().place_count;
+    let err = c.add_places_keyed("m", batch(3), "during").await.unwrap_err();
+    let placedb_client::Error::Status(st) = &err else { panic!("{err}") };
+    assert_eq!(st.code(), Code::Unavailable, "{st:?}");
+    assert!(st.message().contains("placedb-test"), "the message names the bucket: {}", st.message());
+    assert_eq!(c.get_map("m").await.unwrap().place_count, before, "nothing of the refused batch was stored");
+    // Reads of what is cached or in the catalog keep answering meanwhile.
+    assert_eq!(c.get_map("m").await.unwrap().name, "m");
+
+    s3.restore();
+    until("health SERVING once the bucket is back", async || serving(&s).await).await;
+    let retried = c.add_places_keyed("m", batch(3), "during").await.unwrap();
+    assert_eq!(retried.ids.len(), 3, "the same key succeeds once the bucket is back");
+
+    let results = writer.await.unwrap();
+    let mut expected = 4 + 3;
+    let mut refused = 0;
+    for (sent, r) in &results {
+        match r {
+            Ok(ids) => {
+                expected += ids.len() as u64;
+                for (id, p) in ids.iter().zip(sent) {
+                    let got = c.get_place("m", *id).await.unwrap();
+                    assert_eq!((got.vision.as_ref(), got.lidar.as_ref()), (p.vision.as_ref(), p.lidar.as_ref()));
+                }
+            }
+            Err(e) => {
+                refused += 1;
+                assert!(e.contains("placedb-test") || e.contains("navailable"), "{e}");
+            }
+        }
+    }
+    eprintln!("writer: {} batches acknowledged, {refused} refused during the cut", results.len() - refused);
+    assert!(refused > 0 && results.last().unwrap().1.is_ok(), "the writer saw the outage and the heal");
+    assert_eq!(c.get_map("m").await.unwrap().place_count, expected, "acknowledged batches whole, refused ones absent");
+}
+
+#[tokio::test]
+async fn unreferenced_segments_are_collected_and_referenced_ones_stay() {
+    let s3 = S3::start().await;
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("data");
+    // A grace of 0: this node is the bucket's only writer, nothing else may commit.
+    let grace = ["--objects-grace-s", "0"];
+    let s = with_objects(&s3, &dir, "gc", &grace).await;
+    let c = s.client().await;
+    let q = aliased_map(&c, &mut StdRng::seed_from_u64(35)).await;
+    let uid = c.get_map("m").await.unwrap().uid;
+    c.create_map("gone", map_schema()).await.unwrap();
+    let gone_uid = c.get_map("gone").await.unwrap().uid;
+    let mut rng = StdRng::seed_from_u64(3);
+    for _ in 0..2 {
+        let b = (0..3).map(|_| place(random_vec(&mut rng, 8), random_local(&mut rng, 40, 30))).collect();
+        c.add_places("gone", b).await.unwrap();
+    }
+    let kept: Vec<String> = s3.list(&format!("gc/maps/{uid:016x}/")).await.into_iter().map(|(k, _)| k).collect();
+    assert_eq!(kept.len(), 1, "{kept:?}");
+    assert_eq!(s3.list(&format!("gc/maps/{gone_uid:016x}/")).await.len(), 2);
+    c.delete_map("gone").await.unwrap();
+    // What a crash between put and commit leaves behind, and an object not ours.
+    let orphan = format!("gc/maps/{uid:016x}/{:032x}.seg", 0xdead_beefu128);
+    s3.put(&orphan, b"never committed").await;
+    let foreign = format!("gc/maps/{uid:016x}/notes.txt");
+    s3.put(&foreign, b"left alone").await;
+    s.terminate().await;
+
+    // Housekeeping runs at start.
+    let s = with_objects(&s3, &dir, "gc", &grace).await;
+    until("the orphan and the deleted map's segments collected", async || {
+        let all: Vec<String> = s3.list("gc/maps/").await.into_iter().map(|(k, _)| k).collect();
+        !all.contains(&orphan) && !all.iter().any(|k| k.contains(&format!("{gone_uid:016x}/")) && k.ends_with(".seg"))
+    })
+    .await;
+    let left: Vec<String> = s3.list(&format!("gc/maps/{uid:016x}/")).await.into_iter().map(|(k, _)| k).collect();
+    assert!(kept.iter().all(|k| left.contains(k)), "referenced segments stay: {left:?}");
+    assert!(left.contains(&foreign), "objects that are not segments are left alone: {left:?}");
+    let hits = s.client().await.query(ransac(&q)).await.unwrap().hits;
+    assert_eq!(hits[0].place_id, 1);
+    assert!(hits[0].is_match, "{:?}", hits[0]);
+}
