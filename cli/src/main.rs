@@ -2,6 +2,7 @@
 
 mod bag;
 mod bench;
+mod bucket;
 mod closures;
 mod eval;
 mod json;
@@ -149,10 +150,25 @@ enum MapCmd {
     Delete { name: String },
     /// Write a consistent snapshot of a map to FILE while it keeps serving writes
     /// (schema, robots with their token hashes, every place; see docs/snapshots.md).
-    Export { name: String, file: PathBuf },
+    /// FILE may be s3://BUCKET/KEY: streamed into the bucket (credentials from AWS_*),
+    /// the object appearing only once whole.
+    Export {
+        name: String,
+        file: PathBuf,
+        /// S3-compatible endpoint for an s3:// FILE (MinIO, moto, …); default AWS.
+        #[arg(long, env = "PLACEDB_OBJECTS_ENDPOINT")]
+        endpoint: Option<String>,
+    },
     /// Create map NAME from a snapshot FILE (refused if NAME exists; nothing is created
-    /// if the file is truncated or corrupt). Also moves a map between backends.
-    Import { name: String, file: PathBuf },
+    /// if the file is truncated or corrupt). Also moves a map between backends. FILE may
+    /// be s3://BUCKET/KEY: streamed from the bucket.
+    Import {
+        name: String,
+        file: PathBuf,
+        /// S3-compatible endpoint for an s3:// FILE (MinIO, moto, …); default AWS.
+        #[arg(long, env = "PLACEDB_OBJECTS_ENDPOINT")]
+        endpoint: Option<String>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -328,8 +344,27 @@ async fn map_cmd(client: &Client, cmd: MapCmd) -> Result<()> {
             println!("deleted map {name}");
             Ok(())
         }
-        MapCmd::Export { name, file } => export_map(client, &name, &file).await,
-        MapCmd::Import { name, file } => import_map(client, &name, &file).await,
+        MapCmd::Export { name, file, endpoint } => match bucket::parse(&file) {
+            Some(target) => {
+                let bar = byte_bar(None);
+                let bytes = bucket::export(client, &name, target?, endpoint.as_deref(), &bar).await;
+                bar.finish_and_clear();
+                println!("exported map {name} to {} ({} bytes)", file.display(), bytes?);
+                Ok(())
+            }
+            None => export_map(client, &name, &file).await,
+        },
+        MapCmd::Import { name, file, endpoint } => match bucket::parse(&file) {
+            Some(source) => {
+                let bar = byte_bar(Some(0));
+                let info = bucket::import(client, &name, source?, endpoint.as_deref(), &bar).await;
+                bar.finish_and_clear();
+                let info = info?;
+                println!("imported map {name}: {} places, last_seq {}", info.place_count, info.last_seq);
+                Ok(())
+            }
+            None => import_map(client, &name, &file).await,
+        },
     }
 }
 

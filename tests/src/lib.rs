@@ -30,6 +30,17 @@ pub fn binary() -> PathBuf {
     bin
 }
 
+/// The `placedb-cli` binary: `$PLACEDB_CLI`, else beside [`binary`] (a whole-workspace
+/// `cargo test` builds it: the CLI crate has integration tests).
+pub fn cli_binary() -> PathBuf {
+    if let Some(p) = std::env::var_os("PLACEDB_CLI") {
+        return PathBuf::from(p);
+    }
+    let bin = binary().with_file_name(format!("placedb-cli{}", std::env::consts::EXE_SUFFIX));
+    assert!(bin.exists(), "{} is missing: run `cargo build -p placedb-cli` (or set PLACEDB_CLI)", bin.display());
+    bin
+}
+
 pub struct Server {
     child: Child,
     pub grpc: String,

@@ -353,3 +353,50 @@ async fn unreferenced_segments_are_collected_and_referenced_ones_stay() {
     assert_eq!(hits[0].place_id, 1);
     assert!(hits[0].is_match, "{:?}", hits[0]);
 }
+
+/// `placedb-cli map …` against `s`, with the bucket's endpoint and credentials (run
+/// without blocking: the proxy before the bucket lives on this test's runtime).
+async fn cli(s3: &S3, s: &Server, args: &[&str]) -> std::process::Output {
+    tokio::process::Command::new(placedb_tests::cli_binary())
+        .args(["--server", &s.grpc, "map"])
+        .args(args)
+        .args(["--endpoint", &format!("http://{}", s3.direct)])
+        .envs(S3::env())
+        .output()
+        .await
+        .expect("run placedb-cli")
+}
+
+#[tokio::test]
+async fn a_map_moves_between_clusters_through_the_bucket() {
+    let s3 = S3::start().await;
+    let tmp = tempfile::tempdir().unwrap();
+    // From a node with features in the bucket to a plain one: the snapshot carries them whole.
+    let a = with_objects(&s3, &tmp.path().join("a"), "a", &[]).await;
+    let ca = a.client().await;
+    let q = aliased_map(&ca, &mut StdRng::seed_from_u64(35)).await;
+    let target = format!("s3://{}/snapshots/m.snap", s3.bucket);
+    let out = cli(&s3, &a, &["export", "m", &target]).await;
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let listed = s3.list("snapshots/").await;
+    assert_eq!(listed.len(), 1, "{listed:?}");
+    assert!(String::from_utf8_lossy(&out.stdout).contains(&format!("({} bytes)", listed[0].1)));
+
+    let b = Server::start_in(&tmp.path().join("b"), &[]).await;
+    let out = cli(&s3, &b, &["import", "copy", &target]).await;
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let cb = b.client().await;
+    assert_eq!(cb.get_map("copy").await.unwrap().place_count, 25);
+    let hits = cb.query(pb::QueryRequest { map: "copy".into(), ..ransac(&q) }).await.unwrap().hits;
+    assert_eq!(hits[0].place_id, 1);
+    assert!(hits[0].is_match, "{:?}", hits[0]);
+
+    // A failed export leaves no object; a missing one is an error naming it.
+    let out = cli(&s3, &a, &["export", "no-such-map", &format!("s3://{}/snapshots/none.snap", s3.bucket)]).await;
+    assert!(!out.status.success());
+    assert_eq!(s3.list("snapshots/").await.len(), 1, "nothing written by the failed export");
+    let out = cli(&s3, &b, &["import", "x", &format!("s3://{}/snapshots/absent.snap", s3.bucket)]).await;
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("snapshots/absent.snap"), "{err}");
+    assert!(cb.get_map("x").await.is_err(), "nothing created");
+}
