@@ -62,6 +62,10 @@ pub struct BenchArgs {
     /// rest are unrelated (0: skip).
     #[arg(long, default_value_t = 0)]
     rerank_queries: usize,
+    /// Times the same re-ranked queries run, one after the other (2: the second pass
+    /// finds every candidate a feature cache kept from the first, as `--objects` does).
+    #[arg(long, default_value_t = 1)]
+    rerank_passes: usize,
     /// Directory on the server's disk where the yardstick writes: batches of --batch
     /// records of one place's size, each batch fsync'd, as a plain program would.
     #[arg(long, default_value = ".")]
@@ -366,35 +370,43 @@ async fn rerank_phase(
     if revisit.is_empty() {
         bail!("the map holds no places from this run to re-observe; drop --reuse or raise --checkpoints");
     }
-    let (mut wall, mut rerank) = (Vec::with_capacity(a.rerank_queries), Vec::with_capacity(a.rerank_queries));
-    let mut found = 0;
-    for _ in 0..a.rerank_queries {
-        let p = &revisit[rng.random_range(0..revisit.len())];
-        let (global, vision, lidar) = reobserve(p, rng);
-        let req = pb::QueryRequest {
-            map: a.map.clone(),
-            global_descriptor: global,
-            vision: Some(vision),
-            lidar: Some(lidar),
-            k: a.k,
-            candidates: 25,
-            rerank: pb::Rerank::Ransac as i32,
-            modality: pb::Modality::Both as i32,
-            ..Default::default()
-        };
-        let t = Instant::now();
-        let resp = client.query(req).await?;
-        wall.push(t.elapsed());
-        rerank.push(Duration::from_secs_f64(resp.timing.map_or(0.0, |t| t.rerank_ms) / 1e3));
-        found += usize::from(resp.hits.first().is_some_and(|h| h.place_id == p.id));
+    let queries: Vec<(u64, pb::QueryRequest)> = (0..a.rerank_queries)
+        .map(|_| {
+            let p = &revisit[rng.random_range(0..revisit.len())];
+            let (global, vision, lidar) = reobserve(p, rng);
+            let req = pb::QueryRequest {
+                map: a.map.clone(),
+                global_descriptor: global,
+                vision: Some(vision),
+                lidar: Some(lidar),
+                k: a.k,
+                candidates: 25,
+                rerank: pb::Rerank::Ransac as i32,
+                modality: pb::Modality::Both as i32,
+                ..Default::default()
+            };
+            (p.id, req)
+        })
+        .collect();
+    for pass in 1..=a.rerank_passes.max(1) {
+        let (mut wall, mut rerank) = (Vec::with_capacity(queries.len()), Vec::with_capacity(queries.len()));
+        let mut found = 0;
+        for (id, req) in &queries {
+            let t = Instant::now();
+            let resp = client.query(req.clone()).await?;
+            wall.push(t.elapsed());
+            rerank.push(Duration::from_secs_f64(resp.timing.map_or(0.0, |t| t.rerank_ms) / 1e3));
+            found += usize::from(resp.hits.first().is_some_and(|h| h.place_id == *id));
+        }
+        let pass = if a.rerank_passes > 1 { format!(", pass {pass}") } else { String::new() };
+        println!(
+            "query @ {have} places (RANSAC both, 25 candidates, k={}{pass}): {} end to end; re-ranking {} on the server; re-observed place first in {found}/{}",
+            a.k,
+            p50_p99(&mut wall),
+            p50_p99(&mut rerank),
+            queries.len()
+        );
     }
-    println!(
-        "query @ {have} places (RANSAC both, 25 candidates, k={}): {} end to end; re-ranking {} on the server; re-observed place first in {found}/{}",
-        a.k,
-        p50_p99(&mut wall),
-        p50_p99(&mut rerank),
-        a.rerank_queries
-    );
     Ok(())
 }
 

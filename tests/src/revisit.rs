@@ -154,4 +154,3 @@ pub async fn aliased_map_in(c: &Client, rng: &mut StdRng, schema: pb::MapSchema)
     c.add_places("m", batch).await.unwrap();
     revisit(rng, &truth, q_global)
 }
-

@@ -40,10 +40,21 @@ fn python() -> PathBuf {
 impl S3 {
     /// moto on a free port with the bucket `placedb-test`, and the proxy before it.
     pub async fn start() -> S3 {
+        S3::start_env(&[]).await
+    }
+
+    /// A moto that checks credentials once the bucket exists: it knows no user, so every
+    /// later request is refused with 403 (a bucket that refuses writes, as placedb sees it).
+    pub async fn start_refusing() -> S3 {
+        S3::start_env(&[("INITIAL_NO_AUTH_ACTION_COUNT", "1")]).await
+    }
+
+    async fn start_env(env: &[(&str, &str)]) -> S3 {
         // A free port: bound, read, released; moto binds it right after.
         let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
         let moto = Command::new(python())
             .args(["-m", "moto.server", "-H", "127.0.0.1", "-p", &port.to_string()])
+            .envs(env.iter().copied())
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .kill_on_drop(true)
@@ -71,12 +82,7 @@ impl S3 {
 
     /// `--objects` and `--objects-endpoint` for a prefix of the bucket.
     pub fn args(&self, prefix: &str) -> Vec<String> {
-        vec![
-            "--objects".into(),
-            format!("s3://{}/{prefix}", self.bucket),
-            "--objects-endpoint".into(),
-            self.endpoint(),
-        ]
+        vec!["--objects".into(), format!("s3://{}/{prefix}", self.bucket), "--objects-endpoint".into(), self.endpoint()]
     }
 
     /// The standard AWS variables moto accepts.
@@ -111,7 +117,8 @@ impl S3 {
     }
 
     pub async fn put(&self, key: &str, body: &[u8]) {
-        let (code, text) = http_request(&self.direct, "PUT", &format!("/{}/{key}", self.bucket), Some(body), None).await;
+        let (code, text) =
+            http_request(&self.direct, "PUT", &format!("/{}/{key}", self.bucket), Some(body), None).await;
         assert_eq!(code, 200, "put {key}: {text}");
     }
 }

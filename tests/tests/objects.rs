@@ -39,6 +39,11 @@ fn local_bytes(p: &pb::Place) -> u64 {
         .sum()
 }
 
+/// `n` places of a random global and 40 vision + 30 LiDAR random local features.
+fn small_batch(rng: &mut StdRng, n: usize) -> Vec<pb::Place> {
+    (0..n).map(|_| place(random_vec(rng, 8), random_local(rng, 40, 30))).collect()
+}
+
 async fn metric(s: &Server, name: &str) -> f64 {
     let (code, text) = s.http("GET", "/metrics", None).await;
     assert_eq!(code, 200);
@@ -222,7 +227,7 @@ async fn acknowledged_batches_survive_kill_9() {
     let mut rng = StdRng::seed_from_u64(9);
     let mut acked = Vec::new();
     for _ in 0..8 {
-        let batch: Vec<pb::Place> = (0..5).map(|_| place(random_vec(&mut rng, 8), random_local(&mut rng, 40, 30))).collect();
+        let batch: Vec<pb::Place> = small_batch(&mut rng, 5);
         let ids = c.add_places("m", batch.clone()).await.unwrap().ids;
         acked.extend(ids.into_iter().zip(batch));
     }
@@ -232,7 +237,11 @@ async fn acknowledged_batches_survive_kill_9() {
     assert_eq!(c.get_map("m").await.unwrap().place_count, acked.len() as u64);
     for (id, sent) in &acked {
         let got = c.get_place("m", *id).await.unwrap();
-        assert_eq!((got.vision.as_ref(), got.lidar.as_ref()), (sent.vision.as_ref(), sent.lidar.as_ref()), "place {id}");
+        assert_eq!(
+            (got.vision.as_ref(), got.lidar.as_ref()),
+            (sent.vision.as_ref(), sent.lidar.as_ref()),
+            "place {id}"
+        );
     }
 }
 
@@ -244,10 +253,7 @@ async fn an_outage_leaves_no_half_written_batch_is_reported_and_heals() {
     let c = s.client().await;
     c.create_map("m", map_schema()).await.unwrap();
     let mut rng = StdRng::seed_from_u64(5);
-    let mut batch = |n: usize| -> Vec<pb::Place> {
-        (0..n).map(|_| place(random_vec(&mut rng, 8), random_local(&mut rng, 40, 30))).collect()
-    };
-    c.add_places("m", batch(4)).await.unwrap();
+    c.add_places("m", small_batch(&mut rng, 4)).await.unwrap();
     assert!(serving(&s).await);
 
     // A writer that keeps writing across a cut and a restore (until it has seen a batch
@@ -258,8 +264,7 @@ async fn an_outage_leaves_no_half_written_batch_is_reported_and_heals() {
         tokio::spawn(async move {
             let (mut out, mut healed) = (Vec::new(), 0);
             for i in 0..5000 {
-                let b: Vec<pb::Place> =
-                    (0..3).map(|_| place(random_vec(&mut rng, 8), random_local(&mut rng, 40, 30))).collect();
+                let b: Vec<pb::Place> = small_batch(&mut rng, 3);
                 let r = c.add_places_keyed("m", b.clone(), &format!("w{i}")).await;
                 let seen_refusal = out.iter().any(|(_, r): &(_, Result<_, _>)| r.is_err());
                 healed += usize::from(seen_refusal && r.is_ok());
@@ -274,7 +279,8 @@ async fn an_outage_leaves_no_half_written_batch_is_reported_and_heals() {
     s3.cut();
     until("health NOT_SERVING during the outage", async || !serving(&s).await).await;
     let before = c.get_map("m").await.unwrap().place_count;
-    let err = c.add_places_keyed("m", batch(3), "during").await.unwrap_err();
+    let during = small_batch(&mut rng, 3);
+    let err = c.add_places_keyed("m", during.clone(), "during").await.unwrap_err();
     let placedb_client::Error::Status(st) = &err else { panic!("{err}") };
     assert_eq!(st.code(), Code::Unavailable, "{st:?}");
     assert!(st.message().contains("placedb-test"), "the message names the bucket: {}", st.message());
@@ -284,8 +290,10 @@ async fn an_outage_leaves_no_half_written_batch_is_reported_and_heals() {
 
     s3.restore();
     until("health SERVING once the bucket is back", async || serving(&s).await).await;
-    let retried = c.add_places_keyed("m", batch(3), "during").await.unwrap();
-    assert_eq!(retried.ids.len(), 3, "the same key succeeds once the bucket is back");
+    let retried = c.add_places_keyed("m", during.clone(), "during").await.unwrap();
+    assert_eq!(retried.ids.len(), 3, "the same batch under the same key succeeds once the bucket is back");
+    let got = c.get_place("m", retried.ids[0]).await.unwrap();
+    assert_eq!(got.vision, during[0].vision, "stored whole");
 
     let results = writer.await.unwrap();
     let mut expected = 4 + 3;
@@ -325,7 +333,7 @@ async fn unreferenced_segments_are_collected_and_referenced_ones_stay() {
     let gone_uid = c.get_map("gone").await.unwrap().uid;
     let mut rng = StdRng::seed_from_u64(3);
     for _ in 0..2 {
-        let b = (0..3).map(|_| place(random_vec(&mut rng, 8), random_local(&mut rng, 40, 30))).collect();
+        let b = small_batch(&mut rng, 3);
         c.add_places("gone", b).await.unwrap();
     }
     let kept: Vec<String> = s3.list(&format!("gc/maps/{uid:016x}/")).await.into_iter().map(|(k, _)| k).collect();
@@ -399,4 +407,21 @@ async fn a_map_moves_between_clusters_through_the_bucket() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("snapshots/absent.snap"), "{err}");
     assert!(cb.get_map("x").await.is_err(), "nothing created");
+}
+
+#[tokio::test]
+async fn a_bucket_that_refuses_writes_is_named_and_nothing_is_stored() {
+    let s3 = S3::start_refusing().await;
+    let tmp = tempfile::tempdir().unwrap();
+    let s = with_objects(&s3, &tmp.path().join("data"), "refused", &[]).await;
+    let c = s.client().await;
+    c.create_map("m", map_schema()).await.unwrap();
+    let mut rng = StdRng::seed_from_u64(7);
+    let batch: Vec<pb::Place> = small_batch(&mut rng, 3);
+    let err = c.add_places("m", batch).await.unwrap_err();
+    let placedb_client::Error::Status(st) = &err else { panic!("{err}") };
+    assert_eq!(st.code(), Code::ResourceExhausted, "{st:?}");
+    assert!(st.message().contains("s3://placedb-test/refused"), "the message names the bucket: {}", st.message());
+    assert_eq!(c.get_map("m").await.unwrap().place_count, 0, "nothing stored");
+    until("health NOT_SERVING while the bucket refuses", async || !serving(&s).await).await;
 }
