@@ -4,7 +4,10 @@
 //! verifies revisits from the bucket with any cache size, on a node that starts on an
 //! empty data directory; acknowledged batches survive `kill -9`; an outage leaves no
 //! half-written batch, readiness reports it and writes heal; unreferenced segments
-//! (a crash between put and commit, a deleted map) are collected after the grace.
+//! (a crash between put and commit, a deleted map) are collected after the grace; under
+//! mixed load (writers, deletes, RANSAC through a churning cache, exports) nothing
+//! freezes, and housekeeping afterwards keeps exactly the segments places still use;
+//! a bucket that refuses writes is named; maps move between clusters through a bucket.
 //!
 //! Waits poll with a deadline (a bound on a hang, not a timing assertion).
 
@@ -13,8 +16,10 @@ use placedb_tests::pg::{applied, Db};
 use placedb_tests::revisit::{aliased_map, map_schema, place, random_local};
 use placedb_tests::s3::S3;
 use placedb_tests::{random_vec, Server};
-use rand::{rngs::StdRng, SeedableRng};
+use rand::{rngs::StdRng, Rng, SeedableRng};
+use std::collections::HashSet;
 use std::path::Path;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tonic::Code;
 
@@ -424,4 +429,123 @@ async fn a_bucket_that_refuses_writes_is_named_and_nothing_is_stored() {
     assert!(st.message().contains("s3://placedb-test/refused"), "the message names the bucket: {}", st.message());
     assert_eq!(c.get_map("m").await.unwrap().place_count, 0, "nothing stored");
     until("health NOT_SERVING while the bucket refuses", async || !serving(&s).await).await;
+}
+
+/// A call this slow is stuck (every call here answers in well under a second).
+const STUCK: Duration = Duration::from_secs(30);
+
+async fn bounded<T>(what: &str, call: impl std::future::Future<Output = T>) -> T {
+    tokio::time::timeout(STUCK, call).await.unwrap_or_else(|_| panic!("{what} did not answer within {STUCK:?}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn mixed_load_with_a_churning_cache_then_housekeeping_keeps_exactly_what_is_referenced() {
+    let s3 = S3::start().await;
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("data");
+    // About two small places' features: every query evicts what the last one fetched.
+    let args = ["--feature-cache-bytes", "40000", "--objects-grace-s", "0"];
+    let s = with_objects(&s3, &dir, "mix", &args).await;
+    let c = s.client().await;
+    let q = aliased_map(&c, &mut StdRng::seed_from_u64(35)).await;
+
+    // Writers (features put per batch), a deleter of writers' places, RANSAC queriers,
+    // snapshot exports and metrics scrapes, all at once.
+    // (id, place as sent, its batch)
+    let acked = Arc::new(std::sync::Mutex::new(Vec::<(u64, pb::Place, u64)>::new()));
+    let mut tasks = tokio::task::JoinSet::new();
+    for w in 0..2u64 {
+        let (c, acked) = (c.clone(), acked.clone());
+        tasks.spawn(async move {
+            let mut rng = StdRng::seed_from_u64(100 + w);
+            for i in 0..25 {
+                let b = small_batch(&mut rng, 4);
+                let ids = bounded("add_places", c.add_places("m", b.clone())).await.unwrap().ids;
+                acked.lock().unwrap().extend(ids.into_iter().zip(b).map(|(id, p)| (id, p, w * 1000 + i)));
+            }
+        });
+    }
+    let deleted = Arc::new(std::sync::Mutex::new(HashSet::<u64>::new()));
+    {
+        let (c, acked, deleted) = (c.clone(), acked.clone(), deleted.clone());
+        tasks.spawn(async move {
+            let mut rng = StdRng::seed_from_u64(7);
+            let deadline = Instant::now() + STUCK;
+            let mut i = 0;
+            while i < 40 {
+                assert!(Instant::now() < deadline, "the writers stored too little to delete from");
+                let ids: Vec<u64> = {
+                    let a = acked.lock().unwrap();
+                    let picked: HashSet<u64> = match a.get(rng.random_range(0..a.len().max(1))) {
+                        // Every fourth time a whole batch (its segment becomes an orphan)…
+                        Some(one) if i % 4 == 0 => a.iter().filter(|x| x.2 == one.2).map(|x| x.0).collect(),
+                        // …else three places here and there (their segments stay).
+                        _ => (0..3).filter_map(|_| a.get(rng.random_range(0..a.len().max(1))).map(|x| x.0)).collect(),
+                    };
+                    picked.into_iter().collect()
+                };
+                if ids.is_empty() {
+                    // Nothing acknowledged yet: wait for the writers (pacing, not a timing).
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                    continue;
+                }
+                bounded("delete_places", c.delete_places("m", ids.clone())).await.unwrap();
+                deleted.lock().unwrap().extend(ids);
+                i += 1;
+                tokio::task::yield_now().await;
+            }
+        });
+    }
+    for _ in 0..2 {
+        let (c, q) = (c.clone(), q.clone());
+        tasks.spawn(async move {
+            for _ in 0..30 {
+                let hits = bounded("RANSAC query", c.query(ransac(&q))).await.unwrap().hits;
+                assert_eq!(hits[0].place_id, 1, "{hits:?}");
+                assert!(hits[0].is_match, "{:?}", hits[0]);
+            }
+        });
+    }
+    {
+        let c = c.clone();
+        tasks.spawn(async move {
+            for _ in 0..3 {
+                let mut out = Vec::new();
+                let n = bounded("export", c.export_map_to("m", &mut out, |_| {})).await.unwrap();
+                assert_eq!(n as usize, out.len());
+            }
+        });
+    }
+    while let Some(r) = tasks.join_next().await {
+        r.unwrap();
+    }
+    assert!(metric(&s, "placedb_feature_cache_bytes").await <= 40_000.0);
+    s.terminate().await;
+
+    // Housekeeping at start-up: a segment goes exactly when no place of its batch is left.
+    let s = with_objects(&s3, &dir, "mix", &args).await;
+    let c = s.client().await;
+    let uid = c.get_map("m").await.unwrap().uid;
+    let (acked, deleted) = (acked.lock().unwrap().clone(), deleted.lock().unwrap().clone());
+    let live: Vec<&(u64, pb::Place, u64)> = acked.iter().filter(|(id, ..)| !deleted.contains(id)).collect();
+    let mut batches = HashSet::new();
+    for (id, sent, batch) in &live {
+        let got = c.get_place("m", *id).await.unwrap();
+        assert_eq!(
+            (got.vision.as_ref(), got.lidar.as_ref()),
+            (sent.vision.as_ref(), sent.lidar.as_ref()),
+            "place {id}"
+        );
+        batches.insert(*batch);
+    }
+    // One segment per writer batch with a place left, plus the aliased map's one batch.
+    let expected = batches.len() + 1;
+    assert!(batches.len() < 50, "some batches lost every place to the deleter");
+    until("housekeeping leaves one segment per batch with a place left", async || {
+        s3.list(&format!("mix/maps/{uid:016x}/")).await.len() == expected
+    })
+    .await;
+    assert_eq!(c.get_map("m").await.unwrap().place_count, 25 + live.len() as u64);
+    let hits = c.query(ransac(&q)).await.unwrap().hits;
+    assert_eq!(hits[0].place_id, 1);
 }
