@@ -230,7 +230,9 @@ pub struct Overrides {
     #[arg(long, env = "PLACEDB_OBJECTS_ENDPOINT")]
     pub objects_endpoint: Option<String>,
     /// Bytes of fetched local features this node keeps in memory for re-ranking, least
-    /// recently used out first [default: 536870912 (512 MiB)].
+    /// recently used out first. Size it to the places your queries revisit (~185 KB each
+    /// for 300 × 128 vision + 200 × 32 LiDAR); a rising placedb_feature_cache_misses_total
+    /// says it is too small [default: 536870912 (512 MiB)].
     #[arg(long, env = "PLACEDB_FEATURE_CACHE_BYTES")]
     pub feature_cache_bytes: Option<u64>,
     /// Seconds an unreferenced segment (a batch that never committed, deleted places)
