@@ -236,6 +236,8 @@ async fn acknowledged_batches_survive_kill_9() {
         let ids = c.add_places("m", batch.clone()).await.unwrap().ids;
         acked.extend(ids.into_iter().zip(batch));
     }
+    let segments = s3.list("k9/").await;
+    assert_eq!(segments.iter().filter(|(k, _)| k.ends_with(".seg")).count(), 8, "features in the bucket: {segments:?}");
     s.kill9().await;
     let s = with_objects(&s3, &dir, "k9", &[]).await;
     let c = s.client().await;
@@ -258,8 +260,18 @@ async fn an_outage_leaves_no_half_written_batch_is_reported_and_heals() {
     let c = s.client().await;
     c.create_map("m", map_schema()).await.unwrap();
     let mut rng = StdRng::seed_from_u64(5);
-    c.add_places("m", small_batch(&mut rng, 4)).await.unwrap();
+    let first = small_batch(&mut rng, 4);
+    c.add_places("m", first.clone()).await.unwrap();
     assert!(serving(&s).await);
+    // A revisit of a place whose features no query has fetched yet (none are cached).
+    let q = pb::QueryRequest {
+        map: "m".into(),
+        global_descriptor: first[0].global_descriptors["g"].values.clone(),
+        vision: first[0].vision.clone(),
+        lidar: first[0].lidar.clone(),
+        k: 2,
+        ..Default::default()
+    };
 
     // A writer that keeps writing across a cut and a restore (until it has seen a batch
     // refused and then three acknowledged): every batch it sends is either acknowledged
@@ -290,8 +302,15 @@ async fn an_outage_leaves_no_half_written_batch_is_reported_and_heals() {
     assert_eq!(st.code(), Code::Unavailable, "{st:?}");
     assert!(st.message().contains("placedb-test"), "the message names the bucket: {}", st.message());
     assert_eq!(c.get_map("m").await.unwrap().place_count, before, "nothing of the refused batch was stored");
-    // Reads of what is cached or in the catalog keep answering meanwhile.
-    assert_eq!(c.get_map("m").await.unwrap().name, "m");
+    // What the catalog answers keeps answering: a global query, the map's counts.
+    assert_eq!(c.query(q.clone()).await.unwrap().hits[0].place_id, 1);
+    // A re-ranked one needs the bucket: UNAVAILABLE naming it, not an internal error.
+    let st = match c.query(ransac(&q)).await.unwrap_err() {
+        placedb_client::Error::Status(st) => st,
+        e => panic!("{e}"),
+    };
+    assert_eq!(st.code(), Code::Unavailable, "{st:?}");
+    assert!(st.message().contains("placedb-test"), "{}", st.message());
 
     s3.restore();
     until("health SERVING once the bucket is back", async || serving(&s).await).await;
@@ -299,6 +318,13 @@ async fn an_outage_leaves_no_half_written_batch_is_reported_and_heals() {
     assert_eq!(retried.ids.len(), 3, "the same batch under the same key succeeds once the bucket is back");
     let got = c.get_place("m", retried.ids[0]).await.unwrap();
     assert_eq!(got.vision, during[0].vision, "stored whole");
+    // A retry of an answered batch replays the answer without putting its features again.
+    let segments = s3.list("out/").await.len();
+    let replayed = c.add_places_keyed("m", during.clone(), "during").await.unwrap();
+    assert_eq!(replayed.ids, retried.ids);
+    assert_eq!(s3.list("out/").await.len(), segments, "no second segment for a replayed batch");
+    let hits = c.query(ransac(&q)).await.unwrap().hits;
+    assert_eq!((hits[0].place_id, hits[0].is_match), (1, true), "{hits:?}");
 
     let results = writer.await.unwrap();
     let mut expected = 4 + 3;

@@ -146,9 +146,12 @@ impl Engine {
         if places.is_empty() {
             return Err(Invalid::new("places", "the batch is empty").into());
         }
-        let images = places.iter().any(|p| !p.image.is_empty() || !p.cloud.is_empty());
-        if let Some((k, digest)) = keyed.as_ref().filter(|_| images) {
-            // Before the encoders run: a retry of an image batch costs no inference (other
+        let costly = places
+            .iter()
+            .any(|p| !p.image.is_empty() || !p.cloud.is_empty() || !p.vision.is_empty() || !p.lidar.is_empty());
+        if let Some((k, digest)) = keyed.as_ref().filter(|_| costly) {
+            // Before the encoders run and the features go to object storage: a retry of a
+            // batch with images or features costs no inference and no upload (other
             // batches are looked up once, before staging). Looked up under the writer
             // lock, so an original that has staged has also counted its stage for the
             // sync that makes the answer durable.

@@ -3,7 +3,7 @@
 
 use crate::model::{EventKind, MapSchema, Place};
 
-#[derive(Debug, thiserror::Error)]
+#[derive(Clone, Debug, thiserror::Error)]
 pub enum StoreError {
     #[error("storage backend: {0}")]
     Backend(String),

@@ -273,8 +273,9 @@ impl Store for ObjectsStore {
             ids.par_iter().map(|&id| self.inner.get_place(map, id, with_local)).collect();
         match self.fill(map, &mut places, with_local) {
             Ok(()) => places,
-            // The fetch itself could not run: every place fails alike.
-            Err(e) => ids.iter().map(|_| Err(StoreError::Backend(e.to_string()))).collect(),
+            // The fetch itself could not run: every place fails alike, with the cause
+            // (an unreachable bucket stays UNAVAILABLE for the client).
+            Err(e) => ids.iter().map(|_| Err(e.clone())).collect(),
         }
     }
     fn places_between(&self, map: MapRef<'_>, after_seq: u64, upto_seq: u64) -> Result<Vec<Place>> {
@@ -388,10 +389,8 @@ impl Store for ObjectsStore {
                 refs.insert(String::new());
             }
         }
-        let root = segment::map_folder(&self.bucket.prefix, 0);
-        let root = &root[..root.len() - 16];
         let mut deleted = 0;
-        for o in self.bucket.list(root)? {
+        for o in self.bucket.list(&segment::maps_folder(&self.bucket.prefix))? {
             let segment::Listed::Segment { uid, segment } = segment::parse(&self.bucket.prefix, &o.name) else {
                 continue;
             };

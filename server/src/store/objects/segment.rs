@@ -9,6 +9,11 @@
 //! `If-None-Match: *`, so no object is ever overwritten. The catalog (redb or
 //! PostgreSQL) holds each place's `(segment, offset, len)`: that is the segment's index.
 
+/// The folder of every map's segments, under the prefix (what housekeeping lists).
+pub fn maps_folder(prefix: &str) -> String {
+    join(prefix, "maps/")
+}
+
 /// The folder of one map incarnation's segments, under the prefix.
 pub fn map_folder(prefix: &str, uid: u64) -> String {
     join(prefix, &format!("maps/{uid:016x}"))
@@ -41,7 +46,7 @@ pub enum Listed<'a> {
 
 /// Reads a listed object's name (the full name, prefix included).
 pub fn parse<'a>(prefix: &str, name: &'a str) -> Listed<'a> {
-    let root = join(prefix, "maps/");
+    let root = maps_folder(prefix);
     let Some(rest) = name.strip_prefix(root.as_str()) else { return Listed::Other };
     let Some((uid, segment)) = rest.split_once('/') else { return Listed::Other };
     // Only names this module wrote: exactly 16 hex digits.
